@@ -1,0 +1,162 @@
+"""The controller interface of the closed loop, and the nominal MPC."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from ._deterministic import DeterministicNMPC, Solution
+from ._problem import Problem
+from ._transcription import Guess
+
+__all__ = ["Controller", "Plan", "NominalMPC", "TIMING_PARTS"]
+
+#: Per-update timing parts every controller reports, in seconds.
+TIMING_PARTS = ("batch", "clustering", "solve", "update")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Plan:
+    """What a controller returns at one update.
+
+    Attributes
+    ----------
+    u : ndarray, shape (N, nu)
+        Input sequence; the closed loop applies its first ``m`` rows.
+    success : bool
+        Whether the final optimization converged. When it did not, ``u`` is the
+        previous plan shifted to the current time (the fallback).
+    status : str
+        Solver return status of the final optimization.
+    iterations : int
+        Solver iterations of the final optimization.
+    slack : ndarray
+        Optimal slack of the final optimization.
+    timings : dict of str to float
+        Seconds spent in each part of :data:`TIMING_PARTS`; ``update`` is the whole call.
+    info : dict
+        Controller-specific figures (failed batch samples, cluster weights, ...).
+    """
+
+    u: np.ndarray
+    success: bool
+    status: str
+    iterations: int
+    slack: np.ndarray
+    timings: dict[str, float]
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """A receding-horizon controller: ``reset`` it, then ask for a :class:`Plan` at ``(x, t)``."""
+
+    name: str
+    problem: Problem
+
+    def reset(self, seed: int | np.random.SeedSequence | None = None) -> None:
+        """Forget every past update; ``seed`` fixes the controller's own random draws."""
+        ...
+
+    def plan(self, x: np.ndarray, t: float) -> Plan:
+        """Return the input sequence to apply from state ``x`` at time ``t``."""
+        ...
+
+
+class _Fallback:
+    """Keeps the last good plan and returns it shifted when a solve fails."""
+
+    def __init__(self, problem: Problem) -> None:
+        self.problem = problem
+        self.reset()
+
+    def reset(self) -> None:
+        self.u: np.ndarray | None = None
+        self.t: float = 0.0
+        self.guess: Guess | None = None
+
+    def steps_since(self, t: float) -> int:
+        return max(0, int(round((t - self.t) / self.problem.tau)))
+
+    def shifted_guess(self, t: float) -> Guess | None:
+        return None if self.guess is None else self.guess.shifted(self.steps_since(t))
+
+    def accept(self, u: np.ndarray, guess: Guess, t: float) -> None:
+        self.u, self.guess, self.t = u, guess, t
+
+    def fallback(self, t: float, failed_u: np.ndarray) -> np.ndarray:
+        """The previous plan shifted to ``t``; the failed iterate (inside the bounds) if none."""
+        if self.u is None:
+            return np.clip(failed_u, self.problem.u_lb, self.problem.u_ub)
+        k = min(self.steps_since(t), self.u.shape[0])
+        return np.concatenate([self.u[k:], np.repeat(self.u[-1:], k, axis=0)], axis=0)
+
+
+class NominalMPC:
+    """Deterministic NMPC with the nominal parameters: the paper's baseline.
+
+    Parameters
+    ----------
+    problem : Problem
+        The optimal control problem.
+    rho : float, default 10
+        Slack penalty weight (quadratic penalty, the paper's eq. nominalPb).
+    slack : {"vector", "scalar"}, default "vector"
+        One slack per constraint component or one shared slack.
+    solver, solver_options
+        Passed to :class:`DeterministicNMPC`.
+    w : array_like, optional
+        The parameter vector the controller believes in; nominal when omitted.
+    """
+
+    name = "nominal"
+
+    def __init__(
+        self,
+        problem: Problem,
+        *,
+        rho: float = 10.0,
+        slack: str = "vector",
+        solver: str = "ipopt",
+        solver_options: dict[str, Any] | None = None,
+        w: Any = None,
+    ) -> None:
+        self.problem = problem
+        self.w = problem.w_nominal.copy() if w is None else problem.check_parameters(w)
+        self.nmpc = DeterministicNMPC(
+            problem, rho=rho, slack=slack, solver=solver, solver_options=solver_options
+        )
+        self._memory = _Fallback(problem)
+
+    def reset(self, seed: int | np.random.SeedSequence | None = None) -> None:
+        """Forget the warm start and the fallback plan (the nominal MPC draws nothing)."""
+        self._memory.reset()
+
+    def plan(self, x: np.ndarray, t: float) -> Plan:
+        """Solve the nominal problem at ``x``, warm-started from the shifted last plan."""
+        import time
+
+        t0 = time.perf_counter()
+        sol: Solution = self.nmpc.solve(x, self.w, guess=self._memory.shifted_guess(t))
+        if sol.success:
+            self._memory.accept(sol.u, sol.guess, t)
+            u = sol.u
+        else:
+            u = self._memory.fallback(t, sol.u)
+        elapsed = time.perf_counter() - t0
+        return Plan(
+            u=u,
+            success=sol.success,
+            status=sol.stats.status,
+            iterations=sol.stats.iterations,
+            slack=sol.slack,
+            timings={
+                "batch": 0.0,
+                "clustering": 0.0,
+                "solve": sol.stats.solve_time,
+                "update": elapsed,
+            },
+            info={"predicted_cost": sol.cost},
+        )

@@ -1,0 +1,139 @@
+"""Deterministic NMPC: the paper's problem (nominalPb) for one known parameter vector."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ._problem import Problem
+from ._transcription import Guess, PenaltyForm, ScenarioTranscription, SlackMode, SolverStats
+
+__all__ = ["DeterministicNMPC", "Solution"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class Solution:
+    """One solve of a deterministic NMPC problem.
+
+    Attributes
+    ----------
+    u : ndarray, shape (N, nu)
+        Optimal input sequence ``u*``.
+    x : ndarray, shape (N+1, nx)
+        Predicted states, ``x[0]`` being the measured state.
+    cost : float
+        ``J* = J(u*, w)`` on the prediction, without the slack penalty.
+    g : ndarray, shape (nc,)
+        ``g*``: for each constraint component, its maximum over the horizon
+        (``<= 0`` means satisfied).
+    slack : ndarray
+        Optimal slack ``mu`` (one entry, or one per constraint component).
+    objective : float
+        ``J* + penalty(mu)``: what the solver minimized.
+    stats : SolverStats
+        Success flag, status, iterations and wall time.
+    guess : Guess
+        The solution as a warm start for the next solve.
+    """
+
+    u: np.ndarray
+    x: np.ndarray
+    cost: float
+    g: np.ndarray
+    slack: np.ndarray
+    objective: float
+    stats: SolverStats
+    guess: Guess
+
+    @property
+    def success(self) -> bool:
+        """Whether the solver reported convergence."""
+        return self.stats.success
+
+
+class DeterministicNMPC:
+    """``min_u J(u, w) + rho * ||mu||^2  s.t.  c(x(i), u(i-1), w) <= mu, mu >= 0``.
+
+    Built once; :meth:`solve` re-solves for any state and parameter vector.
+
+    Parameters
+    ----------
+    problem : Problem
+        The optimal control problem.
+    rho : float, default 10.0
+        Slack penalty weight.
+    penalty : {"quadratic", "linear"}, default "quadratic"
+        The paper's deterministic problem uses ``rho * mu**2``.
+    slack : {"vector", "scalar"}, default "vector"
+        One slack per constraint component, or one shared slack.
+    solver : str, default "ipopt"
+        Any CasADi ``nlpsol`` plugin.
+    solver_options : dict, optional
+        Options for ``nlpsol`` (merged over quiet IPOPT defaults).
+    """
+
+    def __init__(
+        self,
+        problem: Problem,
+        *,
+        rho: float = 10.0,
+        penalty: PenaltyForm = "quadratic",
+        slack: SlackMode = "vector",
+        solver: str = "ipopt",
+        solver_options: dict[str, Any] | None = None,
+    ) -> None:
+        self.problem = problem
+        self.transcription = ScenarioTranscription(
+            problem,
+            n_scenarios=1,
+            rho=rho,
+            penalty=penalty,
+            slack=slack,
+            solver=solver,
+            solver_options=solver_options,
+        )
+        self._weights = np.ones(1)
+        self._margins = np.zeros((1, problem.nc))
+
+    def solve(self, x: Any, w: Any = None, *, guess: Guess | None = None) -> Solution:
+        """Solve at state ``x`` for parameters ``w`` (nominal when ``None``).
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            Current state.
+        w : array_like, shape (nw,), optional
+            Parameter vector; the problem's nominal values when omitted.
+        guess : Guess, optional
+            Warm start, typically ``previous.guess.shifted(m)``; without it the solver
+            starts from mid-range inputs and their predicted states.
+
+        Returns
+        -------
+        Solution
+        """
+        p = self.problem
+        x = p.check_state(x)
+        w = p.w_nominal if w is None else p.check_parameters(w)
+        tr = self.transcription
+        if guess is None:
+            guess = tr.initial_guess(x, w)
+        U, X, slack, stats, raw = tr.solve(
+            x, w[None, :], weights=self._weights, margins=self._margins, guess=guess
+        )
+        cost, g = tr.evaluate(x, U, w)
+        pen = 0.0
+        if slack.size:
+            pen = tr.rho * float(np.sum(slack**2) if tr.penalty == "quadratic" else np.sum(slack))
+        return Solution(
+            u=U,
+            x=X[0],
+            cost=cost,
+            g=g,
+            slack=slack,
+            objective=cost + pen,
+            stats=stats,
+            guess=Guess(u=U, x=X, slack=slack, extra=raw),
+        )

@@ -1,0 +1,284 @@
+"""Model-agnostic statement of an optimal control problem with uncertain parameters."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ._validation import as_finite_vector, check_names, check_positive_int, check_positive_real
+
+__all__ = ["Problem"]
+
+_Expr = Any  # a CasADi SX/MX expression; CasADi ships no type stubs
+
+
+class Problem:
+    """An optimal control problem whose dynamics depend on uncertain parameters ``w``.
+
+    The user writes the continuous-time dynamics, the costs and the path constraints
+    with CasADi symbols; the problem turns them into CasADi functions once, at
+    construction, so that it can be pickled to worker processes and re-used by
+    every transcription (deterministic, scenario, plant).
+
+    Cost and constraints follow the paper's convention: over a horizon of ``N``
+    sampling periods the predicted states ``x(1), ..., x(N)`` are each paired with the
+    input ``u(i-1)`` that was held over the period leading to them, so
+
+    ``J = terminal_cost(x(N), w) + sum_{i=1..N} stage_cost(x(i), u(i-1), w)``
+
+    and the path constraints ``c(x(i), u(i-1), w) <= 0`` hold for ``i = 1..N``. The
+    measured state ``x(0)`` is not constrained: no input can change it.
+
+    Parameters
+    ----------
+    states, inputs : sequence of str
+        Names of the state and input components (their order is the vector order).
+    parameters : mapping of str to float
+        Names of the uncertain parameters ``w`` and their nominal values ``w̄``.
+    dynamics : callable
+        ``dynamics(x, u, w)`` returns ``dx/dt`` as a CasADi expression of the column
+        vectors ``x``, ``u`` and ``w``.
+    stage_cost : callable
+        ``stage_cost(x, u, w)`` returns a scalar expression.
+    terminal_cost : callable, optional
+        ``terminal_cost(x, w)`` returns a scalar expression; zero when omitted.
+    path_constraints : callable, optional
+        ``path_constraints(x, u, w)`` returns a vector expression ``c`` with the
+        convention ``c <= 0``. Without it the problem is unconstrained but for bounds.
+    constraint_names : sequence of str, optional
+        One name per component of ``c``; ``c0, c1, ...`` when omitted.
+    tau : float
+        Sampling period (time units of the dynamics).
+    horizon : int
+        Prediction horizon ``N`` in sampling periods.
+    u_lb, u_ub : sequence of float
+        Input bounds (finite, ``u_lb <= u_ub``).
+    x_lb, x_ub : sequence of float, optional
+        Hard bounds on the predicted states ``x(1..N)``; ``-inf``/``inf`` allowed.
+    x_scale, u_scale : sequence of float, optional
+        Positive typical magnitudes; the transcription optimizes ``x / x_scale`` and
+        ``u / u_scale`` so that IPOPT sees variables of order one.
+    substeps : int, default 2
+        Runge-Kutta-4 steps per sampling period in the controller's predictor.
+    positive_parameters : bool, default True
+        Whether every parameter is physically positive; samplers use it to refuse
+        or repair draws that change a parameter's sign.
+
+    Examples
+    --------
+    >>> import snmpc
+    >>> p = snmpc.Problem(
+    ...     states=["x"], inputs=["u"], parameters={"a": 1.0},
+    ...     dynamics=lambda x, u, w: -w[0] * x + u,
+    ...     stage_cost=lambda x, u, w: x[0] ** 2 + u[0] ** 2,
+    ...     tau=0.1, horizon=5, u_lb=[-1.0], u_ub=[1.0],
+    ... )
+    >>> p.nx, p.nu, p.nw
+    (1, 1, 1)
+    """
+
+    def __init__(
+        self,
+        *,
+        states: Sequence[str],
+        inputs: Sequence[str],
+        parameters: Mapping[str, float],
+        dynamics: Callable[[_Expr, _Expr, _Expr], _Expr],
+        stage_cost: Callable[[_Expr, _Expr, _Expr], _Expr],
+        tau: float,
+        horizon: int,
+        u_lb: Sequence[float],
+        u_ub: Sequence[float],
+        terminal_cost: Callable[[_Expr, _Expr], _Expr] | None = None,
+        path_constraints: Callable[[_Expr, _Expr, _Expr], _Expr] | None = None,
+        constraint_names: Sequence[str] | None = None,
+        x_lb: Sequence[float] | None = None,
+        x_ub: Sequence[float] | None = None,
+        x_scale: Sequence[float] | None = None,
+        u_scale: Sequence[float] | None = None,
+        substeps: int = 2,
+        positive_parameters: bool = True,
+        name: str = "problem",
+    ) -> None:
+        self.states = check_names("states", states)
+        self.inputs = check_names("inputs", inputs)
+        if not isinstance(parameters, Mapping):
+            raise TypeError(
+                f"parameters must be a mapping name -> nominal value, got {type(parameters).__name__}"
+            )
+        self.parameters = check_names("parameters", list(parameters), allow_empty=True)
+        self.w_nominal = as_finite_vector("parameters", list(parameters.values()), len(parameters))
+        self.tau = check_positive_real("tau", tau)
+        self.horizon = check_positive_int("horizon", horizon)
+        self.substeps = check_positive_int("substeps", substeps)
+        self.name = str(name)
+        self.positive_parameters = bool(positive_parameters)
+        if self.positive_parameters and np.any(self.w_nominal <= 0):
+            bad = [n for n, v in zip(self.parameters, self.w_nominal, strict=True) if v <= 0]
+            raise ValueError(
+                f"positive_parameters=True but nominal values of {bad} are not positive; "
+                "pass positive_parameters=False for signed parameters"
+            )
+        nx, nu = len(self.states), len(self.inputs)
+        self.u_lb = as_finite_vector("u_lb", u_lb, nu)
+        self.u_ub = as_finite_vector("u_ub", u_ub, nu)
+        _check_order("u", self.u_lb, self.u_ub, self.inputs)
+        self.x_lb = _as_bound("x_lb", x_lb, nx, -math.inf)
+        self.x_ub = _as_bound("x_ub", x_ub, nx, math.inf)
+        _check_order("x", self.x_lb, self.x_ub, self.states)
+        self.x_scale = _as_scale("x_scale", x_scale, nx)
+        self.u_scale = _as_scale("u_scale", u_scale, nu)
+
+        x = ca.SX.sym("x", nx)
+        u = ca.SX.sym("u", nu)
+        w = ca.SX.sym("w", len(self.parameters))
+        rhs = _expression("dynamics", dynamics(x, u, w), nx)
+        ell = _expression("stage_cost", stage_cost(x, u, w), 1)
+        phi = _expression("terminal_cost", terminal_cost(x, w) if terminal_cost else ca.SX(0), 1)
+        if path_constraints is None:
+            con = ca.SX(0, 1)
+        else:
+            con = ca.vec(ca.SX(path_constraints(x, u, w)))
+            if con.numel() == 0:
+                con = ca.SX(0, 1)
+        nc = con.numel()
+        if constraint_names is None:
+            self.constraint_names = tuple(f"c{j}" for j in range(nc))
+        else:
+            self.constraint_names = check_names("constraint_names", constraint_names, True)
+            if len(self.constraint_names) != nc:
+                raise ValueError(
+                    f"constraint_names has {len(self.constraint_names)} names but "
+                    f"path_constraints returns {nc} components"
+                )
+        self.f = ca.Function("f", [x, u, w], [rhs], ["x", "u", "w"], ["xdot"])
+        self.stage = ca.Function("l", [x, u, w], [ell], ["x", "u", "w"], ["l"])
+        self.terminal = ca.Function("lf", [x, w], [phi], ["x", "w"], ["lf"])
+        self.constraints = ca.Function("c", [x, u, w], [con], ["x", "u", "w"], ["c"])
+        self.step = _rk4(self.f, self.tau, self.substeps)
+
+    # -- sizes -------------------------------------------------------------------------
+    @property
+    def nx(self) -> int:
+        """Number of states."""
+        return len(self.states)
+
+    @property
+    def nu(self) -> int:
+        """Number of inputs."""
+        return len(self.inputs)
+
+    @property
+    def nw(self) -> int:
+        """Number of uncertain parameters."""
+        return len(self.parameters)
+
+    @property
+    def nc(self) -> int:
+        """Number of path-constraint components."""
+        return len(self.constraint_names)
+
+    def with_horizon(self, horizon: int) -> Problem:
+        """Return a copy of the problem with another prediction horizon."""
+        clone = object.__new__(Problem)
+        clone.__dict__.update(self.__dict__)
+        clone.horizon = check_positive_int("horizon", horizon)
+        return clone
+
+    # -- checks used by every consumer -------------------------------------------------
+    def check_state(self, x: Any, name: str = "x") -> np.ndarray:
+        """Return ``x`` as a finite float vector of length ``nx`` or raise ``ValueError``."""
+        return as_finite_vector(name, x, self.nx)
+
+    def check_parameters(self, w: Any, name: str = "w") -> np.ndarray:
+        """Return ``w`` as a finite float vector of length ``nw`` or raise ``ValueError``."""
+        return as_finite_vector(name, w, self.nw)
+
+    def check_inputs(self, u: Any, name: str = "u") -> np.ndarray:
+        """Return ``u`` as a finite ``(n, nu)`` array inside the input bounds."""
+        arr = np.asarray(u, dtype=float)
+        if arr.ndim == 1 and self.nu == 1:
+            arr = arr[:, None]
+        if arr.ndim != 2 or arr.shape[1] != self.nu:
+            raise ValueError(f"{name} must have shape (n, {self.nu}), got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            i = int(np.argwhere(~np.isfinite(arr))[0][0])
+            raise ValueError(f"{name} contains a non-finite value at row {i}: {arr[i].tolist()}")
+        tol = 1e-9 * np.maximum(1.0, np.abs(self.u_ub - self.u_lb))
+        low = arr < self.u_lb - tol
+        high = arr > self.u_ub + tol
+        if np.any(low | high):
+            i, j = (int(v) for v in np.argwhere(low | high)[0])
+            raise ValueError(
+                f"{name}[{i}] {self.inputs[j]}={arr[i, j]} is outside its bounds "
+                f"[{self.u_lb[j]}, {self.u_ub[j]}]"
+            )
+        return arr
+
+    def __repr__(self) -> str:
+        return (
+            f"Problem(name={self.name!r}, nx={self.nx}, nu={self.nu}, nw={self.nw}, "
+            f"nc={self.nc}, tau={self.tau}, horizon={self.horizon})"
+        )
+
+
+def _rk4(f: ca.Function, tau: float, substeps: int) -> ca.Function:
+    nx, nu, nw = (f.size1_in(i) for i in range(3))
+    x = ca.SX.sym("x", nx)
+    u = ca.SX.sym("u", nu)
+    w = ca.SX.sym("w", nw)
+    h = tau / substeps
+    xk = x
+    for _ in range(substeps):
+        k1 = f(xk, u, w)
+        k2 = f(xk + h / 2 * k1, u, w)
+        k3 = f(xk + h / 2 * k2, u, w)
+        k4 = f(xk + h * k3, u, w)
+        xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function("F", [x, u, w], [xk], ["x", "u", "w"], ["xnext"])
+
+
+def _expression(name: str, value: Any, size: int) -> ca.SX:
+    try:
+        expr = ca.vec(ca.SX(value))
+    except Exception as exc:  # CasADi raises NotImplementedError/RuntimeError variants
+        raise TypeError(
+            f"{name} must return a CasADi expression, got {type(value).__name__}"
+        ) from exc
+    if expr.numel() != size:
+        raise ValueError(f"{name} must return {size} component(s), got {expr.numel()}")
+    return expr
+
+
+def _as_bound(name: str, value: Sequence[float] | None, n: int, default: float) -> np.ndarray:
+    if value is None:
+        return np.full(n, default)
+    arr = np.asarray(value, dtype=float).reshape(-1)
+    if arr.shape != (n,):
+        raise ValueError(f"{name} must have length {n}, got {arr.size}")
+    if np.any(np.isnan(arr)):
+        raise ValueError(f"{name} contains NaN: {arr.tolist()}")
+    return arr
+
+
+def _as_scale(name: str, value: Sequence[float] | None, n: int) -> np.ndarray:
+    if value is None:
+        return np.ones(n)
+    arr = as_finite_vector(name, value, n)
+    if np.any(arr <= 0):
+        raise ValueError(f"{name} must be positive, got {arr.tolist()}")
+    return arr
+
+
+def _check_order(kind: str, lb: np.ndarray, ub: np.ndarray, names: tuple[str, ...]) -> None:
+    bad = np.flatnonzero(lb > ub)
+    if bad.size:
+        j = int(bad[0])
+        raise ValueError(
+            f"lower bound {kind}_lb[{j}]={lb[j]} of {names[j]!r} is above its upper bound "
+            f"{kind}_ub[{j}]={ub[j]}"
+        )

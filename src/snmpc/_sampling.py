@@ -1,0 +1,142 @@
+"""Uncertainty sampling: the first box of the paper's Figure 1.
+
+Every sampler draws from a :class:`numpy.random.Generator` passed in by the caller;
+none touches global random state, so a seed fixes every draw.
+
+Reading of the paper's ``sigma``. Section 4.2 writes ``nu_i in N(0, sigma)`` with "a
+variance sigma = 0.2", yet says the samples deviate from the nominal values by as much
+as 45-80 %. With a variance of 0.2 the standard deviation is 0.447 and 80 % would be
+a 1.8-sigma event, common among 13 x 25 draws; with a standard deviation of 0.2 it is
+a 4-sigma event but 45 % (2.25 sigma) is the typical largest of 13 draws. The second
+reading matches "as high as 45-80 %", so ``sigma`` here is the *standard deviation*.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from ._validation import as_finite_vector, check_nonnegative_real, check_positive_int
+
+__all__ = ["Sampler", "GaussianSampler", "UniformSampler", "DataSampler"]
+
+
+@runtime_checkable
+class Sampler(Protocol):
+    """Anything that draws ``n`` parameter vectors as an ``(n, nw)`` array."""
+
+    nw: int
+
+    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """Draw ``n`` parameter vectors."""
+        ...
+
+
+def _check_rng(rng: object) -> np.random.Generator:
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(
+            f"rng must be a numpy.random.Generator (np.random.default_rng(seed)), got {rng!r}"
+        )
+    return rng
+
+
+class GaussianSampler:
+    """Multiplicative Gaussian ``w_i = (1 + nu_i) w̄_i``, ``nu_i ~ N(0, sigma^2)``.
+
+    Positivity rule: with ``positive=True`` a component whose factor ``1 + nu_i`` is
+    not above ``floor`` is drawn again (rejection, i.e. a normal truncated at
+    ``nu > floor - 1``) until it is; at ``sigma = 0.2`` and ``floor = 0.01`` a redraw
+    happens about once in three million components. Redraws come from the same
+    generator, so the result is still a function of the seed.
+
+    Parameters
+    ----------
+    nominal : array_like, shape (nw,)
+        Nominal values ``w̄``.
+    sigma : float, default 0.2
+        Standard deviation of ``nu`` (see the module docstring for the reading).
+    positive : bool, default True
+        Apply the positivity rule.
+    floor : float, default 0.01
+        Smallest accepted factor ``1 + nu``.
+    """
+
+    def __init__(
+        self, nominal: np.ndarray, *, sigma: float = 0.2, positive: bool = True, floor: float = 0.01
+    ) -> None:
+        self.nominal = as_finite_vector("nominal", nominal, np.size(nominal))
+        self.nw = self.nominal.size
+        self.sigma = check_nonnegative_real("sigma", sigma)
+        self.positive = bool(positive)
+        self.floor = check_nonnegative_real("floor", floor)
+
+    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """Draw ``n`` parameter vectors, shape ``(n, nw)``."""
+        rng = _check_rng(rng)
+        n = check_positive_int("n", n)
+        factor = 1.0 + self.sigma * rng.standard_normal((n, self.nw))
+        if self.positive:
+            bad = factor <= self.floor
+            while np.any(bad):
+                factor[bad] = 1.0 + self.sigma * rng.standard_normal(int(bad.sum()))
+                bad = factor <= self.floor
+        return factor * self.nominal
+
+    def __repr__(self) -> str:
+        return f"GaussianSampler(nw={self.nw}, sigma={self.sigma})"
+
+
+class UniformSampler:
+    """Independent uniform draws in the box ``[lower, upper]``."""
+
+    def __init__(self, lower: np.ndarray, upper: np.ndarray) -> None:
+        self.lower = as_finite_vector("lower", lower, np.size(lower))
+        self.upper = as_finite_vector("upper", upper, self.lower.size)
+        bad = np.flatnonzero(self.lower > self.upper)
+        if bad.size:
+            j = int(bad[0])
+            raise ValueError(f"lower[{j}]={self.lower[j]} is above upper[{j}]={self.upper[j]}")
+        self.nw = self.lower.size
+
+    @classmethod
+    def relative(cls, nominal: np.ndarray, half_width: float) -> UniformSampler:
+        """The box ``w̄ (1 ± half_width)`` (``half_width`` in ``[0, 1)`` keeps signs)."""
+        w = as_finite_vector("nominal", nominal, np.size(nominal))
+        hw = check_nonnegative_real("half_width", half_width)
+        if hw >= 1:
+            raise ValueError(f"half_width must be < 1 to keep each parameter's sign, got {hw}")
+        a, b = w * (1 - hw), w * (1 + hw)
+        return cls(np.minimum(a, b), np.maximum(a, b))
+
+    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """Draw ``n`` parameter vectors, shape ``(n, nw)``."""
+        rng = _check_rng(rng)
+        n = check_positive_int("n", n)
+        return rng.uniform(self.lower, self.upper, size=(n, self.nw))
+
+    def __repr__(self) -> str:
+        return f"UniformSampler(nw={self.nw})"
+
+
+class DataSampler:
+    """Draws rows, with replacement, from user data (e.g. identified patient parameters)."""
+
+    def __init__(self, data: np.ndarray) -> None:
+        arr = np.asarray(data, dtype=float)
+        if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
+            raise ValueError(f"data must be a non-empty (n_rows, nw) array, got shape {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            row = int(np.argwhere(~np.isfinite(arr))[0][0])
+            raise ValueError(f"data row {row} is not finite: {arr[row].tolist()}")
+        self.data = arr.copy()
+        self.nw = arr.shape[1]
+
+    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """Draw ``n`` rows, shape ``(n, nw)``."""
+        rng = _check_rng(rng)
+        n = check_positive_int("n", n)
+        return self.data[rng.integers(0, self.data.shape[0], size=n)].copy()
+
+    def __repr__(self) -> str:
+        return f"DataSampler(n_rows={self.data.shape[0]}, nw={self.nw})"

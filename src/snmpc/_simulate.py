@@ -1,0 +1,169 @@
+"""Closed-loop simulation: controller and plant, recorded step by step as an xarray Dataset."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+import xarray as xr
+
+from ._controller import TIMING_PARTS, Controller, Plan
+from ._plant import Plant
+from ._validation import check_positive_int, check_positive_real
+
+__all__ = ["simulate", "run_summary", "VIOLATION_TOL"]
+
+#: A plant constraint value above this counts as a violation.
+VIOLATION_TOL = 1e-4
+
+
+def simulate(
+    controller: Controller,
+    plant: Plant,
+    x0: Any,
+    *,
+    duration: float | None = None,
+    n_steps: int | None = None,
+    apply_steps: int = 5,
+    seed: int | np.random.SeedSequence | None = None,
+) -> xr.Dataset:
+    """Run one closed loop.
+
+    At every update the controller's plan is computed from the measured plant state
+    and its first ``apply_steps`` inputs are applied, one sampling period each.
+
+    Parameters
+    ----------
+    controller : Controller
+        Reset (with ``seed``) before the run.
+    plant : Plant
+        The true system.
+    x0 : array_like
+        Initial state.
+    duration : float, optional
+        Simulated time; rounded up to whole sampling periods.
+    n_steps : int, optional
+        Number of sampling periods (instead of ``duration``).
+    apply_steps : int, default 5
+        Inputs applied per update (``m``; at most the horizon).
+    seed : int or SeedSequence, optional
+        Seed for the controller's own random draws.
+
+    Returns
+    -------
+    xarray.Dataset
+        ``x (time, state)``, ``u (step, input)``, ``c (step, constraint)`` — the plant's
+        constraint values — and per update: ``t_update``, ``success``, ``status``,
+        ``iterations``, ``slack_max`` and ``<part>_time`` for each timing part, in seconds.
+    """
+    problem = controller.problem
+    if plant.problem is not problem and (
+        plant.problem.nx != problem.nx or plant.problem.nu != problem.nu
+    ):
+        raise ValueError("plant and controller are built on problems of different sizes")
+    x = problem.check_state(x0, "x0")
+    if (duration is None) == (n_steps is None):
+        raise TypeError("give exactly one of duration or n_steps")
+    if n_steps is None:
+        duration = check_positive_real("duration", duration)
+        n_steps = int(math.ceil(duration / problem.tau - 1e-9))
+    n_steps = check_positive_int("n_steps", n_steps)
+    m = check_positive_int("apply_steps", apply_steps)
+    if m > problem.horizon:
+        raise ValueError(f"apply_steps={m} exceeds the prediction horizon N={problem.horizon}")
+
+    controller.reset(seed)
+    X = np.empty((n_steps + 1, problem.nx))
+    U = np.empty((n_steps, problem.nu))
+    X[0] = x
+    plans: list[tuple[float, Plan]] = []
+    k = 0
+    while k < n_steps:
+        t = k * problem.tau
+        plan = controller.plan(X[k], t)
+        plans.append((t, plan))
+        for j in range(min(m, n_steps - k)):
+            U[k] = np.clip(plan.u[j], problem.u_lb, problem.u_ub)
+            X[k + 1] = plant.step(X[k], U[k])
+            k += 1
+    C = plant.constraint_values(X, U)
+    return _to_dataset(controller, plant, X, U, C, plans, m)
+
+
+def _to_dataset(
+    controller: Controller,
+    plant: Plant,
+    X: np.ndarray,
+    U: np.ndarray,
+    C: np.ndarray,
+    plans: list[tuple[float, Plan]],
+    m: int,
+) -> xr.Dataset:
+    p = controller.problem
+    n = U.shape[0]
+    data: dict[str, Any] = {
+        "x": (("time", "state"), X),
+        "u": (("step", "input"), U),
+        "c": (("step", "constraint"), C),
+        "w_true": (("parameter",), plant.w),
+        "t_update": (("update",), np.array([t for t, _ in plans])),
+        "success": (("update",), np.array([pl.success for _, pl in plans])),
+        "status": (("update",), np.array([pl.status for _, pl in plans], dtype=str)),
+        "iterations": (("update",), np.array([pl.iterations for _, pl in plans])),
+        "slack_max": (
+            ("update",),
+            np.array([float(np.max(pl.slack)) if pl.slack.size else 0.0 for _, pl in plans]),
+        ),
+    }
+    for part in TIMING_PARTS:
+        data[f"{part}_time"] = (
+            ("update",),
+            np.array([pl.timings.get(part, 0.0) for _, pl in plans]),
+        )
+    extra_keys = sorted({k for _, pl in plans for k, v in pl.info.items() if np.isscalar(v)})
+    for key in extra_keys:
+        data[f"info_{key}"] = (
+            ("update",),
+            np.array([float(pl.info.get(key, np.nan)) for _, pl in plans]),
+        )
+    coords = {
+        "time": np.arange(n + 1) * p.tau,
+        "step": np.arange(n) * p.tau,
+        "state": list(p.states),
+        "input": list(p.inputs),
+        "constraint": list(p.constraint_names),
+        "parameter": list(p.parameters),
+    }
+    return xr.Dataset(
+        data,
+        coords=coords,
+        attrs={
+            "problem": p.name,
+            "controller": controller.name,
+            "tau": p.tau,
+            "horizon": p.horizon,
+            "apply_steps": m,
+            "violation_tol": VIOLATION_TOL,
+            "created_unix": time.time(),
+        },
+    )
+
+
+def run_summary(run: xr.Dataset) -> dict[str, float]:
+    """Figures of one closed loop: violation, solve/update times (ms), failed solves."""
+    c = run["c"].values
+    max_c = float(c.max()) if c.size else -math.inf
+    solve_ms = run["solve_time"].values * 1e3
+    return {
+        "violated": float(max_c > VIOLATION_TOL),
+        "max_violation": max(0.0, max_c) if c.size else 0.0,
+        "solve_ms_mean": float(np.mean(solve_ms)),
+        "solve_ms_std": float(np.std(solve_ms)),
+        "update_ms_mean": float(np.mean(run["update_time"].values * 1e3)),
+        "batch_ms_mean": float(np.mean(run["batch_time"].values * 1e3)),
+        "clustering_ms_mean": float(np.mean(run["clustering_time"].values * 1e3)),
+        "failed_solves": int(np.sum(~run["success"].values.astype(bool))),
+        "n_updates": int(run.sizes["update"]),
+    }

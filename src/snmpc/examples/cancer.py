@@ -1,0 +1,188 @@
+r"""Combined chemotherapy/immunotherapy of cancer: the example of the paper's Section 4.
+
+States (normalized, see below): ``x1`` tumor cells, ``x2`` circulating lymphocytes,
+``x3`` chemotherapy drug concentration, ``x4`` effector immune cells. Inputs: ``u1``
+rate of introduction of immune cells (in ``[0, 5]``), ``u2`` rate of introduction of
+chemotherapy (in ``[0, 1]``). The 13 uncertain parameters are those of the paper's
+eq. (defw), ``w = (a, b, c1, k3, delta, k2, s2, gamma0, g, r, p0, k1, s1)``, with the
+nominal values of its Table tab2. ``h`` is not uncertain in the paper and stays fixed.
+
+Un-normalized model (paper eqs. model1-model4), ``X`` in cells (``X3`` in drug units)::
+
+    dX1/dt = a X1 (1 - b X1) - c1 X4 X1 - k3 X3 X1
+    dX2/dt = -delta X2 - k2 X3 X2 + s2
+    dX3/dt = -gamma0 X3 + u2
+    dX4/dt = g X1 / (h + X1) X4 - r X4 - p0 X4 X1 - k1 X4 X3 + s1 u1
+
+Normalization. With ``X = D x``, ``D = diag(1e9, 1e9, 1, 1e9)`` (the paper's
+reference state ``x̄``), ``dx_i/dt = (dX_i/dt) / D_i``. Substituting:
+
+* ``x1``: ``a x1 (1 - (b 1e9) x1) - (c1 1e9) x4 x1 - k3 x3 x1`` — the products
+  ``b X1`` and ``c1 X4`` carry one factor 1e9 each, so ``b' = 1e9 b = 1.02e-5`` and
+  ``c1' = 1e9 c1 = 0.441``; ``k3`` multiplies ``X3`` which is not scaled.
+* ``x2``: ``-delta x2 - k2 x3 x2 + s2 / 1e9``, so ``s2' = s2 / 1e9 = 7.5e-3``.
+* ``x3``: unchanged (``D3 = 1``).
+* ``x4``: ``g x1 / (h / 1e9 + x1) x4 - r x4 - (p0 1e9) x4 x1 - k1 x4 x3 + (s1 / 1e9) u1``:
+  the Michaelis-Menten ratio is dimensionless, so ``h`` (in cells) is divided by
+  1e9, ``h' = 2.02e-8``; ``p0' = 1e9 p0 = 0.02``; ``s1' = s1 / 1e9 = 0.012``.
+
+The model keeps the *physical* parameter values in ``w`` (so that the multiplicative
+uncertainty ``w = (1 + nu) w̄`` acts on the paper's parameters) and applies these
+factors inside the dynamics. :func:`unnormalized_rhs` gives the raw equations for
+the test that checks the derivation.
+
+Cost and constraint (paper Section 4.1), ``N = 10``, ``tau = 0.2`` day::
+
+    J = rho_f x1(N) + sum_{i=1..N} [ x1(i) + rho_u |u(i-1)| ],   x2(i) >= x2_min = 0.05
+
+``|u|`` is read as the 1-norm ``u1 + u2`` (both inputs are non-negative, so it is smooth
+on the feasible set); ``u_weights`` lets a study weigh the two inputs differently.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import casadi as ca
+import numpy as np
+
+from .._problem import Problem
+
+__all__ = [
+    "PARAMETER_NAMES",
+    "NOMINAL",
+    "X0",
+    "X2_MIN",
+    "TAU",
+    "STATE_SCALE",
+    "H_CELLS",
+    "cancer_problem",
+    "unnormalized_rhs",
+    "sample_patient",
+]
+
+PARAMETER_NAMES = (
+    "a", "b", "c1", "k3", "delta", "k2", "s2", "gamma0", "g", "r", "p0", "k1", "s1",
+)  # fmt: skip
+#: Table tab2 of the paper (physical units: day^-1, cell^-1, (cell day)^-1, cell day^-1).
+NOMINAL = {
+    "a": 0.25,
+    "b": 1.02e-14,
+    "c1": 4.41e-10,
+    "k3": 0.6,
+    "delta": 1.2e-2,
+    "k2": 0.6,
+    "s2": 7.5e6,
+    "gamma0": 0.9,
+    "g": 1.5e-2,
+    "r": 4.0e-2,
+    "p0": 2e-11,
+    "k1": 0.8,
+    "s1": 1.2e7,
+}
+H_CELLS = 2.02e1
+STATE_SCALE = np.array([1e9, 1e9, 1.0, 1e9])
+X0 = np.array([1.0, 0.15, 0.0, 1.0])
+X2_MIN = 0.05
+TAU = 0.2
+STATES = ("tumor", "lymphocytes", "drug", "effector")
+INPUTS = ("immune_rate", "chemo_rate")
+
+
+def normalized_rhs(x, u, w):  # noqa: ANN001, ANN201  (CasADi or numpy operands)
+    """Right-hand side of the normalized model, with physical parameters ``w``."""
+    a, b, c1, k3, delta, k2, s2, gamma0, g, r, p0, k1, s1 = (w[i] for i in range(13))
+    s = 1e9
+    x1, x2, x3, x4 = x[0], x[1], x[2], x[3]
+    dx1 = a * x1 * (1 - (b * s) * x1) - (c1 * s) * x4 * x1 - k3 * x3 * x1
+    dx2 = -delta * x2 - k2 * x3 * x2 + s2 / s
+    dx3 = -gamma0 * x3 + u[1]
+    dx4 = (
+        g * x1 / (H_CELLS / s + x1) * x4
+        - r * x4
+        - (p0 * s) * x4 * x1
+        - k1 * x4 * x3
+        + (s1 / s) * u[0]
+    )
+    return ca.vertcat(dx1, dx2, dx3, dx4)
+
+
+def unnormalized_rhs(X: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Paper eqs. (model1)-(model4) in physical units, for numpy arrays."""
+    a, b, c1, k3, delta, k2, s2, gamma0, g, r, p0, k1, s1 = w
+    X1, X2, X3, X4 = X
+    return np.array(
+        [
+            a * X1 * (1 - b * X1) - c1 * X4 * X1 - k3 * X3 * X1,
+            -delta * X2 - k2 * X3 * X2 + s2,
+            -gamma0 * X3 + u[1],
+            g * X1 / (H_CELLS + X1) * X4 - r * X4 - p0 * X4 * X1 - k1 * X4 * X3 + s1 * u[0],
+        ]
+    )
+
+
+def cancer_problem(
+    *,
+    rho_f: float = 1000.0,
+    rho_u: float = 1.0,
+    horizon: int = 10,
+    tau: float = TAU,
+    x2_min: float = X2_MIN,
+    u_weights: Sequence[float] = (1.0, 1.0),
+    substeps: int = 2,
+) -> Problem:
+    """The paper's cancer-therapy problem.
+
+    Parameters
+    ----------
+    rho_f : float, default 1000
+        Weight of the terminal tumor size.
+    rho_u : float, default 1
+        Weight of the input effort ``|u|``.
+    horizon : int, default 10
+        Prediction horizon ``N``.
+    tau : float, default 0.2
+        Sampling period in days.
+    x2_min : float, default 0.05
+        Lower bound on the normalized lymphocyte population.
+    u_weights : pair of float, default (1, 1)
+        Per-input weights inside ``|u|`` (the paper's reading is (1, 1)).
+    substeps : int, default 2
+        RK4 steps per period in the predictor.
+
+    Returns
+    -------
+    Problem
+    """
+    uw = np.asarray(u_weights, dtype=float).reshape(-1)
+    if uw.shape != (2,) or not np.all(np.isfinite(uw)) or np.any(uw < 0):
+        raise ValueError(f"u_weights must be two finite non-negative numbers, got {u_weights!r}")
+    return Problem(
+        name="cancer",
+        states=STATES,
+        inputs=INPUTS,
+        parameters=NOMINAL,
+        dynamics=normalized_rhs,
+        stage_cost=lambda x, u, w: x[0] + rho_u * (uw[0] * u[0] + uw[1] * u[1]),
+        terminal_cost=lambda x, w: rho_f * x[0],
+        path_constraints=lambda x, u, w: x2_min - x[1],
+        constraint_names=["lymphocytes_min"],
+        tau=tau,
+        horizon=horizon,
+        u_lb=[0.0, 0.0],
+        u_ub=[5.0, 1.0],
+        substeps=substeps,
+    )
+
+
+def sample_patient(seed: int | np.random.SeedSequence, sigma: float = 0.2) -> np.ndarray:
+    """A patient's true parameters ``w = (1 + nu) w̄``, ``nu ~ N(0, sigma^2)`` per parameter.
+
+    Uses the same multiplicative Gaussian (with the same positivity rule) as
+    :class:`snmpc.GaussianSampler`, from its own seed.
+    """
+    from .._sampling import GaussianSampler
+
+    w_bar = np.array([NOMINAL[k] for k in PARAMETER_NAMES])
+    rng = np.random.default_rng(seed)
+    return GaussianSampler(w_bar, sigma=sigma).sample(rng, 1)[0]
