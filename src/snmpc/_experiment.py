@@ -1,0 +1,211 @@
+"""Named examples, controller factory and experiment settings shared by the CLI and campaigns.
+
+Seed streams. A study seed ``s`` fixes everything through :class:`numpy.random.SeedSequence`
+children with fixed spawn keys, so that a run's randomness depends only on ``s`` and on
+the patient index, never on which worker runs it or in which order:
+
+* patient ``i``'s true parameters: ``SeedSequence(s, spawn_key=(PATIENT_STREAM, i))``;
+* the controller's own samples in that run: ``SeedSequence(s, spawn_key=(CONTROLLER_STREAM, i))``.
+
+The two streams are independent, as in the paper ("fired independently").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import xarray as xr
+
+from ._controller import Controller, NominalMPC
+from ._plant import Plant
+from ._problem import Problem
+from ._sampling import GaussianSampler
+from ._simulate import run_summary, simulate
+from ._validation import (
+    check_choice,
+    check_nonnegative_real,
+    check_open_unit,
+    check_positive_int,
+    check_positive_real,
+)
+from .examples import cancer
+
+__all__ = [
+    "Settings",
+    "EXAMPLES",
+    "CONTROLLERS",
+    "make_problem",
+    "make_controller",
+    "patient_parameters",
+    "patient_seed",
+    "controller_seed",
+    "run_closed_loop",
+    "run_metrics",
+]
+
+PATIENT_STREAM = 0
+CONTROLLER_STREAM = 1
+
+EXAMPLES = ("cancer",)
+CONTROLLERS = ("nominal", "clustered", "full", "random", "unsupervised")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Settings:
+    """Every setting of a closed-loop experiment; the defaults are the paper's (Section 4.2)."""
+
+    example: str = "cancer"
+    days: float = 40.0
+    n_clusters: int = 3
+    n_samples: int = 25
+    buffer_batches: int = 4
+    eps_j: float = 0.1
+    eps_g: float = 0.1
+    rho: float = 10.0
+    rho_f: float = 1000.0
+    rho_u: float = 1.0
+    sigma: float = 0.2
+    apply_steps: int = 5
+    horizon: int = 10
+    slack: str = "vector"
+    nominal_penalty: str = "quadratic"
+    stochastic_penalty: str = "linear"
+    u_weights: tuple[float, float] = (1.0, 1.0)
+    seed: int = 0
+    jobs: int = 1
+
+    def __post_init__(self) -> None:
+        check_choice("example", self.example, EXAMPLES)
+        check_positive_real("days", self.days)
+        check_positive_int("n_clusters", self.n_clusters)
+        check_positive_int("n_samples", self.n_samples)
+        check_positive_int("buffer_batches", self.buffer_batches)
+        check_open_unit("eps_j", self.eps_j)
+        check_open_unit("eps_g", self.eps_g)
+        check_nonnegative_real("rho", self.rho)
+        check_nonnegative_real("rho_f", self.rho_f)
+        check_nonnegative_real("rho_u", self.rho_u)
+        check_nonnegative_real("sigma", self.sigma)
+        check_positive_int("apply_steps", self.apply_steps)
+        check_positive_int("horizon", self.horizon)
+        check_choice("slack", self.slack, ("vector", "scalar"))
+        check_choice("nominal_penalty", self.nominal_penalty, ("quadratic", "linear"))
+        check_choice("stochastic_penalty", self.stochastic_penalty, ("quadratic", "linear"))
+        if self.apply_steps > self.horizon:
+            raise ValueError(
+                f"apply_steps={self.apply_steps} exceeds the horizon {self.horizon}"
+            )
+        if self.n_clusters > self.n_samples * self.buffer_batches:
+            raise ValueError(
+                f"n_clusters={self.n_clusters} exceeds the buffer size "
+                f"n_b = buffer_batches * n_samples = {self.n_samples * self.buffer_batches}"
+            )
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        check_positive_int("jobs", self.jobs)
+        uw = tuple(float(v) for v in self.u_weights)
+        if len(uw) != 2 or any(not np.isfinite(v) or v < 0 for v in uw):
+            raise ValueError(f"u_weights must be two non-negative numbers, got {self.u_weights!r}")
+        object.__setattr__(self, "u_weights", uw)
+
+    def replace(self, **changes: Any) -> Settings:
+        """A copy with some settings changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-JSON form."""
+        d = dataclasses.asdict(self)
+        d["u_weights"] = list(self.u_weights)
+        return d
+
+
+def make_problem(settings: Settings) -> Problem:
+    """The example's problem with the settings' weights and horizon."""
+    return cancer.cancer_problem(
+        rho_f=settings.rho_f,
+        rho_u=settings.rho_u,
+        horizon=settings.horizon,
+        u_weights=settings.u_weights,
+    )
+
+
+def initial_state(settings: Settings) -> np.ndarray:
+    """The example's initial state."""
+    return cancer.X0.copy()
+
+
+def patient_seed(seed: int, index: int) -> np.random.SeedSequence:
+    """Seed of patient ``index``'s true parameters in a study with seed ``seed``."""
+    return np.random.SeedSequence(seed, spawn_key=(PATIENT_STREAM, index))
+
+
+def controller_seed(seed: int, index: int) -> np.random.SeedSequence:
+    """Seed of the controller's own draws in run ``index`` of a study with seed ``seed``."""
+    return np.random.SeedSequence(seed, spawn_key=(CONTROLLER_STREAM, index))
+
+
+def patient_parameters(
+    problem: Problem, patient: int | None, sigma: float, seed: int = 0
+) -> np.ndarray:
+    """True parameters: nominal for ``None``, else patient ``patient`` of study ``seed``.
+
+    Drawn as in the paper, ``w = (1 + nu) w̄``, ``nu ~ N(0, sigma^2)``, from
+    :func:`patient_seed`, so ``snmpc simulate --patient K --seed S`` replays run ``K`` of
+    ``snmpc campaign --seed S``.
+    """
+    if patient is None:
+        return problem.w_nominal.copy()
+    if isinstance(patient, bool) or not isinstance(patient, int | np.integer) or patient < 0:
+        raise ValueError(f"patient must be 'nominal' or a non-negative integer, got {patient!r}")
+    rng = np.random.default_rng(patient_seed(seed, int(patient)))
+    return GaussianSampler(problem.w_nominal, sigma=sigma).sample(rng, 1)[0]
+
+
+def make_controller(name: str, problem: Problem, settings: Settings) -> Controller:
+    """Build a controller by name with the settings' parameters."""
+    check_choice("controller", name, CONTROLLERS)
+    if name == "nominal":
+        return NominalMPC(problem, rho=settings.rho, slack=settings.slack)
+    from ._controllers import make_stochastic_controller
+
+    return make_stochastic_controller(name, problem, settings)
+
+
+def run_closed_loop(
+    settings: Settings,
+    controller: str | Controller,
+    w_true: np.ndarray,
+    *,
+    seed: int | np.random.SeedSequence | None = None,
+) -> xr.Dataset:
+    """One closed loop of the example with a patient ``w_true``; returns the run Dataset."""
+    problem = make_problem(settings)
+    ctrl = make_controller(controller, problem, settings) if isinstance(controller, str) else controller
+    try:
+        run = simulate(
+            ctrl,
+            Plant(problem, w_true),
+            initial_state(settings),
+            duration=settings.days,
+            apply_steps=settings.apply_steps,
+            seed=seed,
+        )
+    finally:
+        close = getattr(ctrl, "close", None)
+        if callable(close) and isinstance(controller, str):
+            close()
+    run.attrs["settings_json"] = __import__("json").dumps(settings.to_dict())
+    return run
+
+
+def run_metrics(run: xr.Dataset) -> dict[str, float]:
+    """:func:`run_summary` plus the example's own figures (terminal tumor for the cancer)."""
+    out = run_summary(run)
+    if run.attrs.get("problem") == "cancer":
+        x = run["x"].values
+        out["terminal_tumor"] = float(x[-1, 0])
+        out["min_lymphocytes"] = float(x[:, 1].min())
+    return out
