@@ -1,0 +1,188 @@
+"""The batch of deterministic problems (paper Section 3.1): one NMPC solve per sample.
+
+The N_n problems are decoupled, so they run in parallel worker processes. CasADi
+solvers cannot be pickled and IPOPT is not thread-safe, so each worker process builds
+its own :class:`DeterministicNMPC` once, in the pool initializer, and keeps it for
+every later update. Every sample is warm-started from the same shifted plan, rolled
+out with that sample's parameters, so a sample's result does not depend on which
+worker solved it nor on what that worker solved before: the batch is the same for
+any number of workers.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+
+from ._buffer import Batch
+from ._deterministic import DeterministicNMPC
+from ._problem import Problem
+from ._validation import check_positive_int
+
+__all__ = ["BatchSolver"]
+
+_WORKER: DeterministicNMPC | None = None
+
+
+def _init_worker(problem: Problem, options: dict[str, Any]) -> None:
+    global _WORKER
+    _WORKER = DeterministicNMPC(problem, **options)
+
+
+def _solve_chunk(
+    nmpc: DeterministicNMPC | None, x: np.ndarray, W: np.ndarray, U0: np.ndarray | None
+) -> dict[str, np.ndarray]:
+    nmpc = nmpc if nmpc is not None else _WORKER
+    if nmpc is None:  # pragma: no cover - the initializer always runs first
+        raise RuntimeError("batch worker used before its initializer ran")
+    p = nmpc.problem
+    n = W.shape[0]
+    out = {
+        "u": np.empty((n, p.horizon, p.nu)),
+        "cost": np.empty(n),
+        "g": np.empty((n, p.nc)),
+        "success": np.zeros(n, dtype=bool),
+        "time": np.empty(n),
+        "iterations": np.empty(n, dtype=int),
+    }
+    tr = nmpc.transcription
+    for j, w in enumerate(W):
+        guess = None if U0 is None else tr.guess_from_inputs(x, w, U0)
+        sol = nmpc.solve(x, w, guess=guess)
+        out["u"][j] = sol.u
+        out["cost"][j] = sol.cost
+        out["g"][j] = sol.g
+        out["success"][j] = sol.success and np.isfinite(sol.cost) and np.all(np.isfinite(sol.g))
+        out["time"][j] = sol.stats.solve_time
+        out["iterations"][j] = sol.stats.iterations
+    return out
+
+
+class BatchSolver:
+    """Solves the deterministic problems of a batch of samples at one state.
+
+    Parameters
+    ----------
+    problem : Problem
+        The optimal control problem.
+    n_jobs : int, default 1
+        Worker processes; ``1`` solves in the calling process.
+    rho, penalty, slack, solver, solver_options
+        Passed to :class:`DeterministicNMPC` (the paper: ``rho * mu**2``).
+
+    Notes
+    -----
+    Use it as a context manager, or call :meth:`close`, to stop the workers.
+    """
+
+    def __init__(
+        self,
+        problem: Problem,
+        *,
+        n_jobs: int = 1,
+        rho: float = 10.0,
+        penalty: str = "quadratic",
+        slack: str = "vector",
+        solver: str = "ipopt",
+        solver_options: dict[str, Any] | None = None,
+    ) -> None:
+        self.problem = problem
+        self.n_jobs = check_positive_int("n_jobs", n_jobs)
+        self._options = {
+            "rho": rho,
+            "penalty": penalty,
+            "slack": slack,
+            "solver": solver,
+            "solver_options": solver_options,
+        }
+        # Built here even with workers: it validates the options before any process
+        # starts and gives the rollouts used for warm starts.
+        self._local = DeterministicNMPC(problem, **self._options)
+        self._pool: ProcessPoolExecutor | None = None
+
+    def _executor(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            # "spawn": forking a process that already runs threads (dask, joblib, BLAS)
+            # can deadlock; the one-off start cost is paid once per controller.
+            self._pool = ProcessPoolExecutor(
+                max_workers=self.n_jobs,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_init_worker,
+                initargs=(self.problem, self._options),
+            )
+        return self._pool
+
+    def solve(
+        self, x: np.ndarray, W: np.ndarray, *, t: float = 0.0, u_guess: np.ndarray | None = None
+    ) -> tuple[Batch, dict[str, float]]:
+        """Solve one deterministic problem per row of ``W`` at state ``x``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            State of the update.
+        W : ndarray, shape (n, nw)
+            Parameter samples.
+        t : float
+            Time of the update, stored in the batch.
+        u_guess : ndarray, shape (N, nu), optional
+            Input sequence every sample is warm-started from.
+
+        Returns
+        -------
+        batch : Batch
+            The samples whose solve succeeded, with their ``u*``, ``J*`` and ``g*``.
+        stats : dict
+            ``n_failed``, ``solve_time_sum`` (s) and ``iterations_mean``.
+        """
+        p = self.problem
+        x = p.check_state(x)
+        W = np.asarray(W, dtype=float)
+        if W.ndim != 2 or W.shape[1] != p.nw or W.shape[0] < 1:
+            raise ValueError(f"W must have shape (n >= 1, {p.nw}), got {W.shape}")
+        if self.n_jobs == 1 or W.shape[0] == 1:
+            res = _solve_chunk(self._local, x, W, u_guess)
+        else:
+            chunks = np.array_split(np.arange(W.shape[0]), min(self.n_jobs, W.shape[0]))
+            futures = [
+                self._executor().submit(_solve_chunk, None, x, W[idx], u_guess) for idx in chunks
+            ]
+            parts = [f.result() for f in futures]
+            res = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
+        ok = res["success"]
+        batch = Batch(
+            t=float(t),
+            x=x,
+            w=W[ok],
+            u=res["u"][ok],
+            cost=res["cost"][ok],
+            g=res["g"][ok],
+            n_failed=int(np.sum(~ok)),
+        )
+        stats = {
+            "n_failed": float(np.sum(~ok)),
+            "solve_time_sum": float(np.sum(res["time"])),
+            "iterations_mean": float(np.mean(res["iterations"])),
+        }
+        return batch, stats
+
+    def close(self) -> None:
+        """Stop the worker processes (they restart on the next parallel solve)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def __enter__(self) -> BatchSolver:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # pragma: no cover - best effort at interpreter exit
+        try:
+            self.close()
+        except Exception:
+            pass

@@ -1,0 +1,292 @@
+"""The paper's controller (Figure 1) and the scenario baselines it is compared against.
+
+Every update of a :class:`ClusteredMPC` runs the boxes of Figure 1 in order::
+
+    sampler.sample  ->  BatchSolver.solve  ->  FIFOBuffer.push  ->  select (clustering)
+        ->  StochasticNMPC.solve  ->  Plan (first inputs to the plant)
+
+The baselines differ only in the selection step: :class:`FullScenarioMPC` keeps every
+buffer sample, :class:`RandomScenarioMPC` draws ``n_cl`` of them, and
+:class:`UnsupervisedMPC` clusters on ``w`` instead of on the labels.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ._batch import BatchSolver
+from ._buffer import BufferData, FIFOBuffer
+from ._clustering import (
+    ScenarioSet,
+    SupervisedClustering,
+    UnsupervisedClustering,
+    all_scenarios,
+    random_scenarios,
+)
+from ._controller import Plan, _Fallback
+from ._problem import Problem
+from ._sampling import GaussianSampler, Sampler
+from ._stochastic import StochasticNMPC
+from ._validation import check_positive_int
+
+if TYPE_CHECKING:
+    from ._experiment import Settings
+
+__all__ = [
+    "ClusteredMPC",
+    "FullScenarioMPC",
+    "RandomScenarioMPC",
+    "UnsupervisedMPC",
+    "make_stochastic_controller",
+]
+
+
+class ClusteredMPC:
+    """Stochastic NMPC by supervised clustering (the paper's controller).
+
+    Parameters
+    ----------
+    problem : Problem
+        The optimal control problem.
+    sampler : Sampler, optional
+        Draws the ``N_n`` new uncertainties of each update; the paper's multiplicative
+        Gaussian with ``sigma = 0.2`` around the nominal values when omitted.
+    n_clusters : int, default 3
+        ``n_cl``, the number of representatives in the stochastic problem.
+    n_samples : int, default 25
+        ``N_n``, deterministic problems solved per update.
+    buffer_batches : int, default 4
+        ``q``; the buffer holds ``n_b = q * N_n`` samples.
+    eps_j, eps_g : float, default 0.1
+        Confidence parameters of the cost and constraint variance terms.
+    rho : float, default 10
+        Slack penalty weight, in the batch problems (``rho mu^2``) and in the
+        stochastic one (``rho mu``) unless ``batch_rho`` is given.
+    batch_rho : float, optional
+        Separate slack weight for the batch problems.
+    batch_penalty, stochastic_penalty : {"quadratic", "linear"}
+        Penalty forms (paper: quadratic in the batch, linear in the stochastic problem).
+    slack : {"vector", "scalar"}, default "vector"
+        One slack per constraint component, or one shared.
+    clusterer : object with ``fit_predict``, optional
+        Replaces KMeans inside the supervised clustering.
+    random_state : int, default 0
+        Seed of the default KMeans.
+    n_jobs : int, default 1
+        Worker processes for the batch solves.
+    solver, solver_options
+        CasADi ``nlpsol`` plugin and options for every problem.
+    """
+
+    name = "clustered"
+
+    def __init__(
+        self,
+        problem: Problem,
+        *,
+        sampler: Sampler | None = None,
+        n_clusters: int = 3,
+        n_samples: int = 25,
+        buffer_batches: int = 4,
+        eps_j: float = 0.1,
+        eps_g: float = 0.1,
+        rho: float = 10.0,
+        batch_rho: float | None = None,
+        batch_penalty: str = "quadratic",
+        stochastic_penalty: str = "linear",
+        slack: str = "vector",
+        clusterer: Any = None,
+        random_state: int = 0,
+        n_jobs: int = 1,
+        solver: str = "ipopt",
+        solver_options: dict[str, Any] | None = None,
+    ) -> None:
+        if not isinstance(problem, Problem):
+            raise TypeError(f"problem must be a snmpc.Problem, got {type(problem).__name__}")
+        self.problem = problem
+        self.n_clusters = check_positive_int("n_clusters", n_clusters)
+        self.n_samples = check_positive_int("n_samples", n_samples)
+        self.buffer_batches = check_positive_int("buffer_batches", buffer_batches)
+        n_b = self.n_samples * self.buffer_batches
+        if self.n_clusters > n_b:
+            raise ValueError(
+                f"n_clusters={self.n_clusters} exceeds the buffer size "
+                f"n_b = buffer_batches * n_samples = {n_b}"
+            )
+        self.sampler = sampler if sampler is not None else GaussianSampler(problem.w_nominal)
+        if not isinstance(self.sampler, Sampler):
+            raise TypeError(f"sampler must have a sample(rng, n) method, got {sampler!r}")
+        if self.sampler.nw != problem.nw:
+            raise ValueError(
+                f"sampler draws {self.sampler.nw} parameters, the problem has {problem.nw}"
+            )
+        if clusterer is not None and not callable(getattr(clusterer, "fit_predict", None)):
+            raise TypeError(f"clusterer must have a fit_predict method, got {clusterer!r}")
+        self.clusterer = clusterer
+        self.random_state = random_state
+        common = {"slack": slack, "solver": solver, "solver_options": solver_options}
+        self.stochastic = StochasticNMPC(
+            problem,
+            n_scenarios=self._n_scenarios(n_b),
+            eps_j=eps_j,
+            eps_g=eps_g,
+            rho=rho,
+            penalty=stochastic_penalty,
+            **common,
+        )
+        self.batch = BatchSolver(
+            problem,
+            n_jobs=n_jobs,
+            rho=rho if batch_rho is None else batch_rho,
+            penalty=batch_penalty,
+            **common,
+        )
+        self.buffer = FIFOBuffer(self.buffer_batches)
+        self._memory = _Fallback(problem)
+        self._rng = np.random.default_rng(0)
+
+    # -- the selection step, the only part the baselines change --------------------------
+    def _n_scenarios(self, n_b: int) -> int:
+        return self.n_clusters
+
+    def _select(self, data: BufferData) -> ScenarioSet:
+        return (
+            SupervisedClustering(
+                self.n_clusters, clusterer=self.clusterer, random_state=self.random_state
+            )
+            .fit(data)
+            .scenarios_
+        )
+
+    # -- controller interface ------------------------------------------------------------
+    def reset(self, seed: int | np.random.SeedSequence | None = None) -> None:
+        """Empty the buffer, forget the warm start, and re-seed the sampler's generator."""
+        self.buffer.clear()
+        self._memory.reset()
+        self._rng = np.random.default_rng(seed)
+
+    def plan(self, x: np.ndarray, t: float) -> Plan:
+        """One update of Figure 1 at state ``x`` and time ``t``."""
+        t0 = time.perf_counter()
+        p = self.problem
+        x = p.check_state(x)
+        prev = self._memory.shifted_guess(t)
+        W = self.sampler.sample(self._rng, self.n_samples)
+        batch, batch_stats = self.batch.solve(
+            x, W, t=t, u_guess=None if prev is None else prev.u
+        )
+        self.buffer.push(batch)
+        t1 = time.perf_counter()
+        if len(self.buffer):
+            scenarios = self._select(self.buffer.data())
+        else:  # every sample failed so far: fall back on the nominal parameters
+            scenarios = ScenarioSet(
+                w=p.w_nominal[None, :],
+                weights=np.ones(1),
+                var_cost=np.zeros(1),
+                var_g=np.zeros((1, p.nc)),
+            )
+        t2 = time.perf_counter()
+        sol = self.stochastic.solve(x, scenarios, guess=prev)
+        if sol.success:
+            self._memory.accept(sol.u, sol.guess, t)
+            u = sol.u
+        else:
+            u = self._memory.fallback(t, sol.u)
+        t3 = time.perf_counter()
+        return Plan(
+            u=u,
+            success=sol.success,
+            status=sol.stats.status,
+            iterations=sol.stats.iterations,
+            slack=sol.slack,
+            timings={
+                "batch": t1 - t0,
+                "clustering": t2 - t1,
+                "solve": sol.stats.solve_time,
+                "update": t3 - t0,
+            },
+            info={
+                "failed_samples": batch_stats["n_failed"],
+                "buffer_size": float(len(self.buffer)),
+                "n_scenarios": float(scenarios.n),
+                "objective": sol.objective,
+                "max_margin": float(sol.margins.max()) if sol.margins.size else 0.0,
+            },
+        )
+
+    def close(self) -> None:
+        """Stop the batch worker processes."""
+        self.batch.close()
+
+    def __enter__(self) -> ClusteredMPC:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class UnsupervisedMPC(ClusteredMPC):
+    """Baseline: KMeans on the samples ``w`` themselves instead of on ``(u*, J*, g*)``."""
+
+    name = "unsupervised"
+
+    def _select(self, data: BufferData) -> ScenarioSet:
+        return (
+            UnsupervisedClustering(
+                self.n_clusters, clusterer=self.clusterer, random_state=self.random_state
+            )
+            .fit(data)
+            .scenarios_
+        )
+
+
+class RandomScenarioMPC(ClusteredMPC):
+    """Baseline: ``n_cl`` buffer samples drawn at random, equal weights, no variance terms."""
+
+    name = "random"
+
+    def _select(self, data: BufferData) -> ScenarioSet:
+        return random_scenarios(data, self.n_clusters, self._rng)
+
+
+class FullScenarioMPC(ClusteredMPC):
+    """Baseline: every buffer sample is a scenario with weight ``1/n_b`` (no clustering).
+
+    The costly method the paper avoids: the stochastic NLP has ``n_b`` predictions.
+    """
+
+    name = "full"
+
+    def _n_scenarios(self, n_b: int) -> int:
+        return n_b
+
+    def _select(self, data: BufferData) -> ScenarioSet:
+        return all_scenarios(data)
+
+
+_CLASSES: dict[str, type[ClusteredMPC]] = {
+    cls.name: cls for cls in (ClusteredMPC, UnsupervisedMPC, RandomScenarioMPC, FullScenarioMPC)
+}
+
+
+def make_stochastic_controller(name: str, problem: Problem, settings: Settings) -> ClusteredMPC:
+    """Build one of the scenario controllers from experiment settings."""
+    cls = _CLASSES[name]
+    return cls(
+        problem,
+        sampler=GaussianSampler(problem.w_nominal, sigma=settings.sigma),
+        n_clusters=settings.n_clusters,
+        n_samples=settings.n_samples,
+        buffer_batches=settings.buffer_batches,
+        eps_j=settings.eps_j,
+        eps_g=settings.eps_g,
+        rho=settings.rho,
+        batch_penalty=settings.nominal_penalty,
+        stochastic_penalty=settings.stochastic_penalty,
+        slack=settings.slack,
+        n_jobs=settings.jobs,
+    )

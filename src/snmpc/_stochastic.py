@@ -1,0 +1,188 @@
+"""The scenario-based stochastic NMPC of the paper's Section 3.4 (eqs. defdeEaJ-defdeEag).
+
+::
+
+    min_{u, mu}  sum_i p_i [ J(u, w_i) + (1 - eps_J)/eps_J * sqrt(sigma_J_i) ] + rho * mu
+    s.t.         g(u, w_i) + (1 - eps_g)/eps_g * sqrt(sigma_g_i) <= mu,  mu >= 0,  every i
+
+(``sum_i p_i rho mu = rho mu`` since the weights sum to one.) The variance terms of the
+cost do not depend on ``u``: they shift the optimal value, not the optimizer, and are
+added to the reported objective. The constraint margins do act: each cluster's
+constraint is tightened by ``(1 - eps_g)/eps_g`` times its within-cluster standard
+deviation of ``g*``, per constraint component. With a vector slack the penalty is
+``rho * sum_j mu_j``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ._clustering import ScenarioSet
+from ._problem import Problem
+from ._transcription import Guess, ScenarioTranscription, SolverStats
+from ._validation import check_open_unit, check_positive_int
+
+__all__ = ["StochasticNMPC", "ScenarioSolution"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScenarioSolution:
+    """One solve of the scenario NMPC.
+
+    Attributes
+    ----------
+    u : ndarray, shape (N, nu)
+        The shared optimal input sequence.
+    x : ndarray, shape (n, N+1, nx)
+        Predicted states at each scenario.
+    cost : ndarray, shape (n,)
+        ``J(u*, w_i)`` at each scenario.
+    g : ndarray, shape (n, nc)
+        ``g(u*, w_i)`` at each scenario (before margins).
+    margins : ndarray, shape (n, nc)
+        Constraint tightening ``(1 - eps_g)/eps_g * sqrt(sigma_g)``.
+    slack : ndarray
+        Optimal slack.
+    objective : float
+        The value of the paper's cost (defdeEaJ), variance terms and penalty included.
+    stats : SolverStats
+        Solver outcome.
+    guess : Guess
+        Warm start for the next solve.
+    """
+
+    u: np.ndarray
+    x: np.ndarray
+    cost: np.ndarray
+    g: np.ndarray
+    margins: np.ndarray
+    slack: np.ndarray
+    objective: float
+    stats: SolverStats
+    guess: Guess
+
+    @property
+    def success(self) -> bool:
+        """Whether the solver reported convergence."""
+        return self.stats.success
+
+
+class StochasticNMPC:
+    """Scenario NMPC over at most ``n_scenarios`` representatives, built once.
+
+    Parameters
+    ----------
+    problem : Problem
+        The optimal control problem.
+    n_scenarios : int
+        Number of scenario predictions in the NLP (``n_cl``). A :class:`ScenarioSet`
+        with fewer representatives (a degenerate clustering) is padded with copies of
+        its heaviest one at weight zero: a copy adds no cost and repeats a constraint.
+    eps_j, eps_g : float, default 0.1
+        Confidence parameters in (0, 1).
+    rho : float, default 10
+        Slack penalty weight.
+    penalty : {"linear", "quadratic"}, default "linear"
+        The paper's stochastic problem uses ``rho * mu``.
+    slack : {"vector", "scalar"}, default "vector"
+        One slack per constraint component, or one shared.
+    solver, solver_options
+        Any CasADi ``nlpsol`` plugin and its options.
+    """
+
+    def __init__(
+        self,
+        problem: Problem,
+        *,
+        n_scenarios: int,
+        eps_j: float = 0.1,
+        eps_g: float = 0.1,
+        rho: float = 10.0,
+        penalty: str = "linear",
+        slack: str = "vector",
+        solver: str = "ipopt",
+        solver_options: dict[str, Any] | None = None,
+    ) -> None:
+        self.problem = problem
+        self.n_scenarios = check_positive_int("n_scenarios", n_scenarios)
+        self.eps_j = check_open_unit("eps_j", eps_j)
+        self.eps_g = check_open_unit("eps_g", eps_g)
+        self.transcription = ScenarioTranscription(
+            problem,
+            n_scenarios=self.n_scenarios,
+            rho=rho,
+            penalty=penalty,  # type: ignore[arg-type]
+            slack=slack,  # type: ignore[arg-type]
+            solver=solver,
+            solver_options=solver_options,
+        )
+
+    def margins(self, scenarios: ScenarioSet) -> np.ndarray:
+        """Constraint margins ``(1 - eps_g)/eps_g * sqrt(var_g)``, shape ``(n, nc)``."""
+        return (1.0 - self.eps_g) / self.eps_g * np.sqrt(scenarios.var_g)
+
+    def solve(self, x: Any, scenarios: ScenarioSet, *, guess: Guess | None = None) -> ScenarioSolution:
+        """Solve at state ``x`` over the representatives ``scenarios``.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            Current state.
+        scenarios : ScenarioSet
+            Centers, weights and within-cluster variances (the paper's D).
+        guess : Guess, optional
+            Warm start; mid-range inputs when omitted.
+
+        Returns
+        -------
+        ScenarioSolution
+        """
+        p = self.problem
+        x = p.check_state(x)
+        if not isinstance(scenarios, ScenarioSet):
+            raise TypeError(f"scenarios must be a ScenarioSet, got {type(scenarios).__name__}")
+        n = scenarios.n
+        if n > self.n_scenarios:
+            raise ValueError(
+                f"got {n} scenarios but the problem was built for n_scenarios={self.n_scenarios}"
+            )
+        if scenarios.w.shape[1] != p.nw or scenarios.var_g.shape[1] != p.nc:
+            raise ValueError(
+                f"scenarios have nw={scenarios.w.shape[1]}, nc={scenarios.var_g.shape[1]}; "
+                f"the problem has nw={p.nw}, nc={p.nc}"
+            )
+        margins = self.margins(scenarios)
+        W, weights, M = scenarios.w, scenarios.weights, margins
+        if n < self.n_scenarios:
+            pad = self.n_scenarios - n
+            k = int(np.argmax(weights))
+            W = np.concatenate([W, np.repeat(W[k : k + 1], pad, axis=0)])
+            weights = np.concatenate([weights, np.zeros(pad)])
+            M = np.concatenate([M, np.repeat(M[k : k + 1], pad, axis=0)])
+        tr = self.transcription
+        if guess is None:
+            guess = tr.initial_guess(x, W)
+        elif guess.x.shape[0] != self.n_scenarios:
+            guess = tr.guess_from_inputs(x, W, guess.u)
+        U, X, slack, stats, raw = tr.solve(x, W, weights=weights, margins=M, guess=guess)
+        costs = np.empty(n)
+        gs = np.empty((n, p.nc))
+        for i in range(n):
+            costs[i], gs[i] = tr.evaluate(x, U, scenarios.w[i])
+        variance_terms = (1.0 - self.eps_j) / self.eps_j * np.sqrt(scenarios.var_cost)
+        pen = tr.rho * float(np.sum(slack**2) if tr.penalty == "quadratic" else np.sum(slack))
+        objective = float(np.sum(scenarios.weights * (costs + variance_terms))) + pen
+        return ScenarioSolution(
+            u=U,
+            x=X[:n],
+            cost=costs,
+            g=gs,
+            margins=margins,
+            slack=slack,
+            objective=objective,
+            stats=stats,
+            guess=Guess(u=U, x=X, slack=slack, extra=raw),
+        )
