@@ -102,7 +102,9 @@ class NominalMPC:
     problem : Problem
         The optimal control problem.
     rho : float, default 10
-        Slack penalty weight (quadratic penalty, the paper's eq. nominalPb).
+        Slack penalty weight.
+    penalty : {"quadratic", "linear"}, default "quadratic"
+        ``rho * mu**2`` (the paper's eq. nominalPb) or ``rho * mu``.
     slack : {"vector", "scalar"}, default "vector"
         One slack per constraint component or one shared slack.
     solver, solver_options
@@ -118,6 +120,7 @@ class NominalMPC:
         problem: Problem,
         *,
         rho: float = 10.0,
+        penalty: str = "quadratic",
         slack: str = "vector",
         solver: str = "ipopt",
         solver_options: dict[str, Any] | None = None,
@@ -126,7 +129,12 @@ class NominalMPC:
         self.problem = problem
         self.w = problem.w_nominal.copy() if w is None else problem.check_parameters(w)
         self.nmpc = DeterministicNMPC(
-            problem, rho=rho, slack=slack, solver=solver, solver_options=solver_options
+            problem,
+            rho=rho,
+            penalty=penalty,  # type: ignore[arg-type]
+            slack=slack,  # type: ignore[arg-type]
+            solver=solver,
+            solver_options=solver_options,
         )
         self._memory = _Fallback(problem)
 

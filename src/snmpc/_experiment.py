@@ -168,7 +168,9 @@ def make_controller(name: str, problem: Problem, settings: Settings) -> Controll
     """Build a controller by name with the settings' parameters."""
     check_choice("controller", name, CONTROLLERS)
     if name == "nominal":
-        return NominalMPC(problem, rho=settings.rho, slack=settings.slack)
+        return NominalMPC(
+            problem, rho=settings.rho, penalty=settings.nominal_penalty, slack=settings.slack
+        )
     from ._controllers import make_stochastic_controller
 
     return make_stochastic_controller(name, problem, settings)

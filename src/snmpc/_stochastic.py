@@ -81,6 +81,8 @@ class StochasticNMPC:
         Number of scenario predictions in the NLP (``n_cl``). A :class:`ScenarioSet`
         with fewer representatives (a degenerate clustering) is padded with copies of
         its heaviest one at weight zero: a copy adds no cost and repeats a constraint.
+        One with more (a user clusterer that chose its own number of clusters) gets an
+        NLP of its own size, built on first use and kept.
     eps_j, eps_g : float, default 0.1
         Confidence parameters in (0, 1).
     rho : float, default 10
@@ -110,15 +112,24 @@ class StochasticNMPC:
         self.n_scenarios = check_positive_int("n_scenarios", n_scenarios)
         self.eps_j = check_open_unit("eps_j", eps_j)
         self.eps_g = check_open_unit("eps_g", eps_g)
+        self._options: dict[str, Any] = {
+            "rho": rho,
+            "penalty": penalty,
+            "slack": slack,
+            "solver": solver,
+            "solver_options": solver_options,
+        }
         self.transcription = ScenarioTranscription(
-            problem,
-            n_scenarios=self.n_scenarios,
-            rho=rho,
-            penalty=penalty,  # type: ignore[arg-type]
-            slack=slack,  # type: ignore[arg-type]
-            solver=solver,
-            solver_options=solver_options,
+            problem, n_scenarios=self.n_scenarios, **self._options
         )
+        self._larger: dict[int, ScenarioTranscription] = {}
+
+    def _transcription_for(self, n: int) -> ScenarioTranscription:
+        if n <= self.n_scenarios:
+            return self.transcription
+        if n not in self._larger:
+            self._larger[n] = ScenarioTranscription(self.problem, n_scenarios=n, **self._options)
+        return self._larger[n]
 
     def margins(self, scenarios: ScenarioSet) -> np.ndarray:
         """Constraint margins ``(1 - eps_g)/eps_g * sqrt(var_g)``, shape ``(n, nc)``."""
@@ -145,10 +156,6 @@ class StochasticNMPC:
         if not isinstance(scenarios, ScenarioSet):
             raise TypeError(f"scenarios must be a ScenarioSet, got {type(scenarios).__name__}")
         n = scenarios.n
-        if n > self.n_scenarios:
-            raise ValueError(
-                f"got {n} scenarios but the problem was built for n_scenarios={self.n_scenarios}"
-            )
         if scenarios.w.shape[1] != p.nw or scenarios.var_g.shape[1] != p.nc:
             raise ValueError(
                 f"scenarios have nw={scenarios.w.shape[1]}, nc={scenarios.var_g.shape[1]}; "
@@ -156,16 +163,16 @@ class StochasticNMPC:
             )
         margins = self.margins(scenarios)
         W, weights, M = scenarios.w, scenarios.weights, margins
-        if n < self.n_scenarios:
-            pad = self.n_scenarios - n
+        tr = self._transcription_for(n)
+        if n < tr.n_scenarios:
+            pad = tr.n_scenarios - n
             k = int(np.argmax(weights))
             W = np.concatenate([W, np.repeat(W[k : k + 1], pad, axis=0)])
             weights = np.concatenate([weights, np.zeros(pad)])
             M = np.concatenate([M, np.repeat(M[k : k + 1], pad, axis=0)])
-        tr = self.transcription
         if guess is None:
             guess = tr.initial_guess(x, W)
-        elif guess.x.shape[0] != self.n_scenarios:
+        elif guess.x.shape[0] != tr.n_scenarios:
             guess = tr.guess_from_inputs(x, W, guess.u)
         U, X, slack, stats, raw = tr.solve(x, W, weights=weights, margins=M, guess=guess)
         costs = np.empty(n)
