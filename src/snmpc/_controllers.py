@@ -175,9 +175,7 @@ class ClusteredMPC:
         x = p.check_state(x)
         prev = self._memory.shifted_guess(t)
         W = self.sampler.sample(self._rng, self.n_samples)
-        batch, batch_stats = self.batch.solve(
-            x, W, t=t, u_guess=None if prev is None else prev.u
-        )
+        batch, batch_stats = self.batch.solve(x, W, t=t, u_guess=None if prev is None else prev.u)
         self.buffer.push(batch)
         t1 = time.perf_counter()
         if len(self.buffer):

@@ -95,9 +95,7 @@ class Settings:
         check_choice("nominal_penalty", self.nominal_penalty, ("quadratic", "linear"))
         check_choice("stochastic_penalty", self.stochastic_penalty, ("quadratic", "linear"))
         if self.apply_steps > self.horizon:
-            raise ValueError(
-                f"apply_steps={self.apply_steps} exceeds the horizon {self.horizon}"
-            )
+            raise ValueError(f"apply_steps={self.apply_steps} exceeds the horizon {self.horizon}")
         if self.n_clusters > self.n_samples * self.buffer_batches:
             raise ValueError(
                 f"n_clusters={self.n_clusters} exceeds the buffer size "
@@ -185,7 +183,11 @@ def run_closed_loop(
 ) -> xr.Dataset:
     """One closed loop of the example with a patient ``w_true``; returns the run Dataset."""
     problem = make_problem(settings)
-    ctrl = make_controller(controller, problem, settings) if isinstance(controller, str) else controller
+    ctrl = (
+        make_controller(controller, problem, settings)
+        if isinstance(controller, str)
+        else controller
+    )
     try:
         run = simulate(
             ctrl,

@@ -50,8 +50,12 @@ def plot_run(run: xr.Dataset, path: str | Path, *, title: str | None = None) -> 
     steps = run["step"].values
     U = run["u"].values
     for j, name in enumerate(inputs):
-        ax.step(np.append(steps, t[-1]), np.append(U[:, j], U[-1, j]), where="post",
-                label=f"u{j + 1} {name}")
+        ax.step(
+            np.append(steps, t[-1]),
+            np.append(U[:, j], U[-1, j]),
+            where="post",
+            label=f"u{j + 1} {name}",
+        )
     ax.set_ylabel("inputs", fontsize=8)
     ax.set_xlabel("time (days)" if run.attrs.get("problem") == "cancer" else "time")
     ax.legend(fontsize=7, loc="best")

@@ -108,7 +108,8 @@ class Problem:
         self.inputs = check_names("inputs", inputs)
         if not isinstance(parameters, Mapping):
             raise TypeError(
-                f"parameters must be a mapping name -> nominal value, got {type(parameters).__name__}"
+                "parameters must be a mapping name -> nominal value, "
+                f"got {type(parameters).__name__}"
             )
         self.parameters = check_names("parameters", list(parameters), allow_empty=True)
         self.w_nominal = as_finite_vector("parameters", list(parameters.values()), len(parameters))
@@ -262,6 +263,10 @@ def _as_bound(name: str, value: Sequence[float] | None, n: int, default: float) 
         raise ValueError(f"{name} must have length {n}, got {arr.size}")
     if np.any(np.isnan(arr)):
         raise ValueError(f"{name} contains NaN: {arr.tolist()}")
+    wrong = np.isinf(arr) & (np.sign(arr) != np.sign(default))
+    if np.any(wrong):
+        j = int(np.flatnonzero(wrong)[0])
+        raise ValueError(f"{name}[{j}]={arr[j]} is an infinite bound on the wrong side")
     return arr
 
 

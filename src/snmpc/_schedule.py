@@ -45,7 +45,8 @@ def read_schedule(path: str | Path, problem: Problem) -> np.ndarray:
     if bad.to_numpy().any():
         i, j = np.argwhere(bad.to_numpy())[0]
         raise ValueError(
-            f"schedule {path} row {i + 1} column {needed[j]}: not a number ({df[needed].iat[i, j]!r})"
+            f"schedule {path} row {i + 1} column {needed[j]}: "
+            f"not a number ({df[needed].iat[i, j]!r})"
         )
     arr = values.to_numpy(dtype=float)
     nonfinite = ~np.isfinite(arr)

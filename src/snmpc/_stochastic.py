@@ -135,7 +135,9 @@ class StochasticNMPC:
         """Constraint margins ``(1 - eps_g)/eps_g * sqrt(var_g)``, shape ``(n, nc)``."""
         return (1.0 - self.eps_g) / self.eps_g * np.sqrt(scenarios.var_g)
 
-    def solve(self, x: Any, scenarios: ScenarioSet, *, guess: Guess | None = None) -> ScenarioSolution:
+    def solve(
+        self, x: Any, scenarios: ScenarioSet, *, guess: Guess | None = None
+    ) -> ScenarioSolution:
         """Solve at state ``x`` over the representatives ``scenarios``.
 
         Parameters

@@ -269,7 +269,9 @@ class ScenarioTranscription:
         elapsed = time.perf_counter() - t0
         zopt = np.asarray(out["x"]).reshape(-1)
         nu = p.nu
-        U = zopt[: nu * N].reshape(N, nu) * p.u_scale
+        # IPOPT relaxes bounds by ~1e-8 (bound_relax_factor): clip so a plan is always
+        # inside the input bounds it promises.
+        U = np.clip(zopt[: nu * N].reshape(N, nu) * p.u_scale, p.u_lb, p.u_ub)
         Xs = zopt[nu * N : nu * N + nx * N * ns].reshape(ns, N, nx) * p.x_scale
         X = np.concatenate([np.broadcast_to(x, (ns, 1, nx)), Xs], axis=1)
         slack = zopt[nu * N + nx * N * ns :].copy()

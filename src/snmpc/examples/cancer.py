@@ -85,6 +85,8 @@ STATE_SCALE = np.array([1e9, 1e9, 1.0, 1e9])
 X0 = np.array([1.0, 0.15, 0.0, 1.0])
 X2_MIN = 0.05
 TAU = 0.2
+#: Scale of the constraint indicator for each unit of ``g``.
+CONSTRAINT_UNITS = {"normalized": 1.0, "cells": 1e9}
 STATES = ("tumor", "lymphocytes", "drug", "effector")
 INPUTS = ("immune_rate", "chemo_rate")
 
@@ -129,6 +131,7 @@ def cancer_problem(
     tau: float = TAU,
     x2_min: float = X2_MIN,
     u_weights: Sequence[float] = (1.0, 1.0),
+    constraint_unit: str = "normalized",
     substeps: int = 2,
 ) -> Problem:
     """The paper's cancer-therapy problem.
@@ -146,7 +149,13 @@ def cancer_problem(
     x2_min : float, default 0.05
         Lower bound on the normalized lymphocyte population.
     u_weights : pair of float, default (1, 1)
-        Per-input weights inside ``|u|`` (the paper's reading is (1, 1)).
+        Per-input weights inside ``|u|`` (the literal reading is (1, 1)).
+    constraint_unit : {"normalized", "cells"}, default "normalized"
+        Unit of the constraint indicator ``g = x2_min - x2``: normalized (``x2`` in
+        units of 1e9 cells, the literal reading) or cells. In cells ``g``, the slack
+        and the within-cluster deviation of ``g*`` are 1e9 times larger, so that with
+        the paper's ``rho = 10`` the slack penalty dominates the cost: a near-hard
+        constraint. The feasible set, hence the margins' effect, is the same.
     substeps : int, default 2
         RK4 steps per period in the predictor.
 
@@ -157,6 +166,12 @@ def cancer_problem(
     uw = np.asarray(u_weights, dtype=float).reshape(-1)
     if uw.shape != (2,) or not np.all(np.isfinite(uw)) or np.any(uw < 0):
         raise ValueError(f"u_weights must be two finite non-negative numbers, got {u_weights!r}")
+    if constraint_unit not in CONSTRAINT_UNITS:
+        raise ValueError(
+            f"unknown constraint_unit {constraint_unit!r}; "
+            f"choose one of {', '.join(CONSTRAINT_UNITS)}"
+        )
+    g_scale = CONSTRAINT_UNITS[constraint_unit]
     return Problem(
         name="cancer",
         states=STATES,
@@ -165,7 +180,7 @@ def cancer_problem(
         dynamics=normalized_rhs,
         stage_cost=lambda x, u, w: x[0] + rho_u * (uw[0] * u[0] + uw[1] * u[1]),
         terminal_cost=lambda x, w: rho_f * x[0],
-        path_constraints=lambda x, u, w: x2_min - x[1],
+        path_constraints=lambda x, u, w: g_scale * (x2_min - x[1]),
         constraint_names=["lymphocytes_min"],
         tau=tau,
         horizon=horizon,
