@@ -271,7 +271,9 @@ _CLASSES: dict[str, type[ClusteredMPC]] = {
 }
 
 
-def make_stochastic_controller(name: str, problem: Problem, settings: Settings) -> ClusteredMPC:
+def make_stochastic_controller(
+    name: str, problem: Problem, settings: Settings, *, n_jobs: int = 1
+) -> ClusteredMPC:
     """Build one of the scenario controllers from experiment settings."""
     cls = _CLASSES[name]
     return cls(
@@ -286,5 +288,5 @@ def make_stochastic_controller(name: str, problem: Problem, settings: Settings) 
         batch_penalty=settings.nominal_penalty,
         stochastic_penalty=settings.stochastic_penalty,
         slack=settings.slack,
-        n_jobs=settings.jobs,
+        n_jobs=n_jobs,
     )

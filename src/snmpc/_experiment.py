@@ -35,6 +35,8 @@ from .examples import cancer
 
 __all__ = [
     "Settings",
+    "PRESETS",
+    "preset_settings",
     "EXAMPLES",
     "CONTROLLERS",
     "make_problem",
@@ -50,6 +52,17 @@ PATIENT_STREAM = 0
 CONTROLLER_STREAM = 1
 
 EXAMPLES = ("cancer",)
+
+#: Named readings of the paper's settings. ``literal`` is Section 4.2 as written; every
+#: other preset lists what it changes (REPRODUCTION.md gives the evidence for each).
+PRESETS: dict[str, dict[str, Any]] = {
+    "literal": {},
+    # A near-hard lymphocyte bound (rho = 1e7 instead of 10) and |u| weighing only the
+    # chemotherapy (u1 free): the paper's nominal profile then has u1 = 5 throughout and
+    # x2 on its bound, as in its Figure TheUnominal.
+    "paper": {"rho": 1e7, "u_weights": (0.0, 1.0)},
+}
+DEFAULT_PRESET = "paper"
 CONTROLLERS = ("nominal", "clustered", "full", "random", "unsupervised")
 
 
@@ -74,8 +87,8 @@ class Settings:
     nominal_penalty: str = "quadratic"
     stochastic_penalty: str = "linear"
     u_weights: tuple[float, float] = (1.0, 1.0)
+    constraint_unit: str = "normalized"
     seed: int = 0
-    jobs: int = 1
 
     def __post_init__(self) -> None:
         check_choice("example", self.example, EXAMPLES)
@@ -94,6 +107,7 @@ class Settings:
         check_choice("slack", self.slack, ("vector", "scalar"))
         check_choice("nominal_penalty", self.nominal_penalty, ("quadratic", "linear"))
         check_choice("stochastic_penalty", self.stochastic_penalty, ("quadratic", "linear"))
+        check_choice("constraint_unit", self.constraint_unit, tuple(cancer.CONSTRAINT_UNITS))
         if self.apply_steps > self.horizon:
             raise ValueError(f"apply_steps={self.apply_steps} exceeds the horizon {self.horizon}")
         if self.n_clusters > self.n_samples * self.buffer_batches:
@@ -103,7 +117,6 @@ class Settings:
             )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
-        check_positive_int("jobs", self.jobs)
         uw = tuple(float(v) for v in self.u_weights)
         if len(uw) != 2 or any(not np.isfinite(v) or v < 0 for v in uw):
             raise ValueError(f"u_weights must be two non-negative numbers, got {self.u_weights!r}")
@@ -120,6 +133,12 @@ class Settings:
         return d
 
 
+def preset_settings(name: str, **overrides: Any) -> Settings:
+    """The settings of preset ``name`` with some values overridden."""
+    check_choice("preset", name, PRESETS)
+    return Settings(**{**PRESETS[name], **overrides})
+
+
 def make_problem(settings: Settings) -> Problem:
     """The example's problem with the settings' weights and horizon."""
     return cancer.cancer_problem(
@@ -127,6 +146,7 @@ def make_problem(settings: Settings) -> Problem:
         rho_u=settings.rho_u,
         horizon=settings.horizon,
         u_weights=settings.u_weights,
+        constraint_unit=settings.constraint_unit,
     )
 
 
@@ -162,8 +182,14 @@ def patient_parameters(
     return GaussianSampler(problem.w_nominal, sigma=sigma).sample(rng, 1)[0]
 
 
-def make_controller(name: str, problem: Problem, settings: Settings) -> Controller:
-    """Build a controller by name with the settings' parameters."""
+def make_controller(
+    name: str, problem: Problem, settings: Settings, *, n_jobs: int = 1
+) -> Controller:
+    """Build a controller by name with the settings' parameters.
+
+    ``n_jobs`` worker processes solve the batch of a scenario controller; it changes
+    the speed, never the results.
+    """
     check_choice("controller", name, CONTROLLERS)
     if name == "nominal":
         return NominalMPC(
@@ -171,7 +197,7 @@ def make_controller(name: str, problem: Problem, settings: Settings) -> Controll
         )
     from ._controllers import make_stochastic_controller
 
-    return make_stochastic_controller(name, problem, settings)
+    return make_stochastic_controller(name, problem, settings, n_jobs=n_jobs)
 
 
 def run_closed_loop(

@@ -13,8 +13,16 @@ from typing import Any
 
 import click
 import numpy as np
+from click.core import ParameterSource
 
-from ._experiment import CONTROLLERS, EXAMPLES, Settings
+from ._experiment import (
+    CONTROLLERS,
+    DEFAULT_PRESET,
+    EXAMPLES,
+    PRESETS,
+    Settings,
+    preset_settings,
+)
 
 _DEFAULTS = Settings()
 
@@ -141,6 +149,42 @@ def _settings_options(f: Callable[..., Any]) -> Callable[..., Any]:
             help="One slack per constraint component, or one shared.",
         ),
         click.option(
+            "--nominal-penalty",
+            type=click.Choice(["quadratic", "linear"]),
+            default=d.nominal_penalty,
+            show_default=True,
+            help="Slack penalty of the deterministic problems: rho*mu^2 or rho*mu.",
+        ),
+        click.option(
+            "--stochastic-penalty",
+            type=click.Choice(["quadratic", "linear"]),
+            default=d.stochastic_penalty,
+            show_default=True,
+            help="Slack penalty of the stochastic problem: rho*mu^2 or rho*mu.",
+        ),
+        click.option(
+            "--u-weights",
+            type=(float, float),
+            default=d.u_weights,
+            show_default=True,
+            help="Weights of u1 and u2 inside |u| in the cost.",
+        ),
+        click.option(
+            "--constraint-unit",
+            type=click.Choice(["normalized", "cells"]),
+            default=d.constraint_unit,
+            show_default=True,
+            help="Unit of the constraint indicator g = x2_min - x2 (cells: 1e9 times larger).",
+        ),
+        click.option(
+            "--preset",
+            type=click.Choice(sorted(PRESETS)),
+            default="literal",
+            show_default=True,
+            help="Named reading of the paper's settings (see REPRODUCTION.md); the options "
+            "given explicitly override it.",
+        ),
+        click.option(
             "--seed",
             type=int,
             default=d.seed,
@@ -148,7 +192,11 @@ def _settings_options(f: Callable[..., Any]) -> Callable[..., Any]:
             help="Study seed: fixes patients and the controllers' own samples.",
         ),
         click.option(
-            "--jobs", type=int, default=d.jobs, show_default=True, help="Worker processes."
+            "--jobs",
+            type=click.IntRange(min=1),
+            default=1,
+            show_default=True,
+            help="Worker processes (speed only: the results do not depend on it).",
         ),
     ]
     for opt in reversed(options):
@@ -157,8 +205,15 @@ def _settings_options(f: Callable[..., Any]) -> Callable[..., Any]:
 
 
 def _settings_from(kwargs: dict[str, Any], example: str) -> Settings:
-    keys = {f for f in Settings.__dataclass_fields__}
-    return Settings(example=example, **{k: v for k, v in kwargs.items() if k in keys})
+    """The preset's settings, overridden by the options given on the command line."""
+    ctx = click.get_current_context()
+    keys = set(Settings.__dataclass_fields__)
+    given = {
+        k: v
+        for k, v in kwargs.items()
+        if k in keys and ctx.get_parameter_source(k) is not ParameterSource.DEFAULT
+    }
+    return preset_settings(kwargs.get("preset") or "literal", example=example, **given)
 
 
 def _errors_as_messages(f: Callable[..., Any]) -> Callable[..., Any]:
@@ -279,8 +334,14 @@ def replay(
 )
 @_settings_options
 @_errors_as_messages
-def simulate(example: str, controller: str, patient: int | None, out: Path, **kwargs: Any) -> None:
-    """Run one closed loop and write its trajectory, summary and figure."""
+def simulate(
+    example: str, controller: str, patient: int | None, out: Path, jobs: int, **kwargs: Any
+) -> None:
+    """Run one closed loop and write its trajectory, summary and figure.
+
+    With --jobs N the N_n deterministic problems of each update are solved in N
+    worker processes.
+    """
     from ._campaign import summarize_runs
     from ._experiment import controller_seed, make_problem, patient_parameters, run_closed_loop
     from ._plotting import plot_run
@@ -291,7 +352,7 @@ def simulate(example: str, controller: str, patient: int | None, out: Path, **kw
     problem = make_problem(settings)
     w = patient_parameters(problem, patient, settings.sigma, seed=settings.seed)
     run = run_closed_loop(
-        settings, controller, w, seed=controller_seed(settings.seed, patient or 0)
+        settings, controller, w, seed=controller_seed(settings.seed, patient or 0), n_jobs=jobs
     )
     summary = {
         "settings": settings.to_dict(),
@@ -308,8 +369,213 @@ def simulate(example: str, controller: str, patient: int | None, out: Path, **kw
     click.echo(f"wrote {out}/trajectory.csv, summary.json, run.nc, trajectory.png")
 
 
-def main_entry() -> None:  # pragma: no cover - console script shim
-    main(prog_name="snmpc")
+# -- campaign ---------------------------------------------------------------------------
+def _controller_list(value: str) -> list[str]:
+    names = [v.strip() for v in value.split(",") if v.strip()]
+    if not names:
+        raise click.BadParameter("give at least one controller name")
+    bad = [n for n in names if n not in CONTROLLERS]
+    if bad:
+        raise click.BadParameter(
+            f"unknown controller {bad[0]!r}; choose among {', '.join(CONTROLLERS)}"
+        )
+    if len(set(names)) != len(names):
+        raise click.BadParameter(f"controller names repeat: {value!r}")
+    return names
+
+
+def _backend_options(f: Callable[..., Any]) -> Callable[..., Any]:
+    f = click.option(
+        "--dask-local",
+        type=click.IntRange(min=1),
+        default=None,
+        help="Start a local Dask cluster of N single-threaded worker processes and run there.",
+    )(f)
+    f = click.option(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="Run on an existing dask.distributed cluster (e.g. tcp://host:8786).",
+    )(f)
+    f = click.option(
+        "--resume",
+        is_flag=True,
+        help="Keep the runs already stored in --out and compute only the missing ones.",
+    )(f)
+    f = click.option("--no-progress", is_flag=True, help="Do not show the progress bar.")(f)
+    return f
+
+
+def _campaign_backend(jobs: int, scheduler: str | None, dask_local: int | None) -> int:
+    # --jobs sizes the joblib pool; with Dask the cluster decides, so it must stay 1.
+    return 1 if (scheduler or dask_local) else jobs
+
+
+@main.command()
+@_example_argument
+@click.option(
+    "--controllers",
+    default="nominal,clustered",
+    show_default=True,
+    help="Comma-separated controllers, run on the same (paired) patients: "
+    + ", ".join(CONTROLLERS)
+    + ".",
+)
+@click.option(
+    "--patients",
+    type=click.IntRange(min=1),
+    default=100,
+    show_default=True,
+    help="Number of patients (patient k is drawn from the study seed, as in simulate).",
+)
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Campaign folder: runs/<controller>/patient_<k>.nc, runs.csv, summary.json.",
+)
+@_backend_options
+@_settings_options
+@_errors_as_messages
+def campaign(
+    example: str,
+    controllers: str,
+    patients: int,
+    out: Path,
+    jobs: int,
+    scheduler: str | None,
+    dask_local: int | None,
+    resume: bool,
+    no_progress: bool,
+    **kwargs: Any,
+) -> None:
+    """Run a Monte Carlo closed-loop study: every controller on every patient.
+
+    Each run is stored atomically the moment it ends; --resume after an interruption
+    skips the stored runs and ends with the same results.
+    """
+    from ._campaign import run_campaign
+
+    settings = _settings_from(kwargs, example)
+    summary = run_campaign(
+        settings,
+        _controller_list(controllers),
+        patients,
+        out,
+        jobs=_campaign_backend(jobs, scheduler, dask_local),
+        scheduler=scheduler,
+        dask_local=dask_local,
+        resume=resume,
+        progress=not no_progress,
+    )
+    _echo_summary(summary, out)
+
+
+def _echo_summary(summary: dict[str, Any], out: Path) -> None:
+    for name, figures in summary["controllers"].items():
+        shown = {
+            k: (round(v, 4) if isinstance(v, float) else v)
+            for k, v in figures.items()
+            if k
+            in (
+                "n_runs",
+                "violation_rate",
+                "solve_ms_mean",
+                "update_ms_mean",
+                "failed_solves",
+                "terminal_tumor_median",
+                "terminal_tumor_frac_below_0.01",
+            )
+        }
+        click.echo(f"{name}: {json.dumps(shown)}")
+    click.echo(f"wrote {out}/summary.json and {out}/runs.csv")
+
+
+# -- report -----------------------------------------------------------------------------
+@main.command()
+@click.argument("directory", type=click.Path(file_okay=False, path_type=Path))
+@_errors_as_messages
+def report(directory: Path) -> None:
+    """Write the figures and the Markdown report of a campaign folder (into DIRECTORY/report)."""
+    from ._report import write_report
+
+    path = write_report(directory)
+    click.echo(f"wrote {path} and its figures")
+
+
+# -- reproduce --------------------------------------------------------------------------
+#: ``--quick``: a small version of the study for CI and demos (under two minutes).
+QUICK = {"patients": 4, "days": 10.0}
+
+
+@main.command()
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Campaign folder; the report goes to OUT/report/report.md.",
+)
+@click.option(
+    "--quick",
+    is_flag=True,
+    help=f"Small version: {QUICK['patients']} patients over {QUICK['days']:g} days.",
+)
+@click.option(
+    "--preset",
+    type=click.Choice(sorted(PRESETS)),
+    default=DEFAULT_PRESET,
+    show_default=True,
+    help="Reading of the paper's settings: 'literal' is Section 4.2 as written, "
+    "'paper' the smallest change that reproduces its claims (REPRODUCTION.md).",
+)
+@click.option(
+    "--patients",
+    type=click.IntRange(min=1),
+    default=100,
+    show_default=True,
+    help="Number of patients (overridden by --quick).",
+)
+@click.option("--seed", type=int, default=0, show_default=True, help="Study seed.")
+@click.option(
+    "--jobs", type=click.IntRange(min=1), default=2, show_default=True, help="Worker processes."
+)
+@_backend_options
+@_errors_as_messages
+def reproduce(
+    out: Path,
+    quick: bool,
+    preset: str,
+    patients: int,
+    seed: int,
+    jobs: int,
+    scheduler: str | None,
+    dask_local: int | None,
+    resume: bool,
+    no_progress: bool,
+) -> None:
+    """Run the paper's experiment (nominal against clustered SNMPC, 40 days) and its report."""
+    from ._campaign import run_campaign
+    from ._report import write_report
+
+    overrides: dict[str, Any] = {"seed": seed}
+    if quick:
+        overrides["days"] = QUICK["days"]
+        patients = int(QUICK["patients"])
+    settings = preset_settings(preset, **overrides)
+    summary = run_campaign(
+        settings,
+        ["nominal", "clustered"],
+        patients,
+        out,
+        jobs=_campaign_backend(jobs, scheduler, dask_local),
+        scheduler=scheduler,
+        dask_local=dask_local,
+        resume=resume,
+        progress=not no_progress,
+    )
+    _echo_summary(summary, out)
+    path = write_report(out)
+    click.echo(f"wrote {path} and its figures")
 
 
 if __name__ == "__main__":  # pragma: no cover
