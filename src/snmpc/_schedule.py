@@ -64,7 +64,15 @@ def read_schedule(path: str | Path, problem: Problem) -> np.ndarray:
             f"schedule {path} row {i + 1}: t={t[i]} but rows must be one sampling period apart "
             f"from t=0 (expected t={expected[i]:g}, tau={problem.tau})"
         )
-    return problem.check_inputs(arr[:, 1:], name=f"schedule {path} input")
+    U = arr[:, 1:]
+    outside = (U < problem.u_lb) | (U > problem.u_ub)
+    if outside.any():
+        i, j = (int(v) for v in np.argwhere(outside)[0])
+        raise ValueError(
+            f"schedule {path} row {i + 1}: u{j + 1}={U[i, j]} is outside its bounds "
+            f"[{problem.u_lb[j]}, {problem.u_ub[j]}]"
+        )
+    return U
 
 
 def trajectory_csv(X: np.ndarray, tau: float) -> str:
