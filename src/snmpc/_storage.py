@@ -1,0 +1,298 @@
+"""Per-run storage of a campaign: one netCDF file per (controller, patient), written atomically.
+
+Layout of a campaign folder ``DIR``::
+
+    DIR/campaign.json                       settings, controllers, number of patients
+    DIR/runs/<controller>/patient_<iii>.nc  one finished run (the run Dataset)
+    DIR/runs/<controller>/patient_<iii>.error.json   a run that raised (error text)
+    DIR/runs.csv, DIR/summary.json          rebuilt from the runs by ``summarize``
+
+Every file is written to a temporary file in its own folder (``.<name>.<random>[.nc].tmp``),
+flushed to disk with ``fsync`` and moved into place with :func:`os.replace`, so a reader
+(or a campaign that is killed) sees either the whole file or none. Temporary files left
+by a killed writer are never taken for finished runs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import xarray as xr
+
+__all__ = [
+    "ENGINE",
+    "atomic_write",
+    "write_run",
+    "read_run",
+    "run_path",
+    "error_path",
+    "finished_runs",
+    "tag_run",
+    "remove_temporaries",
+    "snmpc_version",
+]
+
+#: xarray engine of the run files.
+ENGINE = "h5netcdf"
+
+RUNS_DIR = "runs"
+_RUN_FILE = re.compile(r"^patient_(\d+)\.nc$")
+_TMP_SUFFIX = ".tmp"
+
+
+def snmpc_version() -> str:
+    """The installed snmpc version (``"unknown"`` when it cannot be read)."""
+    try:
+        from importlib.metadata import version
+
+        return version("snmpc")
+    except Exception:  # pragma: no cover - not installed as a distribution
+        return "unknown"
+
+
+def atomic_write(path: str | os.PathLike[str], data: bytes | str) -> Path:
+    """Write ``data`` to ``path`` atomically (temporary file, fsync, :func:`os.replace`).
+
+    Parameters
+    ----------
+    path : path-like
+        Destination; its folder is created when missing.
+    data : bytes or str
+        Content; a ``str`` is encoded as UTF-8.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+    """
+    payload = data.encode("utf-8") if isinstance(data, str) else bytes(data)
+
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as fh:
+            fh.write(payload)
+
+    return _atomic(path, write)
+
+
+def _atomic(path: str | os.PathLike[str], write: Callable[[str], None]) -> Path:
+    """Let ``write`` fill a temporary file beside ``path``, fsync it, rename it onto ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.name.endswith(".nc"):  # .patient_000.<random>.nc.tmp
+        prefix, suffix = f".{path.name[:-3]}.", ".nc" + _TMP_SUFFIX
+    else:  # .summary.json.<random>.tmp
+        prefix, suffix = f".{path.name}.", _TMP_SUFFIX
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=suffix)
+    os.close(fd)
+    try:
+        write(tmp)
+        fd = os.open(tmp, os.O_RDWR)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make a rename in ``folder`` durable (no-op where directories cannot be opened)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # pragma: no cover - e.g. Windows
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover
+        pass
+    finally:
+        os.close(fd)
+
+
+def run_path(out_dir: str | os.PathLike[str], controller: str, patient: int) -> Path:
+    """Path of run ``(controller, patient)``: ``out_dir/runs/<controller>/patient_<iii>.nc``.
+
+    Parameters
+    ----------
+    out_dir : path-like
+        Campaign folder.
+    controller : str
+        Controller name (one path component).
+    patient : int
+        Patient index, >= 0 (written with at least three digits).
+
+    Returns
+    -------
+    pathlib.Path
+        The run file's path (it need not exist).
+    """
+    patient = _check_patient(patient)
+    if not isinstance(controller, str) or not controller or "/" in controller or "\\" in controller:
+        raise ValueError(f"controller must be a plain non-empty name, got {controller!r}")
+    return Path(out_dir) / RUNS_DIR / controller / f"patient_{patient:03d}.nc"
+
+
+def error_path(out_dir: str | os.PathLike[str], controller: str, patient: int) -> Path:
+    """Path of the error record of a run that raised: ``.../patient_<iii>.error.json``."""
+    p = run_path(out_dir, controller, patient)
+    return p.with_name(p.name[: -len(".nc")] + ".error.json")
+
+
+def _check_patient(patient: Any) -> int:
+    import numbers
+
+    if isinstance(patient, bool) or not isinstance(patient, numbers.Integral) or patient < 0:
+        raise ValueError(f"patient must be a non-negative integer, got {patient!r}")
+    return int(patient)
+
+
+def write_run(path: str | os.PathLike[str], ds: xr.Dataset) -> Path:
+    """Write a run Dataset to ``path`` as netCDF (h5netcdf engine), atomically.
+
+    The file is first written in full to a temporary file in the same folder, flushed to
+    disk, then renamed onto ``path``: a concurrent reader or a killed writer never leaves
+    a partial file under the final name.
+
+    Parameters
+    ----------
+    path : path-like
+        Destination (usually :func:`run_path`).
+    ds : xarray.Dataset
+        The run; string variables (``status``) round-trip.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+    """
+    if not isinstance(ds, xr.Dataset):
+        raise TypeError(f"ds must be an xarray.Dataset, got {type(ds).__name__}")
+    # Written through a path, not to bytes: inside a Dask worker xarray takes a
+    # distributed lock named after the target, which an in-memory buffer cannot have.
+    return _atomic(path, lambda tmp: ds.to_netcdf(tmp, mode="w", engine=ENGINE))
+
+
+def read_run(path: str | os.PathLike[str]) -> xr.Dataset:
+    """Read a run file written by :func:`write_run`, loaded into memory (the file is closed).
+
+    Parameters
+    ----------
+    path : path-like
+        The run file.
+
+    Returns
+    -------
+    xarray.Dataset
+        The run, with its attrs; string variables come back as strings.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no run file {path}")
+    with xr.open_dataset(path, engine=ENGINE) as f:
+        ds = f.load()
+    return ds
+
+
+def tag_run(
+    ds: xr.Dataset,
+    *,
+    controller: str,
+    patient: int | None,
+    study_seed: int,
+    settings_json: str,
+) -> xr.Dataset:
+    """Add the campaign attrs to a run (in place, returned for chaining).
+
+    The patient's parameters are the run's ``w_true`` variable; the attrs say which run
+    it is and how it was made.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        The run.
+    controller : str
+        The campaign's name for the controller (attr ``controller``).
+    patient : int or None
+        Patient index (attr ``patient``; ``-1`` for the nominal parameters).
+    study_seed : int
+        Study seed (attr ``study_seed``).
+    settings_json : str
+        The settings as JSON (attr ``settings_json``).
+
+    Returns
+    -------
+    xarray.Dataset
+        ``ds``, with also the attr ``snmpc_version``.
+    """
+    ds.attrs["controller"] = str(controller)
+    ds.attrs["patient"] = -1 if patient is None else _check_patient(patient)
+    ds.attrs["study_seed"] = int(study_seed)
+    ds.attrs["settings_json"] = str(settings_json)
+    ds.attrs["snmpc_version"] = snmpc_version()
+    return ds
+
+
+def finished_runs(out_dir: str | os.PathLike[str]) -> set[tuple[str, int]]:
+    """The ``(controller, patient)`` pairs whose run file exists under ``out_dir/runs``.
+
+    Temporary files of an unfinished write, error records and empty files are ignored.
+
+    Parameters
+    ----------
+    out_dir : path-like
+        Campaign folder (it need not exist).
+
+    Returns
+    -------
+    set of (str, int)
+        The finished runs.
+    """
+    root = Path(out_dir) / RUNS_DIR
+    out: set[tuple[str, int]] = set()
+    if not root.is_dir():
+        return out
+    for folder in root.iterdir():
+        if not folder.is_dir() or folder.name.startswith("."):
+            continue
+        for f in folder.iterdir():
+            m = _RUN_FILE.match(f.name)
+            if m and f.is_file() and f.stat().st_size > 0:
+                out.add((folder.name, int(m.group(1))))
+    return out
+
+
+def read_error(path: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The error record at ``path``, or ``None`` when there is none (or it is unreadable)."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return json.load(fh)
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def remove_temporaries(out_dir: str | os.PathLike[str]) -> list[Path]:
+    """Delete the temporary files that killed writers left under ``out_dir``; return them."""
+    root = Path(out_dir)
+    removed: list[Path] = []
+    if not root.is_dir():
+        return removed
+    for f in [*root.glob(".*" + _TMP_SUFFIX), *root.glob(f"{RUNS_DIR}/*/.*{_TMP_SUFFIX}")]:
+        try:
+            f.unlink()
+            removed.append(f)
+        except FileNotFoundError:  # pragma: no cover - raced with another cleaner
+            pass
+    return removed
