@@ -21,23 +21,26 @@ TIMING_PARTS = ("batch", "clustering", "solve", "update")
 class Plan:
     """What a controller returns at one update.
 
-    Attributes
+    Parameters
     ----------
     u : ndarray, shape (N, nu)
-        Input sequence; the closed loop applies its first ``m`` rows.
+        Input sequence; the closed loop applies its first ``m`` rows, clipped to the
+        input bounds.
     success : bool
         Whether the final optimization converged. When it did not, ``u`` is the
-        previous plan shifted to the current time (the fallback).
+        fallback: the last successful plan shifted to the current time or, before any
+        success, the failed iterate clipped to the input bounds.
     status : str
         Solver return status of the final optimization.
     iterations : int
         Solver iterations of the final optimization.
     slack : ndarray
-        Optimal slack of the final optimization.
+        Optimal slack ``mu`` of the final optimization (empty without constraints).
     timings : dict of str to float
         Seconds spent in each part of :data:`TIMING_PARTS`; ``update`` is the whole call.
-    info : dict
-        Controller-specific figures (failed batch samples, cluster weights, ...).
+    info : dict, optional
+        Controller-specific figures (failed batch samples, buffer size, ...); the
+        closed loop records the scalar ones as ``info_<key>``.
     """
 
     u: np.ndarray
@@ -50,18 +53,50 @@ class Plan:
 
 
 @runtime_checkable
-class Controller(Protocol):
-    """A receding-horizon controller: ``reset`` it, then ask for a :class:`Plan` at ``(x, t)``."""
+# The (*args, **kwargs) signature numpydoc reads here is typing.Protocol's placeholder
+# __init__: a protocol is never instantiated, so there is no parameter to document.
+class Controller(Protocol):  # numpydoc ignore=PR01
+    """A receding-horizon controller: ``reset`` it, then ask for a :class:`Plan` at ``(x, t)``.
+
+    Attributes
+    ----------
+    name : str
+        Short label, recorded as the ``controller`` attribute of a closed-loop run.
+    problem : Problem
+        The optimal control problem the controller plans for.
+    """
 
     name: str
     problem: Problem
 
     def reset(self, seed: int | np.random.SeedSequence | None = None) -> None:
-        """Forget every past update; ``seed`` fixes the controller's own random draws."""
+        """Forget every past update before a new closed loop.
+
+        Parameters
+        ----------
+        seed : int, SeedSequence or None, optional
+            Seed of the controller's own random draws (its uncertainty samples), so
+            that a run can be replayed; fresh entropy when ``None``.
+        """
         ...
 
     def plan(self, x: np.ndarray, t: float) -> Plan:
-        """Return the input sequence to apply from state ``x`` at time ``t``."""
+        """Return the input sequence to apply from state ``x`` at time ``t``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            State measured on the plant.
+        t : float
+            Time of the update since the start of the run (units of ``problem.tau``);
+            tells how far to shift the previous plan for the warm start and the
+            fallback.
+
+        Returns
+        -------
+        Plan
+            The input sequence over the horizon and how it was obtained.
+        """
         ...
 
 
@@ -107,8 +142,10 @@ class NominalMPC:
         ``rho * mu**2`` (the paper's eq. nominalPb) or ``rho * mu``.
     slack : {"vector", "scalar"}, default "vector"
         One slack per constraint component or one shared slack.
-    solver, solver_options
-        Passed to :class:`DeterministicNMPC`.
+    solver : str, default "ipopt"
+        CasADi ``nlpsol`` plugin, passed to :class:`DeterministicNMPC`.
+    solver_options : dict, optional
+        Its options, passed to :class:`DeterministicNMPC`.
     w : array_like, optional
         The parameter vector the controller believes in; nominal when omitted.
     """
@@ -139,11 +176,39 @@ class NominalMPC:
         self._memory = _Fallback(problem)
 
     def reset(self, seed: int | np.random.SeedSequence | None = None) -> None:
-        """Forget the warm start and the fallback plan (the nominal MPC draws nothing)."""
+        """Forget the warm start and the fallback plan.
+
+        Parameters
+        ----------
+        seed : int, SeedSequence or None, optional
+            Accepted for the :class:`Controller` interface and not used: the nominal
+            MPC draws nothing.
+        """
         self._memory.reset()
 
     def plan(self, x: np.ndarray, t: float) -> Plan:
-        """Solve the nominal problem at ``x``, warm-started from the shifted last plan."""
+        """Solve the nominal problem at ``x``, warm-started from the shifted last plan.
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            State measured on the plant.
+        t : float
+            Time of the update since the start of the run (units of ``problem.tau``).
+
+        Returns
+        -------
+        Plan
+            The plan, with the predicted cost ``J*`` as ``info["predicted_cost"]``;
+            the ``batch`` and ``clustering`` timings are zero.
+
+        Raises
+        ------
+        TypeError
+            If ``x`` is not numeric.
+        ValueError
+            If ``x`` does not have ``nx`` finite entries.
+        """
         import time
 
         t0 = time.perf_counter()

@@ -77,8 +77,21 @@ class ClusteredMPC:
         Seed of the default KMeans.
     n_jobs : int, default 1
         Worker processes for the batch solves.
-    solver, solver_options
-        CasADi ``nlpsol`` plugin and options for every problem.
+    solver : str, default "ipopt"
+        CasADi ``nlpsol`` plugin for every problem.
+    solver_options : dict, optional
+        Its options, for every problem.
+
+    Raises
+    ------
+    TypeError
+        If ``problem`` is not a :class:`Problem`, ``sampler`` has no ``sample``
+        method, ``clusterer`` has no ``fit_predict`` method, or a count is not an
+        integer.
+    ValueError
+        If a count is below one, ``n_clusters`` exceeds the buffer size ``n_b``, the
+        sampler draws another number of parameters than the problem has, or
+        ``eps_j`` or ``eps_g`` is outside (0, 1).
     """
 
     name = "clustered"
@@ -163,13 +176,46 @@ class ClusteredMPC:
 
     # -- controller interface ------------------------------------------------------------
     def reset(self, seed: int | np.random.SeedSequence | None = None) -> None:
-        """Empty the buffer, forget the warm start, and re-seed the sampler's generator."""
+        """Empty the buffer, forget the warm start, and re-seed the controller's generator.
+
+        Parameters
+        ----------
+        seed : int, SeedSequence or None, optional
+            Seed of the generator behind every draw of the controller: the sampler's
+            ``N_n`` uncertainties at each update (and the random selection of
+            :class:`RandomScenarioMPC`); fresh entropy when ``None``.
+        """
         self.buffer.clear()
         self._memory.reset()
         self._rng = np.random.default_rng(seed)
 
     def plan(self, x: np.ndarray, t: float) -> Plan:
-        """One update of Figure 1 at state ``x`` and time ``t``."""
+        """Run one update of Figure 1 at state ``x`` and time ``t``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            State measured on the plant; every deterministic and the stochastic
+            problem start from it.
+        t : float
+            Time of the update since the start of the run (units of ``problem.tau``);
+            tells how far to shift the previous plan for the warm start and the
+            fallback, and stamps the batch pushed into the buffer.
+
+        Returns
+        -------
+        Plan
+            The plan; its ``info`` holds ``failed_samples`` (batch solves that failed),
+            ``buffer_size``, ``n_scenarios``, ``objective`` (of the stochastic problem)
+            and ``max_margin`` (largest constraint tightening).
+
+        Raises
+        ------
+        TypeError
+            If ``x`` is not numeric.
+        ValueError
+            If ``x`` does not have ``nx`` finite entries.
+        """
         t0 = time.perf_counter()
         p = self.problem
         x = p.check_state(x)
@@ -228,7 +274,49 @@ class ClusteredMPC:
 
 
 class UnsupervisedMPC(ClusteredMPC):
-    """Baseline: KMeans on the samples ``w`` themselves instead of on ``(u*, J*, g*)``."""
+    """Baseline: KMeans on the samples ``w`` themselves instead of on ``(u*, J*, g*)``.
+
+    Parameters
+    ----------
+    problem : Problem
+        The optimal control problem.
+    sampler : Sampler, optional
+        Draws the ``N_n`` new uncertainties of each update; the multiplicative
+        Gaussian with ``sigma = 0.2`` around the nominal values when omitted.
+    n_clusters : int, default 3
+        ``n_cl``, the number of clusters of the samples ``w``.
+    n_samples : int, default 25
+        ``N_n``, deterministic problems solved per update.
+    buffer_batches : int, default 4
+        ``q``; the buffer holds ``n_b = q * N_n`` samples.
+    eps_j, eps_g : float, default 0.1
+        Confidence parameters of the cost and constraint variance terms.
+    rho : float, default 10
+        Slack penalty weight, in the batch and in the stochastic problems unless
+        ``batch_rho`` is given.
+    batch_rho : float, optional
+        Separate slack weight for the batch problems.
+    batch_penalty, stochastic_penalty : {"quadratic", "linear"}
+        Penalty forms (defaults: quadratic in the batch, linear in the stochastic
+        problem).
+    slack : {"vector", "scalar"}, default "vector"
+        One slack per constraint component, or one shared.
+    clusterer : object with ``fit_predict``, optional
+        Replaces KMeans inside the unsupervised clustering.
+    random_state : int, default 0
+        Seed of the default KMeans.
+    n_jobs : int, default 1
+        Worker processes for the batch solves.
+    solver : str, default "ipopt"
+        CasADi ``nlpsol`` plugin for every problem.
+    solver_options : dict, optional
+        Its options, for every problem.
+
+    Raises
+    ------
+    TypeError, ValueError
+        Where :class:`ClusteredMPC` raises them.
+    """
 
     name = "unsupervised"
 
@@ -243,7 +331,51 @@ class UnsupervisedMPC(ClusteredMPC):
 
 
 class RandomScenarioMPC(ClusteredMPC):
-    """Baseline: ``n_cl`` buffer samples drawn at random, equal weights, no variance terms."""
+    """Baseline: ``n_cl`` buffer samples drawn at random, equal weights, no variance terms.
+
+    Parameters
+    ----------
+    problem : Problem
+        The optimal control problem.
+    sampler : Sampler, optional
+        Draws the ``N_n`` new uncertainties of each update; the multiplicative
+        Gaussian with ``sigma = 0.2`` around the nominal values when omitted.
+    n_clusters : int, default 3
+        ``n_cl``, the number of buffer samples drawn at each update (every sample
+        while the buffer holds fewer).
+    n_samples : int, default 25
+        ``N_n``, deterministic problems solved per update.
+    buffer_batches : int, default 4
+        ``q``; the buffer holds ``n_b = q * N_n`` samples.
+    eps_j, eps_g : float, default 0.1
+        Confidence parameters of the variance terms; without effect here, since the
+        scenarios carry zero variances.
+    rho : float, default 10
+        Slack penalty weight, in the batch and in the stochastic problems unless
+        ``batch_rho`` is given.
+    batch_rho : float, optional
+        Separate slack weight for the batch problems.
+    batch_penalty, stochastic_penalty : {"quadratic", "linear"}
+        Penalty forms (defaults: quadratic in the batch, linear in the stochastic
+        problem).
+    slack : {"vector", "scalar"}, default "vector"
+        One slack per constraint component, or one shared.
+    clusterer : object with ``fit_predict``, optional
+        Not used (only checked): no clustering takes place.
+    random_state : int, default 0
+        Not used; the draw comes from the generator seeded by :meth:`reset`.
+    n_jobs : int, default 1
+        Worker processes for the batch solves.
+    solver : str, default "ipopt"
+        CasADi ``nlpsol`` plugin for every problem.
+    solver_options : dict, optional
+        Its options, for every problem.
+
+    Raises
+    ------
+    TypeError, ValueError
+        Where :class:`ClusteredMPC` raises them.
+    """
 
     name = "random"
 
@@ -255,6 +387,48 @@ class FullScenarioMPC(ClusteredMPC):
     """Baseline: every buffer sample is a scenario with weight ``1/n_b`` (no clustering).
 
     The costly method the paper avoids: the stochastic NLP has ``n_b`` predictions.
+
+    Parameters
+    ----------
+    problem : Problem
+        The optimal control problem.
+    sampler : Sampler, optional
+        Draws the ``N_n`` new uncertainties of each update; the multiplicative
+        Gaussian with ``sigma = 0.2`` around the nominal values when omitted.
+    n_clusters : int, default 3
+        Not used for the selection; still checked not to exceed ``n_b``.
+    n_samples : int, default 25
+        ``N_n``, deterministic problems solved per update.
+    buffer_batches : int, default 4
+        ``q``; the buffer holds ``n_b = q * N_n`` samples.
+    eps_j, eps_g : float, default 0.1
+        Confidence parameters of the variance terms; without effect here, since the
+        scenarios carry zero variances.
+    rho : float, default 10
+        Slack penalty weight, in the batch and in the stochastic problems unless
+        ``batch_rho`` is given.
+    batch_rho : float, optional
+        Separate slack weight for the batch problems.
+    batch_penalty, stochastic_penalty : {"quadratic", "linear"}
+        Penalty forms (defaults: quadratic in the batch, linear in the stochastic
+        problem).
+    slack : {"vector", "scalar"}, default "vector"
+        One slack per constraint component, or one shared.
+    clusterer : object with ``fit_predict``, optional
+        Not used (only checked): no clustering takes place.
+    random_state : int, default 0
+        Not used.
+    n_jobs : int, default 1
+        Worker processes for the batch solves.
+    solver : str, default "ipopt"
+        CasADi ``nlpsol`` plugin for every problem.
+    solver_options : dict, optional
+        Its options, for every problem.
+
+    Raises
+    ------
+    TypeError, ValueError
+        Where :class:`ClusteredMPC` raises them.
     """
 
     name = "full"

@@ -17,7 +17,7 @@ __all__ = ["DeterministicNMPC", "Solution"]
 class Solution:
     """One solve of a deterministic NMPC problem.
 
-    Attributes
+    Parameters
     ----------
     u : ndarray, shape (N, nu)
         Optimal input sequence ``u*``.
@@ -113,6 +113,14 @@ class DeterministicNMPC:
         Returns
         -------
         Solution
+            The optimal inputs, their prediction, ``J*`` and ``g*``.
+
+        Raises
+        ------
+        TypeError
+            If ``x`` or ``w`` is not numeric.
+        ValueError
+            If ``x`` or ``w`` has the wrong length or a value that is not finite.
         """
         p = self.problem
         x = p.check_state(x)

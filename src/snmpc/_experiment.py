@@ -68,7 +68,59 @@ CONTROLLERS = ("nominal", "clustered", "full", "random", "unsupervised")
 
 @dataclass(frozen=True, kw_only=True)
 class Settings:
-    """Every setting of a closed-loop experiment; the defaults are the paper's (Section 4.2)."""
+    """Every setting of a closed-loop experiment; the defaults are the paper's (Section 4.2).
+
+    Parameters
+    ----------
+    example : {"cancer"}, default "cancer"
+        Named example problem.
+    days : float, default 40
+        Duration of a closed loop, in days; rounded up to whole sampling periods.
+    n_clusters : int, default 3
+        ``n_cl``, the number of representatives in the stochastic problem.
+    n_samples : int, default 25
+        ``N_n``, deterministic problems solved per update.
+    buffer_batches : int, default 4
+        ``q``; the buffer holds ``n_b = q * N_n`` samples.
+    eps_j, eps_g : float, default 0.1
+        Confidence parameters of the cost and constraint variance terms, in (0, 1).
+    rho : float, default 10
+        Slack penalty weight of every controller's problems.
+    rho_f : float, default 1000
+        Weight of the terminal tumor size in the cost.
+    rho_u : float, default 1
+        Weight of the input effort ``|u|`` in the cost.
+    sigma : float, default 0.2
+        Standard deviation of the multiplicative Gaussian ``nu``, both for the
+        patients' true parameters and for the controllers' samples.
+    apply_steps : int, default 5
+        ``m``, inputs applied per update; at most ``horizon``.
+    horizon : int, default 10
+        Prediction horizon ``N`` in sampling periods.
+    slack : {"vector", "scalar"}, default "vector"
+        One slack per constraint component, or one shared.
+    nominal_penalty : {"quadratic", "linear"}, default "quadratic"
+        Slack penalty form of the nominal MPC and of the batch problems.
+    stochastic_penalty : {"quadratic", "linear"}, default "linear"
+        Slack penalty form of the stochastic problem.
+    u_weights : pair of float, default (1, 1)
+        Non-negative per-input weights inside ``|u|``.
+    constraint_unit : {"normalized", "cells"}, default "normalized"
+        Unit of the lymphocyte constraint indicator ``g`` (see
+        :func:`snmpc.examples.cancer.cancer_problem`).
+    seed : int, default 0
+        Study seed: with the patient index it fixes the patient's true parameters and
+        the controller's own draws (see the module docstring).
+
+    Raises
+    ------
+    TypeError
+        If a count is not an integer or a real setting is not a real number.
+    ValueError
+        If a choice is unknown, a value is out of its range, ``apply_steps`` exceeds
+        ``horizon``, ``n_clusters`` exceeds ``n_b``, ``seed`` is not a non-negative
+        integer or ``u_weights`` is not two non-negative numbers.
+    """
 
     example: str = "cancer"
     days: float = 40.0
@@ -123,18 +175,63 @@ class Settings:
         object.__setattr__(self, "u_weights", uw)
 
     def replace(self, **changes: Any) -> Settings:
-        """A copy with some settings changed (validated again)."""
+        """Return a copy with some settings changed, validated again.
+
+        Parameters
+        ----------
+        **changes : Any
+            New values of settings, by field name.
+
+        Returns
+        -------
+        Settings
+            The copy; this instance is unchanged.
+
+        Raises
+        ------
+        TypeError
+            If a name is not a setting, or a new value has the wrong type.
+        ValueError
+            If a new value is refused, as by :class:`Settings`.
+        """
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain-JSON form."""
+        """Return the settings in plain-JSON form.
+
+        Returns
+        -------
+        dict
+            One entry per field, ``u_weights`` as a list.
+        """
         d = dataclasses.asdict(self)
         d["u_weights"] = list(self.u_weights)
         return d
 
 
 def preset_settings(name: str, **overrides: Any) -> Settings:
-    """The settings of preset ``name`` with some values overridden."""
+    """Return the settings of preset ``name`` with some values overridden.
+
+    Parameters
+    ----------
+    name : str
+        A key of :data:`PRESETS`: ``"literal"`` (Section 4.2 as written) or
+        ``"paper"``.
+    **overrides : Any
+        Settings to set over the preset's, by field name.
+
+    Returns
+    -------
+    Settings
+        The :class:`Settings` defaults, then the preset's changes, then ``overrides``.
+
+    Raises
+    ------
+    TypeError
+        If an override is not a setting, or has the wrong type.
+    ValueError
+        If ``name`` is not a preset, or a value is refused by :class:`Settings`.
+    """
     check_choice("preset", name, PRESETS)
     return Settings(**{**PRESETS[name], **overrides})
 
@@ -206,14 +303,14 @@ def run_closed_loop(
     w_true: np.ndarray,
     *,
     seed: int | np.random.SeedSequence | None = None,
+    n_jobs: int = 1,
 ) -> xr.Dataset:
     """One closed loop of the example with a patient ``w_true``; returns the run Dataset."""
     problem = make_problem(settings)
-    ctrl = (
-        make_controller(controller, problem, settings)
-        if isinstance(controller, str)
-        else controller
-    )
+    if isinstance(controller, str):
+        ctrl = make_controller(controller, problem, settings, n_jobs=n_jobs)
+    else:
+        ctrl = controller
     try:
         run = simulate(
             ctrl,

@@ -28,6 +28,15 @@ class Plant:
         True parameters; the nominal ones when omitted.
     rtol, atol : float
         CVODES tolerances.
+
+    Raises
+    ------
+    TypeError
+        If ``problem`` is not a :class:`Problem`, or ``w``, ``rtol`` or ``atol`` is
+        not numeric.
+    ValueError
+        If ``w`` does not have ``nw`` finite entries, or ``rtol`` or ``atol`` is not
+        positive and finite.
     """
 
     def __init__(
@@ -53,7 +62,28 @@ class Plant:
         )
 
     def step(self, x: Any, u: Any) -> np.ndarray:
-        """State after one sampling period from ``x`` with ``u`` held."""
+        """Return the state after one sampling period from ``x`` with ``u`` held.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            State at the start of the period.
+        u : array_like, shape (nu,)
+            Input held over the period; it must lie inside the input bounds.
+
+        Returns
+        -------
+        ndarray, shape (nx,)
+            State at the end of the period, under the plant's true parameters.
+
+        Raises
+        ------
+        TypeError
+            If ``x`` is not numeric.
+        ValueError
+            If ``x`` or ``u`` has the wrong size, a value that is not finite, or ``u``
+            lies outside the input bounds.
+        """
         p = self.problem
         x = p.check_state(x)
         u = p.check_inputs(np.atleast_2d(u))[0]
@@ -61,7 +91,29 @@ class Plant:
         return np.asarray(out["xf"]).reshape(-1)
 
     def run(self, x0: Any, u: Any) -> np.ndarray:
-        """States ``(n+1, nx)`` under the piecewise-constant schedule ``u`` of shape ``(n, nu)``."""
+        """Return the states under a piecewise-constant input schedule.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (nx,)
+            Initial state.
+        u : array_like, shape (n, nu)
+            Input of each sampling period, inside the input bounds; a 1-D array is
+            read as one column when ``nu == 1``.
+
+        Returns
+        -------
+        ndarray, shape (n+1, nx)
+            ``x0`` followed by the state at the end of each period.
+
+        Raises
+        ------
+        TypeError
+            If ``x0`` is not numeric.
+        ValueError
+            If ``x0`` or ``u`` has the wrong shape, a value that is not finite, or
+            ``u`` lies outside the input bounds.
+        """
         p = self.problem
         x = p.check_state(x0, "x0")
         U = p.check_inputs(u)
@@ -73,7 +125,24 @@ class Plant:
         return X
 
     def constraint_values(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """``c(x(i), u(i-1), w_true)`` for ``i = 1..n``, shape ``(n, nc)``."""
+        """Return the path constraints ``c(x(i), u(i-1), w_true)`` for ``i = 1..n``.
+
+        As in the controller's problem, each state is paired with the input held over
+        the period leading to it, and the initial state is not constrained.
+
+        Parameters
+        ----------
+        X : ndarray, shape (n+1, nx)
+            States, ``X[0]`` being the initial one (e.g. from :meth:`run`).
+        U : ndarray, shape (n, nu)
+            Inputs, ``U[i-1]`` held from ``X[i-1]`` to ``X[i]``.
+
+        Returns
+        -------
+        ndarray, shape (n, nc)
+            Constraint values at the plant's true parameters (``<= 0`` means
+            satisfied); ``nc`` may be 0.
+        """
         p = self.problem
         if p.nc == 0:
             return np.zeros((U.shape[0], 0))

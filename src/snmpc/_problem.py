@@ -67,6 +67,24 @@ class Problem:
     positive_parameters : bool, default True
         Whether every parameter is physically positive; samplers use it to refuse
         or repair draws that change a parameter's sign.
+    name : str, default "problem"
+        Label of the problem, shown by ``repr`` and recorded as the ``problem``
+        attribute of every closed-loop run.
+
+    Raises
+    ------
+    TypeError
+        If ``parameters`` is not a mapping, a name is not a non-empty string, a value
+        is not numeric, a count is not an integer, or a callable does not return a
+        CasADi expression.
+    ValueError
+        If ``states`` or ``inputs`` is empty or names repeat; a vector has the wrong
+        length; a nominal value, an input bound or a scale is not finite; ``tau``,
+        ``horizon``, ``substeps`` or a scale is not positive; a lower bound is above
+        its upper bound; a state bound is NaN or an infinite bound on the wrong side;
+        an expression has the wrong number of components; ``constraint_names`` does
+        not name every component of ``c``; or ``positive_parameters`` is true while a
+        nominal value is not positive.
 
     Examples
     --------
@@ -184,7 +202,27 @@ class Problem:
         return len(self.constraint_names)
 
     def with_horizon(self, horizon: int) -> Problem:
-        """Return a copy of the problem with another prediction horizon."""
+        """Return a copy of the problem with another prediction horizon.
+
+        The copy shares the CasADi functions of this problem; only ``horizon`` differs.
+
+        Parameters
+        ----------
+        horizon : int
+            New prediction horizon ``N`` in sampling periods.
+
+        Returns
+        -------
+        Problem
+            The copy; this problem is unchanged.
+
+        Raises
+        ------
+        TypeError
+            If ``horizon`` is not an integer.
+        ValueError
+            If ``horizon < 1``.
+        """
         clone = object.__new__(Problem)
         clone.__dict__.update(self.__dict__)
         clone.horizon = check_positive_int("horizon", horizon)
@@ -192,15 +230,78 @@ class Problem:
 
     # -- checks used by every consumer -------------------------------------------------
     def check_state(self, x: Any, name: str = "x") -> np.ndarray:
-        """Return ``x`` as a finite float vector of length ``nx`` or raise ``ValueError``."""
+        """Return ``x`` as a finite float vector of length ``nx``.
+
+        Parameters
+        ----------
+        x : array_like
+            A state, with ``nx`` entries (a row or column array is flattened).
+        name : str, default "x"
+            Name of the argument in error messages.
+
+        Returns
+        -------
+        ndarray, shape (nx,)
+            A float copy of ``x``.
+
+        Raises
+        ------
+        TypeError
+            If ``x`` is not numeric.
+        ValueError
+            If ``x`` does not have ``nx`` entries or one is not finite.
+        """
         return as_finite_vector(name, x, self.nx)
 
     def check_parameters(self, w: Any, name: str = "w") -> np.ndarray:
-        """Return ``w`` as a finite float vector of length ``nw`` or raise ``ValueError``."""
+        """Return ``w`` as a finite float vector of length ``nw``.
+
+        Parameters
+        ----------
+        w : array_like
+            A parameter vector, with ``nw`` entries in the order of ``parameters``.
+        name : str, default "w"
+            Name of the argument in error messages.
+
+        Returns
+        -------
+        ndarray, shape (nw,)
+            A float copy of ``w``.
+
+        Raises
+        ------
+        TypeError
+            If ``w`` is not numeric.
+        ValueError
+            If ``w`` does not have ``nw`` entries or one is not finite.
+        """
         return as_finite_vector(name, w, self.nw)
 
     def check_inputs(self, u: Any, name: str = "u") -> np.ndarray:
-        """Return ``u`` as a finite ``(n, nu)`` array inside the input bounds."""
+        """Return ``u`` as a finite ``(n, nu)`` array inside the input bounds.
+
+        The bounds are met up to a tolerance of ``1e-9`` times the larger of one and
+        the width of each input's range.
+
+        Parameters
+        ----------
+        u : array_like, shape (n, nu)
+            An input schedule, one row per sampling period; a 1-D array is read as
+            one column when ``nu == 1``.
+        name : str, default "u"
+            Name of the argument in error messages.
+
+        Returns
+        -------
+        ndarray, shape (n, nu)
+            ``u`` as a float array.
+
+        Raises
+        ------
+        ValueError
+            If ``u`` has the wrong shape, a value that is not finite, or a value
+            outside its bounds.
+        """
         arr = np.asarray(u, dtype=float)
         if arr.ndim == 1 and self.nu == 1:
             arr = arr[:, None]

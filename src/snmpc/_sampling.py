@@ -22,14 +22,35 @@ from ._validation import as_finite_vector, check_nonnegative_real, check_positiv
 __all__ = ["Sampler", "GaussianSampler", "UniformSampler", "DataSampler"]
 
 
+# The (*args, **kwargs) signature numpydoc reads here is typing.Protocol's placeholder
+# __init__: a protocol is never instantiated, so there is no parameter to document.
 @runtime_checkable
-class Sampler(Protocol):
-    """Anything that draws ``n`` parameter vectors as an ``(n, nw)`` array."""
+class Sampler(Protocol):  # numpydoc ignore=PR01
+    """Anything that draws ``n`` parameter vectors as an ``(n, nw)`` array.
+
+    Attributes
+    ----------
+    nw : int
+        Number of uncertain parameters in each vector.
+    """
 
     nw: int
 
     def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
-        """Draw ``n`` parameter vectors."""
+        """Draw ``n`` parameter vectors.
+
+        Parameters
+        ----------
+        rng : numpy.random.Generator
+            Source of every random number of the draw, passed in by the caller.
+        n : int
+            Number of vectors to draw (the paper's ``N_n`` at each update).
+
+        Returns
+        -------
+        ndarray, shape (n, nw)
+            One parameter vector per row.
+        """
         ...
 
 
@@ -60,6 +81,14 @@ class GaussianSampler:
         Apply the positivity rule.
     floor : float, default 0.01
         Smallest accepted factor ``1 + nu``.
+
+    Raises
+    ------
+    TypeError
+        If ``nominal``, ``sigma`` or ``floor`` is not numeric.
+    ValueError
+        If ``nominal`` is not finite or ``sigma`` or ``floor`` is negative or not
+        finite.
     """
 
     def __init__(
@@ -72,7 +101,28 @@ class GaussianSampler:
         self.floor = check_nonnegative_real("floor", floor)
 
     def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
-        """Draw ``n`` parameter vectors, shape ``(n, nw)``."""
+        """Draw ``n`` parameter vectors.
+
+        Parameters
+        ----------
+        rng : numpy.random.Generator
+            Source of every random number of the draw.
+        n : int
+            Number of vectors to draw.
+
+        Returns
+        -------
+        ndarray, shape (n, nw)
+            One parameter vector per row.
+
+        Raises
+        ------
+        TypeError
+            If ``rng`` is not a :class:`numpy.random.Generator` or ``n`` is not an
+            integer.
+        ValueError
+            If ``n < 1``.
+        """
         rng = _check_rng(rng)
         n = check_positive_int("n", n)
         factor = 1.0 + self.sigma * rng.standard_normal((n, self.nw))
@@ -88,7 +138,21 @@ class GaussianSampler:
 
 
 class UniformSampler:
-    """Independent uniform draws in the box ``[lower, upper]``."""
+    """Independent uniform draws in the box ``[lower, upper]``.
+
+    Parameters
+    ----------
+    lower, upper : array_like, shape (nw,)
+        Lower and upper bounds of each parameter.
+
+    Raises
+    ------
+    TypeError
+        If a bound is not numeric.
+    ValueError
+        If the bounds are not finite, differ in length, or ``lower`` exceeds
+        ``upper`` somewhere.
+    """
 
     def __init__(self, lower: np.ndarray, upper: np.ndarray) -> None:
         self.lower = as_finite_vector("lower", lower, np.size(lower))
@@ -101,7 +165,27 @@ class UniformSampler:
 
     @classmethod
     def relative(cls, nominal: np.ndarray, half_width: float) -> UniformSampler:
-        """The box ``w̄ (1 ± half_width)`` (``half_width`` in ``[0, 1)`` keeps signs)."""
+        """Build the sampler of the box ``w̄ (1 ± half_width)``.
+
+        Parameters
+        ----------
+        nominal : array_like, shape (nw,)
+            Nominal values ``w̄``, the centre of the box.
+        half_width : float
+            Relative half-width, in ``[0, 1)`` so that no draw changes a sign.
+
+        Returns
+        -------
+        UniformSampler
+            The sampler of that box.
+
+        Raises
+        ------
+        TypeError
+            If ``nominal`` or ``half_width`` is not numeric.
+        ValueError
+            If ``nominal`` is not finite or ``half_width`` is outside ``[0, 1)``.
+        """
         w = as_finite_vector("nominal", nominal, np.size(nominal))
         hw = check_nonnegative_real("half_width", half_width)
         if hw >= 1:
@@ -110,7 +194,28 @@ class UniformSampler:
         return cls(np.minimum(a, b), np.maximum(a, b))
 
     def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
-        """Draw ``n`` parameter vectors, shape ``(n, nw)``."""
+        """Draw ``n`` parameter vectors.
+
+        Parameters
+        ----------
+        rng : numpy.random.Generator
+            Source of every random number of the draw.
+        n : int
+            Number of vectors to draw.
+
+        Returns
+        -------
+        ndarray, shape (n, nw)
+            One parameter vector per row.
+
+        Raises
+        ------
+        TypeError
+            If ``rng`` is not a :class:`numpy.random.Generator` or ``n`` is not an
+            integer.
+        ValueError
+            If ``n < 1``.
+        """
         rng = _check_rng(rng)
         n = check_positive_int("n", n)
         return rng.uniform(self.lower, self.upper, size=(n, self.nw))
@@ -120,7 +225,18 @@ class UniformSampler:
 
 
 class DataSampler:
-    """Draws rows, with replacement, from user data (e.g. identified patient parameters)."""
+    """Draws rows, with replacement, from user data (e.g. identified patient parameters).
+
+    Parameters
+    ----------
+    data : array_like, shape (n_rows, nw)
+        One parameter vector per row; the sampler keeps a copy.
+
+    Raises
+    ------
+    ValueError
+        If ``data`` is not a non-empty 2-D array or holds a value that is not finite.
+    """
 
     def __init__(self, data: np.ndarray) -> None:
         arr = np.asarray(data, dtype=float)
@@ -133,7 +249,28 @@ class DataSampler:
         self.nw = arr.shape[1]
 
     def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
-        """Draw ``n`` rows, shape ``(n, nw)``."""
+        """Draw ``n`` rows of the data, uniformly and with replacement.
+
+        Parameters
+        ----------
+        rng : numpy.random.Generator
+            Source of every random number of the draw.
+        n : int
+            Number of rows to draw.
+
+        Returns
+        -------
+        ndarray, shape (n, nw)
+            Copies of the drawn rows.
+
+        Raises
+        ------
+        TypeError
+            If ``rng`` is not a :class:`numpy.random.Generator` or ``n`` is not an
+            integer.
+        ValueError
+            If ``n < 1``.
+        """
         rng = _check_rng(rng)
         n = check_positive_int("n", n)
         return self.data[rng.integers(0, self.data.shape[0], size=n)].copy()

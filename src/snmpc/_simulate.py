@@ -37,26 +37,39 @@ def simulate(
     Parameters
     ----------
     controller : Controller
-        Reset (with ``seed``) before the run.
+        Reset (with ``seed``) before the run; its problem sets the sampling period
+        and the horizon.
     plant : Plant
         The true system.
-    x0 : array_like
-        Initial state.
+    x0 : array_like, shape (nx,)
+        Initial plant state.
     duration : float, optional
         Simulated time; rounded up to whole sampling periods.
     n_steps : int, optional
         Number of sampling periods (instead of ``duration``).
     apply_steps : int, default 5
-        Inputs applied per update (``m``; at most the horizon).
+        Inputs applied per update (the paper's ``m``; at most the horizon ``N``).
     seed : int or SeedSequence, optional
-        Seed for the controller's own random draws.
+        Seed for the controller's own random draws, passed to its ``reset``.
 
     Returns
     -------
     xarray.Dataset
         ``x (time, state)``, ``u (step, input)``, ``c (step, constraint)`` — the plant's
-        constraint values — and per update: ``t_update``, ``success``, ``status``,
-        ``iterations``, ``slack_max`` and ``<part>_time`` for each timing part, in seconds.
+        constraint values — and ``w_true (parameter)``; per update: ``t_update``,
+        ``success``, ``status``, ``iterations``, ``slack_max``, ``<part>_time`` for
+        each timing part, in seconds, and ``info_<key>`` for each scalar entry of the
+        plans' ``info``.
+
+    Raises
+    ------
+    TypeError
+        If not exactly one of ``duration`` and ``n_steps`` is given, or a count is
+        not an integer.
+    ValueError
+        If plant and controller are built on problems of different sizes, ``x0`` is
+        not a finite state, ``duration``, ``n_steps`` or ``apply_steps`` is not
+        positive, or ``apply_steps`` exceeds the horizon.
     """
     problem = controller.problem
     if plant.problem is not problem and (
@@ -152,7 +165,22 @@ def _to_dataset(
 
 
 def run_summary(run: xr.Dataset) -> dict[str, float]:
-    """Figures of one closed loop: violation, solve/update times (ms), failed solves."""
+    """Return the figures of one closed loop: violation, solve/update times (ms), failed solves.
+
+    Parameters
+    ----------
+    run : xarray.Dataset
+        A closed-loop run, as returned by :func:`simulate`.
+
+    Returns
+    -------
+    dict of str to float
+        ``violated`` (1.0 when a plant constraint value exceeds
+        :data:`VIOLATION_TOL`, else 0.0), ``max_violation`` (largest positive
+        constraint value, 0 if none), ``solve_ms_mean`` and ``solve_ms_std`` (final
+        solve), ``update_ms_mean``, ``batch_ms_mean`` and ``clustering_ms_mean`` (per
+        update, in milliseconds), and the counts ``failed_solves`` and ``n_updates``.
+    """
     c = run["c"].values
     max_c = float(c.max()) if c.size else -math.inf
     solve_ms = run["solve_time"].values * 1e3

@@ -32,7 +32,7 @@ __all__ = ["StochasticNMPC", "ScenarioSolution"]
 class ScenarioSolution:
     """One solve of the scenario NMPC.
 
-    Attributes
+    Parameters
     ----------
     u : ndarray, shape (N, nu)
         The shared optimal input sequence.
@@ -45,7 +45,7 @@ class ScenarioSolution:
     margins : ndarray, shape (n, nc)
         Constraint tightening ``(1 - eps_g)/eps_g * sqrt(sigma_g)``.
     slack : ndarray
-        Optimal slack.
+        Optimal slack ``mu`` (one entry, or one per constraint component).
     objective : float
         The value of the paper's cost (defdeEaJ), variance terms and penalty included.
     stats : SolverStats
@@ -91,8 +91,10 @@ class StochasticNMPC:
         The paper's stochastic problem uses ``rho * mu``.
     slack : {"vector", "scalar"}, default "vector"
         One slack per constraint component, or one shared.
-    solver, solver_options
-        Any CasADi ``nlpsol`` plugin and its options.
+    solver : str, default "ipopt"
+        Any CasADi ``nlpsol`` plugin.
+    solver_options : dict, optional
+        Its options.
     """
 
     def __init__(
@@ -132,7 +134,19 @@ class StochasticNMPC:
         return self._larger[n]
 
     def margins(self, scenarios: ScenarioSet) -> np.ndarray:
-        """Constraint margins ``(1 - eps_g)/eps_g * sqrt(var_g)``, shape ``(n, nc)``."""
+        """Return the constraint margins ``(1 - eps_g)/eps_g * sqrt(var_g)``.
+
+        Parameters
+        ----------
+        scenarios : ScenarioSet
+            Representatives; their within-cluster variances ``var_g`` of ``g*`` set
+            the margins.
+
+        Returns
+        -------
+        ndarray, shape (n, nc)
+            How much each representative's constraints are tightened.
+        """
         return (1.0 - self.eps_g) / self.eps_g * np.sqrt(scenarios.var_g)
 
     def solve(
@@ -152,6 +166,15 @@ class StochasticNMPC:
         Returns
         -------
         ScenarioSolution
+            The shared input sequence and its cost and constraints at each scenario.
+
+        Raises
+        ------
+        TypeError
+            If ``scenarios`` is not a :class:`ScenarioSet` or ``x`` is not numeric.
+        ValueError
+            If ``x`` is not a finite state, or ``scenarios`` has another number of
+            parameters or constraint components than the problem.
         """
         p = self.problem
         x = p.check_state(x)
