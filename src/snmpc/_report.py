@@ -282,20 +282,7 @@ def _markdown(
         "",
     ]
     if s:
-        keys = (
-            "example",
-            "days",
-            "seed",
-            "sigma",
-            "n_clusters",
-            "n_samples",
-            "buffer_batches",
-            "horizon",
-            "apply_steps",
-            "rho",
-            "rho_f",
-            "rho_u",
-        )
+        keys = list(s)  # every setting: a reader must be able to rerun the study
         lines += ["Settings: " + ", ".join(f"`{k}={s[k]}`" for k in keys if k in s) + ".", ""]
     lines += [
         "## Results",
