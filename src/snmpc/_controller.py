@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -209,8 +210,6 @@ class NominalMPC:
         ValueError
             If ``x`` does not have ``nx`` finite entries.
         """
-        import time
-
         t0 = time.perf_counter()
         sol: Solution = self.nmpc.solve(x, self.w, guess=self._memory.shifted_guess(t))
         if sol.success:
