@@ -366,3 +366,19 @@ def test_bad_out_dir_raises_before_writing(tmp_path):
     a_file.write_text("x")
     with pytest.raises(ValueError, match="not a folder"):
         run_campaign(FAST, ["nominal"], 1, a_file, progress=False)
+
+
+def test_atomic_files_get_the_permissions_of_a_plain_open(tmp_path):
+    import os
+    import stat
+
+    from snmpc._storage import atomic_write
+
+    mask = os.umask(0o022)
+    try:
+        plain = tmp_path / "plain.txt"
+        plain.write_text("x")
+        path = atomic_write(tmp_path / "atomic.txt", "x")
+    finally:
+        os.umask(mask)
+    assert stat.S_IMODE(path.stat().st_mode) == stat.S_IMODE(plain.stat().st_mode) == 0o644

@@ -56,6 +56,12 @@ def snmpc_version() -> str:
         return "unknown"
 
 
+def _current_umask() -> int:
+    mask = os.umask(0)  # the only way to read it is to set it
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path: str | os.PathLike[str], data: bytes | str) -> Path:
     """Write ``data`` to ``path`` atomically (temporary file, fsync, :func:`os.replace`).
 
@@ -91,6 +97,9 @@ def _atomic(path: str | os.PathLike[str], write: Callable[[str], None]) -> Path:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=suffix)
     os.close(fd)
     try:
+        # mkstemp creates the file private (0600); results are meant to be shared, so
+        # give the file the permissions a plain open() would have.
+        os.chmod(tmp, 0o666 & ~_current_umask())
         write(tmp)
         fd = os.open(tmp, os.O_RDWR)
         try:
