@@ -1,8 +1,9 @@
 """Print the Markdown tables of REPRODUCTION.md from stored campaign folders.
 
-Usage: python scripts/reproduction_tables.py LABEL=DIR [LABEL=DIR ...]
+Usage: python scripts/reproduction_tables.py LABEL=DIR[:N] [LABEL=DIR[:N] ...]
 
-Each DIR is a campaign folder written by ``snmpc campaign`` or ``snmpc reproduce``.
+Each DIR is a campaign folder written by ``snmpc campaign`` or ``snmpc reproduce``;
+``:N`` keeps its patients 0..N-1 only (to compare with a smaller campaign, paired).
 For every controller of every folder it prints the paper's indicators: terminal tumor
 (median, 10-90 % range, share below 0.01, share inside the paper's nominal range
 0.19-0.25), violation rate of x2 >= 0.05 (by more than 1e-4), median minimum x2, the
@@ -21,8 +22,9 @@ import xarray as xr
 CHEMO_ON = 0.1
 
 
-def _runs(folder: Path, controller: str) -> list[xr.Dataset]:
-    return [xr.load_dataset(p) for p in sorted((folder / "runs" / controller).glob("patient_*.nc"))]
+def _runs(folder: Path, controller: str, limit: int | None) -> list[xr.Dataset]:
+    paths = sorted((folder / "runs" / controller).glob("patient_*.nc"))
+    return [xr.load_dataset(p) for p in paths[:limit]]
 
 
 def _first_chemo_day(run: xr.Dataset) -> float:
@@ -62,11 +64,15 @@ def indicators(runs: list[xr.Dataset]) -> dict[str, float]:
 def main(argv: list[str]) -> None:
     rows = []
     for arg in argv:
-        label, _, folder = arg.partition("=")
-        folder = Path(folder)
+        label, _, spec = arg.rpartition("=")
+        folder_text, _, n = spec.partition(":")
+        folder = Path(folder_text)
+        limit = int(n) if n else None
         settings = json.loads((folder / "campaign.json").read_text()).get("settings", {})
         for controller in sorted(p.name for p in (folder / "runs").iterdir() if p.is_dir()):
-            rows.append((label, controller, settings, indicators(_runs(folder, controller))))
+            rows.append(
+                (label, controller, settings, indicators(_runs(folder, controller, limit)))
+            )
     print(
         "| setting | controller | runs | tumor median [p10, p90] | tumor < 0.01 "
         "| tumor in [0.19, 0.25] | violation rate | min x2 median | first chemo day "
