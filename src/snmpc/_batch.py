@@ -20,6 +20,7 @@ import numpy as np
 from ._buffer import Batch
 from ._deterministic import DeterministicNMPC
 from ._problem import Problem
+from ._transcription import Guess
 from ._validation import check_positive_int
 
 __all__ = ["BatchSolver"]
@@ -47,10 +48,17 @@ def _solve_chunk(
         "success": np.zeros(n, dtype=bool),
         "time": np.empty(n),
         "iterations": np.empty(n, dtype=int),
+        "fallback": np.zeros(n, dtype=bool),
     }
     tr = nmpc.transcription
+    # The condensed SQP of solver="fast" starts from the inputs alone: the states of the
+    # warm start are rolled out only if the IPOPT fallback needs them.
+    lazy = None if U0 is None else Guess(u=U0, x=np.zeros((0, p.horizon + 1, p.nx)))
     for j, w in enumerate(W):
-        guess = None if U0 is None else tr.guess_from_inputs(x, w, U0)
+        if U0 is None or tr.fast:
+            guess = lazy
+        else:
+            guess = tr.guess_from_inputs(x, w, U0)
         sol = nmpc.solve(x, w, guess=guess)
         out["u"][j] = sol.u
         out["cost"][j] = sol.cost
@@ -58,6 +66,7 @@ def _solve_chunk(
         out["success"][j] = sol.success and np.isfinite(sol.cost) and np.all(np.isfinite(sol.g))
         out["time"][j] = sol.stats.solve_time
         out["iterations"][j] = sol.stats.iterations
+        out["fallback"][j] = sol.stats.method == "ipopt-fallback"
     return out
 
 
@@ -69,7 +78,8 @@ class BatchSolver:
     problem : Problem
         The optimal control problem.
     n_jobs : int, default 1
-        Worker processes; ``1`` solves in the calling process.
+        Processes solving the batch: the calling one and ``n_jobs - 1`` worker
+        processes; ``1`` solves in the calling process only.
     rho, penalty, slack, solver, solver_options
         Passed to :class:`DeterministicNMPC` (the paper: ``rho * mu**2``).
 
@@ -108,7 +118,7 @@ class BatchSolver:
             # "spawn": forking a process that already runs threads (dask, joblib, BLAS)
             # can deadlock; the one-off start cost is paid once per controller.
             self._pool = ProcessPoolExecutor(
-                max_workers=self.n_jobs,
+                max_workers=self.n_jobs - 1,
                 mp_context=multiprocessing.get_context("spawn"),
                 initializer=_init_worker,
                 initargs=(self.problem, self._options),
@@ -136,7 +146,9 @@ class BatchSolver:
         batch : Batch
             The samples whose solve succeeded, with their ``u*``, ``J*`` and ``g*``.
         stats : dict
-            ``n_failed``, ``solve_time_sum`` (s) and ``iterations_mean``.
+            ``n_failed``, ``solve_time_sum`` (s), ``iterations_mean`` and
+            ``n_fallback`` (solves where the condensed SQP of ``solver="fast"`` was
+            not accepted and IPOPT solved; always 0 with another solver).
         """
         p = self.problem
         x = p.check_state(x)
@@ -146,11 +158,15 @@ class BatchSolver:
         if self.n_jobs == 1 or W.shape[0] == 1:
             res = _solve_chunk(self._local, x, W, u_guess)
         else:
+            # The calling process solves the first chunk itself while the workers solve
+            # the others: it would only wait otherwise, and one chunk fewer crosses a pipe.
             chunks = np.array_split(np.arange(W.shape[0]), min(self.n_jobs, W.shape[0]))
             futures = [
-                self._executor().submit(_solve_chunk, None, x, W[idx], u_guess) for idx in chunks
+                self._executor().submit(_solve_chunk, None, x, W[idx], u_guess)
+                for idx in chunks[1:]
             ]
-            parts = [f.result() for f in futures]
+            parts = [_solve_chunk(self._local, x, W[chunks[0]], u_guess)]
+            parts += [f.result() for f in futures]
             res = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
         ok = res["success"]
         batch = Batch(
@@ -166,6 +182,7 @@ class BatchSolver:
             "n_failed": float(np.sum(~ok)),
             "solve_time_sum": float(np.sum(res["time"])),
             "iterations_mean": float(np.mean(res["iterations"])),
+            "n_fallback": float(np.sum(res["fallback"])),
         }
         return batch, stats
 

@@ -12,6 +12,7 @@ buffer sample, :class:`RandomScenarioMPC` draws ``n_cl`` of them, and
 
 from __future__ import annotations
 
+import contextlib
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -42,6 +43,29 @@ __all__ = [
     "UnsupervisedMPC",
     "make_stochastic_controller",
 ]
+
+
+_THREADPOOLS: Any = None
+
+
+def _one_thread() -> contextlib.AbstractContextManager[Any]:
+    """Run native code (KMeans' OpenMP loops, BLAS) on one thread inside the block.
+
+    KMeans on a buffer of a few hundred samples gains nothing from threads, and its
+    OpenMP threads compete with the batch workers and with other runs on the same cores
+    (benchmarks/README.md); joblib's workers of a campaign already run it on one thread.
+    """
+    global _THREADPOOLS
+    if _THREADPOOLS is None:
+        try:
+            from threadpoolctl import ThreadpoolController
+        except ImportError:  # pragma: no cover - scikit-learn depends on it
+            _THREADPOOLS = False
+        else:
+            _THREADPOOLS = ThreadpoolController()
+    if _THREADPOOLS is False:  # pragma: no cover
+        return contextlib.nullcontext()
+    return _THREADPOOLS.limit(limits=1)
 
 
 class ClusteredMPC:
@@ -78,7 +102,10 @@ class ClusteredMPC:
     n_jobs : int, default 1
         Worker processes for the batch solves.
     solver : str, default "ipopt"
-        CasADi ``nlpsol`` plugin for every problem.
+        CasADi ``nlpsol`` plugin for every problem, or ``"fast"``: a condensed SQP
+        kept only when it converges with the constraints satisfied, else IPOPT (the
+        plan's ``info`` then counts the fallbacks: ``batch_fallbacks`` and
+        ``fallback`` for the stochastic solve).
     solver_options : dict, optional
         Its options, for every problem.
 
@@ -140,6 +167,7 @@ class ClusteredMPC:
             raise TypeError(f"clusterer must have a fit_predict method, got {clusterer!r}")
         self.clusterer = clusterer
         self.random_state = random_state
+        self.solver = solver
         common = {"slack": slack, "solver": solver, "solver_options": solver_options}
         self.stochastic = StochasticNMPC(
             problem,
@@ -225,7 +253,8 @@ class ClusteredMPC:
         self.buffer.push(batch)
         t1 = time.perf_counter()
         if len(self.buffer):
-            scenarios = self._select(self.buffer.data())
+            with _one_thread():
+                scenarios = self._select(self.buffer.data())
         else:  # every sample failed so far: fall back on the nominal parameters
             scenarios = ScenarioSet(
                 w=p.w_nominal[None, :],
@@ -259,8 +288,18 @@ class ClusteredMPC:
                 "n_scenarios": float(scenarios.n),
                 "objective": sol.objective,
                 "max_margin": float(sol.margins.max()) if sol.margins.size else 0.0,
+                **self._fast_info(batch_stats, sol.stats.method),
             },
         )
+
+    def _fast_info(self, batch_stats: dict[str, float], method: str) -> dict[str, float]:
+        """With ``solver="fast"``: how many solves the IPOPT fallback made (else nothing)."""
+        if self.solver != "fast":
+            return {}
+        return {
+            "batch_fallbacks": batch_stats["n_fallback"],
+            "fallback": float(method == "ipopt-fallback"),
+        }
 
     def close(self) -> None:
         """Stop the batch worker processes."""
@@ -308,7 +347,10 @@ class UnsupervisedMPC(ClusteredMPC):
     n_jobs : int, default 1
         Worker processes for the batch solves.
     solver : str, default "ipopt"
-        CasADi ``nlpsol`` plugin for every problem.
+        CasADi ``nlpsol`` plugin for every problem, or ``"fast"``: a condensed SQP
+        kept only when it converges with the constraints satisfied, else IPOPT (the
+        plan's ``info`` then counts the fallbacks: ``batch_fallbacks`` and
+        ``fallback`` for the stochastic solve).
     solver_options : dict, optional
         Its options, for every problem.
 
@@ -367,7 +409,10 @@ class RandomScenarioMPC(ClusteredMPC):
     n_jobs : int, default 1
         Worker processes for the batch solves.
     solver : str, default "ipopt"
-        CasADi ``nlpsol`` plugin for every problem.
+        CasADi ``nlpsol`` plugin for every problem, or ``"fast"``: a condensed SQP
+        kept only when it converges with the constraints satisfied, else IPOPT (the
+        plan's ``info`` then counts the fallbacks: ``batch_fallbacks`` and
+        ``fallback`` for the stochastic solve).
     solver_options : dict, optional
         Its options, for every problem.
 
@@ -421,7 +466,10 @@ class FullScenarioMPC(ClusteredMPC):
     n_jobs : int, default 1
         Worker processes for the batch solves.
     solver : str, default "ipopt"
-        CasADi ``nlpsol`` plugin for every problem.
+        CasADi ``nlpsol`` plugin for every problem, or ``"fast"``: a condensed SQP
+        kept only when it converges with the constraints satisfied, else IPOPT (the
+        plan's ``info`` then counts the fallbacks: ``batch_fallbacks`` and
+        ``fallback`` for the stochastic solve).
     solver_options : dict, optional
         Its options, for every problem.
 
@@ -463,4 +511,5 @@ def make_stochastic_controller(
         stochastic_penalty=settings.stochastic_penalty,
         slack=settings.slack,
         n_jobs=n_jobs,
+        solver=settings.solver,
     )

@@ -69,9 +69,12 @@ class DeterministicNMPC:
     slack : {"vector", "scalar"}, default "vector"
         One slack per constraint component, or one shared slack.
     solver : str, default "ipopt"
-        Any CasADi ``nlpsol`` plugin.
+        Any CasADi ``nlpsol`` plugin, or ``"fast"``: a condensed SQP (qpOASES) whose
+        result is kept only if it converged with the constraints satisfied, else IPOPT
+        from the same guess (``stats.method`` tells which).
     solver_options : dict, optional
-        Options for ``nlpsol`` (merged over quiet IPOPT defaults).
+        Options for ``nlpsol`` (merged over quiet IPOPT defaults); with ``"fast"``,
+        for the IPOPT fallback, and an ``"sqp"`` entry for the ``sqpmethod``.
     """
 
     def __init__(
@@ -128,10 +131,9 @@ class DeterministicNMPC:
         tr = self.transcription
         if guess is None:
             guess = tr.initial_guess(x, w)
-        U, X, slack, stats, raw = tr.solve(
-            x, w[None, :], weights=self._weights, margins=self._margins, guess=guess
-        )
-        cost, g = tr.evaluate(x, U, w)
+        r = tr._solve(x, w[None, :], weights=self._weights, margins=self._margins, guess=guess)
+        U, X, slack = r.u, r.x, r.slack
+        cost, g = float(r.cost[0]), r.g[0]
         pen = 0.0
         if slack.size:
             pen = tr.rho * float(np.sum(slack**2) if tr.penalty == "quadratic" else np.sum(slack))
@@ -142,6 +144,6 @@ class DeterministicNMPC:
             g=g,
             slack=slack,
             objective=cost + pen,
-            stats=stats,
-            guess=Guess(u=U, x=X, slack=slack, extra=raw),
+            stats=r.stats,
+            guess=Guess(u=U, x=X, slack=slack, extra=r.raw),
         )

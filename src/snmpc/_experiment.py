@@ -111,6 +111,10 @@ class Settings:
     seed : int, default 0
         Study seed: with the patient index it fixes the patient's true parameters and
         the controller's own draws (see the module docstring).
+    solver : str, default "ipopt"
+        NLP solver of every controller's problems: a CasADi ``nlpsol`` plugin name, or
+        ``"fast"`` (a condensed SQP kept only when it converges with the constraints
+        satisfied, else IPOPT; see :class:`snmpc.ScenarioTranscription`).
 
     Raises
     ------
@@ -141,6 +145,7 @@ class Settings:
     u_weights: tuple[float, float] = (1.0, 1.0)
     constraint_unit: str = "normalized"
     seed: int = 0
+    solver: str = "ipopt"
 
     def __post_init__(self) -> None:
         check_choice("example", self.example, EXAMPLES)
@@ -173,6 +178,7 @@ class Settings:
         if len(uw) != 2 or any(not np.isfinite(v) or v < 0 for v in uw):
             raise ValueError(f"u_weights must be two non-negative numbers, got {self.u_weights!r}")
         object.__setattr__(self, "u_weights", uw)
+        _check_solver(self.solver)
 
     def replace(self, **changes: Any) -> Settings:
         """Return a copy with some settings changed, validated again.
@@ -207,6 +213,24 @@ class Settings:
         d = dataclasses.asdict(self)
         d["u_weights"] = list(self.u_weights)
         return d
+
+
+def _check_solver(name: object) -> None:
+    """``"fast"`` or the name of an NLP solver plugin CasADi can load."""
+    if not isinstance(name, str):
+        raise TypeError(f"solver must be a string, got {type(name).__name__}")
+    if name == "fast":
+        return
+    import casadi as ca
+
+    try:
+        available = ca.has_nlpsol(name)
+    except Exception:  # an unknown name can raise instead of returning False
+        available = False
+    if not available:
+        raise ValueError(
+            f"unknown solver {name!r}: give 'fast' or a CasADi nlpsol plugin (e.g. 'ipopt')"
+        )
 
 
 def preset_settings(name: str, **overrides: Any) -> Settings:
@@ -290,7 +314,11 @@ def make_controller(
     check_choice("controller", name, CONTROLLERS)
     if name == "nominal":
         return NominalMPC(
-            problem, rho=settings.rho, penalty=settings.nominal_penalty, slack=settings.slack
+            problem,
+            rho=settings.rho,
+            penalty=settings.nominal_penalty,
+            slack=settings.slack,
+            solver=settings.solver,
         )
     from ._controllers import make_stochastic_controller
 

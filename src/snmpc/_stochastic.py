@@ -92,7 +92,8 @@ class StochasticNMPC:
     slack : {"vector", "scalar"}, default "vector"
         One slack per constraint component, or one shared.
     solver : str, default "ipopt"
-        Any CasADi ``nlpsol`` plugin.
+        Any CasADi ``nlpsol`` plugin, or ``"fast"`` (condensed SQP with IPOPT
+        fallback, see :class:`~snmpc.ScenarioTranscription`).
     solver_options : dict, optional
         Its options.
     """
@@ -199,11 +200,10 @@ class StochasticNMPC:
             guess = tr.initial_guess(x, W)
         elif guess.x.shape[0] != tr.n_scenarios:
             guess = tr.guess_from_inputs(x, W, guess.u)
-        U, X, slack, stats, raw = tr.solve(x, W, weights=weights, margins=M, guess=guess)
-        costs = np.empty(n)
-        gs = np.empty((n, p.nc))
-        for i in range(n):
-            costs[i], gs[i] = tr.evaluate(x, U, scenarios.w[i])
+        r = tr._solve(x, W, weights=weights, margins=M, guess=guess)
+        U, X, slack = r.u, r.x, r.slack
+        # The first n rows of the padded W are the scenarios' own parameters.
+        costs, gs = r.cost[:n].copy(), r.g[:n].copy()
         variance_terms = (1.0 - self.eps_j) / self.eps_j * np.sqrt(scenarios.var_cost)
         pen = tr.rho * float(np.sum(slack**2) if tr.penalty == "quadratic" else np.sum(slack))
         objective = float(np.sum(scenarios.weights * (costs + variance_terms))) + pen
@@ -215,6 +215,6 @@ class StochasticNMPC:
             margins=margins,
             slack=slack,
             objective=objective,
-            stats=stats,
-            guess=Guess(u=U, x=X, slack=slack, extra=raw),
+            stats=r.stats,
+            guess=Guess(u=U, x=X, slack=slack, extra=r.raw),
         )

@@ -6,11 +6,26 @@ quadratic slack penalty; the stochastic one (eqs. defdeEaJ-defdeEag) is ``n_s = 
 with a linear penalty and per-scenario constraint margins. The NLP is built once;
 the state, the scenarios' parameters, weights and margins are NLP parameters, so a
 new problem instance is a re-solve, never a rebuild.
+
+``solver="fast"`` adds a second, *condensed* form of the same problem: the decision
+variables are the inputs and the slack only, the states being the predictor's rollout.
+Its cost and constraints are the very expressions of the multiple-shooting NLP (both are
+built by :meth:`ScenarioTranscription._objective_and_constraints`), with the states
+substituted by the rollout. ``sqpmethod`` with dense qpOASES QPs solves it; its result
+is accepted only when the solver reports success *and* every constraint holds within
+``1e-8``. Otherwise the multiple-shooting NLP is solved by IPOPT from the same guess, so
+the fast path changes how quickly an optimum is found, not which one is returned;
+:attr:`SolverStats.method` tells which path solved.
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import os
+import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -23,6 +38,9 @@ from ._validation import check_choice, check_nonnegative_real, check_positive_in
 SlackMode = Literal["scalar", "vector"]
 PenaltyForm = Literal["quadratic", "linear"]
 
+#: The ``solver`` name of the condensed SQP with IPOPT fallback.
+FAST = "fast"
+
 _IPOPT_DEFAULTS: dict[str, Any] = {
     "ipopt.print_level": 0,
     "ipopt.sb": "yes",
@@ -31,20 +49,143 @@ _IPOPT_DEFAULTS: dict[str, Any] = {
     "print_time": False,
 }
 
+# Condensed SQP of ``solver="fast"``: dense qpOASES QPs in (U, mu) with a limited-memory
+# BFGS Hessian (benchmarks/README.md: with the exact Hessian, eigen-clipping often fails
+# to converge on the near-zero curvature of these problems, and costs more per iteration).
+# The dual tolerance is absolute: with slack weights up to 1e7 the multipliers make a
+# Lagrangian gradient below 1e-10 unreachable in double precision, and the SQP would stop
+# on a tiny step instead (min_step_size 0: stop on the KKT tolerance or max_iter only).
+_FAST_SQP_OPTIONS: dict[str, Any] = {
+    "qpsol": "qpoases",
+    "qpsol_options": {"printLevel": "none", "sparse": False, "error_on_fail": False},
+    "hessian_approximation": "limited-memory",
+    "max_iter": 100,
+    "min_step_size": 0.0,
+    "tol_pr": 1e-10,
+    "tol_du": 1e-6,
+    "print_header": False,
+    "print_iteration": False,
+    "print_status": False,
+    "print_time": False,
+    "show_eval_warnings": False,  # a rejected SQP is silent: IPOPT takes over
+}
+#: Restarts of the SQP from a better neighbouring vertex before giving up on it.
+FAST_FLIP_ROUNDS = 3
+#: Largest constraint violation (scaled units) at which an SQP result is accepted.
+FAST_MAX_VIOLATION = 1e-8
+
+
+@contextlib.contextmanager
+def _silenced_stdout() -> Iterator[None]:
+    """Send what C code prints to stdout to /dev/null (qpOASES prints a banner when built)."""
+    try:
+        fd = sys.__stdout__.fileno() if sys.__stdout__ is not None else 1
+        saved = os.dup(fd)
+    except (OSError, ValueError, AttributeError):  # no usable stdout: nothing to silence
+        yield
+        return
+    libc = ctypes.CDLL(None)
+    sys.stdout.flush()
+    libc.fflush(None)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+        yield
+    finally:
+        libc.fflush(None)
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(devnull)
+
+
+class _Buffered:
+    """A CasADi Function called through preallocated arrays (``Function.buffer``).
+
+    A call from Python converts every argument and result: about 40 us for a small
+    function, 100 us for the SQP (benchmarks/README.md). Through the buffer it costs a
+    few microseconds. Dense inputs and outputs only; :attr:`res` holds views of the
+    results, valid until the next call.
+    """
+
+    def __init__(self, f: ca.Function) -> None:
+        dense = all(f.sparsity_in(i).is_dense() for i in range(f.n_in())) and all(
+            f.sparsity_out(i).is_dense() for i in range(f.n_out())
+        )
+        if not dense:  # pragma: no cover - every function buffered here is dense
+            raise ValueError(f"{f.name()} has a sparse input or output")
+        self.function = f
+        self._buf, self._eval = f.buffer()
+        self.args = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
+        self.res = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
+        for i, a in enumerate(self.args):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self.res):
+            self._buf.set_res(i, memoryview(r))
+
+    def set(self, *args: np.ndarray | None) -> None:
+        """Write the inputs (column-major nonzeros; ``None`` keeps the current value)."""
+        for dst, src in zip(self.args, args, strict=False):
+            if src is not None:
+                dst[:] = np.ravel(src)
+
+    def __call__(self, *args: np.ndarray | None) -> list[np.ndarray]:
+        """Evaluate at ``args`` (as :meth:`set`) and return the results."""
+        self.set(*args)
+        self._eval()
+        return self.res
+
+    def stats(self) -> dict[str, Any]:
+        """The statistics of the last call."""
+        return self._buf.stats()
+
 
 @dataclass(frozen=True, kw_only=True)
 class SolverStats:
-    """How one NLP solve went."""
+    """How one NLP solve went.
+
+    Parameters
+    ----------
+    success : bool
+        Whether the solver that produced the result reported convergence.
+    status : str
+        That solver's return status (or the error that stopped it).
+    iterations : int
+        Its iteration count (-1 when it raised).
+    solve_time : float
+        Wall seconds spent in the solver calls, an SQP attempt and its fallback
+        included.
+    method : str, default "ipopt"
+        Which path solved: the ``nlpsol`` plugin name on the plain path; with
+        ``solver="fast"``, ``"sqp"`` when the condensed SQP was accepted and
+        ``"ipopt-fallback"`` when IPOPT solved the multiple-shooting NLP instead.
+    """
 
     success: bool
     status: str
     iterations: int
-    solve_time: float  # wall seconds spent in the solver call
+    solve_time: float  # wall seconds spent in the solver call(s)
+    method: str = "ipopt"
 
 
 @dataclass(frozen=True, kw_only=True)
 class Guess:
-    """A primal initial guess in physical units: inputs ``(N, nu)``, states ``(n_s, N+1, nx)``."""
+    """A primal initial guess in physical units.
+
+    Parameters
+    ----------
+    u : ndarray, shape (N, nu)
+        Input sequence.
+    x : ndarray, shape (n_s, N+1, nx)
+        Predicted states at each scenario, ``x[:, 0]`` being the initial state; a
+        single scenario is repeated for a transcription with more. With no scenario
+        (shape ``(0, N+1, nx)``) the states are the rollout of ``u`` at each scenario,
+        computed only if a solver needs them (the condensed SQP does not).
+    slack : ndarray, optional
+        Slack values; zero when omitted or of another size than the NLP's.
+    extra : dict of str to ndarray, optional
+        Solver warm-start data, ``lam_x0`` and ``lam_g0`` (the multipliers of the
+        multiple-shooting NLP), passed to IPOPT when present.
+    """
 
     u: np.ndarray
     x: np.ndarray
@@ -52,7 +193,20 @@ class Guess:
     extra: dict[str, np.ndarray] = field(default_factory=dict)
 
     def shifted(self, steps: int) -> Guess:
-        """Drop the first ``steps`` periods and repeat the last input and state."""
+        """Drop the first ``steps`` periods and repeat the last input and state.
+
+        Parameters
+        ----------
+        steps : int
+            Sampling periods elapsed since the guess was made; ``<= 0`` returns the
+            guess itself.
+
+        Returns
+        -------
+        Guess
+            The shifted inputs, states and the same slack, without ``extra`` (the
+            multipliers belong to the unshifted problem).
+        """
         if steps <= 0:
             return self
         n = self.u.shape[0]
@@ -60,6 +214,19 @@ class Guess:
         u = np.concatenate([self.u[k:], np.repeat(self.u[-1:], k, axis=0)], axis=0)
         x = np.concatenate([self.x[:, k:], np.repeat(self.x[:, -1:], k, axis=1)], axis=1)
         return Guess(u=u, x=x, slack=self.slack)
+
+
+@dataclass(frozen=True)
+class _Result:
+    """Everything one solve gives, with ``J(u*, w_i)`` and ``g(u*, w_i)`` of every scenario."""
+
+    u: np.ndarray  # (N, nu)
+    x: np.ndarray  # (n_s, N+1, nx)
+    slack: np.ndarray
+    stats: SolverStats
+    raw: dict[str, np.ndarray]
+    cost: np.ndarray  # (n_s,)
+    g: np.ndarray  # (n_s, nc): maximum over the horizon
 
 
 class ScenarioTranscription:
@@ -79,9 +246,13 @@ class ScenarioTranscription:
         One slack shared by every constraint component (the paper's notation) or one
         per component (its vectorized implementation).
     solver : str
-        Any CasADi ``nlpsol`` plugin; ``"ipopt"`` by default.
+        Any CasADi ``nlpsol`` plugin, ``"ipopt"`` by default; or ``"fast"``: the
+        condensed SQP (qpOASES), accepted only when it converges with the constraints
+        satisfied, else IPOPT on the multiple-shooting NLP from the same guess.
     solver_options : dict, optional
-        Options passed to ``nlpsol``; IPOPT's are merged over quiet defaults.
+        Options passed to ``nlpsol``; IPOPT's are merged over quiet defaults. With
+        ``"fast"`` they go to the IPOPT fallback, except an ``"sqp"`` entry: a dict
+        merged over the condensed ``sqpmethod``'s options.
     """
 
     def __init__(
@@ -107,14 +278,79 @@ class ScenarioTranscription:
         if solver_options is not None and not isinstance(solver_options, dict):
             raise TypeError(f"solver_options must be a dict, got {type(solver_options).__name__}")
         self.solver_name = solver
+        self.fast = solver == FAST
+        user = dict(solver_options or {})
+        sqp_user = user.pop("sqp", None) if self.fast else None
+        if sqp_user is not None and not isinstance(sqp_user, dict):
+            raise TypeError(f"solver_options['sqp'] must be a dict, got {type(sqp_user).__name__}")
+        self._nlp_plugin = "ipopt" if self.fast else solver
         opts: dict[str, Any] = {"expand": True}
-        if solver == "ipopt":
+        if self._nlp_plugin == "ipopt":
             opts.update(_IPOPT_DEFAULTS)
-        opts.update(solver_options or {})
+        opts.update(user)
         self.solver_options = opts
+        self.sqp_options: dict[str, Any] | None = (
+            {"expand": True, **_FAST_SQP_OPTIONS, **(sqp_user or {})} if self.fast else None
+        )
         self._build()
 
     # -- construction ------------------------------------------------------------------
+    def _objective_and_constraints(
+        self,
+        U: ca.SX,
+        mu: ca.SX,
+        x0: ca.SX,
+        W: ca.SX,
+        prob: ca.SX,
+        margin: ca.SX,
+        X: list[ca.SX] | None,
+    ) -> tuple[ca.SX, list[ca.SX], list[np.ndarray], list[np.ndarray]]:
+        """Cost and constraints of the NLP, in the multiple-shooting or the condensed form.
+
+        With ``X`` (one ``(nx, N)`` block of scaled shooting states per scenario), the
+        states are decision variables and the dynamics defects are constraints; with
+        ``X=None`` each state is the predictor's step from the previous one, and
+        finite state bounds become constraints. Cost, path constraints, margins and
+        slack are the same expressions in both forms.
+        """
+        p = self.problem
+        N, ns, nx, nc = p.horizon, self.n_scenarios, p.nx, p.nc
+        xs, us = p.x_scale, p.u_scale
+        mu_c = ca.repmat(mu, nc, 1) if self.n_slack == 1 else mu
+        x_bounded = np.flatnonzero(np.isfinite(p.x_lb) | np.isfinite(p.x_ub))
+        g_parts: list[ca.SX] = []
+        lbg: list[np.ndarray] = []
+        ubg: list[np.ndarray] = []
+        cost = ca.SX(0)
+        for s in range(ns):
+            w = W[:, s]
+            xk = x0
+            J = ca.SX(0)
+            for k in range(N):
+                uk = U[:, k] * us
+                if X is None:
+                    xn = p.step(xk, uk, w)
+                    if x_bounded.size:
+                        g_parts.append(xn[x_bounded.tolist()] / xs[x_bounded])
+                        lbg.append(p.x_lb[x_bounded] / xs[x_bounded])
+                        ubg.append(p.x_ub[x_bounded] / xs[x_bounded])
+                else:
+                    xn = X[s][:, k] * xs
+                    g_parts.append((p.step(xk, uk, w) - xn) / xs)
+                    lbg.append(np.zeros(nx))
+                    ubg.append(np.zeros(nx))
+                J += p.stage(xn, uk, w)
+                if nc:
+                    g_parts.append(p.constraints(xn, uk, w) + margin[:, s] - mu_c)
+                    lbg.append(np.full(nc, -np.inf))
+                    ubg.append(np.zeros(nc))
+                xk = xn
+            J += p.terminal(xk, w)
+            cost += prob[s] * J
+        if self.n_slack:
+            cost += self.rho * (ca.sumsqr(mu) if self.penalty == "quadratic" else ca.sum1(mu))
+        return cost, g_parts, lbg, ubg
+
     def _build(self) -> None:
         p = self.problem
         N, ns, nx, nu, nw, nc = p.horizon, self.n_scenarios, p.nx, p.nu, p.nw, p.nc
@@ -129,36 +365,11 @@ class ScenarioTranscription:
         prob = ca.SX.sym("p", ns)
         margin = ca.SX.sym("m", nc, ns)
 
-        mu_c = ca.repmat(mu, nc, 1) if self.n_slack == 1 else mu
-        g_parts: list[ca.SX] = []
-        lbg: list[np.ndarray] = []
-        ubg: list[np.ndarray] = []
-        cost = ca.SX(0)
-        for s in range(ns):
-            w = W[:, s]
-            xk = x0
-            J = ca.SX(0)
-            for k in range(N):
-                uk = U[:, k] * us
-                xn = X[s][:, k] * xs
-                g_parts.append((p.step(xk, uk, w) - xn) / xs)
-                lbg.append(np.zeros(nx))
-                ubg.append(np.zeros(nx))
-                J += p.stage(xn, uk, w)
-                if nc:
-                    g_parts.append(p.constraints(xn, uk, w) + margin[:, s] - mu_c)
-                    lbg.append(np.full(nc, -np.inf))
-                    ubg.append(np.zeros(nc))
-                xk = xn
-            J += p.terminal(xk, w)
-            cost += prob[s] * J
-        if self.n_slack:
-            cost += self.rho * (ca.sumsqr(mu) if self.penalty == "quadratic" else ca.sum1(mu))
-
+        cost, g_parts, lbg, ubg = self._objective_and_constraints(U, mu, x0, W, prob, margin, X)
         z = ca.vertcat(ca.vec(U), *[ca.vec(Xs) for Xs in X], mu)
         par = ca.vertcat(x0, ca.vec(W), prob, ca.vec(margin))
         nlp = {"x": z, "p": par, "f": cost, "g": ca.vertcat(*g_parts)}
-        self.solver = ca.nlpsol("snmpc_nlp", self.solver_name, nlp, self.solver_options)
+        self.solver = ca.nlpsol("snmpc_nlp", self._nlp_plugin, nlp, self.solver_options)
         self._lbg = np.concatenate(lbg) if lbg else np.zeros(0)
         self._ubg = np.concatenate(ubg) if ubg else np.zeros(0)
 
@@ -171,6 +382,20 @@ class ScenarioTranscription:
             [np.tile(p.u_ub / us, N), np.tile(x_ub, N * ns), np.full(self.n_slack, np.inf)]
         )
         self._nz = z.numel()
+        self._bounds = {"lbx": self._lbz, "ubx": self._ubz, "lbg": self._lbg, "ubg": self._ubg}
+
+        self._sym = (U, mu, x0, W, prob, margin, par)
+        self._condensed_nlp: dict[str, ca.SX] | None = None
+        self.fast_solver: ca.Function | None = None
+        if self.fast:
+            nlp_c = self._condensed()
+            with _silenced_stdout():  # qpOASES prints a banner for every new memory
+                self.fast_solver = ca.nlpsol("snmpc_fast", "sqpmethod", nlp_c, self.sqp_options)
+                self._sqp = _Buffered(self.fast_solver)
+            # The bounds never change: set once (x0 and p are written at every call).
+            self._sqp.set(
+                None, None, self._fast_lbz, self._fast_ubz, self._fast_lbg, self._fast_ubg
+            )
 
         # Single-shooting rollout of the predictor: J* and g* are *defined* as J(u*, w)
         # and g(u*, w), so they are evaluated on the prediction from x, not on the
@@ -192,20 +417,137 @@ class ScenarioTranscription:
         self.rollout = ca.Function(
             "rollout", [x0r, Ur, wr], [ca.horzcat(*traj), Jr, C], ["x0", "U", "w"], ["X", "J", "C"]
         )
+        # The same rollout at every scenario in one call (the rollout inlined n_s
+        # times: the same operations, so the same values as n_s calls of it).
+        Wr = ca.SX.sym("W", nw, ns)
+        per = [self.rollout(x0r, Ur, Wr[:, s]) for s in range(ns)]
+        self._rollout_all = ca.Function(
+            "rollout_all",
+            [x0r, Ur, Wr],
+            [
+                ca.horzcat(*[r[0] for r in per]),
+                ca.horzcat(*[r[1] for r in per]),
+                ca.horzcat(*[r[2] for r in per]),
+            ],
+        )
+        self._rollout_buf = _Buffered(self._rollout_all)
+
+    def _condensed(self) -> dict[str, ca.SX]:
+        """The condensed NLP in ``(U, mu)``, its bounds and vertex objective (built once)."""
+        if self._condensed_nlp is None:
+            p = self.problem
+            U, mu, x0, W, prob, margin, par = self._sym
+            cost, g_c, lbg_c, ubg_c = self._objective_and_constraints(
+                U, mu, x0, W, prob, margin, None
+            )
+            g = ca.vertcat(*g_c) if g_c else ca.SX(0, 1)
+            nU = p.nu * p.horizon
+            self._fast_lbz = np.concatenate([self._lbz[:nU], self._lbz[self._nz - self.n_slack :]])
+            self._fast_ubz = np.concatenate([self._ubz[:nU], self._ubz[self._nz - self.n_slack :]])
+            self._fast_lbg = np.concatenate(lbg_c) if lbg_c else np.zeros(0)
+            self._fast_ubg = np.concatenate(ubg_c) if ubg_c else np.zeros(0)
+            self._fast_bounds = {
+                "lbx": self._fast_lbz,
+                "ubx": self._fast_ubz,
+                "lbg": self._fast_lbg,
+                "ubg": self._fast_ubg,
+            }
+            self._build_vertex_check(U, mu, par, cost, g)
+            self._condensed_nlp = {"x": ca.vertcat(ca.vec(U), mu), "p": par, "f": cost, "g": g}
+        return self._condensed_nlp
+
+    def _build_vertex_check(self, U: ca.SX, mu: ca.SX, par: ca.SX, cost: ca.SX, g: ca.SX) -> None:
+        """The condensed objective with the slack at its optimum, at many inputs in one call.
+
+        For inputs ``U`` the best slack is ``mu_j = max(0, max of the rows of g that
+        contain mu_j, at mu = 0)`` (the penalty grows with ``mu``), so
+        ``phi(U) = cost(U, mu*(U))`` is the objective the SQP minimizes, with the slack
+        eliminated. Rows without a slack (state bounds) give a violation instead.
+        """
+        nU = U.numel()
+        zero = ca.SX.zeros(self.n_slack)
+        g0 = ca.substitute(g, mu, zero)
+        pattern = np.asarray(ca.DM(ca.jacobian(g, mu).sparsity(), 1)) != 0
+        if pattern.size:
+            mu_star = ca.vertcat(
+                *[ca.fmax(0, ca.mmax(g0[np.flatnonzero(col).tolist()])) for col in pattern.T]
+            )
+        else:
+            mu_star = zero
+        phi = ca.substitute(cost, mu, mu_star)
+        free = np.flatnonzero(~pattern.any(axis=1)) if pattern.size else np.arange(g.numel())
+        if free.size:
+            gf = g0[free.tolist()]
+            viol = ca.mmax(ca.fmax(gf - self._fast_ubg[free], self._fast_lbg[free] - gf))
+        else:
+            viol = ca.SX(0)
+        zU = ca.vec(U)
+        phi_f = ca.Function("vertex_objective", [zU, par], [phi, viol, mu_star])
+        self._vertex_objective = phi_f
+        # A few candidates per call (see _better_vertex); the parameters are shared.
+        self._vertex_batch = min(nU, 4)
+        self._vertex_map = phi_f.map(self._vertex_batch, [False, True], [False, False, False])
+        self._vertex_buf = _Buffered(self._vertex_map)
+        self._objective_buf = _Buffered(phi_f)
 
     # -- helpers -----------------------------------------------------------------------
     def initial_guess(self, x: np.ndarray, w: np.ndarray) -> Guess:
-        """Inputs at mid-range, states from the rollout of that input at each scenario."""
+        """Inputs at mid-range, states from the rollout of that input at each scenario.
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            Initial state.
+        w : ndarray, shape (nw,) or (n, nw)
+            Parameters of each scenario.
+
+        Returns
+        -------
+        Guess
+            Mid-range inputs and their predicted states, one prediction per row of
+            ``w``.
+        """
         p = self.problem
         u_mid = np.clip(0.5 * (p.u_lb + p.u_ub), p.u_lb, p.u_ub)
         U = np.tile(u_mid, (p.horizon, 1))
         return self.guess_from_inputs(x, w, U)
 
     def guess_from_inputs(self, x: np.ndarray, w: np.ndarray, U: np.ndarray) -> Guess:
-        """A guess that follows the predictor's rollout of ``U`` in every scenario."""
+        """A guess that follows the predictor's rollout of ``U`` in every scenario.
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            Initial state.
+        w : ndarray, shape (nw,) or (n, nw)
+            Parameters of each scenario.
+        U : ndarray, shape (N, nu)
+            Input sequence.
+
+        Returns
+        -------
+        Guess
+            ``U`` and its predicted states ``(n, N+1, nx)``, without slack.
+        """
         w2 = np.atleast_2d(w)
+        if w2.shape[0] == self.n_scenarios:
+            return Guess(u=U, x=self._predict(x, U, w2)[0])
         xs = np.stack([np.asarray(self.rollout(x, U.T, wi)[0]).T for wi in w2])
         return Guess(u=U, x=xs)
+
+    def _predict(
+        self, x: np.ndarray, U: np.ndarray, W: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """States ``(n_s, N+1, nx)``, ``J (n_s,)`` and ``g (n_s, nc)`` of ``U`` at the rows of W."""
+        p = self.problem
+        N, ns, nx, nc = p.horizon, self.n_scenarios, p.nx, p.nc
+        # Column-major nonzeros: U.T (nu, N) is U row by row, W.T (nw, n_s) W row by row;
+        # X (nx, (N+1) n_s) comes back time step by time step, C (nc, N n_s) likewise.
+        Xo, Jo, Co = self._rollout_buf(x, U, W)
+        X = Xo.reshape(ns, N + 1, nx).copy()
+        J = Jo.copy()
+        g = Co.reshape(ns, N, nc).max(axis=1) if nc else np.zeros((ns, 0))
+        return X, J, g
 
     def solve(
         self,
@@ -218,41 +560,159 @@ class ScenarioTranscription:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, SolverStats, dict[str, np.ndarray]]:
         """Solve at state ``x`` for scenarios ``w`` of shape ``(n_s, nw)``.
 
-        Returns the optimal inputs ``(N, nu)``, the predicted states ``(n_s, N+1, nx)``,
-        the slack, the solver statistics and the raw solver output (for multipliers).
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            Initial state.
+        w : ndarray, shape (n_s, nw)
+            Parameters of each scenario.
+        weights : ndarray, shape (n_s,)
+            Scenario probabilities weighing the costs.
+        margins : ndarray, shape (n_s, nc)
+            Constraint tightening of each scenario.
+        guess : Guess
+            Primal warm start (and the multipliers in ``guess.extra`` for IPOPT).
+
+        Returns
+        -------
+        u : ndarray, shape (N, nu)
+            Optimal inputs, inside their bounds.
+        x : ndarray, shape (n_s, N+1, nx)
+            Predicted states: the shooting states of the NLP, or the rollout of ``u``
+            when the condensed SQP solved.
+        slack : ndarray
+            Optimal slack.
+        stats : SolverStats
+            Solver statistics, with the path that solved.
+        raw : dict of str to ndarray
+            ``lam_x0`` and ``lam_g0``: the multipliers of the multiple-shooting NLP
+            (empty when the condensed SQP solved).
         """
+        r = self._solve(x, w, weights=weights, margins=margins, guess=guess, predict=False)
+        return r.u, r.x, r.slack, r.stats, r.raw
+
+    def _parameters(
+        self, x: np.ndarray, W: np.ndarray, weights: np.ndarray, margins: np.ndarray
+    ) -> np.ndarray:
+        # vec() of the (nw, n_s) and (nc, n_s) symbols stacks columns, i.e. scenarios,
+        # which is the row-major flattening of the (n_s, nw) and (n_s, nc) arrays.
+        return np.concatenate([x, W.reshape(-1), weights, np.asarray(margins, float).reshape(-1)])
+
+    def objective(
+        self,
+        x: np.ndarray,
+        w: np.ndarray,
+        *,
+        weights: np.ndarray,
+        margins: np.ndarray,
+        u: np.ndarray,
+    ) -> float:
+        """The NLP's objective at inputs ``u``, with the slack at its best value for them.
+
+        ``sum_i p_i J(u, w_i) + penalty(mu*)`` where ``mu*`` is the smallest slack that
+        satisfies the (tightened) constraints along the rollouts of ``u``: the value
+        every solver of this problem minimizes, so a fair measure of how good a
+        returned ``u`` is, whatever its solver did with the slack (IPOPT may return a
+        slack slightly below zero, within its bound relaxation).
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            Initial state.
+        w : ndarray, shape (n_s, nw)
+            Parameters of each scenario.
+        weights : ndarray, shape (n_s,)
+            Scenario probabilities.
+        margins : ndarray, shape (n_s, nc)
+            Constraint tightening of each scenario.
+        u : ndarray, shape (N, nu)
+            Input sequence.
+
+        Returns
+        -------
+        float
+            The objective; ``inf`` if ``u`` violates a state bound on a rollout.
+        """
+        self._condensed()
         p = self.problem
-        N, ns, nx = p.horizon, self.n_scenarios, p.nx
+        W = np.asarray(w, float).reshape(self.n_scenarios, p.nw)
+        par = self._parameters(x, W, weights, margins)
+        phi, viol, _ = self._objective_buf((np.asarray(u) / p.u_scale).reshape(-1), par)
+        return float(phi[0]) if viol[0] <= FAST_MAX_VIOLATION else float("inf")
+
+    def _solve(
+        self,
+        x: np.ndarray,
+        w: np.ndarray,
+        *,
+        weights: np.ndarray,
+        margins: np.ndarray,
+        guess: Guess,
+        predict: bool = True,
+    ) -> _Result:
+        """:meth:`solve`, plus ``J(u*, w_i)`` and ``g(u*, w_i)`` when ``predict``."""
+        p = self.problem
+        N, nu = p.horizon, p.nu
+        W = np.asarray(w, float).reshape(self.n_scenarios, p.nw)
+        par = self._parameters(x, W, weights, margins)
+        slack0 = (
+            guess.slack
+            if guess.slack is not None and guess.slack.size == self.n_slack
+            else np.zeros(self.n_slack)
+        )
+        t0 = time.perf_counter()
+        if self.fast:
+            zf0 = np.concatenate([(guess.u / p.u_scale).reshape(-1), slack0])
+            accepted = self._solve_sqp(np.clip(zf0, self._fast_lbz, self._fast_ubz), par)
+            if accepted is not None:
+                zf, status, iters = accepted
+                elapsed = time.perf_counter() - t0
+                U = np.clip(zf[: nu * N].reshape(N, nu) * p.u_scale, p.u_lb, p.u_ub)
+                X, J, g = self._predict(x, U, W)
+                stats = SolverStats(
+                    success=True, status=status, iterations=iters, solve_time=elapsed, method="sqp"
+                )
+                return _Result(U, X, zf[nu * N :].copy(), stats, {}, J, g)
+        zopt, raw, success, status, iters = self._solve_nlp(x, W, guess, slack0, par)
+        elapsed = time.perf_counter() - t0
+        # IPOPT relaxes bounds by ~1e-8 (bound_relax_factor): clip so a plan is always
+        # inside the input bounds it promises.
+        U = np.clip(zopt[: nu * N].reshape(N, nu) * p.u_scale, p.u_lb, p.u_ub)
+        ns, nx = self.n_scenarios, p.nx
+        Xs = zopt[nu * N : nu * N + nx * N * ns].reshape(ns, N, nx) * p.x_scale
+        X = np.concatenate([np.broadcast_to(x, (ns, 1, nx)), Xs], axis=1)
+        slack = zopt[nu * N + nx * N * ns :].copy()
+        if not np.all(np.isfinite(U)):
+            success, status = False, "non-finite solution"
+        method = "ipopt-fallback" if self.fast else self.solver_name
+        stats = SolverStats(
+            success=success, status=status, iterations=iters, solve_time=elapsed, method=method
+        )
+        if predict:
+            _, J, g = self._predict(x, U, W)
+        else:
+            J, g = np.zeros(0), np.zeros((0, p.nc))
+        return _Result(U, X, slack, stats, raw, J, g)
+
+    def _solve_nlp(
+        self, x: np.ndarray, W: np.ndarray, guess: Guess, slack0: np.ndarray, par: np.ndarray
+    ) -> tuple[np.ndarray, dict[str, np.ndarray], bool, str, int]:
+        """The multiple-shooting NLP from ``guess``: ``(z*, multipliers, success, status, it)``."""
+        p = self.problem
+        ns = self.n_scenarios
         gx = guess.x
+        if gx.shape[0] == 0:  # states left to the rollout of the inputs
+            gx = self._predict(x, guess.u, W)[0]
         if gx.shape[0] != ns:  # a deterministic guess reused for several scenarios
             gx = np.repeat(gx[:1], ns, axis=0)
         z0 = np.concatenate(
-            [
-                (guess.u / p.u_scale).reshape(-1),
-                (gx[:, 1:, :] / p.x_scale).reshape(-1),
-                guess.slack
-                if guess.slack is not None and guess.slack.size == self.n_slack
-                else np.zeros(self.n_slack),
-            ]
+            [(guess.u / p.u_scale).reshape(-1), (gx[:, 1:, :] / p.x_scale).reshape(-1), slack0]
         )
         z0 = np.clip(z0, self._lbz, self._ubz)
-        # vec() of the (nw, n_s) and (nc, n_s) symbols stacks columns, i.e. scenarios,
-        # which is the row-major flattening of the (n_s, nw) and (n_s, nc) arrays.
-        par = np.concatenate(
-            [x, np.asarray(w, float).reshape(-1), weights, np.asarray(margins, float).reshape(-1)]
-        )
-        args: dict[str, Any] = {
-            "x0": z0,
-            "p": par,
-            "lbx": self._lbz,
-            "ubx": self._ubz,
-            "lbg": self._lbg,
-            "ubg": self._ubg,
-        }
+        args: dict[str, Any] = {"x0": z0, "p": par, **self._bounds}
         for key in ("lam_x0", "lam_g0"):
             if key in guess.extra:
                 args[key] = guess.extra[key]
-        t0 = time.perf_counter()
         try:
             out = self.solver(**args)
             stats = self.solver.stats()
@@ -266,31 +726,127 @@ class ScenarioTranscription:
                 "lam_g": ca.DM.zeros(self._lbg.size),
             }
             success, status, iters = False, f"error: {exc}".splitlines()[0][:200], -1
-        elapsed = time.perf_counter() - t0
-        zopt = np.asarray(out["x"]).reshape(-1)
-        nu = p.nu
-        # IPOPT relaxes bounds by ~1e-8 (bound_relax_factor): clip so a plan is always
-        # inside the input bounds it promises.
-        U = np.clip(zopt[: nu * N].reshape(N, nu) * p.u_scale, p.u_lb, p.u_ub)
-        Xs = zopt[nu * N : nu * N + nx * N * ns].reshape(ns, N, nx) * p.x_scale
-        X = np.concatenate([np.broadcast_to(x, (ns, 1, nx)), Xs], axis=1)
-        slack = zopt[nu * N + nx * N * ns :].copy()
         raw = {
             "lam_x0": np.asarray(out["lam_x"]).reshape(-1),
             "lam_g0": np.asarray(out["lam_g"]).reshape(-1),
         }
-        if not np.all(np.isfinite(U)):
-            success, status = False, "non-finite solution"
-        return (
-            U,
-            X,
-            slack,
-            SolverStats(success=success, status=status, iterations=iters, solve_time=elapsed),
-            raw,
-        )
+        return np.asarray(out["x"]).reshape(-1), raw, success, status, iters
+
+    def _solve_sqp(self, zf0: np.ndarray, par: np.ndarray) -> tuple[np.ndarray, str, int] | None:
+        """The condensed SQP: ``(z*, status, iterations)`` if accepted, else ``None``.
+
+        Accepted means: ``sqpmethod`` reports success, the constraints and bounds hold
+        within :data:`FAST_MAX_VIOLATION`, and no single input at a bound does better
+        at its other bound (:meth:`_better_vertex`). When one does, the SQP restarts
+        from it, at most :data:`FAST_FLIP_ROUNDS` times.
+        """
+        assert self.fast_solver is not None
+        iters = 0
+        for _ in range(FAST_FLIP_ROUNDS + 1):
+            z = self._sqp_once(zf0, par)
+            if z is None:
+                return None
+            iters += z[3]
+            better = self._better_vertex(z[0], z[1], par)
+            if better is None:
+                return z[0], z[2], iters
+            zf0 = better
+        return None
+
+    def _sqp_once(
+        self, zf0: np.ndarray, par: np.ndarray
+    ) -> tuple[np.ndarray, float, str, int] | None:
+        """One ``sqpmethod`` call: ``(z, f, status, iterations)``, ``None`` if not converged."""
+        try:
+            z, f, g = self._sqp(zf0, par)[:3]
+            stats = self._sqp.stats()
+        except RuntimeError:  # a NaN in a function evaluation; stats() without a status
+            return None
+        # The return status can read Solve_Succeeded after a failed QP: trust "success"
+        # and check the constraints ourselves.
+        if not stats.get("success", False):
+            return None
+        z = z.copy()
+        if not np.all(np.isfinite(z)):
+            return None
+        if self._fast_lbg.size:
+            viol = np.max(np.maximum(g - self._fast_ubg, self._fast_lbg - g))
+            if not viol <= FAST_MAX_VIOLATION:
+                return None
+        bound_viol = np.max(np.maximum(z - self._fast_ubz, self._fast_lbz - z))
+        if not bound_viol <= FAST_MAX_VIOLATION:
+            return None
+        status = str(stats.get("return_status", "Solve_Succeeded"))
+        return z, float(f[0]), status, int(stats["iter_count"])
+
+    def _better_vertex(self, z: np.ndarray, f: float, par: np.ndarray) -> np.ndarray | None:
+        """A start for the SQP at a neighbouring vertex with a lower objective, or ``None``.
+
+        The problems here often have bang-bang optima, and an active-set SQP started
+        from a shifted plan can stop at a local optimum whose switching time is one
+        period away from a better one, which IPOPT, from the same guess, finds. Each
+        input on a bound next to a switch (the same input at the previous or next
+        period is not on that bound) is moved to its other bound, and the
+        slack-eliminated objective of these candidates is evaluated, a few per call;
+        the best that lowers the SQP's objective ``f`` by more than ``1e-8``
+        (relative) is returned.
+        """
+        p = self.problem
+        nu, N = p.nu, p.horizon
+        nU = nu * N
+        u = z[:nU]
+        lb, ub = self._fast_lbz[:nU], self._fast_ubz[:nU]
+        tol = 1e-9 * np.maximum(1.0, ub - lb)
+        finite = np.isfinite(lb) & np.isfinite(ub)
+        at_lb = (finite & (u - lb <= tol)).reshape(N, nu)
+        at_ub = (finite & (ub - u <= tol)).reshape(N, nu)
+        # On a bound, and the previous or the next period is not on the same bound.
+        same_prev = np.ones((N, nu), dtype=bool)
+        same_next = np.ones((N, nu), dtype=bool)
+        same_prev[1:] = (at_lb[1:] & at_lb[:-1]) | (at_ub[1:] & at_ub[:-1])
+        same_next[:-1] = (at_lb[:-1] & at_lb[1:]) | (at_ub[:-1] & at_ub[1:])
+        if N == 1:
+            same_prev[:] = same_next[:] = False
+        idx = np.flatnonzero(((at_lb | at_ub) & ~(same_prev & same_next)).reshape(-1))
+        if idx.size == 0:
+            return None
+        at_lb_flat = at_lb.reshape(-1)
+        best, best_phi = None, f - 1e-8 * max(1.0, abs(f))
+        k = self._vertex_batch
+        for start in range(0, idx.size, k):
+            chunk = idx[start : start + k]
+            cand = np.repeat(u[:, None], k, axis=1)
+            cols = np.arange(chunk.size)
+            cand[chunk, cols] = np.where(at_lb_flat[chunk], ub[chunk], lb[chunk])
+            # cand is (nU, k): its column-major nonzeros are cand.T row by row.
+            phi, viol, mu = self._vertex_buf(cand.T, par)
+            phi, viol = phi[: chunk.size], viol[: chunk.size]
+            phi = np.where(viol <= FAST_MAX_VIOLATION, phi, np.inf)
+            j = int(np.argmin(phi))
+            if phi[j] < best_phi:
+                best_phi = phi[j]
+                best = np.concatenate([cand[:, j], mu.reshape(k, self.n_slack)[j]])
+        return best
 
     def evaluate(self, x: np.ndarray, U: np.ndarray, w: np.ndarray) -> tuple[float, np.ndarray]:
-        """``J(u, w)`` and ``g(u, w)`` (one entry per constraint component) from state ``x``."""
+        """``J(u, w)`` and ``g(u, w)`` (one entry per constraint component) from state ``x``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            Initial state.
+        U : ndarray, shape (N, nu)
+            Input sequence.
+        w : ndarray, shape (nw,)
+            Parameters.
+
+        Returns
+        -------
+        cost : float
+            ``J(u, w)`` on the rollout, without slack penalty.
+        g : ndarray, shape (nc,)
+            Each constraint component's maximum over the horizon.
+        """
         _, J, C = self.rollout(x, U.T, w)
         C = np.asarray(C)
         g = C.max(axis=1) if C.size else np.zeros(0)

@@ -192,6 +192,16 @@ def _settings_options(f: Callable[..., Any]) -> Callable[..., Any]:
             help="Study seed: fixes patients and the controllers' own samples.",
         ),
         click.option(
+            "--solver",
+            default=d.solver,
+            show_default=True,
+            metavar="NAME",
+            help="NLP solver: 'ipopt', another CasADi nlpsol plugin, or 'fast' (condensed "
+            "SQP with qpOASES, kept only when it converges with the constraints satisfied, "
+            "else IPOPT from the same guess; several times faster, and on non-convex problems "
+            "now and then another local optimum: see benchmarks/README.md).",
+        ),
+        click.option(
             "--jobs",
             type=click.IntRange(min=1),
             default=1,

@@ -1,0 +1,336 @@
+"""Speed benchmark of the cancer example with the paper's settings (Section 4.2).
+
+Run from the repository root::
+
+    python -m benchmarks [--quick] [--out FILE.json] [--preset literal|paper]
+
+It prints a table and writes the figures as JSON: the machine's load average; per-solve
+medians and 90th percentiles of the plain reference (CasADi Opti, IPOPT defaults, cold
+start), of ``solver="ipopt"`` and of ``solver="fast"`` on the same deterministic and
+stochastic (``n_cl``) problems, with the speed-ups against the reference and the
+fallback rate of the fast path; the accuracy check (objective of every solver against a
+tight-tolerance IPOPT from the same warm start, flagged above 1e-6 relative); the whole
+clustered update with 2 workers and 1; the update time against ``N_n`` and ``n_cl``;
+and the ``full`` controller (every buffer sample a scenario) against ``clustered``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+import snmpc
+from snmpc._experiment import (
+    controller_seed,
+    initial_state,
+    make_controller,
+    make_problem,
+    patient_parameters,
+    preset_settings,
+)
+
+from .cases import (
+    ACCURACY_TOL,
+    TIGHT_IPOPT,
+    OptiReference,
+    accuracy,
+    det_objective,
+    load_average,
+    make_cases,
+    relative_difference,
+    solve_det,
+    solve_reference,
+    solve_sto,
+    sto_objective,
+    stochastic_arrays,
+)
+
+TARGETS_MS = {"deterministic": 1.0, "stochastic": 3.0, "update_2_workers": 20.0}
+
+
+def _solvers(settings: snmpc.Settings) -> dict[str, Any]:
+    P = make_problem(settings)
+    s = settings
+    det = {
+        name: snmpc.DeterministicNMPC(P, rho=s.rho, penalty=s.nominal_penalty, slack=s.slack, **kw)
+        for name, kw in {
+            "ipopt": {},
+            "fast": {"solver": "fast"},
+            "tight": {"solver_options": TIGHT_IPOPT},
+        }.items()
+    }
+    common = {
+        "n_scenarios": s.n_clusters,
+        "eps_j": s.eps_j,
+        "eps_g": s.eps_g,
+        "rho": s.rho,
+        "penalty": s.stochastic_penalty,
+        "slack": s.slack,
+    }
+    sto = {
+        name: snmpc.StochasticNMPC(P, **common, **kw)
+        for name, kw in {
+            "ipopt": {},
+            "fast": {"solver": "fast"},
+            "tight": {"solver_options": TIGHT_IPOPT},
+        }.items()
+    }
+    return {"problem": P, "det": det, "sto": sto}
+
+
+def bench_solves(settings: snmpc.Settings, quick: bool) -> dict[str, Any]:
+    """Per-solve times and accuracy on the same problems for every solver."""
+    t0 = time.perf_counter()
+    patients, updates, samples = (2, 4, 10) if quick else (4, 9, 25)
+    det_cases, sto_cases = make_cases(settings, patients=patients, updates=updates, samples=samples)
+    S = _solvers(settings)
+    P = S["problem"]
+    s = settings
+    reps = 1 if quick else 2
+    out: dict[str, Any] = {
+        "cases": {
+            "patients": patients,
+            "updates": updates,
+            "samples_per_update": samples,
+            "deterministic": len(det_cases),
+            "stochastic": len(sto_cases),
+            "generation_s": round(time.perf_counter() - t0, 1),
+        }
+    }
+    ref_det = OptiReference(P, n_scenarios=1, rho=s.rho, penalty=s.nominal_penalty)
+    ref_sto = OptiReference(P, n_scenarios=s.n_clusters, rho=s.rho, penalty=s.stochastic_penalty)
+    tr_det = S["det"]["tight"].transcription
+
+    def det_arrays(case):
+        return case.w[None, :], np.ones(1), np.zeros((1, P.nc))
+
+    def det_obj(case, u):
+        return det_objective(tr_det, case, u)
+
+    sto_tight = S["sto"]["tight"]
+
+    def sto_arrays(case):
+        return stochastic_arrays(sto_tight, case)
+
+    def sto_obj(case, u):
+        return sto_objective(sto_tight, case, u)
+
+    kinds = {
+        "deterministic": (det_cases, S["det"], solve_det, ref_det, det_obj, det_arrays),
+        "stochastic": (sto_cases, S["sto"], solve_sto, ref_sto, sto_obj, sto_arrays),
+    }
+    for kind, (cases, solvers, solve, ref, obj, arrays) in kinds.items():
+        res = {name: solve(nmpc, cases, reps=reps) for name, nmpc in solvers.items()}
+        res["reference"] = solve_reference(ref, cases, obj, arrays)
+        ref_med = float(np.median(res["reference"].time))
+        block: dict[str, Any] = {}
+        for name in ("reference", "ipopt", "fast"):
+            summ = res[name].summary()
+            summ["speedup_vs_reference"] = round(ref_med / max(np.median(res[name].time), 1e-12), 2)
+            summ["accuracy_vs_tight"] = accuracy(res[name], res["tight"])
+            block[name] = summ
+        # Same local optimum as IPOPT from the same warm start?
+        rel_fi = relative_difference(res["fast"].objective, res["ipopt"].objective)
+        block["fast_vs_ipopt"] = {
+            "max_abs_rel_diff": float(np.max(np.abs(rel_fi))),
+            "n_above_tol": int(np.sum(np.abs(rel_fi) > ACCURACY_TOL)),
+            "n_fast_better": int(np.sum(rel_fi < -ACCURACY_TOL)),
+            "n_fast_worse": int(np.sum(rel_fi > ACCURACY_TOL)),
+        }
+        block["target_ms"] = TARGETS_MS[kind]
+        block["target_met"] = bool(block["fast"]["median_ms"] <= TARGETS_MS[kind])
+        out[kind] = block
+    return out
+
+
+def _update_times(
+    settings: snmpc.Settings,
+    controller: str,
+    *,
+    jobs: int,
+    updates: int,
+    skip: int,
+    patient: int = 0,
+) -> dict[str, Any]:
+    """Closed loop of one patient: median whole update and its parts, after ``skip``."""
+    P = make_problem(settings)
+    ctrl = make_controller(controller, P, settings, n_jobs=jobs)
+    plant = snmpc.Plant(P, patient_parameters(P, patient, settings.sigma, seed=settings.seed))
+    ctrl.reset(controller_seed(settings.seed, patient))
+    x = initial_state(settings)
+    m = settings.apply_steps
+    rows: list[dict[str, float]] = []
+    fallbacks = batch_fallbacks = 0.0
+    t_build = time.perf_counter()
+    try:
+        for j in range(updates):
+            plan = ctrl.plan(x, float(j * m * P.tau))
+            if j >= skip:
+                rows.append(plan.timings)
+                fallbacks += plan.info.get("fallback", 0.0)
+                batch_fallbacks += plan.info.get("batch_fallbacks", 0.0)
+            x = plant.run(x, np.clip(plan.u[:m], P.u_lb, P.u_ub))[-1]
+    finally:
+        close = getattr(ctrl, "close", None)
+        if callable(close):
+            close()
+    n = len(rows)
+    out = {
+        part: round(1e3 * float(np.median([r[part] for r in rows])), 3)
+        for part in ("update", "batch", "clustering", "solve")
+    }
+    out["update_p90"] = round(1e3 * float(np.percentile([r["update"] for r in rows], 90)), 3)
+    out["n_updates"] = n
+    out["wall_s"] = round(time.perf_counter() - t_build, 1)
+    if settings.solver == "fast":
+        out["stochastic_fallback_rate"] = round(fallbacks / max(n, 1), 4)
+        out["batch_fallback_rate"] = round(batch_fallbacks / max(n * settings.n_samples, 1), 4)
+    return out
+
+
+def bench_updates(settings: snmpc.Settings, quick: bool) -> dict[str, Any]:
+    """Whole updates of the controllers in closed loop, in milliseconds."""
+    updates, skip = (6, 2) if quick else (20, 2)
+    fast = settings.replace(solver="fast")
+    out: dict[str, Any] = {"updates_per_run": updates - skip, "skipped_first": skip}
+    out["clustered"] = {
+        "fast_2_workers": _update_times(fast, "clustered", jobs=2, updates=updates, skip=skip),
+        "fast_1_worker": _update_times(fast, "clustered", jobs=1, updates=updates, skip=skip),
+        "ipopt_2_workers": _update_times(settings, "clustered", jobs=2, updates=updates, skip=skip),
+    }
+    c = out["clustered"]
+    c["target_ms"] = TARGETS_MS["update_2_workers"]
+    c["target_met"] = bool(c["fast_2_workers"]["update"] <= TARGETS_MS["update_2_workers"])
+    c["speedup_fast_vs_ipopt_2_workers"] = round(
+        c["ipopt_2_workers"]["update"] / c["fast_2_workers"]["update"], 2
+    )
+    out["vs_n_samples"] = {
+        str(n): _update_times(
+            fast.replace(n_samples=n), "clustered", jobs=2, updates=updates, skip=skip
+        )
+        for n in (5, 25, 100)
+    }
+    out["vs_n_clusters"] = {
+        str(k): _update_times(
+            fast.replace(n_clusters=k), "clustered", jobs=2, updates=updates, skip=skip
+        )
+        for k in (1, 3, 10)
+    }
+    full_updates = max(skip + 2, updates // 2) if quick else updates
+    out["full_vs_clustered"] = {
+        "full_fast_2_workers": _update_times(fast, "full", jobs=2, updates=full_updates, skip=skip),
+        "clustered_fast_2_workers": c["fast_2_workers"],
+        "n_scenarios_full": settings.n_samples * settings.buffer_batches,
+    }
+    return out
+
+
+def _row(name: str, d: dict[str, Any]) -> str:
+    acc = d["accuracy_vs_tight"]
+    fb = f"{100 * d['fallback_rate']:.0f} %" if name == "fast" else "-"
+    return (
+        f"  {name:10s} {d['median_ms']:9.3f} {d['p90_ms']:9.3f} {d['speedup_vs_reference']:8.1f}x"
+        f" {fb:>9s} {acc['max_abs_rel_diff']:12.1e} {acc['n_above_tol']:5d}"
+        f"{'  FLAG' if acc['flag'] else ''}"
+    )
+
+
+def print_table(res: dict[str, Any]) -> None:
+    """The figures as a plain-text table."""
+    print(f"snmpc benchmarks ({res['preset']} preset{', quick' if res['quick'] else ''})")
+    print(f"load average (1, 5, 15 min) at start {res['load_start']}, end {res['load_end']}")
+    sol = res["solves"]
+    print(f"problems: {sol['cases']}")
+    for kind in ("deterministic", "stochastic"):
+        b = sol[kind]
+        print(f"\n{kind} solve (ms)    median       p90  speed-up  fallback  max|rel diff|  >1e-6")
+        for name in ("reference", "ipopt", "fast"):
+            print(_row(name, b[name]))
+        fi = b["fast_vs_ipopt"]
+        print(
+            f"  fast vs ipopt (same warm start): max|rel diff| {fi['max_abs_rel_diff']:.1e},"
+            f" {fi['n_fast_better']} better / {fi['n_fast_worse']} worse by > 1e-6;"
+            f" fast target <= {b['target_ms']} ms: {'met' if b['target_met'] else 'NOT met'}"
+        )
+    if "updates" not in res:
+        return
+    up = res["updates"]
+    print(f"\nwhole update (ms, median of {up['updates_per_run']} updates of one patient)")
+    print("  controller / setting           update     p90   batch  cluster  solve  fallbacks")
+
+    def line(label: str, d: dict[str, Any]) -> None:
+        fb = ""
+        if "batch_fallback_rate" in d:
+            fb = f"{100 * d['batch_fallback_rate']:.0f}%/{100 * d['stochastic_fallback_rate']:.0f}%"
+        print(
+            f"  {label:30s} {d['update']:7.2f} {d['update_p90']:7.2f} {d['batch']:7.2f}"
+            f" {d['clustering']:8.2f} {d['solve']:6.2f}  {fb}"
+        )
+
+    c = up["clustered"]
+    line("clustered fast, 2 workers", c["fast_2_workers"])
+    line("clustered fast, 1 worker", c["fast_1_worker"])
+    line("clustered ipopt, 2 workers", c["ipopt_2_workers"])
+    print(
+        f"  target <= {c['target_ms']} ms with 2 workers: {'met' if c['target_met'] else 'NOT met'}"
+    )
+    for n, d in up["vs_n_samples"].items():
+        line(f"N_n = {n} (fast, 2 workers)", d)
+    for k, d in up["vs_n_clusters"].items():
+        line(f"n_cl = {k} (fast, 2 workers)", d)
+    f = up["full_vs_clustered"]
+    line(f"full, {f['n_scenarios_full']} scenarios (fast, 2 w.)", f["full_fast_2_workers"])
+    print("  (fallbacks: share of batch solves / of stochastic solves that IPOPT made)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmarks, print the table and write the JSON file."""
+    ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer problems and updates (< 2 min)")
+    ap.add_argument("--out", type=Path, default=None, help="JSON output file")
+    ap.add_argument(
+        "--preset",
+        default="literal",
+        help="settings preset: 'literal' (Section 4.2 of the paper, the Settings defaults; "
+        "default) or 'paper' (the one snmpc reproduce runs)",
+    )
+    ap.add_argument("--solves-only", action="store_true", help="skip the closed-loop updates")
+    args = ap.parse_args(argv)
+    settings = preset_settings(args.preset)
+    t0 = time.perf_counter()
+    res: dict[str, Any] = {
+        "preset": args.preset,
+        "quick": bool(args.quick),
+        "settings": settings.to_dict(),
+        "load_start": load_average(),
+        "machine": {
+            "python": platform.python_version(),
+            "casadi": ca.__version__,
+            "snmpc": snmpc.__version__,
+            "cpus": __import__("os").cpu_count(),
+        },
+    }
+    res["solves"] = bench_solves(settings, args.quick)
+    if not args.solves_only:
+        res["updates"] = bench_updates(settings, args.quick)
+    res["load_end"] = load_average()
+    res["wall_s"] = round(time.perf_counter() - t0, 1)
+    print_table(res)
+    print(f"\ntotal {res['wall_s']} s")
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(res, indent=2) + "\n")
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,368 @@
+"""Test problems of the benchmarks and the plain reference implementation.
+
+* :func:`make_cases` -- deterministic and stochastic problems as the controllers meet
+  them: states from nominal closed loops of a few patients, ``w`` drawn with
+  :class:`snmpc.GaussianSampler`, warm starts made as :class:`snmpc.ClusteredMPC` makes
+  them (the batch from the previous stochastic plan rolled out with each sample, the
+  stochastic problem from its previous solution, both shifted by ``m`` periods).
+* :class:`OptiReference` -- the approach the paper used: CasADi ``Opti``, multiple
+  shooting, IPOPT with its default options, no warm start.
+* :func:`solve_cases` -- solve every case with a solver and time it.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+import snmpc
+from snmpc._experiment import (
+    controller_seed,
+    initial_state,
+    make_problem,
+    patient_parameters,
+)
+from snmpc._transcription import Guess
+
+#: IPOPT options of the accuracy reference: the same NLP, solved far tighter.
+TIGHT_IPOPT = {
+    "ipopt.tol": 1e-11,
+    "ipopt.acceptable_iter": 0,
+    "ipopt.max_iter": 3000,
+    "ipopt.constr_viol_tol": 1e-12,
+    "ipopt.compl_inf_tol": 1e-12,
+    "ipopt.dual_inf_tol": 1e-10,
+}
+#: Largest relative objective difference to a tight reference that counts as "the same".
+ACCURACY_TOL = 1e-6
+
+
+def load_average() -> list[float]:
+    """The 1, 5 and 15 minute load averages of the machine."""
+    try:
+        return [round(v, 2) for v in os.getloadavg()]
+    except OSError:  # pragma: no cover - not on every platform
+        return [float("nan")] * 3
+
+
+@dataclass
+class DetCase:
+    """One deterministic problem: state, parameters and the inputs it is warm-started from."""
+
+    x: np.ndarray
+    w: np.ndarray
+    u0: np.ndarray | None
+
+
+@dataclass
+class StoCase:
+    """One stochastic problem: state, representatives and warm start."""
+
+    x: np.ndarray
+    scenarios: snmpc.ScenarioSet
+    guess: Guess | None
+
+
+def make_cases(
+    settings: snmpc.Settings, *, patients: int, updates: int, samples: int
+) -> tuple[list[DetCase], list[StoCase]]:
+    """Problems met along nominal closed loops (IPOPT), from the second update on.
+
+    Parameters
+    ----------
+    settings : Settings
+        The experiment settings (problem, weights, ``m``, clustering, seed).
+    patients : int
+        Closed loops, one per patient ``0 .. patients-1`` of study ``settings.seed``.
+    updates : int
+        Updates per loop; the first (no warm start yet) gives no case.
+    samples : int
+        Deterministic problems (``w`` samples) per update.
+
+    Returns
+    -------
+    det, sto : list
+        ``patients * (updates-1) * samples`` deterministic and
+        ``patients * (updates-1)`` stochastic problems.
+    """
+    P = make_problem(settings)
+    s = settings
+    det = snmpc.DeterministicNMPC(P, rho=s.rho, penalty=s.nominal_penalty, slack=s.slack)
+    sto = snmpc.StochasticNMPC(
+        P,
+        n_scenarios=s.n_clusters,
+        eps_j=s.eps_j,
+        eps_g=s.eps_g,
+        rho=s.rho,
+        penalty=s.stochastic_penalty,
+        slack=s.slack,
+    )
+    sampler = snmpc.GaussianSampler(P.w_nominal, sigma=s.sigma)
+    m = s.apply_steps
+    det_cases: list[DetCase] = []
+    sto_cases: list[StoCase] = []
+    for k in range(patients):
+        plant = snmpc.Plant(P, patient_parameters(P, k, s.sigma, seed=s.seed))
+        rng = np.random.default_rng(controller_seed(s.seed, k))
+        buffer = snmpc.FIFOBuffer(s.buffer_batches)
+        x = initial_state(s)
+        nominal = stochastic = None
+        for j in range(updates):
+            W = sampler.sample(rng, samples)
+            g_sto = None if stochastic is None else stochastic.guess.shifted(m)
+            u0 = None if g_sto is None else g_sto.u
+            sols = []
+            for w in W:
+                guess = None if u0 is None else det.transcription.guess_from_inputs(x, w, u0)
+                sols.append(det.solve(x, w, guess=guess))
+                if j >= 1:
+                    det_cases.append(DetCase(x.copy(), w.copy(), u0))
+            ok = np.array([sol.success for sol in sols])
+            buffer.push(
+                snmpc.Batch(
+                    t=float(j * m * P.tau),
+                    x=x,
+                    w=W[ok],
+                    u=np.array([sol.u for sol in sols])[ok],
+                    cost=np.array([sol.cost for sol in sols])[ok],
+                    g=np.array([sol.g for sol in sols])[ok],
+                    n_failed=int(np.sum(~ok)),
+                )
+            )
+            scen = snmpc.SupervisedClustering(s.n_clusters, random_state=0).fit(buffer.data())
+            if j >= 1:
+                sto_cases.append(StoCase(x.copy(), scen.scenarios_, g_sto))
+            sol = sto.solve(x, scen.scenarios_, guess=g_sto)
+            if sol.success:
+                stochastic = sol
+            g_nom = None if nominal is None else nominal.guess.shifted(m)
+            nom = det.solve(x, P.w_nominal, guess=g_nom)
+            if nom.success:
+                nominal = nom
+            x = plant.run(x, np.clip(nom.u[:m], P.u_lb, P.u_ub))[-1]
+    return det_cases, sto_cases
+
+
+def stochastic_arrays(
+    nmpc: snmpc.StochasticNMPC, case: StoCase
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(W, weights, margins)`` of the NLP the stochastic NMPC solves (padded as it pads)."""
+    sc = case.scenarios
+    W, weights, M = sc.w, sc.weights, nmpc.margins(sc)
+    n_s = nmpc.n_scenarios
+    if sc.n < n_s:
+        pad, k = n_s - sc.n, int(np.argmax(weights))
+        W = np.concatenate([W, np.repeat(W[k : k + 1], pad, axis=0)])
+        weights = np.concatenate([weights, np.zeros(pad)])
+        M = np.concatenate([M, np.repeat(M[k : k + 1], pad, axis=0)])
+    return W, weights, M
+
+
+class OptiReference:
+    """The paper's approach: ``casadi.Opti``, multiple shooting, IPOPT defaults, cold start.
+
+    The same problem as :class:`snmpc.ScenarioTranscription` (vector slack) written
+    the plain way: MX symbols, states as decision variables with ``X[:, 0] == x0``, no
+    scaling, no ``expand``, every solve started from mid-range inputs and their
+    predicted states (nothing from the previous solve).
+
+    Parameters
+    ----------
+    problem : Problem
+        The optimal control problem.
+    n_scenarios : int
+        Predictions sharing the inputs.
+    rho : float
+        Slack penalty weight.
+    penalty : {"quadratic", "linear"}
+        Slack penalty form.
+    ipopt_options : dict, optional
+        IPOPT options over its defaults (only output is silenced by default).
+    """
+
+    def __init__(
+        self,
+        problem: snmpc.Problem,
+        *,
+        n_scenarios: int,
+        rho: float,
+        penalty: str,
+        ipopt_options: dict[str, Any] | None = None,
+    ) -> None:
+        p = problem
+        self.problem = p
+        N, nx, nu, nw, nc = p.horizon, p.nx, p.nu, p.nw, p.nc
+        opti = ca.Opti()
+        self.U = opti.variable(nu, N)
+        self.X = [opti.variable(nx, N + 1) for _ in range(n_scenarios)]
+        self.mu = opti.variable(nc)
+        self.x0 = opti.parameter(nx)
+        self.W = opti.parameter(nw, n_scenarios)
+        self.prob = opti.parameter(n_scenarios)
+        self.margin = opti.parameter(nc, n_scenarios)
+        cost = 0
+        for s in range(n_scenarios):
+            X, w = self.X[s], self.W[:, s]
+            opti.subject_to(X[:, 0] == self.x0)
+            J = 0
+            for k in range(N):
+                opti.subject_to(X[:, k + 1] == p.step(X[:, k], self.U[:, k], w))
+                J += p.stage(X[:, k + 1], self.U[:, k], w)
+                if nc:
+                    opti.subject_to(
+                        p.constraints(X[:, k + 1], self.U[:, k], w) + self.margin[:, s] <= self.mu
+                    )
+            J += p.terminal(X[:, N], w)
+            cost += self.prob[s] * J
+        for k in range(N):
+            opti.subject_to(opti.bounded(p.u_lb, self.U[:, k], p.u_ub))
+        if nc:
+            opti.subject_to(self.mu >= 0)
+            cost += rho * (ca.sumsqr(self.mu) if penalty == "quadratic" else ca.sum1(self.mu))
+        opti.minimize(cost)
+        opti.solver(
+            "ipopt",
+            {"print_time": False},
+            {"print_level": 0, "sb": "yes", **(ipopt_options or {})},
+        )
+        self.opti = opti
+        self.n_scenarios = n_scenarios
+        self._rollout = snmpc.ScenarioTranscription(
+            p, n_scenarios=1, rho=rho, penalty=penalty
+        ).rollout
+
+    def solve(
+        self, x: np.ndarray, W: np.ndarray, weights: np.ndarray, margins: np.ndarray
+    ) -> tuple[np.ndarray, bool, float]:
+        """Solve from a cold start; ``(u, success, wall seconds of opti.solve)``."""
+        p, opti = self.problem, self.opti
+        opti.set_value(self.x0, x)
+        opti.set_value(self.W, np.asarray(W).T)
+        opti.set_value(self.prob, weights)
+        opti.set_value(self.margin, np.asarray(margins).T)
+        u_mid = 0.5 * (p.u_lb + p.u_ub)
+        U0 = np.tile(u_mid, (p.horizon, 1))
+        opti.set_initial(self.U, U0.T)
+        for s in range(self.n_scenarios):
+            opti.set_initial(self.X[s], np.asarray(self._rollout(x, U0.T, W[s])[0]))
+        opti.set_initial(self.mu, np.zeros(p.nc))
+        t0 = time.perf_counter()
+        try:
+            sol = opti.solve()
+            u, ok = np.asarray(sol.value(self.U)).reshape(p.nu, p.horizon).T, True
+        except RuntimeError:
+            u, ok = np.asarray(opti.debug.value(self.U)).reshape(p.nu, p.horizon).T, False
+        elapsed = time.perf_counter() - t0
+        return np.clip(u, p.u_lb, p.u_ub), ok, elapsed
+
+
+@dataclass
+class Results:
+    """Per-case outcome of one solver on a list of cases."""
+
+    time: np.ndarray  # wall seconds of the solve call (best of the repetitions)
+    objective: np.ndarray  # slack-eliminated objective at the returned inputs
+    success: np.ndarray
+    method: list[str]
+    u: list[np.ndarray]
+
+    def summary(self) -> dict[str, Any]:
+        """Median and 90th percentile times (ms), success and fallback rates."""
+        t = self.time * 1e3
+        n = len(self.method)
+        return {
+            "n": n,
+            "median_ms": round(float(np.median(t)), 4),
+            "p90_ms": round(float(np.percentile(t, 90)), 4),
+            "success_rate": round(float(np.mean(self.success)), 4),
+            "fallback_rate": round(self.method.count("ipopt-fallback") / max(n, 1), 4),
+        }
+
+
+def det_objective(tr: snmpc.ScenarioTranscription, case: DetCase, u: np.ndarray) -> float:
+    """The deterministic NLP's objective at ``u`` (slack at its best)."""
+    nc = tr.problem.nc
+    return tr.objective(case.x, case.w[None, :], weights=np.ones(1), margins=np.zeros((1, nc)), u=u)
+
+
+def solve_det(nmpc: snmpc.DeterministicNMPC, cases: list[DetCase], *, reps: int = 1) -> Results:
+    """Warm-started deterministic solves, as :class:`snmpc.BatchSolver` makes them."""
+    tr = nmpc.transcription
+    T, F, S, M, U = [], [], [], [], []
+    for case in cases:
+        guess = None if case.u0 is None else tr.guess_from_inputs(case.x, case.w, case.u0)
+        best = np.inf
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            sol = nmpc.solve(case.x, case.w, guess=guess)
+            best = min(best, time.perf_counter() - t0)
+        T.append(best)
+        F.append(det_objective(tr, case, sol.u))
+        S.append(sol.success)
+        M.append(sol.stats.method)
+        U.append(sol.u)
+    return Results(np.array(T), np.array(F), np.array(S), M, U)
+
+
+def sto_objective(nmpc: snmpc.StochasticNMPC, case: StoCase, u: np.ndarray) -> float:
+    """The stochastic NLP's objective at ``u`` (slack at its best, padded scenarios)."""
+    W, weights, M = stochastic_arrays(nmpc, case)
+    return nmpc.transcription.objective(case.x, W, weights=weights, margins=M, u=u)
+
+
+def solve_sto(nmpc: snmpc.StochasticNMPC, cases: list[StoCase], *, reps: int = 1) -> Results:
+    """Warm-started stochastic solves, as :class:`snmpc.ClusteredMPC` makes them."""
+    T, F, S, M, U = [], [], [], [], []
+    for case in cases:
+        best = np.inf
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            sol = nmpc.solve(case.x, case.scenarios, guess=case.guess)
+            best = min(best, time.perf_counter() - t0)
+        T.append(best)
+        F.append(sto_objective(nmpc, case, sol.u))
+        S.append(sol.success)
+        M.append(sol.stats.method)
+        U.append(sol.u)
+    return Results(np.array(T), np.array(F), np.array(S), M, U)
+
+
+def solve_reference(
+    ref: OptiReference,
+    cases: list[DetCase] | list[StoCase],
+    objective: Any,
+    arrays: Any,
+) -> Results:
+    """Cold-started Opti solves of the same cases."""
+    T, F, S, U = [], [], [], []
+    for case in cases:
+        W, weights, M = arrays(case)
+        u, ok, elapsed = ref.solve(case.x, W, weights, M)
+        T.append(elapsed)
+        F.append(objective(case, u))
+        S.append(ok)
+        U.append(u)
+    return Results(np.array(T), np.array(F), np.array(S), ["opti"] * len(T), U)
+
+
+def relative_difference(a: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """``(a - ref) / max(|ref|, 1e-12)``: positive when ``a`` is worse (higher)."""
+    return (a - ref) / np.maximum(np.abs(ref), 1e-12)
+
+
+def accuracy(results: Results, tight: Results) -> dict[str, Any]:
+    """How far a solver's objectives are from the tight reference's, on the same cases."""
+    rel = relative_difference(results.objective, tight.objective)
+    absrel = np.abs(rel)
+    return {
+        "max_abs_rel_diff": float(np.max(absrel)),
+        "max_rel_worse": float(max(0.0, np.max(rel))),
+        "n_above_tol": int(np.sum(absrel > ACCURACY_TOL)),
+        "n_worse_above_tol": int(np.sum(rel > ACCURACY_TOL)),
+        "flag": bool(np.any(absrel > ACCURACY_TOL)),
+    }

@@ -1,0 +1,261 @@
+"""``solver="fast"``: condensed SQP (qpOASES) with acceptance check and IPOPT fallback.
+
+Same optima as IPOPT from the same warm start, a rejected SQP falls back to IPOPT and
+says so, results inside the bounds, and the same closed loop.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from snmpc import (
+    DeterministicNMPC,
+    FIFOBuffer,
+    GaussianSampler,
+    NominalMPC,
+    Plant,
+    Settings,
+    StochasticNMPC,
+    SupervisedClustering,
+    simulate,
+)
+from snmpc._batch import BatchSolver
+from snmpc._controllers import ClusteredMPC
+from snmpc._experiment import make_controller, make_problem, preset_settings
+from snmpc.cli import main
+from snmpc.examples.cancer import X0, cancer_problem
+
+REL = 1e-6
+#: States met in a cancer closed loop: start, chemo on, lymphocytes near their bound.
+STATES = [X0, np.array([0.8, 0.12, 0.6, 1.1]), np.array([0.3, 0.06, 0.2, 1.4])]
+PRESETS = ["literal", "paper"]
+SOLVERS = ("ipopt", "fast")
+
+
+def _rel(a: float, b: float) -> float:
+    return abs(a - b) / max(abs(b), 1e-12)
+
+
+@pytest.fixture(scope="module", params=PRESETS)
+def setting(request):
+    """A preset's settings and problem (the literal reading and the paper's)."""
+    s = preset_settings(request.param)
+    return s, make_problem(s)
+
+
+@pytest.fixture(scope="module")
+def det_pair(setting):
+    s, p = setting
+    opts = {"rho": s.rho, "penalty": s.nominal_penalty}
+    return DeterministicNMPC(p, **opts), DeterministicNMPC(p, solver="fast", **opts)
+
+
+def _det_objective(nmpc, x, w, u):
+    return nmpc.transcription.objective(
+        x, w[None, :], weights=np.ones(1), margins=np.zeros((1, nmpc.problem.nc)), u=u
+    )
+
+
+def _det_problems(p):
+    """(state, parameters, warm start) as the batch makes them: a shifted plan."""
+    W = GaussianSampler(p.w_nominal).sample(np.random.default_rng(11), 4)
+    nominal = DeterministicNMPC(p, rho=1e3)
+    out = []
+    for x in STATES:
+        plan = nominal.solve(x).guess.shifted(5).u
+        out += [(x, w, plan) for w in W]
+    return out
+
+
+def test_deterministic_fast_has_the_ipopt_optimum(setting, det_pair):
+    _, p = setting
+    ipopt, fast = det_pair
+    methods = []
+    for x, w, u0 in _det_problems(p):
+        a = ipopt.solve(x, w, guess=ipopt.transcription.guess_from_inputs(x, w, u0))
+        b = fast.solve(x, w, guess=fast.transcription.guess_from_inputs(x, w, u0))
+        assert a.success and b.success
+        fa, fb = _det_objective(ipopt, x, w, a.u), _det_objective(ipopt, x, w, b.u)
+        assert _rel(fb, fa) <= REL, (x, fa, fb, b.stats)
+        # J* and g* are those of the returned inputs, as on the IPOPT path.
+        cost, g = fast.transcription.evaluate(x, b.u, w)
+        assert b.cost == pytest.approx(cost, rel=1e-12) and np.allclose(b.g, g, atol=1e-12)
+        methods.append(b.stats.method)
+    # The SQP path really is taken: a broken SQP that always falls back fails here.
+    assert set(methods) <= {"sqp", "ipopt-fallback"}
+    assert methods.count("sqp") >= 0.75 * len(methods), methods
+
+
+def test_deterministic_cold_start_matches_too(det_pair, setting):
+    _, p = setting
+    ipopt, fast = det_pair
+    a, b = ipopt.solve(X0), fast.solve(X0)
+    fa = _det_objective(ipopt, X0, p.w_nominal, a.u)
+    assert _rel(_det_objective(ipopt, X0, p.w_nominal, b.u), fa) <= REL
+
+
+def _scenarios(p, s, x):
+    W = GaussianSampler(p.w_nominal, sigma=s.sigma).sample(np.random.default_rng(5), 25)
+    batch, _ = BatchSolver(p, rho=s.rho, penalty=s.nominal_penalty).solve(x, W)
+    buffer = FIFOBuffer(4)
+    buffer.push(batch)
+    return SupervisedClustering(3, random_state=0).fit(buffer.data()).scenarios_
+
+
+@pytest.mark.parametrize("state", [0, 1])
+def test_stochastic_fast_has_the_ipopt_optimum(setting, state):
+    s, p = setting
+    x = STATES[state]
+    sc = _scenarios(p, s, x)
+    opts = {"n_scenarios": 3, "rho": s.rho, "penalty": s.stochastic_penalty}
+    ipopt, fast = StochasticNMPC(p, **opts), StochasticNMPC(p, solver="fast", **opts)
+    first = ipopt.solve(x, sc)
+    guess = first.guess.shifted(1)  # a warm start as the controller makes it
+    a, b = ipopt.solve(x, sc, guess=guess), fast.solve(x, sc, guess=guess)
+    assert a.success and b.success
+    assert b.stats.method == "sqp", b.stats
+    tr = ipopt.transcription
+    M = ipopt.margins(sc)
+
+    def obj(u):
+        return tr.objective(x, sc.w, weights=sc.weights, margins=M, u=u)
+
+    assert _rel(obj(b.u), obj(a.u)) <= REL
+    np.testing.assert_allclose(b.cost, a.cost, rtol=1e-5)
+    # Every scenario's constraint, tightened, holds within the slack.
+    assert np.all(b.g + b.margins <= b.slack + 1e-8)
+
+
+def test_forced_sqp_failure_falls_back_to_ipopt_and_says_so():
+    p = cancer_problem()
+    W = GaussianSampler(p.w_nominal).sample(np.random.default_rng(2), 3)
+    ipopt = DeterministicNMPC(p)
+    broken = DeterministicNMPC(p, solver="fast", solver_options={"sqp": {"max_iter": 1}})
+    for w in W:
+        a, b = ipopt.solve(X0, w), broken.solve(X0, w)
+        assert b.stats.method == "ipopt-fallback" and a.stats.method == "ipopt"
+        assert b.success and b.stats.status == a.stats.status
+        # The fallback is the IPOPT solve from the same guess: the same result.
+        np.testing.assert_array_equal(b.u, a.u)
+        assert b.cost == a.cost and "lam_x0" in b.guess.extra
+    batch, stats = BatchSolver(p, solver="fast", solver_options={"sqp": {"max_iter": 1}}).solve(
+        X0, W
+    )
+    assert stats["n_fallback"] == len(W) and batch.n_failed == 0
+    _, stats = BatchSolver(p, solver="fast").solve(X0, W)
+    assert stats["n_fallback"] < len(W)
+
+
+def test_sqp_that_raises_is_caught_and_falls_back(monkeypatch):
+    p = cancer_problem()
+    nmpc = DeterministicNMPC(p, solver="fast")
+
+    class Raising:
+        def __call__(self, *args):
+            raise RuntimeError("NaN detected")
+
+        def stats(self):  # pragma: no cover - never reached
+            return {}
+
+    monkeypatch.setattr(nmpc.transcription, "_sqp", Raising())
+    sol = nmpc.solve(X0)
+    assert sol.success and sol.stats.method == "ipopt-fallback"
+
+
+def test_fast_result_respects_the_bounds(det_pair, setting):
+    _, p = setting
+    _, fast = det_pair
+    for x, w, u0 in _det_problems(p):
+        sol = fast.solve(x, w, guess=fast.transcription.guess_from_inputs(x, w, u0))
+        assert np.all(sol.u >= p.u_lb) and np.all(sol.u <= p.u_ub)
+        assert np.all(sol.slack >= 0)
+        assert np.all(sol.g <= sol.slack + 1e-8)
+        p.check_inputs(sol.u)
+        # The predicted states are the predictor's rollout of the plan.
+        X, _, _ = fast.transcription.rollout(x, sol.u.T, w)
+        np.testing.assert_allclose(sol.x, np.asarray(X).T, rtol=1e-9, atol=1e-12)
+
+
+def test_nominal_closed_loop_applies_the_same_inputs():
+    p = cancer_problem()
+    plant = Plant(p, GaussianSampler(p.w_nominal).sample(np.random.default_rng(7), 1)[0])
+    runs = [simulate(NominalMPC(p, solver=s), plant, X0, duration=6.0) for s in SOLVERS]
+    np.testing.assert_allclose(runs[1]["u"].values, runs[0]["u"].values, atol=1e-5)
+
+
+def test_clustered_closed_loop_applies_the_same_inputs():
+    p = cancer_problem()
+    plant = Plant(p, GaussianSampler(p.w_nominal).sample(np.random.default_rng(1), 1)[0])
+    runs = {}
+    for solver in SOLVERS:
+        ctrl = ClusteredMPC(p, n_samples=10, solver=solver)
+        runs[solver] = simulate(ctrl, plant, X0, duration=4.0, seed=3)
+    a, b = runs["ipopt"], runs["fast"]
+    assert a.sizes["update"] == 4
+    np.testing.assert_allclose(b["u"].values, a["u"].values, atol=1e-5)
+    # The fallbacks are recorded in the run (0 or more per update), with ipopt not.
+    assert "info_batch_fallbacks" in b and "info_fallback" in b
+    assert "info_batch_fallbacks" not in a
+    assert np.all(b["info_batch_fallbacks"].values <= 10)
+
+
+def test_settings_and_factory_take_the_solver():
+    s = Settings(solver="fast", days=1.0)
+    assert s.to_dict()["solver"] == "fast" and Settings().to_dict()["solver"] == "ipopt"
+    assert Settings(**Settings().to_dict()) == Settings()
+    p = make_problem(s)
+    assert make_controller("nominal", p, s).nmpc.transcription.fast
+    ctrl = make_controller("clustered", p, s)
+    assert ctrl.batch._local.transcription.fast and ctrl.stochastic.transcription.fast
+    assert not make_controller("full", p, Settings()).stochastic.transcription.fast
+    with pytest.raises(ValueError, match="unknown solver"):
+        Settings(solver="no-such-solver")
+    with pytest.raises(TypeError):
+        Settings(solver=3)
+
+
+def test_cli_has_a_solver_option(tmp_path):
+    res = CliRunner().invoke(main, ["simulate", "--help"])
+    assert res.exit_code == 0 and "--solver" in res.output and "fast" in res.output
+    res = CliRunner().invoke(
+        main, ["simulate", "cancer", "--solver", "nope", "--days", "1", "--out", str(tmp_path)]
+    )
+    assert res.exit_code == 1 and "unknown solver" in res.output
+
+
+def test_a_better_neighbouring_vertex_restarts_the_sqp():
+    # A problem met in a closed loop of the paper's settings: from this shifted plan the
+    # SQP alone stops at a bang-bang optimum whose chemotherapy starts one period later
+    # than IPOPT's (0.36 % worse); the vertex check moves it to IPOPT's optimum.
+    s = preset_settings("paper")
+    p = make_problem(s)
+    x = np.array(
+        [0.1861261887392682, 0.18577190698231277, 1.8812842476366656e-06, 1.040827558797533]
+    )
+    w = np.array([
+        2.5179421229797533e-01, 8.4409752038661263e-15, 6.1756581094717259e-10,
+        5.5635431655127299e-01, 1.1720880543302278e-02, 6.4729977269527950e-01,
+        1.0121476367666990e07, 8.7329094598492374e-01, 1.7109549741029014e-02,
+        4.0790362701038856e-02, 1.4144825332546199e-11, 9.2671636157844162e-01,
+        1.4449534278848980e07,
+    ])  # fmt: skip
+    u0 = np.column_stack([
+        [4.999937, 4.999919, 4.999886, 4.999813] + [4.999446] * 6,
+        [1e-05, 3.7e-05, 0.999856, 0.017575] + [1.7e-05] * 6,
+    ])  # fmt: skip
+    ipopt = DeterministicNMPC(p, rho=s.rho)
+    fast = DeterministicNMPC(p, rho=s.rho, solver="fast")
+    tr = fast.transcription
+    guess = tr.guess_from_inputs(x, w, u0)
+    a, b = ipopt.solve(x, w, guess=guess), fast.solve(x, w, guess=guess)
+    assert b.stats.method == "sqp"
+    par = tr._parameters(x, w[None, :], np.ones(1), np.zeros((1, 1)))
+    z0 = np.clip(np.append((u0 / p.u_scale).reshape(-1), 0.0), tr._fast_lbz, tr._fast_ubz)
+    alone = tr._sqp_once(z0, par)
+    assert alone is not None
+    f_alone = _det_objective(fast, x, w, alone[0][:-1].reshape(p.horizon, p.nu) * p.u_scale)
+    f_ipopt, f_fast = _det_objective(fast, x, w, a.u), _det_objective(fast, x, w, b.u)
+    assert f_alone > f_ipopt * (1 + 1e-3)
+    assert _rel(f_fast, f_ipopt) <= REL
