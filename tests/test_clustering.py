@@ -505,3 +505,24 @@ def test_random_scenarios_needs_a_generator(rng):
 def test_random_scenarios_bad_n(n, exc):
     with pytest.raises(exc, match="n "):
         random_scenarios(ten_samples(), n, np.random.default_rng(0))
+
+
+def test_solver_round_off_on_a_bound_is_not_a_feature():
+    """An input every sample holds on its bound (up to ~1e-7 of solver tolerance) must
+    not split the clusters: only the input that really differs may."""
+    rng = np.random.default_rng(0)
+    n = 40
+    group = np.repeat([0, 1], n // 2)
+    u = np.zeros((n, 10, 2))
+    u[:, :, 0] = 5.0 - rng.uniform(0, 5e-7, (n, 10))  # on its upper bound, solver noise
+    u[:, 0, 1] = np.where(group == 1, 0.9, 0.1) + rng.uniform(0, 1e-3, n)
+    data = BufferData(
+        w=rng.normal(size=(n, 2)),
+        u=u,
+        cost=np.full(n, 3.0),
+        g=np.zeros((n, 0)),
+        batch=np.zeros(n, dtype=int),
+        t=np.zeros(n),
+    )
+    labels = SupervisedClustering(2).fit(data).labels_
+    assert adjusted_rand_score(group, labels) == 1.0

@@ -195,7 +195,12 @@ class SupervisedClustering:
     each component of ``g*`` over its members.
 
     Standardization. With ``standardize=True`` every feature column is z-scored (mean
-    0, standard deviation 1, ``ddof=0``); a constant column becomes 0. This puts
+    0, standard deviation 1, ``ddof=0``); a constant column becomes 0. A column whose
+    spread is below ``1e-6`` times the magnitude of its block (all input columns, or
+    ``J*``, or all ``g*`` columns) counts as constant: an input that every sample
+    holds on the same bound differs between samples only by the solver's tolerance,
+    and z-scoring would blow that round-off up into a feature as heavy as a real
+    one. This puts
     ``J*`` (of order 1e2-1e3 in the cancer example) and each ``g*`` component on the
     same footing as each single input value; without it ``J*`` alone would decide
     the clustering. Note that the ``N * nu`` input columns together then weigh
@@ -273,6 +278,11 @@ class SupervisedClustering:
         """Return the rows to cluster: the labels ``(u*, J*, g*)``."""
         return data.labels()
 
+    def _blocks(self, data: BufferData) -> list[slice]:
+        """Column groups sharing one scale: the inputs, ``J*``, the constraints."""
+        n_u = int(np.prod(data.u.shape[1:]))
+        return [slice(0, n_u), slice(n_u, n_u + 1), slice(n_u + 1, n_u + 1 + data.g.shape[1])]
+
     def fit(self, data: BufferData) -> SupervisedClustering:
         """Cluster the buffer's samples and build their representatives.
 
@@ -311,7 +321,7 @@ class SupervisedClustering:
 
         features = np.asarray(self._features(data), dtype=float)
         if self.standardize:
-            features = _zscore(features)
+            features = _zscore(features, self._blocks(data))
         n_distinct = np.unique(features, axis=0).shape[0]
 
         if n_distinct == 1:
@@ -377,11 +387,23 @@ class UnsupervisedClustering(SupervisedClustering):
         """Return the rows to cluster: the samples ``w``."""
         return np.array(data.w, dtype=float)
 
+    def _blocks(self, data: BufferData) -> list[slice]:
+        """Each parameter is its own scale (they span many orders of magnitude)."""
+        return [slice(j, j + 1) for j in range(data.w.shape[1])]
 
-def _zscore(features: np.ndarray) -> np.ndarray:
-    """Z-score each column (``ddof=0``); a constant column becomes exactly 0."""
+
+#: Relative spread below which a feature column counts as constant.
+CONSTANT_RTOL = 1e-6
+
+
+def _zscore(features: np.ndarray, blocks: list[slice]) -> np.ndarray:
+    """Z-score each column (``ddof=0``); a (numerically) constant column becomes 0."""
     out = np.zeros_like(features)
-    varying = np.ptp(features, axis=0) > 0
+    scale = np.zeros(features.shape[1])
+    for block in blocks:
+        if features[:, block].size:
+            scale[block] = np.max(np.abs(features[:, block]))
+    varying = np.ptp(features, axis=0) > CONSTANT_RTOL * scale
     cols = features[:, varying]
     out[:, varying] = (cols - cols.mean(axis=0)) / cols.std(axis=0)
     return out
