@@ -549,6 +549,13 @@ QUICK = {"patients": 4, "days": 10.0}
 @click.option(
     "--jobs", type=click.IntRange(min=1), default=2, show_default=True, help="Worker processes."
 )
+@click.option(
+    "--solver",
+    default="ipopt",
+    show_default=True,
+    metavar="NAME",
+    help="NLP solver of every problem: 'ipopt' (the reference) or 'fast' (see simulate --help).",
+)
 @_backend_options
 @_errors_as_messages
 def reproduce(
@@ -558,6 +565,7 @@ def reproduce(
     patients: int,
     seed: int,
     jobs: int,
+    solver: str,
     scheduler: str | None,
     dask_local: int | None,
     resume: bool,
@@ -567,7 +575,7 @@ def reproduce(
     from ._campaign import run_campaign
     from ._report import write_report
 
-    overrides: dict[str, Any] = {"seed": seed}
+    overrides: dict[str, Any] = {"seed": seed, "solver": solver}
     if quick:
         overrides["days"] = QUICK["days"]
         patients = int(QUICK["patients"])
