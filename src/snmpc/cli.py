@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import functools
 import json
-import os
 import sys
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -23,6 +21,7 @@ from ._experiment import (
     Settings,
     preset_settings,
 )
+from ._storage import atomic_write
 
 _DEFAULTS = Settings()
 
@@ -240,20 +239,6 @@ def _errors_as_messages(f: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="snmpc")
 def main() -> None:
@@ -312,7 +297,7 @@ def replay(
     U = read_schedule(schedule, problem)
     w = patient_parameters(problem, patient, sigma, seed=seed)
     X = Plant(problem, w).run(initial_state(settings), U)
-    _atomic_write_text(out, trajectory_csv(X, problem.tau))
+    atomic_write(out, trajectory_csv(X, problem.tau))
     click.echo(f"wrote {out}: {X.shape[0]} states, final x = {np.array2string(X[-1], precision=6)}")
 
 
@@ -371,10 +356,10 @@ def simulate(
         **summarize_runs([run]),
     }
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_write_text(out / "trajectory.csv", run_csv(run))
+    atomic_write(out / "trajectory.csv", run_csv(run))
     write_run(out / "run.nc", run)
     plot_run(run, out / "trajectory.png")
-    _atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    atomic_write(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     click.echo(json.dumps({k: v for k, v in summary.items() if k != "settings"}, indent=2))
     click.echo(f"wrote {out}/trajectory.csv, summary.json, run.nc, trajectory.png")
 
