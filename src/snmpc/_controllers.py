@@ -13,6 +13,8 @@ buffer sample, :class:`RandomScenarioMPC` draws ``n_cl`` of them, and
 from __future__ import annotations
 
 import contextlib
+import re
+import textwrap
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -312,53 +314,50 @@ class ClusteredMPC:
         self.close()
 
 
-class UnsupervisedMPC(ClusteredMPC):
-    """Baseline: KMeans on the samples ``w`` themselves instead of on ``(u*, J*, g*)``.
+def _baseline_doc(summary: str, **changes: str) -> str:
+    """:class:`ClusteredMPC`'s docstring with another summary and some parameters redescribed.
 
-    Parameters
-    ----------
-    problem : Problem
-        The optimal control problem.
-    sampler : Sampler, optional
-        Draws the ``N_n`` new uncertainties of each update; the multiplicative
-        Gaussian with ``sigma = 0.2`` around the nominal values when omitted.
-    n_clusters : int, default 3
-        ``n_cl``, the number of clusters of the samples ``w``.
-    n_samples : int, default 25
-        ``N_n``, deterministic problems solved per update.
-    buffer_batches : int, default 4
-        ``q``; the buffer holds ``n_b = q * N_n`` samples.
-    eps_j, eps_g : float, default 0.1
-        Confidence parameters of the cost and constraint variance terms.
-    rho : float, default 10
-        Slack penalty weight, in the batch and in the stochastic problems unless
-        ``batch_rho`` is given.
-    batch_rho : float, optional
-        Separate slack weight for the batch problems.
-    batch_penalty, stochastic_penalty : {"quadratic", "linear"}
-        Penalty forms (defaults: quadratic in the batch, linear in the stochastic
-        problem).
-    slack : {"vector", "scalar"}, default "vector"
-        One slack per constraint component, or one shared.
-    clusterer : object with ``fit_predict``, optional
-        Replaces KMeans inside the unsupervised clustering.
-    random_state : int, default 0
-        Seed of the default KMeans.
-    n_jobs : int, default 1
-        Worker processes for the batch solves.
-    solver : str, default "ipopt"
-        CasADi ``nlpsol`` plugin for every problem, or ``"fast"``: a condensed SQP
-        kept only when it converges with the constraints satisfied, else IPOPT (the
-        plan's ``info`` then counts the fallbacks: ``batch_fallbacks`` and
-        ``fallback`` for the stochastic solve).
-    solver_options : dict, optional
-        Its options, for every problem.
-
-    Raises
-    ------
-    TypeError, ValueError
-        Where :class:`ClusteredMPC` raises them.
+    The baselines take the same arguments; only what an argument does differs, so their
+    docstrings are derived rather than copied.
     """
+    doc = ClusteredMPC.__doc__ or ""
+    head, _, rest = doc.partition("\n\n")
+    params, _, tail = rest.partition("\n\n    Raises\n")
+    entries = re.split(r"\n(?=    \S)", params.split("----------\n", 1)[1])
+    out = []
+    for entry in entries:
+        name = entry.split(" : ")[0].strip()
+        if name in changes:
+            entry = (
+                entry.split("\n")[0]
+                + "\n"
+                + textwrap.fill(
+                    changes.pop(name), width=88, initial_indent=" " * 8, subsequent_indent=" " * 8
+                )
+            )
+        out.append(entry)
+    if changes:
+        raise ValueError(f"no such parameter in ClusteredMPC's docstring: {sorted(changes)}")
+    return (
+        f"{summary}\n\n    Parameters\n    ----------\n" + "\n".join(out) + "\n\n"
+        "    Raises\n    ------\n    TypeError, ValueError\n"
+        "        Where :class:`ClusteredMPC` raises them.\n    "
+    )
+
+
+_NO_CLUSTERING = {
+    "eps_j, eps_g": "Confidence parameters of the variance terms; without effect here, since "
+    "the scenarios carry zero variances.",
+    "clusterer": "Not used (only checked): no clustering takes place.",
+}
+
+
+class UnsupervisedMPC(ClusteredMPC):
+    __doc__ = _baseline_doc(
+        "Baseline: KMeans on the samples ``w`` themselves instead of on ``(u*, J*, g*)``.",
+        n_clusters="``n_cl``, the number of clusters of the samples ``w``.",
+        clusterer="Replaces KMeans inside the unsupervised clustering.",
+    )
 
     name = "unsupervised"
 
@@ -373,54 +372,13 @@ class UnsupervisedMPC(ClusteredMPC):
 
 
 class RandomScenarioMPC(ClusteredMPC):
-    """Baseline: ``n_cl`` buffer samples drawn at random, equal weights, no variance terms.
-
-    Parameters
-    ----------
-    problem : Problem
-        The optimal control problem.
-    sampler : Sampler, optional
-        Draws the ``N_n`` new uncertainties of each update; the multiplicative
-        Gaussian with ``sigma = 0.2`` around the nominal values when omitted.
-    n_clusters : int, default 3
-        ``n_cl``, the number of buffer samples drawn at each update (every sample
-        while the buffer holds fewer).
-    n_samples : int, default 25
-        ``N_n``, deterministic problems solved per update.
-    buffer_batches : int, default 4
-        ``q``; the buffer holds ``n_b = q * N_n`` samples.
-    eps_j, eps_g : float, default 0.1
-        Confidence parameters of the variance terms; without effect here, since the
-        scenarios carry zero variances.
-    rho : float, default 10
-        Slack penalty weight, in the batch and in the stochastic problems unless
-        ``batch_rho`` is given.
-    batch_rho : float, optional
-        Separate slack weight for the batch problems.
-    batch_penalty, stochastic_penalty : {"quadratic", "linear"}
-        Penalty forms (defaults: quadratic in the batch, linear in the stochastic
-        problem).
-    slack : {"vector", "scalar"}, default "vector"
-        One slack per constraint component, or one shared.
-    clusterer : object with ``fit_predict``, optional
-        Not used (only checked): no clustering takes place.
-    random_state : int, default 0
-        Not used; the draw comes from the generator seeded by :meth:`reset`.
-    n_jobs : int, default 1
-        Worker processes for the batch solves.
-    solver : str, default "ipopt"
-        CasADi ``nlpsol`` plugin for every problem, or ``"fast"``: a condensed SQP
-        kept only when it converges with the constraints satisfied, else IPOPT (the
-        plan's ``info`` then counts the fallbacks: ``batch_fallbacks`` and
-        ``fallback`` for the stochastic solve).
-    solver_options : dict, optional
-        Its options, for every problem.
-
-    Raises
-    ------
-    TypeError, ValueError
-        Where :class:`ClusteredMPC` raises them.
-    """
+    __doc__ = _baseline_doc(
+        "Baseline: ``n_cl`` buffer samples drawn at random, equal weights, no variance terms.",
+        n_clusters="``n_cl``, the number of buffer samples drawn at each update (every sample "
+        "while the buffer holds fewer).",
+        **_NO_CLUSTERING,
+        random_state="Not used; the draw comes from the generator seeded by :meth:`reset`.",
+    )
 
     name = "random"
 
@@ -429,55 +387,13 @@ class RandomScenarioMPC(ClusteredMPC):
 
 
 class FullScenarioMPC(ClusteredMPC):
-    """Baseline: every buffer sample is a scenario with weight ``1/n_b`` (no clustering).
-
-    The costly method the paper avoids: the stochastic NLP has ``n_b`` predictions.
-
-    Parameters
-    ----------
-    problem : Problem
-        The optimal control problem.
-    sampler : Sampler, optional
-        Draws the ``N_n`` new uncertainties of each update; the multiplicative
-        Gaussian with ``sigma = 0.2`` around the nominal values when omitted.
-    n_clusters : int, default 3
-        Not used for the selection; still checked not to exceed ``n_b``.
-    n_samples : int, default 25
-        ``N_n``, deterministic problems solved per update.
-    buffer_batches : int, default 4
-        ``q``; the buffer holds ``n_b = q * N_n`` samples.
-    eps_j, eps_g : float, default 0.1
-        Confidence parameters of the variance terms; without effect here, since the
-        scenarios carry zero variances.
-    rho : float, default 10
-        Slack penalty weight, in the batch and in the stochastic problems unless
-        ``batch_rho`` is given.
-    batch_rho : float, optional
-        Separate slack weight for the batch problems.
-    batch_penalty, stochastic_penalty : {"quadratic", "linear"}
-        Penalty forms (defaults: quadratic in the batch, linear in the stochastic
-        problem).
-    slack : {"vector", "scalar"}, default "vector"
-        One slack per constraint component, or one shared.
-    clusterer : object with ``fit_predict``, optional
-        Not used (only checked): no clustering takes place.
-    random_state : int, default 0
-        Not used.
-    n_jobs : int, default 1
-        Worker processes for the batch solves.
-    solver : str, default "ipopt"
-        CasADi ``nlpsol`` plugin for every problem, or ``"fast"``: a condensed SQP
-        kept only when it converges with the constraints satisfied, else IPOPT (the
-        plan's ``info`` then counts the fallbacks: ``batch_fallbacks`` and
-        ``fallback`` for the stochastic solve).
-    solver_options : dict, optional
-        Its options, for every problem.
-
-    Raises
-    ------
-    TypeError, ValueError
-        Where :class:`ClusteredMPC` raises them.
-    """
+    __doc__ = _baseline_doc(
+        "Baseline: every buffer sample is a scenario with weight ``1/n_b`` (no clustering).\n\n"
+        "    The costly method the paper avoids: the stochastic NLP has ``n_b`` predictions.",
+        n_clusters="Not used for the selection; still checked not to exceed ``n_b``.",
+        **_NO_CLUSTERING,
+        random_state="Not used.",
+    )
 
     name = "full"
 
