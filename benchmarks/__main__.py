@@ -43,6 +43,7 @@ from .cases import (
     OptiReference,
     accuracy,
     det_objective,
+    deterministic_nmpc,
     load_average,
     make_cases,
     relative_difference,
@@ -51,6 +52,7 @@ from .cases import (
     solve_sto,
     sto_objective,
     stochastic_arrays,
+    stochastic_nmpc,
 )
 
 TARGETS_MS = {"deterministic": 1.0, "stochastic": 3.0, "update_2_workers": 20.0}
@@ -59,30 +61,9 @@ TARGETS_MS = {"deterministic": 1.0, "stochastic": 3.0, "update_2_workers": 20.0}
 def _solvers(settings: snmpc.Settings) -> dict[str, Any]:
     P = make_problem(settings)
     s = settings
-    det = {
-        name: snmpc.DeterministicNMPC(P, rho=s.rho, penalty=s.nominal_penalty, slack=s.slack, **kw)
-        for name, kw in {
-            "ipopt": {},
-            "fast": {"solver": "fast"},
-            "tight": {"solver_options": TIGHT_IPOPT},
-        }.items()
-    }
-    common = {
-        "n_scenarios": s.n_clusters,
-        "eps_j": s.eps_j,
-        "eps_g": s.eps_g,
-        "rho": s.rho,
-        "penalty": s.stochastic_penalty,
-        "slack": s.slack,
-    }
-    sto = {
-        name: snmpc.StochasticNMPC(P, **common, **kw)
-        for name, kw in {
-            "ipopt": {},
-            "fast": {"solver": "fast"},
-            "tight": {"solver_options": TIGHT_IPOPT},
-        }.items()
-    }
+    variants = {"ipopt": {}, "fast": {"solver": "fast"}, "tight": {"solver_options": TIGHT_IPOPT}}
+    det = {name: deterministic_nmpc(P, s, **kw) for name, kw in variants.items()}
+    sto = {name: stochastic_nmpc(P, s, **kw) for name, kw in variants.items()}
     return {"problem": P, "det": det, "sto": sto}
 
 

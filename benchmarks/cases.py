@@ -29,6 +29,34 @@ from snmpc._experiment import (
 )
 from snmpc._transcription import Guess
 
+
+def deterministic_nmpc(
+    problem: snmpc.Problem, settings: snmpc.Settings, **kw: Any
+) -> snmpc.DeterministicNMPC:
+    """The batch problem of ``settings`` (its rho, penalty form and slack); ``kw`` adds
+    or overrides solver arguments."""
+    s = settings
+    return snmpc.DeterministicNMPC(
+        problem, **{"rho": s.rho, "penalty": s.nominal_penalty, "slack": s.slack, **kw}
+    )
+
+
+def stochastic_nmpc(
+    problem: snmpc.Problem, settings: snmpc.Settings, **kw: Any
+) -> snmpc.StochasticNMPC:
+    """The stochastic problem of ``settings`` (n_cl, eps, rho, penalty form, slack)."""
+    s = settings
+    base = {
+        "n_scenarios": s.n_clusters,
+        "eps_j": s.eps_j,
+        "eps_g": s.eps_g,
+        "rho": s.rho,
+        "penalty": s.stochastic_penalty,
+        "slack": s.slack,
+    }
+    return snmpc.StochasticNMPC(problem, **{**base, **kw})
+
+
 #: IPOPT options of the accuracy reference: the same NLP, solved far tighter.
 TIGHT_IPOPT = {
     "ipopt.tol": 1e-11,
@@ -92,16 +120,8 @@ def make_cases(
     """
     P = make_problem(settings)
     s = settings
-    det = snmpc.DeterministicNMPC(P, rho=s.rho, penalty=s.nominal_penalty, slack=s.slack)
-    sto = snmpc.StochasticNMPC(
-        P,
-        n_scenarios=s.n_clusters,
-        eps_j=s.eps_j,
-        eps_g=s.eps_g,
-        rho=s.rho,
-        penalty=s.stochastic_penalty,
-        slack=s.slack,
-    )
+    det = deterministic_nmpc(P, s)
+    sto = stochastic_nmpc(P, s)
     sampler = snmpc.GaussianSampler(P.w_nominal, sigma=s.sigma)
     m = s.apply_steps
     det_cases: list[DetCase] = []

@@ -39,10 +39,12 @@ from .cases import (
     OptiReference,
     StoCase,
     det_objective,
+    deterministic_nmpc,
     load_average,
     make_cases,
     relative_difference,
     stochastic_arrays,
+    stochastic_nmpc,
 )
 
 QUIET_SQP = {"print_header": False, "print_iteration": False, "print_status": False}
@@ -412,9 +414,7 @@ def lever_fast_variants(
     for name, sqp in _fast_variants(jit).items():
         row: dict[str, Any] = {}
         t0 = time.perf_counter()
-        det = snmpc.DeterministicNMPC(
-            P, rho=s.rho, penalty=s.nominal_penalty, solver="fast", solver_options={"sqp": sqp}
-        )
+        det = deterministic_nmpc(P, s, solver="fast", solver_options={"sqp": sqp})
         row["build_s"] = round(time.perf_counter() - t0, 2)
         T, F, M = [], [], []
         tr = det.transcription
@@ -435,16 +435,7 @@ def lever_fast_variants(
             **_acc(np.array(F), f_det),
         }
         if not sqp.get("jit"):
-            sto = snmpc.StochasticNMPC(
-                P,
-                n_scenarios=s.n_clusters,
-                eps_j=s.eps_j,
-                eps_g=s.eps_g,
-                rho=s.rho,
-                penalty=s.stochastic_penalty,
-                solver="fast",
-                solver_options={"sqp": sqp},
-            )
+            sto = stochastic_nmpc(P, s, solver="fast", solver_options={"sqp": sqp})
             T, F, M = [], [], []
             for c in sto_cases:
                 best = np.inf
@@ -471,7 +462,7 @@ def lever_vertex_check(
 ) -> dict[str, Any]:
     """Accuracy of the condensed SQP with and without the neighbouring-vertex check."""
     P = make_problem(s)
-    det = snmpc.DeterministicNMPC(P, rho=s.rho, penalty=s.nominal_penalty, solver="fast")
+    det = deterministic_nmpc(P, s, solver="fast")
     tr = det.transcription
     F0, F1, T0, T1 = [], [], [], []
     for c in cases:
@@ -510,7 +501,7 @@ def lever_python_overhead(
 ) -> dict[str, Any]:
     """Python work around the solver call, and what was moved out of the per-solve path."""
     P = make_problem(s)
-    det = snmpc.DeterministicNMPC(P, rho=s.rho, penalty=s.nominal_penalty, solver="fast")
+    det = deterministic_nmpc(P, s, solver="fast")
     tr = det.transcription
     inner: list[float] = []
     buffered = tr._sqp
@@ -620,7 +611,7 @@ def lever_batching(s: snmpc.Settings, det_cases: list[DetCase]) -> dict[str, Any
             )
         except RuntimeError as exc:
             out[f"IPOPT, map {mode} (ms)"] = str(exc).strip().splitlines()[-1][:160]
-    fast = snmpc.DeterministicNMPC(P, rho=s.rho, penalty=s.nominal_penalty, solver="fast")
+    fast = deterministic_nmpc(P, s, solver="fast")
     gs = [fast.transcription.guess_from_inputs(c.x, c.w, c.u0) for c in group]
     out["fast, Python loop of DeterministicNMPC.solve (ms)"] = round(
         1e3 * best(lambda: [fast.solve(c.x, c.w, guess=g) for c, g in zip(group, gs, strict=True)]),
@@ -678,7 +669,7 @@ def lever_clustering_threads(s: snmpc.Settings, det_cases: list[DetCase]) -> dic
     from threadpoolctl import threadpool_limits
 
     P = make_problem(s)
-    det = snmpc.DeterministicNMPC(P, rho=s.rho, penalty=s.nominal_penalty, solver="fast")
+    det = deterministic_nmpc(P, s, solver="fast")
     buffer = snmpc.FIFOBuffer(s.buffer_batches)
     by_state: dict[bytes, list[DetCase]] = {}
     for c in det_cases:
@@ -732,9 +723,7 @@ def main(argv: list[str] | None = None) -> int:
     patients, updates, samples = (2, 4, 10) if args.quick else (4, 6, 10)
     det_cases, sto_cases = make_cases(s, patients=patients, updates=updates, samples=samples)
     reps = 1 if args.quick else 2
-    tight_det = snmpc.DeterministicNMPC(
-        P, rho=s.rho, penalty=s.nominal_penalty, solver_options=TIGHT_IPOPT
-    )
+    tight_det = deterministic_nmpc(P, s, solver_options=TIGHT_IPOPT)
     f_det = []
     for c in det_cases:
         g = tight_det.transcription.guess_from_inputs(c.x, c.w, c.u0)
@@ -742,15 +731,7 @@ def main(argv: list[str] | None = None) -> int:
             det_objective(tight_det.transcription, c, tight_det.solve(c.x, c.w, guess=g).u)
         )
     f_det = np.array(f_det)
-    tight_sto = snmpc.StochasticNMPC(
-        P,
-        n_scenarios=s.n_clusters,
-        eps_j=s.eps_j,
-        eps_g=s.eps_g,
-        rho=s.rho,
-        penalty=s.stochastic_penalty,
-        solver_options=TIGHT_IPOPT,
-    )
+    tight_sto = stochastic_nmpc(P, s, solver_options=TIGHT_IPOPT)
     f_sto = []
     for c in sto_cases:
         W, wts, M = stochastic_arrays(tight_sto, c)
