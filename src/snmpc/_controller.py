@@ -119,13 +119,15 @@ class _Fallback:
     def shifted_guess(self, t: float) -> Guess | None:
         return None if self.guess is None else self.guess.shifted(self.steps_since(t))
 
-    def accept(self, u: np.ndarray, guess: Guess, t: float) -> None:
-        self.u, self.guess, self.t = u, guess, t
-
-    def fallback(self, t: float, failed_u: np.ndarray) -> np.ndarray:
-        """The previous plan shifted to ``t``; the failed iterate (inside the bounds) if none."""
+    def settle(self, t: float, success: bool, u: np.ndarray, guess: Guess) -> np.ndarray:
+        """The inputs to apply at ``t``: a converged plan is kept and returned; after a
+        failed solve, the previous plan shifted to ``t`` (the failed iterate, clipped to
+        the bounds, when there is none)."""
+        if success:
+            self.u, self.guess, self.t = u, guess, t
+            return u
         if self.u is None:
-            return np.clip(failed_u, self.problem.u_lb, self.problem.u_ub)
+            return np.clip(u, self.problem.u_lb, self.problem.u_ub)
         k = min(self.steps_since(t), self.u.shape[0])
         return np.concatenate([self.u[k:], np.repeat(self.u[-1:], k, axis=0)], axis=0)
 
@@ -212,11 +214,7 @@ class NominalMPC:
         """
         t0 = time.perf_counter()
         sol: Solution = self.nmpc.solve(x, self.w, guess=self._memory.shifted_guess(t))
-        if sol.success:
-            self._memory.accept(sol.u, sol.guess, t)
-            u = sol.u
-        else:
-            u = self._memory.fallback(t, sol.u)
+        u = self._memory.settle(t, sol.success, sol.u, sol.guess)
         elapsed = time.perf_counter() - t0
         return Plan(
             u=u,

@@ -33,7 +33,7 @@ from ._controller import Plan, _Fallback
 from ._problem import Problem
 from ._sampling import GaussianSampler, Sampler
 from ._stochastic import StochasticNMPC
-from ._validation import check_positive_int
+from ._validation import check_buffer_size, check_positive_int
 
 if TYPE_CHECKING:
     from ._experiment import Settings
@@ -152,12 +152,7 @@ class ClusteredMPC:
         self.n_clusters = check_positive_int("n_clusters", n_clusters)
         self.n_samples = check_positive_int("n_samples", n_samples)
         self.buffer_batches = check_positive_int("buffer_batches", buffer_batches)
-        n_b = self.n_samples * self.buffer_batches
-        if self.n_clusters > n_b:
-            raise ValueError(
-                f"n_clusters={self.n_clusters} exceeds the buffer size "
-                f"n_b = buffer_batches * n_samples = {n_b}"
-            )
+        n_b = check_buffer_size(self.n_clusters, self.n_samples, self.buffer_batches)
         self.sampler = sampler if sampler is not None else GaussianSampler(problem.w_nominal)
         if not isinstance(self.sampler, Sampler):
             raise TypeError(f"sampler must have a sample(rng, n) method, got {sampler!r}")
@@ -266,11 +261,7 @@ class ClusteredMPC:
             )
         t2 = time.perf_counter()
         sol = self.stochastic.solve(x, scenarios, guess=prev)
-        if sol.success:
-            self._memory.accept(sol.u, sol.guess, t)
-            u = sol.u
-        else:
-            u = self._memory.fallback(t, sol.u)
+        u = self._memory.settle(t, sol.success, sol.u, sol.guess)
         t3 = time.perf_counter()
         return Plan(
             u=u,

@@ -25,6 +25,7 @@ from ._problem import Problem
 from ._sampling import GaussianSampler
 from ._simulate import run_summary, simulate
 from ._validation import (
+    check_buffer_size,
     check_choice,
     check_nonnegative_real,
     check_open_unit,
@@ -167,11 +168,7 @@ class Settings:
         check_choice("constraint_unit", self.constraint_unit, tuple(cancer.CONSTRAINT_UNITS))
         if self.apply_steps > self.horizon:
             raise ValueError(f"apply_steps={self.apply_steps} exceeds the horizon {self.horizon}")
-        if self.n_clusters > self.n_samples * self.buffer_batches:
-            raise ValueError(
-                f"n_clusters={self.n_clusters} exceeds the buffer size "
-                f"n_b = buffer_batches * n_samples = {self.n_samples * self.buffer_batches}"
-            )
+        check_buffer_size(self.n_clusters, self.n_samples, self.buffer_batches)
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
         uw = tuple(float(v) for v in self.u_weights)

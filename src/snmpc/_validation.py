@@ -91,7 +91,13 @@ def as_finite_vector(name: str, value: Any, n: int) -> np.ndarray:
     return arr.copy()
 
 
-def reject_unknown(kind: str, kwargs: dict[str, Any]) -> None:
-    """Raise ``TypeError`` naming the first unknown keyword argument."""
-    if kwargs:
-        raise TypeError(f"{kind} got unknown keyword argument(s): {', '.join(sorted(kwargs))}")
+def check_buffer_size(n_clusters: int, n_samples: int, buffer_batches: int) -> int:
+    """Return the buffer size ``n_b = buffer_batches * n_samples``, or raise if
+    ``n_clusters`` exceeds it (there could not be that many clusters)."""
+    n_b = n_samples * buffer_batches
+    if n_clusters > n_b:
+        raise ValueError(
+            f"n_clusters={n_clusters} exceeds the buffer size "
+            f"n_b = buffer_batches * n_samples = {n_b}"
+        )
+    return n_b
