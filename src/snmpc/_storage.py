@@ -38,8 +38,10 @@ __all__ = [
     "snmpc_version",
 ]
 
-#: xarray engine of the run files.
-ENGINE = "h5netcdf"
+#: xarray engine of the run files. The netCDF C library reads and writes a run in about
+#: 11 and 14 ms, where h5netcdf took 68 and 67 ms (benchmarks/README.md); it also reads
+#: the files h5netcdf wrote for earlier versions.
+ENGINE = "netcdf4"
 
 RUNS_DIR = "runs"
 _RUN_FILE = re.compile(r"^patient_(\d+)\.nc$")
@@ -169,7 +171,7 @@ def _check_patient(patient: Any) -> int:
 
 
 def write_run(path: str | os.PathLike[str], ds: xr.Dataset) -> Path:
-    """Write a run Dataset to ``path`` as netCDF (h5netcdf engine), atomically.
+    """Write a run Dataset to ``path`` as netCDF-4 (netCDF4 engine), atomically.
 
     The file is first written in full to a temporary file in the same folder, flushed to
     disk, then renamed onto ``path``: a concurrent reader or a killed writer never leaves
