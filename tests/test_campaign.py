@@ -24,6 +24,7 @@ from snmpc._experiment import (
     controller_seed,
     make_problem,
     patient_parameters,
+    run_closed_loop,
     run_metrics,
 )
 from snmpc._simulate import VIOLATION_TOL, run_summary
@@ -279,6 +280,34 @@ def test_resume_after_crash_equals_uninterrupted(tmp_path, monkeypatch):
     redone.clear()
     run_campaign(FAST, ["nominal"], n, out, resume=True, progress=False)
     assert redone == []
+
+
+def test_reused_controllers_give_the_runs_of_new_ones(tmp_path):
+    # jobs=1 runs in this process: patient 1 and 2 reuse the controllers patient 0 built
+    n, names = 3, ["nominal", "clustered"]
+    campaign._BUILT.__dict__.pop("cache", None)
+    run_campaign(FAST, names, n, tmp_path, jobs=1, progress=False)
+    assert set(campaign._BUILT.cache) == {(c, FAST) for c in names}
+    problem = make_problem(FAST)
+    for c in names:
+        for i in reversed(range(n)):
+            w = patient_parameters(problem, i, FAST.sigma, seed=FAST.seed)
+            fresh = run_closed_loop(FAST, c, w, seed=controller_seed(FAST.seed, i))
+            xr.testing.assert_equal(
+                _science(read_run(run_path(tmp_path, c, i))), _science(fresh)
+            )
+
+
+def test_a_run_that_raises_drops_its_controller(tmp_path, monkeypatch):
+    campaign._BUILT.__dict__.pop("cache", None)
+
+    def boom(settings, ctrl, w, *, seed=None):
+        raise RuntimeError("solver library crashed")
+
+    monkeypatch.setattr(campaign, "run_closed_loop", boom)
+    summary = run_campaign(FAST, ["nominal"], 1, tmp_path, jobs=1, progress=False)
+    assert summary["controllers"]["nominal"]["failed_runs"] == 1
+    assert ("nominal", FAST) not in campaign._BUILT.cache
 
 
 def test_backends_give_identical_runs(tmp_path):

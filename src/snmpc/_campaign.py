@@ -14,6 +14,12 @@ flight; only small figures travel back to the parent, for the progress bar. At t
 a campaign completed with ``resume=True`` ends with the same results as one that never
 stopped.
 
+A worker builds each controller once, on its first run with those settings, and resets it
+before every run (:func:`snmpc.simulate` calls ``reset(seed)``): building the CasADi
+problems of a clustered controller takes about 0.3 s, a third of a 40-day run with the
+fast solver. A reset controller gives the same run, bit for bit, as a new one (tested), so
+this changes the speed only.
+
 Backends: joblib (loky processes, ``jobs`` of them; ``jobs=1`` runs in-process), an
 existing Dask scheduler (``scheduler=ADDRESS``; its workers must import the same snmpc and
 see ``out_dir`` on a shared file system) or a local Dask cluster started and closed here
@@ -25,8 +31,10 @@ from __future__ import annotations
 import json
 import math
 import os
+import threading
 import traceback
 import uuid
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,10 +44,12 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
+from ._controller import Controller
 from ._experiment import (
     CONTROLLERS,
     Settings,
     controller_seed,
+    make_controller,
     make_problem,
     patient_parameters,
     run_closed_loop,
@@ -113,13 +123,57 @@ def _result(task: _Task, error: str | None, failed_solves: int = 0) -> dict[str,
     }
 
 
+# Per thread, since a Dask worker may run several tasks at once in threads and a
+# controller is not reentrant.
+_BUILT = threading.local()
+_BUILT_MAX = 4
+
+
+def _built_controller(settings: Settings, name: str) -> Controller:
+    """This thread's controller ``name`` for ``settings``, built on first use.
+
+    The few most recently used are kept (a campaign has one entry per controller).
+    """
+    cache: OrderedDict[tuple[str, Settings], Controller] | None = getattr(_BUILT, "cache", None)
+    if cache is None:
+        cache = _BUILT.cache = OrderedDict()
+    key = (name, settings)
+    ctrl = cache.pop(key, None)
+    if ctrl is None:
+        ctrl = make_controller(name, make_problem(settings), settings)
+        while len(cache) >= _BUILT_MAX:
+            _close(cache.popitem(last=False)[1])
+    cache[key] = ctrl
+    return ctrl
+
+
+def _forget_controller(settings: Settings, name: str) -> None:
+    """Drop a controller whose run raised: the next run builds a new one."""
+    cache = getattr(_BUILT, "cache", None)
+    if cache is not None:
+        ctrl = cache.pop((name, settings), None)
+        if ctrl is not None:
+            _close(ctrl)
+
+
+def _close(ctrl: Controller) -> None:
+    close = getattr(ctrl, "close", None)
+    if callable(close):
+        close()
+
+
 def _run_task(task: _Task) -> dict[str, Any]:
     """Run one closed loop and store it; return small figures (never raises ``Exception``)."""
     s = task.settings
     try:
         problem = make_problem(s)
         w = patient_parameters(problem, task.patient, s.sigma, seed=s.seed)
-        ds = run_closed_loop(s, task.controller, w, seed=controller_seed(s.seed, task.patient))
+        ctrl = _built_controller(s, task.controller)
+        try:
+            ds = run_closed_loop(s, ctrl, w, seed=controller_seed(s.seed, task.patient))
+        except Exception:
+            _forget_controller(s, task.controller)
+            raise
         tag_run(
             ds,
             controller=task.controller,
