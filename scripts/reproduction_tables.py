@@ -70,9 +70,7 @@ def main(argv: list[str]) -> None:
         limit = int(n) if n else None
         settings = json.loads((folder / "campaign.json").read_text()).get("settings", {})
         for controller in sorted(p.name for p in (folder / "runs").iterdir() if p.is_dir()):
-            rows.append(
-                (label, controller, settings, indicators(_runs(folder, controller, limit)))
-            )
+            rows.append((label, controller, settings, indicators(_runs(folder, controller, limit))))
     print(
         "| setting | controller | runs | tumor median [p10, p90] | tumor < 0.01 "
         "| tumor in [0.19, 0.25] | violation rate | min x2 median | first chemo day "

@@ -282,20 +282,19 @@ def test_resume_after_crash_equals_uninterrupted(tmp_path, monkeypatch):
     assert redone == []
 
 
-def test_reused_controllers_give_the_runs_of_new_ones(tmp_path):
+@pytest.mark.parametrize("solver", ["ipopt", "fast"])
+def test_reused_controllers_give_the_runs_of_new_ones(tmp_path, solver):
     # jobs=1 runs in this process: patient 1 and 2 reuse the controllers patient 0 built
-    n, names = 3, ["nominal", "clustered"]
+    n, names, s = 3, ["nominal", "clustered"], FAST.replace(solver=solver, days=3)
     campaign._BUILT.__dict__.pop("cache", None)
-    run_campaign(FAST, names, n, tmp_path, jobs=1, progress=False)
-    assert set(campaign._BUILT.cache) == {(c, FAST) for c in names}
-    problem = make_problem(FAST)
+    run_campaign(s, names, n, tmp_path, jobs=1, progress=False)
+    assert set(campaign._BUILT.cache) == {(c, s) for c in names}
+    problem = make_problem(s)
     for c in names:
         for i in reversed(range(n)):
-            w = patient_parameters(problem, i, FAST.sigma, seed=FAST.seed)
-            fresh = run_closed_loop(FAST, c, w, seed=controller_seed(FAST.seed, i))
-            xr.testing.assert_equal(
-                _science(read_run(run_path(tmp_path, c, i))), _science(fresh)
-            )
+            w = patient_parameters(problem, i, s.sigma, seed=s.seed)
+            fresh = run_closed_loop(s, c, w, seed=controller_seed(s.seed, i))
+            xr.testing.assert_equal(_science(read_run(run_path(tmp_path, c, i))), _science(fresh))
 
 
 def test_a_run_that_raises_drops_its_controller(tmp_path, monkeypatch):

@@ -1,7 +1,8 @@
-"""``solver="fast"``: condensed SQP (qpOASES) with acceptance check and IPOPT fallback.
+"""``solver="fast"``: condensed SQP (DAQP / qpOASES) with acceptance check and IPOPT fallback.
 
 Same optima as IPOPT from the same warm start, a rejected SQP falls back to IPOPT and
-says so, results inside the bounds, and the same closed loop.
+says so, results inside the bounds, the same closed loop, and no solve that depends on
+the solves before it (after ``forget`` where the QP solver remembers).
 """
 
 from __future__ import annotations
@@ -203,13 +204,15 @@ def test_clustered_closed_loop_applies_the_same_inputs():
 
 def test_settings_and_factory_take_the_solver():
     s = Settings(solver="fast", days=1.0)
-    assert s.to_dict()["solver"] == "fast" and Settings().to_dict()["solver"] == "ipopt"
+    assert (
+        s.to_dict()["solver"] == "fast" and Settings(solver="ipopt").to_dict()["solver"] == "ipopt"
+    )
     assert Settings(**Settings().to_dict()) == Settings()
     p = make_problem(s)
     assert make_controller("nominal", p, s).nmpc.transcription.fast
     ctrl = make_controller("clustered", p, s)
     assert ctrl.batch._local.transcription.fast and ctrl.stochastic.transcription.fast
-    assert not make_controller("full", p, Settings()).stochastic.transcription.fast
+    assert not make_controller("full", p, Settings(solver="ipopt")).stochastic.transcription.fast
     with pytest.raises(ValueError, match="unknown solver"):
         Settings(solver="no-such-solver")
     with pytest.raises(TypeError):
@@ -259,3 +262,53 @@ def test_a_better_neighbouring_vertex_restarts_the_sqp():
     f_ipopt, f_fast = _det_objective(fast, x, w, a.u), _det_objective(fast, x, w, b.u)
     assert f_alone > f_ipopt * (1 + 1e-3)
     assert _rel(f_fast, f_ipopt) <= REL
+
+
+def _solve_all(nmpc, problems):
+    tr = nmpc.transcription
+    return [nmpc.solve(x, w, guess=tr.guess_from_inputs(x, w, u0)).u for x, w, u0 in problems]
+
+
+def test_deterministic_solves_do_not_depend_on_the_solves_before(setting):
+    # The batch of a controller is split between processes by n_jobs: a solve that
+    # depended on what its solver had solved before would make n_jobs change results.
+    s, p = setting
+    problems = _det_problems(p)
+    opts = {"rho": s.rho, "penalty": s.nominal_penalty, "solver": "fast"}
+    forward = _solve_all(DeterministicNMPC(p, **opts), problems)
+    backward = _solve_all(DeterministicNMPC(p, **opts), problems[::-1])[::-1]
+    for a, b in zip(forward, backward, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert not DeterministicNMPC(p, **opts).transcription.remembers
+
+
+def test_forget_makes_a_hot_starting_qp_solver_start_afresh(setting):
+    # qpOASES hot-starts from the previous call's working set; forget() rebuilds the SQP
+    # (bounds included), after which it solves as a new solver does.
+    s, p = setting
+    problems = _det_problems(p)
+    opts = {
+        "rho": s.rho,
+        "penalty": s.nominal_penalty,
+        "solver": "fast",
+        "solver_options": {"sqp": {"qpsol": "qpoases", "qpsol_options": {"printLevel": "none"}}},
+    }
+    used = DeterministicNMPC(p, **opts)
+    assert used.transcription.remembers
+    _solve_all(used, problems[::-1])
+    used.transcription.forget()
+    again = _solve_all(used, problems)
+    for a, b in zip(again, _solve_all(DeterministicNMPC(p, **opts), problems), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_stochastic_fast_uses_qpoases_with_a_linear_penalty_and_forgets_on_reset():
+    p = cancer_problem()
+    ctrl = ClusteredMPC(p, n_samples=5, solver="fast")
+    sto = ctrl.stochastic.transcription
+    assert sto.sqp_options["qpsol"] == "qpoases" and sto.remembers
+    assert ctrl.batch._local.transcription.sqp_options["qpsol"] == "daqp"
+    before, batch_before = sto.fast_solver, ctrl.batch._local.transcription.fast_solver
+    ctrl.reset(0)
+    assert sto.fast_solver is not before  # rebuilt: a fresh qpOASES memory
+    assert ctrl.batch._local.transcription.fast_solver is batch_before  # DAQP: nothing to forget

@@ -98,6 +98,9 @@ class FailingOn:
         self.solutions.append(sol)
         return sol
 
+    def forget(self):
+        self.inner.forget()
+
 
 @pytest.fixture(scope="module")
 def nominal_run(tanks):

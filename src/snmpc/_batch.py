@@ -186,6 +186,17 @@ class BatchSolver:
         }
         return batch, stats
 
+    def forget(self) -> None:
+        """Make the next batch independent of the batches before it, in this process.
+
+        With the default QP solver of the deterministic problems (DAQP) nothing is
+        remembered between solves, so the results never depend on ``n_jobs``; a QP
+        solver that hot-starts across calls (qpOASES, chosen through
+        ``solver_options``) makes them depend, in the last digits, on which process
+        solved what before (see :meth:`ScenarioTranscription.forget`).
+        """
+        self._local.forget()
+
     def close(self) -> None:
         """Stop the worker processes (they restart on the next parallel solve)."""
         if self._pool is not None:

@@ -188,6 +188,7 @@ class NominalMPC:
             MPC draws nothing.
         """
         self._memory.reset()
+        self.nmpc.forget()
 
     def plan(self, x: np.ndarray, t: float) -> Plan:
         """Solve the nominal problem at ``x``, warm-started from the shifted last plan.

@@ -213,6 +213,8 @@ class ClusteredMPC:
         self.buffer.clear()
         self._memory.reset()
         self._rng = np.random.default_rng(seed)
+        self.batch.forget()
+        self.stochastic.forget()
 
     def plan(self, x: np.ndarray, t: float) -> Plan:
         """Run one update of Figure 1 at state ``x`` and time ``t``.

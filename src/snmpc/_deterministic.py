@@ -100,6 +100,13 @@ class DeterministicNMPC:
         self._weights = np.ones(1)
         self._margins = np.zeros((1, problem.nc))
 
+    def forget(self) -> None:
+        """Make the next solve independent of the solves before it.
+
+        See :meth:`ScenarioTranscription.forget`.
+        """
+        self.transcription.forget()
+
     def solve(self, x: Any, w: Any = None, *, guess: Guess | None = None) -> Solution:
         """Solve at state ``x`` for parameters ``w`` (nominal when ``None``).
 

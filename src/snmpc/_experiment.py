@@ -112,10 +112,13 @@ class Settings:
     seed : int, default 0
         Study seed: with the patient index it fixes the patient's true parameters and
         the controller's own draws (see the module docstring).
-    solver : str, default "ipopt"
-        NLP solver of every controller's problems: a CasADi ``nlpsol`` plugin name, or
-        ``"fast"`` (a condensed SQP kept only when it converges with the constraints
-        satisfied, else IPOPT; see :class:`snmpc.ScenarioTranscription`).
+    solver : str, default "fast"
+        NLP solver of every controller's problems: ``"fast"`` (a condensed SQP kept only
+        when it converges with the constraints satisfied, else IPOPT; see
+        :class:`snmpc.ScenarioTranscription`), or a CasADi ``nlpsol`` plugin name such as
+        ``"ipopt"``, the paper's solver. The library's own classes default to IPOPT; the
+        experiment defaults to the fast path, measured on this example against IPOPT
+        (REPRODUCTION.md, benchmarks/README.md).
 
     Raises
     ------
@@ -146,7 +149,7 @@ class Settings:
     u_weights: tuple[float, float] = (1.0, 1.0)
     constraint_unit: str = "normalized"
     seed: int = 0
-    solver: str = "ipopt"
+    solver: str = "fast"
 
     def __post_init__(self) -> None:
         check_choice("example", self.example, EXAMPLES)

@@ -134,6 +134,14 @@ class StochasticNMPC:
             self._larger[n] = ScenarioTranscription(self.problem, n_scenarios=n, **self._options)
         return self._larger[n]
 
+    def forget(self) -> None:
+        """Make the next solve independent of the solves before it.
+
+        See :meth:`ScenarioTranscription.forget`; applies to every scenario count built.
+        """
+        for tr in (self.transcription, *self._larger.values()):
+            tr.forget()
+
     def margins(self, scenarios: ScenarioSet) -> np.ndarray:
         """Return the constraint margins ``(1 - eps_g)/eps_g * sqrt(var_g)``.
 

@@ -11,11 +11,12 @@ new problem instance is a re-solve, never a rebuild.
 variables are the inputs and the slack only, the states being the predictor's rollout.
 Its cost and constraints are the very expressions of the multiple-shooting NLP (both are
 built by :meth:`ScenarioTranscription._objective_and_constraints`), with the states
-substituted by the rollout. ``sqpmethod`` with dense qpOASES QPs solves it; its result
-is accepted only when the solver reports success *and* every constraint holds within
-``1e-8``. Otherwise the multiple-shooting NLP is solved by IPOPT from the same guess, so
-the fast path changes how quickly an optimum is found, not which one is returned;
-:attr:`SolverStats.method` tells which path solved.
+substituted by the rollout. ``sqpmethod`` with dense QPs (DAQP, or qpOASES with a linear
+slack penalty) solves it; its result is accepted only when the solver reports success
+*and* every constraint holds within ``1e-8``. Otherwise the multiple-shooting NLP is
+solved by IPOPT from the same guess; :attr:`SolverStats.method` tells which path solved.
+On non-convex problems the two methods can stop at different local optima from the same
+guess (about 1 % of the cancer example's paper-preset problems, benchmarks/README.md).
 """
 
 from __future__ import annotations
@@ -49,15 +50,13 @@ _IPOPT_DEFAULTS: dict[str, Any] = {
     "print_time": False,
 }
 
-# Condensed SQP of ``solver="fast"``: dense qpOASES QPs in (U, mu) with a limited-memory
-# BFGS Hessian (benchmarks/README.md: with the exact Hessian, eigen-clipping often fails
-# to converge on the near-zero curvature of these problems, and costs more per iteration).
+# Condensed SQP of ``solver="fast"``: dense QPs in (U, mu) with a limited-memory BFGS
+# Hessian (benchmarks/README.md: with the exact Hessian, eigen-clipping often fails to
+# converge on the near-zero curvature of these problems, and costs more per iteration).
 # The dual tolerance is absolute: with slack weights up to 1e7 the multipliers make a
 # Lagrangian gradient below 1e-10 unreachable in double precision, and the SQP would stop
 # on a tiny step instead (min_step_size 0: stop on the KKT tolerance or max_iter only).
 _FAST_SQP_OPTIONS: dict[str, Any] = {
-    "qpsol": "qpoases",
-    "qpsol_options": {"printLevel": "none", "sparse": False, "error_on_fail": False},
     "hessian_approximation": "limited-memory",
     "max_iter": 100,
     "min_step_size": 0.0,
@@ -69,6 +68,19 @@ _FAST_SQP_OPTIONS: dict[str, Any] = {
     "print_time": False,
     "show_eval_warnings": False,  # a rejected SQP is silent: IPOPT takes over
 }
+#: QP solver of the condensed SQP, by slack penalty form. DAQP keeps no state between
+#: calls, so a solve never depends on the solves before it; with a linear penalty (the
+#: slack's curvature then comes from BFGS alone, with gradients of order rho) it stops
+#: on its iteration limit in a quarter of the paper preset's stochastic problems, where
+#: qpOASES converges on all (benchmarks/README.md). qpOASES, however, hot-starts each QP
+#: from the working set of the previous one, across calls too: its results depend, in
+#: the last digits, on what was solved before (see :meth:`ScenarioTranscription.forget`).
+_FAST_QPSOL: dict[str, tuple[str, dict[str, Any]]] = {
+    "quadratic": ("daqp", {"error_on_fail": False}),
+    "linear": ("qpoases", {"printLevel": "none", "sparse": False, "error_on_fail": False}),
+}
+#: QP solvers measured to give the same result whatever was solved before.
+_STATELESS_QPSOL = frozenset({"daqp", "qrqp"})
 #: Restarts of the SQP from a better neighbouring vertex before giving up on it.
 FAST_FLIP_ROUNDS = 3
 #: Largest constraint violation (scaled units) at which an SQP result is accepted.
@@ -247,8 +259,9 @@ class ScenarioTranscription:
         per component (its vectorized implementation).
     solver : str
         Any CasADi ``nlpsol`` plugin, ``"ipopt"`` by default; or ``"fast"``: the
-        condensed SQP (qpOASES), accepted only when it converges with the constraints
-        satisfied, else IPOPT on the multiple-shooting NLP from the same guess.
+        condensed SQP (DAQP QPs; qpOASES with ``penalty="linear"``), accepted only when
+        it converges with the constraints satisfied, else IPOPT on the
+        multiple-shooting NLP from the same guess.
     solver_options : dict, optional
         Options passed to ``nlpsol``; IPOPT's are merged over quiet defaults. With
         ``"fast"`` they go to the IPOPT fallback, except an ``"sqp"`` entry: a dict
@@ -289,9 +302,16 @@ class ScenarioTranscription:
             opts.update(_IPOPT_DEFAULTS)
         opts.update(user)
         self.solver_options = opts
-        self.sqp_options: dict[str, Any] | None = (
-            {"expand": True, **_FAST_SQP_OPTIONS, **(sqp_user or {})} if self.fast else None
-        )
+        self.sqp_options: dict[str, Any] | None = None
+        if self.fast:
+            qpsol, qpsol_options = _FAST_QPSOL[self.penalty]
+            self.sqp_options = {
+                "expand": True,
+                **_FAST_SQP_OPTIONS,
+                "qpsol": qpsol,
+                "qpsol_options": qpsol_options,
+                **(sqp_user or {}),
+            }
         self._build()
 
     # -- construction ------------------------------------------------------------------
@@ -388,14 +408,7 @@ class ScenarioTranscription:
         self._condensed_nlp: dict[str, ca.SX] | None = None
         self.fast_solver: ca.Function | None = None
         if self.fast:
-            nlp_c = self._condensed()
-            with _silenced_stdout():  # qpOASES prints a banner for every new memory
-                self.fast_solver = ca.nlpsol("snmpc_fast", "sqpmethod", nlp_c, self.sqp_options)
-                self._sqp = _Buffered(self.fast_solver)
-            # The bounds never change: set once (x0 and p are written at every call).
-            self._sqp.set(
-                None, None, self._fast_lbz, self._fast_ubz, self._fast_lbg, self._fast_ubg
-            )
+            self._build_sqp()
 
         # Single-shooting rollout of the predictor: J* and g* are *defined* as J(u*, w)
         # and g(u*, w), so they are evaluated on the prediction from x, not on the
@@ -827,6 +840,39 @@ class ScenarioTranscription:
                 best_phi = phi[j]
                 best = np.concatenate([cand[:, j], mu.reshape(k, self.n_slack)[j]])
         return best
+
+    def _build_sqp(self) -> None:
+        """Create the condensed SQP solver, with a fresh memory for its QP solver."""
+        with _silenced_stdout():  # qpOASES prints a banner for every new memory
+            self.fast_solver = ca.nlpsol(
+                "snmpc_fast", "sqpmethod", self._condensed(), self.sqp_options
+            )
+            self._sqp = _Buffered(self.fast_solver)
+        # The bounds never change: set once (x0 and p are written at every call).
+        self._sqp.set(None, None, self._fast_lbz, self._fast_ubz, self._fast_lbg, self._fast_ubg)
+
+    @property
+    def remembers(self) -> bool:
+        """Whether a solve can depend on the solves before it (see :meth:`forget`)."""
+        if self.sqp_options is None:  # IPOPT (or another nlpsol) only
+            return False
+        return self.sqp_options.get("qpsol") not in _STATELESS_QPSOL
+
+    def forget(self) -> None:
+        """Make the next solve independent of every solve before it.
+
+        IPOPT and the DAQP QPs of the fast path keep nothing between calls. qpOASES
+        (the fast path's QP solver with a linear slack penalty) starts each QP from the
+        working set of the previous one, including the last QP of the previous call,
+        which changes a result in its last digits (about 1e-13); through the clustering
+        and the closed loop such differences can grow. The controllers call this in
+        ``reset``, so that a run does not depend on the runs solved before it with the
+        same controller. It rebuilds the SQP (about 20 ms for a deterministic, 80 ms
+        for a 3-scenario problem of the cancer example) and does nothing when no
+        solve can depend on an earlier one.
+        """
+        if self.remembers:
+            self._build_sqp()
 
     def evaluate(self, x: np.ndarray, U: np.ndarray, w: np.ndarray) -> tuple[float, np.ndarray]:
         """``J(u, w)`` and ``g(u, w)`` (one entry per constraint component) from state ``x``.

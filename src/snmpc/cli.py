@@ -195,10 +195,11 @@ def _settings_options(f: Callable[..., Any]) -> Callable[..., Any]:
             default=d.solver,
             show_default=True,
             metavar="NAME",
-            help="NLP solver: 'ipopt', another CasADi nlpsol plugin, or 'fast' (condensed "
-            "SQP with qpOASES, kept only when it converges with the constraints satisfied, "
-            "else IPOPT from the same guess; several times faster, and on non-convex problems "
-            "now and then another local optimum: see benchmarks/README.md).",
+            help="NLP solver: 'fast' (condensed SQP, kept only when it converges with the "
+            "constraints satisfied, else IPOPT from the same guess; several times faster, and "
+            "on non-convex problems now and then another local optimum: see "
+            "benchmarks/README.md), 'ipopt' (the paper's solver) or another CasADi nlpsol "
+            "plugin.",
         ),
         click.option(
             "--jobs",
@@ -536,10 +537,10 @@ QUICK = {"patients": 4, "days": 10.0}
 )
 @click.option(
     "--solver",
-    default="ipopt",
+    default=_DEFAULTS.solver,
     show_default=True,
     metavar="NAME",
-    help="NLP solver of every problem: 'ipopt' (the reference) or 'fast' (see simulate --help).",
+    help="NLP solver of every problem: 'fast' or 'ipopt' (the paper's; see simulate --help).",
 )
 @_backend_options
 @_errors_as_messages
