@@ -302,13 +302,42 @@ def test_forget_makes_a_hot_starting_qp_solver_start_afresh(setting):
         np.testing.assert_array_equal(a, b)
 
 
-def test_stochastic_fast_uses_qpoases_with_a_linear_penalty_and_forgets_on_reset():
+def test_forget_gives_the_stochastic_solves_of_a_new_solver():
+    # qpOASES (the linear penalty's QP solver) hot-starts from the previous call: solved
+    # after another problem, a problem comes out different in its last digits; after
+    # forget() it comes out as from a new solver.
+    s = preset_settings("paper")
+    p = make_problem(s)
+    opts = {"n_scenarios": 3, "rho": s.rho, "penalty": s.stochastic_penalty, "solver": "fast"}
+    problems = []
+    for x in STATES:
+        sc = _scenarios(p, s, x)
+        problems.append((x, sc, StochasticNMPC(p, **opts).solve(x, sc).guess.shifted(1)))
+
+    def solve(nmpc, k):
+        x, sc, guess = problems[k]
+        return nmpc.solve(x, sc, guess=guess).u
+
+    used = StochasticNMPC(p, **opts)
+    assert used.transcription.remembers
+    hot_differs = []
+    for k in range(len(problems)):
+        fresh = solve(StochasticNMPC(p, **opts), k)
+        solve(used, (k + 1) % len(problems))
+        hot_differs.append(not np.array_equal(solve(used, k), fresh))
+        solve(used, (k + 1) % len(problems))
+        used.forget()
+        np.testing.assert_array_equal(solve(used, k), fresh)
+    assert any(hot_differs)  # else this test would not show that forget() matters
+
+
+def test_the_clustered_controller_forgets_on_reset():
     p = cancer_problem()
     ctrl = ClusteredMPC(p, n_samples=5, solver="fast")
     sto = ctrl.stochastic.transcription
     assert sto.sqp_options["qpsol"] == "qpoases" and sto.remembers
     assert ctrl.batch._local.transcription.sqp_options["qpsol"] == "daqp"
-    before, batch_before = sto.fast_solver, ctrl.batch._local.transcription.fast_solver
+    before, batch_before = sto._sqp, ctrl.batch._local.transcription._sqp
     ctrl.reset(0)
-    assert sto.fast_solver is not before  # rebuilt: a fresh qpOASES memory
-    assert ctrl.batch._local.transcription.fast_solver is batch_before  # DAQP: nothing to forget
+    assert sto._sqp is not before  # a fresh qpOASES memory
+    assert ctrl.batch._local.transcription._sqp is batch_before  # DAQP: nothing to forget

@@ -76,13 +76,24 @@ _FAST_SQP_OPTIONS: dict[str, Any] = {
 #: from the working set of the previous one, across calls too: its results depend, in
 #: the last digits, on what was solved before (see :meth:`ScenarioTranscription.forget`).
 _FAST_QPSOL: dict[str, tuple[str, dict[str, Any]]] = {
-    "quadratic": ("daqp", {"error_on_fail": False}),
+    # DAQP's default tolerances (1e-6 primal, 1e-12 zero) are loose for these SQPs: once
+    # the tumor of the cancer example is below 1e-8 the QP gradients are that small, and
+    # the SQP ran to its iteration limit in a quarter of such solves.
+    "quadratic": (
+        "daqp",
+        {
+            "error_on_fail": False,
+            "daqp": {"primal_tol": 1e-12, "dual_tol": 1e-14, "zero_tol": 1e-14},
+        },
+    ),
     "linear": ("qpoases", {"printLevel": "none", "sparse": False, "error_on_fail": False}),
 }
 #: QP solvers measured to give the same result whatever was solved before.
 _STATELESS_QPSOL = frozenset({"daqp", "qrqp"})
 #: Restarts of the SQP from a better neighbouring vertex before giving up on it.
 FAST_FLIP_ROUNDS = 3
+#: Memories kept checked out by :meth:`ScenarioTranscription.forget` before a rebuild.
+FAST_FORGET_REBUILD = 64
 #: Largest constraint violation (scaled units) at which an SQP result is accepted.
 FAST_MAX_VIOLATION = 1e-8
 
@@ -847,6 +858,11 @@ class ScenarioTranscription:
             self.fast_solver = ca.nlpsol(
                 "snmpc_fast", "sqpmethod", self._condensed(), self.sqp_options
             )
+        self._retired: list[_Buffered] = []
+        self._new_sqp_memory()
+
+    def _new_sqp_memory(self) -> None:
+        with _silenced_stdout():
             self._sqp = _Buffered(self.fast_solver)
         # The bounds never change: set once (x0 and p are written at every call).
         self._sqp.set(None, None, self._fast_lbz, self._fast_ubz, self._fast_lbg, self._fast_ubg)
@@ -867,12 +883,20 @@ class ScenarioTranscription:
         which changes a result in its last digits (about 1e-13); through the clustering
         and the closed loop such differences can grow. The controllers call this in
         ``reset``, so that a run does not depend on the runs solved before it with the
-        same controller. It rebuilds the SQP (about 20 ms for a deterministic, 80 ms
-        for a 3-scenario problem of the cancer example) and does nothing when no
-        solve can depend on an earlier one.
+        same controller. It does nothing when no solve can depend on an earlier one.
+
+        A CasADi function hands a released memory to its next user as it is, so the
+        current one is kept checked out and a new one, initialized afresh, takes its
+        place; every :data:`FAST_FORGET_REBUILD` calls the SQP is rebuilt (80 ms for a
+        3-scenario problem of the cancer example), which frees them all.
         """
-        if self.remembers:
+        if not self.remembers:
+            return
+        if len(self._retired) >= FAST_FORGET_REBUILD:
             self._build_sqp()
+        else:
+            self._retired.append(self._sqp)
+            self._new_sqp_memory()
 
     def evaluate(self, x: np.ndarray, U: np.ndarray, w: np.ndarray) -> tuple[float, np.ndarray]:
         """``J(u, w)`` and ``g(u, w)`` (one entry per constraint component) from state ``x``.
