@@ -58,6 +58,9 @@ _IPOPT_DEFAULTS: dict[str, Any] = {
 # on a tiny step instead (min_step_size 0: stop on the KKT tolerance or max_iter only).
 _FAST_SQP_OPTIONS: dict[str, Any] = {
     "hessian_approximation": "limited-memory",
+    # 5 instead of CasADi's 10: 11 % faster on the paper preset's deterministic problems
+    # (12.5 instead of 13.4 iterations), the same optima; 20 made 5 % of them fail.
+    "lbfgs_memory": 5,
     "max_iter": 100,
     "min_step_size": 0.0,
     "tol_pr": 1e-10,
