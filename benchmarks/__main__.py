@@ -181,11 +181,12 @@ def bench_updates(settings: snmpc.Settings, quick: bool) -> dict[str, Any]:
     """Whole updates of the controllers in closed loop, in milliseconds."""
     updates, skip = (6, 2) if quick else (20, 2)
     fast = settings.replace(solver="fast")
+    ipopt = settings.replace(solver="ipopt")
     out: dict[str, Any] = {"updates_per_run": updates - skip, "skipped_first": skip}
     out["clustered"] = {
         "fast_2_workers": _update_times(fast, "clustered", jobs=2, updates=updates, skip=skip),
         "fast_1_worker": _update_times(fast, "clustered", jobs=1, updates=updates, skip=skip),
-        "ipopt_2_workers": _update_times(settings, "clustered", jobs=2, updates=updates, skip=skip),
+        "ipopt_2_workers": _update_times(ipopt, "clustered", jobs=2, updates=updates, skip=skip),
     }
     c = out["clustered"]
     c["target_ms"] = TARGETS_MS["update_2_workers"]

@@ -360,8 +360,16 @@ def lever_structure_solvers(
 
 
 def _fast_variants(jit: bool) -> dict[str, dict[str, Any]]:
+    """SQP option sets merged over the kept ones (``{}``: what ``solver="fast"`` uses)."""
     qpoases = {"printLevel": "none", "sparse": False, "error_on_fail": False}
+    daqp_tight = {
+        "error_on_fail": False,
+        "daqp": {"primal_tol": 1e-12, "dual_tol": 1e-14, "zero_tol": 1e-14},
+    }
+    # The earlier designs, measured with the QP solver they had (qpOASES).
     exact = {
+        "qpsol": "qpoases",
+        "qpsol_options": qpoases,
         "hessian_approximation": "exact",
         "convexify_strategy": "eigen-clip",
         "convexify_margin": 1e-6,
@@ -374,9 +382,24 @@ def _fast_variants(jit: bool) -> dict[str, dict[str, Any]]:
             **exact,
             "max_iter_eig": 20000,
         },
-        "condensed SQP, BFGS, tol_du 1e-10": {"tol_du": 1e-10, "min_step_size": 1e-10},
-        "condensed SQP, BFGS, tol_du 1e-6 (kept)": {},
-        "condensed SQP, BFGS, qrqp instead of qpOASES": {
+        "condensed SQP, BFGS, tol_du 1e-10": {
+            "qpsol": "qpoases",
+            "qpsol_options": qpoases,
+            "tol_du": 1e-10,
+            "min_step_size": 1e-10,
+        },
+        "condensed SQP, BFGS, tol_du 1e-6, lbfgs_memory 5 (kept)": {},
+        "same, lbfgs_memory 10 (CasADi's default)": {"lbfgs_memory": 10},
+        "same, qpOASES for every problem (the previous design)": {
+            "qpsol": "qpoases",
+            "qpsol_options": qpoases,
+        },
+        "same, DAQP for every problem": {"qpsol": "daqp", "qpsol_options": daqp_tight},
+        "same, DAQP with its default tolerances": {
+            "qpsol": "daqp",
+            "qpsol_options": {"error_on_fail": False},
+        },
+        "same, qrqp for every problem": {
             "qpsol": "qrqp",
             "qpsol_options": {
                 "print_iter": False,
@@ -385,13 +408,16 @@ def _fast_variants(jit: bool) -> dict[str, dict[str, Any]]:
                 "error_on_fail": False,
             },
         },
-        "condensed SQP, BFGS, qpOASES sparse": {"qpsol_options": {**qpoases, "sparse": True}},
+        "same, qpOASES sparse for every problem": {
+            "qpsol": "qpoases",
+            "qpsol_options": {**qpoases, "sparse": True},
+        },
     }
     if jit:
-        out["condensed SQP, BFGS, JIT -O1 (kept options)"] = {
+        out["kept options, JIT -O2"] = {
             "jit": True,
             "compiler": "shell",
-            "jit_options": {"flags": ["-O1"], "verbose": False},
+            "jit_options": {"flags": ["-O2"], "verbose": False},
         }
     return out
 
@@ -428,10 +454,23 @@ def lever_fast_variants(
             T.append(best)
             M.append(sol.stats.method)
             F.append(det_objective(tr, c, sol.u))
+        # Solved again in reverse order by a new solver: a QP solver that carries its
+        # working set from one call to the next gives other last digits.
+        again = deterministic_nmpc(P, s, solver="fast", solver_options={"sqp": sqp})
+        U_fwd = [
+            det.solve(c.x, c.w, guess=tr.guess_from_inputs(c.x, c.w, c.u0)).u for c in det_cases
+        ]
+        U_rev = [
+            again.solve(c.x, c.w, guess=tr.guess_from_inputs(c.x, c.w, c.u0)).u
+            for c in det_cases[::-1]
+        ][::-1]
         row["deterministic"] = {
             "median_ms": _ms(T),
             "p90_ms": round(1e3 * float(np.percentile(T, 90)), 4),
             "fallback_rate": round(M.count("ipopt-fallback") / len(M), 4),
+            "order_dependent": int(
+                sum(not np.array_equal(a, b) for a, b in zip(U_fwd, U_rev, strict=True))
+            ),
             **_acc(np.array(F), f_det),
         }
         if not sqp.get("jit"):
