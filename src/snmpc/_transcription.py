@@ -74,7 +74,7 @@ _FAST_SQP_OPTIONS: dict[str, Any] = {
 #: QP solver of the condensed SQP, by slack penalty form. DAQP keeps no state between
 #: calls, so a solve never depends on the solves before it; with a linear penalty (the
 #: slack's curvature then comes from BFGS alone, with gradients of order rho) it stops
-#: on its iteration limit in a quarter of the paper preset's stochastic problems, where
+#: on its iteration limit in 40-55 % of the paper preset's stochastic problems, where
 #: qpOASES converges on all (benchmarks/README.md). qpOASES, however, hot-starts each QP
 #: from the working set of the previous one, across calls too: its results depend, in
 #: the last digits, on what was solved before (see :meth:`ScenarioTranscription.forget`).
