@@ -33,6 +33,7 @@ from typing import Any, Literal
 import casadi as ca
 import numpy as np
 
+from . import _jit
 from ._problem import Problem
 from ._validation import check_choice, check_nonnegative_real, check_positive_int
 
@@ -317,6 +318,10 @@ class ScenarioTranscription:
         opts.update(user)
         self.solver_options = opts
         self.sqp_options: dict[str, Any] | None = None
+        # Compiled (from the cache of snmpc._jit) where it pays and is safe: the
+        # deterministic problems, solved 25 times per update, with DAQP (a deserialized
+        # qpOASES loses its print level); never when the caller set "jit" itself.
+        self._compile = False
         if self.fast:
             qpsol, qpsol_options = _FAST_QPSOL[self.penalty]
             self.sqp_options = {
@@ -326,6 +331,11 @@ class ScenarioTranscription:
                 "qpsol_options": qpsol_options,
                 **(sqp_user or {}),
             }
+            self._compile = (
+                self.n_scenarios == 1
+                and self.sqp_options["qpsol"] == "daqp"
+                and "jit" not in (sqp_user or {})
+            )
         self._build()
 
     # -- construction ------------------------------------------------------------------
@@ -857,10 +867,18 @@ class ScenarioTranscription:
 
     def _build_sqp(self) -> None:
         """Create the condensed SQP solver, with a fresh memory for its QP solver."""
+        nlp, opts = self._condensed(), self.sqp_options
         with _silenced_stdout():  # qpOASES prints a banner for every new memory
-            self.fast_solver = ca.nlpsol(
-                "snmpc_fast", "sqpmethod", self._condensed(), self.sqp_options
-            )
+            self.fast_solver = ca.nlpsol("snmpc_fast", "sqpmethod", nlp, opts)
+            if self._compile:
+                fast = _jit.compiled(
+                    self.fast_solver,
+                    lambda: ca.nlpsol(
+                        "snmpc_fast", "sqpmethod", nlp, {**opts, **_jit.jit_options()}
+                    ),
+                )
+                if fast is not None:
+                    self.fast_solver = fast
         self._retired: list[_Buffered] = []
         self._new_sqp_memory()
 
