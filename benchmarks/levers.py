@@ -413,6 +413,8 @@ def _fast_variants(jit: bool) -> dict[str, dict[str, Any]]:
             "qpsol_options": {**qpoases, "sparse": True},
         },
     }
+    # Each uncompiled, to compare the designs; the compiled one is its own row.
+    out = {name: {**opts, "jit": False} for name, opts in out.items()}
     if jit:
         out["kept options, JIT -O2"] = {
             "jit": True,
