@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import hashlib
 import os
+import platform
 import shutil
+import sys
 import tempfile
 import warnings
 from collections.abc import Callable
@@ -59,7 +61,8 @@ def jit_options() -> dict[str, object]:
         "jit": True,
         "compiler": "shell",
         "jit_serialize": "embed",
-        # the generated C file and the objects go to the temporary folder, not the cwd
+        # the objects go to the temporary folder (the C source, to the working folder
+        # whatever this says, is removed by compiled())
         "jit_name": _JIT_NAME,
         "jit_options": {"flags": list(FLAGS), "verbose": False, "directory": tmp + os.sep},
     }
@@ -83,9 +86,9 @@ def compiled(plain: ca.Function, build: Callable[[], ca.Function]) -> ca.Functio
     """
     if not enabled():
         return None
-    key = hashlib.sha256(
-        "\n".join([ca.__version__, " ".join(FLAGS), plain.serialize()]).encode()
-    ).hexdigest()[:32]
+    # A shared home folder may serve machines of another kind: they get their own entry.
+    where = [ca.__version__, sys.platform, platform.machine(), " ".join(FLAGS)]
+    key = hashlib.sha256("\n".join([*where, plain.serialize()]).encode()).hexdigest()[:32]
     path = cache_dir() / f"sqp-{key}.casadi"
     if path.is_file():
         try:
