@@ -28,6 +28,7 @@ import casadi as ca
 import numpy as np
 
 import snmpc
+from snmpc._controller import close_controller
 from snmpc._experiment import (
     controller_seed,
     initial_state,
@@ -160,9 +161,7 @@ def _update_times(
                 batch_fallbacks += plan.info.get("batch_fallbacks", 0.0)
             x = plant.run(x, np.clip(plan.u[:m], P.u_lb, P.u_ub))[-1]
     finally:
-        close = getattr(ctrl, "close", None)
-        if callable(close):
-            close()
+        close_controller(ctrl)
     n = len(rows)
     out = {
         part: round(1e3 * float(np.median([r[part] for r in rows])), 3)

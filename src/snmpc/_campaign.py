@@ -44,7 +44,7 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
-from ._controller import Controller
+from ._controller import Controller, close_controller
 from ._experiment import (
     CONTROLLERS,
     Settings,
@@ -129,37 +129,33 @@ _BUILT = threading.local()
 _BUILT_MAX = 4
 
 
+def _thread_cache() -> OrderedDict[tuple[str, Settings], Controller]:
+    if not hasattr(_BUILT, "cache"):
+        _BUILT.cache = OrderedDict()
+    return _BUILT.cache
+
+
 def _built_controller(settings: Settings, name: str) -> Controller:
     """This thread's controller ``name`` for ``settings``, built on first use.
 
     The few most recently used are kept (a campaign has one entry per controller).
     """
-    cache: OrderedDict[tuple[str, Settings], Controller] | None = getattr(_BUILT, "cache", None)
-    if cache is None:
-        cache = _BUILT.cache = OrderedDict()
+    cache = _thread_cache()
     key = (name, settings)
     ctrl = cache.pop(key, None)
     if ctrl is None:
         ctrl = make_controller(name, make_problem(settings), settings)
         while len(cache) >= _BUILT_MAX:
-            _close(cache.popitem(last=False)[1])
+            close_controller(cache.popitem(last=False)[1])
     cache[key] = ctrl
     return ctrl
 
 
 def _forget_controller(settings: Settings, name: str) -> None:
     """Drop a controller whose run raised: the next run builds a new one."""
-    cache = getattr(_BUILT, "cache", None)
-    if cache is not None:
-        ctrl = cache.pop((name, settings), None)
-        if ctrl is not None:
-            _close(ctrl)
-
-
-def _close(ctrl: Controller) -> None:
-    close = getattr(ctrl, "close", None)
-    if callable(close):
-        close()
+    ctrl = _thread_cache().pop((name, settings), None)
+    if ctrl is not None:
+        close_controller(ctrl)
 
 
 def _run_task(task: _Task) -> dict[str, Any]:

@@ -101,6 +101,13 @@ class Controller(Protocol):  # numpydoc ignore=PR01
         ...
 
 
+def close_controller(ctrl: object) -> None:
+    """Stop what a controller runs besides itself (its batch workers), if it has any."""
+    close = getattr(ctrl, "close", None)
+    if callable(close):
+        close()
+
+
 class _Fallback:
     """Keeps the last good plan and returns it shifted when a solve fails."""
 

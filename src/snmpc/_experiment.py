@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from ._controller import Controller, NominalMPC
+from ._controller import Controller, NominalMPC, close_controller
 from ._plant import Plant
 from ._problem import Problem
 from ._sampling import GaussianSampler
@@ -349,9 +349,8 @@ def run_closed_loop(
             seed=seed,
         )
     finally:
-        close = getattr(ctrl, "close", None)
-        if callable(close) and isinstance(controller, str):
-            close()
+        if isinstance(controller, str):  # built here: stopped here
+            close_controller(ctrl)
     run.attrs["settings_json"] = __import__("json").dumps(settings.to_dict())
     return run
 
