@@ -6,9 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from snmpc import DeterministicNMPC, Problem
+from snmpc import Problem
 from snmpc.examples.cancer import cancer_problem
 from snmpc.examples.tanks import tanks_problem
+from snmpc.nmpc import DeterministicNMPC
 
 DATA = Path(__file__).parent / "data"
 

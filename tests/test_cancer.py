@@ -64,7 +64,7 @@ def test_problem_settings_are_the_papers(cancer):
     x = np.array([0.3, 0.07, 0.1, 0.2])
     assert float(cancer.constraints(x, [0, 0], cancer.w_nominal)) == pytest.approx(0.05 - 0.07)
     # cost: stage x1 + rho_u (u1 + u2), terminal rho_f x1 (rho_f = 1000, rho_u = 1)
-    assert float(cancer.stage(x, [2.0, 0.5], cancer.w_nominal)) == pytest.approx(0.3 + 2.5)
+    assert float(cancer.stage(x, [2.0, 0.5], cancer.w_nominal, [0, 0])) == pytest.approx(0.3 + 2.5)
     assert float(cancer.terminal(x, cancer.w_nominal)) == pytest.approx(300.0)
 
 

@@ -6,9 +6,10 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from snmpc import DeterministicNMPC, Plant, Problem
+from snmpc import Plant, Problem
 from snmpc.examples import cancer as cancer_mod
 from snmpc.examples import tanks as tanks_mod
+from snmpc.nmpc import DeterministicNMPC
 
 SQP_OPTIONS = {
     "qpsol": "qrqp",
@@ -20,14 +21,16 @@ SQP_OPTIONS = {
 }
 
 
-def rollout(problem: Problem, x0, U, w):
+def rollout(problem: Problem, x0, U, w, u_prev=None):
     """Independent single-shooting prediction: states (N+1, nx), J and constraints (N, nc)."""
     X = [np.asarray(x0, float)]
     J = 0.0
     C = []
+    up = problem.default_previous_input() if u_prev is None else np.asarray(u_prev, float)
     for u in U:
         X.append(np.asarray(problem.step(X[-1], u, w)).reshape(-1))
-        J += float(problem.stage(X[-1], u, w))
+        J += float(problem.stage(X[-1], u, w, up))
+        up = u
         C.append(np.asarray(problem.constraints(X[-1], u, w)).reshape(-1))
     J += float(problem.terminal(X[-1], w))
     return np.array(X), J, np.array(C)
@@ -252,3 +255,53 @@ def test_bad_arguments(tanks, tanks_nmpc):
         tanks_nmpc.solve([np.nan, 0.0])
     with pytest.raises(ValueError, match=r"w.*length 3"):
         tanks_nmpc.solve(tanks_mod.X0, [0.02, 0.02])
+
+
+def _heater(**kw):
+    """A room heated by a radiator (the README's model), with a move penalty."""
+    return Problem(
+        states=["T"],
+        inputs=["u"],
+        parameters={"a": 0.3, "b": 4.0},
+        dynamics=lambda x, u, w: -w[0] * (x - 10.0) + w[1] * u,
+        stage_cost=lambda x, u, w: (x[0] - 21.0) ** 2 + 0.1 * u[0],
+        tau=0.25,
+        horizon=8,
+        u_lb=[0.0],
+        u_ub=[1.0],
+        **kw,
+    )
+
+
+def test_move_penalty_starts_from_the_previous_input_and_is_in_the_cost():
+    plain, moved = _heater(), _heater(move_penalty=200.0)
+    assert not plain.uses_previous_input and moved.uses_previous_input
+    x = [20.5]
+    free = DeterministicNMPC(plain).solve(x)
+    low = DeterministicNMPC(moved).solve(x, u_prev=[0.0])
+    high = DeterministicNMPC(moved).solve(x, u_prev=[1.0])
+    assert low.success and high.success and free.success
+    # without it the heater goes full on whatever ran before; with it the first input
+    # stays near the last applied one, and the plan ramps up from there
+    assert free.u[0, 0] == pytest.approx(1.0, abs=1e-6)
+    assert low.u[0, 0] < 0.3 and high.u[0, 0] > 0.95
+    assert np.all(np.diff(low.u[:4, 0]) > 0)
+    # ... and J* is the cost of the plan with the move terms, from u_prev
+    for sol, up in ((low, [0.0]), (high, [1.0])):
+        assert sol.cost == pytest.approx(rollout(moved, x, sol.u, moved.w_nominal, up)[1], rel=1e-9)
+    _, j_free, _ = rollout(plain, x, high.u, plain.w_nominal)
+    moves = np.diff(np.concatenate([[1.0], high.u[:, 0]]))
+    assert high.cost == pytest.approx(j_free + 200.0 * np.sum(moves**2), rel=1e-9)
+
+
+def test_stage_cost_of_four_arguments_sees_the_previous_input():
+    def stage(x, u, w, u_prev):
+        return (x[0] - 21.0) ** 2 + 5.0 * ca.fabs(u[0] - u_prev[0])
+
+    p = Problem(
+        states=["T"], inputs=["u"], parameters={"a": 0.3, "b": 4.0},
+        dynamics=lambda x, u, w: -w[0] * (x - 10.0) + w[1] * u,
+        stage_cost=stage, tau=0.25, horizon=4, u_lb=[0.0], u_ub=[1.0],
+    )  # fmt: skip
+    assert p.uses_previous_input
+    assert float(p.stage([21.0], [0.7], p.w_nominal, [0.2])) == pytest.approx(2.5)

@@ -196,6 +196,85 @@ def test_dynamics_not_an_expression():
         Problem(**_kwargs(dynamics=lambda x, u, w: "x dot"))
 
 
+@pytest.mark.parametrize(
+    ("key", "value", "shown"),
+    [
+        ("stage_cost", 1.0, "stage_cost must be a callable, got float 1.0"),
+        ("dynamics", None, "dynamics must be a callable, got NoneType"),
+        ("path_constraints", "x <= 1", "path_constraints must be a callable, got str"),
+        ("terminal_cost", 3, "terminal_cost must be a callable, got int 3"),
+    ],
+)
+def test_a_model_function_that_is_not_callable_is_named(key, value, shown):
+    with pytest.raises(TypeError, match=re.escape(shown)):
+        Problem(**_kwargs(**{key: value}))
+
+
+@pytest.mark.parametrize(
+    ("key", "fn"),
+    [
+        ("path_constraints", lambda x, u, w: 0.5),
+        ("path_constraints", lambda x, u, w: np.array([0.1, -0.2])),
+        ("stage_cost", lambda x, u, w: 1.0),
+        ("terminal_cost", lambda x, w: np.float64(2.0)),
+        ("dynamics", lambda x, u, w: np.zeros(2)),
+    ],
+)
+def test_numbers_instead_of_casadi_expressions_are_refused(key, fn):
+    # a float or a numpy array of numbers means the model was not written with the
+    # CasADi symbols it was given: it would be a constant, not a function of x, u, w
+    with pytest.raises(TypeError, match=rf"{key} must return a CasADi expression.*got"):
+        Problem(**_kwargs(**{key: fn}))
+
+
+def test_math_functions_on_symbols_are_refused_with_the_fix():
+    # math.exp of a CasADi symbol returns nan instead of raising; the NaN would only
+    # surface inside the plant's integrator
+    def dynamics(x, u, w):
+        return ca.vertcat(x[1], math.exp(x[0]) - w[1] * x[1] + u[0])
+
+    with pytest.raises(ValueError, match=r"dynamics holds the constant nan.*ca\.exp"):
+        Problem(**_kwargs(dynamics=dynamics))
+    # the same model written with casadi functions is accepted
+    ok = Problem(**_kwargs(dynamics=lambda x, u, w: ca.vertcat(x[1], ca.exp(x[0]) + u[0])))
+    assert ok.nx == 2
+
+
+def test_lists_of_expressions_and_numbers_are_stacked():
+    p = Problem(**_kwargs(path_constraints=lambda x, u, w: [x[1] - 1.0, -x[1] - 1.0, 0.0],
+                          constraint_names=None))  # fmt: skip
+    assert p.nc == 3
+    np.testing.assert_allclose(
+        np.asarray(p.constraints([0.0, 0.5], [0.0], p.w_nominal)).ravel(), [-0.5, -1.5, 0.0]
+    )
+
+
+@pytest.mark.parametrize(
+    ("value", "exc", "match"),
+    [
+        (-1.0, ValueError, r"move_penalty must be >= 0"),
+        (math.nan, ValueError, r"move_penalty must be finite"),
+        ([1.0, 2.0], ValueError, r"move_penalty must have length 1"),
+        ("big", TypeError, r"move_penalty must be numeric"),
+    ],
+)
+def test_bad_move_penalty(value, exc, match):
+    with pytest.raises(exc, match=match):
+        Problem(**_kwargs(move_penalty=value))
+
+
+def test_fingerprint_tells_models_apart():
+    a, b = Problem(**_kwargs()), Problem(**_kwargs())
+    assert a.fingerprint() == b.fingerprint()
+    assert (
+        a.fingerprint() != Problem(**_kwargs(parameters={"mass": 2.5, "drag": 0.5})).fingerprint()
+    )
+    changed = _kwargs(dynamics=lambda x, u, w: ca.vertcat(x[1], (u[0] - w[1] * x[1]) / w[0] + 1))
+    assert a.fingerprint() != Problem(**changed).fingerprint()
+    assert a.fingerprint() != a.with_horizon(6).fingerprint()
+    assert a.fingerprint() != Problem(**_kwargs(move_penalty=0.1)).fingerprint()
+
+
 def test_constraint_names_count_mismatch():
     with pytest.raises(ValueError, match=r"constraint_names has 2 names.*1 component"):
         Problem(**_kwargs(constraint_names=["vmax", "vmin"]))
@@ -243,11 +322,13 @@ def test_pickle_round_trip(which, tanks, cancer):
         x = rng.uniform(0.05, 1.5, p.nx)
         u = rng.uniform(p.u_lb, p.u_ub)
         w = p.w_nominal * rng.uniform(0.8, 1.2, p.nw)
-        for fn in ("f", "step", "stage", "constraints"):
+        for fn in ("f", "step", "constraints"):
             a = np.asarray(getattr(p, fn)(x, u, w))
             b = np.asarray(getattr(q, fn)(x, u, w))
             np.testing.assert_array_equal(a, b)
+        assert float(q.stage(x, u, w, u)) == float(p.stage(x, u, w, u))
         assert float(q.terminal(x, w)) == float(p.terminal(x, w))
+    assert q.fingerprint() == p.fingerprint()
 
 
 # -- check_state / check_parameters / check_inputs -------------------------------------

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from snmpc import DeterministicNMPC
 from snmpc._clustering import ScenarioSet
 from snmpc._stochastic import StochasticNMPC
 from snmpc.examples.cancer import X0, cancer_problem
+from snmpc.nmpc import DeterministicNMPC
 
 # A state where chemotherapy is limited by the lymphocyte bound: the constraint is active.
 X_ACTIVE = np.array([0.8, 0.09, 0.3, 0.8])

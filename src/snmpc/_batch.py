@@ -34,7 +34,11 @@ def _init_worker(problem: Problem, options: dict[str, Any]) -> None:
 
 
 def _solve_chunk(
-    nmpc: DeterministicNMPC | None, x: np.ndarray, W: np.ndarray, U0: np.ndarray | None
+    nmpc: DeterministicNMPC | None,
+    x: np.ndarray,
+    W: np.ndarray,
+    U0: np.ndarray | None,
+    u_prev: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     nmpc = nmpc if nmpc is not None else _WORKER
     if nmpc is None:  # pragma: no cover - the initializer always runs first
@@ -59,7 +63,7 @@ def _solve_chunk(
             guess = lazy
         else:
             guess = tr.guess_from_inputs(x, w, U0)
-        sol = nmpc.solve(x, w, guess=guess)
+        sol = nmpc.solve(x, w, guess=guess, u_prev=u_prev)
         out["u"][j] = sol.u
         out["cost"][j] = sol.cost
         out["g"][j] = sol.g
@@ -126,7 +130,13 @@ class BatchSolver:
         return self._pool
 
     def solve(
-        self, x: np.ndarray, W: np.ndarray, *, t: float = 0.0, u_guess: np.ndarray | None = None
+        self,
+        x: np.ndarray,
+        W: np.ndarray,
+        *,
+        t: float = 0.0,
+        u_guess: np.ndarray | None = None,
+        u_prev: np.ndarray | None = None,
     ) -> tuple[Batch, dict[str, float]]:
         """Solve one deterministic problem per row of ``W`` at state ``x``.
 
@@ -140,6 +150,8 @@ class BatchSolver:
             Time of the update, stored in the batch.
         u_guess : ndarray, shape (N, nu), optional
             Input sequence every sample is warm-started from.
+        u_prev : ndarray, shape (nu,), optional
+            Input applied last on the plant, seen by a stage cost with a move penalty.
 
         Returns
         -------
@@ -152,20 +164,21 @@ class BatchSolver:
         """
         p = self.problem
         x = p.check_state(x)
+        u_prev = p.check_previous_input(u_prev)
         W = np.asarray(W, dtype=float)
         if W.ndim != 2 or W.shape[1] != p.nw or W.shape[0] < 1:
             raise ValueError(f"W must have shape (n >= 1, {p.nw}), got {W.shape}")
         if self.n_jobs == 1 or W.shape[0] == 1:
-            res = _solve_chunk(self._local, x, W, u_guess)
+            res = _solve_chunk(self._local, x, W, u_guess, u_prev)
         else:
             # The calling process solves the first chunk itself while the workers solve
             # the others: it would only wait otherwise, and one chunk fewer crosses a pipe.
             chunks = np.array_split(np.arange(W.shape[0]), min(self.n_jobs, W.shape[0]))
             futures = [
-                self._executor().submit(_solve_chunk, None, x, W[idx], u_guess)
+                self._executor().submit(_solve_chunk, None, x, W[idx], u_guess, u_prev)
                 for idx in chunks[1:]
             ]
-            parts = [_solve_chunk(self._local, x, W[chunks[0]], u_guess)]
+            parts = [_solve_chunk(self._local, x, W[chunks[0]], u_guess, u_prev)]
             parts += [f.result() for f in futures]
             res = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
         ok = res["success"]

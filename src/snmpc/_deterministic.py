@@ -107,7 +107,9 @@ class DeterministicNMPC:
         """
         self.transcription.forget()
 
-    def solve(self, x: Any, w: Any = None, *, guess: Guess | None = None) -> Solution:
+    def solve(
+        self, x: Any, w: Any = None, *, guess: Guess | None = None, u_prev: Any = None
+    ) -> Solution:
         """Solve at state ``x`` for parameters ``w`` (nominal when ``None``).
 
         Parameters
@@ -119,6 +121,9 @@ class DeterministicNMPC:
         guess : Guess, optional
             Warm start, typically ``previous.guess.shifted(m)``; without it the solver
             starts from mid-range inputs and their predicted states.
+        u_prev : array_like, shape (nu,), optional
+            Input applied last on the plant, seen by a stage cost with a move penalty;
+            :meth:`Problem.default_previous_input` when omitted.
 
         Returns
         -------
@@ -138,7 +143,14 @@ class DeterministicNMPC:
         tr = self.transcription
         if guess is None:
             guess = tr.initial_guess(x, w)
-        r = tr._solve(x, w[None, :], weights=self._weights, margins=self._margins, guess=guess)
+        r = tr._solve(
+            x,
+            w[None, :],
+            weights=self._weights,
+            margins=self._margins,
+            guess=guess,
+            u_prev=p.check_previous_input(u_prev),
+        )
         U, X, slack = r.u, r.x, r.slack
         cost, g = float(r.cost[0]), r.g[0]
         pen = 0.0

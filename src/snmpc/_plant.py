@@ -148,3 +148,39 @@ class Plant:
             return np.zeros((U.shape[0], 0))
         C = p.constraints.map(U.shape[0])(X[1:].T, U.T, np.tile(self.w[:, None], U.shape[0]))
         return np.asarray(C).T.reshape(U.shape[0], p.nc)
+
+    def costs(
+        self, X: np.ndarray, U: np.ndarray, u_init: np.ndarray | None = None
+    ) -> tuple[np.ndarray, float]:
+        """Return the stage costs along a trajectory and the terminal cost of its end.
+
+        As in the controller's problem, ``stage_cost(x(i), u(i-1), w, u(i-2))`` for
+        ``i = 1..n``, at the plant's true parameters, ``u(-1)`` being ``u_init``.
+
+        Parameters
+        ----------
+        X : ndarray, shape (n+1, nx)
+            States, ``X[0]`` being the initial one.
+        U : ndarray, shape (n, nu)
+            Inputs, ``U[i-1]`` held from ``X[i-1]`` to ``X[i]``.
+        u_init : ndarray, shape (nu,), optional
+            Input applied before ``U[0]``; :meth:`Problem.default_previous_input`
+            when omitted.
+
+        Returns
+        -------
+        stage : ndarray, shape (n,)
+            The stage cost of each period.
+        terminal : float
+            ``terminal_cost(x(n), w)``.
+        """
+        p = self.problem
+        n = U.shape[0]
+        u0 = p.check_previous_input(u_init)
+        U_prev = np.vstack([u0[None, :], U[:-1]]) if n else np.zeros((0, p.nu))
+        W = np.tile(self.w[:, None], n)
+        stage = (
+            np.asarray(p.stage.map(n)(X[1:].T, U.T, W, U_prev.T)).reshape(-1) if n else np.zeros(0)
+        )
+        terminal = float(p.terminal(X[-1], self.w))
+        return stage, terminal

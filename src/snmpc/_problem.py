@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -43,7 +44,11 @@ class Problem:
         ``dynamics(x, u, w)`` returns ``dx/dt`` as a CasADi expression of the column
         vectors ``x``, ``u`` and ``w``.
     stage_cost : callable
-        ``stage_cost(x, u, w)`` returns a scalar expression.
+        ``stage_cost(x, u, w)`` returns a scalar expression. A stage cost that takes a
+        fourth argument, ``stage_cost(x, u, w, u_prev)``, also sees the input of the
+        period before (``u_prev`` is ``u(i-2)`` beside ``u(i-1)``; for the first period
+        of a prediction, the input applied last on the plant): input-move penalties
+        of any form.
     terminal_cost : callable, optional
         ``terminal_cost(x, w)`` returns a scalar expression; zero when omitted.
     path_constraints : callable, optional
@@ -51,6 +56,10 @@ class Problem:
         convention ``c <= 0``. Without it the problem is unconstrained but for bounds.
     constraint_names : sequence of str, optional
         One name per component of ``c``; ``c0, c1, ...`` when omitted.
+    move_penalty : float or sequence of float, optional
+        Weights ``r`` of the input-move penalty ``sum_j r_j (u_j - u_prev_j)^2``
+        added to the stage cost (do-mpc's ``rterm``); one weight for every input, or
+        one per input, each finite and >= 0.
     tau : float
         Sampling period (time units of the dynamics).
     horizon : int
@@ -75,16 +84,20 @@ class Problem:
     ------
     TypeError
         If ``parameters`` is not a mapping, a name is not a non-empty string, a value
-        is not numeric, a count is not an integer, or a callable does not return a
-        CasADi expression.
+        is not numeric, a count is not an integer, ``dynamics``, ``stage_cost``,
+        ``terminal_cost`` or ``path_constraints`` is not callable, or one returns
+        something else than a CasADi expression of the symbols (a float or a numpy
+        array of numbers, for instance).
     ValueError
         If ``states`` or ``inputs`` is empty or names repeat; a vector has the wrong
         length; a nominal value, an input bound or a scale is not finite; ``tau``,
         ``horizon``, ``substeps`` or a scale is not positive; a lower bound is above
         its upper bound; a state bound is NaN or an infinite bound on the wrong side;
         an expression has the wrong number of components; ``constraint_names`` does
-        not name every component of ``c``; or ``positive_parameters`` is true while a
-        nominal value is not positive.
+        not name every component of ``c``; ``positive_parameters`` is true while a
+        nominal value is not positive; an expression holds a constant NaN or infinity
+        (``math.exp`` or another non-CasADi function applied to a symbol); or a
+        ``move_penalty`` weight is negative or not finite.
 
     Examples
     --------
@@ -114,6 +127,7 @@ class Problem:
         terminal_cost: Callable[[_Expr, _Expr], _Expr] | None = None,
         path_constraints: Callable[[_Expr, _Expr, _Expr], _Expr] | None = None,
         constraint_names: Sequence[str] | None = None,
+        move_penalty: float | Sequence[float] | None = None,
         x_lb: Sequence[float] | None = None,
         x_ub: Sequence[float] | None = None,
         x_scale: Sequence[float] | None = None,
@@ -152,18 +166,34 @@ class Problem:
         self.x_scale = _as_scale("x_scale", x_scale, nx)
         self.u_scale = _as_scale("u_scale", u_scale, nu)
 
+        for arg, fn, required in (
+            ("dynamics", dynamics, True),
+            ("stage_cost", stage_cost, True),
+            ("terminal_cost", terminal_cost, False),
+            ("path_constraints", path_constraints, False),
+        ):
+            if (fn is not None or required) and not callable(fn):
+                raise TypeError(f"{arg} must be a callable, got {type(fn).__name__} {fn!r}")
         x = ca.SX.sym("x", nx)
         u = ca.SX.sym("u", nu)
         w = ca.SX.sym("w", len(self.parameters))
+        u_prev = ca.SX.sym("u_prev", nu)
         rhs = _expression("dynamics", dynamics(x, u, w), nx)
-        ell = _expression("stage_cost", stage_cost(x, u, w), 1)
-        phi = _expression("terminal_cost", terminal_cost(x, w) if terminal_cost else ca.SX(0), 1)
+        if _takes_previous_input(stage_cost):
+            ell = _expression("stage_cost", stage_cost(x, u, w, u_prev), 1)
+        else:
+            ell = _expression("stage_cost", stage_cost(x, u, w), 1)
+        self.move_penalty = _as_weights("move_penalty", move_penalty, nu)
+        if np.any(self.move_penalty > 0):
+            ell = ell + ca.sum1(ca.DM(self.move_penalty) * (u - u_prev) ** 2)
+        if terminal_cost is None:
+            phi = ca.SX(0)
+        else:
+            phi = _expression("terminal_cost", terminal_cost(x, w), 1)
         if path_constraints is None:
             con = ca.SX(0, 1)
         else:
-            con = ca.vec(ca.SX(path_constraints(x, u, w)))
-            if con.numel() == 0:
-                con = ca.SX(0, 1)
+            con = _expression("path_constraints", path_constraints(x, u, w), None)
         nc = con.numel()
         if constraint_names is None:
             self.constraint_names = tuple(f"c{j}" for j in range(nc))
@@ -174,10 +204,19 @@ class Problem:
                     f"constraint_names has {len(self.constraint_names)} names but "
                     f"path_constraints returns {nc} components"
                 )
+        #: Whether the stage cost depends on the previous input (a move penalty).
+        self.uses_previous_input = bool(ca.depends_on(ell, u_prev))
         self.f = ca.Function("f", [x, u, w], [rhs], ["x", "u", "w"], ["xdot"])
-        self.stage = ca.Function("l", [x, u, w], [ell], ["x", "u", "w"], ["l"])
+        self.stage = ca.Function("l", [x, u, w, u_prev], [ell], ["x", "u", "w", "u_prev"], ["l"])
         self.terminal = ca.Function("lf", [x, w], [phi], ["x", "w"], ["lf"])
         self.constraints = ca.Function("c", [x, u, w], [con], ["x", "u", "w"], ["c"])
+        for arg, fn in (
+            ("dynamics", self.f),
+            ("stage_cost", self.stage),
+            ("terminal_cost", self.terminal),
+            ("path_constraints", self.constraints),
+        ):
+            _check_constants(arg, fn)
         self.step = _rk4(self.f, self.tau, self.substeps)
 
     # -- sizes -------------------------------------------------------------------------
@@ -200,6 +239,67 @@ class Problem:
     def nc(self) -> int:
         """Number of path-constraint components."""
         return len(self.constraint_names)
+
+    def default_previous_input(self) -> np.ndarray:
+        """The input taken as applied before a run when none is given: zero, clipped.
+
+        Only a stage cost that depends on the previous input (a move penalty) sees it.
+
+        Returns
+        -------
+        ndarray, shape (nu,)
+            Zero clipped to the input bounds.
+        """
+        return np.clip(np.zeros(self.nu), self.u_lb, self.u_ub)
+
+    def check_previous_input(self, u_prev: Any) -> np.ndarray:
+        """Return ``u_prev`` as a finite input vector, or the default when ``None``.
+
+        Parameters
+        ----------
+        u_prev : array_like, shape (nu,), or None
+            The input applied on the plant before the update.
+
+        Returns
+        -------
+        ndarray, shape (nu,)
+            A float copy of ``u_prev``, or :meth:`default_previous_input`.
+
+        Raises
+        ------
+        TypeError
+            If ``u_prev`` is not numeric.
+        ValueError
+            If ``u_prev`` does not have ``nu`` finite entries.
+        """
+        if u_prev is None:
+            return self.default_previous_input()
+        return as_finite_vector("u_prev", u_prev, self.nu)
+
+    def fingerprint(self) -> str:
+        """A digest of everything the problem computes with, to tell two problems apart.
+
+        Two problems built from the same model and settings have the same fingerprint;
+        a change of the dynamics, a cost, a constraint, a bound, a scale, ``tau``, the
+        horizon or the nominal parameters changes it.
+
+        Returns
+        -------
+        str
+            A hexadecimal SHA-256 digest.
+        """
+        import hashlib
+
+        h = hashlib.sha256()
+        for fn in (self.f, self.stage, self.terminal, self.constraints):
+            h.update(fn.serialize().encode())
+        for arr in (self.w_nominal, self.u_lb, self.u_ub, self.x_lb, self.x_ub):
+            h.update(np.ascontiguousarray(arr, dtype=float).tobytes())
+        for arr in (self.x_scale, self.u_scale):
+            h.update(np.ascontiguousarray(arr, dtype=float).tobytes())
+        names = (self.states, self.inputs, self.parameters, self.constraint_names)
+        h.update(repr((names, self.tau, self.horizon, self.substeps)).encode())
+        return h.hexdigest()
 
     def with_horizon(self, horizon: int) -> Problem:
         """Return a copy of the problem with another prediction horizon.
@@ -344,16 +444,76 @@ def _rk4(f: ca.Function, tau: float, substeps: int) -> ca.Function:
     return ca.Function("F", [x, u, w], [xk], ["x", "u", "w"], ["xnext"])
 
 
-def _expression(name: str, value: Any, size: int) -> ca.SX:
+def _takes_previous_input(fn: Callable[..., Any]) -> bool:
+    """Whether ``fn`` accepts a fourth positional argument (``u_prev``)."""
     try:
-        expr = ca.vec(ca.SX(value))
+        params = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):  # a builtin without a signature: the 3-argument form
+        return False
+    positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    return len(positional) >= 4 or any(p.kind == p.VAR_POSITIONAL for p in params)
+
+
+def _is_symbolic(value: Any) -> bool:
+    return isinstance(value, ca.SX | ca.MX)
+
+
+def _expression(name: str, value: Any, size: int | None) -> ca.SX:
+    """``value`` as a column SX of ``size`` entries (any size for ``None``), or raise.
+
+    A list or tuple is stacked; at least one entry must be a CasADi expression of the
+    symbols: a float or an array of numbers means the model was evaluated outside
+    CasADi (``math``, numpy on numbers, ...).
+    """
+    parts = list(value) if isinstance(value, list | tuple) else [value]
+    if not any(_is_symbolic(v) for v in parts):
+        raise TypeError(
+            f"{name} must return a CasADi expression of its arguments (use casadi "
+            f"functions such as ca.exp, not math or numpy on numbers), got "
+            f"{type(value).__name__} {_short(value)}"
+        )
+    try:
+        expr = ca.vec(ca.SX(ca.vertcat(*parts)) if len(parts) > 1 else ca.SX(parts[0]))
     except Exception as exc:  # CasADi raises NotImplementedError/RuntimeError variants
         raise TypeError(
             f"{name} must return a CasADi expression, got {type(value).__name__}"
         ) from exc
-    if expr.numel() != size:
+    if expr.numel() == 0 and size is None:
+        return ca.SX(0, 1)
+    if size is not None and expr.numel() != size:
         raise ValueError(f"{name} must return {size} component(s), got {expr.numel()}")
     return expr
+
+
+def _short(value: Any) -> str:
+    text = " ".join(repr(value).split())
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _check_constants(name: str, fn: ca.Function) -> None:
+    """Raise if ``fn`` computes with a constant NaN or infinity.
+
+    ``math.exp(x)`` of a CasADi symbol returns NaN instead of raising, and the NaN then
+    surfaces much later, inside the plant's integrator.
+    """
+    for k in range(fn.n_instructions()):
+        if fn.instruction_id(k) == ca.OP_CONST and not math.isfinite(fn.instruction_constant(k)):
+            raise ValueError(
+                f"{name} holds the constant {fn.instruction_constant(k)}: a function of "
+                "math or numpy was applied to a CasADi symbol; use the casadi one "
+                "(ca.exp, ca.sqrt, ...)"
+            )
+
+
+def _as_weights(name: str, value: Any, n: int) -> np.ndarray:
+    if value is None:
+        return np.zeros(n)
+    if np.ndim(value) == 0:
+        value = [value] * n
+    arr = as_finite_vector(name, value, n)
+    if np.any(arr < 0):
+        raise ValueError(f"{name} must be >= 0, got {arr.tolist()}")
+    return arr
 
 
 def _as_bound(name: str, value: Sequence[float] | None, n: int, default: float) -> np.ndarray:

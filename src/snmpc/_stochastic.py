@@ -159,7 +159,7 @@ class StochasticNMPC:
         return (1.0 - self.eps_g) / self.eps_g * np.sqrt(scenarios.var_g)
 
     def solve(
-        self, x: Any, scenarios: ScenarioSet, *, guess: Guess | None = None
+        self, x: Any, scenarios: ScenarioSet, *, guess: Guess | None = None, u_prev: Any = None
     ) -> ScenarioSolution:
         """Solve at state ``x`` over the representatives ``scenarios``.
 
@@ -171,6 +171,9 @@ class StochasticNMPC:
             Centers, weights and within-cluster variances (the paper's D).
         guess : Guess, optional
             Warm start; mid-range inputs when omitted.
+        u_prev : array_like, shape (nu,), optional
+            Input applied last on the plant, seen by a stage cost with a move penalty;
+            :meth:`Problem.default_previous_input` when omitted.
 
         Returns
         -------
@@ -208,7 +211,9 @@ class StochasticNMPC:
             guess = tr.initial_guess(x, W)
         elif guess.x.shape[0] != tr.n_scenarios:
             guess = tr.guess_from_inputs(x, W, guess.u)
-        r = tr._solve(x, W, weights=weights, margins=M, guess=guess)
+        r = tr._solve(
+            x, W, weights=weights, margins=M, guess=guess, u_prev=p.check_previous_input(u_prev)
+        )
         U, X, slack = r.u, r.x, r.slack
         # The first n rows of the padded W are the scenarios' own parameters.
         costs, gs = r.cost[:n].copy(), r.g[:n].copy()

@@ -81,7 +81,7 @@ _FAST_SQP_OPTIONS: dict[str, Any] = {
 #: the last digits, on what was solved before (see :meth:`ScenarioTranscription.forget`).
 _FAST_QPSOL: dict[str, tuple[str, dict[str, Any]]] = {
     # DAQP's default tolerances (1e-6 primal, 1e-12 zero) are loose for these SQPs: once
-    # the tumor of the cancer example is below 1e-8 the QP gradients are that small, and
+    # a state of the cancer example is below 1e-8 the QP gradients are that small, and
     # the SQP ran to its iteration limit in a quarter of such solves.
     "quadratic": (
         "daqp",
@@ -347,6 +347,7 @@ class ScenarioTranscription:
         W: ca.SX,
         prob: ca.SX,
         margin: ca.SX,
+        u_prev: ca.SX,
         X: list[ca.SX] | None,
     ) -> tuple[ca.SX, list[ca.SX], list[np.ndarray], list[np.ndarray]]:
         """Cost and constraints of the NLP, in the multiple-shooting or the condensed form.
@@ -355,7 +356,9 @@ class ScenarioTranscription:
         states are decision variables and the dynamics defects are constraints; with
         ``X=None`` each state is the predictor's step from the previous one, and
         finite state bounds become constraints. Cost, path constraints, margins and
-        slack are the same expressions in both forms.
+        slack are the same expressions in both forms. ``u_prev`` is the input applied
+        before the first period (physical units), seen by a stage cost with a move
+        penalty only.
         """
         p = self.problem
         N, ns, nx, nc = p.horizon, self.n_scenarios, p.nx, p.nc
@@ -372,6 +375,7 @@ class ScenarioTranscription:
             J = ca.SX(0)
             for k in range(N):
                 uk = U[:, k] * us
+                uk_prev = u_prev if k == 0 else U[:, k - 1] * us
                 if X is None:
                     xn = p.step(xk, uk, w)
                     if x_bounded.size:
@@ -383,7 +387,7 @@ class ScenarioTranscription:
                     g_parts.append((p.step(xk, uk, w) - xn) / xs)
                     lbg.append(np.zeros(nx))
                     ubg.append(np.zeros(nx))
-                J += p.stage(xn, uk, w)
+                J += p.stage(xn, uk, w, uk_prev)
                 if nc:
                     g_parts.append(p.constraints(xn, uk, w) + margin[:, s] - mu_c)
                     lbg.append(np.full(nc, -np.inf))
@@ -408,10 +412,17 @@ class ScenarioTranscription:
         W = ca.SX.sym("W", nw, ns)
         prob = ca.SX.sym("p", ns)
         margin = ca.SX.sym("m", nc, ns)
+        # The previous input is an NLP parameter only where the stage cost sees it, so
+        # that every other problem keeps exactly its NLP (and its compiled solver).
+        u_prev = ca.SX.sym("u_prev", nu) if p.uses_previous_input else ca.SX.zeros(nu)
 
-        cost, g_parts, lbg, ubg = self._objective_and_constraints(U, mu, x0, W, prob, margin, X)
+        cost, g_parts, lbg, ubg = self._objective_and_constraints(
+            U, mu, x0, W, prob, margin, u_prev, X
+        )
         z = ca.vertcat(ca.vec(U), *[ca.vec(Xs) for Xs in X], mu)
         par = ca.vertcat(x0, ca.vec(W), prob, ca.vec(margin))
+        if p.uses_previous_input:
+            par = ca.vertcat(par, u_prev)
         nlp = {"x": z, "p": par, "f": cost, "g": ca.vertcat(*g_parts)}
         self.solver = ca.nlpsol("snmpc_nlp", self._nlp_plugin, nlp, self.solver_options)
         self._lbg = np.concatenate(lbg) if lbg else np.zeros(0)
@@ -428,7 +439,7 @@ class ScenarioTranscription:
         self._nz = z.numel()
         self._bounds = {"lbx": self._lbz, "ubx": self._ubz, "lbg": self._lbg, "ubg": self._ubg}
 
-        self._sym = (U, mu, x0, W, prob, margin, par)
+        self._sym = (U, mu, x0, W, prob, margin, u_prev, par)
         self._condensed_nlp: dict[str, ca.SX] | None = None
         self.fast_solver: ca.Function | None = None
         if self.fast:
@@ -440,6 +451,7 @@ class ScenarioTranscription:
         x0r = ca.SX.sym("x0", nx)
         Ur = ca.SX.sym("U", nu, N)
         wr = ca.SX.sym("w", nw)
+        upr = ca.SX.sym("u_prev", nu)
         xk = x0r
         Jr = ca.SX(0)
         traj = [x0r]
@@ -447,20 +459,24 @@ class ScenarioTranscription:
         for k in range(N):
             xk = p.step(xk, Ur[:, k], wr)
             traj.append(xk)
-            Jr += p.stage(xk, Ur[:, k], wr)
+            Jr += p.stage(xk, Ur[:, k], wr, upr if k == 0 else Ur[:, k - 1])
             cons.append(p.constraints(xk, Ur[:, k], wr))
         Jr += p.terminal(xk, wr)
         C = ca.horzcat(*cons) if nc else ca.SX(0, N)
         self.rollout = ca.Function(
-            "rollout", [x0r, Ur, wr], [ca.horzcat(*traj), Jr, C], ["x0", "U", "w"], ["X", "J", "C"]
+            "rollout",
+            [x0r, Ur, wr, upr],
+            [ca.horzcat(*traj), Jr, C],
+            ["x0", "U", "w", "u_prev"],
+            ["X", "J", "C"],
         )
         # The same rollout at every scenario in one call (the rollout inlined n_s
         # times: the same operations, so the same values as n_s calls of it).
         Wr = ca.SX.sym("W", nw, ns)
-        per = [self.rollout(x0r, Ur, Wr[:, s]) for s in range(ns)]
+        per = [self.rollout(x0r, Ur, Wr[:, s], upr) for s in range(ns)]
         self._rollout_all = ca.Function(
             "rollout_all",
-            [x0r, Ur, Wr],
+            [x0r, Ur, Wr, upr],
             [
                 ca.horzcat(*[r[0] for r in per]),
                 ca.horzcat(*[r[1] for r in per]),
@@ -473,9 +489,9 @@ class ScenarioTranscription:
         """The condensed NLP in ``(U, mu)``, its bounds and vertex objective (built once)."""
         if self._condensed_nlp is None:
             p = self.problem
-            U, mu, x0, W, prob, margin, par = self._sym
+            U, mu, x0, W, prob, margin, u_prev, par = self._sym
             cost, g_c, lbg_c, ubg_c = self._objective_and_constraints(
-                U, mu, x0, W, prob, margin, None
+                U, mu, x0, W, prob, margin, u_prev, None
             )
             g = ca.vertcat(*g_c) if g_c else ca.SX(0, 1)
             nU = p.nu * p.horizon
@@ -569,18 +585,20 @@ class ScenarioTranscription:
         w2 = np.atleast_2d(w)
         if w2.shape[0] == self.n_scenarios:
             return Guess(u=U, x=self._predict(x, U, w2)[0])
-        xs = np.stack([np.asarray(self.rollout(x, U.T, wi)[0]).T for wi in w2])
+        up = self.problem.default_previous_input()  # the states do not depend on it
+        xs = np.stack([np.asarray(self.rollout(x, U.T, wi, up)[0]).T for wi in w2])
         return Guess(u=U, x=xs)
 
     def _predict(
-        self, x: np.ndarray, U: np.ndarray, W: np.ndarray
+        self, x: np.ndarray, U: np.ndarray, W: np.ndarray, u_prev: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """States ``(n_s, N+1, nx)``, ``J (n_s,)`` and ``g (n_s, nc)`` of ``U`` at the rows of W."""
         p = self.problem
         N, ns, nx, nc = p.horizon, self.n_scenarios, p.nx, p.nc
+        up = p.default_previous_input() if u_prev is None else u_prev
         # Column-major nonzeros: U.T (nu, N) is U row by row, W.T (nw, n_s) W row by row;
         # X (nx, (N+1) n_s) comes back time step by time step, C (nc, N n_s) likewise.
-        Xo, Jo, Co = self._rollout_buf(x, U, W)
+        Xo, Jo, Co = self._rollout_buf(x, U, W, up)
         X = Xo.reshape(ns, N + 1, nx).copy()
         J = Jo.copy()
         g = Co.reshape(ns, N, nc).max(axis=1) if nc else np.zeros((ns, 0))
@@ -594,6 +612,7 @@ class ScenarioTranscription:
         weights: np.ndarray,
         margins: np.ndarray,
         guess: Guess,
+        u_prev: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, SolverStats, dict[str, np.ndarray]]:
         """Solve at state ``x`` for scenarios ``w`` of shape ``(n_s, nw)``.
 
@@ -609,6 +628,9 @@ class ScenarioTranscription:
             Constraint tightening of each scenario.
         guess : Guess
             Primal warm start (and the multipliers in ``guess.extra`` for IPOPT).
+        u_prev : ndarray, shape (nu,), optional
+            Input applied before the first period, seen by a move penalty;
+            :meth:`Problem.default_previous_input` when omitted.
 
         Returns
         -------
@@ -625,15 +647,25 @@ class ScenarioTranscription:
             ``lam_x0`` and ``lam_g0``: the multipliers of the multiple-shooting NLP
             (empty when the condensed SQP solved).
         """
-        r = self._solve(x, w, weights=weights, margins=margins, guess=guess, predict=False)
+        r = self._solve(
+            x, w, weights=weights, margins=margins, guess=guess, u_prev=u_prev, predict=False
+        )
         return r.u, r.x, r.slack, r.stats, r.raw
 
     def _parameters(
-        self, x: np.ndarray, W: np.ndarray, weights: np.ndarray, margins: np.ndarray
+        self,
+        x: np.ndarray,
+        W: np.ndarray,
+        weights: np.ndarray,
+        margins: np.ndarray,
+        u_prev: np.ndarray | None = None,
     ) -> np.ndarray:
         # vec() of the (nw, n_s) and (nc, n_s) symbols stacks columns, i.e. scenarios,
         # which is the row-major flattening of the (n_s, nw) and (n_s, nc) arrays.
-        return np.concatenate([x, W.reshape(-1), weights, np.asarray(margins, float).reshape(-1)])
+        parts = [x, W.reshape(-1), weights, np.asarray(margins, float).reshape(-1)]
+        if self.problem.uses_previous_input:
+            parts.append(self.problem.check_previous_input(u_prev))
+        return np.concatenate(parts)
 
     def objective(
         self,
@@ -643,6 +675,7 @@ class ScenarioTranscription:
         weights: np.ndarray,
         margins: np.ndarray,
         u: np.ndarray,
+        u_prev: np.ndarray | None = None,
     ) -> float:
         """The NLP's objective at inputs ``u``, with the slack at its best value for them.
 
@@ -664,6 +697,8 @@ class ScenarioTranscription:
             Constraint tightening of each scenario.
         u : ndarray, shape (N, nu)
             Input sequence.
+        u_prev : ndarray, shape (nu,), optional
+            Input applied before the first period (see :meth:`solve`).
 
         Returns
         -------
@@ -673,7 +708,7 @@ class ScenarioTranscription:
         self._condensed()
         p = self.problem
         W = np.asarray(w, float).reshape(self.n_scenarios, p.nw)
-        par = self._parameters(x, W, weights, margins)
+        par = self._parameters(x, W, weights, margins, u_prev)
         phi, viol, _ = self._objective_buf((np.asarray(u) / p.u_scale).reshape(-1), par)
         return float(phi[0]) if viol[0] <= FAST_MAX_VIOLATION else float("inf")
 
@@ -685,13 +720,15 @@ class ScenarioTranscription:
         weights: np.ndarray,
         margins: np.ndarray,
         guess: Guess,
+        u_prev: np.ndarray | None = None,
         predict: bool = True,
     ) -> _Result:
         """:meth:`solve`, plus ``J(u*, w_i)`` and ``g(u*, w_i)`` when ``predict``."""
         p = self.problem
         N, nu = p.horizon, p.nu
         W = np.asarray(w, float).reshape(self.n_scenarios, p.nw)
-        par = self._parameters(x, W, weights, margins)
+        u_prev = p.check_previous_input(u_prev)
+        par = self._parameters(x, W, weights, margins, u_prev)
         slack0 = (
             guess.slack
             if guess.slack is not None and guess.slack.size == self.n_slack
@@ -705,7 +742,7 @@ class ScenarioTranscription:
                 zf, status, iters = accepted
                 elapsed = time.perf_counter() - t0
                 U = np.clip(zf[: nu * N].reshape(N, nu) * p.u_scale, p.u_lb, p.u_ub)
-                X, J, g = self._predict(x, U, W)
+                X, J, g = self._predict(x, U, W, u_prev)
                 stats = SolverStats(
                     success=True, status=status, iterations=iters, solve_time=elapsed, method="sqp"
                 )
@@ -726,7 +763,7 @@ class ScenarioTranscription:
             success=success, status=status, iterations=iters, solve_time=elapsed, method=method
         )
         if predict:
-            _, J, g = self._predict(x, U, W)
+            _, J, g = self._predict(x, U, W, u_prev)
         else:
             J, g = np.zeros(0), np.zeros((0, p.nc))
         return _Result(U, X, slack, stats, raw, J, g)
@@ -919,7 +956,9 @@ class ScenarioTranscription:
             self._retired.append(self._sqp)
             self._new_sqp_memory()
 
-    def evaluate(self, x: np.ndarray, U: np.ndarray, w: np.ndarray) -> tuple[float, np.ndarray]:
+    def evaluate(
+        self, x: np.ndarray, U: np.ndarray, w: np.ndarray, u_prev: np.ndarray | None = None
+    ) -> tuple[float, np.ndarray]:
         """``J(u, w)`` and ``g(u, w)`` (one entry per constraint component) from state ``x``.
 
         Parameters
@@ -930,6 +969,8 @@ class ScenarioTranscription:
             Input sequence.
         w : ndarray, shape (nw,)
             Parameters.
+        u_prev : ndarray, shape (nu,), optional
+            Input applied before the first period (see :meth:`solve`).
 
         Returns
         -------
@@ -938,7 +979,7 @@ class ScenarioTranscription:
         g : ndarray, shape (nc,)
             Each constraint component's maximum over the horizon.
         """
-        _, J, C = self.rollout(x, U.T, w)
+        _, J, C = self.rollout(x, U.T, w, self.problem.check_previous_input(u_prev))
         C = np.asarray(C)
         g = C.max(axis=1) if C.size else np.zeros(0)
         return float(J), g

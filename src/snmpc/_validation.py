@@ -101,3 +101,22 @@ def check_buffer_size(n_clusters: int, n_samples: int, buffer_batches: int) -> i
             f"n_b = buffer_batches * n_samples = {n_b}"
         )
     return n_b
+
+
+def check_solver(name: object) -> str:
+    """Return ``name`` if it is ``"fast"`` or an NLP solver plugin CasADi can load, or raise."""
+    if not isinstance(name, str):
+        raise TypeError(f"solver must be a string, got {type(name).__name__}")
+    if name == "fast":
+        return name
+    import casadi as ca
+
+    try:
+        available = ca.has_nlpsol(name)
+    except Exception:  # an unknown name can raise instead of returning False
+        available = False
+    if not available:
+        raise ValueError(
+            f"unknown solver {name!r}: give 'fast' or a CasADi nlpsol plugin (e.g. 'ipopt')"
+        )
+    return name
