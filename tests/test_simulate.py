@@ -8,17 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from snmpc import (
-    TIMING_PARTS,
-    VIOLATION_TOL,
-    Controller,
-    NominalMPC,
-    Plan,
-    Plant,
-    Problem,
-    run_summary,
-    simulate,
-)
+from snmpc import Controller, NominalMPC, Plan, Plant, Problem, run_summary, simulate
+from snmpc._controller import TIMING_PARTS
+from snmpc._simulate import VIOLATION_TOL, closed_loop_cost
 from snmpc.examples.tanks import X0
 
 N_STEPS, M = 23, 5  # 23 is not a multiple of 5: the last block is cut short
@@ -32,6 +24,7 @@ class ScriptedController:
     def __init__(self, problem: Problem) -> None:
         self.problem = problem
         self.calls: list[tuple[np.ndarray, float]] = []
+        self.u_prevs: list[np.ndarray] = []
         self.resets: list[object] = []
 
     @staticmethod
@@ -43,8 +36,9 @@ class ScriptedController:
     def reset(self, seed=None) -> None:
         self.resets.append(seed)
 
-    def plan(self, x: np.ndarray, t: float) -> Plan:
+    def plan(self, x: np.ndarray, t: float, *, u_prev=None) -> Plan:
         self.calls.append((np.array(x, copy=True), t))
+        self.u_prevs.append(np.array(u_prev, copy=True))
         return Plan(
             u=self.known_u(self.problem, t),
             success=True,
@@ -68,8 +62,8 @@ class Recording:
         self.plans.clear()
         self.inner.reset(seed)
 
-    def plan(self, x, t) -> Plan:
-        pl = self.inner.plan(x, t)
+    def plan(self, x, t, *, u_prev=None) -> Plan:
+        pl = self.inner.plan(x, t, u_prev=u_prev)
         self.plans.append((np.array(x, copy=True), t, pl))
         return pl
 
@@ -87,8 +81,8 @@ class FailingOn:
         self.calls = 0
         self.solutions = []
 
-    def solve(self, x, w=None, *, guess=None):
-        sol = self.inner.solve(x, w, guess=guess)
+    def solve(self, x, w=None, *, guess=None, u_prev=None):
+        sol = self.inner.solve(x, w, guess=guess, u_prev=u_prev)
         self.calls += 1
         if self.calls in self.fail:
             p = self.inner.problem
@@ -314,3 +308,49 @@ def test_duration_rounds_up_to_whole_periods(tanks):
     assert ds.sizes["step"] == 6 and ds.sizes["update"] == 2
     ds = simulate(ctrl, plant, X0, duration=5 * tanks.tau, apply_steps=M)
     assert ds.sizes["step"] == 5 and ds.sizes["update"] == 1
+
+
+def test_controller_sees_the_last_applied_input(tanks):
+    ctrl = ScriptedController(tanks)
+    ds = simulate(ctrl, Plant(tanks), X0, n_steps=N_STEPS, apply_steps=M, u_prev=[0.05])
+    u = ds["u"].values
+    np.testing.assert_array_equal(ctrl.u_prevs[0], [0.05])
+    for i in range(1, len(ctrl.calls)):
+        np.testing.assert_array_equal(ctrl.u_prevs[i], u[i * M - 1])
+    np.testing.assert_array_equal(ds["u_init"].values, [0.05])
+    with pytest.raises(ValueError, match="u_prev"):
+        simulate(ctrl, Plant(tanks), X0, n_steps=2, u_prev=[9.0])  # outside [0, q_max]
+
+
+def test_default_is_one_input_per_update(tanks):
+    ctrl = ScriptedController(tanks)
+    ds = simulate(ctrl, Plant(tanks), X0, n_steps=4)
+    assert ds.sizes["update"] == 4 and ds.attrs["apply_steps"] == 1
+
+
+def test_closed_loop_cost_is_the_cost_along_the_plant_trajectory(nominal_run, tanks):
+    _, ds = nominal_run
+    w = ds["w_true"].values
+    X, U = ds["x"].values, ds["u"].values
+    up = np.vstack([ds["u_init"].values[None, :], U[:-1]])
+    stage = [float(tanks.stage(X[i + 1], U[i], w, up[i])) for i in range(U.shape[0])]
+    np.testing.assert_allclose(ds["stage_cost"].values, stage, rtol=1e-12)
+    expected = sum(stage) + float(tanks.terminal(X[-1], w))
+    assert closed_loop_cost(ds) == pytest.approx(expected, rel=1e-12)
+    assert run_summary(ds)["closed_loop_cost"] == pytest.approx(expected, rel=1e-12)
+    assert math.isnan(closed_loop_cost(ds.drop_vars(["stage_cost", "terminal_cost"])))
+
+
+def test_run_summary_per_constraint_figures(tanks):
+    ctrl = ScriptedController(tanks)
+    ctrl.known_u = lambda problem, t: np.full((problem.horizon, 1), problem.u_ub[0])
+    ds = simulate(ctrl, Plant(tanks), X0, n_steps=20, apply_steps=M)
+    s = run_summary(ds)
+    c = ds["c"].values[:, 0]
+    steps = int(np.sum(c > VIOLATION_TOL))
+    assert steps > 0
+    assert s["violation_steps_overflow"] == steps
+    assert s["violation_time_overflow"] == pytest.approx(steps * tanks.tau)
+    assert s["violation_max_overflow"] == pytest.approx(c.max())
+    assert s["min_margin_overflow"] == pytest.approx(-c.max())
+    assert s["failed_samples"] == 0 and s["fallbacks"] == 0

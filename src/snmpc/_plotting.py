@@ -1,68 +1,121 @@
-"""Figures of single closed loops (matplotlib, Agg backend)."""
+"""Figures of single closed loops.
+
+The figures are drawn on :class:`matplotlib.figure.Figure` objects of their own, never
+through ``pyplot``: plotting a run neither switches the user's backend nor opens a window.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import xarray as xr
 
-__all__ = ["plot_run"]
+__all__ = ["plot_run", "draw_run"]
 
 
-def plot_run(run: xr.Dataset, path: str | Path, *, title: str | None = None) -> Path:
-    """Plot the states and the applied inputs of one run and save a PNG.
+def _label(labels: Mapping[str, str], units: Mapping[str, str], name: str) -> str:
+    text = labels.get(name, name)
+    unit = units.get(name, "")
+    return f"{text} ({unit})" if unit else text
+
+
+def draw_run(
+    fig: Any,
+    run: xr.Dataset,
+    *,
+    labels: Mapping[str, str] | None = None,
+    units: Mapping[str, str] | None = None,
+    time_unit: str = "",
+) -> None:
+    """Draw the inputs, the states and the constraint values of a run on ``fig``.
+
+    One panel for the inputs (held over each period), one per state, and one for the
+    constraint values ``c`` (``<= 0`` means satisfied) when the problem has any.
+    """
+    labels, units = dict(labels or {}), dict(units or {})
+    states = [str(s) for s in run["state"].values]
+    inputs = [str(s) for s in run["input"].values]
+    constraints = [str(s) for s in run["constraint"].values]
+    t = run["time"].values
+    t_u = np.append(run["step"].values, t[-1])  # the last input holds to the end
+    n_panels = len(states) + (1 if constraints else 0)
+    n_cols = 2 if n_panels > 1 else 1
+    n_rows = 1 + int(np.ceil(n_panels / n_cols))
+    grid = fig.add_gridspec(n_rows, n_cols)
+    xlabel = f"Time ({time_unit})" if time_unit else "Time"
+
+    ax_u = fig.add_subplot(grid[0, :])
+    U = run["u"].values
+    for j, name in enumerate(inputs):
+        ax_u.step(
+            t_u, np.append(U[:, j], U[-1, j]), where="post", label=_label(labels, units, name)
+        )
+    ax_u.set_title("Inputs")
+    ax_u.set_xlabel(xlabel)
+    ax_u.legend(loc="best", fontsize="small")
+    ax_u.grid(True, alpha=0.4)
+
+    X = run["x"].values
+    for i, name in enumerate(states):
+        ax = fig.add_subplot(grid[1 + i // n_cols, i % n_cols])
+        ax.plot(t, X[:, i], color="black")
+        ax.set_title(_label(labels, units, name), fontsize="medium")
+        ax.set_xlabel(xlabel)
+        ax.grid(True, alpha=0.4)
+    if constraints:
+        k = len(states)
+        ax = fig.add_subplot(grid[1 + k // n_cols, k % n_cols])
+        C = run["c"].values
+        for j, name in enumerate(constraints):
+            ax.plot(run["step"].values + float(run.attrs.get("tau", 0.0)), C[:, j], label=name)
+        ax.axhline(0.0, color="tab:red", linestyle="--", linewidth=1.2, label="bound (c = 0)")
+        ax.set_title("Constraints c (satisfied where c <= 0)", fontsize="medium")
+        ax.set_xlabel(xlabel)
+        ax.legend(loc="best", fontsize="small")
+        ax.grid(True, alpha=0.4)
+
+
+def plot_run(
+    run: xr.Dataset,
+    path: str | Path | None = None,
+    *,
+    title: str | None = None,
+    labels: Mapping[str, str] | None = None,
+    units: Mapping[str, str] | None = None,
+    time_unit: str = "",
+) -> Any:
+    """Plot the inputs, the states and the constraint values of one run.
 
     Parameters
     ----------
     run : xarray.Dataset
         A run from :func:`snmpc.simulate`.
-    path : str or Path
-        Output PNG file.
+    path : str or Path, optional
+        PNG file to write; the figure is only returned when omitted.
     title : str, optional
         Figure title; the controller's name by default.
+    labels, units : mapping of str to str, optional
+        Display names and units of states, inputs and constraints, by name.
+    time_unit : str, default ""
+        Unit of the time axis.
 
     Returns
     -------
-    Path
-        The written file.
+    matplotlib.figure.Figure
+        The figure (drawn without ``pyplot``: the user's backend is not touched).
     """
-    import matplotlib
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    states = [str(s) for s in run["state"].values]
-    inputs = [str(s) for s in run["input"].values]
-    n_rows = len(states) + 1
-    fig, axes = plt.subplots(n_rows, 1, figsize=(7, 1.6 * n_rows + 0.6), sharex=True)
-    t = run["time"].values
-    for i, name in enumerate(states):
-        ax = axes[i]
-        ax.plot(t, run["x"].values[:, i], color="C0")
-        ax.set_ylabel(f"x{i + 1}\n{name}", fontsize=8)
-        ax.grid(alpha=0.3)
-    if run.attrs.get("problem") == "cancer":
-        axes[1].axhline(0.05, color="red", ls="--", lw=1, label="x2 min = 0.05")
-        axes[1].legend(fontsize=7, loc="best")
-    ax = axes[-1]
-    steps = run["step"].values
-    U = run["u"].values
-    for j, name in enumerate(inputs):
-        ax.step(
-            np.append(steps, t[-1]),
-            np.append(U[:, j], U[-1, j]),
-            where="post",
-            label=f"u{j + 1} {name}",
-        )
-    ax.set_ylabel("inputs", fontsize=8)
-    ax.set_xlabel("time (days)" if run.attrs.get("problem") == "cancer" else "time")
-    ax.legend(fontsize=7, loc="best")
-    ax.grid(alpha=0.3)
-    fig.suptitle(title or f"closed loop, {run.attrs.get('controller', '')} controller")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    n_panels = run.sizes["state"] + (1 if run.sizes.get("constraint", 0) else 0)
+    height = 2.6 * (1 + int(np.ceil(n_panels / (2 if n_panels > 1 else 1))))
+    fig = Figure(figsize=(9.0, height), layout="constrained")
+    draw_run(fig, run, labels=labels, units=units, time_unit=time_unit)
+    fig.suptitle(title or f"Closed loop, {run.attrs.get('controller', '')} controller")
+    if path is not None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=110)
+    return fig

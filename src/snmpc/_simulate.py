@@ -13,7 +13,7 @@ from ._controller import TIMING_PARTS, Controller, Plan
 from ._plant import Plant
 from ._validation import check_positive_int, check_positive_real
 
-__all__ = ["simulate", "run_summary", "VIOLATION_TOL"]
+__all__ = ["simulate", "run_summary", "closed_loop_cost", "VIOLATION_TOL"]
 
 #: A plant constraint value above this counts as a violation.
 VIOLATION_TOL = 1e-4
@@ -26,8 +26,9 @@ def simulate(
     *,
     duration: float | None = None,
     n_steps: int | None = None,
-    apply_steps: int = 5,
+    apply_steps: int = 1,
     seed: int | np.random.SeedSequence | None = None,
+    u_prev: Any = None,
 ) -> xr.Dataset:
     """Run one closed loop.
 
@@ -47,16 +48,23 @@ def simulate(
         Simulated time; rounded up to whole sampling periods.
     n_steps : int, optional
         Number of sampling periods (instead of ``duration``).
-    apply_steps : int, default 5
-        Inputs applied per update (the paper's ``m``; at most the horizon ``N``).
+    apply_steps : int, default 1
+        Inputs applied per update (the paper's ``m``, 5 in its study; at most the
+        horizon ``N``).
     seed : int or SeedSequence, optional
         Seed for the controller's own random draws, passed to its ``reset``.
+    u_prev : array_like, shape (nu,), optional
+        The input applied before the run, which a move penalty of the first update
+        (and the closed-loop cost) measures the first move from;
+        :meth:`Problem.default_previous_input` when omitted.
 
     Returns
     -------
     xarray.Dataset
         ``x (time, state)``, ``u (step, input)``, ``c (step, constraint)`` — the plant's
-        constraint values — and ``w_true (parameter)``; per update: ``t_update``,
+        constraint values —, ``stage_cost (step)`` and ``terminal_cost`` — the cost
+        along the plant's trajectory, at its true parameters —, ``u_init (input)``
+        (``u_prev``) and ``w_true (parameter)``; per update: ``t_update``,
         ``success``, ``status``, ``iterations``, ``slack_max``, ``<part>_time`` for
         each timing part, in seconds, and ``info_<key>`` for each scalar entry of the
         plans' ``info``.
@@ -87,6 +95,8 @@ def simulate(
     if m > problem.horizon:
         raise ValueError(f"apply_steps={m} exceeds the prediction horizon N={problem.horizon}")
 
+    u_init = problem.check_inputs(problem.check_previous_input(u_prev)[None, :], "u_prev")[0]
+
     controller.reset(seed)
     X = np.empty((n_steps + 1, problem.nx))
     U = np.empty((n_steps, problem.nu))
@@ -95,14 +105,15 @@ def simulate(
     k = 0
     while k < n_steps:
         t = k * problem.tau
-        plan = controller.plan(X[k], t)
+        plan = controller.plan(X[k], t, u_prev=U[k - 1] if k else u_init)
         plans.append((t, plan))
         for j in range(min(m, n_steps - k)):
             U[k] = np.clip(plan.u[j], problem.u_lb, problem.u_ub)
             X[k + 1] = plant.step(X[k], U[k])
             k += 1
     C = plant.constraint_values(X, U)
-    return _to_dataset(controller, plant, X, U, C, plans, m)
+    stage, terminal = plant.costs(X, U, u_init)
+    return _to_dataset(controller, plant, X, U, C, (stage, terminal, u_init), plans, m)
 
 
 def _to_dataset(
@@ -111,15 +122,20 @@ def _to_dataset(
     X: np.ndarray,
     U: np.ndarray,
     C: np.ndarray,
+    costs: tuple[np.ndarray, float, np.ndarray],
     plans: list[tuple[float, Plan]],
     m: int,
 ) -> xr.Dataset:
     p = controller.problem
     n = U.shape[0]
+    stage, terminal, u_init = costs
     data: dict[str, Any] = {
         "x": (("time", "state"), X),
         "u": (("step", "input"), U),
         "c": (("step", "constraint"), C),
+        "stage_cost": (("step",), stage),
+        "terminal_cost": ((), terminal),
+        "u_init": (("input",), u_init),
         "w_true": (("parameter",), plant.w),
         "t_update": (("update",), np.array([t for t, _ in plans])),
         "success": (("update",), np.array([pl.success for _, pl in plans])),
@@ -165,7 +181,7 @@ def _to_dataset(
 
 
 def run_summary(run: xr.Dataset) -> dict[str, float]:
-    """Return the figures of one closed loop: violation, solve/update times (ms), failed solves.
+    """Return the figures of one closed loop: cost, violations, times (ms) and counts.
 
     Parameters
     ----------
@@ -179,12 +195,21 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         :data:`VIOLATION_TOL`, else 0.0), ``max_violation`` (largest positive
         constraint value, 0 if none), ``solve_ms_mean`` and ``solve_ms_std`` (final
         solve), ``update_ms_mean``, ``batch_ms_mean`` and ``clustering_ms_mean`` (per
-        update, in milliseconds), and the counts ``failed_solves`` and ``n_updates``.
+        update, in milliseconds), the counts ``failed_solves`` and ``n_updates``;
+        ``failed_samples`` (batch solves that failed) and ``fallbacks`` (solves the
+        IPOPT fallback of ``solver="fast"`` made), 0 for controllers without them;
+        ``closed_loop_cost``, the stage costs along the plant's trajectory plus the
+        terminal cost of its final state (NaN for a run stored without them); and per
+        constraint ``<name>``: ``violation_steps_<name>`` (sampling periods that end
+        in a violation), ``violation_time_<name>`` (their duration, in the time unit
+        of the problem), ``violation_max_<name>`` (largest value above zero, 0 if
+        none) and ``min_margin_<name>`` (smallest distance to the bound, ``-max c``:
+        negative when violated).
     """
     c = run["c"].values
     max_c = float(c.max()) if c.size else -math.inf
     solve_ms = run["solve_time"].values * 1e3
-    return {
+    out = {
         "violated": float(max_c > VIOLATION_TOL),
         "max_violation": max(0.0, max_c) if c.size else 0.0,
         "solve_ms_mean": float(np.mean(solve_ms)),
@@ -194,4 +219,45 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         "clustering_ms_mean": float(np.mean(run["clustering_time"].values * 1e3)),
         "failed_solves": int(np.sum(~run["success"].values.astype(bool))),
         "n_updates": int(run.sizes["update"]),
+        "failed_samples": _info_sum(run, "info_failed_samples"),
+        "fallbacks": _info_sum(run, "info_batch_fallbacks") + _info_sum(run, "info_fallback"),
+        "closed_loop_cost": closed_loop_cost(run),
     }
+    tau = float(run.attrs.get("tau", np.nan))
+    for j, name in enumerate(str(v) for v in run["constraint"].values):
+        cj = c[:, j]
+        steps = int(np.sum(cj > VIOLATION_TOL))
+        out[f"violation_steps_{name}"] = steps
+        out[f"violation_time_{name}"] = steps * tau
+        out[f"violation_max_{name}"] = max(0.0, float(cj.max())) if cj.size else 0.0
+        out[f"min_margin_{name}"] = -float(cj.max()) if cj.size else math.inf
+    return out
+
+
+def _info_sum(run: xr.Dataset, var: str) -> int:
+    if var not in run:
+        return 0
+    values = np.asarray(run[var].values, dtype=float)
+    return int(np.nansum(values))
+
+
+def closed_loop_cost(run: xr.Dataset) -> float:
+    """The cost of a run along the plant's trajectory: stage costs plus the terminal cost.
+
+    ``sum_i stage_cost(x(i), u(i-1), w_true, u(i-2)) + terminal_cost(x(n), w_true)``
+    over the ``n`` sampling periods of the run, with the problem's own cost functions
+    at the plant's true parameters (the first move measured from ``u_init``).
+
+    Parameters
+    ----------
+    run : xarray.Dataset
+        A run from :func:`simulate`.
+
+    Returns
+    -------
+    float
+        The closed-loop cost; NaN for a run stored without its cost variables.
+    """
+    if "stage_cost" not in run or "terminal_cost" not in run:
+        return math.nan
+    return float(np.sum(run["stage_cost"].values) + float(run["terminal_cost"].values))
