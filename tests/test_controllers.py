@@ -1,25 +1,47 @@
-"""The Figure-1 pipeline: batch solves, buffer, selection, stochastic solve, in closed loop."""
+"""The Figure-1 pipeline: batch solves, buffer, selection, stochastic solve, in closed loop.
+
+The selection is a strategy object: the built-in selectors and one written here pass
+``check_selector``, and a scenario controller runs with the one written here.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from snmpc import GaussianSampler, Plant, simulate
-from snmpc._batch import BatchSolver
-from snmpc._controllers import (
+from snmpc import (
     ClusteredMPC,
     FullScenarioMPC,
+    GaussianSampler,
+    Plant,
     RandomScenarioMPC,
+    ScenarioMPC,
+    UniformSampler,
     UnsupervisedMPC,
+    simulate,
 )
-from snmpc._experiment import Settings, make_controller
+from snmpc.clustering import (
+    AllSamplesSelector,
+    RandomSelector,
+    ScenarioSet,
+    SupervisedSelector,
+    UnsupervisedSelector,
+    check_selector,
+)
+from snmpc.examples import tanks as tanks_mod
 from snmpc.examples.cancer import X0, cancer_problem
+from snmpc.nmpc import BatchSolver
 
 
 @pytest.fixture(scope="module")
 def problem():
     return cancer_problem()
+
+
+@pytest.fixture(scope="module")
+def gauss(problem):
+    """The controllers' belief on the cancer example: the paper's 20 % Gaussian."""
+    return GaussianSampler(problem.w_nominal, sigma=0.2)
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +69,7 @@ def test_batch_keeps_failed_samples_out_and_counts_them(problem, samples):
 
 
 def test_batch_labels_are_each_samples_own_optimum(problem, samples):
-    from snmpc import DeterministicNMPC
+    from snmpc.nmpc import DeterministicNMPC
 
     batch, _ = BatchSolver(problem).solve(X0, samples[:2])
     det = DeterministicNMPC(problem)
@@ -57,8 +79,8 @@ def test_batch_labels_are_each_samples_own_optimum(problem, samples):
         np.testing.assert_allclose(batch.u[j], sol.u, atol=1e-4)
 
 
-def test_clustered_update_runs_every_box_and_times_each(problem):
-    ctrl = ClusteredMPC(problem, n_samples=6, buffer_batches=2, n_clusters=2)
+def test_clustered_update_runs_every_box_and_times_each(problem, gauss):
+    ctrl = ClusteredMPC(problem, sampler=gauss, n_samples=6, buffer_batches=2, n_clusters=2)
     ctrl.reset(7)
     plan = ctrl.plan(X0, 0.0)
     assert plan.success
@@ -74,22 +96,28 @@ def test_clustered_update_runs_every_box_and_times_each(problem):
     assert [b.t for b in ctrl.buffer.batches] == [1.0, 2.0]
 
 
-def test_same_seed_same_closed_loop_whatever_the_workers(problem):
+def test_same_seed_same_closed_loop_whatever_the_workers(problem, gauss):
     kw = dict(n_samples=4, buffer_batches=2, n_clusters=2)
     plant = Plant(problem, problem.w_nominal * 1.05)
-    a = simulate(ClusteredMPC(problem, **kw), plant, X0, n_steps=10, seed=11)
-    b = simulate(ClusteredMPC(problem, **kw), plant, X0, n_steps=10, seed=11)
-    with ClusteredMPC(problem, n_jobs=2, **kw) as ctrl:
-        c = simulate(ctrl, plant, X0, n_steps=10, seed=11)
-    d = simulate(ClusteredMPC(problem, **kw), plant, X0, n_steps=10, seed=12)
+    a = simulate(
+        ClusteredMPC(problem, sampler=gauss, **kw), plant, X0, n_steps=10, apply_steps=5, seed=11
+    )
+    b = simulate(
+        ClusteredMPC(problem, sampler=gauss, **kw), plant, X0, n_steps=10, apply_steps=5, seed=11
+    )
+    with ClusteredMPC(problem, sampler=gauss, n_jobs=2, **kw) as ctrl:
+        c = simulate(ctrl, plant, X0, n_steps=10, apply_steps=5, seed=11)
+    d = simulate(
+        ClusteredMPC(problem, sampler=gauss, **kw), plant, X0, n_steps=10, apply_steps=5, seed=12
+    )
     np.testing.assert_array_equal(a["u"].values, b["u"].values)
     np.testing.assert_array_equal(a["u"].values, c["u"].values)
     np.testing.assert_array_equal(a["x"].values, c["x"].values)
     assert not np.array_equal(a["info_objective"].values, d["info_objective"].values)
 
 
-def test_all_samples_failing_falls_back_on_the_nominal_scenario(problem):
-    ctrl = ClusteredMPC(problem, n_samples=3, buffer_batches=1, n_clusters=1)
+def test_all_samples_failing_falls_back_on_the_nominal_scenario(problem, gauss):
+    ctrl = ClusteredMPC(problem, sampler=gauss, n_samples=3, buffer_batches=1, n_clusters=1)
     ctrl.batch = BatchSolver(problem, solver_options={"ipopt.max_iter": 1})
     ctrl.reset(0)
     plan = ctrl.plan(X0, 0.0)
@@ -98,8 +126,8 @@ def test_all_samples_failing_falls_back_on_the_nominal_scenario(problem):
     assert plan.success  # the stochastic problem itself still converges
 
 
-def test_failed_stochastic_solve_applies_the_shifted_previous_plan(problem):
-    ctrl = ClusteredMPC(problem, n_samples=3, buffer_batches=1, n_clusters=1)
+def test_failed_stochastic_solve_applies_the_shifted_previous_plan(problem, gauss):
+    ctrl = ClusteredMPC(problem, sampler=gauss, n_samples=3, buffer_batches=1, n_clusters=1)
     ctrl.reset(0)
     first = ctrl.plan(X0, 0.0)
     assert first.success
@@ -116,8 +144,9 @@ def test_failed_stochastic_solve_applies_the_shifted_previous_plan(problem):
     ("cls", "n_scen"),
     [(UnsupervisedMPC, 2), (RandomScenarioMPC, 2), (FullScenarioMPC, 8)],
 )
-def test_baselines_select_as_documented(problem, cls, n_scen):
-    ctrl = cls(problem, n_samples=4, buffer_batches=2, n_clusters=2)
+def test_baselines_select_as_documented(problem, gauss, cls, n_scen):
+    kw = {} if cls is FullScenarioMPC else {"n_clusters": 2}
+    ctrl = cls(problem, sampler=gauss, n_samples=4, buffer_batches=2, **kw)
     ctrl.reset(5)
     ctrl.plan(X0, 0.0)
     plan = ctrl.plan(X0, 1.0)
@@ -126,31 +155,120 @@ def test_baselines_select_as_documented(problem, cls, n_scen):
     assert ctrl.stochastic.n_scenarios == n_scen
 
 
-def test_bad_settings_are_refused_before_any_solve(problem):
+def test_bad_settings_are_refused_before_any_solve(problem, gauss):
     with pytest.raises(ValueError, match="n_clusters=9 exceeds the buffer size"):
-        ClusteredMPC(problem, n_clusters=9, n_samples=4, buffer_batches=2)
+        ClusteredMPC(problem, sampler=gauss, n_clusters=9, n_samples=4, buffer_batches=2)
     with pytest.raises(ValueError, match="n_samples"):
-        ClusteredMPC(problem, n_samples=0)
+        ClusteredMPC(problem, sampler=gauss, n_samples=0)
     with pytest.raises(ValueError, match="buffer_batches"):
-        ClusteredMPC(problem, buffer_batches=0)
+        ClusteredMPC(problem, sampler=gauss, buffer_batches=0)
     with pytest.raises(ValueError, match="eps_g"):
-        ClusteredMPC(problem, eps_g=1.0)
+        ClusteredMPC(problem, sampler=gauss, eps_g=1.0)
     with pytest.raises(ValueError, match="sigma"):
         GaussianSampler(problem.w_nominal, sigma=-0.1)
     with pytest.raises(TypeError, match="fit_predict"):
-        ClusteredMPC(problem, clusterer=object())
+        ClusteredMPC(problem, sampler=gauss, clusterer=object())
     with pytest.raises(ValueError, match="sampler draws 2 parameters"):
         ClusteredMPC(problem, sampler=GaussianSampler(np.ones(2)))
-    for bad, match in [
-        ({"eps_j": 0.0}, "eps_j"),
-        ({"eps_g": 1.2}, "eps_g"),
-        ({"n_clusters": 101}, "n_clusters=101"),
-        ({"n_samples": 0}, "n_samples"),
-        ({"buffer_batches": 0}, "buffer_batches"),
-        ({"sigma": -0.2}, "sigma"),
-        ({"apply_steps": 11}, "apply_steps"),
-    ]:
-        with pytest.raises(ValueError, match=match):
-            Settings(**bad)
-    with pytest.raises(ValueError, match="unknown controller 'mpc'"):
-        make_controller("mpc", problem, Settings())
+    with pytest.raises(TypeError, match="sampler"):
+        ClusteredMPC(problem)  # the controllers' belief is never implied
+    with pytest.raises(
+        ValueError,
+        match=r"sampler: <lambda>\(rng, 2\) returned shape \(2, 12\), expected \(2, 13\)",
+    ):
+        ClusteredMPC(problem, sampler=lambda rng, n: np.ones((n, 12)))
+    with pytest.raises(TypeError, match="selector must have"):
+        ScenarioMPC(problem, object(), sampler=gauss)
+
+
+# --------------------------------------------------------------------------- selectors
+
+
+class HeaviestCluster:
+    """A selection rule of a user's own: the heaviest supervised cluster, as one scenario
+    with its variances (a cautious, cheap rule: one prediction per update)."""
+
+    def __init__(self, n_clusters: int = 3) -> None:
+        self.inner = SupervisedSelector(n_clusters)
+
+    def max_scenarios(self, buffer_size: int) -> int:
+        return 1
+
+    def select(self, data, rng) -> ScenarioSet:
+        sc = self.inner.select(data, rng)
+        k = int(np.argmax(sc.weights))
+        return ScenarioSet(
+            w=sc.w[k : k + 1],
+            weights=np.ones(1),
+            var_cost=sc.var_cost[k : k + 1],
+            var_g=sc.var_g[k : k + 1],
+        )
+
+
+@pytest.mark.parametrize(
+    "selector",
+    [SupervisedSelector(3), UnsupervisedSelector(2), RandomSelector(4), AllSamplesSelector(),
+     HeaviestCluster()],
+    ids=lambda s: type(s).__name__,
+)  # fmt: skip
+def test_selectors_pass_the_checks(selector):
+    check_selector(selector)
+
+
+class TooMany(HeaviestCluster):
+    def max_scenarios(self, buffer_size: int) -> int:
+        return 1 if buffer_size > 1 else 0
+
+
+class Draws(HeaviestCluster):
+    def select(self, data, rng):
+        rng.random()  # a draw the controller's later samples would feel ... reproducibly
+        return super().select(data, rng)
+
+
+class Changes(HeaviestCluster):
+    def select(self, data, rng):
+        return super().select(data, np.random.default_rng())  # not from the given rng
+
+
+def test_check_selector_catches_broken_rules():
+    with pytest.raises(TypeError, match="select method"):
+        check_selector(type("NoSelect", (), {"max_scenarios": lambda self, n: 1})())
+    with pytest.raises(ValueError, match=r"max_scenarios\(1\) must be an integer >= 1"):
+        check_selector(TooMany())
+    check_selector(Draws())  # drawing from the given generator is allowed
+
+    class Wrong(HeaviestCluster):
+        def select(self, data, rng):
+            return "scenarios"
+
+    with pytest.raises(TypeError, match="must return a ScenarioSet"):
+        check_selector(Wrong())
+
+    class More(HeaviestCluster):
+        def select(self, data, rng):
+            return SupervisedSelector(2).select(data, rng)
+
+    with pytest.raises(ValueError, match="more than max_scenarios"):
+        check_selector(More())
+
+
+@pytest.mark.parametrize("model", ["cancer", "tanks"])
+def test_a_selector_of_ones_own_runs_in_the_scenario_controller(model, problem, gauss):
+    if model == "cancer":
+        p, x0, sampler, n_steps, m = problem, X0, gauss, 10, 5
+    else:
+        p = tanks_mod.tanks_problem(horizon=8)
+        x0, sampler, n_steps, m = tanks_mod.X0, UniformSampler.relative(p.w_nominal, 0.2), 6, 1
+    ctrl = ScenarioMPC(p, HeaviestCluster(2), sampler=sampler, n_samples=4, buffer_batches=2,
+                       name="heaviest")  # fmt: skip
+    assert ctrl.stochastic.n_scenarios == 1 and ctrl.name == "heaviest"
+    run = simulate(ctrl, Plant(p, p.w_nominal * 1.1), x0, n_steps=n_steps, apply_steps=m, seed=3)
+    assert run.attrs["controller"] == "heaviest"
+    assert bool(run["success"].all())
+    np.testing.assert_array_equal(run["info_n_scenarios"].values, 1.0)
+    # the same rule through ClusteredMPC's own selection differs: it keeps 2 clusters
+    clustered = ClusteredMPC(p, sampler=sampler, n_clusters=2, n_samples=4, buffer_batches=2)
+    other = simulate(clustered, Plant(p, p.w_nominal * 1.1), x0, n_steps=n_steps, apply_steps=m,
+                     seed=3)  # fmt: skip
+    assert other["info_n_scenarios"].values.max() == 2.0

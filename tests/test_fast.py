@@ -11,22 +11,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from snmpc import (
-    DeterministicNMPC,
-    FIFOBuffer,
-    GaussianSampler,
-    NominalMPC,
-    Plant,
-    Settings,
-    StochasticNMPC,
-    SupervisedClustering,
-    simulate,
-)
-from snmpc._batch import BatchSolver
-from snmpc._controllers import ClusteredMPC
-from snmpc._experiment import make_controller, make_problem, preset_settings
+from snmpc import ClusteredMPC, GaussianSampler, NominalMPC, Plant, simulate
 from snmpc.cli import main
+from snmpc.clustering import FIFOBuffer, SupervisedClustering
+from snmpc.examples import cancer, tanks
 from snmpc.examples.cancer import X0, cancer_problem
+from snmpc.nmpc import BatchSolver, DeterministicNMPC, StochasticNMPC
 
 REL = 1e-6
 #: States met in a cancer closed loop: start, chemo on, lymphocytes near their bound.
@@ -42,14 +32,14 @@ def _rel(a: float, b: float) -> float:
 @pytest.fixture(scope="module", params=PRESETS)
 def setting(request):
     """A preset's settings and problem (the literal reading and the paper's)."""
-    s = preset_settings(request.param)
-    return s, make_problem(s)
+    s = cancer.experiment(preset=request.param)
+    return s, s.problem
 
 
 @pytest.fixture(scope="module")
 def det_pair(setting):
     s, p = setting
-    opts = {"rho": s.rho, "penalty": s.nominal_penalty}
+    opts = {"rho": s.rho, "penalty": s.deterministic_penalty}
     return DeterministicNMPC(p, **opts), DeterministicNMPC(p, solver="fast", **opts)
 
 
@@ -98,8 +88,8 @@ def test_deterministic_cold_start_matches_too(det_pair, setting):
 
 
 def _scenarios(p, s, x):
-    W = GaussianSampler(p.w_nominal, sigma=s.sigma).sample(np.random.default_rng(5), 25)
-    batch, _ = BatchSolver(p, rho=s.rho, penalty=s.nominal_penalty).solve(x, W)
+    W = s.sampler.sample(np.random.default_rng(5), 25)
+    batch, _ = BatchSolver(p, rho=s.rho, penalty=s.deterministic_penalty).solve(x, W)
     buffer = FIFOBuffer(4)
     buffer.push(batch)
     return SupervisedClustering(3, random_state=0).fit(buffer.data()).scenarios_
@@ -175,14 +165,16 @@ def test_fast_result_respects_the_bounds(det_pair, setting):
         assert np.all(sol.g <= sol.slack + 1e-8)
         p.check_inputs(sol.u)
         # The predicted states are the predictor's rollout of the plan.
-        X, _, _ = fast.transcription.rollout(x, sol.u.T, w)
+        X, _, _ = fast.transcription.rollout(x, sol.u.T, w, p.default_previous_input())
         np.testing.assert_allclose(sol.x, np.asarray(X).T, rtol=1e-9, atol=1e-12)
 
 
 def test_nominal_closed_loop_applies_the_same_inputs():
     p = cancer_problem()
     plant = Plant(p, GaussianSampler(p.w_nominal).sample(np.random.default_rng(7), 1)[0])
-    runs = [simulate(NominalMPC(p, solver=s), plant, X0, duration=6.0) for s in SOLVERS]
+    runs = [
+        simulate(NominalMPC(p, solver=s), plant, X0, duration=6.0, apply_steps=5) for s in SOLVERS
+    ]
     np.testing.assert_allclose(runs[1]["u"].values, runs[0]["u"].values, atol=1e-5)
 
 
@@ -191,8 +183,8 @@ def test_clustered_closed_loop_applies_the_same_inputs():
     plant = Plant(p, GaussianSampler(p.w_nominal).sample(np.random.default_rng(1), 1)[0])
     runs = {}
     for solver in SOLVERS:
-        ctrl = ClusteredMPC(p, n_samples=10, solver=solver)
-        runs[solver] = simulate(ctrl, plant, X0, duration=4.0, seed=3)
+        ctrl = ClusteredMPC(p, sampler=GaussianSampler(p.w_nominal), n_samples=10, solver=solver)
+        runs[solver] = simulate(ctrl, plant, X0, duration=4.0, apply_steps=5, seed=3)
     a, b = runs["ipopt"], runs["fast"]
     assert a.sizes["update"] == 4
     np.testing.assert_allclose(b["u"].values, a["u"].values, atol=1e-5)
@@ -202,28 +194,25 @@ def test_clustered_closed_loop_applies_the_same_inputs():
     assert np.all(b["info_batch_fallbacks"].values <= 10)
 
 
-def test_settings_and_factory_take_the_solver():
-    s = Settings(solver="fast", days=1.0)
-    assert (
-        s.to_dict()["solver"] == "fast" and Settings(solver="ipopt").to_dict()["solver"] == "ipopt"
-    )
-    assert Settings(**Settings().to_dict()) == Settings()
-    p = make_problem(s)
-    assert make_controller("nominal", p, s).nmpc.transcription.fast
-    ctrl = make_controller("clustered", p, s)
+@pytest.mark.parametrize("study", [cancer.experiment, tanks.experiment], ids=["cancer", "tanks"])
+def test_experiments_take_the_solver(study):
+    e = study().replace(solver="fast", n_samples=4, buffer_batches=1)
+    assert e.to_dict()["solver"] == "fast"
+    assert e.controller("nominal").nmpc.transcription.fast
+    ctrl = e.controller("clustered")
     assert ctrl.batch._local.transcription.fast and ctrl.stochastic.transcription.fast
-    assert not make_controller("full", p, Settings(solver="ipopt")).stochastic.transcription.fast
-    with pytest.raises(ValueError, match="unknown solver"):
-        Settings(solver="no-such-solver")
-    with pytest.raises(TypeError):
-        Settings(solver=3)
+    assert not e.replace(solver="ipopt").controller("full").stochastic.transcription.fast
+    with pytest.raises(ValueError, match="unknown solver 'no-such-solver'"):
+        e.replace(solver="no-such-solver")
+    with pytest.raises(TypeError, match="solver must be a string"):
+        e.replace(solver=3)
 
 
 def test_cli_has_a_solver_option(tmp_path):
     res = CliRunner().invoke(main, ["simulate", "--help"])
     assert res.exit_code == 0 and "--solver" in res.output and "fast" in res.output
     res = CliRunner().invoke(
-        main, ["simulate", "cancer", "--solver", "nope", "--days", "1", "--out", str(tmp_path)]
+        main, ["simulate", "cancer", "--solver", "nope", "--duration", "1", "--out", str(tmp_path)]
     )
     assert res.exit_code == 1 and "unknown solver" in res.output
 
@@ -232,8 +221,8 @@ def test_a_better_neighbouring_vertex_restarts_the_sqp():
     # A problem met in a closed loop of the paper's settings: from this shifted plan the
     # SQP alone stops at a bang-bang optimum whose chemotherapy starts one period later
     # than IPOPT's (0.36 % worse); the vertex check moves it to IPOPT's optimum.
-    s = preset_settings("paper")
-    p = make_problem(s)
+    s = cancer.experiment(preset="paper")
+    p = s.problem
     x = np.array(
         [0.1861261887392682, 0.18577190698231277, 1.8812842476366656e-06, 1.040827558797533]
     )
@@ -274,7 +263,7 @@ def test_deterministic_solves_do_not_depend_on_the_solves_before(setting):
     # depended on what its solver had solved before would make n_jobs change results.
     s, p = setting
     problems = _det_problems(p)
-    opts = {"rho": s.rho, "penalty": s.nominal_penalty, "solver": "fast"}
+    opts = {"rho": s.rho, "penalty": s.deterministic_penalty, "solver": "fast"}
     forward = _solve_all(DeterministicNMPC(p, **opts), problems)
     backward = _solve_all(DeterministicNMPC(p, **opts), problems[::-1])[::-1]
     for a, b in zip(forward, backward, strict=True):
@@ -289,7 +278,7 @@ def test_forget_makes_a_hot_starting_qp_solver_start_afresh(setting):
     problems = _det_problems(p)
     opts = {
         "rho": s.rho,
-        "penalty": s.nominal_penalty,
+        "penalty": s.deterministic_penalty,
         "solver": "fast",
         "solver_options": {"sqp": {"qpsol": "qpoases", "qpsol_options": {"printLevel": "none"}}},
     }
@@ -306,8 +295,8 @@ def test_forget_gives_the_stochastic_solves_of_a_new_solver():
     # qpOASES (the linear penalty's QP solver) hot-starts from the previous call: solved
     # after another problem, a problem comes out different in its last digits; after
     # forget() it comes out as from a new solver.
-    s = preset_settings("paper")
-    p = make_problem(s)
+    s = cancer.experiment(preset="paper")
+    p = s.problem
     opts = {"n_scenarios": 3, "rho": s.rho, "penalty": s.stochastic_penalty, "solver": "fast"}
     problems = []
     for x in STATES:
@@ -333,7 +322,7 @@ def test_forget_gives_the_stochastic_solves_of_a_new_solver():
 
 def test_the_clustered_controller_forgets_on_reset():
     p = cancer_problem()
-    ctrl = ClusteredMPC(p, n_samples=5, solver="fast")
+    ctrl = ClusteredMPC(p, sampler=GaussianSampler(p.w_nominal), n_samples=5, solver="fast")
     sto = ctrl.stochastic.transcription
     assert sto.sqp_options["qpsol"] == "qpoases" and sto.remembers
     assert ctrl.batch._local.transcription.sqp_options["qpsol"] == "daqp"

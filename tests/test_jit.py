@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from snmpc import DeterministicNMPC, GaussianSampler, StochasticNMPC, _jit
-from snmpc._experiment import make_problem, preset_settings
+from snmpc import GaussianSampler, _jit
+from snmpc.examples import cancer
 from snmpc.examples.cancer import X0
+from snmpc.nmpc import DeterministicNMPC, StochasticNMPC
 
 STATES = [X0, np.array([0.8, 0.12, 0.6, 1.1]), np.array([0.3, 0.06, 0.2, 1.4])]
 
@@ -29,8 +30,8 @@ def _solves(nmpc, p):
 def test_compiled_solver_gives_the_inputs_of_the_uncompiled_one_bit_for_bit(
     cache, monkeypatch, tmp_path
 ):
-    s = preset_settings("paper")
-    p = make_problem(s)
+    s = cancer.experiment(preset="paper")
+    p = s.problem
     work = tmp_path / "work"
     work.mkdir()
     monkeypatch.chdir(work)
@@ -46,8 +47,8 @@ def test_compiled_solver_gives_the_inputs_of_the_uncompiled_one_bit_for_bit(
 
 
 def test_a_second_build_loads_the_cache_and_a_damaged_entry_is_rebuilt(cache):
-    s = preset_settings("literal")
-    p = make_problem(s)
+    s = cancer.experiment(preset="literal")
+    p = s.problem
     first = DeterministicNMPC(p, rho=s.rho, solver="fast")
     entries = list(cache.glob("sqp-*.casadi"))
     if not _jit.enabled():  # no C compiler here: the uncompiled path, and no cache
@@ -67,7 +68,7 @@ def test_a_second_build_loads_the_cache_and_a_damaged_entry_is_rebuilt(cache):
 def test_only_deterministic_daqp_problems_are_compiled_and_the_switch_is_honoured(
     cache, monkeypatch
 ):
-    p = make_problem(preset_settings("literal"))
+    p = cancer.experiment(preset="literal").problem
     assert DeterministicNMPC(p, solver="fast").transcription._compile
     assert not DeterministicNMPC(p, solver="ipopt").transcription._compile
     assert not StochasticNMPC(p, n_scenarios=3, solver="fast").transcription._compile

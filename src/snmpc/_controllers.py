@@ -1,49 +1,50 @@
-"""The paper's controller (Figure 1) and the scenario baselines it is compared against.
+"""The controllers users meet: the nominal MPC and the scenario controllers of Figure 1.
 
-Every update of a :class:`ClusteredMPC` runs the boxes of Figure 1 in order::
+Every update of a :class:`ScenarioMPC` runs the boxes of Figure 1 in order::
 
-    sampler.sample  ->  BatchSolver.solve  ->  FIFOBuffer.push  ->  select (clustering)
+    sampler.sample  ->  BatchSolver.solve  ->  FIFOBuffer.push  ->  selector.select
         ->  StochasticNMPC.solve  ->  Plan (first inputs to the plant)
 
-The baselines differ only in the selection step: :class:`FullScenarioMPC` keeps every
-buffer sample, :class:`RandomScenarioMPC` draws ``n_cl`` of them, and
-:class:`UnsupervisedMPC` clusters on ``w`` instead of on the labels.
+The selection is a strategy object (see :mod:`snmpc._selection`): :class:`ClusteredMPC`
+is the scenario controller with the paper's supervised clustering, and the baselines
+:class:`UnsupervisedMPC`, :class:`RandomScenarioMPC` and :class:`FullScenarioMPC` are the
+same controller with another selector. A rule of your own needs no subclass:
+``ScenarioMPC(problem, MySelector(), sampler=...)``.
 """
 
 from __future__ import annotations
 
 import contextlib
-import re
-import textwrap
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from ._batch import BatchSolver
-from ._buffer import BufferData, FIFOBuffer
-from ._clustering import (
-    ScenarioSet,
-    SupervisedClustering,
-    UnsupervisedClustering,
-    all_scenarios,
-    random_scenarios,
-)
-from ._controller import Plan, _Fallback
+from ._buffer import FIFOBuffer
+from ._clustering import ScenarioSet
+from ._controller import Plan
+from ._deterministic import DeterministicNMPC, Solution
 from ._problem import Problem
-from ._sampling import GaussianSampler, Sampler
+from ._sampling import Sampler, as_sampler
+from ._selection import (
+    AllSamplesSelector,
+    RandomSelector,
+    Selector,
+    SupervisedSelector,
+    UnsupervisedSelector,
+)
 from ._stochastic import StochasticNMPC
+from ._transcription import Guess
 from ._validation import check_buffer_size, check_positive_int
 
-if TYPE_CHECKING:
-    from ._experiment import Settings
-
 __all__ = [
+    "NominalMPC",
+    "ScenarioMPC",
     "ClusteredMPC",
     "FullScenarioMPC",
     "RandomScenarioMPC",
     "UnsupervisedMPC",
-    "make_stochastic_controller",
 ]
 
 
@@ -70,67 +71,263 @@ def _one_thread() -> contextlib.AbstractContextManager[Any]:
     return _THREADPOOLS.limit(limits=1)
 
 
-class ClusteredMPC:
-    """Stochastic NMPC by supervised clustering (the paper's controller).
+def _check_problem(problem: Any) -> Problem:
+    if not isinstance(problem, Problem):
+        raise TypeError(f"problem must be a snmpc.Problem, got {type(problem).__name__}")
+    return problem
+
+
+class _Fallback:
+    """Keeps the last good plan and returns it shifted when a solve fails."""
+
+    def __init__(self, problem: Problem) -> None:
+        self.problem = problem
+        self.reset()
+
+    def reset(self) -> None:
+        self.u: np.ndarray | None = None
+        self.t: float = 0.0
+        self.guess: Guess | None = None
+
+    def steps_since(self, t: float) -> int:
+        return max(0, int(round((t - self.t) / self.problem.tau)))
+
+    def shifted_guess(self, t: float) -> Guess | None:
+        return None if self.guess is None else self.guess.shifted(self.steps_since(t))
+
+    def settle(self, t: float, success: bool, u: np.ndarray, guess: Guess) -> np.ndarray:
+        """The inputs to apply at ``t``: a converged plan is kept and returned; after a
+        failed solve, the previous plan shifted to ``t`` (the failed iterate, clipped to
+        the bounds, when there is none)."""
+        if success:
+            self.u, self.guess, self.t = u, guess, t
+            return u
+        if self.u is None:
+            return np.clip(u, self.problem.u_lb, self.problem.u_ub)
+        k = min(self.steps_since(t), self.u.shape[0])
+        return np.concatenate([self.u[k:], np.repeat(self.u[-1:], k, axis=0)], axis=0)
+
+
+class NominalMPC:
+    """Deterministic NMPC with the nominal parameters: the paper's baseline.
 
     Parameters
     ----------
     problem : Problem
         The optimal control problem.
-    sampler : Sampler, optional
-        Draws the ``N_n`` new uncertainties of each update; the paper's multiplicative
-        Gaussian with ``sigma = 0.2`` around the nominal values when omitted.
-    n_clusters : int, default 3
-        ``n_cl``, the number of representatives in the stochastic problem.
+    rho : float, default 10
+        Slack penalty weight.
+    penalty : {"quadratic", "linear"}, default "quadratic"
+        ``rho * mu**2`` (the paper's eq. nominalPb) or ``rho * mu``.
+    slack : {"vector", "scalar"}, default "vector"
+        One slack per constraint component or one shared slack.
+    solver : str, default "ipopt"
+        CasADi ``nlpsol`` plugin, or ``"fast"`` (see
+        :class:`~snmpc.nmpc.DeterministicNMPC`).
+    solver_options : dict, optional
+        Its options, passed to :class:`~snmpc.nmpc.DeterministicNMPC`.
+    w : array_like, optional
+        The parameter vector the controller believes in; nominal when omitted.
+
+    Raises
+    ------
+    TypeError
+        If ``problem`` is not a :class:`Problem` or ``w`` is not numeric.
+    ValueError
+        If a setting is refused by :class:`~snmpc.nmpc.DeterministicNMPC`, or ``w``
+        does not have ``nw`` finite entries.
+    """
+
+    name = "nominal"
+
+    def __init__(
+        self,
+        problem: Problem,
+        *,
+        rho: float = 10.0,
+        penalty: str = "quadratic",
+        slack: str = "vector",
+        solver: str = "ipopt",
+        solver_options: dict[str, Any] | None = None,
+        w: Any = None,
+    ) -> None:
+        self.problem = _check_problem(problem)
+        self.w = problem.w_nominal.copy() if w is None else problem.check_parameters(w)
+        self.nmpc = DeterministicNMPC(
+            problem,
+            rho=rho,
+            penalty=penalty,  # type: ignore[arg-type]
+            slack=slack,  # type: ignore[arg-type]
+            solver=solver,
+            solver_options=solver_options,
+        )
+        self.solver = solver
+        self._memory = _Fallback(problem)
+
+    def reset(self, seed: int | np.random.SeedSequence | None = None) -> None:
+        """Forget the warm start and the fallback plan.
+
+        Parameters
+        ----------
+        seed : int, SeedSequence or None, optional
+            Accepted for the :class:`~snmpc.Controller` interface and not used: the
+            nominal MPC draws nothing.
+        """
+        self._memory.reset()
+        self.nmpc.forget()
+
+    def plan(self, x: np.ndarray, t: float, *, u_prev: np.ndarray | None = None) -> Plan:
+        """Solve the nominal problem at ``x``, warm-started from the shifted last plan.
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            State measured on the plant.
+        t : float
+            Time of the update since the start of the run (units of ``problem.tau``).
+        u_prev : ndarray, shape (nu,), optional
+            Input applied last on the plant (seen by a move penalty).
+
+        Returns
+        -------
+        Plan
+            The plan, with the predicted cost ``J*`` as ``info["predicted_cost"]``
+            (and, with ``solver="fast"``, ``info["fallback"]``: 1 when IPOPT solved);
+            the ``batch`` and ``clustering`` timings are zero.
+
+        Raises
+        ------
+        TypeError
+            If ``x`` is not numeric.
+        ValueError
+            If ``x`` does not have ``nx`` finite entries.
+        """
+        t0 = time.perf_counter()
+        sol: Solution = self.nmpc.solve(
+            x, self.w, guess=self._memory.shifted_guess(t), u_prev=u_prev
+        )
+        u = self._memory.settle(t, sol.success, sol.u, sol.guess)
+        elapsed = time.perf_counter() - t0
+        info: dict[str, Any] = {"predicted_cost": sol.cost}
+        if self.solver == "fast":
+            info["fallback"] = float(sol.stats.method == "ipopt-fallback")
+        return Plan(
+            u=u,
+            success=sol.success,
+            status=sol.stats.status,
+            iterations=sol.stats.iterations,
+            slack=sol.slack,
+            timings={
+                "batch": 0.0,
+                "clustering": 0.0,
+                "solve": sol.stats.solve_time,
+                "update": elapsed,
+            },
+            info=info,
+        )
+
+
+_SCENARIO_PARAMETERS = """\
+    sampler : Sampler or callable
+        Draws the ``N_n`` new uncertainties of each update: what the controller
+        believes about ``w`` (a :class:`~snmpc.GaussianSampler`,
+        :class:`~snmpc.UniformSampler`, :class:`~snmpc.DataSampler`, any object with
+        ``nw`` and ``sample(rng, n)``, or a function ``fn(rng, n)``). Required: no
+        distribution suits every model.
     n_samples : int, default 25
         ``N_n``, deterministic problems solved per update.
     buffer_batches : int, default 4
         ``q``; the buffer holds ``n_b = q * N_n`` samples.
     eps_j, eps_g : float, default 0.1
-        Confidence parameters of the cost and constraint variance terms.
+        Confidence parameters of the cost and constraint variance terms, in (0, 1).
     rho : float, default 10
-        Slack penalty weight, in the batch problems (``rho mu^2``) and in the
-        stochastic one (``rho mu``) unless ``batch_rho`` is given.
+        Slack penalty weight, in the batch problems and in the stochastic one unless
+        ``batch_rho`` is given.
     batch_rho : float, optional
         Separate slack weight for the batch problems.
     batch_penalty, stochastic_penalty : {"quadratic", "linear"}
         Penalty forms (paper: quadratic in the batch, linear in the stochastic problem).
     slack : {"vector", "scalar"}, default "vector"
         One slack per constraint component, or one shared.
-    clusterer : object with ``fit_predict``, optional
-        Replaces KMeans inside the supervised clustering.
-    random_state : int, default 0
-        Seed of the default KMeans.
     n_jobs : int, default 1
-        Worker processes for the batch solves.
+        Processes solving the batch (the results do not depend on it).
     solver : str, default "ipopt"
         CasADi ``nlpsol`` plugin for every problem, or ``"fast"``: a condensed SQP
         kept only when it converges with the constraints satisfied, else IPOPT (the
         plan's ``info`` then counts the fallbacks: ``batch_fallbacks`` and
         ``fallback`` for the stochastic solve).
     solver_options : dict, optional
-        Its options, for every problem.
+        Its options, for every problem."""
 
+_SCENARIO_RAISES = """\
     Raises
     ------
     TypeError
-        If ``problem`` is not a :class:`Problem`, ``sampler`` has no ``sample``
-        method, ``clusterer`` has no ``fit_predict`` method, or a count is not an
-        integer.
+        If ``problem`` is not a :class:`~snmpc.Problem`, ``sampler`` is neither a
+        sampler nor a function, the selector lacks a method, ``clusterer`` has no
+        ``fit_predict`` method, or a count is not an integer.
     ValueError
-        If a count is below one, ``n_clusters`` exceeds the buffer size ``n_b``, the
-        sampler draws another number of parameters than the problem has, or
-        ``eps_j`` or ``eps_g`` is outside (0, 1).
-    """
+        If a count is below one, the number of representatives exceeds the buffer
+        size ``n_b``, the sampler draws another number of parameters than the problem
+        has, or ``eps_j`` or ``eps_g`` is outside (0, 1)."""
 
-    name = "clustered"
+
+#: The keyword arguments every scenario controller passes on to :class:`ScenarioMPC`.
+_SHARED = (
+    "sampler",
+    "n_samples",
+    "buffer_batches",
+    "eps_j",
+    "eps_g",
+    "rho",
+    "batch_rho",
+    "batch_penalty",
+    "stochastic_penalty",
+    "slack",
+    "n_jobs",
+    "solver",
+    "solver_options",
+)
+
+
+def _shared(arguments: dict[str, Any]) -> dict[str, Any]:
+    """The shared keyword arguments among a subclass's ``__init__`` arguments."""
+    return {k: arguments[k] for k in _SHARED}
+
+
+def _scenario_doc(summary: str, own: str = "") -> str:
+    """A scenario controller's docstring: its summary, its own parameters, the shared ones."""
+    own = own.rstrip() + "\n" if own.strip() else ""
+    return (
+        f"{summary}\n\n    Parameters\n    ----------\n    problem : Problem\n"
+        f"        The optimal control problem.\n{own}{_SCENARIO_PARAMETERS}\n\n"
+        f"{_SCENARIO_RAISES}\n    "
+    )
+
+
+class ScenarioMPC:
+    __doc__ = _scenario_doc(
+        "Stochastic NMPC over representatives chosen from a buffer of solved samples.\n\n"
+        "    The update of the paper's Figure 1 with any selection rule: ``N_n`` samples\n"
+        "    drawn and their deterministic problems solved, the batch pushed into a\n"
+        "    buffer of the last ``q`` batches, ``selector.select`` choosing the\n"
+        "    representatives, one scenario NMPC solved over them.",
+        """\
+    selector : Selector
+        The selection rule: an object with ``max_scenarios(n_b)`` and
+        ``select(data, rng)`` (see :func:`~snmpc.clustering.check_selector`).
+    name : str, default "scenario"
+        The controller's label in runs and reports.""",
+    )
+
+    name = "scenario"
 
     def __init__(
         self,
         problem: Problem,
+        selector: Selector,
         *,
-        sampler: Sampler | None = None,
-        n_clusters: int = 3,
+        sampler: Sampler | Any,
         n_samples: int = 25,
         buffer_batches: int = 4,
         eps_j: float = 0.1,
@@ -140,35 +337,33 @@ class ClusteredMPC:
         batch_penalty: str = "quadratic",
         stochastic_penalty: str = "linear",
         slack: str = "vector",
-        clusterer: Any = None,
-        random_state: int = 0,
         n_jobs: int = 1,
         solver: str = "ipopt",
         solver_options: dict[str, Any] | None = None,
+        name: str | None = None,
     ) -> None:
-        if not isinstance(problem, Problem):
-            raise TypeError(f"problem must be a snmpc.Problem, got {type(problem).__name__}")
-        self.problem = problem
-        self.n_clusters = check_positive_int("n_clusters", n_clusters)
+        self.problem = _check_problem(problem)
+        if not isinstance(selector, Selector):
+            raise TypeError(
+                "selector must have max_scenarios(n_b) and select(data, rng) methods, "
+                f"got {selector!r}"
+            )
+        self.selector = selector
+        if name is not None:
+            if not isinstance(name, str) or not name:
+                raise TypeError(f"name must be a non-empty string, got {name!r}")
+            self.name = name
         self.n_samples = check_positive_int("n_samples", n_samples)
         self.buffer_batches = check_positive_int("buffer_batches", buffer_batches)
-        n_b = check_buffer_size(self.n_clusters, self.n_samples, self.buffer_batches)
-        self.sampler = sampler if sampler is not None else GaussianSampler(problem.w_nominal)
-        if not isinstance(self.sampler, Sampler):
-            raise TypeError(f"sampler must have a sample(rng, n) method, got {sampler!r}")
-        if self.sampler.nw != problem.nw:
-            raise ValueError(
-                f"sampler draws {self.sampler.nw} parameters, the problem has {problem.nw}"
-            )
-        if clusterer is not None and not callable(getattr(clusterer, "fit_predict", None)):
-            raise TypeError(f"clusterer must have a fit_predict method, got {clusterer!r}")
-        self.clusterer = clusterer
-        self.random_state = random_state
+        n_b = self.n_samples * self.buffer_batches
+        n_scenarios = selector.max_scenarios(n_b)
+        check_positive_int(f"{type(selector).__name__}.max_scenarios({n_b})", n_scenarios)
+        self.sampler = as_sampler(sampler, problem.nw, "sampler")
         self.solver = solver
         common = {"slack": slack, "solver": solver, "solver_options": solver_options}
         self.stochastic = StochasticNMPC(
             problem,
-            n_scenarios=self._n_scenarios(n_b),
+            n_scenarios=n_scenarios,
             eps_j=eps_j,
             eps_g=eps_g,
             rho=rho,
@@ -186,19 +381,6 @@ class ClusteredMPC:
         self._memory = _Fallback(problem)
         self._rng = np.random.default_rng(0)
 
-    # -- the selection step, the only part the baselines change --------------------------
-    def _n_scenarios(self, n_b: int) -> int:
-        return self.n_clusters
-
-    def _select(self, data: BufferData) -> ScenarioSet:
-        return (
-            SupervisedClustering(
-                self.n_clusters, clusterer=self.clusterer, random_state=self.random_state
-            )
-            .fit(data)
-            .scenarios_
-        )
-
     # -- controller interface ------------------------------------------------------------
     def reset(self, seed: int | np.random.SeedSequence | None = None) -> None:
         """Empty the buffer, forget the warm start, and re-seed the controller's generator.
@@ -207,8 +389,8 @@ class ClusteredMPC:
         ----------
         seed : int, SeedSequence or None, optional
             Seed of the generator behind every draw of the controller: the sampler's
-            ``N_n`` uncertainties at each update (and the random selection of
-            :class:`RandomScenarioMPC`); fresh entropy when ``None``.
+            ``N_n`` uncertainties at each update (and the selector's, for a random
+            selection); fresh entropy when ``None``.
         """
         self.buffer.clear()
         self._memory.reset()
@@ -216,7 +398,7 @@ class ClusteredMPC:
         self.batch.forget()
         self.stochastic.forget()
 
-    def plan(self, x: np.ndarray, t: float) -> Plan:
+    def plan(self, x: np.ndarray, t: float, *, u_prev: np.ndarray | None = None) -> Plan:
         """Run one update of Figure 1 at state ``x`` and time ``t``.
 
         Parameters
@@ -228,6 +410,8 @@ class ClusteredMPC:
             Time of the update since the start of the run (units of ``problem.tau``);
             tells how far to shift the previous plan for the warm start and the
             fallback, and stamps the batch pushed into the buffer.
+        u_prev : ndarray, shape (nu,), optional
+            Input applied last on the plant (seen by a move penalty).
 
         Returns
         -------
@@ -246,14 +430,17 @@ class ClusteredMPC:
         t0 = time.perf_counter()
         p = self.problem
         x = p.check_state(x)
+        u_prev = p.check_previous_input(u_prev)
         prev = self._memory.shifted_guess(t)
         W = self.sampler.sample(self._rng, self.n_samples)
-        batch, batch_stats = self.batch.solve(x, W, t=t, u_guess=None if prev is None else prev.u)
+        batch, batch_stats = self.batch.solve(
+            x, W, t=t, u_guess=None if prev is None else prev.u, u_prev=u_prev
+        )
         self.buffer.push(batch)
         t1 = time.perf_counter()
         if len(self.buffer):
             with _one_thread():
-                scenarios = self._select(self.buffer.data())
+                scenarios = self.selector.select(self.buffer.data(), self._rng)
         else:  # every sample failed so far: fall back on the nominal parameters
             scenarios = ScenarioSet(
                 w=p.w_nominal[None, :],
@@ -262,7 +449,7 @@ class ClusteredMPC:
                 var_g=np.zeros((1, p.nc)),
             )
         t2 = time.perf_counter()
-        sol = self.stochastic.solve(x, scenarios, guess=prev)
+        sol = self.stochastic.solve(x, scenarios, guess=prev, u_prev=u_prev)
         u = self._memory.settle(t, sol.success, sol.u, sol.guess)
         t3 = time.perf_counter()
         return Plan(
@@ -300,125 +487,157 @@ class ClusteredMPC:
         """Stop the batch worker processes."""
         self.batch.close()
 
-    def __enter__(self) -> ClusteredMPC:
+    def __enter__(self) -> ScenarioMPC:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
 
 
-def _baseline_doc(summary: str, **changes: str) -> str:
-    """:class:`ClusteredMPC`'s docstring with another summary and some parameters redescribed.
+_CLUSTER_PARAMETERS = """\
+    n_clusters : int, default 3
+        ``n_cl``, the number of representatives (clusters).
+    clusterer : object with ``fit_predict``, optional
+        Replaces KMeans inside the clustering.
+    random_state : int, default 0
+        Seed of the default KMeans."""
 
-    The baselines take the same arguments; only what an argument does differs, so their
-    docstrings are derived rather than copied.
-    """
-    doc = ClusteredMPC.__doc__ or ""
-    head, _, rest = doc.partition("\n\n")
-    params, _, tail = rest.partition("\n\n    Raises\n")
-    entries = re.split(r"\n(?=    \S)", params.split("----------\n", 1)[1])
-    out = []
-    for entry in entries:
-        name = entry.split(" : ")[0].strip()
-        if name in changes:
-            entry = (
-                entry.split("\n")[0]
-                + "\n"
-                + textwrap.fill(
-                    changes.pop(name), width=88, initial_indent=" " * 8, subsequent_indent=" " * 8
-                )
-            )
-        out.append(entry)
-    if changes:
-        raise ValueError(f"no such parameter in ClusteredMPC's docstring: {sorted(changes)}")
-    return (
-        f"{summary}\n\n    Parameters\n    ----------\n" + "\n".join(out) + "\n\n"
-        "    Raises\n    ------\n    TypeError, ValueError\n"
-        "        Where :class:`ClusteredMPC` raises them.\n    "
+
+class ClusteredMPC(ScenarioMPC):
+    __doc__ = _scenario_doc(
+        "Stochastic NMPC by supervised clustering: the paper's controller.\n\n"
+        "    A :class:`ScenarioMPC` whose selector is\n"
+        "    :class:`~snmpc.clustering.SupervisedSelector`: the buffer is clustered on the\n"
+        "    labels ``(u*, J*, g*)`` and each cluster gives one representative (its\n"
+        "    center in ``w``-space, its weight, the variances of ``J*`` and ``g*``).",
+        _CLUSTER_PARAMETERS,
     )
 
+    name = "clustered"
+    _selector = SupervisedSelector
 
-_NO_CLUSTERING = {
-    "eps_j, eps_g": "Confidence parameters of the variance terms; without effect here, since "
-    "the scenarios carry zero variances.",
-    "clusterer": "Not used (only checked): no clustering takes place.",
-}
-
-
-class UnsupervisedMPC(ClusteredMPC):
-    __doc__ = _baseline_doc(
-        "Baseline: KMeans on the samples ``w`` themselves instead of on ``(u*, J*, g*)``.",
-        n_clusters="``n_cl``, the number of clusters of the samples ``w``.",
-        clusterer="Replaces KMeans inside the unsupervised clustering.",
-    )
-
-    name = "unsupervised"
-
-    def _select(self, data: BufferData) -> ScenarioSet:
-        return (
-            UnsupervisedClustering(
-                self.n_clusters, clusterer=self.clusterer, random_state=self.random_state
-            )
-            .fit(data)
-            .scenarios_
+    def __init__(
+        self,
+        problem: Problem,
+        *,
+        sampler: Sampler | Any,
+        n_clusters: int = 3,
+        clusterer: Any = None,
+        random_state: int = 0,
+        n_samples: int = 25,
+        buffer_batches: int = 4,
+        eps_j: float = 0.1,
+        eps_g: float = 0.1,
+        rho: float = 10.0,
+        batch_rho: float | None = None,
+        batch_penalty: str = "quadratic",
+        stochastic_penalty: str = "linear",
+        slack: str = "vector",
+        n_jobs: int = 1,
+        solver: str = "ipopt",
+        solver_options: dict[str, Any] | None = None,
+    ) -> None:
+        self.n_clusters = check_positive_int("n_clusters", n_clusters)
+        check_buffer_size(
+            self.n_clusters,
+            check_positive_int("n_samples", n_samples),
+            check_positive_int("buffer_batches", buffer_batches),
+        )
+        super().__init__(
+            problem,
+            self._selector(self.n_clusters, clusterer=clusterer, random_state=random_state),
+            **_shared(locals()),
         )
 
 
-class RandomScenarioMPC(ClusteredMPC):
-    __doc__ = _baseline_doc(
-        "Baseline: ``n_cl`` buffer samples drawn at random, equal weights, no variance terms.",
-        n_clusters="``n_cl``, the number of buffer samples drawn at each update (every sample "
-        "while the buffer holds fewer).",
-        **_NO_CLUSTERING,
-        random_state="Not used; the draw comes from the generator seeded by :meth:`reset`.",
+class UnsupervisedMPC(ClusteredMPC):
+    __doc__ = _scenario_doc(
+        "Baseline: KMeans on the samples ``w`` themselves instead of on ``(u*, J*, g*)``.\n\n"
+        "    A :class:`ScenarioMPC` with :class:`~snmpc.clustering.UnsupervisedSelector`.",
+        _CLUSTER_PARAMETERS.replace(
+            "the number of representatives (clusters)", "the number of clusters of ``w``"
+        ),
+    )
+
+    name = "unsupervised"
+    _selector = UnsupervisedSelector
+
+
+class RandomScenarioMPC(ScenarioMPC):
+    __doc__ = _scenario_doc(
+        "Baseline: ``n_cl`` buffer samples drawn at random, equal weights, no variance terms.\n\n"
+        "    A :class:`ScenarioMPC` with :class:`~snmpc.clustering.RandomSelector`; the\n"
+        "    draw comes from the generator seeded by :meth:`reset`.",
+        """\
+    n_clusters : int, default 3
+        ``n_cl``, the number of buffer samples drawn at each update (every sample
+        while the buffer holds fewer); at most ``n_b``.""",
     )
 
     name = "random"
 
-    def _select(self, data: BufferData) -> ScenarioSet:
-        return random_scenarios(data, self.n_clusters, self._rng)
+    def __init__(
+        self,
+        problem: Problem,
+        *,
+        sampler: Sampler | Any,
+        n_clusters: int = 3,
+        n_samples: int = 25,
+        buffer_batches: int = 4,
+        eps_j: float = 0.1,
+        eps_g: float = 0.1,
+        rho: float = 10.0,
+        batch_rho: float | None = None,
+        batch_penalty: str = "quadratic",
+        stochastic_penalty: str = "linear",
+        slack: str = "vector",
+        n_jobs: int = 1,
+        solver: str = "ipopt",
+        solver_options: dict[str, Any] | None = None,
+    ) -> None:
+        self.n_clusters = check_positive_int("n_clusters", n_clusters)
+        check_buffer_size(
+            self.n_clusters,
+            check_positive_int("n_samples", n_samples),
+            check_positive_int("buffer_batches", buffer_batches),
+        )
+        super().__init__(
+            problem,
+            RandomSelector(self.n_clusters),
+            **_shared(locals()),
+        )
 
 
-class FullScenarioMPC(ClusteredMPC):
-    __doc__ = _baseline_doc(
+class FullScenarioMPC(ScenarioMPC):
+    __doc__ = _scenario_doc(
         "Baseline: every buffer sample is a scenario with weight ``1/n_b`` (no clustering).\n\n"
-        "    The costly method the paper avoids: the stochastic NLP has ``n_b`` predictions.",
-        n_clusters="Not used for the selection; still checked not to exceed ``n_b``.",
-        **_NO_CLUSTERING,
-        random_state="Not used.",
+        "    The costly method the paper avoids: the stochastic NLP has ``n_b``\n"
+        "    predictions. A :class:`ScenarioMPC` with\n"
+        "    :class:`~snmpc.clustering.AllSamplesSelector`."
     )
 
     name = "full"
 
-    def _n_scenarios(self, n_b: int) -> int:
-        return n_b
-
-    def _select(self, data: BufferData) -> ScenarioSet:
-        return all_scenarios(data)
-
-
-_CLASSES: dict[str, type[ClusteredMPC]] = {
-    cls.name: cls for cls in (ClusteredMPC, UnsupervisedMPC, RandomScenarioMPC, FullScenarioMPC)
-}
-
-
-def make_stochastic_controller(
-    name: str, problem: Problem, settings: Settings, *, n_jobs: int = 1
-) -> ClusteredMPC:
-    """Build one of the scenario controllers from experiment settings."""
-    cls = _CLASSES[name]
-    return cls(
-        problem,
-        sampler=GaussianSampler(problem.w_nominal, sigma=settings.sigma),
-        n_clusters=settings.n_clusters,
-        n_samples=settings.n_samples,
-        buffer_batches=settings.buffer_batches,
-        eps_j=settings.eps_j,
-        eps_g=settings.eps_g,
-        rho=settings.rho,
-        batch_penalty=settings.nominal_penalty,
-        stochastic_penalty=settings.stochastic_penalty,
-        slack=settings.slack,
-        n_jobs=n_jobs,
-        solver=settings.solver,
-    )
+    def __init__(
+        self,
+        problem: Problem,
+        *,
+        sampler: Sampler | Any,
+        n_samples: int = 25,
+        buffer_batches: int = 4,
+        eps_j: float = 0.1,
+        eps_g: float = 0.1,
+        rho: float = 10.0,
+        batch_rho: float | None = None,
+        batch_penalty: str = "quadratic",
+        stochastic_penalty: str = "linear",
+        slack: str = "vector",
+        n_jobs: int = 1,
+        solver: str = "ipopt",
+        solver_options: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__(
+            problem,
+            AllSamplesSelector(),
+            **_shared(locals()),
+        )

@@ -13,13 +13,21 @@ reading matches "as high as 45-80 %", so ``sigma`` here is the *standard deviati
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from collections.abc import Callable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from ._validation import as_finite_vector, check_nonnegative_real, check_positive_int
 
-__all__ = ["Sampler", "GaussianSampler", "UniformSampler", "DataSampler"]
+__all__ = [
+    "Sampler",
+    "GaussianSampler",
+    "UniformSampler",
+    "DataSampler",
+    "FunctionSampler",
+    "as_sampler",
+]
 
 
 # The (*args, **kwargs) signature numpydoc reads here is typing.Protocol's placeholder
@@ -134,7 +142,10 @@ class GaussianSampler:
         return factor * self.nominal
 
     def __repr__(self) -> str:
-        return f"GaussianSampler(nw={self.nw}, sigma={self.sigma})"
+        return (
+            f"GaussianSampler(nominal={self.nominal.tolist()}, sigma={self.sigma}, "
+            f"positive={self.positive}, floor={self.floor})"
+        )
 
 
 class UniformSampler:
@@ -221,11 +232,11 @@ class UniformSampler:
         return rng.uniform(self.lower, self.upper, size=(n, self.nw))
 
     def __repr__(self) -> str:
-        return f"UniformSampler(nw={self.nw})"
+        return f"UniformSampler(lower={self.lower.tolist()}, upper={self.upper.tolist()})"
 
 
 class DataSampler:
-    """Draws rows, with replacement, from user data (e.g. identified patient parameters).
+    """Draws rows, with replacement, from user data (e.g. parameters identified on real plants).
 
     Parameters
     ----------
@@ -277,3 +288,118 @@ class DataSampler:
 
     def __repr__(self) -> str:
         return f"DataSampler(n_rows={self.data.shape[0]}, nw={self.nw})"
+
+
+class FunctionSampler:
+    """A sampler made of a function ``fn(rng, n)`` that returns an ``(n, width)`` array.
+
+    Parameters
+    ----------
+    fn : callable
+        ``fn(rng, n)``: draws ``n`` vectors from the :class:`numpy.random.Generator`
+        ``rng`` (and from nothing else, so that a seed fixes the draw).
+    width : int
+        Entries of each vector (``nw`` for parameters, ``nx`` for states).
+
+    Raises
+    ------
+    TypeError
+        If ``fn`` is not callable or ``width`` is not an integer.
+    ValueError
+        If ``width < 1``.
+    """
+
+    def __init__(self, fn: Callable[[np.random.Generator, int], Any], width: int) -> None:
+        if not callable(fn):
+            raise TypeError(f"fn must be callable, got {fn!r}")
+        self.fn = fn
+        self.nw = check_positive_int("width", width)
+
+    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """Draw ``n`` vectors with ``fn``.
+
+        Parameters
+        ----------
+        rng : numpy.random.Generator
+            Source of every random number of the draw.
+        n : int
+            Number of vectors to draw.
+
+        Returns
+        -------
+        ndarray, shape (n, width)
+            One vector per row.
+
+        Raises
+        ------
+        ValueError
+            If ``fn`` returns another shape or a value that is not finite.
+        """
+        rng = _check_rng(rng)
+        n = check_positive_int("n", n)
+        what = f"{getattr(self.fn, '__name__', 'fn')}(rng, {n})"
+        return _checked_draw(what, self.fn(rng, n), n, self.nw)
+
+    def __repr__(self) -> str:
+        name = getattr(self.fn, "__qualname__", repr(self.fn))
+        return f"FunctionSampler({name}, width={self.nw})"
+
+
+def _checked_draw(what: str, value: Any, n: int, width: int) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{what} must return numbers, got {type(value).__name__}") from exc
+    if arr.shape != (n, width):
+        raise ValueError(f"{what} returned shape {arr.shape}, expected ({n}, {width})")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{what} returned a value that is not finite")
+    return arr
+
+
+def as_sampler(obj: Any, width: int, name: str, *, what: str = "parameters") -> Sampler:
+    """Return ``obj`` as a sampler of ``width``-vectors, checked by one trial draw.
+
+    ``obj`` is a :class:`Sampler` or a callable ``fn(rng, n)`` (wrapped in a
+    :class:`FunctionSampler`). The trial draws two vectors from a generator of its own,
+    so that a sampler of the wrong width fails here, with its name, and not at the
+    first control update.
+
+    Parameters
+    ----------
+    obj : Sampler or callable
+        The sampler.
+    width : int
+        Entries each vector must have.
+    name : str
+        Name of the argument, for error messages.
+    what : str, default "parameters"
+        What the vectors are, for error messages.
+
+    Returns
+    -------
+    Sampler
+        ``obj``, or ``obj`` wrapped.
+
+    Raises
+    ------
+    TypeError
+        If ``obj`` is neither a sampler nor callable, or draws something else than
+        numbers.
+    ValueError
+        If it draws vectors of another width, or values that are not finite.
+    """
+    if not isinstance(obj, Sampler):
+        if not callable(obj) or hasattr(obj, "sample"):
+            raise TypeError(
+                f"{name} must be a sampler (an object with nw and sample(rng, n)) or a "
+                f"function fn(rng, n), got {type(obj).__name__} {obj!r}"
+            )
+        obj = FunctionSampler(obj, width)
+    if obj.nw != width:
+        raise ValueError(f"{name} draws {obj.nw} {what}, the problem has {width}")
+    try:
+        _checked_draw(f"{name}.sample", obj.sample(np.random.default_rng(0), 2), 2, width)
+    except (TypeError, ValueError) as exc:
+        raise type(exc)(f"{name}: {exc}") from None
+    return obj
