@@ -1,6 +1,8 @@
-"""Monte Carlo campaigns: per-run storage, summaries, resume, backends, bad input.
+"""Monte Carlo campaigns of any experiment: storage, summaries, resume, backends, bad input.
 
-The crash of a campaign is simulated by monkeypatching ``snmpc._campaign.run_closed_loop``
+Every campaign test runs on two models of different fields: the paper's cancer study
+(shortened) and the bioreactor of ``tests/studies/bioreactor.py``, loaded from its file as
+a user's study is. The crash of a campaign is simulated by patching ``Experiment.run``
 (the campaign runs in-process with ``jobs=1``) with a wrapper that raises a
 ``BaseException`` subclass after some runs, as a kill would stop the parent: the runs
 finished before it are stored, nothing else is.
@@ -10,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -17,42 +20,48 @@ import pandas as pd
 import pytest
 import xarray as xr
 
-import snmpc._campaign as campaign
-from snmpc._campaign import run_campaign, summarize, summarize_runs
-from snmpc._experiment import (
-    Settings,
+import snmpc.experiment._campaign as campaign
+from snmpc import Experiment, run_summary
+from snmpc._simulate import VIOLATION_TOL
+from snmpc.examples import cancer
+from snmpc.experiment import (
     controller_seed,
-    make_problem,
-    patient_parameters,
-    run_closed_loop,
-    run_metrics,
+    load_experiment,
+    run_campaign,
+    summarize,
+    summarize_records,
 )
-from snmpc._simulate import VIOLATION_TOL, run_summary
-from snmpc._storage import (
+from snmpc.experiment._storage import (
+    atomic_write,
     error_path,
-    finished_runs,
     read_run,
+    record_path,
     run_path,
+    stored_runs,
     write_run,
 )
 
-SETTINGS = Settings().replace(days=3)
-FAST = Settings().replace(days=2)
-SUMMARY_KEYS = {
-    "n_runs",
-    "violation_rate",
-    "solve_ms_mean",
-    "solve_ms_std",
-    "update_ms_mean",
-    "batch_ms_mean",
-    "clustering_ms_mean",
-    "failed_solves",
-    "failed_runs",
-    "terminal_tumor_median",
-    "terminal_tumor_frac_below_0.01",
-    "min_lymphocytes_median",
-}
+ROOT = Path(__file__).resolve().parents[1]
+STUDY = f"{ROOT / 'tests' / 'studies' / 'bioreactor.py'}:experiment"
+DATA = ROOT / "tests" / "data"
 CREATION_ATTRS = ("created_unix",)
+
+
+def _studies() -> dict[str, Experiment]:
+    return {
+        "cancer": cancer.experiment().replace(
+            duration=2.0, n_samples=4, buffer_batches=2, n_clusters=2
+        ),
+        "bioreactor": load_experiment(STUDY),
+    }
+
+
+STUDIES = _studies()
+
+
+@pytest.fixture(params=sorted(STUDIES))
+def study(request) -> Experiment:
+    return STUDIES[request.param]
 
 
 def _science(ds: xr.Dataset) -> xr.Dataset:
@@ -62,8 +71,12 @@ def _science(ds: xr.Dataset) -> xr.Dataset:
     return out
 
 
+def _finished(out: Path) -> set[tuple[str, int]]:
+    return {k for k, files in stored_runs(out).items() if files["record"] is not None}
+
+
 def _assert_same_runs(a: Path, b: Path, controllers=("nominal",), n=2) -> None:
-    assert finished_runs(a) == finished_runs(b) == {(c, i) for c in controllers for i in range(n)}
+    assert _finished(a) == _finished(b) == {(c, i) for c in controllers for i in range(n)}
     for c in controllers:
         for i in range(n):
             ra, rb = read_run(run_path(a, c, i)), read_run(run_path(b, c, i))
@@ -92,10 +105,11 @@ def test_write_read_run_roundtrip_and_atomicity(tmp_path, monkeypatch):
             "status": (("update",), np.array(["Solve_Succeeded", "Maximum_Iterations_Exceeded"])),
             "success": (("update",), np.array([True, False])),
         },
-        attrs={"controller": "nominal", "patient": 3},
+        attrs={"controller": "nominal", "run": 3},
     )
     path = run_path(tmp_path, "nominal", 3)
-    assert path == tmp_path / "runs" / "nominal" / "patient_003.nc"
+    assert path == tmp_path / "runs" / "nominal" / "run_0003.nc"
+    assert record_path(tmp_path, "nominal", 3).name == "run_0003.json"
     write_run(path, ds)
     back = read_run(path)
     xr.testing.assert_identical(back, ds)
@@ -103,7 +117,6 @@ def test_write_read_run_roundtrip_and_atomicity(tmp_path, monkeypatch):
     assert back["success"].dtype == bool
     open_files = {os.path.realpath(f"/proc/self/fd/{fd}") for fd in os.listdir("/proc/self/fd")}
     assert str(path.resolve()) not in open_files  # read_run closed the file
-    assert finished_runs(tmp_path) == {("nominal", 3)}
 
     # a write that dies half-way leaves neither the final file nor a temporary one
     def broken(self, target, *args, **kwargs):
@@ -113,211 +126,254 @@ def test_write_read_run_roundtrip_and_atomicity(tmp_path, monkeypatch):
     monkeypatch.setattr(xr.Dataset, "to_netcdf", broken)
     with pytest.raises(OSError, match="disk full"):
         write_run(run_path(tmp_path, "nominal", 4), ds)
-    assert sorted(p.name for p in path.parent.iterdir()) == ["patient_003.nc"]
+    assert sorted(p.name for p in path.parent.iterdir()) == ["run_0003.nc"]
 
 
-def test_finished_runs_ignores_temporary_and_partial_files(tmp_path):
+def test_stored_runs_tells_runs_records_and_errors_apart(tmp_path):
     folder = tmp_path / "runs" / "nominal"
     folder.mkdir(parents=True)
-    (folder / "patient_000.nc").write_bytes(b"x")  # the name of a finished run
-    (folder / ".patient_001.abc123.nc.tmp").write_bytes(b"half")  # a writer died
-    (folder / "patient_002.nc.tmp").write_bytes(b"half")
-    (folder / "patient_003.error.json").write_text("{}")  # a failed run
-    (folder / "patient_004.nc").write_bytes(b"")  # empty
+    (folder / "run_0000.nc").write_bytes(b"x")
+    (folder / "run_0000.json").write_text("{}")
+    (folder / "run_0001.nc").write_bytes(b"x")  # a run whose record was never written
+    (folder / ".run_0002.abc123.nc.tmp").write_bytes(b"half")  # a writer died
+    (folder / "run_0003.error.json").write_text("{}")  # a failed run
+    (folder / "run_0004.nc").write_bytes(b"")  # empty
+    (folder / "patient_005.nc").write_bytes(b"x")  # snmpc 0.1's name
     (tmp_path / "runs" / "stray.nc").write_bytes(b"x")
-    assert finished_runs(tmp_path) == {("nominal", 0)}
-    assert finished_runs(tmp_path / "nowhere") == set()
+    got = stored_runs(tmp_path)
+    assert set(got) == {("nominal", 0), ("nominal", 1), ("nominal", 3), ("nominal", 5)}
+    assert got[("nominal", 0)]["record"] is not None and got[("nominal", 1)]["record"] is None
+    assert got[("nominal", 3)]["error"] is not None and got[("nominal", 3)]["run"] is None
+    assert _finished(tmp_path) == {("nominal", 0)}
+    assert stored_runs(tmp_path / "nowhere") == {}
 
 
 # --------------------------------------------------------------------------- campaign
 
 
-def test_tiny_campaign_files_and_summary(tmp_path):
+def test_campaign_files_and_summary(tmp_path, study):
     out = tmp_path / "c"
-    result = run_campaign(SETTINGS, ["nominal"], 2, out, progress=False)
+    names = ["nominal", "clustered"]
+    result = run_campaign(study, names, 2, out, seed=3, progress=False)
 
     manifest = json.loads((out / "campaign.json").read_text())
-    assert manifest["settings"] == json.loads(json.dumps(SETTINGS.to_dict()))
-    assert manifest["controllers"] == ["nominal"] and manifest["n_patients"] == 2
+    assert manifest["format"] == 2 and manifest["seed"] == 3
+    assert manifest["experiment"] == json.loads(json.dumps(study.to_dict()))
+    assert manifest["controllers"] == names and manifest["n_runs"] == 2
+    assert manifest["presentation"]["constraints"] == list(study.problem.constraint_names)
+    assert manifest["source"] == (None if study.source is None else dict(study.source))
 
     summary = json.loads((out / "summary.json").read_text())
     assert summary == result
-    assert summary["settings"] == manifest["settings"] and summary["n_patients"] == 2
-    s = summary["controllers"]["nominal"]
-    assert SUMMARY_KEYS <= set(s)
-    assert s["n_runs"] == 2 and s["failed_runs"] == 0
-
-    runs = [read_run(run_path(out, "nominal", i)) for i in range(2)]
-    problem = make_problem(SETTINGS)
-    for i, r in enumerate(runs):
-        assert r.attrs["controller"] == "nominal" and int(r.attrs["patient"]) == i
-        assert int(r.attrs["study_seed"]) == SETTINGS.seed and r.attrs["snmpc_version"]
-        assert json.loads(r.attrs["settings_json"]) == manifest["settings"]
-        w = patient_parameters(problem, i, SETTINGS.sigma, seed=SETTINGS.seed)
-        np.testing.assert_array_equal(r["w_true"].values, w)
-        assert r["status"].dtype.kind == "U" and all(len(v) for v in r["status"].values)
-    # the two patients differ: they are paired across controllers, not repeated
-    assert not np.array_equal(runs[0]["w_true"].values, runs[1]["w_true"].values)
-
-    violated = [float(np.max(r["c"].values) > VIOLATION_TOL) for r in runs]
-    assert s["violation_rate"] == pytest.approx(np.mean(violated), abs=0)
-    solve_ms = np.concatenate([r["solve_time"].values for r in runs]) * 1e3
-    assert s["solve_ms_mean"] == pytest.approx(np.mean(solve_ms), rel=1e-12)
-    assert s["solve_ms_std"] == pytest.approx(np.std(solve_ms), rel=1e-12)
-    update_ms = np.concatenate([r["update_time"].values for r in runs]) * 1e3
-    assert s["update_ms_mean"] == pytest.approx(np.mean(update_ms), rel=1e-12)
-    assert s["failed_solves"] == int(sum((~r["success"].values).sum() for r in runs))
-    tumor = [float(r["x"].values[-1, 0]) for r in runs]
-    assert s["terminal_tumor_median"] == pytest.approx(np.median(tumor), rel=1e-12)
-    assert s["terminal_tumor_frac_below_0.01"] == np.mean(np.array(tumor) < 0.01)
-    lympho = [float(r["x"].values[:, 1].min()) for r in runs]
-    assert s["min_lymphocytes_median"] == pytest.approx(np.median(lympho), rel=1e-12)
+    assert summary["experiment"] == manifest["experiment"] and summary["n_runs"] == 2
 
     table = pd.read_csv(out / "runs.csv", keep_default_na=False)
-    assert list(table.columns[:2]) == ["controller", "patient"] and table.columns[-1] == "error"
-    assert set(run_metrics(runs[0])) <= set(table.columns)
-    assert table["patient"].tolist() == [0, 1] and (table["error"] == "").all()
-    for i, r in enumerate(runs):
-        for key, val in run_metrics(r).items():
-            assert float(table.loc[i, key]) == pytest.approx(val, rel=1e-12)
+    assert list(table.columns[:2]) == ["controller", "run"] and table.columns[-1] == "error"
+    for c in names:
+        runs = [read_run(run_path(out, c, i)) for i in range(2)]
+        for i, r in enumerate(runs):
+            assert r.attrs["controller"] == c and int(r.attrs["run"]) == i
+            assert int(r.attrs["study_seed"]) == 3 and r.attrs["snmpc_version"]
+            assert json.loads(r.attrs["experiment_json"]) == manifest["experiment"]
+            np.testing.assert_array_equal(r["w_true"].values, study.plant_parameters(i, 3))
+            np.testing.assert_array_equal(r["x"].values[0], study.initial_state(i, 3))
+            row = table[(table.controller == c) & (table.run == i)].iloc[0]
+            for key, val in study.metrics_of(r).items():
+                assert float(row[key]) == pytest.approx(val, rel=1e-12, abs=1e-300), key
+            assert row["error"] == ""
+        # runs are paired across controllers, not repeated
+        assert not np.array_equal(runs[0]["w_true"].values, runs[1]["w_true"].values)
 
-    # summarize rebuilds the same from the stored runs; summarize_runs of one run (the
-    # CLI's single-run summary) agrees with that run's own figures
+        s = summary["controllers"][c]
+        assert s["n_runs"] == 2 and s["failed_runs"] == 0 and s["n_missing"] == 0
+        violated = [float(np.max(r["c"].values) > VIOLATION_TOL) for r in runs]
+        assert s["violation_rate"] == np.mean(violated)
+        solve_ms = np.concatenate([r["solve_time"].values for r in runs]) * 1e3
+        assert s["solve_ms_mean"] == pytest.approx(np.mean(solve_ms), rel=1e-12)
+        assert s["solve_ms_std"] == pytest.approx(np.std(solve_ms), rel=1e-9)
+        update_ms = np.concatenate([r["update_time"].values for r in runs]) * 1e3
+        assert s["update_ms_mean"] == pytest.approx(np.mean(update_ms), rel=1e-12)
+        assert s["failed_solves"] == int(sum((~r["success"].values).sum() for r in runs))
+        assert s["n_updates"] == sum(r.sizes["update"] for r in runs)
+        cost = [run_summary(r)["closed_loop_cost"] for r in runs]
+        assert s["closed_loop_cost_median"] == pytest.approx(np.median(cost), rel=1e-12)
+        assert s["closed_loop_cost_p90"] == pytest.approx(np.quantile(cost, 0.9), rel=1e-12)
+        for con in study.problem.constraint_names:
+            j = list(study.problem.constraint_names).index(con)
+            rate = np.mean([np.max(r["c"].values[:, j]) > VIOLATION_TOL for r in runs])
+            assert s[f"violation_rate_{con}"] == rate
+            margin = [-np.max(r["c"].values[:, j]) for r in runs]
+            assert s[f"min_margin_{con}_median"] == pytest.approx(np.median(margin), rel=1e-12)
+        for m in study.metrics:
+            values = np.array([m(r) for r in runs])
+            assert s[f"{m.name}_median"] == pytest.approx(np.median(values), rel=1e-12)
+            assert s[f"{m.name}_mean"] == pytest.approx(np.mean(values), rel=1e-12)
+            for t in m.thresholds:
+                assert s[f"{m.name}_frac_below_{t:g}"] == np.mean(values < t)
+
+    # summarize rebuilds the same from the stored records, without reading a run file
     (out / "summary.json").unlink()
+    for f in (out / "runs").glob("*/*.nc"):
+        f.rename(f.with_suffix(".moved"))
     assert summarize(out) == summary and (out / "summary.json").is_file()
-    one = summarize_runs([runs[0]])
-    own = run_summary(runs[0])
-    assert one["n_runs"] == 1 and one["violation_rate"] == own["violated"]
-    assert one["solve_ms_mean"] == pytest.approx(own["solve_ms_mean"], rel=1e-12)
-    assert summarize_runs([])["violation_rate"] is None
-    # runs of different lengths: the means are over all updates, not means of run means
-    short = runs[1].isel(update=slice(0, 1))
-    both = summarize_runs([runs[0], short])
-    ms = np.concatenate([runs[0]["solve_time"].values, short["solve_time"].values]) * 1e3
-    assert both["solve_ms_mean"] == pytest.approx(np.mean(ms), rel=1e-12)
-    assert both["n_updates"] == runs[0].sizes["update"] + 1
+    assert summarize_records([])["violation_rate"] is None
 
 
-def test_failed_run_is_recorded_and_retried_on_resume(tmp_path, monkeypatch, capsys):
+def test_failed_run_is_recorded_and_retried_on_resume(tmp_path, monkeypatch, capsys, study):
     out = tmp_path / "c"
-    real = campaign.run_closed_loop
+    real = Experiment.run
 
-    def flaky(settings, name, w, *, seed=None):
-        if np.array_equal(
-            w, patient_parameters(make_problem(settings), 1, settings.sigma, seed=settings.seed)
-        ):
-            raise RuntimeError("plant blew up\non patient 1")
-        return real(settings, name, w, seed=seed)
+    def flaky(self, controller, index=None, **kw):
+        if index == 1:
+            raise RuntimeError("plant blew up\non run 1")
+        return real(self, controller, index, **kw)
 
-    monkeypatch.setattr(campaign, "run_closed_loop", flaky)
-    summary = run_campaign(FAST, ["nominal"], 2, out, progress=True)
+    monkeypatch.setattr(Experiment, "run", flaky)
+    summary = run_campaign(study, ["nominal"], 2, out, progress=True)
     bar = capsys.readouterr().err
     assert "2/2" in bar and "failed_runs=1" in bar
 
     s = summary["controllers"]["nominal"]
     assert s["n_runs"] == 1 and s["failed_runs"] == 1
-    assert finished_runs(out) == {("nominal", 0)} and error_path(out, "nominal", 1).is_file()
+    assert _finished(out) == {("nominal", 0)} and error_path(out, "nominal", 1).is_file()
     table = pd.read_csv(out / "runs.csv", keep_default_na=False)
-    assert table["error"].tolist() == ["", "RuntimeError: plant blew up on patient 1"]
+    assert table["error"].tolist() == ["", "RuntimeError: plant blew up on run 1"]
 
-    monkeypatch.setattr(campaign, "run_closed_loop", real)
-    summary = run_campaign(FAST, ["nominal"], 2, out, resume=True, progress=False)
+    monkeypatch.setattr(Experiment, "run", real)
+    summary = run_campaign(study, ["nominal"], 2, out, resume=True, progress=False)
     assert summary["controllers"]["nominal"]["failed_runs"] == 0
     assert summary["controllers"]["nominal"]["n_runs"] == 2
     assert not error_path(out, "nominal", 1).exists()
 
 
-def test_resume_after_crash_equals_uninterrupted(tmp_path, monkeypatch):
-    n = 3
+def test_resume_after_crash_equals_uninterrupted(tmp_path, monkeypatch, study):
+    n = 4
     ref = tmp_path / "ref"
-    run_campaign(FAST, ["nominal"], n, ref, progress=False)
+    run_campaign(study, ["nominal"], n, ref, progress=False)
 
     out = tmp_path / "crashed"
-    real = campaign.run_closed_loop
+    real = Experiment.run
     calls: list[int] = []
 
-    def dies_after_two(settings, name, w, *, seed=None):
-        if len(calls) == 2:
+    def dies_after_three(self, controller, index=None, **kw):
+        if len(calls) == 3:
             raise _Crash
-        calls.append(1)
-        return real(settings, name, w, seed=seed)
+        calls.append(index)
+        return real(self, controller, index, **kw)
 
-    monkeypatch.setattr(campaign, "run_closed_loop", dies_after_two)
+    monkeypatch.setattr(Experiment, "run", dies_after_three)
     with pytest.raises(_Crash):
-        run_campaign(FAST, ["nominal"], n, out, progress=False)
-    assert finished_runs(out) == {("nominal", 0), ("nominal", 1)}
+        run_campaign(study, ["nominal"], n, out, progress=False)
+    assert _finished(out) == {("nominal", i) for i in range(3)}
     assert not (out / "summary.json").exists() and (out / "campaign.json").is_file()
-    # the kill also hit a writer (a stray temporary file), and one finished run was lost
-    stray = run_path(out, "nominal", 2).with_name(".patient_002.x1y2z3.nc.tmp")
+    # the kill also hit writers: a stray temporary file, and a run file whose record is
+    # missing (killed between the two writes); and one finished run was lost
+    stray = run_path(out, "nominal", 3).with_name(".run_0003.x1y2z3.nc.tmp")
     stray.write_bytes(b"half a file")
+    record_path(out, "nominal", 1).unlink()
     run_path(out, "nominal", 0).unlink()
+    record_path(out, "nominal", 0).unlink()
 
     redone: list[int] = []
-    problem = make_problem(FAST)
 
-    def counting(settings, name, w, *, seed=None):
-        # which patient is it? its parameters say; its controller seed must match
-        i = next(
-            k for k in range(n) if np.array_equal(w, patient_parameters(problem, k, 0.2, seed=0))
-        )
-        expected = controller_seed(FAST.seed, i)
-        assert (seed.entropy, seed.spawn_key) == (expected.entropy, expected.spawn_key)
-        redone.append(i)
-        return real(settings, name, w, seed=seed)
+    def counting(self, controller, index=None, *, seed=0, **kw):
+        redone.append(index)
+        run = real(self, controller, index, seed=seed, **kw)
+        expected = controller_seed(seed, index)
+        assert run.attrs["run"] == index and run.attrs["study_seed"] == seed
+        assert expected.spawn_key == (1, index)
+        return run
 
-    monkeypatch.setattr(campaign, "run_closed_loop", counting)
-    summary = run_campaign(FAST, ["nominal"], n, out, resume=True, progress=False)
-    assert sorted(redone) == [0, 2]  # patient 1 was read back
+    monkeypatch.setattr(Experiment, "run", counting)
+    summary = run_campaign(study, ["nominal"], n, out, resume=True, progress=False)
+    assert sorted(redone) == [0, 1, 3]  # run 2 was read back
     assert not stray.exists()
     _assert_same_runs(out, ref, n=n)
     assert _no_timing(summary) == _no_timing(json.loads((ref / "summary.json").read_text()))
-    timing = [c for c in pd.read_csv(ref / "runs.csv").columns if c.endswith(("_mean", "_std"))]
+    timing = [c for c in pd.read_csv(ref / "runs.csv").columns if "_ms_" in c]
     pd.testing.assert_frame_equal(
         pd.read_csv(out / "runs.csv").drop(columns=timing),
         pd.read_csv(ref / "runs.csv").drop(columns=timing),
     )
     # a second resume has nothing left to do
     redone.clear()
-    run_campaign(FAST, ["nominal"], n, out, resume=True, progress=False)
+    run_campaign(study, ["nominal"], n, out, resume=True, progress=False)
     assert redone == []
 
 
 @pytest.mark.parametrize("solver", ["ipopt", "fast"])
-def test_reused_controllers_give_the_runs_of_new_ones(tmp_path, solver):
-    # jobs=1 runs in this process: patient 1 and 2 reuse the controllers patient 0 built
-    n, names, s = 3, ["nominal", "clustered"], FAST.replace(solver=solver, days=3)
+def test_reused_controllers_give_the_runs_of_new_ones(tmp_path, solver, study):
+    # jobs=1 runs in this process: runs 1 and 2 reuse the controllers run 0 built
+    n, names, e = 3, ["nominal", "clustered"], study.replace(solver=solver)
     campaign._BUILT.__dict__.pop("cache", None)
-    run_campaign(s, names, n, tmp_path, jobs=1, progress=False)
-    assert set(campaign._BUILT.cache) == {(c, s) for c in names}
-    problem = make_problem(s)
+    run_campaign(e, names, n, tmp_path, jobs=1, progress=False)
+    assert set(campaign._BUILT.cache) == {(e._token, c) for c in names}
     for c in names:
         for i in reversed(range(n)):
-            w = patient_parameters(problem, i, s.sigma, seed=s.seed)
-            fresh = run_closed_loop(s, c, w, seed=controller_seed(s.seed, i))
+            fresh = e.run(c, i)
             xr.testing.assert_equal(_science(read_run(run_path(tmp_path, c, i))), _science(fresh))
 
 
-def test_a_run_that_raises_drops_its_controller(tmp_path, monkeypatch):
+def test_a_run_that_raises_drops_its_controller(tmp_path, monkeypatch, study):
     campaign._BUILT.__dict__.pop("cache", None)
 
-    def boom(settings, ctrl, w, *, seed=None):
+    def boom(self, controller, index=None, **kw):
         raise RuntimeError("solver library crashed")
 
-    monkeypatch.setattr(campaign, "run_closed_loop", boom)
-    summary = run_campaign(FAST, ["nominal"], 1, tmp_path, jobs=1, progress=False)
+    monkeypatch.setattr(Experiment, "run", boom)
+    summary = run_campaign(study, ["nominal"], 1, tmp_path, jobs=1, progress=False)
     assert summary["controllers"]["nominal"]["failed_runs"] == 1
-    assert ("nominal", FAST) not in campaign._BUILT.cache
+    assert (study._token, "nominal") not in campaign._BUILT.cache
 
 
-def test_backends_give_identical_runs(tmp_path):
-    n = 3
+def test_backends_give_identical_runs_of_a_study_file(tmp_path):
+    # the study comes from a file the worker processes cannot import: its functions
+    # (dynamics, metric) travel to loky and Dask workers by value
+    e, n, names = load_experiment(STUDY), 3, ["nominal", "clustered"]
     dirs = {"jobs1": tmp_path / "j1", "jobs2": tmp_path / "j2", "dask": tmp_path / "dk"}
-    run_campaign(FAST, ["nominal"], n, dirs["jobs1"], jobs=1, progress=False)
-    run_campaign(FAST, ["nominal"], n, dirs["jobs2"], jobs=2, progress=False)
-    summary = run_campaign(FAST, ["nominal"], n, dirs["dask"], dask_local=2, progress=False)
-    assert summary["controllers"]["nominal"]["n_runs"] == n
-    _assert_same_runs(dirs["jobs1"], dirs["jobs2"], n=n)
-    _assert_same_runs(dirs["jobs1"], dirs["dask"], n=n)
+    run_campaign(e, names, n, dirs["jobs1"], jobs=1, progress=False)
+    run_campaign(e, names, n, dirs["jobs2"], jobs=2, progress=False)
+    summary = run_campaign(e, names, n, dirs["dask"], dask_local=2, progress=False)
+    assert summary["controllers"]["clustered"]["n_runs"] == n
+    _assert_same_runs(dirs["jobs1"], dirs["jobs2"], names, n=n)
+    _assert_same_runs(dirs["jobs1"], dirs["dask"], names, n=n)
+    table = pd.read_csv(dirs["dask"] / "runs.csv")
+    assert "productivity" in table.columns and table["productivity"].notna().all()
+
+
+def test_a_campaign_keeps_a_copy_of_its_study_file(tmp_path):
+    e = load_experiment(STUDY)
+    run_campaign(e, ["nominal"], 1, tmp_path / "c", progress=False)
+    copy = tmp_path / "c" / "experiment_source.py"
+    assert copy.read_text() == Path(e.source["path"]).read_text()
+    manifest = json.loads((tmp_path / "c" / "campaign.json").read_text())
+    assert manifest["source"]["spec"] == STUDY and manifest["source"]["parameters"] == {}
+
+
+# --------------------------------------------------------------------------- snmpc 0.1
+
+
+def test_a_folder_of_snmpc_0_1_still_summarizes_and_reports(tmp_path):
+    out = tmp_path / "legacy"
+    shutil.copytree(DATA / "legacy_campaign", out)
+    old = pd.read_csv(out / "runs.csv")
+    summary = summarize(out)
+    assert summary["n_runs"] == 2 and set(summary["controllers"]) == {"nominal", "clustered"}
+    new = pd.read_csv(out / "runs.csv")
+    assert len(new) == len(old) == 4
+    # the experiment is loaded again from the folder's settings: the example's own
+    # figures come back, equal to what snmpc 0.1 computed
+    for key in ("violated", "max_violation", "failed_solves", "terminal_tumor", "min_lymphocytes"):
+        np.testing.assert_allclose(new[key].values, old[key].values, rtol=1e-12, err_msg=key)
+    s = summary["controllers"]["clustered"]
+    assert s["terminal_tumor_median"] == pytest.approx(np.median(old.terminal_tumor[2:]))
+    assert s["closed_loop_cost_median"] is None  # not recorded by snmpc 0.1
+    from snmpc import write_report
+
+    md = write_report(out).read_text()
+    assert "| clustered | 2 |" in md and "patient" in md
+    with pytest.raises(ValueError, match="older snmpc"):
+        run_campaign(STUDIES["cancer"], ["nominal"], 1, out, progress=False)
 
 
 # --------------------------------------------------------------------------- bad input
@@ -331,35 +387,30 @@ def _snapshot(root: Path) -> dict[str, tuple[int, int]]:
     }
 
 
-def _write_manifest(out: Path, settings: Settings) -> None:
-    out.mkdir(parents=True)
-    doc = {"settings": settings.to_dict(), "controllers": ["nominal"], "n_patients": 1}
-    (out / "campaign.json").write_text(json.dumps(doc))
-
-
 @pytest.mark.parametrize(
     ("kwargs", "error", "match"),
     [
         ({"controllers": ["nominal", "mystery"]}, ValueError, "mystery"),
         ({"controllers": ["nominal", "nominal"]}, ValueError, "duplicate"),
         ({"controllers": "nominal"}, TypeError, "controllers"),
-        ({"n_patients": 0}, ValueError, "n_patients"),
-        ({"n_patients": 2.5}, TypeError, "n_patients"),
+        ({"n_runs": 0}, ValueError, "n_runs"),
+        ({"n_runs": 2.5}, TypeError, "n_runs"),
+        ({"seed": -1}, ValueError, "seed"),
         ({"jobs": 0}, ValueError, "jobs"),
         ({"scheduler": "tcp://127.0.0.1:8786", "dask_local": 2}, ValueError, "at most one"),
         ({"dask_local": 0}, ValueError, "dask_local"),
         ({"dask_local": 2, "jobs": 2}, ValueError, "jobs"),
-        ({"settings": {"days": 2}}, TypeError, "Settings"),
+        ({"experiment": {"duration": 2}}, TypeError, "Experiment"),
     ],
 )
 def test_bad_arguments_raise_before_writing(tmp_path, kwargs, error, match):
     out = tmp_path / "c"
-    args = {"settings": FAST, "controllers": ["nominal"], "n_patients": 2, **kwargs}
+    args = {"experiment": STUDIES["bioreactor"], "controllers": ["nominal"], "n_runs": 2, **kwargs}
     with pytest.raises(error, match=match):
         run_campaign(
-            args.pop("settings"),
+            args.pop("experiment"),
             args.pop("controllers"),
-            args.pop("n_patients"),
+            args.pop("n_runs"),
             out,
             progress=False,
             **args,
@@ -367,40 +418,40 @@ def test_bad_arguments_raise_before_writing(tmp_path, kwargs, error, match):
     assert not out.exists()
 
 
-def test_bad_out_dir_raises_before_writing(tmp_path):
+def test_bad_out_dir_raises_before_writing(tmp_path, study):
     # a folder that is not a campaign
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")
     before = _snapshot(foreign)
     with pytest.raises(ValueError, match="not a campaign folder"):
-        run_campaign(FAST, ["nominal"], 1, foreign, progress=False)
+        run_campaign(study, ["nominal"], 1, foreign, progress=False)
     with pytest.raises(ValueError, match="not a campaign folder"):
-        run_campaign(FAST, ["nominal"], 1, foreign, resume=True, progress=False)
+        run_campaign(study, ["nominal"], 1, foreign, resume=True, progress=False)
     assert _snapshot(foreign) == before
 
-    # a campaign with other settings, with or without resume
+    # a campaign of another experiment, or another seed, with or without resume
     other = tmp_path / "other"
-    _write_manifest(other, FAST.replace(days=5, rho=3.0))
+    run_campaign(study.replace(duration=1.0, rho=3.0), ["nominal"], 1, other, progress=False)
     before = _snapshot(other)
-    with pytest.raises(ValueError, match="different settings.*days, rho"):
-        run_campaign(FAST, ["nominal"], 1, other, progress=False)
-    with pytest.raises(ValueError, match="resume.*days, rho"):
-        run_campaign(FAST, ["nominal"], 1, other, resume=True, progress=False)
+    with pytest.raises(ValueError, match="differs from the given one in duration, n_steps, rho"):
+        run_campaign(study, ["nominal"], 1, other, progress=False)
+    with pytest.raises(ValueError, match="cannot resume.*duration, n_steps, rho"):
+        run_campaign(study, ["nominal"], 1, other, resume=True, progress=False)
+    with pytest.raises(ValueError, match="in seed"):
+        run_campaign(study.replace(duration=1.0, rho=3.0), ["nominal"], 1, other, seed=1,
+                     resume=True, progress=False)  # fmt: skip
     assert _snapshot(other) == before
 
     # an out_dir that is a file
     a_file = tmp_path / "file"
     a_file.write_text("x")
     with pytest.raises(ValueError, match="not a folder"):
-        run_campaign(FAST, ["nominal"], 1, a_file, progress=False)
+        run_campaign(study, ["nominal"], 1, a_file, progress=False)
 
 
 def test_atomic_files_get_the_permissions_of_a_plain_open(tmp_path):
-    import os
     import stat
-
-    from snmpc._storage import atomic_write
 
     mask = os.umask(0o022)
     try:

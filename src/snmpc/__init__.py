@@ -1,87 +1,69 @@
 """snmpc: stochastic nonlinear MPC by supervised clustering (M. Alamir's method).
 
-The public API follows the boxes of the paper's Figure 1:
+The names a user meets, from a model to a study:
 
 * :class:`Problem` -- the optimal control problem with uncertain parameters ``w``;
-* sampling -- :class:`GaussianSampler`, :class:`UniformSampler`, :class:`DataSampler`;
-* the batch of deterministic problems -- :class:`DeterministicNMPC`, :class:`BatchSolver`
-  (giving a :class:`Batch`);
-* the FIFO buffer -- :class:`FIFOBuffer` (giving :class:`BufferData`);
-* supervised clustering -- :class:`SupervisedClustering` (giving a :class:`ScenarioSet`);
-* the stochastic NMPC -- :class:`StochasticNMPC`;
-* the plant and the closed loop -- :class:`Plant`, :func:`simulate`.
+* samplers -- :class:`GaussianSampler`, :class:`UniformSampler`, :class:`DataSampler`
+  (or any :class:`Sampler`, or a function ``fn(rng, n)``);
+* controllers -- :class:`ClusteredMPC` (the paper's), the baselines :class:`NominalMPC`,
+  :class:`FullScenarioMPC`, :class:`RandomScenarioMPC`, :class:`UnsupervisedMPC`, and
+  :class:`ScenarioMPC` for a selection rule of your own; the :class:`Controller`
+  protocol and its :class:`Plan`;
+* the closed loop -- :class:`Plant`, :func:`simulate`, :func:`run_summary`,
+  :func:`plot_run`;
+* studies -- :class:`Experiment`, :class:`Metric`, :func:`run_campaign`,
+  :func:`write_report`.
 
-The controllers assemble these boxes: :class:`ClusteredMPC` (the paper's), its baselines
-:class:`NominalMPC`, :class:`FullScenarioMPC`, :class:`RandomScenarioMPC` and
-:class:`UnsupervisedMPC`. Studies over many plants: :func:`run_campaign`,
-:func:`write_report`.
+The boxes of Figure 1 in detail are in :mod:`snmpc.nmpc` (deterministic, batch and
+scenario problems) and :mod:`snmpc.clustering` (buffer, clustering, selectors); the
+study layer in :mod:`snmpc.experiment`; the paper's cancer study and a two-tank process
+in :mod:`snmpc.examples` (not imported by ``import snmpc``).
 """
 
-from ._batch import BatchSolver
-from ._buffer import Batch, BufferData, FIFOBuffer
-from ._campaign import run_campaign, summarize, summarize_runs
-from ._clustering import (
-    ScenarioSet,
-    SupervisedClustering,
-    UnsupervisedClustering,
-    all_scenarios,
-    random_scenarios,
-)
-from ._controller import TIMING_PARTS, Controller, NominalMPC, Plan
-from ._controllers import ClusteredMPC, FullScenarioMPC, RandomScenarioMPC, UnsupervisedMPC
-from ._deterministic import DeterministicNMPC, Solution
-from ._experiment import PRESETS, Settings, preset_settings
-from ._plant import Plant
-from ._plotting import plot_run
-from ._problem import Problem
-from ._report import write_report
-from ._sampling import DataSampler, GaussianSampler, Sampler, UniformSampler
-from ._simulate import VIOLATION_TOL, run_summary, simulate
-from ._stochastic import ScenarioSolution, StochasticNMPC
-from ._transcription import Guess, ScenarioTranscription, SolverStats
+from ._controller import Controller as Controller
+from ._controller import Plan as Plan
+from ._controllers import ClusteredMPC as ClusteredMPC
+from ._controllers import FullScenarioMPC as FullScenarioMPC
+from ._controllers import NominalMPC as NominalMPC
+from ._controllers import RandomScenarioMPC as RandomScenarioMPC
+from ._controllers import ScenarioMPC as ScenarioMPC
+from ._controllers import UnsupervisedMPC as UnsupervisedMPC
+from ._plant import Plant as Plant
+from ._plotting import plot_run as plot_run
+from ._problem import Problem as Problem
+from ._sampling import DataSampler as DataSampler
+from ._sampling import GaussianSampler as GaussianSampler
+from ._sampling import Sampler as Sampler
+from ._sampling import UniformSampler as UniformSampler
+from ._simulate import run_summary as run_summary
+from ._simulate import simulate as simulate
+from .experiment import Experiment as Experiment
+from .experiment import Metric as Metric
+from .experiment import run_campaign as run_campaign
+from .experiment import write_report as write_report
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
-    "Batch",
-    "BatchSolver",
-    "BufferData",
     "ClusteredMPC",
     "Controller",
     "DataSampler",
-    "DeterministicNMPC",
-    "FIFOBuffer",
+    "Experiment",
     "FullScenarioMPC",
     "GaussianSampler",
-    "Guess",
+    "Metric",
     "NominalMPC",
-    "PRESETS",
     "Plan",
     "Plant",
     "Problem",
     "RandomScenarioMPC",
     "Sampler",
-    "ScenarioSet",
-    "ScenarioSolution",
-    "ScenarioTranscription",
-    "Settings",
-    "Solution",
-    "SolverStats",
-    "StochasticNMPC",
-    "SupervisedClustering",
-    "TIMING_PARTS",
+    "ScenarioMPC",
     "UniformSampler",
-    "UnsupervisedClustering",
     "UnsupervisedMPC",
-    "VIOLATION_TOL",
-    "all_scenarios",
     "plot_run",
-    "preset_settings",
-    "random_scenarios",
     "run_campaign",
     "run_summary",
     "simulate",
-    "summarize",
-    "summarize_runs",
     "write_report",
 ]

@@ -1,29 +1,30 @@
-"""Monte Carlo campaigns: many patients, several controllers, one stored file per run.
+"""Monte Carlo campaigns: many runs of one experiment, several controllers, a file per run.
 
-A campaign of ``n_patients`` patients and a list of controllers is the grid of independent
-tasks ``(controller, patient)``. Patients are *paired*: patient ``i`` has the same true
-parameters ``patient_parameters(problem, i, sigma, seed=settings.seed)`` under every
-controller, and the controller's own draws in that run come from
-``controller_seed(settings.seed, i)``. A run's result therefore depends only on the study
-seed and the patient index, never on the worker that computes it or on the order.
+A campaign of ``n_runs`` runs and a list of controllers is the grid of independent tasks
+``(controller, index)``. Runs are *paired*: run ``i`` has the same true plant (and initial
+state) under every controller, and the controller's own draws in that run come from
+``controller_seed(seed, i)``. A run's result therefore depends only on the study seed and
+the run index, never on the worker that computes it or on the order.
 
-Each task runs the closed loop and writes its netCDF file atomically *in the worker*, the
-moment it ends (see :mod:`snmpc._storage`), so a killed campaign loses at most the runs in
-flight; only small figures travel back to the parent, for the progress bar. At the end
-``runs.csv`` and ``summary.json`` are rebuilt from the stored files by :func:`summarize`, so
-a campaign completed with ``resume=True`` ends with the same results as one that never
-stopped.
+Each task runs the closed loop, computes its figures (:meth:`Experiment.metrics_of`) and
+writes its netCDF file and then its record atomically *in the worker*, the moment it
+ends (see :mod:`snmpc.experiment._storage`), so a killed campaign loses at most the runs
+in flight; only small figures travel back to the parent, for the progress bar. At the end
+``runs.csv`` and ``summary.json`` are rebuilt from the records by :func:`summarize`,
+which reads no run file: memory does not grow with the number of runs, and a campaign
+completed with ``resume=True`` ends with the same results as one that never stopped.
 
-A worker builds each controller once, on its first run with those settings, and resets it
+A worker builds each controller once, on its first run of an experiment, and resets it
 before every run (:func:`snmpc.simulate` calls ``reset(seed)``): building the CasADi
-problems of a clustered controller takes about 0.3 s, a third of a 40-day run with the
-fast solver. A reset controller gives the same run, bit for bit, as a new one (tested), so
-this changes the speed only.
+problems of a clustered controller takes a sizeable part of a short run. A reset
+controller gives the same run, bit for bit, as a new one (tested), so this changes the
+speed only.
 
 Backends: joblib (loky processes, ``jobs`` of them; ``jobs=1`` runs in-process), an
 existing Dask scheduler (``scheduler=ADDRESS``; its workers must import the same snmpc and
 see ``out_dir`` on a shared file system) or a local Dask cluster started and closed here
-(``dask_local=N``).
+(``dask_local=N``). Tasks carry the experiment itself (pickled with cloudpickle); the
+functions of a study file travel by value.
 """
 
 from __future__ import annotations
@@ -31,11 +32,12 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import threading
 import traceback
 import uuid
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,47 +46,43 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
-from ._controller import Controller, close_controller
-from ._experiment import (
-    CONTROLLERS,
-    Settings,
-    controller_seed,
-    make_controller,
-    make_problem,
-    patient_parameters,
-    run_closed_loop,
-    run_metrics,
-)
+from .._controller import Controller, close_controller
+from ._experiment import Experiment, experiment_json
 from ._storage import (
     RUNS_DIR,
     atomic_write,
     error_path,
-    finished_runs,
-    read_error,
+    file_sha256,
+    read_record,
     read_run,
+    record_path,
     remove_temporaries,
     run_path,
     snmpc_version,
-    tag_run,
+    stored_runs,
     write_run,
 )
-from ._validation import check_choice, check_names, check_positive_int
 
 __all__ = [
     "CAMPAIGN_FILE",
     "SUMMARY_FILE",
     "RUNS_CSV",
-    "TUMOR_SMALL",
+    "FORMAT",
     "run_campaign",
     "summarize",
-    "summarize_runs",
+    "summarize_records",
+    "load_campaign",
+    "Campaign",
 ]
 
 CAMPAIGN_FILE = "campaign.json"
 SUMMARY_FILE = "summary.json"
 RUNS_CSV = "runs.csv"
-#: Terminal tumor size counted as "vanished" in the summaries (``frac_below_0.01``).
-TUMOR_SMALL = 0.01
+SOURCE_COPY = "experiment_source.py"
+#: Version of the campaign folder layout (snmpc 0.1 wrote folders without it: format 1).
+FORMAT = 2
+#: Quantiles given for every distribution metric in the summaries.
+QUANTILES = (0.1, 0.9)
 
 
 # --------------------------------------------------------------------------- one task
@@ -92,14 +90,51 @@ TUMOR_SMALL = 0.01
 
 @dataclass(frozen=True)
 class _Task:
-    settings: Settings
+    experiment: Experiment
     controller: str
-    patient: int
+    index: int
+    seed: int
     out_dir: str
 
     @property
     def key(self) -> tuple[str, int]:
-        return (self.controller, self.patient)
+        return (self.controller, self.index)
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        # Whatever pickler sends the task (loky's, Dask's, which tries the standard one
+        # first), the experiment goes with cloudpickle: the functions of a study file,
+        # which worker processes cannot import, then travel by value.
+        return (_task, (_pickled(self.experiment), self.controller, self.index, self.seed,
+                        self.out_dir))  # fmt: skip
+
+
+_PICKLED: dict[str, bytes] = {}
+
+
+def _pickled(experiment: Experiment) -> bytes:
+    """The experiment as cloudpickle bytes, made once per experiment."""
+    import cloudpickle
+
+    token = experiment._token  # type: ignore[attr-defined]
+    if token not in _PICKLED:
+        _PICKLED.clear()  # one campaign at a time: keep only the current experiment
+        _PICKLED[token] = cloudpickle.dumps(experiment)
+    return _PICKLED[token]
+
+
+_UNPICKLED: dict[bytes, Experiment] = {}
+
+
+def _task(blob: bytes, controller: str, index: int, seed: int, out_dir: str) -> _Task:
+    """Rebuild a task; a worker unpickles each experiment once, so its controllers stay
+    cached across the tasks it runs."""
+    import pickle
+
+    experiment = _UNPICKLED.get(blob)
+    if experiment is None:
+        _UNPICKLED.clear()
+        experiment = _UNPICKLED[blob] = pickle.loads(blob)
+    return _Task(experiment, controller, index, seed, out_dir)
 
 
 def _error_text(exc: BaseException) -> str:
@@ -107,17 +142,18 @@ def _error_text(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {msg}" if msg else type(exc).__name__
 
 
-def _record_failure(out_dir: str, controller: str, patient: int, error: str, tb: str) -> None:
+def _record_failure(out_dir: str, controller: str, index: int, error: str, tb: str) -> None:
     """Store the error record of a run and drop any stale run file of it."""
-    record = {"controller": controller, "patient": patient, "error": error, "traceback": tb}
-    atomic_write(error_path(out_dir, controller, patient), json.dumps(record, indent=2))
-    run_path(out_dir, controller, patient).unlink(missing_ok=True)
+    record = {"controller": controller, "run": index, "error": error, "traceback": tb}
+    atomic_write(error_path(out_dir, controller, index), json.dumps(record, indent=2))
+    record_path(out_dir, controller, index).unlink(missing_ok=True)
+    run_path(out_dir, controller, index).unlink(missing_ok=True)
 
 
 def _result(task: _Task, error: str | None, failed_solves: int = 0) -> dict[str, Any]:
     return {
         "controller": task.controller,
-        "patient": task.patient,
+        "index": task.index,
         "error": error,
         "failed_solves": int(failed_solves),
     }
@@ -129,68 +165,104 @@ _BUILT = threading.local()
 _BUILT_MAX = 4
 
 
-def _thread_cache() -> OrderedDict[tuple[str, Settings], Controller]:
+def _thread_cache() -> OrderedDict[tuple[str, str], Controller]:
     if not hasattr(_BUILT, "cache"):
         _BUILT.cache = OrderedDict()
     return _BUILT.cache
 
 
-def _built_controller(settings: Settings, name: str) -> Controller:
-    """This thread's controller ``name`` for ``settings``, built on first use.
+def _built_controller(experiment: Experiment, name: str) -> Controller:
+    """This thread's controller ``name`` of ``experiment``, built on first use.
 
     The few most recently used are kept (a campaign has one entry per controller).
     """
     cache = _thread_cache()
-    key = (name, settings)
+    key = (experiment._token, name)  # type: ignore[attr-defined]
     ctrl = cache.pop(key, None)
     if ctrl is None:
-        ctrl = make_controller(name, make_problem(settings), settings)
+        ctrl = experiment.controller(name)
         while len(cache) >= _BUILT_MAX:
             close_controller(cache.popitem(last=False)[1])
     cache[key] = ctrl
     return ctrl
 
 
-def _forget_controller(settings: Settings, name: str) -> None:
+def _forget_controller(experiment: Experiment, name: str) -> None:
     """Drop a controller whose run raised: the next run builds a new one."""
-    ctrl = _thread_cache().pop((name, settings), None)
+    ctrl = _thread_cache().pop((experiment._token, name), None)  # type: ignore[attr-defined]
     if ctrl is not None:
         close_controller(ctrl)
 
 
+def _finite_or_none(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def store_run(
+    out_dir: str | os.PathLike[str],
+    experiment: Experiment,
+    controller: str,
+    index: int,
+    run: xr.Dataset,
+) -> dict[str, Any]:
+    """Write a run's file, then its record (figures and checksum); return the figures."""
+    metrics = experiment.metrics_of(run)
+    run.attrs["controller"] = controller
+    run.attrs["experiment_json"] = experiment_json(experiment)
+    run.attrs["snmpc_version"] = snmpc_version()
+    path = write_run(run_path(out_dir, controller, index), run)
+    record = {
+        "controller": controller,
+        "run": index,
+        "study_seed": int(run.attrs.get("study_seed", -1)),
+        "file": path.name,
+        "sha256": file_sha256(path),
+        "metrics": {k: _finite_or_none(v) for k, v in metrics.items()},
+        "timing_sums": _timing_sums(run),
+    }
+    atomic_write(record_path(out_dir, controller, index), json.dumps(record, indent=1))
+    error_path(out_dir, controller, index).unlink(missing_ok=True)
+    return metrics
+
+
+def _timing_sums(run: xr.Dataset) -> dict[str, float]:
+    """Per timing part: the sum and the sum of squares over the run's updates, in ms.
+
+    The summaries of a campaign give means and standard deviations over *all* updates of
+    all runs; these sums let them do so without reading the run files again.
+    """
+    out: dict[str, float] = {"n": float(run.sizes["update"])}
+    for part in ("solve", "update", "batch", "clustering"):
+        ms = np.asarray(run[f"{part}_time"].values, dtype=float) * 1e3
+        out[f"{part}_sum"] = float(np.sum(ms))
+        out[f"{part}_sumsq"] = float(np.sum(ms * ms))
+    return out
+
+
 def _run_task(task: _Task) -> dict[str, Any]:
     """Run one closed loop and store it; return small figures (never raises ``Exception``)."""
-    s = task.settings
+    e = task.experiment
     try:
-        problem = make_problem(s)
-        w = patient_parameters(problem, task.patient, s.sigma, seed=s.seed)
-        ctrl = _built_controller(s, task.controller)
+        ctrl = _built_controller(e, task.controller)
         try:
-            ds = run_closed_loop(s, ctrl, w, seed=controller_seed(s.seed, task.patient))
+            run = e.run(ctrl, task.index, seed=task.seed)
         except Exception:
-            _forget_controller(s, task.controller)
+            _forget_controller(e, task.controller)
             raise
-        tag_run(
-            ds,
-            controller=task.controller,
-            patient=task.patient,
-            study_seed=s.seed,
-            settings_json=json.dumps(s.to_dict()),
-        )
-        failed_solves = run_metrics(ds)["failed_solves"]
-        write_run(run_path(task.out_dir, task.controller, task.patient), ds)
-        error_path(task.out_dir, task.controller, task.patient).unlink(missing_ok=True)
-        return _result(task, None, failed_solves)
+        metrics = store_run(task.out_dir, e, task.controller, task.index, run)
+        return _result(task, None, metrics["failed_solves"])
     except Exception as exc:
         err = _error_text(exc)
-        _record_failure(task.out_dir, task.controller, task.patient, err, traceback.format_exc())
+        _record_failure(task.out_dir, task.controller, task.index, err, traceback.format_exc())
         return _result(task, err)
 
 
 def _lost(task: _Task, exc: BaseException) -> dict[str, Any]:
     """The result of a task whose worker died: stored as a failed run."""
     err = f"worker lost: {_error_text(exc)}"
-    _record_failure(task.out_dir, task.controller, task.patient, err, "")
+    _record_failure(task.out_dir, task.controller, task.index, err, "")
     return _result(task, err)
 
 
@@ -203,7 +275,7 @@ def _run_joblib(tasks: list[_Task], jobs: int, on_result: _OnResult) -> None:
     """Run the tasks in ``jobs`` loky processes (in this process for ``jobs=1``).
 
     A task never raises; only a worker process that dies (a crash in native code) breaks
-    a round. Then the tasks whose file was written are done, and the others run again:
+    a round. Then the tasks whose record was written are done, and the others run again:
     in parallel if the round had made progress, else one at a time until the task that
     kills its worker is found, stored as failed, and the rest goes on in parallel.
     """
@@ -219,14 +291,16 @@ def _run_joblib(tasks: list[_Task], jobs: int, on_result: _OnResult) -> None:
                 delayed(_run_task)(t) for t in batch
             )
             for res in results:
-                remaining.pop((res["controller"], res["patient"]))
+                remaining.pop((res["controller"], res["index"]))
                 on_result(res)
         except Exception as exc:  # a worker process died; the pool is gone
             for key, task in list(remaining.items()):
-                # its file was written before the crash reached us: the run is done
-                if run_path(task.out_dir, *key).exists():
+                # its record was written before the crash reached us: the run is done
+                record = read_record(record_path(task.out_dir, *key))
+                if record is not None:
                     remaining.pop(key)
-                    on_result(_result(task, None, _stored_failed_solves(task)))
+                    failed = int(record.get("metrics", {}).get("failed_solves", 0))
+                    on_result(_result(task, None, failed))
             if isolate:
                 if batch[0].key in remaining:  # alone, it killed its worker
                     remaining.pop(batch[0].key)
@@ -236,18 +310,11 @@ def _run_joblib(tasks: list[_Task], jobs: int, on_result: _OnResult) -> None:
                 isolate = True
 
 
-def _stored_failed_solves(task: _Task) -> int:
-    try:
-        return int(run_metrics(read_run(run_path(task.out_dir, *task.key)))["failed_solves"])
-    except Exception:  # pragma: no cover - unreadable file: counted at summary time
-        return 0
-
-
 def _run_dask(tasks: list[_Task], address: str, on_result: _OnResult) -> None:
     from dask.distributed import Client, as_completed
 
     token = uuid.uuid4().hex[:8]
-    keys = [f"snmpc-run-{t.controller}-{t.patient}-{token}" for t in tasks]
+    keys = [f"snmpc-run-{t.controller}-{t.index}-{token}" for t in tasks]
     by_key = dict(zip(keys, tasks, strict=True))
     with Client(address) as client:
         futures = client.map(_run_task, tasks, key=keys, pure=False)
@@ -273,31 +340,144 @@ def _run_dask_local(tasks: list[_Task], n_workers: int, on_result: _OnResult) ->
         cluster.close()
 
 
-# --------------------------------------------------------------------------- campaign
+# --------------------------------------------------------------------------- the folder
 
 
-def _settings_diff(stored: dict[str, Any], given: dict[str, Any]) -> list[str]:
-    given = json.loads(json.dumps(given))
-    return sorted(k for k in set(stored) | set(given) if stored.get(k, None) != given.get(k, None))
+@dataclass
+class Campaign:
+    """What a campaign folder says about itself (its ``campaign.json``, read back).
+
+    Parameters
+    ----------
+    out : pathlib.Path
+        The folder.
+    format : int
+        Layout version: 2 for this snmpc, 1 for folders of snmpc 0.1.
+    experiment : dict
+        The experiment's settings (:meth:`Experiment.to_dict`; for format 1, the old
+        settings).
+    presentation : dict
+        Names, labels, units and metrics for the report (:meth:`Experiment.presentation`).
+    source : dict or None
+        How to load the experiment again (spec and parameters), when known.
+    controllers : list of str
+        The controllers, in order.
+    n_runs : int
+        Runs per controller.
+    seed : int
+        Study seed.
+    label : str
+        Prefix of the run files (``run``; another for format 1).
+    """
+
+    out: Path
+    format: int
+    experiment: dict[str, Any]
+    presentation: dict[str, Any]
+    source: dict[str, Any] | None
+    controllers: list[str]
+    n_runs: int
+    seed: int
+    label: str = "run"
 
 
-def _read_manifest(out: Path) -> dict[str, Any]:
-    path = out / CAMPAIGN_FILE
+def _read_json(path: Path, what: str) -> dict[str, Any]:
     try:
         with open(path, encoding="utf-8") as fh:
-            manifest = json.load(fh)
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"cannot read the campaign file {path}: {exc}") from exc
-    if not isinstance(manifest, dict) or not isinstance(manifest.get("settings"), dict):
-        raise ValueError(f"{path} is not a campaign file (no 'settings')")
-    return manifest
+            data = json.load(fh)
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"cannot read the {what} {path}: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} is not a {what}")
+    return data
+
+
+def load_campaign(out_dir: str | os.PathLike[str]) -> Campaign:
+    """Read a campaign folder's ``campaign.json`` (of this version or of snmpc 0.1).
+
+    Parameters
+    ----------
+    out_dir : path-like
+        The campaign folder.
+
+    Returns
+    -------
+    Campaign
+        Its description.
+
+    Raises
+    ------
+    FileNotFoundError
+        If the folder or its ``campaign.json`` does not exist.
+    ValueError
+        If ``campaign.json`` cannot be read or is not a campaign file.
+    """
+    out = Path(out_dir)
+    if not out.is_dir():
+        raise FileNotFoundError(f"no campaign folder {out}")
+    path = out / CAMPAIGN_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{out} holds no {CAMPAIGN_FILE}: it is not a campaign folder")
+    m = _read_json(path, "campaign file")
+    try:
+        if m.get("format") == FORMAT:
+            return Campaign(
+                out=out,
+                format=FORMAT,
+                experiment=dict(m["experiment"]),
+                presentation=dict(m["presentation"]),
+                source=m.get("source"),
+                controllers=[str(c) for c in m["controllers"]],
+                n_runs=int(m["n_runs"]),
+                seed=int(m["seed"]),
+            )
+        if isinstance(m.get("settings"), dict):  # snmpc 0.1: settings, n_<label>s
+            counts = [k for k in m if k.startswith("n_") and isinstance(m[k], int)]
+            label = counts[0][2:-1] if counts else "run"
+            settings = dict(m["settings"])
+            return Campaign(
+                out=out,
+                format=1,
+                experiment=settings,
+                presentation={},
+                source=_legacy_source(settings),
+                controllers=[str(c) for c in m["controllers"]],
+                n_runs=int(m[counts[0]]) if counts else 0,
+                seed=int(settings.get("seed", 0)),
+                label=label,
+            )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path} is not a campaign file: missing or bad {exc}") from None
+    raise ValueError(f"{path} is not a campaign file (no 'experiment' and no 'settings')")
+
+
+#: Settings of snmpc 0.1 that the experiments of this version call otherwise.
+_LEGACY_NAMES = {"days": "duration", "nominal_penalty": "deterministic_penalty"}
+
+
+def _legacy_source(settings: dict[str, Any]) -> dict[str, Any] | None:
+    """How to load the experiment of an snmpc 0.1 folder: its ``example``, registered."""
+    spec = settings.get("example")
+    if not isinstance(spec, str):
+        return None
+    params = {
+        _LEGACY_NAMES.get(k, k): (tuple(v) if isinstance(v, list) else v)
+        for k, v in settings.items()
+        if k not in ("example", "seed")
+    }
+    return {"spec": spec, "parameters": params}
 
 
 def _holds_files(out: Path) -> bool:
     return out.is_dir() and any(not p.name.endswith(".tmp") for p in out.iterdir())
 
 
-def _check_out_dir(out: Path, settings: Settings, resume: bool) -> None:
+def _differences(stored: dict[str, Any], given: dict[str, Any]) -> list[str]:
+    given = json.loads(json.dumps(given))
+    return sorted(k for k in set(stored) | set(given) if stored.get(k, None) != given.get(k, None))
+
+
+def _check_out_dir(out: Path, experiment: Experiment, seed: int, resume: bool) -> None:
     """Raise ``ValueError`` when ``out`` cannot hold this campaign (nothing is written)."""
     if out.exists() and not out.is_dir():
         raise ValueError(f"out_dir {out} exists and is not a folder")
@@ -308,36 +488,46 @@ def _check_out_dir(out: Path, settings: Settings, resume: bool) -> None:
             f"out_dir {out} is not empty and holds no {CAMPAIGN_FILE}: "
             "it is not a campaign folder; choose an empty or new folder"
         )
-    diff = _settings_diff(_read_manifest(out)["settings"], settings.to_dict())
-    if diff:
-        if resume:
-            raise ValueError(
-                f"cannot resume the campaign in {out}: its stored settings differ from the "
-                f"given ones in {', '.join(diff)}"
-            )
+    stored = load_campaign(out)
+    if stored.format != FORMAT:
         raise ValueError(
-            f"out_dir {out} holds a campaign with different settings ({', '.join(diff)}); "
-            "choose another folder"
+            f"out_dir {out} holds a campaign of an older snmpc (format {stored.format}); "
+            "report it, or run the new campaign into another folder"
+        )
+    diff = _differences(stored.experiment, experiment.to_dict())
+    if stored.seed != seed:
+        diff.append("seed")
+    if diff:
+        what = "cannot resume the campaign in" if resume else "out_dir"
+        tail = "" if resume else "; choose another folder"
+        raise ValueError(
+            f"{what} {out}: its stored experiment differs from the given one in "
+            f"{', '.join(diff)}{tail}"
         )
 
 
 def _validate(
-    settings: Any,
+    experiment: Any,
     controllers: Any,
-    n_patients: Any,
+    n_runs: Any,
     out_dir: Any,
+    seed: Any,
     jobs: Any,
     scheduler: Any,
     dask_local: Any,
     resume: Any,
     progress: Any,
 ) -> tuple[str, ...]:
-    if not isinstance(settings, Settings):
-        raise TypeError(f"settings must be a Settings, got {type(settings).__name__}")
+    from .._validation import check_choice, check_names, check_positive_int
+
+    if not isinstance(experiment, Experiment):
+        raise TypeError(f"experiment must be a snmpc.Experiment, got {type(experiment).__name__}")
     names = check_names("controllers", controllers)
     for name in names:
-        check_choice("controller", name, CONTROLLERS)
-    check_positive_int("n_patients", n_patients)
+        check_choice("controller", name, experiment.controller_names)
+    check_positive_int("n_runs", n_runs)
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     check_positive_int("jobs", jobs)
     if not isinstance(out_dir, str | os.PathLike) or not str(out_dir):
         raise TypeError(f"out_dir must be a path, got {out_dir!r}")
@@ -355,32 +545,53 @@ def _validate(
     return names
 
 
+def _manifest(experiment: Experiment, names: Sequence[str], n_runs: int, seed: int) -> str:
+    return json.dumps(
+        {
+            "format": FORMAT,
+            "experiment": experiment.to_dict(),
+            "presentation": experiment.presentation(),
+            "source": None if experiment.source is None else dict(experiment.source),
+            "controllers": list(names),
+            "n_runs": int(n_runs),
+            "seed": int(seed),
+            "snmpc_version": snmpc_version(),
+        },
+        indent=2,
+        default=repr,
+    )
+
+
 def run_campaign(
-    settings: Settings,
+    experiment: Experiment,
     controllers: Sequence[str],
-    n_patients: int,
+    n_runs: int,
     out_dir: str | os.PathLike[str],
     *,
+    seed: int = 0,
     jobs: int = 1,
     scheduler: str | None = None,
     dask_local: int | None = None,
     resume: bool = False,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Run every controller on patients ``0 .. n_patients-1`` and store each run.
+    """Run every controller on runs ``0 .. n_runs-1`` of an experiment and store each run.
 
     Parameters
     ----------
-    settings : Settings
-        Settings of every run; ``settings.seed`` is the study seed.
+    experiment : Experiment
+        The study: model, plants, controllers' settings, metrics.
     controllers : sequence of str
-        Names from :data:`snmpc._experiment.CONTROLLERS`, distinct.
-    n_patients : int
-        Number of (paired) patients, >= 1.
+        Names from ``experiment.controller_names``, distinct.
+    n_runs : int
+        Number of (paired) runs, >= 1.
     out_dir : path-like
-        Campaign folder (see :mod:`snmpc._storage` for its layout). A folder that already
-        holds files must hold a campaign with the same settings; with ``resume=False`` its
-        runs are computed again and replaced.
+        Campaign folder (see :mod:`snmpc.experiment._storage` for its layout). A folder
+        that already holds files must hold a campaign of the same experiment and seed;
+        with ``resume=False`` its runs are computed again and replaced.
+    seed : int, default 0
+        Study seed: with the run index it fixes the true plant, the initial state and
+        the controller's own draws of every run.
     jobs : int, default 1
         joblib (loky) worker processes; 1 runs in this process.
     scheduler : str, optional
@@ -389,9 +600,9 @@ def run_campaign(
         Start a local Dask cluster of that many single-threaded worker processes, closed
         at the end (instead of joblib).
     resume : bool, default False
-        Keep the runs already stored (their file exists) and compute only the others;
-        runs stored as failed are tried again. The settings must equal the stored ones;
-        ``controllers`` and ``n_patients`` may differ (to extend a campaign).
+        Keep the runs already stored (their record exists) and compute only the others;
+        runs stored as failed are tried again. The experiment and the seed must equal
+        the stored ones; ``controllers`` and ``n_runs`` may differ (to extend a campaign).
     progress : bool, default True
         Show a tqdm bar: runs done / total, ETA, failed runs and failed solves.
 
@@ -410,35 +621,49 @@ def run_campaign(
     -----
     A run whose controller or plant raises is stored as failed (its error text is in
     ``runs.csv``) and the campaign goes on; a solver that does not converge is handled by
-    the controller and counted in the run's ``success`` variable.
+    the controller and counted in the run's ``success`` variable. When the experiment
+    was loaded from a study file, a copy of the file is kept in the folder
+    (``experiment_source.py``).
     """
     names = _validate(
-        settings, controllers, n_patients, out_dir, jobs, scheduler, dask_local, resume, progress
+        experiment,
+        controllers,
+        n_runs,
+        out_dir,
+        seed,
+        jobs,
+        scheduler,
+        dask_local,
+        resume,
+        progress,
     )
+    seed = int(seed)
     out = Path(out_dir)
-    _check_out_dir(out, settings, resume)
+    _check_out_dir(out, experiment, seed, resume)
+    manifest = _manifest(experiment, names, n_runs, seed)
 
     # --- from here on, files are written
     out.mkdir(parents=True, exist_ok=True)
     remove_temporaries(out)
-    manifest = {
-        "settings": settings.to_dict(),
-        "controllers": list(names),
-        "n_patients": int(n_patients),
-        "snmpc_version": snmpc_version(),
-    }
-    atomic_write(out / CAMPAIGN_FILE, json.dumps(manifest, indent=2))
+    atomic_write(out / CAMPAIGN_FILE, manifest)
+    source_path = (experiment.source or {}).get("path")
+    copy = out / SOURCE_COPY
+    if source_path and Path(source_path).is_file():
+        if not (copy.exists() and Path(source_path).samefile(copy)):
+            shutil.copyfile(source_path, copy)
     for stale in (SUMMARY_FILE, RUNS_CSV):
         (out / stale).unlink(missing_ok=True)
-    grid = [(c, i) for i in range(n_patients) for c in names]
+    grid = [(c, i) for i in range(n_runs) for c in names]
     if resume:
-        done = finished_runs(out)
+        stored = stored_runs(out)
+        done = {key for key, files in stored.items() if files["record"] is not None}
     else:
         done = set()
         for c, i in grid:  # start over: no stale file may be taken for this campaign's
-            run_path(out, c, i).unlink(missing_ok=True)
-            error_path(out, c, i).unlink(missing_ok=True)
-    tasks = [_Task(settings, c, i, str(out.resolve())) for c, i in grid if (c, i) not in done]
+            for path in (run_path(out, c, i), record_path(out, c, i), error_path(out, c, i)):
+                path.unlink(missing_ok=True)
+    where = str(out.resolve())
+    tasks = [_Task(experiment, c, i, seed, where) for c, i in grid if (c, i) not in done]
 
     from tqdm.auto import tqdm
 
@@ -472,175 +697,252 @@ def run_campaign(
 # --------------------------------------------------------------------------- summaries
 
 
-def _finite(v: float) -> float | None:
+def _finite(v: Any) -> float | None:
+    if v is None:
+        return None
     v = float(v)
     return v if math.isfinite(v) else None
 
 
-def _mean(a: np.ndarray) -> float | None:
-    return _finite(np.mean(a)) if a.size else None
+def _distribution(name: str, values: np.ndarray, thresholds: Iterable[float]) -> dict[str, Any]:
+    """Mean, median, 10 % and 90 % quantiles and shares below thresholds of one metric."""
+    v = values[np.isfinite(values)]
+    out: dict[str, Any] = {
+        f"{name}_mean": _finite(np.mean(v)) if v.size else None,
+        f"{name}_median": _finite(np.median(v)) if v.size else None,
+    }
+    for q in QUANTILES:
+        out[f"{name}_p{round(100 * q):02d}"] = _finite(np.quantile(v, q)) if v.size else None
+    for t in thresholds:
+        out[f"{name}_frac_below_{t:g}"] = _finite(np.mean(v < t)) if v.size else None
+    return out
 
 
-def summarize_runs(runs: Sequence[xr.Dataset], *, failed_runs: int = 0) -> dict[str, Any]:
-    """Summary of one controller's runs (the figures of the paper's Section 4.3).
+def summarize_records(
+    records: Sequence[dict[str, Any]],
+    *,
+    metrics: Sequence[dict[str, Any]] = (),
+    constraints: Sequence[str] = (),
+    failed_runs: int = 0,
+) -> dict[str, Any]:
+    """Summary of one controller's runs, from their records.
 
     Parameters
     ----------
-    runs : sequence of xarray.Dataset
-        Run Datasets (from :func:`snmpc.simulate` or read back); may be empty.
+    records : sequence of dict
+        One record per finished run (``metrics`` and ``timing_sums``, as
+        :func:`store_run` writes them); may be empty.
+    metrics : sequence of dict, optional
+        The distribution metrics to summarize (``name`` and ``thresholds``), from
+        :meth:`Experiment.presentation`.
+    constraints : sequence of str, optional
+        Constraint names: each gets its own violation rate.
     failed_runs : int, default 0
-        Runs of this controller that raised (they have no Dataset).
+        Runs of this controller that raised (they have no record).
 
     Returns
     -------
     dict
-        ``n_runs``; ``violation_rate`` — share of runs whose plant trajectory violates a
-        constraint by more than ``VIOLATION_TOL`` (1e-4); ``solve_ms_mean`` and
-        ``solve_ms_std`` — mean and (population) standard deviation, in ms, of the final
-        optimization's time over *all* updates of all runs (``solve_time``);
-        ``update_ms_mean``, ``batch_ms_mean``, ``clustering_ms_mean`` — means over all
-        updates; ``failed_solves`` (total); ``failed_runs``; ``n_updates`` (total); and for
-        the cancer example ``terminal_tumor_median``, ``terminal_tumor_frac_below_0.01``
-        and ``min_lymphocytes_median``. Figures of an empty list are ``None``.
+        ``n_runs``, ``failed_runs``; ``violation_rate`` -- share of runs whose plant
+        trajectory violates a constraint by more than ``VIOLATION_TOL`` (1e-4) -- and
+        ``violation_rate_<c>`` per constraint; ``solve_ms_mean`` and ``solve_ms_std`` --
+        mean and (population) standard deviation, in ms, of the final optimization's time
+        over *all* updates of all runs --, ``update_ms_mean``, ``batch_ms_mean``,
+        ``clustering_ms_mean`` (means over all updates); the totals ``failed_solves``,
+        ``failed_samples``, ``fallbacks`` and ``n_updates``; and per metric ``m``:
+        ``m_mean``, ``m_median``, ``m_p10``, ``m_p90`` and ``m_frac_below_<t>`` per
+        threshold. Figures of an empty list are ``None``.
     """
-    runs = list(runs)
-    for r in runs:
-        if not isinstance(r, xr.Dataset):
-            raise TypeError(f"runs must be xarray Datasets, got {type(r).__name__}")
     failed_runs = int(failed_runs)
     if failed_runs < 0:
         raise ValueError(f"failed_runs must be >= 0, got {failed_runs}")
-    metrics = [run_metrics(r) for r in runs]
+    figures = [r["metrics"] for r in records]
 
-    def cat(var: str) -> np.ndarray:
-        if not runs:
-            return np.empty(0)
-        return np.concatenate([np.asarray(r[var].values, dtype=float).ravel() for r in runs])
+    def column(key: str) -> np.ndarray:
+        return np.array([np.nan if f.get(key) is None else f[key] for f in figures], dtype=float)
 
-    solve_ms = cat("solve_time") * 1e3
+    def total(key: str) -> int:
+        return int(np.nansum(column(key))) if figures else 0
+
+    sums = [r["timing_sums"] for r in records]
+    n = sum(s["n"] for s in sums)
+
+    def mean_ms(part: str) -> float | None:
+        return _finite(sum(s[f"{part}_sum"] for s in sums) / n) if n else None
+
     out: dict[str, Any] = {
-        "n_runs": len(runs),
-        "violation_rate": _mean(np.array([m["violated"] for m in metrics])),
-        "solve_ms_mean": _mean(solve_ms),
-        "solve_ms_std": _finite(np.std(solve_ms)) if solve_ms.size else None,
-        "update_ms_mean": _mean(cat("update_time") * 1e3),
-        "batch_ms_mean": _mean(cat("batch_time") * 1e3),
-        "clustering_ms_mean": _mean(cat("clustering_time") * 1e3),
-        "failed_solves": int(sum(m["failed_solves"] for m in metrics)),
+        "n_runs": len(records),
+        "violation_rate": _finite(np.mean(column("violated"))) if figures else None,
+        "solve_ms_mean": mean_ms("solve"),
+        "solve_ms_std": None,
+        "update_ms_mean": mean_ms("update"),
+        "batch_ms_mean": mean_ms("batch"),
+        "clustering_ms_mean": mean_ms("clustering"),
+        "failed_solves": total("failed_solves"),
         "failed_runs": failed_runs,
-        "n_updates": int(sum(m["n_updates"] for m in metrics)),
+        "n_updates": total("n_updates"),
+        "failed_samples": total("failed_samples"),
+        "fallbacks": total("fallbacks"),
     }
-    if runs and all("terminal_tumor" in m for m in metrics):
-        tumor = np.array([m["terminal_tumor"] for m in metrics])
-        lympho = np.array([m["min_lymphocytes"] for m in metrics])
-        out["terminal_tumor_median"] = _finite(np.median(tumor))
-        out[f"terminal_tumor_frac_below_{TUMOR_SMALL:g}"] = _finite(np.mean(tumor < TUMOR_SMALL))
-        out["min_lymphocytes_median"] = _finite(np.median(lympho))
+    if n:
+        m = sum(s["solve_sum"] for s in sums) / n
+        var = max(0.0, sum(s["solve_sumsq"] for s in sums) / n - m * m)
+        out["solve_ms_std"] = _finite(math.sqrt(var))
+    for c in constraints:
+        steps = column(f"violation_steps_{c}")
+        out[f"violation_rate_{c}"] = _finite(np.mean(steps > 0)) if figures else None
+    for spec in metrics:
+        out.update(_distribution(spec["name"], column(spec["name"]), spec.get("thresholds", ())))
     return out
 
 
 @dataclass
 class _Stored:
-    """What a campaign folder holds, read back."""
+    """A campaign folder's description and what its runs folder holds, read back."""
 
-    out: Path
-    settings: dict[str, Any]
-    controllers: list[str]
-    n_patients: int
-    runs: dict[str, dict[int, xr.Dataset]]
+    campaign: Campaign
+    records: dict[str, dict[int, dict[str, Any]]]
     errors: dict[str, dict[int, str]]
 
     def missing(self, controller: str) -> int:
-        have = set(self.runs[controller]) | set(self.errors[controller])
-        return sum(i not in have for i in range(self.n_patients))
+        have = set(self.records[controller]) | set(self.errors[controller])
+        return sum(i not in have for i in range(self.campaign.n_runs))
+
+    def run_file(self, controller: str, index: int) -> Path:
+        c = self.campaign
+        return run_path(c.out, controller, index, c.label)
+
+
+def _legacy_experiment(campaign: Campaign) -> Experiment | None:
+    """The experiment of a format-1 folder, loaded again from its registered example."""
+    from ._loader import load_experiment
+
+    if campaign.source is None:
+        return None
+    try:
+        return load_experiment(campaign.source["spec"], campaign.source["parameters"])
+    except (ValueError, TypeError):
+        return None
 
 
 def _collect(out_dir: str | os.PathLike[str]) -> _Stored:
-    out = Path(out_dir)
-    if not out.is_dir():
-        raise FileNotFoundError(f"no campaign folder {out}")
-    if (out / CAMPAIGN_FILE).is_file():
-        manifest = _read_manifest(out)
-        controllers = list(manifest["controllers"])
-        n_patients = int(manifest["n_patients"])
-        settings = manifest["settings"]
-    else:  # a bare runs/ folder: take what is there
-        pairs = finished_runs(out)
-        for f in (out / RUNS_DIR).glob("*/patient_*.error.json"):
-            rec = read_error(f)
-            if rec is not None:
-                pairs.add((f.parent.name, int(rec["patient"])))
-        if not pairs:
-            raise FileNotFoundError(f"{out} holds no {CAMPAIGN_FILE} and no stored run")
-        controllers = [c for c in CONTROLLERS if any(p[0] == c for p in pairs)]
-        controllers += sorted({p[0] for p in pairs} - set(controllers))
-        n_patients = max(p[1] for p in pairs) + 1
-        settings = {}
-    runs: dict[str, dict[int, xr.Dataset]] = {c: {} for c in controllers}
-    errors: dict[str, dict[int, str]] = {c: {} for c in controllers}
-    for c in controllers:
-        for i in range(n_patients):
-            path = run_path(out, c, i)
-            if path.is_file():
-                runs[c][i] = read_run(path)
+    """Read a campaign folder's description and the records of its runs.
+
+    A format-1 folder has no records: each run is read once and its figures computed
+    with the experiment loaded again (run_summary's only, if it cannot be loaded).
+    """
+    campaign = load_campaign(out_dir)
+    if campaign.format != FORMAT:
+        experiment = _legacy_experiment(campaign)
+        if experiment is not None:
+            campaign.presentation = experiment.presentation()
+            campaign.experiment = {**campaign.experiment, **experiment.to_dict()}
+    else:
+        experiment = None
+    stored = stored_runs(campaign.out)
+    records: dict[str, dict[int, dict[str, Any]]] = {c: {} for c in campaign.controllers}
+    errors: dict[str, dict[int, str]] = {c: {} for c in campaign.controllers}
+    for c in campaign.controllers:
+        for i in range(campaign.n_runs):
+            files = stored.get((c, i))
+            if files is None:
                 continue
-            rec = read_error(error_path(out, c, i))
-            if rec is not None:
+            if campaign.format == FORMAT and files["record"] is not None:
+                record = read_record(files["record"])
+                if record is not None:
+                    records[c][i] = record
+                    continue
+            elif campaign.format != FORMAT and files["run"] is not None:
+                records[c][i] = _record_of_file(files["run"], experiment)
+                continue
+            if files["error"] is not None:
+                rec = read_record(files["error"]) or {}
                 errors[c][i] = str(rec.get("error", "unknown error"))
-    if not settings:
-        some = next((r for rr in runs.values() for r in rr.values()), None)
-        if some is not None and "settings_json" in some.attrs:
-            settings = json.loads(some.attrs["settings_json"])
-    return _Stored(out, settings, controllers, n_patients, runs, errors)
+    return _Stored(campaign, records, errors)
+
+
+def _record_of_file(path: Path, experiment: Experiment | None) -> dict[str, Any]:
+    from .._simulate import run_summary
+
+    run = read_run(path)
+    metrics = experiment.metrics_of(run) if experiment is not None else run_summary(run)
+    return {
+        "metrics": {k: _finite_or_none(v) for k, v in metrics.items()},
+        "timing_sums": _timing_sums(run),
+    }
+
+
+def _presentation_metrics(campaign: Campaign) -> list[dict[str, Any]]:
+    return list(campaign.presentation.get("metrics", []))
 
 
 def _summarize_stored(st: _Stored, write: bool) -> dict[str, Any]:
+    c = st.campaign
     rows: list[dict[str, Any]] = []
     per_controller: dict[str, Any] = {}
-    for c in st.controllers:
-        for i in range(st.n_patients):
-            if i in st.runs[c]:
-                rows.append({"controller": c, "patient": i, **run_metrics(st.runs[c][i])})
+    constraints = c.presentation.get("constraints", [])
+    for name in c.controllers:
+        for i in range(c.n_runs):
+            if i in st.records[name]:
+                rows.append({"controller": name, "run": i, **st.records[name][i]["metrics"]})
                 rows[-1]["error"] = ""
-            elif i in st.errors[c]:
-                rows.append({"controller": c, "patient": i, "error": st.errors[c][i]})
-        patients = sorted(st.runs[c])
-        summary = summarize_runs([st.runs[c][i] for i in patients], failed_runs=len(st.errors[c]))
-        summary["n_missing"] = st.missing(c)
-        per_controller[c] = summary
+            elif i in st.errors[name]:
+                rows.append({"controller": name, "run": i, "error": st.errors[name][i]})
+        summary = summarize_records(
+            [st.records[name][i] for i in sorted(st.records[name])],
+            metrics=_presentation_metrics(c),
+            constraints=constraints,
+            failed_runs=len(st.errors[name]),
+        )
+        summary["n_missing"] = st.missing(name)
+        per_controller[name] = summary
     result = {
-        "settings": st.settings,
-        "n_patients": st.n_patients,
+        "experiment": c.experiment,
+        "source": c.source,
+        "seed": c.seed,
+        "n_runs": c.n_runs,
         "controllers": per_controller,
     }
     if write:
-        columns = ["controller", "patient"]
+        columns = ["controller", "run"]
         for row in rows:
             columns += [k for k in row if k not in columns and k != "error"]
         table = pd.DataFrame(rows, columns=[*columns, "error"])
-        atomic_write(st.out / RUNS_CSV, table.to_csv(index=False))
-        atomic_write(st.out / SUMMARY_FILE, json.dumps(result, indent=2, allow_nan=False) + "\n")
+        atomic_write(c.out / RUNS_CSV, table.to_csv(index=False))
+        atomic_write(c.out / SUMMARY_FILE, json.dumps(result, indent=2, allow_nan=False) + "\n")
     return result
 
 
 def summarize(out_dir: str | os.PathLike[str], *, write: bool = True) -> dict[str, Any]:
-    """Rebuild a campaign's per-run table and summary from its stored runs.
+    """Rebuild a campaign's per-run table and summary from its stored records.
 
     Parameters
     ----------
     out_dir : path-like
-        Campaign folder. Its ``campaign.json`` names the controllers and the number of
-        patients; without it, whatever runs are stored are taken.
+        Campaign folder; its ``campaign.json`` names the controllers and the number of
+        runs.
     write : bool, default True
-        Write ``out_dir/runs.csv`` (one row per stored run: controller, patient, every
-        key of :func:`snmpc._experiment.run_metrics`, error — empty for a finished run)
-        and ``out_dir/summary.json``, both atomically.
+        Write ``out_dir/runs.csv`` (one row per stored run: controller, run, every figure
+        of :meth:`Experiment.metrics_of`, error -- empty for a finished run) and
+        ``out_dir/summary.json``, both atomically.
 
     Returns
     -------
     dict
-        ``{"settings": ..., "n_patients": ..., "controllers": {name: summary}}``, each
-        summary from :func:`summarize_runs` plus ``n_missing`` (runs neither finished nor
-        failed, e.g. of an interrupted campaign).
+        ``{"experiment", "source", "seed", "n_runs", "controllers": {name: summary}}``,
+        each summary from :func:`summarize_records` plus ``n_missing`` (runs neither
+        finished nor failed, e.g. of an interrupted campaign).
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``out_dir`` is not a campaign folder.
+    ValueError
+        If its ``campaign.json`` cannot be read.
     """
     return _summarize_stored(_collect(out_dir), write)
+
+
+def runs_dir(out_dir: str | os.PathLike[str]) -> Path:
+    """The folder of the run files of a campaign."""
+    return Path(out_dir) / RUNS_DIR

@@ -1,365 +1,932 @@
-"""Named examples, controller factory and experiment settings shared by the CLI and campaigns.
+"""A study of one model: everything a Monte Carlo campaign needs, and nothing of any model.
+
+An :class:`Experiment` holds the problem, the initial state (or a sampler of initial
+states), the population of true plants, the duration and the inputs applied per update,
+the settings of every controller (the paper's defaults), the controllers' own sampler,
+the metrics of a run and the labels of the report. It is validated at construction, so a
+bad value fails with its name before any work starts.
 
 Seed streams. A study seed ``s`` fixes everything through :class:`numpy.random.SeedSequence`
-children with fixed spawn keys, so that a run's randomness depends only on ``s`` and on
-the patient index, never on which worker runs it or in which order:
+children with fixed spawn keys, so that a run's randomness depends only on ``s`` and on the
+run index, never on which worker runs it or in which order:
 
-* patient ``i``'s true parameters: ``SeedSequence(s, spawn_key=(PATIENT_STREAM, i))``;
-* the controller's own samples in that run: ``SeedSequence(s, spawn_key=(CONTROLLER_STREAM, i))``.
+* run ``i``'s true plant: ``SeedSequence(s, spawn_key=(PLANT_STREAM, i))``;
+* the controller's own samples in run ``i``:
+  ``SeedSequence(s, spawn_key=(CONTROLLER_STREAM, i))``;
+* run ``i``'s initial state, when it is drawn:
+  ``SeedSequence(s, spawn_key=(INITIAL_STATE_STREAM, i))``.
 
-The two streams are independent, as in the paper ("fired independently").
+The streams are independent, as in the paper (the plants and the controllers' samples are
+"fired independently"); run ``i`` meets the same plant under every controller (paired runs).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+import json
+import math
+import re
+import uuid
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import xarray as xr
 
-from ._controller import Controller, NominalMPC, close_controller
-from ._plant import Plant
-from ._problem import Problem
-from ._sampling import GaussianSampler
-from ._simulate import run_summary, simulate
-from ._validation import (
+from .._controller import Controller, close_controller
+from .._controllers import (
+    ClusteredMPC,
+    FullScenarioMPC,
+    NominalMPC,
+    RandomScenarioMPC,
+    UnsupervisedMPC,
+)
+from .._plant import Plant
+from .._problem import Problem
+from .._sampling import Sampler, as_sampler
+from .._simulate import run_summary, simulate
+from .._validation import (
+    as_finite_vector,
     check_buffer_size,
     check_choice,
     check_nonnegative_real,
     check_open_unit,
     check_positive_int,
     check_positive_real,
+    check_real,
+    check_solver,
 )
-from .examples import cancer
 
 __all__ = [
-    "Settings",
-    "PRESETS",
-    "preset_settings",
-    "EXAMPLES",
-    "CONTROLLERS",
-    "make_problem",
-    "make_controller",
-    "patient_parameters",
-    "patient_seed",
+    "Experiment",
+    "Metric",
+    "BUILTIN_CONTROLLERS",
+    "plant_seed",
     "controller_seed",
-    "run_closed_loop",
-    "run_metrics",
+    "initial_state_seed",
 ]
 
-PATIENT_STREAM = 0
+PLANT_STREAM = 0
 CONTROLLER_STREAM = 1
+INITIAL_STATE_STREAM = 2
 
-EXAMPLES = ("cancer",)
-
-#: Named readings of the paper's settings. ``literal`` is Section 4.2 as written; every
-#: other preset lists what it changes (REPRODUCTION.md gives the evidence for each).
-PRESETS: dict[str, dict[str, Any]] = {
-    "literal": {},
-    # A near-hard lymphocyte bound (rho = 1e7 instead of 10) and |u| weighing only the
-    # chemotherapy (u1 free): the paper's nominal profile then has u1 = 5 throughout and
-    # x2 on its bound, as in its Figure TheUnominal.
-    "paper": {"rho": 1e7, "u_weights": (0.0, 1.0)},
-}
-DEFAULT_PRESET = "paper"
-CONTROLLERS = ("nominal", "clustered", "full", "random", "unsupervised")
+_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*$")
 
 
-@dataclass(frozen=True, kw_only=True)
-class Settings:
-    """Every setting of a closed-loop experiment; the defaults are the paper's (Section 4.2).
+def plant_seed(seed: int, index: int) -> np.random.SeedSequence:
+    """Seed of run ``index``'s true plant in a study with seed ``seed``.
 
     Parameters
     ----------
-    example : {"cancer"}, default "cancer"
-        Named example problem.
-    days : float, default 40
-        Duration of a closed loop, in days; rounded up to whole sampling periods.
-    n_clusters : int, default 3
-        ``n_cl``, the number of representatives in the stochastic problem.
-    n_samples : int, default 25
-        ``N_n``, deterministic problems solved per update.
-    buffer_batches : int, default 4
-        ``q``; the buffer holds ``n_b = q * N_n`` samples.
-    eps_j, eps_g : float, default 0.1
-        Confidence parameters of the cost and constraint variance terms, in (0, 1).
-    rho : float, default 10
-        Slack penalty weight of every controller's problems.
-    rho_f : float, default 1000
-        Weight of the terminal tumor size in the cost.
-    rho_u : float, default 1
-        Weight of the input effort ``|u|`` in the cost.
-    sigma : float, default 0.2
-        Standard deviation of the multiplicative Gaussian ``nu``, both for the
-        patients' true parameters and for the controllers' samples.
-    apply_steps : int, default 5
-        ``m``, inputs applied per update; at most ``horizon``.
-    horizon : int, default 10
-        Prediction horizon ``N`` in sampling periods.
-    slack : {"vector", "scalar"}, default "vector"
-        One slack per constraint component, or one shared.
-    nominal_penalty : {"quadratic", "linear"}, default "quadratic"
-        Slack penalty form of the nominal MPC and of the batch problems.
-    stochastic_penalty : {"quadratic", "linear"}, default "linear"
-        Slack penalty form of the stochastic problem.
-    u_weights : pair of float, default (1, 1)
-        Non-negative per-input weights inside ``|u|``.
-    constraint_unit : {"normalized", "cells"}, default "normalized"
-        Unit of the lymphocyte constraint indicator ``g`` (see
-        :func:`snmpc.examples.cancer.cancer_problem`).
-    seed : int, default 0
-        Study seed: with the patient index it fixes the patient's true parameters and
-        the controller's own draws (see the module docstring).
-    solver : str, default "fast"
-        NLP solver of every controller's problems: ``"fast"`` (a condensed SQP kept only
-        when it converges with the constraints satisfied, else IPOPT; see
-        :class:`snmpc.ScenarioTranscription`), or a CasADi ``nlpsol`` plugin name such as
-        ``"ipopt"``, the paper's solver. The library's own classes default to IPOPT; the
-        experiment defaults to the fast path, measured on this example against IPOPT
-        (REPRODUCTION.md, benchmarks/README.md).
+    seed : int
+        Study seed.
+    index : int
+        Run index.
+
+    Returns
+    -------
+    numpy.random.SeedSequence
+        ``SeedSequence(seed, spawn_key=(PLANT_STREAM, index))``.
+    """
+    return np.random.SeedSequence(seed, spawn_key=(PLANT_STREAM, index))
+
+
+def controller_seed(seed: int, index: int) -> np.random.SeedSequence:
+    """Seed of the controller's own draws in run ``index`` of a study with seed ``seed``.
+
+    Parameters
+    ----------
+    seed : int
+        Study seed.
+    index : int
+        Run index.
+
+    Returns
+    -------
+    numpy.random.SeedSequence
+        ``SeedSequence(seed, spawn_key=(CONTROLLER_STREAM, index))``.
+    """
+    return np.random.SeedSequence(seed, spawn_key=(CONTROLLER_STREAM, index))
+
+
+def initial_state_seed(seed: int, index: int) -> np.random.SeedSequence:
+    """Seed of run ``index``'s initial state (when it is drawn) in a study with seed ``seed``.
+
+    Parameters
+    ----------
+    seed : int
+        Study seed.
+    index : int
+        Run index.
+
+    Returns
+    -------
+    numpy.random.SeedSequence
+        ``SeedSequence(seed, spawn_key=(INITIAL_STATE_STREAM, index))``.
+    """
+    return np.random.SeedSequence(seed, spawn_key=(INITIAL_STATE_STREAM, index))
+
+
+def _check_seed(seed: Any) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    return int(seed)
+
+
+def _check_index(index: Any) -> int | None:
+    if index is None:
+        return None
+    if isinstance(index, bool) or not isinstance(index, int | np.integer) or index < 0:
+        raise ValueError(f"run index must be None (nominal) or an integer >= 0, got {index!r}")
+    return int(index)
+
+
+@dataclass(frozen=True)
+class Metric:
+    """A figure of one closed loop, computed from its run Dataset.
+
+    Parameters
+    ----------
+    name : str
+        Key of the figure in ``runs.csv`` and the summaries (letters, digits, ``_``
+        and ``.``, not starting with a digit).
+    fn : callable
+        ``fn(run)`` returns a real number from the run Dataset of :func:`snmpc.simulate`.
+    label : str, default ""
+        Description in the report; ``name`` when empty.
+    unit : str, default ""
+        Unit shown in the report.
+    thresholds : tuple of float, default ()
+        For each ``t``, the summaries add ``<name>_frac_below_<t>``: the share of runs
+        whose value is below ``t``.
 
     Raises
     ------
     TypeError
-        If a count is not an integer or a real setting is not a real number.
+        If ``fn`` is not callable, or a text is not a string.
     ValueError
-        If a choice is unknown, a value is out of its range, ``apply_steps`` exceeds
-        ``horizon``, ``n_clusters`` exceeds ``n_b``, ``seed`` is not a non-negative
-        integer or ``u_weights`` is not two non-negative numbers.
+        If ``name`` is not a plain name or a threshold is not finite.
+
+    Examples
+    --------
+    >>> final_level = Metric(
+    ...     "final_h2", lambda run: float(run["x"].sel(state="h2")[-1]), unit="m"
+    ... )
     """
 
-    example: str = "cancer"
-    days: float = 40.0
+    name: str
+    fn: Callable[[xr.Dataset], Any]
+    label: str = ""
+    unit: str = ""
+    thresholds: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not _NAME.match(self.name):
+            raise ValueError(
+                f"metric name must be a plain name (letters, digits, _ and .), got {self.name!r}"
+            )
+        if not callable(self.fn):
+            raise TypeError(f"metric {self.name!r}: fn must be callable, got {self.fn!r}")
+        for attr in ("label", "unit"):
+            if not isinstance(getattr(self, attr), str):
+                raise TypeError(f"metric {self.name!r}: {attr} must be a string")
+        object.__setattr__(
+            self,
+            "thresholds",
+            tuple(check_real(f"metric {self.name!r} threshold", t) for t in self.thresholds),
+        )
+
+    def __call__(self, run: xr.Dataset) -> float:
+        """Return the figure of ``run``.
+
+        Parameters
+        ----------
+        run : xarray.Dataset
+            The run.
+
+        Returns
+        -------
+        float
+            ``fn(run)`` as a float.
+
+        Raises
+        ------
+        TypeError
+            If ``fn`` returns something that is not a real number.
+        """
+        value = self.fn(run)
+        try:
+            return float(np.asarray(value, dtype=float).item())
+        except (TypeError, ValueError) as exc:
+            raise TypeError(
+                f"metric {self.name!r} must return a real number, got {type(value).__name__}"
+            ) from exc
+
+    def describe(self) -> dict[str, Any]:
+        """Return the metric's presentation in plain JSON.
+
+        Returns
+        -------
+        dict
+            ``name``, ``label``, ``unit`` and ``thresholds``.
+        """
+        return {
+            "name": self.name,
+            "label": self.label or self.name,
+            "unit": self.unit,
+            "thresholds": list(self.thresholds),
+        }
+
+
+# -- built-in controllers ------------------------------------------------------------------
+
+#: ``factory(experiment, n_jobs)`` builds a controller from an experiment's settings.
+ControllerFactory = Callable[["Experiment", int], Controller]
+
+
+def _nominal(e: Experiment, n_jobs: int) -> Controller:
+    return NominalMPC(
+        e.problem,
+        rho=e.rho,
+        penalty=e.deterministic_penalty,
+        slack=e.slack,
+        solver=e.solver,
+        solver_options=e.solver_options,
+    )
+
+
+def _scenario_options(e: Experiment, n_jobs: int) -> dict[str, Any]:
+    return {
+        "sampler": e.sampler,
+        "n_samples": e.n_samples,
+        "buffer_batches": e.buffer_batches,
+        "eps_j": e.eps_j,
+        "eps_g": e.eps_g,
+        "rho": e.rho,
+        "batch_penalty": e.deterministic_penalty,
+        "stochastic_penalty": e.stochastic_penalty,
+        "slack": e.slack,
+        "n_jobs": n_jobs,
+        "solver": e.solver,
+        "solver_options": e.solver_options,
+    }
+
+
+BUILTIN_CONTROLLERS: dict[str, ControllerFactory] = {
+    "nominal": _nominal,
+    "clustered": lambda e, n: ClusteredMPC(
+        e.problem, n_clusters=e.n_clusters, **_scenario_options(e, n)
+    ),
+    "full": lambda e, n: FullScenarioMPC(e.problem, **_scenario_options(e, n)),
+    "random": lambda e, n: RandomScenarioMPC(
+        e.problem, n_clusters=e.n_clusters, **_scenario_options(e, n)
+    ),
+    "unsupervised": lambda e, n: UnsupervisedMPC(
+        e.problem, n_clusters=e.n_clusters, **_scenario_options(e, n)
+    ),
+}
+_BUILTIN_HELP = {
+    "nominal": "MPC with the nominal parameters",
+    "clustered": "the paper's SNMPC: supervised clustering on (u*, J*, g*)",
+    "full": "every buffer sample as a scenario",
+    "random": "n_cl random buffer samples",
+    "unsupervised": "KMeans on w instead of on (u*, J*, g*)",
+}
+
+
+# -- the experiment ------------------------------------------------------------------------
+
+_MODEL_FIELDS = ("problem", "x0", "duration", "apply_steps", "plants", "sampler", "u_prev")
+_CONTROLLER_FIELDS = (
+    "n_clusters",
+    "n_samples",
+    "buffer_batches",
+    "eps_j",
+    "eps_g",
+    "rho",
+    "deterministic_penalty",
+    "stochastic_penalty",
+    "slack",
+    "solver",
+    "solver_options",
+)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Experiment:
+    """Everything a closed-loop study of one model needs.
+
+    Parameters
+    ----------
+    problem : Problem
+        The optimal control problem of every controller (and the plants' model).
+    x0 : array_like, Sampler or callable
+        The initial state of every run, or a sampler of initial states (an object
+        with ``nw == nx`` and ``sample(rng, n)``, or a function ``fn(rng, n)``) drawn
+        per run from a stream of its own. A fixed state must lie inside the state
+        bounds.
+    duration : float
+        Simulated time of a run, in the problem's time unit; rounded up to whole
+        sampling periods.
+    apply_steps : int
+        ``m``, inputs of each plan applied before the next update (the paper: 5;
+        process control usually 1); at most the horizon.
+    plants : Sampler or callable
+        The population of true plants: draws one true parameter vector per run, from
+        its own seed stream.
+    sampler : Sampler or callable
+        What the controllers believe: draws the ``N_n`` samples of every update.
+    n_clusters : int, default 3
+        ``n_cl``, representatives of the clustered (and unsupervised, random) SNMPC.
+    n_samples : int, default 25
+        ``N_n``, deterministic problems solved per update.
+    buffer_batches : int, default 4
+        ``q``; the buffer holds ``n_b = q * N_n`` samples (at least ``n_clusters``).
+    eps_j, eps_g : float, default 0.1
+        Confidence parameters of the cost and constraint variance terms, in (0, 1).
+    rho : float, default 10
+        Slack penalty weight of every controller's problems.
+    deterministic_penalty : {"quadratic", "linear"}, default "quadratic"
+        Slack penalty form of the nominal MPC and of the batch problems.
+    stochastic_penalty : {"quadratic", "linear"}, default "linear"
+        Slack penalty form of the stochastic problem.
+    slack : {"vector", "scalar"}, default "vector"
+        One slack per constraint component, or one shared.
+    solver : str, default "ipopt"
+        NLP solver of every problem: a CasADi ``nlpsol`` plugin (``"ipopt"``, the
+        paper's) or ``"fast"`` (condensed SQP kept only when it converges with the
+        constraints satisfied, else IPOPT; see benchmarks/README.md for where it pays).
+    solver_options : dict, optional
+        Options of the solver, for every problem.
+    u_prev : array_like, optional
+        The input applied before a run, from which a move penalty measures the first
+        move; zero clipped to the input bounds when omitted.
+    metrics : sequence of Metric or callable, or mapping of str to callable, default ()
+        Figures of a run added to the built-in ones (closed-loop cost, violations per
+        constraint, times, counts; see :func:`snmpc.run_summary`). A callable's name
+        is its ``__name__`` (a mapping's key).
+    controllers : mapping of str to callable, optional
+        Controllers of your own beside the built-in ones: ``factory(experiment,
+        n_jobs)`` returns a :class:`~snmpc.Controller`.
+    name : str, optional
+        The study's name; the problem's when omitted.
+    description : str, default ""
+        One line shown by ``snmpc examples`` and in the report.
+    labels, units : mapping of str to str, optional
+        Display names and units of states, inputs, constraints and metrics, by name.
+    time_unit : str, default ""
+        The problem's time unit (report axes; ``duration`` is in it).
+    run_label : str, default "run"
+        What one run is called in the report (e.g. "plant" or "vehicle").
+    typical_by : str, default "closed_loop_cost"
+        The metric whose median run the report shows as typical.
+    parameters : mapping, optional
+        The parameters the experiment was built with (recorded, not used).
+    source : mapping, optional
+        Where it was loaded from (set by :func:`~snmpc.experiment.load_experiment`;
+        ``snmpc campaign --config`` loads it again from there).
+
+    Raises
+    ------
+    TypeError
+        If a value has the wrong type: ``problem`` is not a :class:`~snmpc.Problem`, a
+        sampler is neither a sampler nor a function, a count is not an integer, a
+        metric or a controller factory is not callable.
+    ValueError
+        If a value is out of its range, a sampler draws vectors of the wrong width,
+        ``x0`` lies outside the state bounds, ``apply_steps`` exceeds the horizon,
+        ``n_clusters`` exceeds ``n_b``, a choice is unknown, or names repeat.
+
+    Examples
+    --------
+    >>> import snmpc
+    >>> from snmpc.examples.tanks import tanks_problem
+    >>> problem = tanks_problem()
+    >>> box = snmpc.UniformSampler.relative(problem.w_nominal, 0.2)
+    >>> study = snmpc.Experiment(
+    ...     problem=problem, x0=[0.1, 0.1], duration=120.0, apply_steps=1,
+    ...     plants=box, sampler=box,
+    ... )
+    >>> study.n_steps
+    60
+    """
+
+    problem: Problem
+    x0: Any
+    duration: float
+    apply_steps: int
+    plants: Any
+    sampler: Any
     n_clusters: int = 3
     n_samples: int = 25
     buffer_batches: int = 4
     eps_j: float = 0.1
     eps_g: float = 0.1
     rho: float = 10.0
-    rho_f: float = 1000.0
-    rho_u: float = 1.0
-    sigma: float = 0.2
-    apply_steps: int = 5
-    horizon: int = 10
-    slack: str = "vector"
-    nominal_penalty: str = "quadratic"
+    deterministic_penalty: str = "quadratic"
     stochastic_penalty: str = "linear"
-    u_weights: tuple[float, float] = (1.0, 1.0)
-    constraint_unit: str = "normalized"
-    seed: int = 0
-    solver: str = "fast"
+    slack: str = "vector"
+    solver: str = "ipopt"
+    solver_options: Mapping[str, Any] | None = None
+    u_prev: Any = None
+    metrics: Any = ()
+    controllers: Mapping[str, ControllerFactory] = field(default_factory=dict)
+    name: str | None = None
+    description: str = ""
+    labels: Mapping[str, str] = field(default_factory=dict)
+    units: Mapping[str, str] = field(default_factory=dict)
+    time_unit: str = ""
+    run_label: str = "run"
+    typical_by: str = "closed_loop_cost"
+    parameters: Mapping[str, Any] = field(default_factory=dict)
+    source: Mapping[str, Any] | None = None
 
     def __post_init__(self) -> None:
-        check_choice("example", self.example, EXAMPLES)
-        check_positive_real("days", self.days)
-        check_positive_int("n_clusters", self.n_clusters)
-        check_positive_int("n_samples", self.n_samples)
-        check_positive_int("buffer_batches", self.buffer_batches)
-        check_open_unit("eps_j", self.eps_j)
-        check_open_unit("eps_g", self.eps_g)
-        check_nonnegative_real("rho", self.rho)
-        check_nonnegative_real("rho_f", self.rho_f)
-        check_nonnegative_real("rho_u", self.rho_u)
-        check_nonnegative_real("sigma", self.sigma)
-        check_positive_int("apply_steps", self.apply_steps)
-        check_positive_int("horizon", self.horizon)
-        check_choice("slack", self.slack, ("vector", "scalar"))
-        check_choice("nominal_penalty", self.nominal_penalty, ("quadratic", "linear"))
-        check_choice("stochastic_penalty", self.stochastic_penalty, ("quadratic", "linear"))
-        check_choice("constraint_unit", self.constraint_unit, tuple(cancer.CONSTRAINT_UNITS))
-        if self.apply_steps > self.horizon:
-            raise ValueError(f"apply_steps={self.apply_steps} exceeds the horizon {self.horizon}")
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 - frozen dataclass
+        p = self.problem
+        if not isinstance(p, Problem):
+            raise TypeError(f"problem must be a snmpc.Problem, got {type(p).__name__}")
+        if isinstance(self.x0, Sampler) or callable(self.x0):
+            set_("x0", as_sampler(self.x0, p.nx, "x0", what="states"))
+        else:
+            x0 = p.check_state(self.x0, "x0")
+            outside = np.flatnonzero((x0 < p.x_lb) | (x0 > p.x_ub))
+            if outside.size:
+                j = int(outside[0])
+                raise ValueError(
+                    f"x0[{j}]={x0[j]} of {p.states[j]!r} is outside its state bounds "
+                    f"[{p.x_lb[j]}, {p.x_ub[j]}]"
+                )
+            set_("x0", x0)
+        set_("duration", check_positive_real("duration", self.duration))
+        if self.duration / p.tau > 1e9:
+            raise ValueError(
+                f"duration={self.duration} is {self.duration / p.tau:.3g} sampling periods "
+                f"of tau={p.tau}: too long to simulate"
+            )
+        set_("apply_steps", check_positive_int("apply_steps", self.apply_steps))
+        if self.apply_steps > p.horizon:
+            raise ValueError(f"apply_steps={self.apply_steps} exceeds the horizon {p.horizon}")
+        set_("plants", as_sampler(self.plants, p.nw, "plants"))
+        set_("sampler", as_sampler(self.sampler, p.nw, "sampler"))
+        for k in ("n_clusters", "n_samples", "buffer_batches"):
+            set_(k, check_positive_int(k, getattr(self, k)))
         check_buffer_size(self.n_clusters, self.n_samples, self.buffer_batches)
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
-        uw = tuple(float(v) for v in self.u_weights)
-        if len(uw) != 2 or any(not np.isfinite(v) or v < 0 for v in uw):
-            raise ValueError(f"u_weights must be two non-negative numbers, got {self.u_weights!r}")
-        object.__setattr__(self, "u_weights", uw)
-        _check_solver(self.solver)
+        set_("eps_j", check_open_unit("eps_j", self.eps_j))
+        set_("eps_g", check_open_unit("eps_g", self.eps_g))
+        set_("rho", check_nonnegative_real("rho", self.rho))
+        check_choice("deterministic_penalty", self.deterministic_penalty, ("quadratic", "linear"))
+        check_choice("stochastic_penalty", self.stochastic_penalty, ("quadratic", "linear"))
+        check_choice("slack", self.slack, ("vector", "scalar"))
+        check_solver(self.solver)
+        if self.solver_options is not None:
+            if not isinstance(self.solver_options, Mapping):
+                raise TypeError(
+                    f"solver_options must be a dict, got {type(self.solver_options).__name__}"
+                )
+            set_("solver_options", dict(self.solver_options))
+        if self.u_prev is not None:
+            u = as_finite_vector("u_prev", self.u_prev, p.nu)
+            set_("u_prev", p.check_inputs(u[None, :], "u_prev")[0])
+        set_("metrics", _metrics(self.metrics))
+        if not isinstance(self.controllers, Mapping):
+            raise TypeError(
+                "controllers must map names to factories factory(experiment, n_jobs), got "
+                f"{type(self.controllers).__name__}"
+            )
+        for cname, factory in self.controllers.items():
+            if not isinstance(cname, str) or not _NAME.match(cname):
+                raise ValueError(f"controller name must be a plain name, got {cname!r}")
+            if cname in BUILTIN_CONTROLLERS:
+                raise ValueError(f"controller name {cname!r} is a built-in controller's")
+            if not callable(factory):
+                raise TypeError(f"controller {cname!r}: factory must be callable, got {factory!r}")
+        set_("controllers", dict(self.controllers))
+        set_("name", p.name if self.name is None else self.name)
+        for k in ("name", "run_label"):
+            value = getattr(self, k)
+            if not isinstance(value, str) or not value.strip():
+                raise TypeError(f"{k} must be a non-empty string, got {value!r}")
+        for k in ("description", "time_unit"):
+            if not isinstance(getattr(self, k), str):
+                raise TypeError(f"{k} must be a string, got {getattr(self, k)!r}")
+        for k in ("labels", "units"):
+            value = getattr(self, k)
+            if not isinstance(value, Mapping) or not all(
+                isinstance(a, str) and isinstance(b, str) for a, b in value.items()
+            ):
+                raise TypeError(f"{k} must map names to strings, got {value!r}")
+            set_(k, dict(value))
+        metric_names = list(self.metric_names())
+        if self.typical_by not in metric_names:
+            raise ValueError(
+                f"typical_by {self.typical_by!r} is not a metric; choose one of "
+                f"{', '.join(metric_names)}"
+            )
+        if not isinstance(self.parameters, Mapping):
+            raise TypeError(f"parameters must be a mapping, got {type(self.parameters).__name__}")
+        set_("parameters", dict(self.parameters))
+        if self.source is not None and not isinstance(self.source, Mapping):
+            raise TypeError(f"source must be a mapping, got {type(self.source).__name__}")
+        # Identifies this experiment in the per-worker cache of built controllers: a
+        # replace() makes a new experiment, hence a new token; pickling keeps it.
+        set_("_token", uuid.uuid4().hex)
 
-    def replace(self, **changes: Any) -> Settings:
-        """Return a copy with some settings changed, validated again.
+    # -- derived ---------------------------------------------------------------------------
+    @property
+    def n_steps(self) -> int:
+        """Sampling periods of a run: ``duration / tau`` rounded up.
+
+        Returns
+        -------
+        int
+            The number of periods.
+        """
+        return int(math.ceil(self.duration / self.problem.tau - 1e-9))
+
+    @property
+    def controller_names(self) -> tuple[str, ...]:
+        """Names :meth:`controller` builds: the built-in ones, then the experiment's own.
+
+        Returns
+        -------
+        tuple of str
+            ``nominal``, ``clustered``, ``full``, ``random``, ``unsupervised``, then the
+            keys of ``controllers``.
+        """
+        return (*BUILTIN_CONTROLLERS, *self.controllers)
+
+    def metric_names(self) -> tuple[str, ...]:
+        """Return the names of the distribution metrics of a run, built-in ones first.
+
+        Returns
+        -------
+        tuple of str
+            ``closed_loop_cost``, per constraint ``min_margin_<c>``,
+            ``violation_steps_<c>``, ``violation_time_<c>``, ``violation_max_<c>``,
+            then the experiment's own metrics.
+        """
+        per_constraint = [
+            f"{kind}_{c}"
+            for c in self.problem.constraint_names
+            for kind in ("min_margin", "violation_steps", "violation_time", "violation_max")
+        ]
+        return ("closed_loop_cost", *per_constraint, *(m.name for m in self.metrics))
+
+    def replace(self, **changes: Any) -> Experiment:
+        """Return a copy with some fields changed, validated again.
+
+        ``horizon=N`` is accepted too: the problem is replaced by
+        ``problem.with_horizon(N)``.
 
         Parameters
         ----------
         **changes : Any
-            New values of settings, by field name.
+            New values of fields, by name.
 
         Returns
         -------
-        Settings
-            The copy; this instance is unchanged.
+        Experiment
+            The copy; this experiment is unchanged.
 
         Raises
         ------
         TypeError
-            If a name is not a setting, or a new value has the wrong type.
+            If a name is not a field, or a new value has the wrong type.
         ValueError
-            If a new value is refused, as by :class:`Settings`.
+            If a new value is refused, as by :class:`Experiment`.
         """
+        if "horizon" in changes:
+            problem = changes.pop("problem", self.problem)
+            changes["problem"] = problem.with_horizon(changes.pop("horizon"))
+        fields = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(changes) - fields)
+        if unknown:
+            raise TypeError(
+                f"unknown experiment setting {unknown[0]!r}; the settings are "
+                f"{', '.join(sorted(fields | {'horizon'}))}"
+            )
         return dataclasses.replace(self, **changes)
 
-    def to_dict(self) -> dict[str, Any]:
-        """Return the settings in plain-JSON form.
+    # -- building and running --------------------------------------------------------------
+    def controller(self, name: str, *, n_jobs: int = 1) -> Controller:
+        """Build controller ``name`` with the experiment's settings.
+
+        Parameters
+        ----------
+        name : str
+            One of :attr:`controller_names`.
+        n_jobs : int, default 1
+            Processes solving the batch of a scenario controller (speed only).
+
+        Returns
+        -------
+        Controller
+            A new controller; call ``close`` (or use it in a ``with`` block, for the
+            scenario controllers) to stop its worker processes.
+
+        Raises
+        ------
+        ValueError
+            If ``name`` is not a controller of this experiment.
+        """
+        check_choice("controller", name, self.controller_names)
+        n_jobs = check_positive_int("n_jobs", n_jobs)
+        factory = BUILTIN_CONTROLLERS.get(name) or self.controllers[name]
+        ctrl = factory(self, n_jobs)
+        if not isinstance(ctrl, Controller):
+            raise TypeError(
+                f"controller factory {name!r} returned {type(ctrl).__name__}, not a controller "
+                "(reset(seed) and plan(x, t, u_prev=...))"
+            )
+        return ctrl
+
+    def plant_parameters(self, index: int | None, seed: int = 0) -> np.ndarray:
+        """The true parameters of run ``index`` of study ``seed`` (nominal for ``None``).
+
+        Parameters
+        ----------
+        index : int or None
+            Run index; ``None`` for the problem's nominal parameters.
+        seed : int, default 0
+            Study seed.
+
+        Returns
+        -------
+        ndarray, shape (nw,)
+            One draw of ``plants`` from :func:`plant_seed`.
+
+        Raises
+        ------
+        ValueError
+            If ``index`` or ``seed`` is not a non-negative integer.
+        """
+        index, seed = _check_index(index), _check_seed(seed)
+        if index is None:
+            return self.problem.w_nominal.copy()
+        rng = np.random.default_rng(plant_seed(seed, index))
+        return self.plants.sample(rng, 1)[0]
+
+    def initial_state(self, index: int | None, seed: int = 0) -> np.ndarray:
+        """The initial state of run ``index`` (run 0's for ``None``) of study ``seed``.
+
+        Parameters
+        ----------
+        index : int or None
+            Run index; ``None`` for the nominal run, which starts as run 0.
+        seed : int, default 0
+            Study seed.
+
+        Returns
+        -------
+        ndarray, shape (nx,)
+            ``x0``, or one draw of the ``x0`` sampler from :func:`initial_state_seed`.
+
+        Raises
+        ------
+        ValueError
+            If ``index`` or ``seed`` is not a non-negative integer.
+        """
+        index, seed = _check_index(index), _check_seed(seed)
+        if not isinstance(self.x0, Sampler):
+            return np.array(self.x0, copy=True)
+        rng = np.random.default_rng(initial_state_seed(seed, index or 0))
+        return self.problem.check_state(self.x0.sample(rng, 1)[0], "x0 (drawn)")
+
+    def run(
+        self,
+        controller: str | Controller,
+        index: int | None = None,
+        *,
+        seed: int = 0,
+        n_jobs: int = 1,
+    ) -> xr.Dataset:
+        """Run one closed loop: run ``index`` of study ``seed`` under ``controller``.
+
+        Parameters
+        ----------
+        controller : str or Controller
+            A name of :attr:`controller_names` (built here and closed at the end), or a
+            controller (reset by the run, left open).
+        index : int or None, default None
+            Run index: its true plant, initial state and controller seed; ``None`` for
+            the nominal plant (with run 0's initial state and controller seed).
+        seed : int, default 0
+            Study seed.
+        n_jobs : int, default 1
+            Batch processes of a controller built here.
+
+        Returns
+        -------
+        xarray.Dataset
+            The run of :func:`snmpc.simulate`, with the attrs ``run`` (-1 for the
+            nominal plant), ``study_seed`` and ``experiment``.
+
+        Raises
+        ------
+        ValueError
+            If ``controller`` is not a controller of this experiment, or ``index`` or
+            ``seed`` is not a non-negative integer.
+        """
+        idx, seed = _check_index(index), _check_seed(seed)
+        w = self.plant_parameters(idx, seed)
+        x0 = self.initial_state(idx, seed)
+        ctrl = (
+            self.controller(controller, n_jobs=n_jobs)
+            if isinstance(controller, str)
+            else controller
+        )
+        try:
+            run = simulate(
+                ctrl,
+                Plant(self.problem, w),
+                x0,
+                n_steps=self.n_steps,
+                apply_steps=self.apply_steps,
+                seed=controller_seed(seed, idx or 0),
+                u_prev=self.u_prev,
+            )
+        finally:
+            if isinstance(controller, str):  # built here: stopped here
+                close_controller(ctrl)
+        run.attrs["run"] = -1 if idx is None else idx
+        run.attrs["study_seed"] = seed
+        run.attrs["experiment"] = self.name
+        return run
+
+    def metrics_of(self, run: xr.Dataset) -> dict[str, float]:
+        """Return every figure of one run: :func:`snmpc.run_summary`, then the experiment's.
+
+        Parameters
+        ----------
+        run : xarray.Dataset
+            A run of this experiment.
+
+        Returns
+        -------
+        dict of str to float
+            The built-in figures, then one entry per metric of ``metrics``.
+        """
+        out: dict[str, float] = run_summary(run)
+        for m in self.metrics:
+            out[m.name] = m(run)
+        return out
+
+    # -- description -----------------------------------------------------------------------
+    def presentation(self) -> dict[str, Any]:
+        """Return what a report shows of the experiment, in plain JSON.
 
         Returns
         -------
         dict
-            One entry per field, ``u_weights`` as a list.
+            ``name``, ``description``, ``labels``, ``units``, ``time_unit``,
+            ``run_label``, ``typical_by``, the problem's ``states``, ``inputs`` and
+            ``constraints``, and ``metrics``: per distribution metric its name, label,
+            unit and thresholds.
         """
-        d = dataclasses.asdict(self)
-        d["u_weights"] = list(self.u_weights)
-        return d
+        p = self.problem
+        builtin = [Metric("closed_loop_cost", _nan, label="Closed-loop cost")]
+        for c in p.constraint_names:
+            label = self.labels.get(c, c)
+            builtin += [
+                Metric(f"min_margin_{c}", _nan, label=f"Smallest margin of {label} (-max c)"),
+                Metric(f"violation_steps_{c}", _nan, label=f"Periods violating {label}"),
+                Metric(
+                    f"violation_time_{c}",
+                    _nan,
+                    label=f"Time violating {label}",
+                    unit=self.time_unit,
+                ),
+                Metric(f"violation_max_{c}", _nan, label=f"Largest violation of {label}"),
+            ]
+        return {
+            "name": self.name,
+            "description": self.description,
+            "labels": dict(self.labels),
+            "units": dict(self.units),
+            "time_unit": self.time_unit,
+            "run_label": self.run_label,
+            "typical_by": self.typical_by,
+            "states": list(p.states),
+            "inputs": list(p.inputs),
+            "constraints": list(p.constraint_names),
+            "metrics": [m.describe() for m in (*builtin, *self.metrics)],
+        }
 
+    def to_dict(self) -> dict[str, Any]:
+        """Return the experiment's settings in plain JSON, to store and to compare.
 
-def _check_solver(name: object) -> None:
-    """``"fast"`` or the name of an NLP solver plugin CasADi can load."""
-    if not isinstance(name, str):
-        raise TypeError(f"solver must be a string, got {type(name).__name__}")
-    if name == "fast":
-        return
-    import casadi as ca
+        Two experiments with the same dictionary run the same study; the problem is
+        represented by its :meth:`~snmpc.Problem.fingerprint`, samplers and callables
+        by their ``repr``.
 
-    try:
-        available = ca.has_nlpsol(name)
-    except Exception:  # an unknown name can raise instead of returning False
-        available = False
-    if not available:
-        raise ValueError(
-            f"unknown solver {name!r}: give 'fast' or a CasADi nlpsol plugin (e.g. 'ipopt')"
+        Returns
+        -------
+        dict
+            One entry per field (``metrics`` and ``controllers`` by name), the problem
+            summarized, and ``n_steps``.
+        """
+        p = self.problem
+        x0 = self.x0.tolist() if isinstance(self.x0, np.ndarray) else repr(self.x0)
+        return _jsonable(
+            {
+                "name": self.name,
+                "problem": {
+                    "name": p.name,
+                    "states": list(p.states),
+                    "inputs": list(p.inputs),
+                    "parameters": dict(zip(p.parameters, p.w_nominal.tolist(), strict=True)),
+                    "constraints": list(p.constraint_names),
+                    "tau": p.tau,
+                    "horizon": p.horizon,
+                    "fingerprint": p.fingerprint(),
+                },
+                "x0": x0,
+                "duration": self.duration,
+                "n_steps": self.n_steps,
+                "apply_steps": self.apply_steps,
+                "plants": repr(self.plants),
+                "sampler": repr(self.sampler),
+                "u_prev": None if self.u_prev is None else self.u_prev.tolist(),
+                **{k: getattr(self, k) for k in _CONTROLLER_FIELDS},
+                "metrics": [m.name for m in self.metrics],
+                "controllers": list(self.controllers),
+                "parameters": dict(self.parameters),
+            }
+        )
+
+    def __repr__(self) -> str:
+        return (
+            f"Experiment(name={self.name!r}, problem={self.problem!r}, "
+            f"duration={self.duration}, apply_steps={self.apply_steps})"
         )
 
 
-def preset_settings(name: str, **overrides: Any) -> Settings:
-    """Return the settings of preset ``name`` with some values overridden.
-
-    Parameters
-    ----------
-    name : str
-        A key of :data:`PRESETS`: ``"literal"`` (Section 4.2 as written) or
-        ``"paper"``.
-    **overrides : Any
-        Settings to set over the preset's, by field name.
-
-    Returns
-    -------
-    Settings
-        The :class:`Settings` defaults, then the preset's changes, then ``overrides``.
-
-    Raises
-    ------
-    TypeError
-        If an override is not a setting, or has the wrong type.
-    ValueError
-        If ``name`` is not a preset, or a value is refused by :class:`Settings`.
-    """
-    check_choice("preset", name, PRESETS)
-    return Settings(**{**PRESETS[name], **overrides})
+def _nan(run: xr.Dataset) -> float:  # placeholder fn of the built-in metrics' descriptions
+    return math.nan
 
 
-def make_problem(settings: Settings) -> Problem:
-    """The example's problem with the settings' weights and horizon."""
-    return cancer.cancer_problem(
-        rho_f=settings.rho_f,
-        rho_u=settings.rho_u,
-        horizon=settings.horizon,
-        u_weights=settings.u_weights,
-        constraint_unit=settings.constraint_unit,
-    )
+#: Names of the built-in figures of :func:`snmpc.run_summary` that are not per constraint.
+_RESERVED = frozenset(
+    {
+        "violated",
+        "max_violation",
+        "solve_ms_mean",
+        "solve_ms_std",
+        "update_ms_mean",
+        "batch_ms_mean",
+        "clustering_ms_mean",
+        "failed_solves",
+        "n_updates",
+        "failed_samples",
+        "fallbacks",
+        "closed_loop_cost",
+    }
+)
 
 
-def initial_state(settings: Settings) -> np.ndarray:
-    """The example's initial state."""
-    return cancer.X0.copy()
-
-
-def patient_seed(seed: int, index: int) -> np.random.SeedSequence:
-    """Seed of patient ``index``'s true parameters in a study with seed ``seed``."""
-    return np.random.SeedSequence(seed, spawn_key=(PATIENT_STREAM, index))
-
-
-def controller_seed(seed: int, index: int) -> np.random.SeedSequence:
-    """Seed of the controller's own draws in run ``index`` of a study with seed ``seed``."""
-    return np.random.SeedSequence(seed, spawn_key=(CONTROLLER_STREAM, index))
-
-
-def patient_parameters(
-    problem: Problem, patient: int | None, sigma: float, seed: int = 0
-) -> np.ndarray:
-    """True parameters: nominal for ``None``, else patient ``patient`` of study ``seed``.
-
-    Drawn as in the paper, ``w = (1 + nu) w̄``, ``nu ~ N(0, sigma^2)``, from
-    :func:`patient_seed`, so ``snmpc simulate --patient K --seed S`` replays run ``K`` of
-    ``snmpc campaign --seed S``.
-    """
-    if patient is None:
-        return problem.w_nominal.copy()
-    if isinstance(patient, bool) or not isinstance(patient, int | np.integer) or patient < 0:
-        raise ValueError(f"patient must be 'nominal' or a non-negative integer, got {patient!r}")
-    rng = np.random.default_rng(patient_seed(seed, int(patient)))
-    return GaussianSampler(problem.w_nominal, sigma=sigma).sample(rng, 1)[0]
-
-
-def make_controller(
-    name: str, problem: Problem, settings: Settings, *, n_jobs: int = 1
-) -> Controller:
-    """Build a controller by name with the settings' parameters.
-
-    ``n_jobs`` worker processes solve the batch of a scenario controller; it changes
-    the speed, never the results.
-    """
-    check_choice("controller", name, CONTROLLERS)
-    if name == "nominal":
-        return NominalMPC(
-            problem,
-            rho=settings.rho,
-            penalty=settings.nominal_penalty,
-            slack=settings.slack,
-            solver=settings.solver,
+def _metrics(value: Any) -> tuple[Metric, ...]:
+    """The experiment's metrics as a tuple of :class:`Metric`, names checked."""
+    if isinstance(value, Mapping):
+        items = [v if isinstance(v, Metric) else Metric(k, v) for k, v in value.items()]
+    elif isinstance(value, str) or not isinstance(value, Sequence | tuple | list):
+        raise TypeError(
+            f"metrics must be a sequence of Metric or callables, or a mapping, got {value!r}"
         )
-    from ._controllers import make_stochastic_controller
-
-    return make_stochastic_controller(name, problem, settings, n_jobs=n_jobs)
-
-
-def run_closed_loop(
-    settings: Settings,
-    controller: str | Controller,
-    w_true: np.ndarray,
-    *,
-    seed: int | np.random.SeedSequence | None = None,
-    n_jobs: int = 1,
-) -> xr.Dataset:
-    """One closed loop of the example with a patient ``w_true``; returns the run Dataset."""
-    problem = make_problem(settings)
-    if isinstance(controller, str):
-        ctrl = make_controller(controller, problem, settings, n_jobs=n_jobs)
     else:
-        ctrl = controller
-    try:
-        run = simulate(
-            ctrl,
-            Plant(problem, w_true),
-            initial_state(settings),
-            duration=settings.days,
-            apply_steps=settings.apply_steps,
-            seed=seed,
-        )
-    finally:
-        if isinstance(controller, str):  # built here: stopped here
-            close_controller(ctrl)
-    run.attrs["settings_json"] = __import__("json").dumps(settings.to_dict())
-    return run
+        items = []
+        for v in value:
+            if isinstance(v, Metric):
+                items.append(v)
+            elif callable(v):
+                items.append(Metric(getattr(v, "__name__", ""), v))
+            else:
+                raise TypeError(f"a metric must be a Metric or a callable, got {v!r}")
+    names = [m.name for m in items]
+    for n in names:
+        if n in _RESERVED or n.startswith(("min_margin_", "violation_")):
+            raise ValueError(f"metric name {n!r} is taken by a built-in figure")
+        if names.count(n) > 1:
+            raise ValueError(f"metric name {n!r} repeats")
+    return tuple(items)
 
 
-def run_metrics(run: xr.Dataset) -> dict[str, float]:
-    """:func:`run_summary` plus the example's own figures (terminal tumor for the cancer)."""
-    out = run_summary(run)
-    if run.attrs.get("problem") == "cancer":
-        x = run["x"].values
-        out["terminal_tumor"] = float(x[-1, 0])
-        out["min_lymphocytes"] = float(x[:, 1].min())
-    return out
+def _jsonable(value: Any) -> Any:
+    """``value`` with numpy scalars and arrays, tuples and odd objects made plain JSON."""
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    return repr(value)
+
+
+def experiment_json(experiment: Experiment) -> str:
+    """The experiment's :meth:`~Experiment.to_dict` as compact JSON (a run attribute)."""
+    return json.dumps(experiment.to_dict(), sort_keys=True)

@@ -1,16 +1,20 @@
-"""Figures and Markdown report of a stored campaign (the paper's Section 4.3).
+"""Figures and Markdown report of a stored campaign, for any experiment.
 
-:func:`write_report` reads a campaign folder (see :mod:`snmpc._campaign`) and writes into
+:func:`write_report` reads a campaign folder (see :mod:`snmpc.experiment._campaign`),
+rebuilds its ``runs.csv`` and ``summary.json`` from the run records, and writes into
 ``DIR/report/``:
 
-* ``terminal_tumor_histogram.png`` — per-controller histograms of the terminal tumor size
-  ``x1(T)`` (the paper's Figure histoT);
-* ``min_lymphocytes_histogram.png`` — histograms of each run's minimal lymphocyte
-  population, in full and zoomed around the bound ``x2_min = 0.05`` (Figure histolympho);
-* ``typical_<controller>.png`` — inputs and states of a typical run (Figures
-  behaviorNominal/behaviorStochastic and TheUnominal/TheUstochastic);
-* ``report.md`` — a table of computation times (Table tablecpu), violation rates and
-  tumor figures, with links to the figures.
+* ``metric_<name>.png`` -- per controller, the distribution over the runs of the
+  closed-loop cost and of each metric of the experiment (with its thresholds);
+* ``margin_<constraint>.png`` -- per constraint, the histogram of each run's smallest
+  margin ``-max c`` (negative: violated), in full and zoomed around the bound;
+* ``typical_<controller>.png`` -- inputs, states and constraints of a typical run: the
+  run closest to the median of the experiment's ``typical_by`` metric under every
+  controller, the same run for each;
+* ``report.md`` -- tables of times, violations and metrics, with links to the figures.
+
+Names, labels and units come from the experiment's presentation stored in the folder, so
+the report needs neither the study file nor the model.
 """
 
 from __future__ import annotations
@@ -22,16 +26,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import xarray as xr
 
-from ._campaign import RUNS_CSV, SUMMARY_FILE, TUMOR_SMALL, _collect, _Stored, _summarize_stored
-from ._storage import _atomic
+from .._plotting import draw_run
+from ._campaign import RUNS_CSV, SUMMARY_FILE, _collect, _Stored, _summarize_stored
+from ._storage import _atomic, read_run
 
-__all__ = ["write_report", "typical_patient", "REPORT_DIR"]
+__all__ = ["write_report", "typical_run", "REPORT_DIR"]
 
 REPORT_DIR = "report"
-X2_MIN = 0.05  # the cancer example's bound on x2 (examples.cancer.X2_MIN)
-_ZOOM_HALF_WIDTH = 0.02  # the zoom shows x2_min +- this
+_ZOOM_SHARE = 0.1  # the zoom of a margin histogram spans this share of the full range
 
 _COLORS = {
     "nominal": "tab:red",
@@ -47,13 +50,6 @@ _LABELS = {
     "random": "Stochastic MPC (random subset)",
     "unsupervised": "Stochastic MPC (unsupervised clusters)",
 }
-_STATE_LABELS = (
-    "$x_1$ tumor cells",
-    "$x_2$ circulating lymphocytes",
-    "$x_3$ chemotherapy drug",
-    "$x_4$ effector immune cells",
-)
-_INPUT_LABELS = ("$u_1$ immunotherapy rate", "$u_2$ chemotherapy rate")
 
 
 def _label(name: str) -> str:
@@ -64,39 +60,44 @@ def _color(name: str, k: int) -> str:
     return _COLORS.get(name, f"C{k % 10}")
 
 
-def typical_patient(terminal: Mapping[str, Mapping[int, float]]) -> int:
-    """The patient shown as typical: the one closest to the median under every controller.
+def typical_run(values: Mapping[str, Mapping[int, float]]) -> int:
+    """The run shown as typical: the one closest to the median under every controller.
 
     Parameters
     ----------
-    terminal : mapping
-        ``{controller: {patient: terminal tumor size}}``.
+    values : mapping
+        ``{controller: {run index: value of the typical_by metric}}``.
 
     Returns
     -------
     int
-        Among the patients that have a value under every controller, the one whose rank
-        (by terminal tumor) is closest to the median rank, summed over the controllers;
-        ties go to the lowest index. With one controller (and an odd number of patients)
-        it is the patient whose terminal tumor is the median. Controllers without any
-        value are left out; if no patient is common to the others, the first controller's
-        median patient.
+        Among the runs that have a value under every controller, the one whose rank is
+        closest to the median rank, summed over the controllers; ties go to the lowest
+        index. With one controller (and an odd number of runs) it is the median run.
+        Controllers without any value are left out; if no run is common to the others,
+        the first controller's median run.
+
+    Raises
+    ------
+    ValueError
+        If no controller has a value.
     """
-    groups = {c: dict(v) for c, v in terminal.items() if len(v)}
+    groups = {c: dict(v) for c, v in values.items() if len(v)}
     if not groups:
-        raise ValueError("no terminal tumor value to choose a typical patient from")
+        raise ValueError("no value to choose a typical run from")
     common = set.intersection(*(set(v) for v in groups.values()))
     if not common:
         groups = dict([next(iter(groups.items()))])
         common = set(next(iter(groups.values())))
-    patients = sorted(common)
-    score = np.zeros(len(patients))
-    for values in groups.values():
-        x = np.array([values[i] for i in patients], dtype=float)
+    runs = sorted(common)
+    score = np.zeros(len(runs))
+    for vals in groups.values():
+        x = np.array([vals[i] for i in runs], dtype=float)
+        x = np.where(np.isfinite(x), x, np.inf)
         ranks = np.empty(len(x))
         ranks[np.argsort(x, kind="stable")] = np.arange(len(x))
         score += np.abs(ranks - (len(x) - 1) / 2)
-    return patients[int(np.argmin(score))]
+    return runs[int(np.argmin(score))]
 
 
 # --------------------------------------------------------------------------- figures
@@ -112,14 +113,11 @@ def _save(fig: Any, path: Path) -> Path:
     return _atomic(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110))
 
 
-def _values(st: _Stored, what: str) -> dict[str, np.ndarray]:
+def _values(st: _Stored, key: str) -> dict[str, np.ndarray]:
     out = {}
-    for c in st.controllers:
-        runs = [st.runs[c][i] for i in sorted(st.runs[c])]
-        if what == "terminal_tumor":
-            out[c] = np.array([float(r["x"].values[-1, 0]) for r in runs])
-        else:
-            out[c] = np.array([float(r["x"].values[:, 1].min()) for r in runs])
+    for c in st.campaign.controllers:
+        vals = [st.records[c][i]["metrics"].get(key) for i in sorted(st.records[c])]
+        out[c] = np.array([np.nan if v is None else v for v in vals], dtype=float)
     return out
 
 
@@ -145,61 +143,63 @@ def _legend_below(fig: Any, ax: Any) -> None:
     fig.legend(handles, labels, loc="outside lower center", ncols=2, fontsize="small")
 
 
-def _tumor_histogram(st: _Stored, summary: dict[str, Any], path: Path) -> Path:
-    vals = _values(st, "terminal_tumor")
-    allv = np.concatenate([v for v in vals.values() if v.size] or [np.zeros(1)])
-    hi = max(float(allv.max()), 2 * TUMOR_SMALL) * 1.02
-    bins = np.linspace(0.0, hi, 41)
+def _bins(values: dict[str, np.ndarray], extra: list[float]) -> np.ndarray:
+    allv = np.concatenate([v[np.isfinite(v)] for v in values.values()] + [np.array(extra)])
+    lo, hi = (float(allv.min()), float(allv.max())) if allv.size else (0.0, 1.0)
+    pad = 0.02 * max(hi - lo, 1e-12 + 1e-3 * abs(hi))
+    return np.linspace(lo - pad, hi + pad, 41)
+
+
+def _axis_label(spec: Mapping[str, Any]) -> str:
+    unit = spec.get("unit", "")
+    return f"{spec.get('label') or spec['name']}" + (f" ({unit})" if unit else "")
+
+
+def _metric_figure(st: _Stored, spec: Mapping[str, Any], n_label: str, path: Path) -> Path:
+    vals = _values(st, spec["name"])
+    thresholds = [float(t) for t in spec.get("thresholds", [])]
+    bins = _bins(vals, thresholds)
     fig = _new_figure(figsize=(7.5, 4.2 + 0.25 * math.ceil(len(vals) / 2)))
     ax = fig.add_subplot()
     for k, (c, v) in enumerate(vals.items()):
-        s = summary["controllers"][c]
-        frac = s.get(f"terminal_tumor_frac_below_{TUMOR_SMALL:g}")
-        extra = f", {100 * frac:.0f}% below {TUMOR_SMALL:g}" if frac is not None else ""
+        v = v[np.isfinite(v)]
+        extra = "".join(f", {100 * np.mean(v < t):.0f}% below {t:g}" for t in thresholds if v.size)
         _share_hist(ax, v, bins, color=_color(c, k), label=f"{_label(c)} (n={v.size}{extra})")
-    ax.axvline(
-        TUMOR_SMALL, color="0.3", linestyle=":", linewidth=1.2, label=f"threshold {TUMOR_SMALL:g}"
-    )
-    ax.set_title(f"Histogram of the terminal tumor size ({st.n_patients} patients)")
-    ax.set_xlabel("Normalized terminal tumor size $x_1(T)$ (-)")
+    for t in thresholds:
+        ax.axvline(t, color="0.3", linestyle=":", linewidth=1.2, label=f"threshold {t:g}")
+    ax.set_title(f"{spec.get('label') or spec['name']} ({st.campaign.n_runs} {n_label})")
+    ax.set_xlabel(_axis_label(spec))
     ax.set_ylabel("Share of runs")
-    ax.set_xlim(0.0, hi)
     ax.grid(True, alpha=0.4)
     _legend_below(fig, ax)
     return _save(fig, path)
 
 
-def _lymphocyte_histogram(st: _Stored, summary: dict[str, Any], path: Path) -> Path:
-    vals = _values(st, "min_lymphocytes")
-    allv = np.concatenate([v for v in vals.values() if v.size] or [np.full(1, X2_MIN)])
-    lo_all, hi_all = float(min(allv.min(), X2_MIN)), float(max(allv.max(), X2_MIN))
-    pad = 0.02 * max(hi_all - lo_all, 1e-3)
-    bins = np.linspace(lo_all - pad, hi_all + pad, 41)
-    zlo, zhi = X2_MIN - _ZOOM_HALF_WIDTH, X2_MIN + _ZOOM_HALF_WIDTH
+def _margin_figure(st: _Stored, constraint: str, summary: dict[str, Any], path: Path) -> Path:
+    pres = st.campaign.presentation
+    label = pres.get("labels", {}).get(constraint, constraint)
+    vals = _values(st, f"min_margin_{constraint}")
+    bins = _bins(vals, [0.0])
+    half = _ZOOM_SHARE * (bins[-1] - bins[0]) / 2
+    zlo, zhi = -half, half
     zbins = np.linspace(zlo, zhi, 41)
-
     fig = _new_figure(figsize=(7.5, 7.0 + 0.25 * math.ceil(len(vals) / 2)))
     top, bottom = fig.subplots(2, 1)
     outside = []
     for k, (c, v) in enumerate(vals.items()):
-        rate = summary["controllers"][c]["violation_rate"]
+        v = v[np.isfinite(v)]
+        rate = summary["controllers"][c].get(f"violation_rate_{constraint}")
         viol = f", {100 * rate:.0f}% violate" if rate is not None else ""
         color = _color(c, k)
         _share_hist(top, v, bins, color=color, label=f"{_label(c)} (n={v.size}{viol})")
         # the zoom shows the runs inside its window, as shares of all the runs
-        _share_hist(bottom, v[(v >= zlo) & (v <= zhi)], zbins, total=v.size, color=color)
+        _share_hist(bottom, v[(v >= zlo) & (v <= zhi)], zbins, total=max(v.size, 1), color=color)
         left, right = int(np.sum(v < zlo)), int(np.sum(v > zhi))
         if left + right:
             outside.append(f"{_label(c)}: {left} below, {right} above")
     for ax in (top, bottom):
-        ax.axvline(
-            X2_MIN,
-            color="0.3",
-            linestyle="--",
-            linewidth=1.2,
-            label=f"bound $x_2^{{min}} = {X2_MIN:g}$",
-        )
-        ax.set_xlabel("Minimal normalized lymphocyte population $\\mathrm{min}_t\\, x_2(t)$ (-)")
+        ax.axvline(0.0, color="0.3", linestyle="--", linewidth=1.2, label="bound (margin 0)")
+        ax.set_xlabel(f"Smallest margin of {label} over the run, -max c (negative: violated)")
         ax.set_ylabel("Share of runs")
         ax.grid(True, alpha=0.4)
     bottom.set_xlim(zlo, zhi)
@@ -213,53 +213,28 @@ def _lymphocyte_histogram(st: _Stored, summary: dict[str, Any], path: Path) -> P
             fontsize="x-small",
             bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "0.8"},
         )
-    top.set_title("Histogram of the minimal lymphocyte population")
-    bottom.set_title(f"Zoom around the bound $x_2^{{min}} = {X2_MIN:g}$")
+    top.set_title(f"Histogram of the smallest margin of {label}")
+    bottom.set_title(f"Zoom around the bound (+- {half:.3g})")
     _legend_below(fig, top)
     return _save(fig, path)
 
 
-def _typical_figure(run: xr.Dataset, controller: str, patient: int, path: Path) -> Path:
-    t_x = run["time"].values
-    x = run["x"].values
-    u = run["u"].values
-    t_u = np.append(run["step"].values, t_x[-1])  # the last input holds to the end
-    fig = _new_figure(figsize=(9.0, 8.0))
-    grid = fig.add_gridspec(3, 2)
-    ax_u = fig.add_subplot(grid[0, :])
-    for j in range(u.shape[1]):
-        label = _INPUT_LABELS[j] if j < len(_INPUT_LABELS) else f"$u_{j + 1}$"
-        ax_u.step(
-            t_u,
-            np.append(u[:, j], u[-1, j]),
-            where="post",
-            label=label,
-            color=("tab:red", "tab:blue")[j] if j < 2 else f"C{j}",
-        )
-    ax_u.set_title("Drug delivery")
-    ax_u.set_xlabel("Time (days)")
-    ax_u.set_ylabel("Input (normalized rate)")
-    ax_u.legend(loc="upper right", fontsize="small")
-    ax_u.grid(True, alpha=0.4)
-    for j in range(min(4, x.shape[1])):
-        ax = fig.add_subplot(grid[1 + j // 2, j % 2])
-        ax.plot(t_x, x[:, j], color="black", label=_STATE_LABELS[j].split(" ", 1)[0])
-        if j == 1:
-            ax.axhline(
-                X2_MIN,
-                color="tab:red",
-                linestyle="--",
-                linewidth=1.2,
-                label=f"bound $x_2^{{min}} = {X2_MIN:g}$",
-            )
-        ax.set_title(_STATE_LABELS[j])
-        ax.set_xlabel("Time (days)")
-        ax.set_ylabel("Normalized population (-)" if j != 2 else "Normalized concentration (-)")
-        ax.grid(True, alpha=0.4)
-        ax.legend(loc="best", fontsize="small")
-    days = float(t_x[-1])
+def _typical_figure(st: _Stored, controller: str, index: int, path: Path) -> Path:
+    pres = st.campaign.presentation
+    run = read_run(st.run_file(controller, index))
+    n = run.sizes["state"] + (1 if run.sizes.get("constraint", 0) else 0)
+    fig = _new_figure(figsize=(9.0, 2.6 * (1 + math.ceil(n / (2 if n > 1 else 1)))))
+    draw_run(
+        fig,
+        run,
+        labels=pres.get("labels", {}),
+        units=pres.get("units", {}),
+        time_unit=pres.get("time_unit", ""),
+    )
+    duration = f"T = {float(run['time'].values[-1]):g} {pres.get('time_unit', '')}".rstrip()
     fig.suptitle(
-        f"Typical closed loop under {_label(controller)} (patient {patient}, {days:g} days)"
+        f"Typical closed loop under {_label(controller)} "
+        f"({pres.get('run_label', 'run')} {index}, {duration})"
     )
     return _save(fig, path)
 
@@ -273,34 +248,67 @@ def _fmt(v: Any, spec: str = ".1f", percent: bool = False) -> str:
     return f"{100 * v:{spec}} %" if percent else f"{v:{spec}}"
 
 
+def _shown_metrics(pres: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The closed-loop cost and the experiment's own metrics (not the per-constraint ones)."""
+    constraints = set(pres.get("constraints", []))
+    per_constraint = {
+        f"{kind}_{c}"
+        for c in constraints
+        for kind in ("min_margin", "violation_steps", "violation_time", "violation_max")
+    }
+    return [m for m in pres.get("metrics", []) if m["name"] not in per_constraint]
+
+
 def _markdown(
     st: _Stored, summary: dict[str, Any], typical: int | None, figures: dict[str, str]
 ) -> str:
-    s = st.settings
+    c = st.campaign
+    pres = c.presentation
+    run_label = pres.get("run_label", "run")
+    name = pres.get("name") or c.experiment.get("name") or "experiment"
     lines = [
-        f"# Closed-loop study: {st.n_patients} patients, {len(st.controllers)} controller(s)",
+        f"# Closed-loop study of {name}: {c.n_runs} {run_label}s, "
+        f"{len(c.controllers)} controller(s)",
         "",
     ]
-    if s:
-        keys = list(s)  # every setting: a reader must be able to rerun the study
-        lines += ["Settings: " + ", ".join(f"`{k}={s[k]}`" for k in keys if k in s) + ".", ""]
+    if pres.get("description"):
+        lines += [pres["description"], ""]
+    if c.source:
+        params = ", ".join(f"`{k}={v}`" for k, v in c.source.get("parameters", {}).items())
+        with_params = f" with {params}" if params else ""
+        lines += [f"Experiment `{c.source.get('spec')}`{with_params}, study seed {c.seed}.", ""]
+    settings = {k: v for k, v in c.experiment.items() if not isinstance(v, dict)}
+    if settings:  # every setting: a reader must be able to rerun the study
+        lines += ["Settings: " + ", ".join(f"`{k}={v}`" for k, v in settings.items()) + ".", ""]
+    shown = _shown_metrics(pres)
+    head = [
+        "Controller",
+        "Runs",
+        "Failed runs",
+        "Failed solves",
+        "Solve mean (ms)",
+        "Solve std (ms)",
+        "Update mean (ms)",
+        "Violation rate",
+    ]
+    for m in shown:
+        head.append(f"{m['label']} median")
+        head += [f"{m['label']} < {t:g}" for t in m.get("thresholds", [])]
     lines += [
         "## Results",
         "",
         "Computation times are those of the final optimization of each control update "
-        "(`solve_time`, the paper's Table tablecpu), mean and standard deviation over all "
-        "updates of all runs; the update time adds the batch and clustering steps. A run "
-        "violates the constraint when its plant trajectory exceeds it by more than 1e-4.",
+        "(`solve_time`), mean and standard deviation over all updates of all runs; the "
+        "update time adds the batch and clustering steps. A run violates a constraint "
+        "when its plant trajectory exceeds it by more than 1e-4.",
         "",
-        "| Controller | Runs | Failed runs | Failed solves | Solve mean (ms) | Solve std (ms) "
-        f"| Update mean (ms) | Violation rate | Terminal tumor median "
-        f"| Terminal tumor < {TUMOR_SMALL:g} | Min lymphocytes median |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| " + " | ".join(head) + " |",
+        "|---|" + "---:|" * (len(head) - 1),
     ]
-    for c in st.controllers:
-        r = summary["controllers"][c]
+    for ctrl in c.controllers:
+        r = summary["controllers"][ctrl]
         cells = [
-            c,
+            ctrl,
             str(r["n_runs"]),
             str(r["failed_runs"]),
             str(r["failed_solves"]),
@@ -308,63 +316,128 @@ def _markdown(
             _fmt(r["solve_ms_std"]),
             _fmt(r["update_ms_mean"]),
             _fmt(r["violation_rate"], ".1f", percent=True),
-            _fmt(r.get("terminal_tumor_median"), ".4f"),
-            _fmt(r.get(f"terminal_tumor_frac_below_{TUMOR_SMALL:g}"), ".1f", percent=True),
-            _fmt(r.get("min_lymphocytes_median"), ".4f"),
         ]
+        for m in shown:
+            cells.append(_fmt(r.get(f"{m['name']}_median"), ".4g"))
+            cells += [
+                _fmt(r.get(f"{m['name']}_frac_below_{t:g}"), ".1f", percent=True)
+                for t in m.get("thresholds", [])
+            ]
         lines.append("| " + " | ".join(cells) + " |")
-    missing = {c: summary["controllers"][c].get("n_missing", 0) for c in st.controllers}
+    constraints = pres.get("constraints", [])
+    if constraints:
+        unit = pres.get("time_unit", "")
+        lines += [
+            "",
+            "### Constraints",
+            "",
+            "| Controller | Constraint | Violation rate | Violating periods (mean) "
+            f"| Time violating (mean{', ' + unit if unit else ''}) | Largest violation "
+            "(median) | Smallest margin (median) |",
+            "|---|---|---:|---:|---:|---:|---:|",
+        ]
+        for ctrl in c.controllers:
+            r = summary["controllers"][ctrl]
+            for con in constraints:
+                lines.append(
+                    "| "
+                    + " | ".join(
+                        [
+                            ctrl,
+                            pres.get("labels", {}).get(con, con),
+                            _fmt(r.get(f"violation_rate_{con}"), ".1f", percent=True),
+                            _fmt(r.get(f"violation_steps_{con}_mean"), ".2f"),
+                            _fmt(r.get(f"violation_time_{con}_mean"), ".3g"),
+                            _fmt(r.get(f"violation_max_{con}_median"), ".3g"),
+                            _fmt(r.get(f"min_margin_{con}_median"), ".4g"),
+                        ]
+                    )
+                    + " |"
+                )
+    missing = {ctrl: summary["controllers"][ctrl].get("n_missing", 0) for ctrl in c.controllers}
     if any(missing.values()):
         lines += [
             "",
             "Runs not stored yet (interrupted campaign?): "
-            + ", ".join(f"{c}: {n}" for c, n in missing.items() if n)
+            + ", ".join(f"{ctrl}: {n}" for ctrl, n in missing.items() if n)
             + ".",
         ]
-    failed = [(c, i, e) for c in st.controllers for i, e in sorted(st.errors[c].items())]
+    failed = [(ctrl, i, e) for ctrl in c.controllers for i, e in sorted(st.errors[ctrl].items())]
     if failed:
         lines += ["", "### Failed runs", ""]
-        lines += [f"- {c}, patient {i}: `{e}`" for c, i, e in failed[:20]]
+        lines += [f"- {ctrl}, {run_label} {i}: `{e}`" for ctrl, i, e in failed[:20]]
         if len(failed) > 20:
             lines.append(f"- ... and {len(failed) - 20} more (see `{RUNS_CSV}`)")
     lines += ["", "## Figures", ""]
-    lines += [
-        "### Terminal tumor size",
-        "",
-        f"![Histogram of the terminal tumor size]({figures['tumor']})",
-        "",
-        "### Minimal lymphocyte population",
-        "",
-        f"![Histogram of the minimal lymphocyte population]({figures['lympho']})",
-        "",
-    ]
-    if typical is not None:
+    for m in shown:
+        key = f"metric_{m['name']}"
+        if key in figures:
+            lines += [f"### {m['label']}", "", f"![{m['label']}]({figures[key]})", ""]
+    for con in constraints:
+        key = f"margin_{con}"
+        label = pres.get("labels", {}).get(con, con)
         lines += [
-            f"### Typical closed loops (patient {typical})",
+            f"### Smallest margin of {label}",
             "",
-            f"Patient {typical} is the one whose terminal tumor size is closest to the "
-            "median under every controller; the same patient is shown for each.",
+            f"![margin of {label}]({figures[key]})",
             "",
         ]
-        for c in st.controllers:
-            if c in figures:
-                lines += [f"- [{_label(c)}]({figures[c]})", "", f"  ![{_label(c)}]({figures[c]})"]
+    if typical is not None:
+        by = pres.get("typical_by", "closed_loop_cost")
+        lines += [
+            f"### Typical closed loops ({run_label} {typical})",
+            "",
+            f"{run_label.capitalize()} {typical} is the one whose `{by}` is closest to the "
+            "median under every controller; the same run is shown for each.",
+            "",
+        ]
+        for ctrl in c.controllers:
+            if ctrl in figures:
+                lines += [
+                    f"- [{_label(ctrl)}]({figures[ctrl]})",
+                    "",
+                    f"  ![{_label(ctrl)}]({figures[ctrl]})",
+                ]
                 lines.append("")
             else:
-                lines += [f"- {_label(c)}: no stored run of patient {typical}.", ""]
-    links = [f"[`{n}`](../{n})" for n in (SUMMARY_FILE, RUNS_CSV) if (st.out / n).is_file()]
-    if links:
-        lines += ["## Data", "", "Per-run table and summary: " + ", ".join(links) + ".", ""]
+                lines += [f"- {_label(ctrl)}: no stored run of {run_label} {typical}.", ""]
+    links = [f"[`{n}`](../{n})" for n in (SUMMARY_FILE, RUNS_CSV)]
+    lines += ["## Data", "", "Per-run table and summary: " + ", ".join(links) + ".", ""]
     return "\n".join(lines).rstrip() + "\n"
+
+
+def _fallback_presentation(st: _Stored) -> dict[str, Any]:
+    """What a report can show of a folder whose experiment is unknown: built-in figures."""
+    keys: set[str] = set()
+    for by_run in st.records.values():
+        for record in by_run.values():
+            keys |= set(record["metrics"])
+    constraints = sorted(k[len("min_margin_") :] for k in keys if k.startswith("min_margin_"))
+    metrics = [
+        {"name": "closed_loop_cost", "label": "Closed-loop cost", "unit": "", "thresholds": []}
+    ]
+    metrics += [
+        {
+            "name": f"min_margin_{c}",
+            "label": f"Smallest margin of {c}",
+            "unit": "",
+            "thresholds": [],
+        }
+        for c in constraints
+    ]
+    return {"constraints": constraints, "metrics": metrics, "typical_by": "closed_loop_cost"}
 
 
 def write_report(out_dir: str | os.PathLike[str]) -> Path:
     """Write the figures and the Markdown report of a stored campaign.
 
+    ``runs.csv`` and ``summary.json`` are rebuilt from the run records first, so that
+    they agree with the report.
+
     Parameters
     ----------
     out_dir : path-like
-        Campaign folder written by :func:`snmpc._campaign.run_campaign`.
+        Campaign folder written by :func:`~snmpc.experiment.run_campaign`.
 
     Returns
     -------
@@ -376,29 +449,39 @@ def write_report(out_dir: str | os.PathLike[str]) -> Path:
     FileNotFoundError
         When ``out_dir`` holds no campaign or no finished run at all.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-
     st = _collect(out_dir)
-    if not any(st.runs[c] for c in st.controllers):
+    c = st.campaign
+    if not any(st.records[ctrl] for ctrl in c.controllers):
         raise FileNotFoundError(f"the campaign in {out_dir} has no finished run to report")
-    summary = _summarize_stored(st, write=False)
-    folder = st.out / REPORT_DIR
+    if not c.presentation.get("metrics"):
+        c.presentation = {**_fallback_presentation(st), **c.presentation}
+    summary = _summarize_stored(st, write=True)
+    pres = c.presentation
+    folder = c.out / REPORT_DIR
     folder.mkdir(parents=True, exist_ok=True)
+    n_label = f"{pres.get('run_label', 'run')}s"
 
-    figures = {
-        "tumor": _tumor_histogram(st, summary, folder / "terminal_tumor_histogram.png").name,
-        "lympho": _lymphocyte_histogram(st, summary, folder / "min_lymphocytes_histogram.png").name,
+    figures: dict[str, str] = {}
+    for m in _shown_metrics(pres):
+        name = f"metric_{m['name']}"
+        figures[name] = _metric_figure(st, m, n_label, folder / f"{name}.png").name
+    for con in pres.get("constraints", []):
+        name = f"margin_{con}"
+        figures[name] = _margin_figure(st, con, summary, folder / f"{name}.png").name
+    by = pres.get("typical_by", "closed_loop_cost")
+    values = {
+        ctrl: {
+            i: (np.nan if r["metrics"].get(by) is None else float(r["metrics"][by]))
+            for i, r in st.records[ctrl].items()
+        }
+        for ctrl in c.controllers
     }
-    terminal = {
-        c: {i: float(r["x"].values[-1, 0]) for i, r in st.runs[c].items()} for c in st.controllers
-    }
-    typical = typical_patient(terminal)
-    for c in st.controllers:
-        if typical in st.runs[c]:
-            name = f"typical_{c}.png"
-            figures[c] = _typical_figure(st.runs[c][typical], c, typical, folder / name).name
+    typical = typical_run(values)
+    for ctrl in c.controllers:
+        if typical in st.records[ctrl] and st.run_file(ctrl, typical).is_file():
+            name = f"typical_{ctrl}.png"
+            figures[ctrl] = _typical_figure(st, ctrl, typical, folder / name).name
     path = folder / "report.md"
-    _atomic(path, lambda tmp: Path(tmp).write_text(_markdown(st, summary, typical, figures)))
+    text = _markdown(st, summary, typical, figures)
+    _atomic(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
     return path

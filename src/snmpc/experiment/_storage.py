@@ -1,11 +1,16 @@
-"""Per-run storage of a campaign: one netCDF file per (controller, patient), written atomically.
+"""Per-run storage of a campaign: one netCDF file per (controller, run), written atomically.
 
 Layout of a campaign folder ``DIR``::
 
-    DIR/campaign.json                       settings, controllers, number of patients
-    DIR/runs/<controller>/patient_<iii>.nc  one finished run (the run Dataset)
-    DIR/runs/<controller>/patient_<iii>.error.json   a run that raised (error text)
-    DIR/runs.csv, DIR/summary.json          rebuilt from the runs by ``summarize``
+    DIR/campaign.json                        experiment, controllers, runs, seed, source
+    DIR/runs/<controller>/run_<iiii>.nc      one finished run (the run Dataset)
+    DIR/runs/<controller>/run_<iiii>.json    its record: figures and the file's SHA-256
+    DIR/runs/<controller>/run_<iiii>.error.json   a run that raised (error text)
+    DIR/runs.csv, DIR/summary.json           rebuilt from the records by ``summarize``
+
+A run is finished when its record exists: the record is written after the run file, so
+a writer killed between the two leaves a run that ``--resume`` computes again. Folders
+of snmpc 0.1 (no records, run files named ``<label>_<iii>.nc``) are read too.
 
 Every file is written to a temporary file in its own folder (``.<name>.<random>[.nc].tmp``),
 flushed to disk with ``fsync`` and moved into place with :func:`os.replace`, so a reader
@@ -15,6 +20,7 @@ by a killed writer are never taken for finished runs.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -31,11 +37,13 @@ __all__ = [
     "write_run",
     "read_run",
     "run_path",
+    "record_path",
     "error_path",
-    "finished_runs",
-    "tag_run",
+    "stored_runs",
+    "read_record",
     "remove_temporaries",
     "snmpc_version",
+    "file_sha256",
 ]
 
 #: xarray engine of the run files. The netCDF C library reads and writes a run in about
@@ -44,7 +52,9 @@ __all__ = [
 ENGINE = "netcdf4"
 
 RUNS_DIR = "runs"
-_RUN_FILE = re.compile(r"^patient_(\d+)\.nc$")
+#: Run files: ``run_<index>.nc``; snmpc 0.1 named them ``<label>_<index>.nc``.
+_RUN_FILE = re.compile(r"^([A-Za-z]+)_(\d+)\.nc$")
+_ERROR_FILE = re.compile(r"^([A-Za-z]+)_(\d+)\.error\.json$")
 _TMP_SUFFIX = ".tmp"
 
 
@@ -92,7 +102,7 @@ def _atomic(path: str | os.PathLike[str], write: Callable[[str], None]) -> Path:
     """Let ``write`` fill a temporary file beside ``path``, fsync it, rename it onto ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if path.name.endswith(".nc"):  # .patient_000.<random>.nc.tmp
+    if path.name.endswith(".nc"):  # .run_0000.<random>.nc.tmp
         prefix, suffix = f".{path.name[:-3]}.", ".nc" + _TMP_SUFFIX
     else:  # .summary.json.<random>.tmp
         prefix, suffix = f".{path.name}.", _TMP_SUFFIX
@@ -133,8 +143,16 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def run_path(out_dir: str | os.PathLike[str], controller: str, patient: int) -> Path:
-    """Path of run ``(controller, patient)``: ``out_dir/runs/<controller>/patient_<iii>.nc``.
+def _check_controller(controller: Any) -> str:
+    if not isinstance(controller, str) or not controller or "/" in controller or "\\" in controller:
+        raise ValueError(f"controller must be a plain non-empty name, got {controller!r}")
+    return controller
+
+
+def run_path(
+    out_dir: str | os.PathLike[str], controller: str, index: int, label: str = "run"
+) -> Path:
+    """Path of run ``(controller, index)``: ``out_dir/runs/<controller>/run_<iiii>.nc``.
 
     Parameters
     ----------
@@ -142,32 +160,52 @@ def run_path(out_dir: str | os.PathLike[str], controller: str, patient: int) -> 
         Campaign folder.
     controller : str
         Controller name (one path component).
-    patient : int
-        Patient index, >= 0 (written with at least three digits).
+    index : int
+        Run index, >= 0 (written with at least four digits).
+    label : str, default "run"
+        File name prefix (snmpc 0.1 folders used another, with three digits).
 
     Returns
     -------
     pathlib.Path
         The run file's path (it need not exist).
     """
-    patient = _check_patient(patient)
-    if not isinstance(controller, str) or not controller or "/" in controller or "\\" in controller:
-        raise ValueError(f"controller must be a plain non-empty name, got {controller!r}")
-    return Path(out_dir) / RUNS_DIR / controller / f"patient_{patient:03d}.nc"
+    index = _check_index(index)
+    digits = 4 if label == "run" else 3
+    return (
+        Path(out_dir) / RUNS_DIR / _check_controller(controller) / f"{label}_{index:0{digits}d}.nc"
+    )
 
 
-def error_path(out_dir: str | os.PathLike[str], controller: str, patient: int) -> Path:
-    """Path of the error record of a run that raised: ``.../patient_<iii>.error.json``."""
-    p = run_path(out_dir, controller, patient)
+def record_path(out_dir: str | os.PathLike[str], controller: str, index: int) -> Path:
+    """Path of the record of a finished run: ``.../run_<iiii>.json``."""
+    p = run_path(out_dir, controller, index)
+    return p.with_name(p.name[: -len(".nc")] + ".json")
+
+
+def error_path(
+    out_dir: str | os.PathLike[str], controller: str, index: int, label: str = "run"
+) -> Path:
+    """Path of the error record of a run that raised: ``.../run_<iiii>.error.json``."""
+    p = run_path(out_dir, controller, index, label)
     return p.with_name(p.name[: -len(".nc")] + ".error.json")
 
 
-def _check_patient(patient: Any) -> int:
+def _check_index(index: Any) -> int:
     import numbers
 
-    if isinstance(patient, bool) or not isinstance(patient, numbers.Integral) or patient < 0:
-        raise ValueError(f"patient must be a non-negative integer, got {patient!r}")
-    return int(patient)
+    if isinstance(index, bool) or not isinstance(index, numbers.Integral) or index < 0:
+        raise ValueError(f"run index must be a non-negative integer, got {index!r}")
+    return int(index)
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """The SHA-256 of a file's bytes, in hexadecimal."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def write_run(path: str | os.PathLike[str], ds: xr.Dataset) -> Path:
@@ -217,49 +255,10 @@ def read_run(path: str | os.PathLike[str]) -> xr.Dataset:
     return ds
 
 
-def tag_run(
-    ds: xr.Dataset,
-    *,
-    controller: str,
-    patient: int | None,
-    study_seed: int,
-    settings_json: str,
-) -> xr.Dataset:
-    """Add the campaign attrs to a run (in place, returned for chaining).
+def stored_runs(out_dir: str | os.PathLike[str]) -> dict[tuple[str, int], dict[str, Any]]:
+    """What ``out_dir/runs`` holds, per ``(controller, index)``.
 
-    The patient's parameters are the run's ``w_true`` variable; the attrs say which run
-    it is and how it was made.
-
-    Parameters
-    ----------
-    ds : xarray.Dataset
-        The run.
-    controller : str
-        The campaign's name for the controller (attr ``controller``).
-    patient : int or None
-        Patient index (attr ``patient``; ``-1`` for the nominal parameters).
-    study_seed : int
-        Study seed (attr ``study_seed``).
-    settings_json : str
-        The settings as JSON (attr ``settings_json``).
-
-    Returns
-    -------
-    xarray.Dataset
-        ``ds``, with also the attr ``snmpc_version``.
-    """
-    ds.attrs["controller"] = str(controller)
-    ds.attrs["patient"] = -1 if patient is None else _check_patient(patient)
-    ds.attrs["study_seed"] = int(study_seed)
-    ds.attrs["settings_json"] = str(settings_json)
-    ds.attrs["snmpc_version"] = snmpc_version()
-    return ds
-
-
-def finished_runs(out_dir: str | os.PathLike[str]) -> set[tuple[str, int]]:
-    """The ``(controller, patient)`` pairs whose run file exists under ``out_dir/runs``.
-
-    Temporary files of an unfinished write, error records and empty files are ignored.
+    Temporary files of an unfinished write and empty files are ignored.
 
     Parameters
     ----------
@@ -268,30 +267,47 @@ def finished_runs(out_dir: str | os.PathLike[str]) -> set[tuple[str, int]]:
 
     Returns
     -------
-    set of (str, int)
-        The finished runs.
+    dict
+        ``{(controller, index): {"run": Path or None, "record": Path or None,
+        "error": Path or None}}`` for every pair with at least one of the three files.
     """
     root = Path(out_dir) / RUNS_DIR
-    out: set[tuple[str, int]] = set()
+    out: dict[tuple[str, int], dict[str, Any]] = {}
     if not root.is_dir():
         return out
     for folder in root.iterdir():
         if not folder.is_dir() or folder.name.startswith("."):
             continue
         for f in folder.iterdir():
-            m = _RUN_FILE.match(f.name)
-            if m and f.is_file() and f.stat().st_size > 0:
-                out.add((folder.name, int(m.group(1))))
+            if f.name.startswith(".") or not f.is_file() or f.stat().st_size == 0:
+                continue
+            kind, m = None, _RUN_FILE.match(f.name)
+            if m:
+                kind = "run"
+            elif (m := _ERROR_FILE.match(f.name)) is not None:
+                kind = "error"
+            elif f.suffix == ".json" and (m := _RUN_FILE.match(f.stem + ".nc")) is not None:
+                kind = "record"
+            if kind is None or m is None:
+                continue
+            entry = out.setdefault(
+                (folder.name, int(m.group(2))), {"run": None, "record": None, "error": None}
+            )
+            entry[kind] = f
     return out
 
 
-def read_error(path: str | os.PathLike[str]) -> dict[str, Any] | None:
-    """The error record at ``path``, or ``None`` when there is none (or it is unreadable)."""
+def read_record(path: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The JSON record at ``path``, or ``None`` when there is none (or it is unreadable)."""
     try:
         with open(path, encoding="utf-8") as fh:
-            return json.load(fh)
-    except (FileNotFoundError, json.JSONDecodeError):
+            record = json.load(fh)
+    except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError):
         return None
+    return record if isinstance(record, dict) else None
+
+
+read_error = read_record
 
 
 def remove_temporaries(out_dir: str | os.PathLike[str]) -> list[Path]:

@@ -1,0 +1,49 @@
+"""Studies of any model: experiments, Monte Carlo campaigns, their storage and reports.
+
+* :class:`Experiment` -- everything a study of one model needs (problem, initial state,
+  true plants, duration, controllers' settings and sampler, metrics, labels);
+  :class:`Metric` -- a figure of a run added to the built-in ones;
+* :func:`load_experiment` -- an experiment by registered name, ``file.py:NAME`` or
+  ``package.module:NAME``; :func:`registered_experiments` lists the names;
+* :func:`run_campaign` -- every controller on the same (paired) runs, one stored file
+  per run, on joblib or Dask, resumable; :func:`summarize` rebuilds the summary of a
+  campaign folder and :func:`write_report` its figures and Markdown report;
+* :func:`plant_seed`, :func:`controller_seed`, :func:`initial_state_seed` -- the seed
+  streams of a run.
+
+This layer sits above the controllers and the closed loop, which know nothing of it.
+"""
+
+from ._campaign import Campaign as Campaign
+from ._campaign import load_campaign as load_campaign
+from ._campaign import run_campaign as run_campaign
+from ._campaign import summarize as summarize
+from ._campaign import summarize_records as summarize_records
+from ._experiment import BUILTIN_CONTROLLERS as BUILTIN_CONTROLLERS
+from ._experiment import Experiment as Experiment
+from ._experiment import Metric as Metric
+from ._experiment import controller_seed as controller_seed
+from ._experiment import initial_state_seed as initial_state_seed
+from ._experiment import plant_seed as plant_seed
+from ._loader import load_experiment as load_experiment
+from ._loader import parse_assignment as parse_assignment
+from ._loader import registered_experiments as registered_experiments
+from ._report import write_report as write_report
+
+__all__ = [
+    "BUILTIN_CONTROLLERS",
+    "Campaign",
+    "Experiment",
+    "Metric",
+    "controller_seed",
+    "initial_state_seed",
+    "load_campaign",
+    "load_experiment",
+    "parse_assignment",
+    "plant_seed",
+    "registered_experiments",
+    "run_campaign",
+    "summarize",
+    "summarize_records",
+    "write_report",
+]
