@@ -1,8 +1,15 @@
-"""The command line: replay, simulate and their refusals of bad input."""
+"""The command line for any experiment: built-in names, study files, modules; bad input.
+
+The whole pipeline (campaign with --jobs 2 and with Dask, resume, summary, report, a
+re-run from the stored configuration) runs on the bioreactor of
+``tests/studies/bioreactor.py``, a study file as a user writes one; replay and simulate
+run on it and on the built-in cancer and tanks experiments.
+"""
 
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -11,14 +18,31 @@ import pytest
 from click.testing import CliRunner
 
 from snmpc.cli import main
+from snmpc.experiment import load_experiment
 
-DATA = Path(__file__).parent / "data"
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "tests" / "data"
 SCHEDULE = DATA / "nominal_drug_delivery.csv"
+STUDY_FILE = ROOT / "tests" / "studies" / "bioreactor.py"
+STUDY = f"{STUDY_FILE}:experiment"
+FAST_CANCER = ["--duration", "2", "--n-samples", "4", "--buffer-batches", "2", "--n-clusters", "2"]
 
 
 @pytest.fixture
 def runner():
     return CliRunner()
+
+
+def _ok(res):
+    assert res.exit_code == 0, res.output
+    return res
+
+
+def _one_line_error(res, message):
+    assert res.exit_code != 0
+    assert message in res.output, res.output
+    assert "Traceback" not in res.output
+    assert len(res.output.strip().splitlines()) == 1, res.output
 
 
 def _nominal_range():
@@ -27,10 +51,23 @@ def _nominal_range():
     return h.bin_position.min(), h.bin_position.max()
 
 
+# --------------------------------------------------------------------------- examples
+
+
+def test_examples_lists_the_registered_experiments_one_line_each(runner):
+    res = _ok(runner.invoke(main, ["examples"]))
+    lines = res.output.strip().splitlines()
+    names = [line.split()[0] for line in lines]
+    assert names == ["cancer", "tanks"]
+    assert all(len(line.split(None, 1)[1]) > 20 for line in lines)
+
+
+# --------------------------------------------------------------------------- replay
+
+
 def test_replay_writes_the_trajectory_of_the_schedule(runner, tmp_path):
     out = tmp_path / "traj.csv"
-    res = runner.invoke(main, ["replay", "cancer", "--schedule", str(SCHEDULE), "--out", str(out)])
-    assert res.exit_code == 0, res.output
+    _ok(runner.invoke(main, ["replay", "cancer", "--schedule", str(SCHEDULE), "--out", str(out)]))
     traj = pd.read_csv(out)
     assert list(traj.columns) == ["t", "x1", "x2", "x3", "x4"]
     assert len(traj) == len(pd.read_csv(SCHEDULE)) + 1
@@ -38,21 +75,23 @@ def test_replay_writes_the_trajectory_of_the_schedule(runner, tmp_path):
     np.testing.assert_allclose(traj.iloc[0, 1:].values, [1.0, 0.15, 0.0, 1.0])
     lo, hi = _nominal_range()
     assert lo <= traj.x1.iloc[-1] <= hi
-    assert traj.x1.iloc[-1] == pytest.approx(float(traj.x1.values[-1]))
 
 
-def test_replay_patient_seed_draws_another_patient_reproducibly(runner, tmp_path):
+def test_replay_of_a_study_file_and_run_index(runner, tmp_path):
+    sched = tmp_path / "s.csv"
+    sched.write_text("t,u1\n" + "".join(f"{0.5 * k},0.2\n" for k in range(6)))
     paths = [tmp_path / f"{k}.csv" for k in ("a", "b", "c")]
-    for path, patient in zip(paths, ["3", "3", "4"], strict=True):
-        res = runner.invoke(
-            main,
-            ["replay", "cancer", "--schedule", str(SCHEDULE), "--patient", patient,
-             "--out", str(path)],
-        )  # fmt: skip
-        assert res.exit_code == 0, res.output
+    for path, index in zip(paths, ["3", "3", "4"], strict=True):
+        args = ["replay", STUDY, "--schedule", str(sched), "--run", index, "--out", str(path)]
+        _ok(runner.invoke(main, args))
     a, b, c = (pd.read_csv(p) for p in paths)
     pd.testing.assert_frame_equal(a, b)
-    assert not np.allclose(a.x1.values, c.x1.values)
+    assert not np.allclose(a.x1.values, c.x1.values)  # another true plant
+    study = load_experiment(STUDY)
+    from snmpc import Plant
+
+    X = Plant(study.problem, study.plant_parameters(3, 0)).run(study.initial_state(3), [[0.2]] * 6)
+    np.testing.assert_allclose(a[["x1", "x2"]].values, X, rtol=1e-10)
 
 
 def _write(tmp_path, text, name="bad.csv"):
@@ -83,107 +122,237 @@ def test_replay_refuses_bad_schedules_in_one_line(runner, tmp_path, text, messag
     res = runner.invoke(
         main, ["replay", "cancer", "--schedule", str(_write(tmp_path, text)), "--out", str(out)]
     )
-    assert res.exit_code != 0
-    assert message in res.output
-    assert "Traceback" not in res.output
-    assert len(res.output.strip().splitlines()) == 1
+    _one_line_error(res, message)
     assert not out.exists()
 
 
-def test_replay_refuses_missing_file_unknown_example_and_bad_patient(runner, tmp_path):
+def test_replay_refuses_missing_file_unknown_experiment_and_bad_run(runner, tmp_path):
     out = tmp_path / "o.csv"
     res = runner.invoke(main, ["replay", "cancer", "--schedule", "/no/such.csv", "--out", str(out)])
     assert res.exit_code != 0 and "/no/such.csv" in res.output
     sched = _write(tmp_path, GOOD_ROWS, "good.csv")
     res = runner.invoke(main, ["replay", "tumour", "--schedule", str(sched), "--out", str(out)])
-    assert res.exit_code != 0 and "'tumour'" in res.output
+    _one_line_error(res, "unknown experiment 'tumour'")
     res = runner.invoke(
-        main, ["replay", "cancer", "--schedule", str(sched), "--patient", "-3", "--out", str(out)]
+        main, ["replay", "cancer", "--schedule", str(sched), "--run", "-3", "--out", str(out)]
     )
     assert res.exit_code != 0 and "-3" in res.output
     res = runner.invoke(
-        main, ["replay", "cancer", "--schedule", str(sched), "--patient", "bob", "--out", str(out)]
+        main, ["replay", "cancer", "--schedule", str(sched), "--run", "bob", "--out", str(out)]
     )
     assert res.exit_code != 0 and "'bob'" in res.output
     assert not out.exists()
 
 
-def test_simulate_writes_trajectory_summary_run_and_figure(runner, tmp_path):
+# --------------------------------------------------------------------------- simulate
+
+
+@pytest.mark.parametrize(
+    ("spec", "extra", "metric"),
+    [
+        ("cancer", ["--duration", "2"], "terminal_tumor"),
+        (STUDY, [], "productivity"),
+        ("tanks", ["--duration", "20", "--horizon", "8"], "tracking_rmse"),
+    ],
+    ids=["cancer", "study-file", "tanks"],
+)
+def test_simulate_writes_trajectory_summary_run_and_figure(runner, tmp_path, spec, extra, metric):
     out = tmp_path / "sim"
-    res = runner.invoke(
-        main, ["simulate", "cancer", "--controller", "nominal", "--days", "2", "--out", str(out)]
-    )
-    assert res.exit_code == 0, res.output
+    res = _ok(runner.invoke(main, ["simulate", spec, "--controller", "nominal", *extra,
+                                   "--out", str(out)]))  # fmt: skip
+    printed = json.loads(res.stdout)  # stdout is one JSON document; the file list is on stderr
     summary = json.loads((out / "summary.json").read_text())
-    for key in (
-        "n_runs", "violation_rate", "solve_ms_mean", "solve_ms_std", "update_ms_mean",
-        "failed_solves", "terminal_tumor_median", "terminal_tumor_frac_below_0.01",
-        "batch_ms_mean", "clustering_ms_mean",
-    ):  # fmt: skip
-        assert key in summary, key
+    for key in ("violated", "closed_loop_cost", "solve_ms_mean", "update_ms_mean", metric):
+        assert key in summary and summary[key] == printed[key], key
     traj = pd.read_csv(out / "trajectory.csv")
-    assert len(traj) == 11 and {"x1", "u1", "u2"} <= set(traj.columns)
-    assert summary["n_runs"] == 1
-    assert summary["terminal_tumor_median"] == pytest.approx(traj.x1.iloc[-1], rel=1e-9)
-    assert summary["settings"]["days"] == 2.0
+    study = load_experiment(spec, {"duration": float(extra[1])} if extra else {})
+    assert len(traj) == study.n_steps + 1 and "u1" in traj.columns
+    assert summary["closed_loop_cost"] == pytest.approx(
+        study.metrics_of(study.run("nominal"))["closed_loop_cost"], rel=1e-6
+    )
+    assert summary["experiment"]["duration"] == study.duration
     assert (out / "trajectory.png").stat().st_size > 1000
     assert (out / "run.nc").exists()
 
 
 def test_simulate_clustered_reports_the_three_timing_parts(runner, tmp_path):
     out = tmp_path / "sim"
-    res = runner.invoke(
-        main,
-        ["simulate", "cancer", "--controller", "clustered", "--days", "2", "--n-samples", "4",
-         "--buffer-batches", "2", "--n-clusters", "2", "--patient", "1", "--out", str(out)],
-    )  # fmt: skip
-    assert res.exit_code == 0, res.output
+    _ok(runner.invoke(main, ["simulate", "cancer", "--controller", "clustered", *FAST_CANCER,
+                             "--run", "1", "--out", str(out)]))  # fmt: skip
     summary = json.loads((out / "summary.json").read_text())
     assert summary["batch_ms_mean"] > 0 and summary["clustering_ms_mean"] > 0
     assert summary["solve_ms_mean"] > 0
     assert summary["update_ms_mean"] >= summary["batch_ms_mean"]
-    assert summary["settings"]["n_samples"] == 4
+    assert summary["experiment"]["n_samples"] == 4 and summary["run"] == 1
 
 
-def test_preset_and_explicit_options_combine(runner, tmp_path):
+def test_set_and_explicit_options_combine(runner, tmp_path):
     out = tmp_path / "sim"
-    res = runner.invoke(
-        main,
-        ["simulate", "cancer", "--preset", "paper", "--rho", "123", "--days", "1",
-         "--out", str(out)],
-    )  # fmt: skip
-    assert res.exit_code == 0, res.output
-    settings = json.loads((out / "summary.json").read_text())["settings"]
-    assert settings["rho"] == 123.0  # explicit beats preset
-    assert settings["u_weights"] == [0.0, 1.0]  # from the preset
+    _ok(runner.invoke(main, ["simulate", "cancer", "--set", "preset=paper", "--rho", "123",
+                             "--duration", "1", "--out", str(out)]))  # fmt: skip
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["experiment"]["rho"] == 123.0  # explicit beats preset
+    assert summary["experiment"]["parameters"]["u_weights"] == [0.0, 1.0]  # from the preset
+    assert summary["source"]["parameters"] == {"preset": "paper", "rho": 123.0, "duration": 1.0}
+    # a study file's own parameter, through its factory
+    _ok(runner.invoke(main, ["simulate", f"{STUDY_FILE}:make", "--set", "spread=0.3",
+                             "--set", "n_samples=5", "--out", str(out)]))  # fmt: skip
+    summary = json.loads((out / "summary.json").read_text())
+    assert "lower=[0.35," in summary["experiment"]["plants"]  # mu_max 0.5 (1 - 0.3)
+    assert summary["experiment"]["n_samples"] == 5
 
 
+@pytest.mark.parametrize("spec", ["cancer", STUDY], ids=["cancer", "study-file"])
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--controller", "mpc"], "'mpc'"),
+        (["--controller", "mpc"], "unknown controller 'mpc'"),
         (["--eps-j", "1.5"], "eps_j must lie in (0, 1), got 1.5"),
         (["--eps-g", "0"], "eps_g"),
         (["--n-clusters", "200"], "n_clusters=200 exceeds the buffer size"),
         (["--n-samples", "0"], "n_samples must be >= 1, got 0"),
         (["--buffer-batches", "0"], "buffer_batches"),
-        (["--sigma", "-0.1"], "sigma must be >= 0"),
         (["--horizon", "0"], "horizon"),
-        (["--days", "0"], "days must be > 0"),
-        (["--days", "-1"], "days"),
-        (["--days", "nan"], "days must be finite"),
-        (["--apply-steps", "11"], "apply_steps=11 exceeds the horizon 10"),
+        (["--duration", "0"], "duration must be > 0"),
+        (["--duration", "-1"], "duration"),
+        (["--duration", "nan"], "duration must be finite"),
+        (["--apply-steps", "11"], "apply_steps=11 exceeds the horizon"),
         (["--rho", "-1"], "rho must be >= 0"),
+        (["--solver", "ampl-nope"], "unknown solver 'ampl-nope'"),
         (["--jobs", "0"], "--jobs"),
+        (["--set", "no_such_setting=3"], "unknown experiment setting 'no_such_setting'"),
+        (["--set", "rho"], "--set takes NAME=VALUE, got 'rho'"),
+        (["--set", "rho=2", "--rho", "3"], "rho is given twice"),
     ],
 )
-def test_simulate_refuses_bad_settings_before_any_work(runner, tmp_path, args, message):
+def test_simulate_refuses_bad_settings_before_any_work(runner, tmp_path, spec, args, message):
     out = tmp_path / "sim"
-    res = runner.invoke(main, ["simulate", "cancer", *args, "--out", str(out)])
+    res = runner.invoke(main, ["simulate", spec, *args, "--out", str(out)])
     assert res.exit_code != 0
     assert message in res.output, res.output
     assert "Traceback" not in res.output
     assert not out.exists()
+
+
+def test_cancer_parameters_are_set_with_set(runner, tmp_path):
+    res = runner.invoke(main, ["simulate", "cancer", "--set", "sigma=-0.1", "--out", str(tmp_path)])
+    _one_line_error(res, "sigma must be >= 0")
+    res = runner.invoke(
+        main, ["simulate", "cancer", "--set", "preset=best", "--out", str(tmp_path)]
+    )
+    _one_line_error(res, "unknown preset 'best'")
+
+
+@pytest.mark.parametrize(
+    ("content", "name", "message"),
+    [
+        ("x = (\n", "experiment", "cannot import study file"),
+        ("raise RuntimeError('no licence')\n", "experiment", "RuntimeError: no licence (line 1)"),
+        ("import snmpc\nfoo = 3\n", "experiment", "has no 'experiment'"),
+        ("foo = 3\n", "foo", "foo is a int, not a snmpc.Experiment"),
+        ("def make():\n    return 3\n", "make", "returned int, not a snmpc.Experiment"),
+    ],
+)
+def test_a_study_file_that_fails_gets_one_line(runner, tmp_path, content, name, message):
+    path = tmp_path / "study.py"
+    path.write_text(content)
+    out = tmp_path / "out"
+    res = runner.invoke(main, ["simulate", f"{path}:{name}", "--out", str(out)])
+    _one_line_error(res, message)
+    assert not out.exists()
+
+
+def test_missing_files_and_modules_get_one_line(runner, tmp_path):
+    res = runner.invoke(main, ["simulate", "/no/such/study.py:experiment", "--out", str(tmp_path)])
+    _one_line_error(res, "no study file /no/such/study.py")
+    res = runner.invoke(main, ["simulate", "no_such_package.models:study", "--out", str(tmp_path)])
+    _one_line_error(res, "cannot import module 'no_such_package.models'")
+    res = runner.invoke(main, ["simulate", "snmpc.examples.tanks:nothing", "--out", str(tmp_path)])
+    _one_line_error(res, "has no 'nothing'")
+    # a module of a package is as good as a file
+    _ok(runner.invoke(main, ["simulate", "snmpc.examples.tanks:experiment", "--duration", "4",
+                             "--out", str(tmp_path / "t")]))  # fmt: skip
+
+
+# --------------------------------------------------------------------------- the pipeline
+
+
+def _runs(folder: Path) -> pd.DataFrame:
+    table = pd.read_csv(folder / "runs.csv")
+    return table.drop(columns=[c for c in table.columns if "_ms_" in c])
+
+
+def test_the_whole_pipeline_on_a_study_file(runner, tmp_path):
+    src = tmp_path / "my_study.py"
+    shutil.copyfile(STUDY_FILE, src)
+    spec = f"{src}:experiment"
+    common = ["--controllers", "nominal,clustered", "--runs", "4", "--no-progress"]
+    a, b = tmp_path / "jobs2", tmp_path / "dask"
+    res = _ok(runner.invoke(main, ["campaign", spec, *common, "--jobs", "2", "--out", str(a)]))
+    assert res.stdout.startswith("nominal: {") and "productivity_median" in res.stdout
+    _ok(runner.invoke(main, ["campaign", spec, *common, "--dask-local", "2", "--out", str(b)]))
+    pd.testing.assert_frame_equal(_runs(a), _runs(b))
+    summary = json.loads((a / "summary.json").read_text())
+    assert summary["controllers"]["clustered"]["n_runs"] == 4
+    assert summary["source"]["spec"] == spec
+
+    # an interrupted campaign: two runs lost, --resume computes them and only them
+    for path in [*a.glob("runs/clustered/run_0002.*"), *a.glob("runs/nominal/run_0000.json")]:
+        path.unlink()
+    kept = (a / "runs" / "clustered" / "run_0001.nc").stat().st_mtime_ns
+    _ok(runner.invoke(main, ["campaign", spec, *common, "--resume", "--out", str(a)]))
+    assert (a / "runs" / "clustered" / "run_0001.nc").stat().st_mtime_ns == kept
+    pd.testing.assert_frame_equal(_runs(a), _runs(b))
+
+    # the report
+    res = _ok(runner.invoke(main, ["report", str(a)]))
+    report = (a / "report" / "report.md").read_text()
+    assert "| clustered | 4 |" in report and "productivity" in report
+
+    # run again from the stored configuration, also once the study file is gone
+    c, d = tmp_path / "again", tmp_path / "again_from_copy"
+    _ok(runner.invoke(main, ["campaign", "--config", str(a / "campaign.json"), "--out", str(c),
+                             "--no-progress"]))  # fmt: skip
+    pd.testing.assert_frame_equal(_runs(a), _runs(c))
+    src.unlink()
+    res = _ok(runner.invoke(main, ["campaign", "--config", str(a / "campaign.json"),
+                                   "--out", str(d), "--no-progress"]))  # fmt: skip
+    assert "using the copy" in res.stderr
+    pd.testing.assert_frame_equal(_runs(a), _runs(d))
+
+
+def test_campaign_with_set_parameters_reruns_from_its_config(runner, tmp_path):
+    a, c = tmp_path / "a", tmp_path / "c"
+    args = ["campaign", "cancer", "--set", "preset=paper", *FAST_CANCER, "--runs", "2",
+            "--controllers", "nominal", "--seed", "5", "--no-progress",
+            "--out", str(a)]  # fmt: skip
+    _ok(runner.invoke(main, args))
+    _ok(runner.invoke(main, ["campaign", "--config", str(a / "campaign.json"), "--out", str(c),
+                             "--no-progress"]))  # fmt: skip
+    pd.testing.assert_frame_equal(_runs(a), _runs(c))
+    assert json.loads((c / "campaign.json").read_text())["seed"] == 5
+    res = runner.invoke(main, ["campaign", "--config", str(a / "campaign.json"), "--rho", "3"])
+    _one_line_error(res, "--config runs the stored campaign as it was")
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["campaign", "cancer"], "give --out"),
+        (["campaign", "--out", "x"], "give an EXPERIMENT"),
+        (["campaign", "cancer", "--controllers", "nominal,mystery", "--out", "x"], "mystery"),
+        (["campaign", "cancer", "--jobs", "2", "--dask-local", "2", "--out", "x"], "--jobs"),
+        (["campaign", "--config", "/no/campaign.json"], "no campaign file"),
+    ],
+)
+def test_campaign_refuses_bad_input_before_writing(runner, tmp_path, monkeypatch, args, message):
+    monkeypatch.chdir(tmp_path)
+    res = runner.invoke(main, args)
+    assert res.exit_code != 0 and message in res.output and "Traceback" not in res.output
+    assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------- help
 
 
 def _options(command):
@@ -191,13 +360,16 @@ def _options(command):
 
 
 def test_every_option_of_every_command_is_explained():
-    for name, command in main.commands.items():
+    runner = CliRunner()
+    ctx = main.make_context("snmpc", ["--help"], resilient_parsing=True)
+    names = main.list_commands(ctx)
+    assert {"examples", "replay", "simulate", "campaign", "report", "reproduce"} <= set(names)
+    for name in names:
+        command = main.get_command(ctx, name)
         assert command.help, name
         for option in _options(command):
             assert option.help and len(option.help) > 10, (name, option.name)
-    runner = CliRunner()
-    for name in main.commands:
         res = runner.invoke(main, [name, "--help"])
         assert res.exit_code == 0
-        for option in _options(main.commands[name]):
+        for option in _options(command):
             assert option.opts[0] in res.output, (name, option.opts[0])

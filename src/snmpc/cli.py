@@ -1,8 +1,17 @@
-"""The ``snmpc`` command line: replay, simulate, campaign, report, reproduce."""
+"""The ``snmpc`` command line: examples, replay, simulate, campaign, report, reproduce.
+
+Every command that runs a model takes an EXPERIMENT: a registered name (``snmpc
+examples`` lists them), ``path/to/file.py:NAME`` or ``package.module:NAME`` (see
+:mod:`snmpc.experiment._loader`). Experiment settings are options (``--n-clusters``,
+``--duration``, ...) that default to the experiment's own values; the study's own
+parameters are set with ``--set NAME=VALUE``. ``reproduce`` is the paper's study, from the
+cancer example.
+"""
 
 from __future__ import annotations
 
 import functools
+import importlib
 import json
 import sys
 from collections.abc import Callable
@@ -10,220 +19,113 @@ from pathlib import Path
 from typing import Any
 
 import click
-import numpy as np
-from click.core import ParameterSource
 
-from ._experiment import (
-    CONTROLLERS,
-    DEFAULT_PRESET,
-    EXAMPLES,
-    PRESETS,
-    Settings,
-    preset_settings,
-)
-from ._storage import atomic_write
+from .experiment._storage import atomic_write
 
-_DEFAULTS = Settings()
+#: Experiment settings given as options, with their help; ``None`` keeps the experiment's.
+_SETTING_OPTIONS: list[tuple[str, Any, str]] = [
+    ("--duration", float, "Simulated time of a run, in the problem's time unit."),
+    ("--apply-steps", int, "m: inputs of each plan applied before the next update."),
+    ("--horizon", int, "N: prediction horizon in sampling periods."),
+    ("--n-clusters", int, "n_cl: representatives (clusters) in the stochastic problem."),
+    ("--n-samples", int, "N_n: deterministic problems solved per update."),
+    ("--buffer-batches", int, "q: batches kept in the FIFO buffer (n_b = q * N_n)."),
+    ("--eps-j", float, "epsilon_J in (0,1): weight (1-eps)/eps of the cost deviation terms."),
+    ("--eps-g", float, "epsilon_g in (0,1): constraint margin (1-eps)/eps * std(g*)."),
+    ("--rho", float, "Slack penalty weight of every controller's problems."),
+    (
+        "--slack",
+        click.Choice(["vector", "scalar"]),
+        "One slack per constraint component, or one shared.",
+    ),
+    (
+        "--deterministic-penalty",
+        click.Choice(["quadratic", "linear"]),
+        "Slack penalty of the nominal and batch problems: rho*mu^2 or rho*mu.",
+    ),
+    (
+        "--stochastic-penalty",
+        click.Choice(["quadratic", "linear"]),
+        "Slack penalty of the stochastic problem: rho*mu^2 or rho*mu.",
+    ),
+    (
+        "--solver",
+        str,
+        "NLP solver: 'ipopt' (the paper's), 'fast' (condensed SQP kept only when it "
+        "converges with the constraints satisfied, else IPOPT; see benchmarks/README.md) "
+        "or another CasADi nlpsol plugin.",
+    ),
+]
 
 
-class _PatientType(click.ParamType):
-    name = "nominal|SEED"
+class _RunType(click.ParamType):
+    name = "nominal|K"
 
     def convert(self, value: Any, param: Any, ctx: Any) -> int | None:
         if value is None or (isinstance(value, str) and value.lower() == "nominal"):
             return None
         try:
-            seed = int(value)
+            index = int(value)
         except (TypeError, ValueError):
-            self.fail(
-                f"patient must be 'nominal' or a non-negative integer, got {value!r}", param, ctx
-            )
-        if seed < 0:
-            self.fail(
-                f"patient must be 'nominal' or a non-negative integer, got {value!r}", param, ctx
-            )
-        return seed
+            index = -1
+        if index < 0:
+            self.fail(f"run must be 'nominal' or a non-negative integer, got {value!r}", param, ctx)
+        return index
 
 
-PATIENT = _PatientType()
+RUN = _RunType()
 
 
-def _example_argument(f: Callable[..., Any]) -> Callable[..., Any]:
-    return click.argument("example", type=click.Choice(EXAMPLES))(f)
+def _experiment_argument(required: bool = True) -> Callable[..., Any]:
+    return click.argument("experiment", required=required, metavar="EXPERIMENT")
 
 
 def _settings_options(f: Callable[..., Any]) -> Callable[..., Any]:
-    """Every experiment setting as an option, defaulting to the paper's value."""
-    d = _DEFAULTS
+    """Every experiment setting as an option, plus ``--set`` for the study's own."""
     options = [
         click.option(
-            "--days",
-            type=float,
-            default=d.days,
-            show_default=True,
-            help="Simulated treatment duration in days.",
-        ),
-        click.option(
-            "--n-clusters",
-            type=int,
-            default=d.n_clusters,
-            show_default=True,
-            help="n_cl: representatives (clusters) in the stochastic problem.",
-        ),
-        click.option(
-            "--n-samples",
-            type=int,
-            default=d.n_samples,
-            show_default=True,
-            help="N_n: deterministic problems solved per update.",
-        ),
-        click.option(
-            "--buffer-batches",
-            type=int,
-            default=d.buffer_batches,
-            show_default=True,
-            help="q: batches kept in the FIFO buffer (n_b = q * N_n).",
-        ),
-        click.option(
-            "--eps-j",
-            type=float,
-            default=d.eps_j,
-            show_default=True,
-            help="epsilon_J in (0,1): weight (1-eps)/eps of the cost deviation terms.",
-        ),
-        click.option(
-            "--eps-g",
-            type=float,
-            default=d.eps_g,
-            show_default=True,
-            help="epsilon_g in (0,1): constraint margin (1-eps)/eps * std(g*).",
-        ),
-        click.option(
-            "--rho",
-            type=float,
-            default=d.rho,
-            show_default=True,
-            help="Slack penalty weight (rho*mu^2 deterministic, rho*mu stochastic).",
-        ),
-        click.option(
-            "--rho-f",
-            type=float,
-            default=d.rho_f,
-            show_default=True,
-            help="Weight of the terminal tumor size x1(N).",
-        ),
-        click.option(
-            "--rho-u",
-            type=float,
-            default=d.rho_u,
-            show_default=True,
-            help="Weight of the drug doses |u| in the cost.",
-        ),
-        click.option(
-            "--sigma",
-            type=float,
-            default=d.sigma,
-            show_default=True,
-            help="Standard deviation of the multiplicative parameter noise nu.",
-        ),
-        click.option(
-            "--apply-steps",
-            type=int,
-            default=d.apply_steps,
-            show_default=True,
-            help="m: inputs of each plan applied before the next update.",
-        ),
-        click.option(
-            "--horizon",
-            type=int,
-            default=d.horizon,
-            show_default=True,
-            help="N: prediction horizon in sampling periods (tau = 0.2 day).",
-        ),
-        click.option(
-            "--slack",
-            type=click.Choice(["vector", "scalar"]),
-            default=d.slack,
-            show_default=True,
-            help="One slack per constraint component, or one shared.",
-        ),
-        click.option(
-            "--nominal-penalty",
-            type=click.Choice(["quadratic", "linear"]),
-            default=d.nominal_penalty,
-            show_default=True,
-            help="Slack penalty of the deterministic problems: rho*mu^2 or rho*mu.",
-        ),
-        click.option(
-            "--stochastic-penalty",
-            type=click.Choice(["quadratic", "linear"]),
-            default=d.stochastic_penalty,
-            show_default=True,
-            help="Slack penalty of the stochastic problem: rho*mu^2 or rho*mu.",
-        ),
-        click.option(
-            "--u-weights",
-            type=(float, float),
-            default=d.u_weights,
-            show_default=True,
-            help="Weights of u1 and u2 inside |u| in the cost.",
-        ),
-        click.option(
-            "--constraint-unit",
-            type=click.Choice(["normalized", "cells"]),
-            default=d.constraint_unit,
-            show_default=True,
-            help="Unit of the constraint indicator g = x2_min - x2 (cells: 1e9 times larger).",
-        ),
-        click.option(
-            "--preset",
-            type=click.Choice(sorted(PRESETS)),
-            default="literal",
-            show_default=True,
-            help="Named reading of the paper's settings (see REPRODUCTION.md); the options "
-            "given explicitly override it.",
-        ),
-        click.option(
-            "--seed",
-            type=int,
-            default=d.seed,
-            show_default=True,
-            help="Study seed: fixes patients and the controllers' own samples.",
-        ),
-        click.option(
-            "--solver",
-            default=d.solver,
-            show_default=True,
-            metavar="NAME",
-            help="NLP solver: 'fast' (condensed SQP, kept only when it converges with the "
-            "constraints satisfied, else IPOPT from the same guess; several times faster, and "
-            "on non-convex problems now and then another local optimum: see "
-            "benchmarks/README.md), 'ipopt' (the paper's solver) or another CasADi nlpsol "
-            "plugin.",
-        ),
-        click.option(
-            "--jobs",
-            type=click.IntRange(min=1),
-            default=1,
-            show_default=True,
-            help="Worker processes (speed only: the results do not depend on it).",
-        ),
+            "--set",
+            "assignments",
+            multiple=True,
+            metavar="NAME=VALUE",
+            help="A parameter of the experiment (e.g. --set preset=paper for cancer) or any "
+            "experiment setting; VALUE is read as a Python literal, else as text. Repeatable.",
+        )
     ]
+    for flag, kind, help_text in _SETTING_OPTIONS:
+        options.append(
+            click.option(
+                flag, type=kind, default=None, help=help_text + " [default: the experiment's]"
+            )
+        )
     for opt in reversed(options):
         f = opt(f)
     return f
 
 
-def _settings_from(kwargs: dict[str, Any], example: str) -> Settings:
-    """The preset's settings, overridden by the options given on the command line."""
-    ctx = click.get_current_context()
-    keys = set(Settings.__dataclass_fields__)
-    given = {
-        k: v
-        for k, v in kwargs.items()
-        if k in keys and ctx.get_parameter_source(k) is not ParameterSource.DEFAULT
-    }
-    return preset_settings(kwargs.get("preset") or "literal", example=example, **given)
+def _parameters(kwargs: dict[str, Any]) -> dict[str, Any]:
+    """The ``--set`` assignments and the setting options given, as one dict."""
+    from .experiment import parse_assignment
+
+    params: dict[str, Any] = {}
+    for text in kwargs.pop("assignments", ()) or ():
+        name, value = parse_assignment(text)
+        params[name] = value
+    for flag, _, _ in _SETTING_OPTIONS:
+        key = flag[2:].replace("-", "_")
+        value = kwargs.pop(key, None)
+        if value is None:
+            continue
+        if key in params and params[key] != value:
+            raise ValueError(f"{key} is given twice: {flag} {value} and --set {key}={params[key]}")
+        params[key] = value
+    return params
+
+
+def _load(spec: str, kwargs: dict[str, Any]) -> Any:
+    from .experiment import load_experiment
+
+    return load_experiment(spec, _parameters(kwargs))
 
 
 def _errors_as_messages(f: Callable[..., Any]) -> Callable[..., Any]:
@@ -240,43 +142,69 @@ def _errors_as_messages(f: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class _Group(click.Group):
+    """A group whose plug-in commands are imported only when used (``module:attr``)."""
+
+    lazy = {"reproduce": "snmpc.examples._reproduce:reproduce"}
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted([*super().list_commands(ctx), *self.lazy])
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        if name in self.lazy:
+            module, _, attr = self.lazy[name].partition(":")
+            return getattr(importlib.import_module(module), attr)
+        return super().get_command(ctx, name)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="snmpc")
 def main() -> None:
     """Stochastic NMPC by supervised clustering (M. Alamir), with CasADi.
 
-    Run ``snmpc COMMAND --help`` for the options of each command.
+    EXPERIMENT is a registered name (see `snmpc examples`), path/to/file.py:NAME or
+    package.module:NAME. Run `snmpc COMMAND --help` for the options of each command.
     """
+
+
+# -- examples ---------------------------------------------------------------------------
+@main.command()
+@_errors_as_messages
+def examples() -> None:
+    """List the registered experiments, one line each."""
+    from .experiment._loader import describe, registered_experiments
+
+    for name, target in registered_experiments().items():
+        module, _, attr = target.partition(":")
+        try:
+            text = describe(getattr(importlib.import_module(module), attr))
+        except Exception as exc:  # a broken plug-in must not hide the others
+            text = f"(cannot be loaded: {type(exc).__name__})"
+        click.echo(f"{name:<12} {text}")
 
 
 # -- replay -----------------------------------------------------------------------------
 @main.command()
-@_example_argument
+@_experiment_argument()
 @click.option(
     "--schedule",
     "schedule",
     type=click.Path(dir_okay=False, path_type=Path),
     required=True,
-    help="CSV with columns t,u1,u2: one row per sampling period, t = 0, tau, 2 tau, ...; "
+    help="CSV with columns t,u1,u2,...: one row per sampling period, t = 0, tau, 2 tau, ...; "
     "each row's input is held over [t, t+tau).",
 )
 @click.option(
-    "--patient",
-    type=PATIENT,
+    "--run",
+    "index",
+    type=RUN,
     default="nominal",
     show_default=True,
-    help="'nominal' for the nominal parameters, or a patient index K: patient K of "
-    "study --seed, drawn as w = (1+nu) w_bar, nu ~ N(0, sigma^2).",
+    help="'nominal' for the nominal parameters, or a run index K: the true plant of run K "
+    "of study --seed (as in campaigns).",
 )
 @click.option(
-    "--seed", type=int, default=0, show_default=True, help="Study seed the patient index refers to."
-)
-@click.option(
-    "--sigma",
-    type=float,
-    default=_DEFAULTS.sigma,
-    show_default=True,
-    help="Standard deviation of nu when drawing a patient.",
+    "--seed", type=int, default=0, show_default=True, help="Study seed the run index refers to."
 )
 @click.option(
     "--out",
@@ -284,42 +212,55 @@ def main() -> None:
     required=True,
     help="Output CSV with columns t,x1,...: the state from t=0 to the end of the last period.",
 )
+@_settings_options
 @_errors_as_messages
 def replay(
-    example: str, schedule: Path, patient: int | None, seed: int, sigma: float, out: Path
+    experiment: str, schedule: Path, index: int | None, seed: int, out: Path, **kwargs: Any
 ) -> None:
-    """Apply a piecewise-constant input schedule to the plant and write the trajectory."""
-    from ._experiment import initial_state, make_problem, patient_parameters
+    """Apply a piecewise-constant input schedule to a plant and write the trajectory."""
+    import numpy as np
+
     from ._plant import Plant
     from ._schedule import read_schedule, trajectory_csv
 
-    settings = Settings(example=example, sigma=sigma, seed=seed)
-    problem = make_problem(settings)
+    study = _load(experiment, kwargs)
+    problem = study.problem
     U = read_schedule(schedule, problem)
-    w = patient_parameters(problem, patient, sigma, seed=seed)
-    X = Plant(problem, w).run(initial_state(settings), U)
+    plant = Plant(problem, study.plant_parameters(index, seed))
+    X = plant.run(study.initial_state(index, seed), U)
     atomic_write(out, trajectory_csv(X, problem.tau))
     click.echo(f"wrote {out}: {X.shape[0]} states, final x = {np.array2string(X[-1], precision=6)}")
 
 
 # -- simulate ---------------------------------------------------------------------------
 @main.command()
-@_example_argument
+@_experiment_argument()
 @click.option(
     "--controller",
-    type=click.Choice(CONTROLLERS),
     default="nominal",
     show_default=True,
     help="nominal: MPC with nominal parameters; clustered: the paper's supervised-"
     "clustering SNMPC; full: every buffer sample as a scenario; random: n_cl random "
-    "buffer samples; unsupervised: KMeans on w instead of on (u*, J*, g*).",
+    "buffer samples; unsupervised: KMeans on w instead of on (u*, J*, g*); or a "
+    "controller of the experiment's own.",
 )
 @click.option(
-    "--patient",
-    type=PATIENT,
+    "--run",
+    "index",
+    type=RUN,
     default="nominal",
     show_default=True,
-    help="'nominal' or a patient index K (patient K of study --seed, as in campaigns).",
+    help="'nominal' or a run index K (run K of study --seed, as in campaigns).",
+)
+@click.option(
+    "--seed", type=int, default=0, show_default=True, help="Study seed the run index refers to."
+)
+@click.option(
+    "--jobs",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="Processes solving the batch of each update (speed only: same results).",
 )
 @click.option(
     "--out",
@@ -331,38 +272,43 @@ def replay(
 @_settings_options
 @_errors_as_messages
 def simulate(
-    example: str, controller: str, patient: int | None, out: Path, jobs: int, **kwargs: Any
+    experiment: str,
+    controller: str,
+    index: int | None,
+    seed: int,
+    jobs: int,
+    out: Path,
+    **kwargs: Any,
 ) -> None:
-    """Run one closed loop and write its trajectory, summary and figure.
-
-    With --jobs N the N_n deterministic problems of each update are solved in N
-    worker processes.
-    """
-    from ._campaign import summarize_runs
-    from ._experiment import controller_seed, make_problem, patient_parameters, run_closed_loop
+    """Run one closed loop and write its trajectory, figures and summary."""
     from ._plotting import plot_run
     from ._schedule import run_csv
-    from ._storage import write_run
+    from .experiment._campaign import _finite_or_none
+    from .experiment._storage import _atomic, write_run
 
-    settings = _settings_from(kwargs, example)
-    problem = make_problem(settings)
-    w = patient_parameters(problem, patient, settings.sigma, seed=settings.seed)
-    run = run_closed_loop(
-        settings, controller, w, seed=controller_seed(settings.seed, patient or 0), n_jobs=jobs
-    )
+    study = _load(experiment, kwargs)
+    if controller not in study.controller_names:
+        raise ValueError(
+            f"unknown controller {controller!r}; choose one of {', '.join(study.controller_names)}"
+        )
+    run = study.run(controller, index, seed=seed, n_jobs=jobs)
+    metrics = {k: _finite_or_none(v) for k, v in study.metrics_of(run).items()}
     summary = {
-        "settings": settings.to_dict(),
+        "experiment": study.to_dict(),
+        "source": study.source,
         "controller": controller,
-        "patient": "nominal" if patient is None else patient,
-        **summarize_runs([run]),
+        "run": "nominal" if index is None else index,
+        "seed": seed,
+        **metrics,
     }
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / "trajectory.csv", run_csv(run))
     write_run(out / "run.nc", run)
-    plot_run(run, out / "trajectory.png")
-    atomic_write(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    click.echo(json.dumps({k: v for k, v in summary.items() if k != "settings"}, indent=2))
-    click.echo(f"wrote {out}/trajectory.csv, summary.json, run.nc, trajectory.png")
+    fig = plot_run(run, labels=study.labels, units=study.units, time_unit=study.time_unit)
+    _atomic(out / "trajectory.png", lambda tmp: fig.savefig(tmp, format="png", dpi=110))
+    atomic_write(out / "summary.json", json.dumps(summary, indent=2, default=repr) + "\n")
+    click.echo(json.dumps({k: v for k, v in summary.items() if k not in ("experiment", "source")}))
+    click.echo(f"wrote {out}/trajectory.csv, summary.json, run.nc, trajectory.png", err=True)
 
 
 # -- campaign ---------------------------------------------------------------------------
@@ -370,17 +316,20 @@ def _controller_list(value: str) -> list[str]:
     names = [v.strip() for v in value.split(",") if v.strip()]
     if not names:
         raise click.BadParameter("give at least one controller name")
-    bad = [n for n in names if n not in CONTROLLERS]
-    if bad:
-        raise click.BadParameter(
-            f"unknown controller {bad[0]!r}; choose among {', '.join(CONTROLLERS)}"
-        )
     if len(set(names)) != len(names):
         raise click.BadParameter(f"controller names repeat: {value!r}")
     return names
 
 
-def _backend_options(f: Callable[..., Any]) -> Callable[..., Any]:
+def backend_options(f: Callable[..., Any]) -> Callable[..., Any]:
+    """The options choosing where a campaign runs, shared by ``campaign`` and plug-ins."""
+    f = click.option(
+        "--jobs",
+        type=click.IntRange(min=1),
+        default=None,
+        help="joblib worker processes [default: 1] (speed only: the results do not depend "
+        "on it); not with Dask.",
+    )(f)
     f = click.option(
         "--dask-local",
         type=click.IntRange(min=1),
@@ -391,100 +340,182 @@ def _backend_options(f: Callable[..., Any]) -> Callable[..., Any]:
         "--scheduler",
         default=None,
         metavar="ADDRESS",
-        help="Run on an existing dask.distributed cluster (e.g. tcp://host:8786).",
+        help="Run on an existing dask.distributed cluster (e.g. tcp://host:8786); its "
+        "workers must see the output folder.",
     )(f)
     f = click.option(
         "--resume",
         is_flag=True,
-        help="Keep the runs already stored in --out and compute only the missing ones.",
+        help="Keep the runs already stored in --out and compute only the missing ones "
+        "(without it, the stored runs of these controllers are deleted and run again).",
     )(f)
     f = click.option("--no-progress", is_flag=True, help="Do not show the progress bar.")(f)
     return f
 
 
-def _campaign_backend(jobs: int, scheduler: str | None, dask_local: int | None) -> int:
-    # --jobs sizes the joblib pool; with Dask the cluster decides, so it must stay 1.
-    return 1 if (scheduler or dask_local) else jobs
+def run_and_echo(
+    experiment: Any, controllers: list[str], n_runs: int, out: Path, **kw: Any
+) -> None:
+    """Run a campaign and print one line of figures per controller."""
+    from .experiment import run_campaign
+
+    jobs = kw.pop("jobs")
+    if jobs is not None and (kw["scheduler"] or kw["dask_local"]):
+        raise ValueError(
+            "--jobs sizes the joblib pool; with --scheduler or --dask-local leave it out"
+        )
+    summary = run_campaign(
+        experiment,
+        controllers,
+        n_runs,
+        out,
+        jobs=jobs or 1,
+        scheduler=kw["scheduler"],
+        dask_local=kw["dask_local"],
+        resume=kw["resume"],
+        progress=not kw["no_progress"],
+        seed=kw["seed"],
+    )
+    echo_summary(summary, out)
+
+
+def echo_summary(summary: dict[str, Any], out: Path) -> None:
+    """One line of the main figures per controller, then where the files are."""
+    from .experiment._campaign import load_campaign
+    from .experiment._report import _shown_metrics
+
+    shown_metrics = _shown_metrics(load_campaign(out).presentation)
+    keys = ["n_runs", "failed_runs", "violation_rate", "solve_ms_mean", "update_ms_mean"]
+    keys += ["failed_solves"]
+    for m in shown_metrics:
+        keys.append(f"{m['name']}_median")
+        keys += [f"{m['name']}_frac_below_{t:g}" for t in m.get("thresholds", [])]
+    for name, figures in summary["controllers"].items():
+        shown = {
+            k: (round(figures[k], 4) if isinstance(figures[k], float) else figures[k])
+            for k in keys
+            if k in figures
+        }
+        click.echo(f"{name}: {json.dumps(shown)}")
+    click.echo(f"wrote {out}/summary.json and {out}/runs.csv", err=True)
 
 
 @main.command()
-@_example_argument
+@_experiment_argument(required=False)
 @click.option(
     "--controllers",
     default="nominal,clustered",
     show_default=True,
-    help="Comma-separated controllers, run on the same (paired) patients: "
-    + ", ".join(CONTROLLERS)
-    + ".",
+    help="Comma-separated controllers, run on the same (paired) runs: nominal, clustered, "
+    "full, random, unsupervised, or the experiment's own.",
 )
 @click.option(
-    "--patients",
+    "--runs",
     type=click.IntRange(min=1),
-    default=100,
-    show_default=True,
-    help="Number of patients (patient k is drawn from the study seed, as in simulate).",
+    default=None,
+    help="Number of runs per controller (run k: the k-th true plant of the study seed) "
+    "[default: 100].",
+)
+@click.option(
+    "--seed",
+    type=click.IntRange(min=0),
+    default=None,
+    help="Study seed: fixes the true plants, initial states and controllers' samples [default: 0].",
 )
 @click.option(
     "--out",
     type=click.Path(file_okay=False, path_type=Path),
-    required=True,
-    help="Campaign folder: runs/<controller>/patient_<k>.nc, runs.csv, summary.json.",
+    default=None,
+    help="Campaign folder: campaign.json, runs/<controller>/run_<k>.nc, runs.csv, "
+    "summary.json (with --config: the config's folder by default).",
 )
-@_backend_options
+@click.option(
+    "--config",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Run the campaign a campaign.json describes again (its experiment, parameters, "
+    "controllers, runs and seed), into --out or its own folder.",
+)
+@backend_options
 @_settings_options
 @_errors_as_messages
 def campaign(
-    example: str,
+    experiment: str | None,
     controllers: str,
-    patients: int,
-    out: Path,
-    jobs: int,
-    scheduler: str | None,
-    dask_local: int | None,
-    resume: bool,
-    no_progress: bool,
+    runs: int | None,
+    seed: int | None,
+    out: Path | None,
+    config: Path | None,
     **kwargs: Any,
 ) -> None:
-    """Run a Monte Carlo closed-loop study: every controller on every patient.
+    """Run a Monte Carlo closed-loop study: every controller on every run.
 
     Each run is stored atomically the moment it ends; --resume after an interruption
     skips the stored runs and ends with the same results.
     """
-    from ._campaign import run_campaign
+    backend = {
+        k: kwargs.pop(k) for k in ("jobs", "scheduler", "dask_local", "resume", "no_progress")
+    }
+    if config is not None:
+        study, names, n_runs, seed, out = _from_config(
+            config, experiment, kwargs, runs, seed, out, controllers
+        )
+    else:
+        if experiment is None:
+            raise ValueError("give an EXPERIMENT (or --config DIR/campaign.json)")
+        if out is None:
+            raise ValueError("give --out, the campaign folder")
+        study = _load(experiment, kwargs)
+        names = _controller_list(controllers)
+        n_runs = 100 if runs is None else runs
+        seed = 0 if seed is None else seed
+    run_and_echo(study, names, n_runs, out, seed=seed, **backend)
 
-    settings = _settings_from(kwargs, example)
-    summary = run_campaign(
-        settings,
-        _controller_list(controllers),
-        patients,
-        out,
-        jobs=_campaign_backend(jobs, scheduler, dask_local),
-        scheduler=scheduler,
-        dask_local=dask_local,
-        resume=resume,
-        progress=not no_progress,
+
+def _from_config(
+    config: Path,
+    experiment: str | None,
+    kwargs: dict[str, Any],
+    runs: int | None,
+    seed: int | None,
+    out: Path | None,
+    controllers: str,
+) -> tuple[Any, list[str], int, int, Path]:
+    """The campaign a stored campaign.json describes, loaded again from its source."""
+    from .experiment import load_experiment
+    from .experiment._campaign import SOURCE_COPY, load_campaign
+    from .experiment._storage import file_sha256
+
+    if not config.is_file():
+        raise FileNotFoundError(f"no campaign file {config}")
+    given = [k for k, v in kwargs.items() if v not in (None, ())]
+    ctx = click.get_current_context()
+    explicit_controllers = ctx.get_parameter_source("controllers") is not (
+        click.core.ParameterSource.DEFAULT
     )
-    _echo_summary(summary, out)
-
-
-def _echo_summary(summary: dict[str, Any], out: Path) -> None:
-    for name, figures in summary["controllers"].items():
-        shown = {
-            k: (round(v, 4) if isinstance(v, float) else v)
-            for k, v in figures.items()
-            if k
-            in (
-                "n_runs",
-                "violation_rate",
-                "solve_ms_mean",
-                "update_ms_mean",
-                "failed_solves",
-                "terminal_tumor_median",
-                "terminal_tumor_frac_below_0.01",
-            )
-        }
-        click.echo(f"{name}: {json.dumps(shown)}")
-    click.echo(f"wrote {out}/summary.json and {out}/runs.csv")
+    if experiment is not None or given or runs is not None or seed is not None:
+        raise ValueError(
+            "--config runs the stored campaign as it was: give no EXPERIMENT, settings, "
+            "--runs or --seed with it"
+        )
+    stored = load_campaign(config.parent)
+    if stored.source is None:
+        raise ValueError(
+            f"{config} does not say where its experiment comes from (it was run from an "
+            "Experiment built in Python): load it with snmpc.experiment.load_experiment"
+        )
+    spec = stored.source["spec"]
+    path = stored.source.get("path")
+    if path is not None:
+        copy = config.parent / SOURCE_COPY
+        if not Path(path).is_file() or file_sha256(path) != stored.source.get("sha256"):
+            if not copy.is_file():
+                raise ValueError(f"the study file {path} is gone or changed, and {copy} is missing")
+            click.echo(f"{path} is gone or changed: using the copy {copy}", err=True)
+            spec = f"{copy}:{spec.rpartition(':')[2]}"
+    study = load_experiment(spec, stored.source.get("parameters", {}))
+    names = _controller_list(controllers) if explicit_controllers else stored.controllers
+    return study, names, stored.n_runs, stored.seed, out or config.parent
 
 
 # -- report -----------------------------------------------------------------------------
@@ -493,92 +524,9 @@ def _echo_summary(summary: dict[str, Any], out: Path) -> None:
 @_errors_as_messages
 def report(directory: Path) -> None:
     """Write the figures and the Markdown report of a campaign folder (into DIRECTORY/report)."""
-    from ._report import write_report
+    from .experiment import write_report
 
     path = write_report(directory)
-    click.echo(f"wrote {path} and its figures")
-
-
-# -- reproduce --------------------------------------------------------------------------
-#: ``--quick``: a small version of the study for CI and demos (under two minutes).
-QUICK = {"patients": 4, "days": 10.0}
-
-
-@main.command()
-@click.option(
-    "--out",
-    type=click.Path(file_okay=False, path_type=Path),
-    required=True,
-    help="Campaign folder; the report goes to OUT/report/report.md.",
-)
-@click.option(
-    "--quick",
-    is_flag=True,
-    help=f"Small version: {QUICK['patients']} patients over {QUICK['days']:g} days.",
-)
-@click.option(
-    "--preset",
-    type=click.Choice(sorted(PRESETS)),
-    default=DEFAULT_PRESET,
-    show_default=True,
-    help="Reading of the paper's settings: 'literal' is Section 4.2 as written, "
-    "'paper' the smallest change that reproduces its claims (REPRODUCTION.md).",
-)
-@click.option(
-    "--patients",
-    type=click.IntRange(min=1),
-    default=100,
-    show_default=True,
-    help="Number of patients (overridden by --quick).",
-)
-@click.option("--seed", type=int, default=0, show_default=True, help="Study seed.")
-@click.option(
-    "--jobs", type=click.IntRange(min=1), default=2, show_default=True, help="Worker processes."
-)
-@click.option(
-    "--solver",
-    default=_DEFAULTS.solver,
-    show_default=True,
-    metavar="NAME",
-    help="NLP solver of every problem: 'fast' or 'ipopt' (the paper's; see simulate --help).",
-)
-@_backend_options
-@_errors_as_messages
-def reproduce(
-    out: Path,
-    quick: bool,
-    preset: str,
-    patients: int,
-    seed: int,
-    jobs: int,
-    solver: str,
-    scheduler: str | None,
-    dask_local: int | None,
-    resume: bool,
-    no_progress: bool,
-) -> None:
-    """Run the paper's experiment (nominal against clustered SNMPC, 40 days) and its report."""
-    from ._campaign import run_campaign
-    from ._report import write_report
-
-    overrides: dict[str, Any] = {"seed": seed, "solver": solver}
-    if quick:
-        overrides["days"] = QUICK["days"]
-        patients = int(QUICK["patients"])
-    settings = preset_settings(preset, **overrides)
-    summary = run_campaign(
-        settings,
-        ["nominal", "clustered"],
-        patients,
-        out,
-        jobs=_campaign_backend(jobs, scheduler, dask_local),
-        scheduler=scheduler,
-        dask_local=dask_local,
-        resume=resume,
-        progress=not no_progress,
-    )
-    _echo_summary(summary, out)
-    path = write_report(out)
     click.echo(f"wrote {path} and its figures")
 
 

@@ -42,11 +42,13 @@ on the feasible set); ``u_weights`` lets a study weigh the two inputs differentl
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import casadi as ca
 import numpy as np
+import xarray as xr
 
-from .._problem import Problem
+import snmpc
 
 __all__ = [
     "PARAMETER_NAMES",
@@ -56,7 +58,10 @@ __all__ = [
     "TAU",
     "STATE_SCALE",
     "H_CELLS",
+    "PRESETS",
+    "TUMOR_SMALL",
     "cancer_problem",
+    "experiment",
     "unnormalized_rhs",
     "sample_patient",
 ]
@@ -133,7 +138,7 @@ def cancer_problem(
     u_weights: Sequence[float] = (1.0, 1.0),
     constraint_unit: str = "normalized",
     substeps: int = 2,
-) -> Problem:
+) -> snmpc.Problem:
     """The paper's cancer-therapy problem.
 
     Parameters
@@ -161,7 +166,8 @@ def cancer_problem(
 
     Returns
     -------
-    Problem
+    snmpc.Problem
+        The problem, named ``"cancer"``.
     """
     uw = np.asarray(u_weights, dtype=float).reshape(-1)
     if uw.shape != (2,) or not np.all(np.isfinite(uw)) or np.any(uw < 0):
@@ -172,7 +178,7 @@ def cancer_problem(
             f"choose one of {', '.join(CONSTRAINT_UNITS)}"
         )
     g_scale = CONSTRAINT_UNITS[constraint_unit]
-    return Problem(
+    return snmpc.Problem(
         name="cancer",
         states=STATES,
         inputs=INPUTS,
@@ -196,8 +202,156 @@ def sample_patient(seed: int | np.random.SeedSequence, sigma: float = 0.2) -> np
     Uses the same multiplicative Gaussian (with the same positivity rule) as
     :class:`snmpc.GaussianSampler`, from its own seed.
     """
-    from .._sampling import GaussianSampler
-
     w_bar = np.array([NOMINAL[k] for k in PARAMETER_NAMES])
     rng = np.random.default_rng(seed)
-    return GaussianSampler(w_bar, sigma=sigma).sample(rng, 1)[0]
+    return snmpc.GaussianSampler(w_bar, sigma=sigma).sample(rng, 1)[0]
+
+
+# -- the study of the paper's Section 4 ----------------------------------------------------
+
+#: Terminal tumor size counted as "vanished" (the paper's 81 % of tumors below 0.01).
+TUMOR_SMALL = 0.01
+
+#: Named readings of the paper's settings. ``literal`` is Section 4.2 as written; every
+#: other preset lists what it changes (REPRODUCTION.md gives the evidence for each).
+PRESETS: dict[str, dict[str, Any]] = {
+    "literal": {},
+    # A near-hard lymphocyte bound (rho = 1e7 instead of 10) and |u| weighing only the
+    # chemotherapy (u1 free): the paper's nominal profile then has u1 = 5 throughout and
+    # x2 on its bound, as in its Figure TheUnominal.
+    "paper": {"rho": 1e7, "u_weights": (0.0, 1.0)},
+}
+
+#: Section 4.2 of the paper: the values of the ``literal`` preset.
+_PAPER_MODEL = {
+    "sigma": 0.2,
+    "rho_f": 1000.0,
+    "rho_u": 1.0,
+    "u_weights": (1.0, 1.0),
+    "constraint_unit": "normalized",
+    "horizon": 10,
+}
+
+
+def terminal_tumor(run: xr.Dataset) -> float:
+    """The tumor size at the end of a run, ``x1(T)`` (normalized)."""
+    return float(run["x"].values[-1, 0])
+
+
+def min_lymphocytes(run: xr.Dataset) -> float:
+    """The smallest lymphocyte population of a run, ``min_t x2(t)`` (normalized)."""
+    return float(run["x"].values[:, 1].min())
+
+
+def experiment(
+    *,
+    preset: str = "literal",
+    sigma: float | None = None,
+    rho_f: float | None = None,
+    rho_u: float | None = None,
+    u_weights: Sequence[float] | None = None,
+    constraint_unit: str | None = None,
+    horizon: int | None = None,
+) -> snmpc.Experiment:
+    """The paper's cancer-therapy study: chemo/immunotherapy of 40-day patients.
+
+    100 patients ``w = (1 + nu) w̄``, ``nu ~ N(0, sigma^2)`` on all 13 parameters, from
+    :data:`X0`, ``m = 5`` inputs applied per update, the controllers believing the same
+    distribution; the paper's controller settings (``n_cl = 3``, ``N_n = 25``, ``q = 4``,
+    ``eps = 0.1``); solved with ``solver="fast"`` (measured against IPOPT on this
+    example: REPRODUCTION.md). A preset fills every value left ``None``; experiment
+    settings (``rho``, ``n_clusters``, ``duration``, ...) are changed afterwards with
+    :meth:`snmpc.Experiment.replace`, or ``--set`` on the command line.
+
+    Parameters
+    ----------
+    preset : {"literal", "paper"}, default "literal"
+        ``literal`` is Section 4.2 as written; ``paper`` sets ``rho = 1e7`` and
+        ``u_weights = (0, 1)``, the reading under which the paper's figures appear
+        (REPRODUCTION.md).
+    sigma : float, optional
+        Standard deviation of ``nu``, for the patients and for the controllers' samples.
+    rho_f : float, optional
+        Weight of the terminal tumor size in the cost.
+    rho_u : float, optional
+        Weight of the input effort ``|u|`` in the cost.
+    u_weights : pair of float, optional
+        Per-input weights inside ``|u|``.
+    constraint_unit : {"normalized", "cells"}, optional
+        Unit of the lymphocyte constraint indicator (see :func:`cancer_problem`).
+    horizon : int, optional
+        Prediction horizon ``N``.
+
+    Returns
+    -------
+    snmpc.Experiment
+        The study, with the metrics ``terminal_tumor`` (threshold 0.01) and
+        ``min_lymphocytes``.
+
+    Raises
+    ------
+    ValueError
+        If ``preset`` is unknown or a value is refused.
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    given = {
+        "sigma": sigma,
+        "rho_f": rho_f,
+        "rho_u": rho_u,
+        "u_weights": u_weights,
+        "constraint_unit": constraint_unit,
+        "horizon": horizon,
+    }
+    chosen = {**PRESETS[preset], **{k: v for k, v in given.items() if v is not None}}
+    model = {k: chosen.get(k, v) for k, v in _PAPER_MODEL.items()}
+    settings = {k: v for k, v in chosen.items() if k not in _PAPER_MODEL}
+    u_weights_ = tuple(float(v) for v in model["u_weights"])
+    problem = cancer_problem(
+        rho_f=model["rho_f"],
+        rho_u=model["rho_u"],
+        horizon=model["horizon"],
+        u_weights=u_weights_,
+        constraint_unit=model["constraint_unit"],
+    )
+    study = snmpc.Experiment(
+        problem=problem,
+        x0=X0,
+        duration=40.0,
+        apply_steps=5,
+        plants=snmpc.GaussianSampler(problem.w_nominal, sigma=model["sigma"]),
+        sampler=snmpc.GaussianSampler(problem.w_nominal, sigma=model["sigma"]),
+        solver="fast",
+        metrics=[
+            snmpc.Metric(
+                "terminal_tumor",
+                terminal_tumor,
+                label="Terminal tumor size x1(T)",
+                unit="-",
+                thresholds=(TUMOR_SMALL,),
+            ),
+            snmpc.Metric(
+                "min_lymphocytes", min_lymphocytes, label="Minimal lymphocytes min x2", unit="-"
+            ),
+        ],
+        name="cancer",
+        description=(
+            "The paper's cancer chemo/immunotherapy study (Section 4): 4 states, "
+            "2 inputs, 13 uncertain parameters, x2 >= 0.05"
+        ),
+        labels={
+            "tumor": "x1 tumor cells",
+            "lymphocytes": "x2 circulating lymphocytes",
+            "drug": "x3 chemotherapy drug",
+            "effector": "x4 effector immune cells",
+            "immune_rate": "u1 immunotherapy rate",
+            "chemo_rate": "u2 chemotherapy rate",
+            "lymphocytes_min": "x2 >= 0.05",
+        },
+        units={"tumor": "-", "lymphocytes": "-", "drug": "-", "effector": "-"},
+        time_unit="day",
+        run_label="patient",
+        typical_by="terminal_tumor",
+        parameters={"preset": preset, **model, "u_weights": list(u_weights_)},
+    )
+    return study.replace(**settings) if settings else study

@@ -25,10 +25,11 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
+import xarray as xr
 
-from .._problem import Problem
+import snmpc
 
-__all__ = ["NOMINAL", "X0", "GRAVITY", "AREA", "tanks_problem", "smooth_sqrt"]
+__all__ = ["NOMINAL", "X0", "GRAVITY", "AREA", "tanks_problem", "smooth_sqrt", "experiment"]
 
 NOMINAL = {"a1": 0.02, "a2": 0.02, "k": 1.0}  # outlet coefficients (m^2), pump gain
 X0 = np.array([0.1, 0.1])  # initial levels (m): both tanks nearly empty
@@ -50,7 +51,7 @@ def tanks_problem(
     tau: float = 2.0,
     horizon: int = 15,
     substeps: int = 2,
-) -> Problem:
+) -> snmpc.Problem:
     """The two-tank level-control problem.
 
     Same structure as the cancer example (dynamics, cost, one path constraint, uncertain
@@ -78,7 +79,7 @@ def tanks_problem(
 
     Returns
     -------
-    Problem
+    snmpc.Problem
         States ``("h1", "h2")``, input ``("q",)``, parameters ``a1, a2, k`` with the
         :data:`NOMINAL` values, one constraint ``"overflow"``.
 
@@ -100,7 +101,7 @@ def tanks_problem(
         out2 = a2 * c * smooth_sqrt(x[1])
         return ca.vertcat((k * u[0] - out1) / AREA, (out1 - out2) / AREA)
 
-    return Problem(
+    return snmpc.Problem(
         name="tanks",
         states=("h1", "h2"),
         inputs=("q",),
@@ -116,4 +117,83 @@ def tanks_problem(
         u_ub=[q_max],
         u_scale=[q_max],
         substeps=substeps,
+    )
+
+
+def tracking_rmse(run: xr.Dataset, h2_ref: float = 1.0) -> float:
+    """Root-mean-square error of the lower tank's level against its reference, in m."""
+    h2 = run["x"].sel(state="h2").values[1:]
+    return float(np.sqrt(np.mean((h2 - h2_ref) ** 2)))
+
+
+def experiment(
+    *,
+    spread: float = 0.2,
+    h2_ref: float = 1.0,
+    h1_max: float = 1.3,
+    duration: float = 240.0,
+    horizon: int = 15,
+) -> snmpc.Experiment:
+    """Two cascaded water tanks: fill the lower one to its reference without overflowing.
+
+    The true plants draw the outlet coefficients and the pump gain uniformly within
+    ``± spread`` of their nominal values (:meth:`snmpc.UniformSampler.relative`), and the
+    controllers believe the same box; every run starts from nearly empty tanks
+    (:data:`X0`) and applies one input per update (``m = 1``), as process control does.
+
+    Parameters
+    ----------
+    spread : float, default 0.2
+        Relative half-width of the parameter box, in ``[0, 1)``.
+    h2_ref : float, default 1.0
+        Reference level of the lower tank, m.
+    h1_max : float, default 1.3
+        Overflow level of the upper tank, m.
+    duration : float, default 240
+        Simulated time of a run, s.
+    horizon : int, default 15
+        Prediction horizon ``N`` (``tau = 2`` s).
+
+    Returns
+    -------
+    snmpc.Experiment
+        The study, with the metric ``tracking_rmse``.
+    """
+    problem = tanks_problem(h2_ref=h2_ref, h1_max=h1_max, horizon=horizon)
+    box = snmpc.UniformSampler.relative(problem.w_nominal, spread)
+    return snmpc.Experiment(
+        problem=problem,
+        x0=X0,
+        duration=duration,
+        apply_steps=1,
+        plants=box,
+        sampler=box,
+        metrics=[
+            snmpc.Metric(
+                "tracking_rmse",
+                lambda run: tracking_rmse(run, h2_ref),
+                label="Tracking error of h2 (RMS)",
+                unit="m",
+            )
+        ],
+        name="tanks",
+        description=(
+            "Two cascaded water tanks (process control): level tracking, overflow "
+            "constraint, uncertain outlets and pump gain"
+        ),
+        labels={
+            "h1": "h1 upper tank level",
+            "h2": "h2 lower tank level",
+            "q": "q pump command",
+            "overflow": f"h1 <= {h1_max:g} m (in mm)",
+        },
+        units={"h1": "m", "h2": "m", "q": "m^3/s"},
+        time_unit="s",
+        parameters={
+            "spread": spread,
+            "h2_ref": h2_ref,
+            "h1_max": h1_max,
+            "duration": duration,
+            "horizon": horizon,
+        },
     )
