@@ -29,17 +29,12 @@ import numpy as np
 
 import snmpc
 from snmpc._controller import close_controller
-from snmpc._experiment import (
-    controller_seed,
-    initial_state,
-    make_controller,
-    make_problem,
-    patient_parameters,
-    preset_settings,
-)
+from snmpc.examples import cancer
+from snmpc.experiment import controller_seed
 
 from .cases import (
     ACCURACY_TOL,
+    SEED,
     TIGHT_IPOPT,
     OptiReference,
     accuracy,
@@ -59,8 +54,8 @@ from .cases import (
 TARGETS_MS = {"deterministic": 1.0, "stochastic": 3.0, "update_2_workers": 20.0}
 
 
-def _solvers(settings: snmpc.Settings) -> dict[str, Any]:
-    P = make_problem(settings)
+def _solvers(settings: snmpc.Experiment) -> dict[str, Any]:
+    P = settings.problem
     s = settings
     variants = {"ipopt": {}, "fast": {"solver": "fast"}, "tight": {"solver_options": TIGHT_IPOPT}}
     det = {name: deterministic_nmpc(P, s, **kw) for name, kw in variants.items()}
@@ -68,7 +63,7 @@ def _solvers(settings: snmpc.Settings) -> dict[str, Any]:
     return {"problem": P, "det": det, "sto": sto}
 
 
-def bench_solves(settings: snmpc.Settings, quick: bool) -> dict[str, Any]:
+def bench_solves(settings: snmpc.Experiment, quick: bool) -> dict[str, Any]:
     """Per-solve times and accuracy on the same problems for every solver."""
     t0 = time.perf_counter()
     patients, updates, samples = (2, 4, 10) if quick else (4, 9, 25)
@@ -87,7 +82,7 @@ def bench_solves(settings: snmpc.Settings, quick: bool) -> dict[str, Any]:
             "generation_s": round(time.perf_counter() - t0, 1),
         }
     }
-    ref_det = OptiReference(P, n_scenarios=1, rho=s.rho, penalty=s.nominal_penalty)
+    ref_det = OptiReference(P, n_scenarios=1, rho=s.rho, penalty=s.deterministic_penalty)
     ref_sto = OptiReference(P, n_scenarios=s.n_clusters, rho=s.rho, penalty=s.stochastic_penalty)
     tr_det = S["det"]["tight"].transcription
 
@@ -134,7 +129,7 @@ def bench_solves(settings: snmpc.Settings, quick: bool) -> dict[str, Any]:
 
 
 def _update_times(
-    settings: snmpc.Settings,
+    settings: snmpc.Experiment,
     controller: str,
     *,
     jobs: int,
@@ -143,11 +138,11 @@ def _update_times(
     patient: int = 0,
 ) -> dict[str, Any]:
     """Closed loop of one patient: median whole update and its parts, after ``skip``."""
-    P = make_problem(settings)
-    ctrl = make_controller(controller, P, settings, n_jobs=jobs)
-    plant = snmpc.Plant(P, patient_parameters(P, patient, settings.sigma, seed=settings.seed))
-    ctrl.reset(controller_seed(settings.seed, patient))
-    x = initial_state(settings)
+    P = settings.problem
+    ctrl = settings.controller(controller, n_jobs=jobs)
+    plant = snmpc.Plant(P, settings.plant_parameters(patient, SEED))
+    ctrl.reset(controller_seed(SEED, patient))
+    x = settings.initial_state(patient, SEED)
     m = settings.apply_steps
     rows: list[dict[str, float]] = []
     fallbacks = batch_fallbacks = 0.0
@@ -176,7 +171,7 @@ def _update_times(
     return out
 
 
-def bench_updates(settings: snmpc.Settings, quick: bool) -> dict[str, Any]:
+def bench_updates(settings: snmpc.Experiment, quick: bool) -> dict[str, Any]:
     """Whole updates of the controllers in closed loop, in milliseconds."""
     updates, skip = (6, 2) if quick else (20, 2)
     fast = settings.replace(solver="fast")
@@ -285,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--solves-only", action="store_true", help="skip the closed-loop updates")
     args = ap.parse_args(argv)
-    settings = preset_settings(args.preset)
+    settings = cancer.experiment(preset=args.preset)
     t0 = time.perf_counter()
     res: dict[str, Any] = {
         "preset": args.preset,

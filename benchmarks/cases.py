@@ -21,29 +21,29 @@ import casadi as ca
 import numpy as np
 
 import snmpc
-from snmpc._experiment import (
-    controller_seed,
-    initial_state,
-    make_problem,
-    patient_parameters,
-)
-from snmpc._transcription import Guess
+import snmpc.clustering as clustering
+import snmpc.nmpc as nmpc
+from snmpc._transcription import Guess, ScenarioTranscription
+from snmpc.experiment import controller_seed
+
+#: Study seed of every benchmark: run k is patient k of the cancer study of seed 0.
+SEED = 0
 
 
 def deterministic_nmpc(
-    problem: snmpc.Problem, settings: snmpc.Settings, **kw: Any
-) -> snmpc.DeterministicNMPC:
+    problem: snmpc.Problem, settings: snmpc.Experiment, **kw: Any
+) -> nmpc.DeterministicNMPC:
     """The batch problem of ``settings`` (its rho, penalty form and slack); ``kw`` adds
     or overrides solver arguments."""
     s = settings
-    return snmpc.DeterministicNMPC(
-        problem, **{"rho": s.rho, "penalty": s.nominal_penalty, "slack": s.slack, **kw}
+    return nmpc.DeterministicNMPC(
+        problem, **{"rho": s.rho, "penalty": s.deterministic_penalty, "slack": s.slack, **kw}
     )
 
 
 def stochastic_nmpc(
-    problem: snmpc.Problem, settings: snmpc.Settings, **kw: Any
-) -> snmpc.StochasticNMPC:
+    problem: snmpc.Problem, settings: snmpc.Experiment, **kw: Any
+) -> nmpc.StochasticNMPC:
     """The stochastic problem of ``settings`` (n_cl, eps, rho, penalty form, slack)."""
     s = settings
     base = {
@@ -54,7 +54,7 @@ def stochastic_nmpc(
         "penalty": s.stochastic_penalty,
         "slack": s.slack,
     }
-    return snmpc.StochasticNMPC(problem, **{**base, **kw})
+    return nmpc.StochasticNMPC(problem, **{**base, **kw})
 
 
 #: IPOPT options of the accuracy reference: the same NLP, solved far tighter.
@@ -92,12 +92,12 @@ class StoCase:
     """One stochastic problem: state, representatives and warm start."""
 
     x: np.ndarray
-    scenarios: snmpc.ScenarioSet
+    scenarios: clustering.ScenarioSet
     guess: Guess | None
 
 
 def make_cases(
-    settings: snmpc.Settings, *, patients: int, updates: int, samples: int
+    settings: snmpc.Experiment, *, patients: int, updates: int, samples: int
 ) -> tuple[list[DetCase], list[StoCase]]:
     """Problems met along nominal closed loops (IPOPT), from the second update on.
 
@@ -106,7 +106,7 @@ def make_cases(
     settings : Settings
         The experiment settings (problem, weights, ``m``, clustering, seed).
     patients : int
-        Closed loops, one per patient ``0 .. patients-1`` of study ``settings.seed``.
+        Closed loops, one per patient ``0 .. patients-1`` of study :data:`SEED`.
     updates : int
         Updates per loop; the first (no warm start yet) gives no case.
     samples : int
@@ -118,19 +118,19 @@ def make_cases(
         ``patients * (updates-1) * samples`` deterministic and
         ``patients * (updates-1)`` stochastic problems.
     """
-    P = make_problem(settings)
+    P = settings.problem
     s = settings
     det = deterministic_nmpc(P, s)
     sto = stochastic_nmpc(P, s)
-    sampler = snmpc.GaussianSampler(P.w_nominal, sigma=s.sigma)
+    sampler = s.sampler
     m = s.apply_steps
     det_cases: list[DetCase] = []
     sto_cases: list[StoCase] = []
     for k in range(patients):
-        plant = snmpc.Plant(P, patient_parameters(P, k, s.sigma, seed=s.seed))
-        rng = np.random.default_rng(controller_seed(s.seed, k))
-        buffer = snmpc.FIFOBuffer(s.buffer_batches)
-        x = initial_state(s)
+        plant = snmpc.Plant(P, s.plant_parameters(k, SEED))
+        rng = np.random.default_rng(controller_seed(SEED, k))
+        buffer = clustering.FIFOBuffer(s.buffer_batches)
+        x = s.initial_state(k, SEED)
         nominal = stochastic = None
         for j in range(updates):
             W = sampler.sample(rng, samples)
@@ -144,7 +144,7 @@ def make_cases(
                     det_cases.append(DetCase(x.copy(), w.copy(), u0))
             ok = np.array([sol.success for sol in sols])
             buffer.push(
-                snmpc.Batch(
+                clustering.Batch(
                     t=float(j * m * P.tau),
                     x=x,
                     w=W[ok],
@@ -154,7 +154,7 @@ def make_cases(
                     n_failed=int(np.sum(~ok)),
                 )
             )
-            scen = snmpc.SupervisedClustering(s.n_clusters, random_state=0).fit(buffer.data())
+            scen = clustering.SupervisedClustering(s.n_clusters, random_state=0).fit(buffer.data())
             if j >= 1:
                 sto_cases.append(StoCase(x.copy(), scen.scenarios_, g_sto))
             sol = sto.solve(x, scen.scenarios_, guess=g_sto)
@@ -169,7 +169,7 @@ def make_cases(
 
 
 def stochastic_arrays(
-    nmpc: snmpc.StochasticNMPC, case: StoCase
+    nmpc: nmpc.StochasticNMPC, case: StoCase
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(W, weights, margins)`` of the NLP the stochastic NMPC solves (padded as it pads)."""
     sc = case.scenarios
@@ -186,7 +186,7 @@ def stochastic_arrays(
 class OptiReference:
     """The paper's approach: ``casadi.Opti``, multiple shooting, IPOPT defaults, cold start.
 
-    The same problem as :class:`snmpc.ScenarioTranscription` (vector slack) written
+    The same problem as :class:`ScenarioTranscription` (vector slack) written
     the plain way: MX symbols, states as decision variables with ``X[:, 0] == x0``, no
     scaling, no ``expand``, every solve started from mid-range inputs and their
     predicted states (nothing from the previous solve).
@@ -232,7 +232,8 @@ class OptiReference:
             J = 0
             for k in range(N):
                 opti.subject_to(X[:, k + 1] == p.step(X[:, k], self.U[:, k], w))
-                J += p.stage(X[:, k + 1], self.U[:, k], w)
+                u_prev = self.U[:, k - 1] if k else p.default_previous_input()
+                J += p.stage(X[:, k + 1], self.U[:, k], w, u_prev)
                 if nc:
                     opti.subject_to(
                         p.constraints(X[:, k + 1], self.U[:, k], w) + self.margin[:, s] <= self.mu
@@ -252,9 +253,7 @@ class OptiReference:
         )
         self.opti = opti
         self.n_scenarios = n_scenarios
-        self._rollout = snmpc.ScenarioTranscription(
-            p, n_scenarios=1, rho=rho, penalty=penalty
-        ).rollout
+        self._rollout = ScenarioTranscription(p, n_scenarios=1, rho=rho, penalty=penalty).rollout
 
     def solve(
         self, x: np.ndarray, W: np.ndarray, weights: np.ndarray, margins: np.ndarray
@@ -269,7 +268,9 @@ class OptiReference:
         U0 = np.tile(u_mid, (p.horizon, 1))
         opti.set_initial(self.U, U0.T)
         for s in range(self.n_scenarios):
-            opti.set_initial(self.X[s], np.asarray(self._rollout(x, U0.T, W[s])[0]))
+            opti.set_initial(
+                self.X[s], np.asarray(self._rollout(x, U0.T, W[s], p.default_previous_input())[0])
+            )
         opti.set_initial(self.mu, np.zeros(p.nc))
         t0 = time.perf_counter()
         try:
@@ -304,14 +305,14 @@ class Results:
         }
 
 
-def det_objective(tr: snmpc.ScenarioTranscription, case: DetCase, u: np.ndarray) -> float:
+def det_objective(tr: ScenarioTranscription, case: DetCase, u: np.ndarray) -> float:
     """The deterministic NLP's objective at ``u`` (slack at its best)."""
     nc = tr.problem.nc
     return tr.objective(case.x, case.w[None, :], weights=np.ones(1), margins=np.zeros((1, nc)), u=u)
 
 
-def solve_det(nmpc: snmpc.DeterministicNMPC, cases: list[DetCase], *, reps: int = 1) -> Results:
-    """Warm-started deterministic solves, as :class:`snmpc.BatchSolver` makes them."""
+def solve_det(nmpc: nmpc.DeterministicNMPC, cases: list[DetCase], *, reps: int = 1) -> Results:
+    """Warm-started deterministic solves, as :class:`snmpc.nmpc.BatchSolver` makes them."""
     tr = nmpc.transcription
     T, F, S, M, U = [], [], [], [], []
     for case in cases:
@@ -329,13 +330,13 @@ def solve_det(nmpc: snmpc.DeterministicNMPC, cases: list[DetCase], *, reps: int 
     return Results(np.array(T), np.array(F), np.array(S), M, U)
 
 
-def sto_objective(nmpc: snmpc.StochasticNMPC, case: StoCase, u: np.ndarray) -> float:
+def sto_objective(nmpc: nmpc.StochasticNMPC, case: StoCase, u: np.ndarray) -> float:
     """The stochastic NLP's objective at ``u`` (slack at its best, padded scenarios)."""
     W, weights, M = stochastic_arrays(nmpc, case)
     return nmpc.transcription.objective(case.x, W, weights=weights, margins=M, u=u)
 
 
-def solve_sto(nmpc: snmpc.StochasticNMPC, cases: list[StoCase], *, reps: int = 1) -> Results:
+def solve_sto(nmpc: nmpc.StochasticNMPC, cases: list[StoCase], *, reps: int = 1) -> Results:
     """Warm-started stochastic solves, as :class:`snmpc.ClusteredMPC` makes them."""
     T, F, S, M, U = [], [], [], [], []
     for case in cases:

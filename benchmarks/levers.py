@@ -27,10 +27,12 @@ import casadi as ca
 import numpy as np
 
 import snmpc
+import snmpc.clustering as clustering
+import snmpc.nmpc as nmpc
 from snmpc._batch import _init_worker, _solve_chunk
 from snmpc._clustering import SupervisedClustering
-from snmpc._experiment import make_problem, preset_settings
 from snmpc._transcription import ScenarioTranscription
+from snmpc.examples import cancer
 
 from .cases import (
     ACCURACY_TOL,
@@ -107,10 +109,10 @@ def _time_nlp(
 
 # -- the levers -------------------------------------------------------------------------------
 def lever_ipopt_options(
-    s: snmpc.Settings, cases: list[DetCase], f_ref: np.ndarray, reps: int
+    s: snmpc.Experiment, cases: list[DetCase], f_ref: np.ndarray, reps: int
 ) -> dict[str, Any]:
     """IPOPT options on the multiple-shooting deterministic NLP (expand, SX)."""
-    P = make_problem(s)
+    P = s.problem
     variants = {
         "default (tol 1e-8)": {},
         "mu_init 1e-3": {"ipopt.mu_init": 1e-3},
@@ -127,7 +129,7 @@ def lever_ipopt_options(
     out: dict[str, Any] = {}
     for name, opts in variants.items():
         tr = ScenarioTranscription(
-            P, n_scenarios=1, rho=s.rho, penalty=s.nominal_penalty, solver_options=opts
+            P, n_scenarios=1, rho=s.rho, penalty=s.deterministic_penalty, solver_options=opts
         )
         args = [_det_args(tr, c) for c in cases]
         T, Z, S, it = _time_nlp(tr.solver, args, reps)
@@ -144,10 +146,10 @@ def lever_ipopt_options(
 
 
 def lever_warm_start_multipliers(
-    s: snmpc.Settings, cases: list[DetCase], f_ref: np.ndarray, reps: int
+    s: snmpc.Experiment, cases: list[DetCase], f_ref: np.ndarray, reps: int
 ) -> dict[str, Any]:
     """IPOPT warm started with the previous solve's multipliers, shifted like the plan."""
-    P = make_problem(s)
+    P = s.problem
     N, nx, nu, nc, m = P.horizon, P.nx, P.nu, P.nc, s.apply_steps
     opts = {
         "ipopt.warm_start_init_point": "yes",
@@ -155,9 +157,9 @@ def lever_warm_start_multipliers(
         "ipopt.warm_start_bound_push": 1e-4,
         "ipopt.warm_start_mult_bound_push": 1e-4,
     }
-    tr = ScenarioTranscription(P, n_scenarios=1, rho=s.rho, penalty=s.nominal_penalty)
+    tr = ScenarioTranscription(P, n_scenarios=1, rho=s.rho, penalty=s.deterministic_penalty)
     trw = ScenarioTranscription(
-        P, n_scenarios=1, rho=s.rho, penalty=s.nominal_penalty, solver_options=opts
+        P, n_scenarios=1, rho=s.rho, penalty=s.deterministic_penalty, solver_options=opts
     )
 
     def shift(v: np.ndarray, head: int, blk: int) -> np.ndarray:
@@ -195,13 +197,13 @@ def lever_warm_start_multipliers(
     }
 
 
-def lever_expand(s: snmpc.Settings, cases: list[DetCase], reps: int) -> dict[str, Any]:
+def lever_expand(s: snmpc.Experiment, cases: list[DetCase], reps: int) -> dict[str, Any]:
     """SX with expand against the MX graph of the plain Opti formulation (cold starts)."""
-    P = make_problem(s)
+    P = s.problem
     n = min(len(cases), 40)
     out: dict[str, Any] = {}
     for name, expand in (("Opti, MX (no expand)", False), ("Opti, expand=True (SX)", True)):
-        ref = OptiReference(P, n_scenarios=1, rho=s.rho, penalty=s.nominal_penalty)
+        ref = OptiReference(P, n_scenarios=1, rho=s.rho, penalty=s.deterministic_penalty)
         if expand:
             ref.opti.solver(
                 "ipopt", {"print_time": False, "expand": True}, {"print_level": 0, "sb": "yes"}
@@ -238,7 +240,7 @@ def _stagewise_nlp(P: snmpc.Problem, rho: float, penalty: str) -> tuple[dict, di
         lbg += [0.0] * nX
         ubg += [0.0] * nX
         eq += [True] * nX
-        cost += P.stage(xn, U[k], w)
+        cost += P.stage(xn, U[k], w, U[k - 1] if k else P.default_previous_input())
         if nc:
             g.append(P.constraints(xn, U[k], w) - mu)
             lbg += [-np.inf] * nc
@@ -267,14 +269,14 @@ def _stagewise_nlp(P: snmpc.Problem, rho: float, penalty: str) -> tuple[dict, di
 
 
 def lever_structure_solvers(
-    s: snmpc.Settings, cases: list[DetCase], f_ref: np.ndarray, reps: int
+    s: snmpc.Experiment, cases: list[DetCase], f_ref: np.ndarray, reps: int
 ) -> dict[str, Any]:
     """fatrop (stage-wise NLP) and sqpmethod with qrqp on the multiple-shooting NLP."""
-    P = make_problem(s)
+    P = s.problem
     N, nx, nu, nc = P.horizon, P.nx, P.nu, P.nc
     out: dict[str, Any] = {}
-    tr0 = ScenarioTranscription(P, n_scenarios=1, rho=s.rho, penalty=s.nominal_penalty)
-    nlp, b = _stagewise_nlp(P, s.rho, s.nominal_penalty)
+    tr0 = ScenarioTranscription(P, n_scenarios=1, rho=s.rho, penalty=s.deterministic_penalty)
+    nlp, b = _stagewise_nlp(P, s.rho, s.deterministic_penalty)
     try:
         fat = ca.nlpsol(
             "fat",
@@ -344,7 +346,7 @@ def lever_structure_solvers(
             P,
             n_scenarios=1,
             rho=s.rho,
-            penalty=s.nominal_penalty,
+            penalty=s.deterministic_penalty,
             solver="sqpmethod",
             solver_options=opts,
         )
@@ -425,7 +427,7 @@ def _fast_variants(jit: bool) -> dict[str, dict[str, Any]]:
 
 
 def lever_fast_variants(
-    s: snmpc.Settings,
+    s: snmpc.Experiment,
     det_cases: list[DetCase],
     sto_cases: list[StoCase],
     f_det: np.ndarray,
@@ -434,7 +436,7 @@ def lever_fast_variants(
     jit: bool,
 ) -> dict[str, Any]:
     """Variants of the condensed SQP behind ``solver="fast"`` (with the IPOPT fallback)."""
-    P = make_problem(s)
+    P = s.problem
     out: dict[str, Any] = {}
     if jit and shutil.which("gcc") is None and shutil.which("cc") is None:
         out["jit"] = {"error": "no C compiler: JIT variants skipped"}
@@ -499,10 +501,10 @@ def lever_fast_variants(
 
 
 def lever_vertex_check(
-    s: snmpc.Settings, cases: list[DetCase], f_ref: np.ndarray
+    s: snmpc.Experiment, cases: list[DetCase], f_ref: np.ndarray
 ) -> dict[str, Any]:
     """Accuracy of the condensed SQP with and without the neighbouring-vertex check."""
-    P = make_problem(s)
+    P = s.problem
     det = deterministic_nmpc(P, s, solver="fast")
     tr = det.transcription
     F0, F1, T0, T1 = [], [], [], []
@@ -538,10 +540,10 @@ def lever_vertex_check(
 
 
 def lever_python_overhead(
-    s: snmpc.Settings, det_cases: list[DetCase], sto_cases: list[StoCase]
+    s: snmpc.Experiment, det_cases: list[DetCase], sto_cases: list[StoCase]
 ) -> dict[str, Any]:
     """Python work around the solver call, and what was moved out of the per-solve path."""
-    P = make_problem(s)
+    P = s.problem
     det = deterministic_nmpc(P, s, solver="fast")
     tr = det.transcription
     inner: list[float] = []
@@ -590,9 +592,9 @@ def lever_python_overhead(
             f()
         return 1e6 * (time.perf_counter() - t0) / n
 
-    ev = snmpc.StochasticNMPC(P, n_scenarios=s.n_clusters, rho=s.rho).transcription
+    ev = nmpc.StochasticNMPC(P, n_scenarios=s.n_clusters, rho=s.rho).transcription
     sc = sto_cases[0]
-    W, _, _ = stochastic_arrays(snmpc.StochasticNMPC(P, n_scenarios=s.n_clusters), sc)
+    W, _, _ = stochastic_arrays(nmpc.StochasticNMPC(P, n_scenarios=s.n_clusters), sc)
     U = sc.guess.u if sc.guess is not None else np.tile(P.u_ub, (P.horizon, 1))
     return {
         "deterministic fast solve, whole call (ms)": _ms(total),
@@ -611,7 +613,7 @@ def lever_python_overhead(
             rate(lambda: [ev.evaluate(sc.x, U, w) for w in W]), 1
         ),
         f"J*, g* of {s.n_clusters} scenarios: one call of all rollouts (us)": round(
-            rate(lambda: ev._rollout_all(sc.x, U.T, W.T)), 1
+            rate(lambda: ev._rollout_all(sc.x, U.T, W.T, P.default_previous_input())), 1
         ),
         f"J*, g* of {s.n_clusters} scenarios: the same through Function.buffer (us)": round(
             rate(lambda: ev._predict(sc.x, U, W)), 1
@@ -622,12 +624,12 @@ def lever_python_overhead(
     }
 
 
-def lever_batching(s: snmpc.Settings, det_cases: list[DetCase]) -> dict[str, Any]:
+def lever_batching(s: snmpc.Experiment, det_cases: list[DetCase]) -> dict[str, Any]:
     """25 deterministic problems at one state: a Python loop against ``Function.map``."""
-    P = make_problem(s)
+    P = s.problem
     x = det_cases[0].x
     group = [c for c in det_cases if np.array_equal(c.x, x)][:25]
-    tr = ScenarioTranscription(P, n_scenarios=1, rho=s.rho, penalty=s.nominal_penalty)
+    tr = ScenarioTranscription(P, n_scenarios=1, rho=s.rho, penalty=s.deterministic_penalty)
     args = [_det_args(tr, c) for c in group]
     n = len(args)
 
@@ -661,16 +663,16 @@ def lever_batching(s: snmpc.Settings, det_cases: list[DetCase]) -> dict[str, Any
     return out
 
 
-def lever_workers(s: snmpc.Settings, det_cases: list[DetCase], updates: int) -> dict[str, Any]:
+def lever_workers(s: snmpc.Experiment, det_cases: list[DetCase], updates: int) -> dict[str, Any]:
     """The batch of N_n problems: in-process, 2 workers, the calling process + 1 worker."""
-    P = make_problem(s)
-    options = {"rho": s.rho, "penalty": s.nominal_penalty, "slack": s.slack, "solver": "fast"}
+    P = s.problem
+    options = {"rho": s.rho, "penalty": s.deterministic_penalty, "slack": s.slack, "solver": "fast"}
     x = det_cases[0].x
     group = [c for c in det_cases if np.array_equal(c.x, x)][: s.n_samples]
     W = np.array([c.w for c in group])
     u0 = group[0].u0
     out: dict[str, Any] = {"n_samples": len(W)}
-    local = snmpc.DeterministicNMPC(P, **options)
+    local = nmpc.DeterministicNMPC(P, **options)
 
     def run(f: Any) -> float:
         f()  # warm-up
@@ -698,27 +700,27 @@ def lever_workers(s: snmpc.Settings, det_cases: list[DetCase], updates: int) -> 
             [f.result() for f in fs]
 
         out["2 persistent workers (ms)"] = run(two_workers)
-    with snmpc.BatchSolver(P, n_jobs=2, **options) as bs:
+    with nmpc.BatchSolver(P, n_jobs=2, **options) as bs:
         out["calling process + 1 persistent worker, BatchSolver(n_jobs=2) (ms)"] = run(
             lambda: bs.solve(x, W, u_guess=u0)
         )
     return out
 
 
-def lever_clustering_threads(s: snmpc.Settings, det_cases: list[DetCase]) -> dict[str, Any]:
+def lever_clustering_threads(s: snmpc.Experiment, det_cases: list[DetCase]) -> dict[str, Any]:
     """KMeans of a full buffer (n_b = 100) with its default threads and with one."""
     from threadpoolctl import threadpool_limits
 
-    P = make_problem(s)
+    P = s.problem
     det = deterministic_nmpc(P, s, solver="fast")
-    buffer = snmpc.FIFOBuffer(s.buffer_batches)
+    buffer = clustering.FIFOBuffer(s.buffer_batches)
     by_state: dict[bytes, list[DetCase]] = {}
     for c in det_cases:
         by_state.setdefault(c.x.tobytes(), []).append(c)
     for cs in list(by_state.values())[: s.buffer_batches]:
         sols = [det.solve(c.x, c.w) for c in cs]
         buffer.push(
-            snmpc.Batch(
+            clustering.Batch(
                 t=0.0,
                 x=cs[0].x,
                 w=np.array([c.w for c in cs]),
@@ -758,8 +760,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--only", default=None, help="comma-separated lever names")
     args = ap.parse_args(argv)
-    s = preset_settings(args.preset)
-    P = make_problem(s)
+    s = cancer.experiment(preset=args.preset)
+    P = s.problem
     t_start = time.perf_counter()
     patients, updates, samples = (2, 4, 10) if args.quick else (4, 6, 10)
     det_cases, sto_cases = make_cases(s, patients=patients, updates=updates, samples=samples)

@@ -37,6 +37,7 @@ def _load(spec: str) -> tuple[str, pd.DataFrame]:
     if not folder:
         raise SystemExit(f"expected LABEL=DIR, got {spec!r}")
     table = pd.read_csv(Path(folder) / "runs.csv", keep_default_na=False)
+    table = table.rename(columns={"run": "patient"})  # snmpc 0.2 names the column "run"
     table = table[table["error"] == ""]
     return label, table
 

@@ -12,6 +12,9 @@ import pytest
 from numpydoc.validate import validate
 
 import snmpc
+import snmpc.clustering
+import snmpc.experiment
+import snmpc.nmpc
 
 ROOT = Path(__file__).resolve().parents[1]
 # Checked numpydoc rules: a docstring exists, every parameter is documented and none that
@@ -36,14 +39,19 @@ def test_ruff_format_is_applied():
 
 
 def _public_objects():
-    for name in snmpc.__all__:
-        obj = getattr(snmpc, name)
-        if inspect.isclass(obj) or inspect.isfunction(obj):
-            yield f"snmpc.{name}", obj
-            if inspect.isclass(obj):
-                for meth, member in vars(obj).items():
-                    if not meth.startswith("_") and inspect.isfunction(member):
-                        yield f"snmpc.{name}.{meth}", member
+    for module in (snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment):
+        for name in module.__all__:
+            obj = getattr(module, name)
+            if inspect.isclass(obj) or inspect.isfunction(obj):
+                yield f"{module.__name__}.{name}", obj
+                if inspect.isclass(obj):
+                    for meth, member in vars(obj).items():
+                        if not meth.startswith("_") and inspect.isfunction(member):
+                            yield f"{module.__name__}.{name}.{meth}", member
+    from snmpc.examples import cancer, tanks
+
+    for module in (cancer, tanks):
+        yield f"{module.__name__}.experiment", module.experiment
 
 
 _PUBLIC = dict(_public_objects())

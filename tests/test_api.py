@@ -1,0 +1,211 @@
+"""The shape of the package: one layer above the other, a curated public API, keywords.
+
+* the modules form the layers of Figure 1 -- core, NLP forms, solvers, controllers,
+  experiments, then the command line and the examples -- and import only downwards,
+  with no cycle; ``import snmpc`` loads neither the examples nor the command line;
+* the top-level API is about twenty names, the internals are exported nowhere, and
+  nothing outside ``examples/`` names the cancer example;
+* every public function and method rejects an unknown keyword (the python-control rule):
+  Python does it for signatures without ``**kwargs``; the few that take ``**kwargs``
+  check the names themselves.
+"""
+
+from __future__ import annotations
+
+import ast
+import inspect
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import snmpc
+import snmpc.clustering
+import snmpc.experiment
+import snmpc.nmpc
+
+SRC = Path(snmpc.__file__).resolve().parent
+
+#: Layer of every module, bottom first; a module may import its own layer and below.
+LAYERS = {
+    "core": {
+        "_validation", "_problem", "_sampling", "_buffer", "_clustering", "_selection",
+        "_plant", "_controller", "_simulate", "_schedule", "_plotting",
+    },
+    "nlp": {"_transcription", "_jit"},
+    "solvers": {"_deterministic", "_stochastic", "_batch"},
+    "controllers": {"_controllers"},
+    "facades": {"nmpc", "clustering"},
+    "experiment": {"experiment", "experiment._experiment", "experiment._loader",
+                   "experiment._storage", "experiment._campaign", "experiment._report"},
+    "package": {"__init__"},
+    "cli": {"cli"},
+    "plugins": {"examples", "examples.cancer", "examples.tanks", "examples._reproduce"},
+}  # fmt: skip
+ORDER = list(LAYERS)
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(SRC).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__" and len(parts) > 1:
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _imports(path: Path) -> set[str]:
+    """The snmpc modules a module imports (module names relative to the package)."""
+    tree = ast.parse(path.read_text())
+    own = _module_name(path).split(".")
+    package = own if path.name == "__init__.py" else own[:-1]
+    if path.name == "__init__.py" and own == ["__init__"]:
+        package = []
+    found: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package[: len(package) - (node.level - 1)] if node.level > 1 else package
+                target = [*base, *(node.module.split(".") if node.module else [])]
+            elif node.module and node.module.split(".")[0] == "snmpc":
+                target = node.module.split(".")[1:]
+            else:
+                continue
+            names = [a.name for a in node.names]
+            mod = ".".join(target) or "__init__"
+            for n in names:  # "from . import _jit" imports a module
+                sub = f"{mod}.{n}" if mod != "__init__" else n
+                found.add(sub if (SRC / (sub.replace(".", "/") + ".py")).exists() else mod)
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.split(".")[0] == "snmpc":
+                    found.add(".".join(a.name.split(".")[1:]) or "__init__")
+    return found
+
+
+MODULES = {_module_name(p): p for p in SRC.rglob("*.py")}
+
+
+def _layer(name: str) -> str:
+    for layer, names in LAYERS.items():
+        if name in names:
+            return layer
+    raise AssertionError(f"module {name} has no layer in tests/test_api.py")
+
+
+def test_every_module_has_a_layer():
+    for name in MODULES:
+        _layer(name)
+
+
+@pytest.mark.parametrize("name", sorted(MODULES))
+def test_modules_import_only_their_layer_and_below(name):
+    mine = ORDER.index(_layer(name))
+    for target in _imports(MODULES[name]):
+        assert ORDER.index(_layer(target)) <= mine, f"{name} ({_layer(name)}) imports {target}"
+
+
+def test_no_import_cycle():
+    graph = {name: _imports(path) - {name} for name, path in MODULES.items()}
+    state: dict[str, int] = {}
+
+    def visit(node: str, trail: list[str]) -> None:
+        if state.get(node) == 1:
+            raise AssertionError("import cycle: " + " -> ".join([*trail, node]))
+        if state.get(node) == 2:
+            return
+        state[node] = 1
+        for nxt in graph.get(node, ()):
+            # a package's __init__ importing its own submodules is not a cycle
+            if nxt.startswith(f"{node}.") or node == "__init__":
+                continue
+            visit(nxt, [*trail, node])
+        state[node] = 2
+
+    for name in graph:
+        visit(name, [])
+
+
+def test_import_snmpc_loads_neither_the_examples_nor_the_cli_nor_pyplot():
+    code = (
+        "import sys, snmpc; "
+        "bad = [m for m in sys.modules if m.startswith(('snmpc.examples', 'snmpc.cli')) "
+        "or m == 'matplotlib.pyplot']; print(bad)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_examples_are_written_with_the_public_api():
+    for name in ("examples.cancer", "examples.tanks"):
+        used = _imports(MODULES[name])
+        assert used <= {"__init__", "experiment"}, (name, used)
+
+
+# --------------------------------------------------------------------------- the API
+
+INTERNALS = {
+    "ScenarioTranscription", "Guess", "TIMING_PARTS", "VIOLATION_TOL", "SolverStats_",
+    "make_controller", "Settings", "PRESETS", "close_controller",
+}  # fmt: skip
+
+
+def test_the_top_level_api_is_curated():
+    names = set(snmpc.__all__)
+    assert 18 <= len(names) <= 25, sorted(names)
+    assert {"Problem", "ClusteredMPC", "Experiment", "simulate", "run_campaign"} <= names
+    for module in (snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment):
+        assert not INTERNALS & set(module.__all__), module.__name__
+        for name in module.__all__:
+            assert hasattr(module, name), (module.__name__, name)
+
+
+def test_nothing_outside_the_examples_names_the_cancer_example():
+    pattern = re.compile(r"tumou?r|lymph|patient|chemo", re.I)
+    offenders = [
+        str(p.relative_to(SRC))
+        for p in SRC.rglob("*.py")
+        if "examples" not in p.parts and pattern.search(p.read_text())
+    ]
+    assert offenders == []
+
+
+def _public_callables():
+    seen = set()
+    for module in (snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment):
+        for name in module.__all__:
+            obj = getattr(module, name)
+            if id(obj) in seen or not callable(obj):
+                continue
+            seen.add(id(obj))
+            if inspect.isclass(obj):
+                if obj.__module__ == "typing" or getattr(obj, "_is_protocol", False):
+                    continue
+                yield f"{name}", obj
+                for meth, member in vars(obj).items():
+                    if not meth.startswith("_") and inspect.isfunction(member):
+                        yield f"{name}.{meth}", member
+            elif inspect.isfunction(obj):
+                yield name, obj
+
+
+#: Public callables that take ``**kwargs`` and must check the names themselves.
+VAR_KEYWORD = {"Experiment.replace"}
+
+
+@pytest.mark.parametrize(("qualname", "obj"), list(_public_callables()), ids=lambda v: str(v))
+def test_unknown_keywords_are_refused(qualname, obj):
+    sig = inspect.signature(obj)
+    takes_any = any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values())
+    if qualname in VAR_KEYWORD:
+        assert takes_any
+    else:
+        assert not takes_any, f"{qualname} accepts any keyword: list its parameters"
+
+
+def test_experiment_replace_refuses_unknown_names():
+    from snmpc.examples.tanks import experiment
+
+    with pytest.raises(TypeError, match="unknown experiment setting 'n_clustres'"):
+        experiment().replace(n_clustres=3)
