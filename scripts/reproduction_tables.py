@@ -23,7 +23,9 @@ CHEMO_ON = 0.1
 
 
 def _runs(folder: Path, controller: str, limit: int | None) -> list[xr.Dataset]:
-    paths = sorted((folder / "runs" / controller).glob("patient_*.nc"))
+    # run_<k>.nc since snmpc 0.2, patient_<k>.nc before
+    found = (folder / "runs" / controller).glob("*_*.nc")
+    paths = sorted(found, key=lambda p: int(p.stem.rpartition("_")[2]))
     return [xr.load_dataset(p) for p in paths[:limit]]
 
 

@@ -350,6 +350,19 @@ def test_a_campaign_keeps_a_copy_of_its_study_file(tmp_path):
     assert manifest["source"]["spec"] == STUDY and manifest["source"]["parameters"] == {}
 
 
+def test_a_campaign_runs_again_from_its_folder_through_the_api(tmp_path):
+    from snmpc.experiment import load_campaign
+
+    e = load_experiment(f"{STUDY.rpartition(':')[0]}:make", {"spread": 0.1, "rho": 50.0})
+    run_campaign(e, ["nominal", "clustered"], 2, tmp_path / "a", seed=4, progress=False)
+    stored = load_campaign(tmp_path / "a")
+    again = load_experiment(stored.source["spec"], stored.source["parameters"])
+    assert again.to_dict() == e.to_dict()
+    run_campaign(again, stored.controllers, stored.n_runs, tmp_path / "b", seed=stored.seed,
+                 progress=False)  # fmt: skip
+    _assert_same_runs(tmp_path / "a", tmp_path / "b", ("nominal", "clustered"), n=2)
+
+
 # --------------------------------------------------------------------------- snmpc 0.1
 
 

@@ -263,7 +263,7 @@ class Problem:
         Returns
         -------
         ndarray, shape (nu,)
-            A float copy of ``u_prev``, or :meth:`default_previous_input`.
+            A float copy of ``u_prev``, or :meth:`default_previous_input` (read-only).
 
         Raises
         ------
@@ -273,7 +273,10 @@ class Problem:
             If ``u_prev`` does not have ``nu`` finite entries.
         """
         if u_prev is None:
-            return self.default_previous_input()
+            if not hasattr(self, "_u_prev_default"):  # made once: solves ask at every call
+                self._u_prev_default = self.default_previous_input()
+                self._u_prev_default.flags.writeable = False
+            return self._u_prev_default
         return as_finite_vector("u_prev", u_prev, self.nu)
 
     def fingerprint(self) -> str:

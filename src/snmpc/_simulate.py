@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from typing import Any
 
 import numpy as np
@@ -69,6 +70,12 @@ def simulate(
         each timing part, in seconds, and ``info_<key>`` for each scalar entry of the
         plans' ``info``.
 
+    Warns
+    -----
+    UserWarning
+        If ``x0`` lies outside the problem's state bounds (an :class:`~snmpc.Experiment`
+        refuses such a state).
+
     Raises
     ------
     TypeError
@@ -85,6 +92,14 @@ def simulate(
     ):
         raise ValueError("plant and controller are built on problems of different sizes")
     x = problem.check_state(x0, "x0")
+    outside = np.flatnonzero((x < problem.x_lb) | (x > problem.x_ub))
+    if outside.size:
+        j = int(outside[0])
+        warnings.warn(
+            f"x0[{j}]={x[j]} of {problem.states[j]!r} is outside its state bounds "
+            f"[{problem.x_lb[j]}, {problem.x_ub[j]}]: the first predictions are infeasible",
+            stacklevel=2,
+        )
     if (duration is None) == (n_steps is None):
         raise TypeError("give exactly one of duration or n_steps")
     if n_steps is None:

@@ -585,7 +585,7 @@ class ScenarioTranscription:
         w2 = np.atleast_2d(w)
         if w2.shape[0] == self.n_scenarios:
             return Guess(u=U, x=self._predict(x, U, w2)[0])
-        up = self.problem.default_previous_input()  # the states do not depend on it
+        up = self.problem.check_previous_input(None)  # the states do not depend on it
         xs = np.stack([np.asarray(self.rollout(x, U.T, wi, up)[0]).T for wi in w2])
         return Guess(u=U, x=xs)
 
@@ -595,7 +595,7 @@ class ScenarioTranscription:
         """States ``(n_s, N+1, nx)``, ``J (n_s,)`` and ``g (n_s, nc)`` of ``U`` at the rows of W."""
         p = self.problem
         N, ns, nx, nc = p.horizon, self.n_scenarios, p.nx, p.nc
-        up = p.default_previous_input() if u_prev is None else u_prev
+        up = p.check_previous_input(None) if u_prev is None else u_prev
         # Column-major nonzeros: U.T (nu, N) is U row by row, W.T (nw, n_s) W row by row;
         # X (nx, (N+1) n_s) comes back time step by time step, C (nc, N n_s) likewise.
         Xo, Jo, Co = self._rollout_buf(x, U, W, up)
