@@ -31,8 +31,8 @@ SRC = Path(snmpc.__file__).resolve().parent
 #: Layer of every module, bottom first; a module may import its own layer and below.
 LAYERS = {
     "core": {
-        "_validation", "_problem", "_sampling", "_buffer", "_clustering", "_selection",
-        "_plant", "_controller", "_simulate", "_schedule", "_plotting",
+        "_validation", "_interrupt", "_problem", "_sampling", "_buffer", "_clustering",
+        "_selection", "_plant", "_controller", "_simulate", "_schedule", "_plotting",
     },
     "nlp": {"_transcription", "_jit"},
     "solvers": {"_deterministic", "_stochastic", "_batch"},

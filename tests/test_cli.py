@@ -69,12 +69,18 @@ def test_replay_writes_the_trajectory_of_the_schedule(runner, tmp_path):
     out = tmp_path / "traj.csv"
     _ok(runner.invoke(main, ["replay", "cancer", "--schedule", str(SCHEDULE), "--out", str(out)]))
     traj = pd.read_csv(out)
-    assert list(traj.columns) == ["t", "x1", "x2", "x3", "x4"]
+    assert list(traj.columns) == ["t", "tumor", "lymphocytes", "drug", "effector"]
     assert len(traj) == len(pd.read_csv(SCHEDULE)) + 1
     np.testing.assert_allclose(traj.t.values, np.arange(len(traj)) * 0.2, atol=1e-9)
     np.testing.assert_allclose(traj.iloc[0, 1:].values, [1.0, 0.15, 0.0, 1.0])
     lo, hi = _nominal_range()
-    assert lo <= traj.x1.iloc[-1] <= hi
+    assert lo <= traj.tumor.iloc[-1] <= hi
+    # the inputs may be named as in the problem instead of u1, u2
+    named = tmp_path / "named.csv"
+    named.write_text(SCHEDULE.read_text().replace("t,u1,u2", "t,immune_rate,chemo_rate", 1))
+    again = tmp_path / "again.csv"
+    _ok(runner.invoke(main, ["replay", "cancer", "--schedule", str(named), "--out", str(again)]))
+    pd.testing.assert_frame_equal(pd.read_csv(again), traj)
 
 
 def test_replay_of_a_study_file_and_run_index(runner, tmp_path):
@@ -86,12 +92,12 @@ def test_replay_of_a_study_file_and_run_index(runner, tmp_path):
         _ok(runner.invoke(main, args))
     a, b, c = (pd.read_csv(p) for p in paths)
     pd.testing.assert_frame_equal(a, b)
-    assert not np.allclose(a.x1.values, c.x1.values)  # another true plant
+    assert not np.allclose(a.biomass.values, c.biomass.values)  # another true plant
     study = load_experiment(STUDY)
     from snmpc import Plant
 
     X = Plant(study.problem, study.plant_parameters(3, 0)).run(study.initial_state(3), [[0.2]] * 6)
-    np.testing.assert_allclose(a[["x1", "x2"]].values, X, rtol=1e-10)
+    np.testing.assert_allclose(a[["biomass", "substrate"]].values, X, rtol=1e-10)
 
 
 def _write(tmp_path, text, name="bad.csv"):
@@ -108,9 +114,10 @@ GOOD_ROWS = "t,u1,u2\n0,5,1\n0.2,5,1\n0.4,0,0\n"
     [
         ("t,u1\n0,5\n", "lacks column(s) ['u2']"),
         ("t,u1,u2\n0,5,abc\n", "not a number ('abc')"),
-        ("t,u1,u2\n0,5,1\n0.2,nan,1\n", "row 2 column u1"),
+        ("t,u1,u2\n0,5,1\n0.2,nan,1\n", "line 3 column u1: value nan is not finite"),
+        ("t,u1,u2\n0,5,1\n0.2,5\n", "line 3 has 2 values, the header 3"),
         ("t,u1,u2\n0,5,1\n0.2,inf,1\n", "not finite"),
-        ("t,u1,u2\n0,5,1\n0.3,5,1\n", "t=0.3"),
+        ("t,u1,u2\n0,5,1\n0.3,5,1\n", "line 3: t=0.3"),
         ("t,u1,u2\n0,6,1\n", "u1=6.0 is outside its bounds [0.0, 5.0]"),
         ("t,u1,u2\n0,5,-0.5\n", "u2=-0.5 is outside"),
         ("t,u1,u2\n", "has no rows"),
@@ -166,7 +173,8 @@ def test_simulate_writes_trajectory_summary_run_and_figure(runner, tmp_path, spe
         assert key in summary and summary[key] == printed[key], key
     traj = pd.read_csv(out / "trajectory.csv")
     study = load_experiment(spec, {"duration": float(extra[1])} if extra else {})
-    assert len(traj) == study.n_steps + 1 and "u1" in traj.columns
+    assert len(traj) == study.n_steps + 1
+    assert list(traj.columns) == ["t", *study.problem.states, *study.problem.inputs]
     assert summary["closed_loop_cost"] == pytest.approx(
         study.metrics_of(study.run("nominal"))["closed_loop_cost"], rel=1e-6
     )
@@ -220,7 +228,7 @@ def test_set_and_explicit_options_combine(runner, tmp_path):
         (["--rho", "-1"], "rho must be >= 0"),
         (["--solver", "ampl-nope"], "unknown solver 'ampl-nope'"),
         (["--jobs", "0"], "--jobs"),
-        (["--set", "no_such_setting=3"], "unknown experiment setting 'no_such_setting'"),
+        (["--set", "no_such_setting=3"], "unknown parameter 'no_such_setting'"),
         (["--set", "rho"], "--set takes NAME=VALUE, got 'rho'"),
         (["--set", "rho=2", "--rho", "3"], "rho is given twice"),
     ],
@@ -248,6 +256,12 @@ def test_cancer_parameters_are_set_with_set(runner, tmp_path):
     [
         ("x = (\n", "experiment", "cannot import study file"),
         ("raise RuntimeError('no licence')\n", "experiment", "RuntimeError: no licence (line 1)"),
+        (
+            "import snmpc\n\nbox = snmpc.UniformSampler([1.0], [0.5])\n",
+            "box",
+            "lower[0]=1.0 is above upper[0]=0.5 (line 3)",
+        ),
+        ("def f(:\n", "f", "SyntaxError: invalid syntax (line 1)"),
         ("import snmpc\nfoo = 3\n", "experiment", "has no 'experiment'"),
         ("foo = 3\n", "foo", "foo is a int, not a snmpc.Experiment"),
         ("def make():\n    return 3\n", "make", "returned int, not a snmpc.Experiment"),
@@ -272,6 +286,25 @@ def test_missing_files_and_modules_get_one_line(runner, tmp_path):
     # a module of a package is as good as a file
     _ok(runner.invoke(main, ["simulate", "snmpc.examples.tanks:experiment", "--duration", "4",
                              "--out", str(tmp_path / "t")]))  # fmt: skip
+
+
+def test_a_campaign_whose_runs_all_fail_says_why_and_fails(runner, tmp_path):
+    study = tmp_path / "broken_metric.py"
+    study.write_text(
+        STUDY_FILE.read_text()
+        + "\n\ndef broken(run):\n    return run['x'].sel(state='no_such_state')\n\n"
+        + "experiment = make().replace(\n"
+        + "    metrics=[snmpc.Metric('broken', broken)], typical_by='closed_loop_cost'\n)\n"
+    )
+    out = tmp_path / "c"
+    res = runner.invoke(main, ["campaign", f"{study}:experiment", "--controllers", "nominal",
+                               "--runs", "2", "--no-progress", "--out", str(out)])  # fmt: skip
+    assert res.exit_code == 1
+    assert (
+        "nominal: 2 run(s) failed (see runs.csv); the first, run 0: RuntimeError: "
+        "metric 'broken' raised KeyError" in res.stderr
+    )
+    assert "no run of the campaign" in res.stderr and "Traceback" not in res.output
 
 
 # --------------------------------------------------------------------------- the pipeline

@@ -89,6 +89,9 @@ def _bad(study):
         ({"typical_by": "happiness"}, ValueError, "typical_by 'happiness' is not a metric"),
         ({"labels": {"x": 3}}, TypeError, "labels must map names to strings"),
         ({"run_label": ""}, TypeError, "run_label must be a non-empty string"),
+        ({"labels": {"Tcc": "coolant"}}, ValueError, "labels names 'Tcc', which is no state"),
+        ({"units": {"nope": "K"}}, ValueError, "units names 'nope'"),
+        ({"violation_tol": 0.0}, ValueError, "violation_tol must be > 0"),
     ]
 
 
@@ -196,7 +199,54 @@ def test_load_experiment_applies_parameters_to_factories_and_objects():
     assert made.rho == 7.0 and "0.475" in repr(made.plants)  # mu_max 0.5 (1 - 0.05)
     assert made.source["parameters"] == {"spread": 0.05, "rho": 7.0}
     assert made.source["sha256"] and Path(made.source["path"]).is_file()
-    with pytest.raises(TypeError, match="unknown experiment setting 'spread'"):
+    with pytest.raises(TypeError, match="unknown parameter 'spread'.*an experiment object"):
         load_experiment(STUDY, {"spread": 0.05})  # an object has no parameters of its own
+    with pytest.raises(
+        TypeError, match=r"unknown parameter 'sprad'.*:make takes n_samples, spread"
+    ):
+        load_experiment(f"{STUDY.rpartition(':')[0]}:make", {"sprad": 0.05})
     t = load_experiment("tanks", {"spread": 0.1, "n_clusters": 2})
     assert t.n_clusters == 2 and t.parameters["spread"] == 0.1
+
+
+def test_plants_that_change_a_parameters_sign_are_refused(study):
+    p = study.problem
+    signed = snmpc.UniformSampler(-p.w_nominal, 2 * p.w_nominal)
+    with pytest.raises(ValueError, match=r"plants drew \w+=-?[\d.e-]+ <= 0.*positive_parameters"):
+        study.replace(plants=signed)
+    with pytest.raises(ValueError, match="sampler drew"):
+        study.replace(sampler=signed)
+
+
+def test_the_violation_tolerance_is_the_experiments(tmp_path):
+    e = load_experiment(STUDY)
+    run = e.run("nominal", 0)
+    assert run.attrs["violation_tol"] == 1e-4
+    c = run["c"].values.max()
+    assert c > 1e-4  # the nominal MPC leaves substrate above its limit in run 0
+    loose = e.replace(violation_tol=2 * c)
+    run_loose = loose.run("nominal", 0)
+    assert run_loose.attrs["violation_tol"] == 2 * c
+    assert snmpc.run_summary(run)["violated"] == 1.0
+    assert snmpc.run_summary(run_loose)["violated"] == 0.0
+    np.testing.assert_array_equal(run["u"].values, run_loose["u"].values)
+
+
+def test_updates_that_relax_a_constraint_are_counted(tmp_path):
+    e = load_experiment(STUDY)
+    run = e.run("nominal", 0)
+    s = snmpc.run_summary(run)
+    slack = run["slack_max"].values
+    assert s["slack_updates"] == int(np.sum(slack > e.violation_tol)) and s["slack_updates"] > 0
+    assert s["slack_max"] == slack.max()
+    summary = run_campaign(e, ["nominal"], 2, tmp_path, progress=False)
+    total = sum(snmpc.run_summary(e.run("nominal", i))["slack_updates"] for i in range(2))
+    assert summary["controllers"]["nominal"]["slack_updates"] == total
+
+
+def test_metric_errors_name_the_metric():
+    def bad(run):
+        return {}["x"]
+
+    with pytest.raises(RuntimeError, match="metric 'bad' raised KeyError: 'x'"):
+        Metric("bad", bad)(xr.Dataset())

@@ -363,3 +363,18 @@ def test_check_inputs():
         p.check_inputs([[0.0], [0.2], [1.5]])
     with pytest.raises(ValueError, match=r"force=-1\.01"):
         p.check_inputs([[-1.01]])
+
+
+@pytest.mark.parametrize(
+    ("key", "fn", "match"),
+    [
+        ("path_constraints", lambda x, u, w: max(x[1] - 1.0, 0.0), r"ca\.fmax.*ca\.if_else"),
+        ("stage_cost", lambda x, u, w: x[0] if x[0] > 0 else -x[0], r"Python comparison"),
+        ("terminal_cost", lambda x, u, w: x[0], r"terminal_cost must take \(x, w\)"),
+        ("dynamics", lambda x, w: x, r"dynamics must take \(x, u, w\)"),
+        ("dynamics", lambda x, u, w: {"a": 1}["b"], r"dynamics cannot be evaluated.*KeyError"),
+    ],
+)
+def test_a_model_function_that_fails_on_symbols_is_named_with_the_fix(key, fn, match):
+    with pytest.raises(TypeError, match=match):
+        Problem(**_kwargs(**{key: fn}))

@@ -82,15 +82,18 @@ def test_report_files_and_tables(campaign_dir):
         assert cells["Update mean (ms)"] == f"{s['update_ms_mean']:.1f}"
         assert cells["Violation rate"] == f"{100 * s['violation_rate']:.1f} %"
         assert cells["Closed-loop cost median"] == f"{s['closed_loop_cost_median']:.4g}"
+        assert cells["Updates relaxed"] == str(s["slack_updates"])
         for m in study.metrics:
             label = m.label or m.name
-            assert cells[f"{label} median"] == f"{s[f'{m.name}_median']:.4g}"
+            unit = f" ({m.unit})" if m.unit else ""
+            assert cells[f"{label} median{unit}"] == f"{s[f'{m.name}_median']:.4g}"
             for t in m.thresholds:
                 expected = f"{100 * s[f'{m.name}_frac_below_{t:g}']:.1f} %"
-                assert cells[f"{label} < {t:g}"] == expected
+                assert cells[f"{label} < {t:g}{unit}"] == expected
         for con in study.problem.constraint_names:
             label = study.labels.get(con, con)
-            line = next(x for x in md.splitlines() if x.startswith(f"| {c} | {label} |"))
+            unit = study.units.get(con, "") or "—"
+            line = next(x for x in md.splitlines() if x.startswith(f"| {c} | {label} | {unit} |"))
             rate = s[f"violation_rate_{con}"]
             assert f"| {100 * rate:.1f} % |" in line
     for name in names:

@@ -119,8 +119,9 @@ class DeterministicNMPC:
         w : array_like, shape (nw,), optional
             Parameter vector; the problem's nominal values when omitted.
         guess : Guess, optional
-            Warm start, typically ``previous.guess.shifted(m)``; without it the solver
-            starts from mid-range inputs and their predicted states.
+            Warm start: the ``guess`` of an earlier :class:`Solution`, typically
+            ``previous.guess.shifted(m)``; without it the solver starts from mid-range
+            inputs and their predicted states.
         u_prev : array_like, shape (nu,), optional
             Input applied last on the plant, seen by a stage cost with a move penalty;
             :meth:`Problem.default_previous_input` when omitted.

@@ -4,10 +4,10 @@ CasADi can compile the functions an NLP solver evaluates (``jit``): the SQP of a
 deterministic problem of the cancer example then takes 0.51 instead of 0.94 ms, with the
 same result to the last bit (``-O2`` without ``-march`` and without contracting ``a*b+c``
 into fused multiply-adds, so the compiled code does the SX virtual machine's operations
-in its order; ``tests/test_jit.py``). Compiling takes about 5 s, more than a whole closed
-loop, so a compiled solver is saved with its binary embedded (``jit_serialize="embed"``)
-under the hash of the uncompiled one, and every later process on the machine loads it in
-0.03 s.
+in its order; ``tests/test_jit.py``). Compiling takes seconds (tens of seconds for a large
+problem: benchmarks/README.md) and says so on stderr, so a compiled solver is saved with
+its binary embedded (``jit_serialize="embed"``) under the hash of the uncompiled one,
+and every later process on the machine loads it in 0.03 s.
 
 Without a C compiler (``gcc`` on the path), or with ``SNMPC_JIT=0`` in the environment,
 the uncompiled solver is used: slower, the same results. ``SNMPC_CACHE_DIR`` sets the
@@ -22,6 +22,7 @@ import platform
 import shutil
 import sys
 import tempfile
+import time
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -68,7 +69,9 @@ def jit_options() -> dict[str, object]:
     }
 
 
-def compiled(plain: ca.Function, build: Callable[[], ca.Function]) -> ca.Function | None:
+def compiled(
+    plain: ca.Function, build: Callable[[], ca.Function], label: str = ""
+) -> ca.Function | None:
     """The compiled version of solver ``plain``: from the cache, or ``build()`` and stored.
 
     Parameters
@@ -77,6 +80,8 @@ def compiled(plain: ca.Function, build: Callable[[], ca.Function]) -> ca.Functio
         The uncompiled solver; its serialization names the cache entry.
     build : callable
         Returns the same solver built with :func:`jit_options`.
+    label : str, optional
+        What the solver is for (the problem's name), in the message of a compile.
 
     Returns
     -------
@@ -99,6 +104,14 @@ def compiled(plain: ca.Function, build: Callable[[], ca.Function]) -> ca.Functio
     # folder whatever the compiler's "directory"; it is not needed once compiled.
     here = Path.cwd()
     before = set(here.glob(f"{_JIT_NAME}*.c"))
+    # A user must see why the first solve waits: a large problem takes tens of seconds.
+    print(
+        f"snmpc: compiling the fast solver of {label or plain.name()!r} for this machine, once "
+        f"(cached in {cache_dir()}; {JIT_ENV}=0 skips it)...",
+        file=sys.stderr,
+        flush=True,
+    )
+    t0 = time.perf_counter()
     try:
         solver = build()
     except Exception as exc:  # no working compiler, missing headers, ...
@@ -107,6 +120,7 @@ def compiled(plain: ca.Function, build: Callable[[], ca.Function]) -> ca.Functio
     finally:
         for leftover in set(here.glob(f"{_JIT_NAME}*.c")) - before:
             leftover.unlink(missing_ok=True)
+    print(f"snmpc: compiled in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")

@@ -70,7 +70,8 @@ def draw_run(
         ax = fig.add_subplot(grid[1 + k // n_cols, k % n_cols])
         C = run["c"].values
         for j, name in enumerate(constraints):
-            ax.plot(run["step"].values + float(run.attrs.get("tau", 0.0)), C[:, j], label=name)
+            t_c = run["step"].values + float(run.attrs.get("tau", 0.0))  # c at x(i), i >= 1
+            ax.plot(t_c, C[:, j], label=_label(labels, units, name))
         ax.axhline(0.0, color="tab:red", linestyle="--", linewidth=1.2, label="bound (c = 0)")
         ax.set_title("Constraints c (satisfied where c <= 0)", fontsize="medium")
         ax.set_xlabel(xlabel)

@@ -178,22 +178,25 @@ class Problem:
         u = ca.SX.sym("u", nu)
         w = ca.SX.sym("w", len(self.parameters))
         u_prev = ca.SX.sym("u_prev", nu)
-        rhs = _expression("dynamics", dynamics(x, u, w), nx)
+        rhs = _expression("dynamics", _call("dynamics", dynamics, x, u, w), nx)
         if _takes_previous_input(stage_cost):
-            ell = _expression("stage_cost", stage_cost(x, u, w, u_prev), 1)
+            ell = _call("stage_cost", stage_cost, x, u, w, u_prev, sig="(x, u, w, u_prev)")
         else:
-            ell = _expression("stage_cost", stage_cost(x, u, w), 1)
+            ell = _call("stage_cost", stage_cost, x, u, w)
+        ell = _expression("stage_cost", ell, 1)
         self.move_penalty = _as_weights("move_penalty", move_penalty, nu)
         if np.any(self.move_penalty > 0):
             ell = ell + ca.sum1(ca.DM(self.move_penalty) * (u - u_prev) ** 2)
         if terminal_cost is None:
             phi = ca.SX(0)
         else:
-            phi = _expression("terminal_cost", terminal_cost(x, w), 1)
+            phi = _call("terminal_cost", terminal_cost, x, w, sig="(x, w)")
+            phi = _expression("terminal_cost", phi, 1)
         if path_constraints is None:
             con = ca.SX(0, 1)
         else:
-            con = _expression("path_constraints", path_constraints(x, u, w), None)
+            con = _call("path_constraints", path_constraints, x, u, w)
+            con = _expression("path_constraints", con, None)
         nc = con.numel()
         if constraint_names is None:
             self.constraint_names = tuple(f"c{j}" for j in range(nc))
@@ -455,6 +458,25 @@ def _takes_previous_input(fn: Callable[..., Any]) -> bool:
         return False
     positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
     return len(positional) >= 4 or any(p.kind == p.VAR_POSITIONAL for p in params)
+
+
+def _call(name: str, fn: Callable[..., Any], *args: Any, sig: str = "(x, u, w)") -> Any:
+    """``fn(*args)`` on CasADi symbols, with a failure that names ``name`` and the fix."""
+    try:
+        return fn(*args)
+    except Exception as exc:
+        text = " ".join(str(exc).split())
+        if isinstance(exc, TypeError) and ("argument" in text or "positional" in text):
+            raise TypeError(f"{name} must take {sig}: {text}") from None
+        if "truth value" in text or ("symbolic" in text.lower() and "bool" in text.lower()):
+            raise TypeError(
+                f"{name} uses a Python comparison, if, max, min or abs on CasADi symbols; "
+                "use ca.fmax, ca.fmin, ca.fabs or ca.if_else"
+            ) from None
+        short = text if len(text) <= 160 else text[:157] + "..."
+        raise TypeError(
+            f"{name} cannot be evaluated on CasADi symbols: {type(exc).__name__}: {short}"
+        ) from None
 
 
 def _is_symbolic(value: Any) -> bool:

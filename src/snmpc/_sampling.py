@@ -62,6 +62,23 @@ class Sampler(Protocol):  # numpydoc ignore=PR01
         ...
 
 
+def _spread(name: str, value: object, n: int) -> float | np.ndarray:
+    """A non-negative spread: a float, or one finite value per parameter."""
+    if np.ndim(value) == 0:
+        return check_nonnegative_real(name, value)
+    arr = as_finite_vector(name, value, n)
+    if np.any(arr < 0):
+        raise ValueError(f"{name} must be >= 0, got {arr.tolist()}")
+    return arr
+
+
+def _show(value: float | np.ndarray) -> str:
+    """Numbers to 10 significant digits: exact enough to tell settings apart, readable."""
+    if np.ndim(value) == 0:
+        return f"{float(value):.10g}"
+    return "[" + ", ".join(f"{v:.10g}" for v in np.asarray(value, dtype=float)) + "]"
+
+
 def _check_rng(rng: object) -> np.random.Generator:
     if not isinstance(rng, np.random.Generator):
         raise TypeError(
@@ -83,8 +100,9 @@ class GaussianSampler:
     ----------
     nominal : array_like, shape (nw,)
         Nominal values ``w̄``.
-    sigma : float, default 0.2
-        Standard deviation of ``nu`` (see the module docstring for the reading).
+    sigma : float or array_like of shape (nw,), default 0.2
+        Standard deviation of ``nu``, one for every parameter or one per parameter (see
+        the module docstring for the reading).
     positive : bool, default True
         Apply the positivity rule.
     floor : float, default 0.01
@@ -104,7 +122,7 @@ class GaussianSampler:
     ) -> None:
         self.nominal = as_finite_vector("nominal", nominal, np.size(nominal))
         self.nw = self.nominal.size
-        self.sigma = check_nonnegative_real("sigma", sigma)
+        self.sigma = _spread("sigma", sigma, self.nw)
         self.positive = bool(positive)
         self.floor = check_nonnegative_real("floor", floor)
 
@@ -137,13 +155,18 @@ class GaussianSampler:
         if self.positive:
             bad = factor <= self.floor
             while np.any(bad):
-                factor[bad] = 1.0 + self.sigma * rng.standard_normal(int(bad.sum()))
+                sigma = (
+                    self.sigma
+                    if np.ndim(self.sigma) == 0
+                    else np.broadcast_to(self.sigma, factor.shape)[bad]
+                )
+                factor[bad] = 1.0 + sigma * rng.standard_normal(int(bad.sum()))
                 bad = factor <= self.floor
         return factor * self.nominal
 
     def __repr__(self) -> str:
         return (
-            f"GaussianSampler(nominal={self.nominal.tolist()}, sigma={self.sigma}, "
+            f"GaussianSampler(nominal={_show(self.nominal)}, sigma={_show(self.sigma)}, "
             f"positive={self.positive}, floor={self.floor})"
         )
 
@@ -175,15 +198,16 @@ class UniformSampler:
         self.nw = self.lower.size
 
     @classmethod
-    def relative(cls, nominal: np.ndarray, half_width: float) -> UniformSampler:
+    def relative(cls, nominal: np.ndarray, half_width: float | np.ndarray) -> UniformSampler:
         """Build the sampler of the box ``w̄ (1 ± half_width)``.
 
         Parameters
         ----------
         nominal : array_like, shape (nw,)
             Nominal values ``w̄``, the centre of the box.
-        half_width : float
-            Relative half-width, in ``[0, 1)`` so that no draw changes a sign.
+        half_width : float or array_like of shape (nw,)
+            Relative half-width, one for every parameter or one per parameter, in
+            ``[0, 1)`` so that no draw changes a sign.
 
         Returns
         -------
@@ -198,9 +222,11 @@ class UniformSampler:
             If ``nominal`` is not finite or ``half_width`` is outside ``[0, 1)``.
         """
         w = as_finite_vector("nominal", nominal, np.size(nominal))
-        hw = check_nonnegative_real("half_width", half_width)
-        if hw >= 1:
-            raise ValueError(f"half_width must be < 1 to keep each parameter's sign, got {hw}")
+        hw = _spread("half_width", half_width, w.size)
+        if np.any(hw >= 1):
+            raise ValueError(
+                f"half_width must be < 1 to keep each parameter's sign, got {_show(hw)}"
+            )
         a, b = w * (1 - hw), w * (1 + hw)
         return cls(np.minimum(a, b), np.maximum(a, b))
 
@@ -232,7 +258,7 @@ class UniformSampler:
         return rng.uniform(self.lower, self.upper, size=(n, self.nw))
 
     def __repr__(self) -> str:
-        return f"UniformSampler(lower={self.lower.tolist()}, upper={self.upper.tolist()})"
+        return f"UniformSampler(lower={_show(self.lower)}, upper={_show(self.upper)})"
 
 
 class DataSampler:

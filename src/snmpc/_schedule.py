@@ -1,7 +1,14 @@
-"""Input schedules and trajectories as CSV files."""
+"""Input schedules and trajectories as CSV files.
+
+Columns are named after the problem: ``t``, then the states (trajectories) or the inputs
+(schedules). A schedule may also name its inputs ``u1, u2, ...`` in the problem's order.
+Messages about a file count its lines as an editor does, the header being line 1.
+"""
 
 from __future__ import annotations
 
+import csv
+import io
 from pathlib import Path
 
 import numpy as np
@@ -13,81 +20,93 @@ from ._problem import Problem
 __all__ = ["read_schedule", "trajectory_csv", "run_csv"]
 
 
-def _input_columns(problem: Problem) -> list[str]:
+def _input_columns(problem: Problem, header: list[str]) -> list[str]:
+    """The problem's input names if the header has them all, else ``u1, u2, ...``."""
+    if all(name in header for name in problem.inputs):
+        return list(problem.inputs)
     return [f"u{j + 1}" for j in range(problem.nu)]
 
 
 def read_schedule(path: str | Path, problem: Problem) -> np.ndarray:
-    """Read a piecewise-constant schedule ``t,u1,...`` and return the inputs ``(n, nu)``.
+    """Read a piecewise-constant schedule ``t, <inputs>`` and return the inputs ``(n, nu)``.
 
-    Row ``k`` must have ``t = k * tau`` (within 1e-6 tau): one row per sampling period,
-    its input held over ``[t, t + tau)``. Every value must be finite and inside the
-    input bounds. Raises ``ValueError`` naming the first bad row or column.
+    The inputs are columns named after the problem's inputs, or ``u1, u2, ...``. The
+    ``k``-th data row must have ``t = k * tau`` (within 1e-6 tau): one row per sampling
+    period, its input held over ``[t, t + tau)``. Every value must be finite and inside
+    the input bounds. Raises ``ValueError`` naming the first bad line and column.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"schedule file not found: {path}")
     try:
-        df = pd.read_csv(path)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise ValueError(f"malformed schedule file {path}: {str(exc).splitlines()[0]}") from None
-    df.columns = [str(c).strip() for c in df.columns]
-    needed = ["t", *_input_columns(problem)]
-    missing = [c for c in needed if c not in df.columns]
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise ValueError(f"malformed schedule file {path}: it is not UTF-8 text") from None
+    rows = [row for row in csv.reader(io.StringIO(text))]
+    if not rows or not any(cell.strip() for cell in rows[0]):
+        raise ValueError(f"malformed schedule file {path}: it has no header line")
+    header = [c.strip() for c in rows[0]]
+    needed = ["t", *_input_columns(problem, header)]
+    missing = [c for c in needed if c not in header]
     if missing:
         raise ValueError(
             f"schedule {path} lacks column(s) {missing}; expected columns {','.join(needed)}"
         )
-    if len(df) == 0:
+    data = [(i + 2, row) for i, row in enumerate(rows[1:]) if any(c.strip() for c in row)]
+    if not data:
         raise ValueError(f"schedule {path} has no rows")
-    values = df[needed].apply(pd.to_numeric, errors="coerce")
-    bad = values.isna() & df[needed].notna()
-    if bad.to_numpy().any():
-        i, j = np.argwhere(bad.to_numpy())[0]
-        raise ValueError(
-            f"schedule {path} row {i + 1} column {needed[j]}: "
-            f"not a number ({df[needed].iat[i, j]!r})"
-        )
-    arr = values.to_numpy(dtype=float)
-    nonfinite = ~np.isfinite(arr)
-    if nonfinite.any():
-        i, j = np.argwhere(nonfinite)[0]
-        raise ValueError(
-            f"schedule {path} row {i + 1} column {needed[j]}: value {arr[i, j]} is not finite"
-        )
+    where = [header.index(c) for c in needed]
+    arr = np.empty((len(data), len(needed)))
+    for k, (line, row) in enumerate(data):
+        if len(row) != len(header):
+            raise ValueError(
+                f"schedule {path} line {line} has {len(row)} values, the header {len(header)}"
+            )
+        for j, col in enumerate(where):
+            cell = row[col].strip()
+            try:
+                arr[k, j] = float(cell)
+            except ValueError:
+                raise ValueError(
+                    f"schedule {path} line {line} column {needed[j]}: not a number ({cell!r})"
+                ) from None
+            if not np.isfinite(arr[k, j]):
+                raise ValueError(
+                    f"schedule {path} line {line} column {needed[j]}: value {cell} is not finite"
+                )
     t = arr[:, 0]
     expected = np.arange(len(t)) * problem.tau
     off = np.abs(t - expected) > 1e-6 * problem.tau
     if off.any():
-        i = int(np.argmax(off))
+        k = int(np.argmax(off))
         raise ValueError(
-            f"schedule {path} row {i + 1}: t={t[i]} but rows must be one sampling period apart "
-            f"from t=0 (expected t={expected[i]:g}, tau={problem.tau})"
+            f"schedule {path} line {data[k][0]}: t={t[k]:g} but rows must be one sampling "
+            f"period apart from t=0 (expected t={expected[k]:g}, tau={problem.tau})"
         )
     U = arr[:, 1:]
     outside = (U < problem.u_lb) | (U > problem.u_ub)
     if outside.any():
-        i, j = (int(v) for v in np.argwhere(outside)[0])
+        k, j = (int(v) for v in np.argwhere(outside)[0])
         raise ValueError(
-            f"schedule {path} row {i + 1}: u{j + 1}={U[i, j]} is outside its bounds "
-            f"[{problem.u_lb[j]}, {problem.u_ub[j]}]"
+            f"schedule {path} line {data[k][0]}: {needed[j + 1]}={U[k, j]} is outside its "
+            f"bounds [{problem.u_lb[j]}, {problem.u_ub[j]}]"
         )
     return U
 
 
-def trajectory_csv(X: np.ndarray, tau: float) -> str:
-    """CSV text with columns ``t,x1,...`` for the states ``X`` at ``t = k tau``."""
+def trajectory_csv(X: np.ndarray, tau: float, states: list[str] | tuple[str, ...]) -> str:
+    """CSV text with columns ``t, <states>`` for the states ``X`` at ``t = k tau``."""
     cols = {"t": np.arange(X.shape[0]) * tau}
-    cols.update({f"x{i + 1}": X[:, i] for i in range(X.shape[1])})
+    cols.update({name: X[:, i] for i, name in enumerate(states)})
     return pd.DataFrame(cols).to_csv(index=False, float_format="%.12g")
 
 
 def run_csv(run: xr.Dataset) -> str:
-    """CSV text of a closed loop: ``t, x1.., u1..`` (no input after the last state)."""
+    """CSV text of a closed loop: ``t, <states>, <inputs>`` (no input after the last state)."""
     X = run["x"].values
     U = run["u"].values
     cols = {"t": run["time"].values}
-    cols.update({f"x{i + 1}": X[:, i] for i in range(X.shape[1])})
+    cols.update({str(name): X[:, i] for i, name in enumerate(run["state"].values)})
     padded = np.vstack([U, np.full((1, U.shape[1]), np.nan)])
-    cols.update({f"u{j + 1}": padded[:, j] for j in range(U.shape[1])})
+    cols.update({str(name): padded[:, j] for j, name in enumerate(run["input"].values)})
     return pd.DataFrame(cols).to_csv(index=False, float_format="%.12g")

@@ -11,6 +11,7 @@ import numpy as np
 import xarray as xr
 
 from ._controller import TIMING_PARTS, Controller, Plan
+from ._interrupt import check, interruptible
 from ._plant import Plant
 from ._validation import check_positive_int, check_positive_real
 
@@ -30,6 +31,7 @@ def simulate(
     apply_steps: int = 1,
     seed: int | np.random.SeedSequence | None = None,
     u_prev: Any = None,
+    violation_tol: float = VIOLATION_TOL,
 ) -> xr.Dataset:
     """Run one closed loop.
 
@@ -58,6 +60,9 @@ def simulate(
         The input applied before the run, which a move penalty of the first update
         (and the closed-loop cost) measures the first move from;
         :meth:`Problem.default_previous_input` when omitted.
+    violation_tol : float, default 1e-4
+        A plant constraint value above it counts as a violation (recorded as the attr
+        ``violation_tol``, which :func:`run_summary` uses).
 
     Returns
     -------
@@ -68,7 +73,9 @@ def simulate(
         (``u_prev``) and ``w_true (parameter)``; per update: ``t_update``,
         ``success``, ``status``, ``iterations``, ``slack_max``, ``<part>_time`` for
         each timing part, in seconds, and ``info_<key>`` for each scalar entry of the
-        plans' ``info``.
+        plans' ``info``. The attr ``stopped`` is empty for a complete run; when the
+        plant's integration fails (or gives a state that is not finite), the run ends
+        there, with what was computed, and ``stopped`` says why.
 
     Warns
     -----
@@ -107,28 +114,53 @@ def simulate(
         n_steps = int(math.ceil(duration / problem.tau - 1e-9))
     n_steps = check_positive_int("n_steps", n_steps)
     m = check_positive_int("apply_steps", apply_steps)
+    tol = check_positive_real("violation_tol", violation_tol)
     if m > problem.horizon:
         raise ValueError(f"apply_steps={m} exceeds the prediction horizon N={problem.horizon}")
 
     u_init = problem.check_inputs(problem.check_previous_input(u_prev)[None, :], "u_prev")[0]
 
-    controller.reset(seed)
     X = np.empty((n_steps + 1, problem.nx))
     U = np.empty((n_steps, problem.nu))
     X[0] = x
     plans: list[tuple[float, Plan]] = []
     k = 0
-    while k < n_steps:
-        t = k * problem.tau
-        plan = controller.plan(X[k], t, u_prev=U[k - 1] if k else u_init)
-        plans.append((t, plan))
-        for j in range(min(m, n_steps - k)):
-            U[k] = np.clip(plan.u[j], problem.u_lb, problem.u_ub)
-            X[k + 1] = plant.step(X[k], U[k])
-            k += 1
+    stopped = ""
+    with interruptible():
+        controller.reset(seed)
+        while k < n_steps and not stopped:
+            t = k * problem.tau
+            plan = controller.plan(X[k], t, u_prev=U[k - 1] if k else u_init)
+            check()  # a Ctrl-C that a solve swallowed stops the run here
+            plans.append((t, plan))
+            for j in range(min(m, n_steps - k)):
+                U[k] = np.clip(plan.u[j], problem.u_lb, problem.u_ub)
+                stopped = _plant_step(plant, X, U, k)
+                check()
+                if stopped:
+                    break
+                k += 1
+    if stopped:  # the run ends, cleanly, with what was computed
+        X, U = X[: k + 1], U[:k]
     C = plant.constraint_values(X, U)
     stage, terminal = plant.costs(X, U, u_init)
-    return _to_dataset(controller, plant, X, U, C, (stage, terminal, u_init), plans, m)
+    run = _to_dataset(controller, plant, X, U, C, (stage, terminal, u_init), plans, m)
+    run.attrs["stopped"] = stopped
+    run.attrs["violation_tol"] = tol
+    return run
+
+
+def _plant_step(plant: Plant, X: np.ndarray, U: np.ndarray, k: int) -> str:
+    """Integrate period ``k`` into ``X[k + 1]``; the reason, if the integrator failed."""
+    tau = plant.problem.tau
+    try:
+        X[k + 1] = plant.step(X[k], U[k])
+    except RuntimeError as exc:  # CVODES gave up (a state underflowed, a stiff blow-up)
+        reason = " ".join(str(exc).split())[-200:]
+        return f"the plant's integration failed over [{k * tau:g}, {(k + 1) * tau:g}]: {reason}"
+    if not np.all(np.isfinite(X[k + 1])):
+        return f"the plant's state is not finite at t={(k + 1) * tau:g}: {X[k + 1].tolist()}"
+    return ""
 
 
 def _to_dataset(
@@ -189,7 +221,6 @@ def _to_dataset(
             "tau": p.tau,
             "horizon": p.horizon,
             "apply_steps": m,
-            "violation_tol": VIOLATION_TOL,
             "created_unix": time.time(),
         },
     )
@@ -206,13 +237,16 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
     Returns
     -------
     dict of str to float
-        ``violated`` (1.0 when a plant constraint value exceeds
-        :data:`VIOLATION_TOL`, else 0.0), ``max_violation`` (largest positive
-        constraint value, 0 if none), ``solve_ms_mean`` and ``solve_ms_std`` (final
-        solve), ``update_ms_mean``, ``batch_ms_mean`` and ``clustering_ms_mean`` (per
-        update, in milliseconds), the counts ``failed_solves`` and ``n_updates``;
+        ``violated`` (1.0 when a plant constraint value exceeds the run's
+        ``violation_tol``, :data:`VIOLATION_TOL` by default, else 0.0),
+        ``max_violation`` (largest positive constraint value, 0 if none),
+        ``solve_ms_mean`` and ``solve_ms_std`` (final solve), ``update_ms_mean``,
+        ``batch_ms_mean`` and ``clustering_ms_mean`` (per update, in milliseconds), the
+        counts ``failed_solves`` and ``n_updates``;
         ``failed_samples`` (batch solves that failed) and ``fallbacks`` (solves the
         IPOPT fallback of ``solver="fast"`` made), 0 for controllers without them;
+        ``slack_updates`` (updates whose plan relaxed a constraint, i.e. used a slack
+        above ``violation_tol``) and ``slack_max`` (the largest slack of the run);
         ``closed_loop_cost``, the stage costs along the plant's trajectory plus the
         terminal cost of its final state (NaN for a run stored without them); and per
         constraint ``<name>``: ``violation_steps_<name>`` (sampling periods that end
@@ -222,10 +256,11 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         negative when violated).
     """
     c = run["c"].values
+    tol = float(run.attrs.get("violation_tol", VIOLATION_TOL))
     max_c = float(c.max()) if c.size else -math.inf
     solve_ms = run["solve_time"].values * 1e3
     out = {
-        "violated": float(max_c > VIOLATION_TOL),
+        "violated": float(max_c > tol),
         "max_violation": max(0.0, max_c) if c.size else 0.0,
         "solve_ms_mean": float(np.mean(solve_ms)),
         "solve_ms_std": float(np.std(solve_ms)),
@@ -236,12 +271,14 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         "n_updates": int(run.sizes["update"]),
         "failed_samples": _info_sum(run, "info_failed_samples"),
         "fallbacks": _info_sum(run, "info_batch_fallbacks") + _info_sum(run, "info_fallback"),
+        "slack_updates": int(np.sum(run["slack_max"].values > tol)),
+        "slack_max": float(np.max(run["slack_max"].values)) if run.sizes["update"] else 0.0,
         "closed_loop_cost": closed_loop_cost(run),
     }
     tau = float(run.attrs.get("tau", np.nan))
     for j, name in enumerate(str(v) for v in run["constraint"].values):
         cj = c[:, j]
-        steps = int(np.sum(cj > VIOLATION_TOL))
+        steps = int(np.sum(cj > tol))
         out[f"violation_steps_{name}"] = steps
         out[f"violation_time_{name}"] = steps * tau
         out[f"violation_max_{name}"] = max(0.0, float(cj.max())) if cj.size else 0.0

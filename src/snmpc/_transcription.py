@@ -44,6 +44,9 @@ PenaltyForm = Literal["quadratic", "linear"]
 FAST = "fast"
 
 _IPOPT_DEFAULTS: dict[str, Any] = {
+    # IPOPT steps through regions where the model is not defined (an exponential that
+    # overflows): it recovers, and the warnings would flood the user's terminal.
+    "show_eval_warnings": False,
     "ipopt.print_level": 0,
     "ipopt.sb": "yes",
     "ipopt.tol": 1e-8,
@@ -913,6 +916,7 @@ class ScenarioTranscription:
                     lambda: ca.nlpsol(
                         "snmpc_fast", "sqpmethod", nlp, {**opts, **_jit.jit_options()}
                     ),
+                    label=f"problem {self.problem.name!r}",
                 )
                 if fast is not None:
                     self.fast_solver = fast

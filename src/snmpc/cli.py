@@ -228,7 +228,7 @@ def replay(
     U = read_schedule(schedule, problem)
     plant = Plant(problem, study.plant_parameters(index, seed))
     X = plant.run(study.initial_state(index, seed), U)
-    atomic_write(out, trajectory_csv(X, problem.tau))
+    atomic_write(out, trajectory_csv(X, problem.tau, problem.states))
     click.echo(f"wrote {out}: {X.shape[0]} states, final x = {np.array2string(X[-1], precision=6)}")
 
 
@@ -398,6 +398,17 @@ def echo_summary(summary: dict[str, Any], out: Path) -> None:
         }
         click.echo(f"{name}: {json.dumps(shown)}")
     click.echo(f"wrote {out}/summary.json and {out}/runs.csv", err=True)
+    finished = 0
+    for name, figures in summary["controllers"].items():
+        finished += figures["n_runs"]
+        if figures.get("failed_runs"):
+            click.echo(
+                f"{name}: {figures['failed_runs']} run(s) failed (see runs.csv); the first, "
+                f"{figures['first_error']}",
+                err=True,
+            )
+    if not finished:
+        raise click.ClickException(f"no run of the campaign in {out} finished")
 
 
 @main.command()

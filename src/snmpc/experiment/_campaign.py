@@ -749,7 +749,8 @@ def summarize_records(
         mean and (population) standard deviation, in ms, of the final optimization's time
         over *all* updates of all runs --, ``update_ms_mean``, ``batch_ms_mean``,
         ``clustering_ms_mean`` (means over all updates); the totals ``failed_solves``,
-        ``failed_samples``, ``fallbacks`` and ``n_updates``; and per metric ``m``:
+        ``failed_samples``, ``fallbacks``, ``slack_updates`` (updates that relaxed a
+        constraint) and ``n_updates``; and per metric ``m``:
         ``m_mean``, ``m_median``, ``m_p10``, ``m_p90`` and ``m_frac_below_<t>`` per
         threshold. Figures of an empty list are ``None``.
     """
@@ -783,6 +784,7 @@ def summarize_records(
         "n_updates": total("n_updates"),
         "failed_samples": total("failed_samples"),
         "fallbacks": total("fallbacks"),
+        "slack_updates": total("slack_updates"),
     }
     if n:
         m = sum(s["solve_sum"] for s in sums) / n
@@ -895,6 +897,9 @@ def _summarize_stored(st: _Stored, write: bool) -> dict[str, Any]:
             failed_runs=len(st.errors[name]),
         )
         summary["n_missing"] = st.missing(name)
+        if st.errors[name]:
+            i = min(st.errors[name])
+            summary["first_error"] = f"run {i}: {st.errors[name][i]}"
         per_controller[name] = summary
     result = {
         "experiment": c.experiment,
@@ -931,7 +936,8 @@ def summarize(out_dir: str | os.PathLike[str], *, write: bool = True) -> dict[st
     dict
         ``{"experiment", "source", "seed", "n_runs", "controllers": {name: summary}}``,
         each summary from :func:`summarize_records` plus ``n_missing`` (runs neither
-        finished nor failed, e.g. of an interrupted campaign).
+        finished nor failed, e.g. of an interrupted campaign) and, when runs failed,
+        ``first_error`` (the error of the first of them).
 
     Raises
     ------

@@ -45,7 +45,7 @@ from .._controllers import (
 from .._plant import Plant
 from .._problem import Problem
 from .._sampling import Sampler, as_sampler
-from .._simulate import run_summary, simulate
+from .._simulate import VIOLATION_TOL, run_summary, simulate
 from .._validation import (
     as_finite_vector,
     check_buffer_size,
@@ -214,8 +214,14 @@ class Metric:
         ------
         TypeError
             If ``fn`` returns something that is not a real number.
+        RuntimeError
+            If ``fn`` raises: the message names the metric and the error.
         """
-        value = self.fn(run)
+        try:
+            value = self.fn(run)
+        except Exception as exc:
+            text = " ".join(str(exc).split())[:200]
+            raise RuntimeError(f"metric {self.name!r} raised {type(exc).__name__}: {text}") from exc
         try:
             return float(np.asarray(value, dtype=float).item())
         except (TypeError, ValueError) as exc:
@@ -362,6 +368,8 @@ class Experiment:
     u_prev : array_like, optional
         The input applied before a run, from which a move penalty measures the first
         move; zero clipped to the input bounds when omitted.
+    violation_tol : float, default 1e-4
+        A plant constraint value above it counts as a violation (same units as ``c``).
     metrics : sequence of Metric or callable, or mapping of str to callable, default ()
         Figures of a run added to the built-in ones (closed-loop cost, violations per
         constraint, times, counts; see :func:`snmpc.run_summary`). A callable's name
@@ -430,6 +438,7 @@ class Experiment:
     solver: str = "ipopt"
     solver_options: Mapping[str, Any] | None = None
     u_prev: Any = None
+    violation_tol: float = VIOLATION_TOL
     metrics: Any = ()
     controllers: Mapping[str, ControllerFactory] = field(default_factory=dict)
     name: str | None = None
@@ -470,6 +479,10 @@ class Experiment:
             raise ValueError(f"apply_steps={self.apply_steps} exceeds the horizon {p.horizon}")
         set_("plants", as_sampler(self.plants, p.nw, "plants"))
         set_("sampler", as_sampler(self.sampler, p.nw, "sampler"))
+        if p.positive_parameters:
+            for k in ("plants", "sampler"):
+                _check_positive(p, getattr(self, k).sample(np.random.default_rng(1), 64), k)
+        set_("violation_tol", check_positive_real("violation_tol", self.violation_tol))
         for k in ("n_clusters", "n_samples", "buffer_batches"):
             set_(k, check_positive_int(k, getattr(self, k)))
         check_buffer_size(self.n_clusters, self.n_samples, self.buffer_batches)
@@ -511,14 +524,21 @@ class Experiment:
         for k in ("description", "time_unit"):
             if not isinstance(getattr(self, k), str):
                 raise TypeError(f"{k} must be a string, got {getattr(self, k)!r}")
+        metric_names = list(self.metric_names())
+        known = {*p.states, *p.inputs, *p.constraint_names, *metric_names}
         for k in ("labels", "units"):
             value = getattr(self, k)
             if not isinstance(value, Mapping) or not all(
                 isinstance(a, str) and isinstance(b, str) for a, b in value.items()
             ):
                 raise TypeError(f"{k} must map names to strings, got {value!r}")
+            unknown = sorted(set(value) - known)
+            if unknown:
+                raise ValueError(
+                    f"{k} names {unknown[0]!r}, which is no state, input, constraint or "
+                    f"metric of the experiment; the names are {', '.join(sorted(known))}"
+                )
             set_(k, dict(value))
-        metric_names = list(self.metric_names())
         if self.typical_by not in metric_names:
             raise ValueError(
                 f"typical_by {self.typical_by!r} is not a metric; choose one of "
@@ -666,7 +686,10 @@ class Experiment:
         if index is None:
             return self.problem.w_nominal.copy()
         rng = np.random.default_rng(plant_seed(seed, index))
-        return self.plants.sample(rng, 1)[0]
+        w = self.plants.sample(rng, 1)[0]
+        if self.problem.positive_parameters:
+            _check_positive(self.problem, w[None, :], f"plants (run {index})")
+        return w
 
     def initial_state(self, index: int | None, seed: int = 0) -> np.ndarray:
         """The initial state of run ``index`` (run 0's for ``None``) of study ``seed``.
@@ -746,6 +769,7 @@ class Experiment:
                 apply_steps=self.apply_steps,
                 seed=controller_seed(seed, idx or 0),
                 u_prev=self.u_prev,
+                violation_tol=self.violation_tol,
             )
         finally:
             if isinstance(controller, str):  # built here: stopped here
@@ -788,9 +812,9 @@ class Experiment:
         p = self.problem
         builtin = [Metric("closed_loop_cost", _nan, label="Closed-loop cost")]
         for c in p.constraint_names:
-            label = self.labels.get(c, c)
+            label, unit = self.labels.get(c, c), self.units.get(c, "")
             builtin += [
-                Metric(f"min_margin_{c}", _nan, label=f"Smallest margin of {label} (-max c)"),
+                Metric(f"min_margin_{c}", _nan, label=f"Smallest margin of {label}", unit=unit),
                 Metric(f"violation_steps_{c}", _nan, label=f"Periods violating {label}"),
                 Metric(
                     f"violation_time_{c}",
@@ -798,7 +822,9 @@ class Experiment:
                     label=f"Time violating {label}",
                     unit=self.time_unit,
                 ),
-                Metric(f"violation_max_{c}", _nan, label=f"Largest violation of {label}"),
+                Metric(
+                    f"violation_max_{c}", _nan, label=f"Largest violation of {label}", unit=unit
+                ),
             ]
         return {
             "name": self.name,
@@ -811,7 +837,17 @@ class Experiment:
             "states": list(p.states),
             "inputs": list(p.inputs),
             "constraints": list(p.constraint_names),
-            "metrics": [m.describe() for m in (*builtin, *self.metrics)],
+            "metrics": [
+                {**m.describe(), "unit": m.unit or self.units.get(m.name, "")}
+                for m in (*builtin, *self.metrics)
+            ],
+            "problem": (
+                f"{p.name}: states {', '.join(p.states)}; inputs {', '.join(p.inputs)}; "
+                f"uncertain {', '.join(p.parameters) or 'nothing'}; constraints "
+                f"{', '.join(p.constraint_names) or 'none'}; tau {p.tau:g}"
+                f"{' ' + self.time_unit if self.time_unit else ''}, horizon {p.horizon}, "
+                f"{p.substeps} RK4 substeps"
+            ),
         }
 
     def to_dict(self) -> dict[str, Any]:
@@ -863,6 +899,18 @@ class Experiment:
         )
 
 
+def _check_positive(problem: Problem, W: np.ndarray, what: str) -> None:
+    """Refuse a draw that changes the sign of a parameter declared positive."""
+    bad = np.argwhere(W <= 0)
+    if bad.size:
+        i, j = (int(v) for v in bad[0])
+        raise ValueError(
+            f"{what} drew {problem.parameters[j]}={W[i, j]:g} <= 0, but the problem's "
+            "parameters are positive (Problem(positive_parameters=True)): narrow the "
+            "distribution, or declare signed parameters"
+        )
+
+
 def _nan(run: xr.Dataset) -> float:  # placeholder fn of the built-in metrics' descriptions
     return math.nan
 
@@ -881,6 +929,8 @@ _RESERVED = frozenset(
         "n_updates",
         "failed_samples",
         "fallbacks",
+        "slack_updates",
+        "slack_max",
         "closed_loop_cost",
     }
 )

@@ -87,7 +87,7 @@ def _import_file(path: Path) -> Any:
         spec.loader.exec_module(module)
     except Exception as exc:
         del sys.modules[mod_name]
-        raise ValueError(f"cannot import study file {path}: {_one_line(exc)}") from None
+        raise ValueError(f"cannot import study file {path}: {_one_line(exc, path)}") from None
     _pickle_by_value(module)
     return module
 
@@ -104,17 +104,23 @@ def _pickle_by_value(module: Any) -> None:
             register(module)
 
 
-def _one_line(exc: BaseException) -> str:
+def _one_line(exc: BaseException, path: Path | None = None) -> str:
+    """The error in one line, with the line of the study file it came from."""
     text = " ".join(str(exc).split())
     where = ""
-    tb = exc.__traceback__
-    while tb is not None and tb.tb_next is not None:
-        tb = tb.tb_next
-    if isinstance(exc, SyntaxError) and exc.lineno:
-        where = f" (line {exc.lineno})"
-    elif tb is not None:
-        where = f" (line {tb.tb_lineno})"
-    return f"{type(exc).__name__}: {text}{where}" if text else f"{type(exc).__name__}{where}"
+    if isinstance(exc, SyntaxError):
+        text = " ".join(str(exc.msg).split())
+        where = f" (line {exc.lineno})" if exc.lineno else ""
+    elif path is not None:
+        here = str(path.resolve())
+        tb, line = exc.__traceback__, None
+        while tb is not None:  # the innermost frame of the study file itself
+            if str(Path(tb.tb_frame.f_code.co_filename).resolve()) == here:
+                line = tb.tb_lineno
+            tb = tb.tb_next
+        where = f" (line {line})" if line is not None else ""
+    name = type(exc).__name__
+    return f"{name}: {text}{where}" if text else f"{name}{where}"
 
 
 def _resolve(spec: str) -> tuple[Any, dict[str, Any]]:
@@ -186,6 +192,7 @@ def load_experiment(spec: str, parameters: Mapping[str, Any] | None = None) -> E
     params = dict(parameters or {})
     obj, source = _resolve(spec)
     if isinstance(obj, Experiment):
+        _check_names(spec, params, set())
         experiment = obj.replace(**params) if params else obj
     elif callable(obj):
         try:
@@ -200,6 +207,8 @@ def load_experiment(spec: str, parameters: Mapping[str, Any] | None = None) -> E
             for k, v in params.items()
             if takes_all or (sig is not None and k in sig.parameters)
         }
+        if not takes_all and sig is not None:
+            _check_names(spec, params, set(sig.parameters))
         experiment = obj(**own)
         if not isinstance(experiment, Experiment):
             raise TypeError(f"{spec} returned {type(experiment).__name__}, not a snmpc.Experiment")
@@ -213,6 +222,55 @@ def load_experiment(spec: str, parameters: Mapping[str, Any] | None = None) -> E
         )
     source["parameters"] = params
     return experiment.replace(source=source)
+
+
+#: Settings of an experiment that a parameter (``--set``) can change: the others are
+#: objects (the problem, samplers, metrics) or records, set in Python.
+SETTABLE = (
+    "x0",
+    "duration",
+    "apply_steps",
+    "horizon",
+    "u_prev",
+    "n_clusters",
+    "n_samples",
+    "buffer_batches",
+    "eps_j",
+    "eps_g",
+    "rho",
+    "deterministic_penalty",
+    "stochastic_penalty",
+    "slack",
+    "solver",
+    "solver_options",
+    "violation_tol",
+    "name",
+    "description",
+    "time_unit",
+    "run_label",
+    "typical_by",
+)
+
+
+def _check_names(spec: str, params: Mapping[str, Any], own: set[str]) -> None:
+    """Refuse a parameter that is neither the factory's own nor an experiment setting."""
+    import dataclasses
+
+    fields = {f.name for f in dataclasses.fields(Experiment)} | {"horizon"}
+    for name in params:
+        if name in own or name in fields:
+            continue
+        if own:
+            where = f"{spec} takes {', '.join(sorted(own))}"
+        else:
+            where = (
+                f"{spec} is an experiment object (a function returning one can take "
+                "parameters of its own)"
+            )
+        raise TypeError(
+            f"unknown parameter {name!r}: {where}; the experiment settings are "
+            f"{', '.join(SETTABLE)}"
+        )
 
 
 def parse_assignment(text: str) -> tuple[str, Any]:

@@ -178,6 +178,8 @@ def _metric_figure(st: _Stored, spec: Mapping[str, Any], n_label: str, path: Pat
 def _margin_figure(st: _Stored, constraint: str, summary: dict[str, Any], path: Path) -> Path:
     pres = st.campaign.presentation
     label = pres.get("labels", {}).get(constraint, constraint)
+    unit = pres.get("units", {}).get(constraint, "")
+    in_unit = f" ({unit})" if unit else ""
     vals = _values(st, f"min_margin_{constraint}")
     bins = _bins(vals, [0.0])
     half = _ZOOM_SHARE * (bins[-1] - bins[0]) / 2
@@ -199,7 +201,9 @@ def _margin_figure(st: _Stored, constraint: str, summary: dict[str, Any], path: 
             outside.append(f"{_label(c)}: {left} below, {right} above")
     for ax in (top, bottom):
         ax.axvline(0.0, color="0.3", linestyle="--", linewidth=1.2, label="bound (margin 0)")
-        ax.set_xlabel(f"Smallest margin of {label} over the run, -max c (negative: violated)")
+        ax.set_xlabel(
+            f"Smallest margin of {label} over the run{in_unit}, -max c (negative: violated)"
+        )
         ax.set_ylabel("Share of runs")
         ax.grid(True, alpha=0.4)
     bottom.set_xlim(zlo, zhi)
@@ -214,7 +218,7 @@ def _margin_figure(st: _Stored, constraint: str, summary: dict[str, Any], path: 
             bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "0.8"},
         )
     top.set_title(f"Histogram of the smallest margin of {label}")
-    bottom.set_title(f"Zoom around the bound (+- {half:.3g})")
+    bottom.set_title(f"Zoom around the bound (+- {half:.3g}{' ' + unit if unit else ''})")
     _legend_below(fig, top)
     return _save(fig, path)
 
@@ -231,10 +235,10 @@ def _typical_figure(st: _Stored, controller: str, index: int, path: Path) -> Pat
         units=pres.get("units", {}),
         time_unit=pres.get("time_unit", ""),
     )
-    duration = f"T = {float(run['time'].values[-1]):g} {pres.get('time_unit', '')}".rstrip()
+    duration = f"{float(run['time'].values[-1]):g} {pres.get('time_unit', '')}".rstrip()
     fig.suptitle(
         f"Typical closed loop under {_label(controller)} "
-        f"({pres.get('run_label', 'run')} {index}, {duration})"
+        f"({pres.get('run_label', 'run')} {index}, duration {duration})"
     )
     return _save(fig, path)
 
@@ -273,13 +277,20 @@ def _markdown(
     ]
     if pres.get("description"):
         lines += [pres["description"], ""]
+    if pres.get("problem"):
+        lines += [f"Problem {pres['problem']}.", ""]
     if c.source:
         params = ", ".join(f"`{k}={v}`" for k, v in c.source.get("parameters", {}).items())
         with_params = f" with {params}" if params else ""
         lines += [f"Experiment `{c.source.get('spec')}`{with_params}, study seed {c.seed}.", ""]
-    settings = {k: v for k, v in c.experiment.items() if not isinstance(v, dict)}
+    settings = {
+        k: v
+        for k, v in c.experiment.items()
+        if not isinstance(v, dict) and v not in (None, [], "") and k != "name"
+    }
     if settings:  # every setting: a reader must be able to rerun the study
-        lines += ["Settings: " + ", ".join(f"`{k}={v}`" for k, v in settings.items()) + ".", ""]
+        shown = ", ".join(f"`{k}={_setting(v)}`" for k, v in settings.items())
+        lines += [f"Settings: {shown}.", ""]
     shown = _shown_metrics(pres)
     head = [
         "Controller",
@@ -292,15 +303,20 @@ def _markdown(
         "Violation rate",
     ]
     for m in shown:
-        head.append(f"{m['label']} median")
-        head += [f"{m['label']} < {t:g}" for t in m.get("thresholds", [])]
+        unit = f" ({m['unit']})" if m.get("unit") else ""
+        head.append(f"{m['label']} median{unit}")
+        head += [f"{m['label']} < {t:g}{unit}" for t in m.get("thresholds", [])]
+    head.append("Updates relaxed")
     lines += [
         "## Results",
         "",
         "Computation times are those of the final optimization of each control update "
         "(`solve_time`), mean and standard deviation over all updates of all runs; the "
         "update time adds the batch and clustering steps. A run violates a constraint "
-        "when its plant trajectory exceeds it by more than 1e-4.",
+        "when its plant trajectory exceeds it by more than the experiment's "
+        f"`violation_tol` ({c.experiment.get('violation_tol', 1e-4):g}). *Updates relaxed* "
+        "counts the updates whose plan used a slack above it: the constraint was "
+        "relaxed in the prediction.",
         "",
         "| " + " | ".join(head) + " |",
         "|---|" + "---:|" * (len(head) - 1),
@@ -323,18 +339,22 @@ def _markdown(
                 _fmt(r.get(f"{m['name']}_frac_below_{t:g}"), ".1f", percent=True)
                 for t in m.get("thresholds", [])
             ]
+        cells.append(str(r.get("slack_updates", "—")))
         lines.append("| " + " | ".join(cells) + " |")
     constraints = pres.get("constraints", [])
     if constraints:
-        unit = pres.get("time_unit", "")
+        tunit = pres.get("time_unit", "")
         lines += [
             "",
             "### Constraints",
             "",
-            "| Controller | Constraint | Violation rate | Violating periods (mean) "
-            f"| Time violating (mean{', ' + unit if unit else ''}) | Largest violation "
+            "Largest violation and smallest margin are in the constraint's unit; the margin "
+            "is `-max c` over the run, negative when violated.",
+            "",
+            "| Controller | Constraint | Unit | Violation rate | Violating periods (mean) "
+            f"| Time violating (mean{', in ' + tunit if tunit else ''}) | Largest violation "
             "(median) | Smallest margin (median) |",
-            "|---|---|---:|---:|---:|---:|---:|",
+            "|---|---|---|---:|---:|---:|---:|---:|",
         ]
         for ctrl in c.controllers:
             r = summary["controllers"][ctrl]
@@ -345,6 +365,7 @@ def _markdown(
                         [
                             ctrl,
                             pres.get("labels", {}).get(con, con),
+                            pres.get("units", {}).get(con, "") or "—",
                             _fmt(r.get(f"violation_rate_{con}"), ".1f", percent=True),
                             _fmt(r.get(f"violation_steps_{con}_mean"), ".2f"),
                             _fmt(r.get(f"violation_time_{con}_mean"), ".3g"),
@@ -404,6 +425,15 @@ def _markdown(
     links = [f"[`{n}`](../{n})" for n in (SUMMARY_FILE, RUNS_CSV)]
     lines += ["## Data", "", "Per-run table and summary: " + ", ".join(links) + ".", ""]
     return "\n".join(lines).rstrip() + "\n"
+
+
+def _setting(value: Any) -> str:
+    """A setting as the report shows it: floats to 6 significant digits."""
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    if isinstance(value, list) and all(isinstance(v, float | int) for v in value):
+        return "[" + ", ".join(f"{v:.6g}" for v in value) + "]"
+    return str(value)
 
 
 def _fallback_presentation(st: _Stored) -> dict[str, Any]:

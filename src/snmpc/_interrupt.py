@@ -1,0 +1,122 @@
+"""Interrupts that a solve cannot swallow: SIGINT and SIGTERM stop the work promptly.
+
+CasADi checks for signals during a solve and, on Ctrl-C, ends that solve as failed: the
+``KeyboardInterrupt`` never reaches Python, the closed loop goes on and the run would be
+stored as finished with a solve it did not make. Inside :func:`interruptible` (in the main
+thread) a signal is *recorded* before anything else happens: the handler notes it and
+raises, so that pure Python code stops at once, and :func:`check` raises again at the
+next safe point (after every update and plant step of :func:`snmpc.simulate`) when a
+solve has swallowed the first raise. SIGINT raises :class:`KeyboardInterrupt`, SIGTERM
+:class:`Terminated`; neither is an ``Exception``, so no ``except Exception`` stores a run
+that was cut short.
+
+A worker process of a pool also watches the process that owns it
+(:func:`watch_owner`): when the owner is gone (killed with ``kill -9``, say) the worker
+exits instead of living on, idle, holding the owner's terminal and files.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+__all__ = ["Terminated", "interruptible", "check", "pending", "watch_owner"]
+
+
+class Terminated(BaseException):
+    """Raised by SIGTERM inside :func:`interruptible` (a batch scheduler, a container
+    or a service manager stopping the work)."""
+
+
+_PENDING: list[int] = []  # signals received and not yet turned into an exception here
+_DEPTH = 0
+
+
+def _exception(signum: int) -> BaseException:
+    if signum == signal.SIGTERM:
+        return Terminated("terminated (SIGTERM)")
+    return KeyboardInterrupt()
+
+
+def _handler(signum: int, frame: Any) -> None:
+    _PENDING.append(signum)
+    raise _exception(signum)
+
+
+def pending() -> int | None:
+    """The first signal received inside :func:`interruptible` and not raised yet, if any."""
+    return _PENDING[0] if _PENDING else None
+
+
+def check() -> None:
+    """Raise the exception of a signal received inside :func:`interruptible`, if any.
+
+    A solve that caught the handler's own raise leaves the signal pending: this raises it
+    at the next safe point.
+    """
+    if _PENDING:
+        signum = _PENDING[0]
+        raise _exception(signum)
+
+
+@contextlib.contextmanager
+def interruptible() -> Iterator[None]:
+    """Record SIGINT and SIGTERM inside the block (nested blocks share one recording).
+
+    Outside the main thread (a Dask worker's task thread) signals cannot be handled:
+    the block changes nothing there.
+    """
+    global _DEPTH
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    if _DEPTH == 0:
+        _PENDING.clear()
+        previous = {s: signal.signal(s, _handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    _DEPTH += 1
+    try:
+        yield
+    finally:
+        _DEPTH -= 1
+        if _DEPTH == 0:
+            for s, h in previous.items():
+                signal.signal(s, h)
+            _PENDING.clear()
+
+
+_WATCHED: set[int] = set()
+
+
+def watch_owner(owner: int | None = None, period: float = 0.5) -> None:
+    """In a worker process: exit when the process ``owner`` (the parent by default) is gone.
+
+    A daemon thread polls the owner every ``period`` seconds; started once per process.
+    """
+    parent = os.getppid()
+    owner = parent if owner is None else int(owner)
+    if owner in _WATCHED or owner == os.getpid():
+        return
+    _WATCHED.add(owner)
+
+    def gone() -> bool:
+        if owner == parent and os.getppid() != parent:  # reparented: the parent died
+            return True
+        try:
+            os.kill(owner, 0)
+        except ProcessLookupError:
+            return True
+        except PermissionError:  # pragma: no cover - the pid now belongs to another user
+            return True
+        return False
+
+    def watch() -> None:
+        while not gone():
+            time.sleep(period)
+        os._exit(1)  # nobody will ever read what this process computes
+
+    threading.Thread(target=watch, name="snmpc-owner-watch", daemon=True).start()
