@@ -212,9 +212,10 @@ def test_campaign_files_and_summary(tmp_path, study):
                 assert s[f"{m.name}_frac_below_{t:g}"] == np.mean(values < t)
 
     # summarize rebuilds the same from the stored records, without reading a run file
+    # (it only looks at their sizes: zeros in their place go unnoticed by it)
     (out / "summary.json").unlink()
     for f in (out / "runs").glob("*/*.nc"):
-        f.rename(f.with_suffix(".moved"))
+        f.write_bytes(bytes(f.stat().st_size))
     assert summarize(out) == summary and (out / "summary.json").is_file()
     assert summarize_records([])["violation_rate"] is None
 

@@ -25,7 +25,7 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
-__all__ = ["Terminated", "interruptible", "check", "pending", "watch_owner"]
+__all__ = ["Terminated", "interruptible", "shielded", "check", "pending", "watch_owner"]
 
 
 class Terminated(BaseException):
@@ -35,6 +35,7 @@ class Terminated(BaseException):
 
 _PENDING: list[int] = []  # signals received and not yet turned into an exception here
 _DEPTH = 0
+_SHIELD = 0
 
 
 def _exception(signum: int) -> BaseException:
@@ -45,7 +46,27 @@ def _exception(signum: int) -> BaseException:
 
 def _handler(signum: int, frame: Any) -> None:
     _PENDING.append(signum)
-    raise _exception(signum)
+    if _SHIELD == 0:  # inside a shielded block the signal waits for its end
+        raise _exception(signum)
+
+
+@contextlib.contextmanager
+def shielded() -> Iterator[None]:
+    """Let a signal wait until the block ends (writing a file, holding a lock).
+
+    An exception raised by a signal handler can land anywhere, also between a lock's
+    acquire and the ``try`` that releases it; writing a run file (xarray takes a lock)
+    then deadlocks. Inside this block a signal is recorded; it is raised when the block
+    is left.
+    """
+    global _SHIELD
+    _SHIELD += 1
+    try:
+        yield
+    finally:
+        _SHIELD -= 1
+    if _SHIELD == 0:
+        check()
 
 
 def pending() -> int | None:

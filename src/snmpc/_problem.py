@@ -10,7 +10,14 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ._validation import as_finite_vector, check_names, check_positive_int, check_positive_real
+from ._validation import (
+    MAX_HORIZON,
+    as_finite_vector,
+    check_limit,
+    check_names,
+    check_positive_int,
+    check_positive_real,
+)
 
 __all__ = ["Problem"]
 
@@ -146,7 +153,9 @@ class Problem:
         self.parameters = check_names("parameters", list(parameters), allow_empty=True)
         self.w_nominal = as_finite_vector("parameters", list(parameters.values()), len(parameters))
         self.tau = check_positive_real("tau", tau)
-        self.horizon = check_positive_int("horizon", horizon)
+        self.horizon = check_limit(
+            "horizon", check_positive_int("horizon", horizon), MAX_HORIZON, "stages of the NLP"
+        )
         self.substeps = check_positive_int("substeps", substeps)
         self.name = str(name)
         self.positive_parameters = bool(positive_parameters)
@@ -331,7 +340,9 @@ class Problem:
         """
         clone = object.__new__(Problem)
         clone.__dict__.update(self.__dict__)
-        clone.horizon = check_positive_int("horizon", horizon)
+        clone.horizon = check_limit(
+            "horizon", check_positive_int("horizon", horizon), MAX_HORIZON, "stages of the NLP"
+        )
         return clone
 
     # -- checks used by every consumer -------------------------------------------------

@@ -13,7 +13,7 @@ import xarray as xr
 from ._controller import TIMING_PARTS, Controller, Plan
 from ._interrupt import check, interruptible
 from ._plant import Plant
-from ._validation import check_positive_int, check_positive_real
+from ._validation import MAX_STEPS, check_limit, check_positive_int, check_positive_real
 
 __all__ = ["simulate", "run_summary", "closed_loop_cost", "VIOLATION_TOL"]
 
@@ -111,8 +111,15 @@ def simulate(
         raise TypeError("give exactly one of duration or n_steps")
     if n_steps is None:
         duration = check_positive_real("duration", duration)
+        if duration / problem.tau > MAX_STEPS:  # before the rounding overflows
+            raise ValueError(
+                f"duration={duration} is {duration / problem.tau:.3g} sampling periods: "
+                f"too long to simulate (at most {MAX_STEPS})"
+            )
         n_steps = int(math.ceil(duration / problem.tau - 1e-9))
-    n_steps = check_positive_int("n_steps", n_steps)
+    n_steps = check_limit(
+        "n_steps", check_positive_int("n_steps", n_steps), MAX_STEPS, "periods of a run"
+    )
     m = check_positive_int("apply_steps", apply_steps)
     tol = check_positive_real("violation_tol", violation_tol)
     if m > problem.horizon:
@@ -284,6 +291,31 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         out[f"violation_max_{name}"] = max(0.0, float(cj.max())) if cj.size else 0.0
         out[f"min_margin_{name}"] = -float(cj.max()) if cj.size else math.inf
     return out
+
+
+#: The figures of :func:`run_summary` that do not depend on the constraints, in order.
+SUMMARY_KEYS = (
+    "violated",
+    "max_violation",
+    "solve_ms_mean",
+    "solve_ms_std",
+    "update_ms_mean",
+    "batch_ms_mean",
+    "clustering_ms_mean",
+    "failed_solves",
+    "n_updates",
+    "failed_samples",
+    "fallbacks",
+    "slack_updates",
+    "slack_max",
+    "closed_loop_cost",
+)
+CONSTRAINT_KEYS = ("violation_steps", "violation_time", "violation_max", "min_margin")
+
+
+def run_summary_keys(constraints: tuple[str, ...] | list[str]) -> list[str]:
+    """The keys of :func:`run_summary` for a problem with these constraints, in order."""
+    return [*SUMMARY_KEYS, *(f"{k}_{c}" for c in constraints for k in CONSTRAINT_KEYS)]
 
 
 def _info_sum(run: xr.Dataset, var: str) -> int:

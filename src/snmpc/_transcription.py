@@ -105,6 +105,23 @@ FAST_FORGET_REBUILD = 64
 FAST_MAX_VIOLATION = 1e-8
 
 
+def _last_line(exc: BaseException) -> str:
+    """What went wrong in a CasADi error, in one line, without source locations.
+
+    An unknown option gets its name and CasADi's closest suggestion.
+    """
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    for k, line in enumerate(lines):
+        if "Unknown option" in line or "No such" in line:
+            text = line.rsplit(".cpp:", 1)[-1].split(": ", 1)[-1]
+            near = [ln for ln in lines[k + 1 :] if ln.startswith(">")]
+            if near:
+                text += f" (did you mean {near[0][1:].split()[0]}?)"
+            return text
+    text = lines[-1] if lines else type(exc).__name__
+    return text.rsplit(".cpp:", 1)[-1].split(": ", 1)[-1] if ".cpp:" in text else text
+
+
 @contextlib.contextmanager
 def _silenced_stdout() -> Iterator[None]:
     """Send what C code prints to stdout to /dev/null (qpOASES prints a banner when built)."""
@@ -427,7 +444,12 @@ class ScenarioTranscription:
         if p.uses_previous_input:
             par = ca.vertcat(par, u_prev)
         nlp = {"x": z, "p": par, "f": cost, "g": ca.vertcat(*g_parts)}
-        self.solver = ca.nlpsol("snmpc_nlp", self._nlp_plugin, nlp, self.solver_options)
+        try:
+            self.solver = ca.nlpsol("snmpc_nlp", self._nlp_plugin, nlp, self.solver_options)
+        except RuntimeError as exc:  # an unknown option, a bad value: name it
+            raise ValueError(
+                f"solver {self._nlp_plugin!r} refused its options: {_last_line(exc)}"
+            ) from None
         self._lbg = np.concatenate(lbg) if lbg else np.zeros(0)
         self._ubg = np.concatenate(ubg) if ubg else np.zeros(0)
 
@@ -909,7 +931,13 @@ class ScenarioTranscription:
         """Create the condensed SQP solver, with a fresh memory for its QP solver."""
         nlp, opts = self._condensed(), self.sqp_options
         with _silenced_stdout():  # qpOASES prints a banner for every new memory
-            self.fast_solver = ca.nlpsol("snmpc_fast", "sqpmethod", nlp, opts)
+            try:
+                self.fast_solver = ca.nlpsol("snmpc_fast", "sqpmethod", nlp, opts)
+            except RuntimeError as exc:
+                raise ValueError(
+                    f"the fast solver refused its options (solver_options['sqp']): "
+                    f"{_last_line(exc)}"
+                ) from None
             if self._compile:
                 fast = _jit.compiled(
                     self.fast_solver,

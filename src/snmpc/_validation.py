@@ -91,10 +91,26 @@ def as_finite_vector(name: str, value: Any, n: int) -> np.ndarray:
     return arr.copy()
 
 
+#: Limits past which a setting could not run on any machine: refused with the reason.
+MAX_HORIZON = 10_000  # stages of an NLP built symbolically
+MAX_STEPS = 10_000_000  # sampling periods of one closed loop (its arrays)
+MAX_SAMPLES = 100_000  # deterministic problems per update
+MAX_BUFFER = 1_000_000  # samples in the buffer
+
+
+def check_limit(name: str, value: int, limit: int, why: str) -> int:
+    """Return ``value`` if it is at most ``limit``, or raise saying ``why``."""
+    if value > limit:
+        raise ValueError(f"{name}={value} is too large: at most {limit} ({why})")
+    return value
+
+
 def check_buffer_size(n_clusters: int, n_samples: int, buffer_batches: int) -> int:
     """Return the buffer size ``n_b = buffer_batches * n_samples``, or raise if
-    ``n_clusters`` exceeds it (there could not be that many clusters)."""
+    ``n_clusters`` exceeds it (there could not be that many clusters) or it is too large."""
+    check_limit("n_samples", n_samples, MAX_SAMPLES, "problems solved at every update")
     n_b = n_samples * buffer_batches
+    check_limit("n_b = buffer_batches * n_samples", n_b, MAX_BUFFER, "samples clustered")
     if n_clusters > n_b:
         raise ValueError(
             f"n_clusters={n_clusters} exceeds the buffer size "
@@ -103,20 +119,76 @@ def check_buffer_size(n_clusters: int, n_samples: int, buffer_batches: int) -> i
     return n_b
 
 
+_SOLVERS: dict[str, str] = {}  # plugin -> "" when it solves here, else why not
+
+
 def check_solver(name: object) -> str:
-    """Return ``name`` if it is ``"fast"`` or an NLP solver plugin CasADi can load, or raise."""
+    """Return ``name`` if it is ``"fast"`` or an NLP solver plugin that solves here, or raise.
+
+    A plugin is tried once per process on a one-variable problem: CasADi lists plugins
+    (``ampl``) that load but cannot solve without software of their own.
+    """
     if not isinstance(name, str):
         raise TypeError(f"solver must be a string, got {type(name).__name__}")
     if name == "fast":
         return name
+    if name not in _SOLVERS:
+        _SOLVERS[name] = _try_solver(name)
+    if _SOLVERS[name]:
+        raise ValueError(
+            f"unknown solver {name!r}: give 'fast' or a CasADi nlpsol plugin that works "
+            f"here (e.g. 'ipopt'); {name!r} {_SOLVERS[name]}"
+        )
+    return name
+
+
+def _try_solver(name: str) -> str:
     import casadi as ca
 
     try:
-        available = ca.has_nlpsol(name)
+        if not ca.has_nlpsol(name):
+            return "is not a plugin of this CasADi"
     except Exception:  # an unknown name can raise instead of returning False
-        available = False
-    if not available:
-        raise ValueError(
-            f"unknown solver {name!r}: give 'fast' or a CasADi nlpsol plugin (e.g. 'ipopt')"
-        )
-    return name
+        return "is not a plugin of this CasADi"
+    x = ca.SX.sym("x")
+    try:
+        with _quiet():
+            solver = ca.nlpsol("probe", name, {"x": x, "f": (x - 1) ** 2})
+            solver(x0=0.0)
+    except Exception as exc:
+        text = " ".join(str(exc).split())
+        return f"does not solve here ({text[-120:]})"
+    return ""
+
+
+def _quiet():  # noqa: ANN202 - a context manager
+    """Silence what a solver's C code (and the programs it starts) print while it is tried."""
+    import contextlib
+    import io
+    import os
+    import sys
+
+    @contextlib.contextmanager
+    def silenced():  # noqa: ANN202
+        saved: list[tuple[int, int]] = []
+        try:
+            for stream in (sys.__stdout__, sys.__stderr__):
+                if stream is not None:
+                    stream.flush()
+                    saved.append((stream.fileno(), os.dup(stream.fileno())))
+        except (OSError, ValueError, AttributeError):
+            pass
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        sink = io.StringIO()  # CasADi prints through Python's sys.stdout too
+        try:
+            for fd, _ in saved:
+                os.dup2(devnull, fd)
+            with contextlib.redirect_stdout(sink), contextlib.redirect_stderr(sink):
+                yield
+        finally:
+            for fd, copy in saved:
+                os.dup2(copy, fd)
+                os.close(copy)
+            os.close(devnull)
+
+    return silenced()

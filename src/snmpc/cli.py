@@ -10,9 +10,12 @@ cancer example.
 
 from __future__ import annotations
 
+import errno
 import functools
 import importlib
 import json
+import logging
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -56,6 +59,17 @@ _SETTING_OPTIONS: list[tuple[str, Any, str]] = [
         "or another CasADi nlpsol plugin.",
     ),
 ]
+
+
+def _out_path(ctx: Any, param: Any, value: Any) -> Path | None:
+    """``--out`` as a path; the empty one (a silent write into the current folder) refused."""
+    if value is None:
+        return None
+    if not str(value).strip():
+        raise click.ClickException(
+            f"--{param.name} needs a path: the empty one would write into the current folder"
+        )
+    return Path(value)
 
 
 class _RunType(click.ParamType):
@@ -128,16 +142,52 @@ def _load(spec: str, kwargs: dict[str, Any]) -> Any:
     return load_experiment(spec, _parameters(kwargs))
 
 
+def _os_message(exc: OSError) -> str:
+    """An OS error in one line that names the path: ``cannot write PATH: Permission denied``."""
+    what = exc.strerror or type(exc).__name__
+    if exc.filename is not None:
+        return f"cannot use {exc.filename}: {what}"
+    return f"{what}" if what else str(exc)
+
+
+def _quiet_stdout() -> None:
+    """Send what is left for a broken stdout (a full disk, a closed pipe) to /dev/null, so
+    that the interpreter's last flush prints no traceback."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):  # pragma: no cover - no stdout at all
+        pass
+
+
 def _errors_as_messages(f: Callable[..., Any]) -> Callable[..., Any]:
-    """Bad input ends the command with one line on stderr and exit status 1, no traceback."""
+    """Bad input ends the command with one line on stderr and exit status 1, no traceback.
+
+    An interrupt ends it with exit status 130 (SIGINT) or 143 (SIGTERM); what was stored
+    before it is kept and ``--resume`` continues a campaign.
+    """
 
     @functools.wraps(f)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from ._interrupt import Terminated
+
         try:
             return f(*args, **kwargs)
         except (ValueError, TypeError, FileNotFoundError, KeyError) as exc:
             msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             raise click.ClickException(msg) from None
+        except OSError as exc:
+            if exc.errno in (errno.ENOSPC, errno.EPIPE) and exc.filename is None:
+                _quiet_stdout()  # stdout itself is what failed
+            raise click.ClickException(_os_message(exc)) from None
+        except (KeyboardInterrupt, Terminated) as exc:
+            name = "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"
+            click.echo(
+                f"Error: interrupted ({name}); what was stored before is kept "
+                "(a campaign continues with --resume)",
+                err=True,
+            )
+            raise click.exceptions.Exit(143 if isinstance(exc, Terminated) else 130) from None
 
     return wrapper
 
@@ -157,7 +207,13 @@ class _Group(click.Group):
         return super().get_command(ctx, name)
 
 
-@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+_EPILOG = (
+    "Environment: SNMPC_CACHE_DIR is the folder of the compiled fast solvers (default "
+    "~/.cache/snmpc); SNMPC_JIT=0 runs them uncompiled (slower, the same results)."
+)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]}, epilog=_EPILOG)
 @click.version_option(package_name="snmpc")
 def main() -> None:
     """Stochastic NMPC by supervised clustering (M. Alamir), with CasADi.
@@ -165,6 +221,17 @@ def main() -> None:
     EXPERIMENT is a registered name (see `snmpc examples`), path/to/file.py:NAME or
     package.module:NAME. Run `snmpc COMMAND --help` for the options of each command.
     """
+    log = logging.getLogger("snmpc")
+    if not any(isinstance(h, _Echo) for h in log.handlers):
+        log.addHandler(_Echo())  # the library's warnings (damaged runs, large campaigns)
+        log.propagate = False
+
+
+class _Echo(logging.Handler):
+    """Log records as lines on the stderr of the moment (click's, in tests)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        click.echo(f"snmpc: {record.getMessage()}", err=True)
 
 
 # -- examples ---------------------------------------------------------------------------
@@ -208,9 +275,10 @@ def examples() -> None:
 )
 @click.option(
     "--out",
-    type=click.Path(dir_okay=False, path_type=Path),
+    type=click.Path(dir_okay=False),
+    callback=_out_path,
     required=True,
-    help="Output CSV with columns t,x1,...: the state from t=0 to the end of the last period.",
+    help="Output CSV with columns t and the states: from t=0 to the end of the last period.",
 )
 @_settings_options
 @_errors_as_messages
@@ -222,10 +290,12 @@ def replay(
 
     from ._plant import Plant
     from ._schedule import read_schedule, trajectory_csv
+    from .experiment._storage import check_writable
 
     study = _load(experiment, kwargs)
     problem = study.problem
     U = read_schedule(schedule, problem)
+    check_writable(out.parent)
     plant = Plant(problem, study.plant_parameters(index, seed))
     X = plant.run(study.initial_state(index, seed), U)
     atomic_write(out, trajectory_csv(X, problem.tau, problem.states))
@@ -264,8 +334,9 @@ def replay(
 )
 @click.option(
     "--out",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=Path("out"),
+    type=click.Path(file_okay=False),
+    callback=_out_path,
+    default="out",
     show_default=True,
     help="Output folder: trajectory.csv, summary.json, run.nc and trajectory.png.",
 )
@@ -284,13 +355,14 @@ def simulate(
     from ._plotting import plot_run
     from ._schedule import run_csv
     from .experiment._campaign import _finite_or_none
-    from .experiment._storage import _atomic, write_run
+    from .experiment._storage import ENGINE, atomic_write_set, check_writable
 
     study = _load(experiment, kwargs)
     if controller not in study.controller_names:
         raise ValueError(
             f"unknown controller {controller!r}; choose one of {', '.join(study.controller_names)}"
         )
+    check_writable(out)  # before the work: a closed loop may take long
     run = study.run(controller, index, seed=seed, n_jobs=jobs)
     metrics = {k: _finite_or_none(v) for k, v in study.metrics_of(run).items()}
     summary = {
@@ -301,12 +373,19 @@ def simulate(
         "seed": seed,
         **metrics,
     }
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write(out / "trajectory.csv", run_csv(run))
-    write_run(out / "run.nc", run)
     fig = plot_run(run, labels=study.labels, units=study.units, time_unit=study.time_unit)
-    _atomic(out / "trajectory.png", lambda tmp: fig.savefig(tmp, format="png", dpi=110))
-    atomic_write(out / "summary.json", json.dumps(summary, indent=2, default=repr) + "\n")
+    summary_text = json.dumps(summary, indent=2, default=repr) + "\n"
+    atomic_write_set(  # all four files, or none
+        out,
+        {
+            "trajectory.csv": lambda tmp: Path(tmp).write_text(run_csv(run)),
+            "run.nc": lambda tmp: run.to_netcdf(tmp, mode="w", engine=ENGINE),
+            "trajectory.png": lambda tmp: fig.savefig(tmp, format="png", dpi=110),
+            "summary.json": lambda tmp: Path(tmp).write_text(summary_text),
+        },
+    )
+    if run.attrs.get("stopped"):
+        click.echo(f"the run ended early: {run.attrs['stopped']}", err=True)
     click.echo(json.dumps({k: v for k, v in summary.items() if k not in ("experiment", "source")}))
     click.echo(f"wrote {out}/trajectory.csv, summary.json, run.nc, trajectory.png", err=True)
 
@@ -435,7 +514,8 @@ def echo_summary(summary: dict[str, Any], out: Path) -> None:
 )
 @click.option(
     "--out",
-    type=click.Path(file_okay=False, path_type=Path),
+    type=click.Path(file_okay=False),
+    callback=_out_path,
     default=None,
     help="Campaign folder: campaign.json, runs/<controller>/run_<k>.nc, runs.csv, "
     "summary.json (with --config: the config's folder by default).",

@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-from ..cli import _errors_as_messages, backend_options, run_and_echo
+from ..cli import _errors_as_messages, _out_path, backend_options, run_and_echo
 from .cancer import PRESETS
 
 #: ``--quick``: a small version of the study for CI and demos (under a minute).
@@ -17,7 +17,8 @@ QUICK = {"patients": 4, "duration": 10.0}
 @click.command()
 @click.option(
     "--out",
-    type=click.Path(file_okay=False, path_type=Path),
+    type=click.Path(file_okay=False),
+    callback=_out_path,
     required=True,
     help="Campaign folder; the report goes to OUT/report/report.md.",
 )

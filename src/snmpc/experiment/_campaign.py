@@ -29,39 +29,54 @@ functions of a study file travel by value.
 
 from __future__ import annotations
 
+import contextlib
+import csv
 import json
+import logging
 import math
 import os
+import re
 import shutil
+import signal
 import threading
 import traceback
 import uuid
+from array import array
 from collections import OrderedDict
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
 import xarray as xr
 
 from .._controller import Controller, close_controller
+from .._interrupt import check as check_interrupt
+from .._interrupt import interruptible, shielded, watch_owner
 from ._experiment import Experiment, experiment_json
 from ._storage import (
+    LOCK_FILE,
     RUNS_DIR,
+    DamagedRun,
+    _atomic,
     atomic_write,
     error_path,
     file_sha256,
+    folder_lock,
     read_record,
     read_run,
     record_path,
     remove_temporaries,
     run_path,
+    seal,
     snmpc_version,
     stored_runs,
+    verified_record,
     write_run,
 )
+
+_log = logging.getLogger("snmpc")
 
 __all__ = [
     "CAMPAIGN_FILE",
@@ -95,6 +110,7 @@ class _Task:
     index: int
     seed: int
     out_dir: str
+    owner: int | None = None  # the campaign's process, when the workers are on this host
 
     @property
     def key(self) -> tuple[str, int]:
@@ -105,7 +121,7 @@ class _Task:
         # first), the experiment goes with cloudpickle: the functions of a study file,
         # which worker processes cannot import, then travel by value.
         return (_task, (_pickled(self.experiment), self.controller, self.index, self.seed,
-                        self.out_dir))  # fmt: skip
+                        self.out_dir, self.owner))  # fmt: skip
 
 
 _PICKLED: dict[str, bytes] = {}
@@ -125,7 +141,9 @@ def _pickled(experiment: Experiment) -> bytes:
 _UNPICKLED: dict[bytes, Experiment] = {}
 
 
-def _task(blob: bytes, controller: str, index: int, seed: int, out_dir: str) -> _Task:
+def _task(
+    blob: bytes, controller: str, index: int, seed: int, out_dir: str, owner: int | None
+) -> _Task:
     """Rebuild a task; a worker unpickles each experiment once, so its controllers stay
     cached across the tasks it runs."""
     import pickle
@@ -134,7 +152,7 @@ def _task(blob: bytes, controller: str, index: int, seed: int, out_dir: str) -> 
     if experiment is None:
         _UNPICKLED.clear()
         experiment = _UNPICKLED[blob] = pickle.loads(blob)
-    return _Task(experiment, controller, index, seed, out_dir)
+    return _Task(experiment, controller, index, seed, out_dir, owner)
 
 
 def _error_text(exc: BaseException) -> str:
@@ -213,15 +231,18 @@ def store_run(
     run.attrs["experiment_json"] = experiment_json(experiment)
     run.attrs["snmpc_version"] = snmpc_version()
     path = write_run(run_path(out_dir, controller, index), run)
-    record = {
-        "controller": controller,
-        "run": index,
-        "study_seed": int(run.attrs.get("study_seed", -1)),
-        "file": path.name,
-        "sha256": file_sha256(path),
-        "metrics": {k: _finite_or_none(v) for k, v in metrics.items()},
-        "timing_sums": _timing_sums(run),
-    }
+    record = seal(
+        {
+            "controller": controller,
+            "run": index,
+            "study_seed": int(run.attrs.get("study_seed", -1)),
+            "file": path.name,
+            "size": path.stat().st_size,
+            "sha256": file_sha256(path),
+            "metrics": {k: _finite_or_none(v) for k, v in metrics.items()},
+            "timing_sums": _timing_sums(run),
+        }
+    )
     atomic_write(record_path(out_dir, controller, index), json.dumps(record, indent=1))
     error_path(out_dir, controller, index).unlink(missing_ok=True)
     return metrics
@@ -241,22 +262,38 @@ def _timing_sums(run: xr.Dataset) -> dict[str, float]:
     return out
 
 
+class RunStopped(RuntimeError):
+    """A run that ended before its duration: the plant's integration failed."""
+
+
 def _run_task(task: _Task) -> dict[str, Any]:
-    """Run one closed loop and store it; return small figures (never raises ``Exception``)."""
+    """Run one closed loop and store it; return small figures (never raises ``Exception``).
+
+    A signal (Ctrl-C, SIGTERM) raises out of it and nothing of the run is stored: the
+    run is not finished, and ``--resume`` computes it.
+    """
+    if task.owner is not None and task.owner != os.getpid():
+        watch_owner(task.owner)  # a worker: exit if the campaign's process is killed
     e = task.experiment
-    try:
-        ctrl = _built_controller(e, task.controller)
+    with interruptible():
         try:
-            run = e.run(ctrl, task.index, seed=task.seed)
-        except Exception:
-            _forget_controller(e, task.controller)
-            raise
-        metrics = store_run(task.out_dir, e, task.controller, task.index, run)
-        return _result(task, None, metrics["failed_solves"])
-    except Exception as exc:
-        err = _error_text(exc)
-        _record_failure(task.out_dir, task.controller, task.index, err, traceback.format_exc())
-        return _result(task, err)
+            ctrl = _built_controller(e, task.controller)
+            try:
+                run = e.run(ctrl, task.index, seed=task.seed)
+            except Exception:
+                _forget_controller(e, task.controller)
+                raise
+            if run.attrs.get("stopped"):
+                raise RunStopped(run.attrs["stopped"])
+            check_interrupt()
+            with shielded():  # the run file and its record: both, or the signal first
+                metrics = store_run(task.out_dir, e, task.controller, task.index, run)
+            return _result(task, None, metrics["failed_solves"])
+        except Exception as exc:
+            err = _error_text(exc)
+            tb = traceback.format_exc()
+            _record_failure(task.out_dir, task.controller, task.index, err, tb)
+            return _result(task, err)
 
 
 def _lost(task: _Task, exc: BaseException) -> dict[str, Any]:
@@ -271,7 +308,23 @@ def _lost(task: _Task, exc: BaseException) -> dict[str, Any]:
 _OnResult = Callable[[dict[str, Any]], None]
 
 
-def _run_joblib(tasks: list[_Task], jobs: int, on_result: _OnResult) -> None:
+#: Tasks handed to a backend at a time: a campaign of a million runs never holds a
+#: million tasks (nor a million futures) in memory.
+CHUNK = 5000
+
+
+def _chunks(tasks: Iterable[_Task]) -> Iterator[list[_Task]]:
+    chunk: list[_Task] = []
+    for t in tasks:
+        chunk.append(t)
+        if len(chunk) == CHUNK:
+            yield chunk
+            chunk = []
+    if chunk:
+        yield chunk
+
+
+def _run_joblib(tasks: Iterable[_Task], jobs: int, on_result: _OnResult) -> None:
     """Run the tasks in ``jobs`` loky processes (in this process for ``jobs=1``).
 
     A task never raises; only a worker process that dies (a crash in native code) breaks
@@ -279,6 +332,11 @@ def _run_joblib(tasks: list[_Task], jobs: int, on_result: _OnResult) -> None:
     in parallel if the round had made progress, else one at a time until the task that
     kills its worker is found, stored as failed, and the rest goes on in parallel.
     """
+    for chunk in _chunks(tasks):
+        _run_joblib_chunk(chunk, jobs, on_result)
+
+
+def _run_joblib_chunk(tasks: list[_Task], jobs: int, on_result: _OnResult) -> None:
     from joblib import Parallel, delayed
 
     remaining = {t.key: t for t in tasks}
@@ -310,34 +368,87 @@ def _run_joblib(tasks: list[_Task], jobs: int, on_result: _OnResult) -> None:
                 isolate = True
 
 
-def _run_dask(tasks: list[_Task], address: str, on_result: _OnResult) -> None:
-    from dask.distributed import Client, as_completed
+#: How long a campaign waits for a Dask scheduler before it gives up, in seconds.
+SCHEDULER_TIMEOUT = 10
+
+
+def _connect(address: str) -> Any:
+    """A client of the Dask scheduler at ``address``, connected before anything is written."""
+    from dask.distributed import Client
+
+    try:
+        return Client(address, timeout=SCHEDULER_TIMEOUT)
+    except (OSError, TimeoutError, MemoryError, ValueError, TypeError, RuntimeError) as exc:
+        if isinstance(exc, MemoryError):  # its first bytes read as an absurd message size
+            why = "it answered, but not in Dask's protocol"
+        else:
+            why = " ".join(str(exc).split())[:120] or type(exc).__name__
+        raise ValueError(
+            f"cannot reach a Dask scheduler at {address} within {SCHEDULER_TIMEOUT} s: {why}"
+        ) from None
+
+
+def _run_dask(tasks: Iterable[_Task], client: Any, on_result: _OnResult) -> None:
+    from dask.distributed import as_completed
 
     token = uuid.uuid4().hex[:8]
-    keys = [f"snmpc-run-{t.controller}-{t.index}-{token}" for t in tasks]
-    by_key = dict(zip(keys, tasks, strict=True))
-    with Client(address) as client:
-        futures = client.map(_run_task, tasks, key=keys, pure=False)
-        for fut in as_completed(futures):
-            task = by_key[fut.key]
-            try:
-                res = fut.result()
-            except Exception as exc:  # the worker died (KilledWorker, ...)
-                res = _lost(task, exc)
-            fut.release()
-            on_result(res)
+    for chunk in _chunks(tasks):
+        keys = [f"snmpc-run-{t.controller}-{t.index}-{token}" for t in chunk]
+        by_key = dict(zip(keys, chunk, strict=True))
+        futures = client.map(_run_task, chunk, key=keys, pure=False)
+        try:
+            for fut in as_completed(futures):
+                task = by_key[fut.key]
+                try:
+                    res = fut.result()
+                except Exception as exc:  # the worker died (KilledWorker, ...)
+                    res = _lost(task, exc)
+                fut.release()
+                on_result(res)
+        except BaseException:
+            client.cancel(futures)  # an interrupt: nothing left running on the cluster
+            raise
 
 
-def _run_dask_local(tasks: list[_Task], n_workers: int, on_result: _OnResult) -> None:
-    from dask.distributed import LocalCluster
-
-    cluster = LocalCluster(
-        n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None
-    )
+@contextlib.contextmanager
+def _ignoring_sigint() -> Iterator[None]:
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        _run_dask(tasks, cluster.scheduler_address, on_result)
+        yield
     finally:
-        cluster.close()
+        signal.signal(signal.SIGINT, previous)
+
+
+def _run_dask_local(tasks: Iterable[_Task], n_workers: int, on_result: _OnResult) -> None:
+    import logging
+
+    from dask.distributed import Client, LocalCluster
+
+    # The workers leave Ctrl-C to this process, which closes them: started with SIGINT
+    # ignored (a disposition a child keeps), they do not print a traceback each.
+    with _ignoring_sigint():
+        cluster = LocalCluster(
+            n_workers=n_workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.CRITICAL,  # an interrupt cancels tasks and locks: not errors
+        )
+    try:
+        with Client(cluster) as client:
+            _run_dask(tasks, client, on_result)
+    finally:
+        # an interrupted cluster complains, in tracebacks, of the workers it loses
+        logger = logging.getLogger("distributed")
+        level = logger.level
+        logger.setLevel(logging.CRITICAL)
+        try:
+            cluster.close()
+        finally:
+            logger.setLevel(level)
 
 
 # --------------------------------------------------------------------------- the folder
@@ -446,8 +557,10 @@ def load_campaign(out_dir: str | os.PathLike[str]) -> Campaign:
                 seed=int(settings.get("seed", 0)),
                 label=label,
             )
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"{path} is not a campaign file: missing or bad {exc}") from None
+    except KeyError as exc:
+        raise ValueError(f"{path} is not a campaign file: it has no {exc}") from None
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path} is not a campaign file: {exc}") from None
     raise ValueError(f"{path} is not a campaign file (no 'experiment' and no 'settings')")
 
 
@@ -469,7 +582,10 @@ def _legacy_source(settings: dict[str, Any]) -> dict[str, Any] | None:
 
 
 def _holds_files(out: Path) -> bool:
-    return out.is_dir() and any(not p.name.endswith(".tmp") for p in out.iterdir())
+    """Whether ``out`` holds anything but temporaries and a lock."""
+    return out.is_dir() and any(
+        not p.name.endswith(".tmp") and p.name != LOCK_FILE for p in out.iterdir()
+    )
 
 
 def _differences(stored: dict[str, Any], given: dict[str, Any]) -> list[str]:
@@ -639,38 +755,110 @@ def run_campaign(
     )
     seed = int(seed)
     out = Path(out_dir)
+    _check_scale(experiment, len(names) * int(n_runs), out)
     _check_out_dir(out, experiment, seed, resume)
     manifest = _manifest(experiment, names, n_runs, seed)
+    client = _connect(scheduler) if scheduler is not None else None
+    try:
+        # --- from here on, files are written
+        out.mkdir(parents=True, exist_ok=True)
+        with folder_lock(out, "snmpc campaign"):
+            _check_out_dir(out, experiment, seed, resume)  # again: the folder is ours now
+            remove_temporaries(out)
+            atomic_write(out / CAMPAIGN_FILE, manifest)
+            _copy_source(experiment, out)
+            for stale in (SUMMARY_FILE, RUNS_CSV):
+                (out / stale).unlink(missing_ok=True)
+            done = _prepare_runs(out, names, int(n_runs), resume)
+            where = str(out.resolve())
+            owner = os.getpid() if scheduler is None else None  # remote workers: no watch
+            todo = len(names) * int(n_runs) - done
+            tasks = (
+                _Task(experiment, c, i, seed, where, owner)
+                for i in range(n_runs)
+                for c in names
+                if not (resume and record_path(out, c, i).is_file())
+            )
+            with interruptible():
+                _run_all(tasks, todo, done, jobs, client, dask_local, progress)
+            return summarize(out)
+    finally:
+        if client is not None:
+            client.close()
 
-    # --- from here on, files are written
-    out.mkdir(parents=True, exist_ok=True)
-    remove_temporaries(out)
-    atomic_write(out / CAMPAIGN_FILE, manifest)
+
+def _copy_source(experiment: Experiment, out: Path) -> None:
+    """Keep a copy of the study file the experiment came from, to run it again."""
     source_path = (experiment.source or {}).get("path")
     copy = out / SOURCE_COPY
     if source_path and Path(source_path).is_file():
         if not (copy.exists() and Path(source_path).samefile(copy)):
             shutil.copyfile(source_path, copy)
-    for stale in (SUMMARY_FILE, RUNS_CSV):
-        (out / stale).unlink(missing_ok=True)
-    grid = [(c, i) for i in range(n_runs) for c in names]
-    if resume:
-        stored = stored_runs(out)
-        done = {key for key, files in stored.items() if files["record"] is not None}
-    else:
-        done = set()
-        for c, i in grid:  # start over: no stale file may be taken for this campaign's
-            for path in (run_path(out, c, i), record_path(out, c, i), error_path(out, c, i)):
-                path.unlink(missing_ok=True)
-    where = str(out.resolve())
-    tasks = [_Task(experiment, c, i, seed, where) for c, i in grid if (c, i) not in done]
 
+
+def _prepare_runs(out: Path, names: Sequence[str], n_runs: int, resume: bool) -> int:
+    """Clear the grid's stored files (but, with ``resume``, its finished runs); return how
+    many runs are finished.
+
+    One pass over each controller's folder, without holding its listing: a campaign of a
+    million runs starts in seconds. A finished run whose record or file is damaged (its
+    record's checksum, its file's SHA-256) is removed and run again.
+    """
+    done = 0
+    damaged: list[str] = []
+    for c in names:
+        folder = out / RUNS_DIR / c
+        if not folder.is_dir():
+            continue
+        with os.scandir(folder) as entries:
+            for entry in entries:
+                m = _FILE.match(entry.name)
+                if m is None or int(m.group(2)) >= n_runs:
+                    continue
+                i, kind = int(m.group(2)), m.group(3)
+                if not resume:
+                    os.unlink(entry.path)
+                elif kind == ".json":  # a record: is the run whole?
+                    try:
+                        record = verified_record(entry.path)
+                        nc = run_path(out, c, i)
+                        if not nc.is_file() or file_sha256(nc) != record["sha256"]:
+                            raise DamagedRun("its run file is missing or not the one recorded")
+                        done += 1
+                    except DamagedRun:
+                        damaged.append(f"{c} {i}")
+                        run_path(out, c, i).unlink(missing_ok=True)
+                        os.unlink(entry.path)
+    if damaged:
+        _log.warning(
+            "%d damaged run(s) in %s are computed again: %s%s",
+            len(damaged),
+            out,
+            ", ".join(damaged[:10]),
+            " ..." if len(damaged) > 10 else "",
+        )
+    return done
+
+
+#: The files of a run in a controller's folder: ``run_<i>.nc``, ``.json``, ``.error.json``.
+_FILE = re.compile(r"^(run)_(\d+)(\.nc|\.json|\.error\.json)$")
+
+
+def _run_all(
+    tasks: Iterable[_Task],
+    todo: int,
+    stored: int,
+    jobs: int,
+    client: Any,
+    dask_local: int | None,
+    progress: bool,
+) -> None:
     from tqdm.auto import tqdm
 
     counts = {"failed_runs": 0, "failed_solves": 0}
     with tqdm(
-        total=len(grid),
-        initial=len(grid) - len(tasks),
+        total=todo + stored,
+        initial=stored,
         desc="campaign",
         unit="run",
         disable=not progress,
@@ -684,14 +872,61 @@ def run_campaign(
             bar.set_postfix(counts, refresh=False)
             bar.update(1)
 
-        if tasks:
-            if scheduler is not None:
-                _run_dask(tasks, scheduler, on_result)
-            elif dask_local is not None:
-                _run_dask_local(tasks, dask_local, on_result)
-            else:
-                _run_joblib(tasks, jobs, on_result)
-    return summarize(out)
+        if not todo:
+            return
+        if client is not None:
+            _run_dask(tasks, client, on_result)
+        elif dask_local is not None:
+            _run_dask_local(tasks, dask_local, on_result)
+        else:
+            _run_joblib(tasks, jobs, on_result)
+
+
+#: The largest campaign (runs of all controllers) one call runs.
+MAX_RUNS = 10_000_000
+#: Campaigns of at least this many runs print their estimate first.
+LARGE = 10_000
+
+
+def _run_file_bytes(experiment: Experiment) -> int:
+    """An estimate of one run file's size: the values it holds, and netCDF's overhead."""
+    p = experiment.problem
+    n, n_up = experiment.n_steps, -(-experiment.n_steps // experiment.apply_steps)
+    values = (n + 1) * p.nx + n * (p.nu + p.nc + 1) + p.nw + p.nu
+    return 32_000 + 8 * values + 24 * 16 * n_up  # ~16 variables per update, with a status
+
+
+def _check_scale(experiment: Experiment, n_total: int, out: Path) -> None:
+    """Refuse a campaign that cannot run here; say what a large one will take."""
+    if n_total > MAX_RUNS:
+        raise ValueError(
+            f"a campaign of {n_total} runs is too large: at most {MAX_RUNS} in one call "
+            "(split it over seeds)"
+        )
+    per_run = _run_file_bytes(experiment)
+    need = per_run * n_total
+    where = out
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    try:
+        free = shutil.disk_usage(where).free
+    except OSError:  # pragma: no cover - nowhere to ask
+        free = None
+    if free is not None and need > free:
+        raise ValueError(
+            f"a campaign of {n_total} runs needs about {need / 1e9:.3g} GB (about "
+            f"{per_run / 1e3:.0f} kB per run) and {where} has {free / 1e9:.3g} GB free"
+        )
+    if n_total >= LARGE:
+        _log.warning(
+            "a campaign of %d runs: about %.3g GB on disk (%.0f kB per run) and %.0f MB of "
+            "memory for its summary; the progress bar's ETA tells the time after the "
+            "first runs",
+            n_total,
+            need / 1e9,
+            per_run / 1e3,
+            n_total * 8 * (len(experiment.metric_names()) + 4) / 1e6,
+        )
 
 
 # --------------------------------------------------------------------------- summaries
@@ -716,6 +951,77 @@ def _distribution(name: str, values: np.ndarray, thresholds: Iterable[float]) ->
     for t in thresholds:
         out[f"{name}_frac_below_{t:g}"] = _finite(np.mean(v < t)) if v.size else None
     return out
+
+
+_TOTALS = ("failed_solves", "n_updates", "failed_samples", "fallbacks", "slack_updates")
+_TIMING = ("solve", "update", "batch", "clustering")
+
+
+class _Accumulator:
+    """One controller's summary, built run by run: memory grows by a few floats per run.
+
+    It keeps, per run, the value of each distribution metric (the medians and quantiles
+    need them all, and the report's histograms) and nothing else of a run; the totals
+    and the timing sums of all updates are added up.
+    """
+
+    def __init__(self, metrics: Sequence[dict[str, Any]], constraints: Sequence[str]) -> None:
+        self.metrics = list(metrics)
+        self.constraints = list(constraints)
+        keys = ["violated", *(f"violation_steps_{c}" for c in constraints)]
+        keys += [m["name"] for m in self.metrics if m["name"] not in keys]
+        self.values: dict[str, array] = {k: array("d") for k in keys}
+        self.index = array("q")
+        self.totals = dict.fromkeys(_TOTALS, 0.0)
+        self.timing: dict[str, float] = {"n": 0.0}
+
+    def add(self, index: int, record: dict[str, Any]) -> None:
+        figures = record["metrics"]
+        self.index.append(int(index))
+        for k, column in self.values.items():
+            v = figures.get(k)
+            column.append(math.nan if v is None else float(v))
+        for k in _TOTALS:
+            v = figures.get(k)
+            self.totals[k] += 0.0 if v is None or not math.isfinite(float(v)) else float(v)
+        for k, v in record["timing_sums"].items():
+            self.timing[k] = self.timing.get(k, 0.0) + float(v)
+
+    def column(self, key: str) -> np.ndarray:
+        return np.frombuffer(self.values[key], dtype=float) if key in self.values else np.empty(0)
+
+    def summary(self, failed_runs: int) -> dict[str, Any]:
+        n_runs, n = len(self.index), self.timing["n"]
+
+        def mean_ms(part: str) -> float | None:
+            return _finite(self.timing.get(f"{part}_sum", 0.0) / n) if n else None
+
+        out: dict[str, Any] = {
+            "n_runs": n_runs,
+            "violation_rate": _finite(np.mean(self.column("violated"))) if n_runs else None,
+            "solve_ms_mean": mean_ms("solve"),
+            "solve_ms_std": None,
+            "update_ms_mean": mean_ms("update"),
+            "batch_ms_mean": mean_ms("batch"),
+            "clustering_ms_mean": mean_ms("clustering"),
+            "failed_solves": int(self.totals["failed_solves"]),
+            "failed_runs": int(failed_runs),
+            "n_updates": int(self.totals["n_updates"]),
+            "failed_samples": int(self.totals["failed_samples"]),
+            "fallbacks": int(self.totals["fallbacks"]),
+            "slack_updates": int(self.totals["slack_updates"]),
+        }
+        if n:
+            m = self.timing["solve_sum"] / n
+            var = max(0.0, self.timing["solve_sumsq"] / n - m * m)
+            out["solve_ms_std"] = _finite(math.sqrt(var))
+        for c in self.constraints:
+            steps = self.column(f"violation_steps_{c}")
+            out[f"violation_rate_{c}"] = _finite(np.mean(steps > 0)) if n_runs else None
+        for spec in self.metrics:
+            values = self.column(spec["name"])
+            out.update(_distribution(spec["name"], values, spec.get("thresholds", ())))
+        return out
 
 
 def summarize_records(
@@ -744,75 +1050,56 @@ def summarize_records(
     -------
     dict
         ``n_runs``, ``failed_runs``; ``violation_rate`` -- share of runs whose plant
-        trajectory violates a constraint by more than ``VIOLATION_TOL`` (1e-4) -- and
-        ``violation_rate_<c>`` per constraint; ``solve_ms_mean`` and ``solve_ms_std`` --
-        mean and (population) standard deviation, in ms, of the final optimization's time
-        over *all* updates of all runs --, ``update_ms_mean``, ``batch_ms_mean``,
-        ``clustering_ms_mean`` (means over all updates); the totals ``failed_solves``,
-        ``failed_samples``, ``fallbacks``, ``slack_updates`` (updates that relaxed a
-        constraint) and ``n_updates``; and per metric ``m``:
-        ``m_mean``, ``m_median``, ``m_p10``, ``m_p90`` and ``m_frac_below_<t>`` per
-        threshold. Figures of an empty list are ``None``.
+        trajectory violates a constraint by more than the experiment's ``violation_tol``
+        -- and ``violation_rate_<c>`` per constraint; ``solve_ms_mean`` and
+        ``solve_ms_std`` -- mean and (population) standard deviation, in ms, of the final
+        optimization's time over *all* updates of all runs --, ``update_ms_mean``,
+        ``batch_ms_mean``, ``clustering_ms_mean`` (means over all updates); the totals
+        ``failed_solves``, ``failed_samples``, ``fallbacks``, ``slack_updates`` (updates
+        that relaxed a constraint) and ``n_updates``; and per metric ``m``: ``m_mean``,
+        ``m_median``, ``m_p10``, ``m_p90`` and ``m_frac_below_<t>`` per threshold.
+        Figures of an empty list are ``None``.
+
+    Raises
+    ------
+    ValueError
+        If ``failed_runs`` is negative.
     """
     failed_runs = int(failed_runs)
     if failed_runs < 0:
         raise ValueError(f"failed_runs must be >= 0, got {failed_runs}")
-    figures = [r["metrics"] for r in records]
-
-    def column(key: str) -> np.ndarray:
-        return np.array([np.nan if f.get(key) is None else f[key] for f in figures], dtype=float)
-
-    def total(key: str) -> int:
-        return int(np.nansum(column(key))) if figures else 0
-
-    sums = [r["timing_sums"] for r in records]
-    n = sum(s["n"] for s in sums)
-
-    def mean_ms(part: str) -> float | None:
-        return _finite(sum(s[f"{part}_sum"] for s in sums) / n) if n else None
-
-    out: dict[str, Any] = {
-        "n_runs": len(records),
-        "violation_rate": _finite(np.mean(column("violated"))) if figures else None,
-        "solve_ms_mean": mean_ms("solve"),
-        "solve_ms_std": None,
-        "update_ms_mean": mean_ms("update"),
-        "batch_ms_mean": mean_ms("batch"),
-        "clustering_ms_mean": mean_ms("clustering"),
-        "failed_solves": total("failed_solves"),
-        "failed_runs": failed_runs,
-        "n_updates": total("n_updates"),
-        "failed_samples": total("failed_samples"),
-        "fallbacks": total("fallbacks"),
-        "slack_updates": total("slack_updates"),
-    }
-    if n:
-        m = sum(s["solve_sum"] for s in sums) / n
-        var = max(0.0, sum(s["solve_sumsq"] for s in sums) / n - m * m)
-        out["solve_ms_std"] = _finite(math.sqrt(var))
-    for c in constraints:
-        steps = column(f"violation_steps_{c}")
-        out[f"violation_rate_{c}"] = _finite(np.mean(steps > 0)) if figures else None
-    for spec in metrics:
-        out.update(_distribution(spec["name"], column(spec["name"]), spec.get("thresholds", ())))
-    return out
+    acc = _Accumulator(metrics, constraints)
+    for i, record in enumerate(records):
+        acc.add(i, record)
+    return acc.summary(failed_runs)
 
 
 @dataclass
 class _Stored:
-    """A campaign folder's description and what its runs folder holds, read back."""
+    """A campaign folder read back: its description and, per controller, the summary so
+    far of its finished runs, its failed runs and its damaged ones."""
 
     campaign: Campaign
-    records: dict[str, dict[int, dict[str, Any]]]
+    accumulators: dict[str, _Accumulator]
     errors: dict[str, dict[int, str]]
+    damaged: dict[str, dict[int, str]]
 
     def missing(self, controller: str) -> int:
-        have = set(self.records[controller]) | set(self.errors[controller])
-        return sum(i not in have for i in range(self.campaign.n_runs))
+        have = len(self.accumulators[controller].index) + len(self.errors[controller])
+        return self.campaign.n_runs - have - len(self.damaged[controller])
 
     def run_file(self, controller: str, index: int) -> Path:
         c = self.campaign
         return run_path(c.out, controller, index, c.label)
+
+    def read(self, controller: str, index: int) -> xr.Dataset:
+        """A finished run's Dataset, checked against its record (raises DamagedRun)."""
+        c = self.campaign
+        if c.format != FORMAT:
+            return read_run(self.run_file(controller, index))
+        record = verified_record(record_path(c.out, controller, index))
+        sha = None if record is None else record["sha256"]
+        return read_run(self.run_file(controller, index), sha256=sha)
 
 
 def _legacy_experiment(campaign: Campaign) -> Experiment | None:
@@ -827,42 +1114,6 @@ def _legacy_experiment(campaign: Campaign) -> Experiment | None:
         return None
 
 
-def _collect(out_dir: str | os.PathLike[str]) -> _Stored:
-    """Read a campaign folder's description and the records of its runs.
-
-    A format-1 folder has no records: each run is read once and its figures computed
-    with the experiment loaded again (run_summary's only, if it cannot be loaded).
-    """
-    campaign = load_campaign(out_dir)
-    if campaign.format != FORMAT:
-        experiment = _legacy_experiment(campaign)
-        if experiment is not None:
-            campaign.presentation = experiment.presentation()
-            campaign.experiment = {**campaign.experiment, **experiment.to_dict()}
-    else:
-        experiment = None
-    stored = stored_runs(campaign.out)
-    records: dict[str, dict[int, dict[str, Any]]] = {c: {} for c in campaign.controllers}
-    errors: dict[str, dict[int, str]] = {c: {} for c in campaign.controllers}
-    for c in campaign.controllers:
-        for i in range(campaign.n_runs):
-            files = stored.get((c, i))
-            if files is None:
-                continue
-            if campaign.format == FORMAT and files["record"] is not None:
-                record = read_record(files["record"])
-                if record is not None:
-                    records[c][i] = record
-                    continue
-            elif campaign.format != FORMAT and files["run"] is not None:
-                records[c][i] = _record_of_file(files["run"], experiment)
-                continue
-            if files["error"] is not None:
-                rec = read_record(files["error"]) or {}
-                errors[c][i] = str(rec.get("error", "unknown error"))
-    return _Stored(campaign, records, errors)
-
-
 def _record_of_file(path: Path, experiment: Experiment | None) -> dict[str, Any]:
     from .._simulate import run_summary
 
@@ -874,52 +1125,172 @@ def _record_of_file(path: Path, experiment: Experiment | None) -> dict[str, Any]
     }
 
 
-def _presentation_metrics(campaign: Campaign) -> list[dict[str, Any]]:
-    return list(campaign.presentation.get("metrics", []))
+def _files(campaign: Campaign, controller: str, index: int) -> dict[str, Path | None] | None:
+    """The files of one run, looked up one by one (a listing of a million would not fit)."""
+    out, label = campaign.out, campaign.label
+    candidates = {
+        "run": run_path(out, controller, index, label),
+        "record": record_path(out, controller, index) if label == "run" else None,
+        "error": error_path(out, controller, index, label),
+    }
+    found = {k: (p if p is not None and p.is_file() else None) for k, p in candidates.items()}
+    return found if any(found.values()) else None
 
 
-def _summarize_stored(st: _Stored, write: bool) -> dict[str, Any]:
-    c = st.campaign
-    rows: list[dict[str, Any]] = []
-    per_controller: dict[str, Any] = {}
-    constraints = c.presentation.get("constraints", [])
-    for name in c.controllers:
-        for i in range(c.n_runs):
-            if i in st.records[name]:
-                rows.append({"controller": name, "run": i, **st.records[name][i]["metrics"]})
-                rows[-1]["error"] = ""
-            elif i in st.errors[name]:
-                rows.append({"controller": name, "run": i, "error": st.errors[name][i]})
-        summary = summarize_records(
-            [st.records[name][i] for i in sorted(st.records[name])],
-            metrics=_presentation_metrics(c),
-            constraints=constraints,
-            failed_runs=len(st.errors[name]),
+def _bare_presentation(stored: dict[tuple[str, int], dict[str, Any]]) -> dict[str, Any]:
+    """What can be shown of runs whose experiment is unknown: the built-in figures."""
+    from .._simulate import run_summary
+
+    first = next((f["run"] for f in stored.values() if f["run"] is not None), None)
+    constraints: list[str] = []
+    if first is not None:
+        try:
+            run = read_run(first)
+            constraints = [str(c) for c in run["constraint"].values]
+            keys = list(run_summary(run))
+        except (DamagedRun, KeyError, ValueError):
+            keys = []
+    metrics = [{"name": "closed_loop_cost", "label": "Closed-loop cost", "unit": ""}]
+    metrics += [
+        {"name": f"min_margin_{c}", "label": f"Smallest margin of {c}", "unit": ""}
+        for c in constraints
+    ]
+    out: dict[str, Any] = {"constraints": constraints, "metrics": metrics}
+    if first is not None and keys:
+        out["figures"] = keys
+    return out
+
+
+def _check_size(path: Path | None, record: dict[str, Any] | None) -> None:
+    """A cheap look at a finished run's file: there, and of the size its record says.
+
+    The full check (its SHA-256) is made where a file is read, and by ``--resume``.
+    """
+    if record is None or "size" not in record:
+        return
+    if path is None or path.stat().st_size != record["size"]:
+        raise DamagedRun(
+            f"run file of {record['controller']} {record['run']} is missing or truncated"
         )
+
+
+def _scan(out_dir: str | os.PathLike[str], table: Any = None) -> _Stored:
+    """Read a campaign folder's description and the records of its runs, in run order.
+
+    Each record is read once, added to its controller's summary and, with ``table`` (a
+    ``csv.writer``), written as a row of ``runs.csv``; none is kept. A record that does
+    not match its checksum is damaged: counted, named, and not summarized. A format-1
+    folder has no records: each run file is read once and its figures computed with the
+    experiment loaded again (:func:`snmpc.run_summary`'s only, if it cannot be).
+    """
+    campaign = load_campaign(out_dir)
+    experiment = None
+    if campaign.format != FORMAT:
+        experiment = _legacy_experiment(campaign)
+        if experiment is not None:
+            campaign.presentation = experiment.presentation()
+            campaign.experiment = {**campaign.experiment, **experiment.to_dict()}
+    if not campaign.presentation.get("metrics"):
+        stored = stored_runs(campaign.out)  # a folder of snmpc 0.1 without its experiment
+        campaign.presentation = {**_bare_presentation(stored), **campaign.presentation}
+    columns = list(campaign.presentation.get("figures", []))
+    pending_rows: list[list[Any]] = []  # rows written once the columns are known
+
+    def row(controller: str, index: int, figures: dict[str, Any] | None, error: str) -> None:
+        if table is None:
+            return
+        if not columns and figures is not None:
+            columns.extend(figures)
+            table.writerow(["controller", "run", *columns, "error"])
+            for r in pending_rows:
+                table.writerow(r[:2] + [""] * len(columns) + r[2:])
+            pending_rows.clear()
+        if not columns:
+            pending_rows.append([controller, index, error])
+            return
+        values = ["" if figures is None or figures.get(k) is None else figures[k] for k in columns]
+        table.writerow([controller, index, *values, error])
+
+    if table is not None and columns:
+        table.writerow(["controller", "run", *columns, "error"])
+    metrics = list(campaign.presentation.get("metrics", []))
+    constraints = list(campaign.presentation.get("constraints", []))
+    accumulators = {c: _Accumulator(metrics, constraints) for c in campaign.controllers}
+    errors: dict[str, dict[int, str]] = {c: {} for c in campaign.controllers}
+    damaged: dict[str, dict[int, str]] = {c: {} for c in campaign.controllers}
+    for c in campaign.controllers:
+        for i in range(campaign.n_runs):
+            files = _files(campaign, c, i)
+            if files is None:
+                continue
+            record = None
+            try:
+                if campaign.format == FORMAT and files["record"] is not None:
+                    record = verified_record(files["record"])
+                    _check_size(files["run"], record)
+                elif campaign.format != FORMAT and files["run"] is not None:
+                    record = _record_of_file(files["run"], experiment)
+            except DamagedRun as exc:
+                damaged[c][i] = str(exc)
+                row(c, i, None, f"damaged: {exc}")
+                continue
+            if record is not None:
+                accumulators[c].add(i, record)
+                row(c, i, record["metrics"], "")
+            elif files["error"] is not None:
+                rec = read_record(files["error"]) or {}
+                errors[c][i] = str(rec.get("error", "unknown error"))
+                row(c, i, None, errors[c][i])
+    if table is not None and not columns:  # no finished run at all: the header alone
+        table.writerow(["controller", "run", "error"])
+        for r in pending_rows:
+            table.writerow(r)
+    return _Stored(campaign, accumulators, errors, damaged)
+
+
+def _summary(st: _Stored) -> dict[str, Any]:
+    c = st.campaign
+    per_controller: dict[str, Any] = {}
+    for name in c.controllers:
+        summary = st.accumulators[name].summary(len(st.errors[name]))
         summary["n_missing"] = st.missing(name)
+        summary["n_damaged"] = len(st.damaged[name])
         if st.errors[name]:
             i = min(st.errors[name])
             summary["first_error"] = f"run {i}: {st.errors[name][i]}"
         per_controller[name] = summary
-    result = {
+    return {
         "experiment": c.experiment,
         "source": c.source,
         "seed": c.seed,
         "n_runs": c.n_runs,
         "controllers": per_controller,
     }
-    if write:
-        columns = ["controller", "run"]
-        for row in rows:
-            columns += [k for k in row if k not in columns and k != "error"]
-        table = pd.DataFrame(rows, columns=[*columns, "error"])
-        atomic_write(c.out / RUNS_CSV, table.to_csv(index=False))
-        atomic_write(c.out / SUMMARY_FILE, json.dumps(result, indent=2, allow_nan=False) + "\n")
-    return result
+
+
+def _summarize_to_disk(out_dir: str | os.PathLike[str]) -> tuple[_Stored, dict[str, Any]]:
+    """Scan the folder once, writing ``runs.csv`` as it goes, then ``summary.json``."""
+    out = Path(out_dir)
+    holder: list[_Stored] = []
+
+    def write(tmp: str) -> None:
+        with open(tmp, "w", newline="", encoding="utf-8") as fh:
+            holder.append(_scan(out, csv.writer(fh)))
+
+    load_campaign(out)  # a folder that is no campaign fails here, before anything is written
+    _atomic(out / RUNS_CSV, write)
+    st = holder[0]
+    result = _summary(st)
+    atomic_write(out / SUMMARY_FILE, json.dumps(result, indent=2, allow_nan=False) + "\n")
+    return st, result
 
 
 def summarize(out_dir: str | os.PathLike[str], *, write: bool = True) -> dict[str, Any]:
     """Rebuild a campaign's per-run table and summary from its stored records.
+
+    The records are read one at a time, in run order, and the table is written as they
+    come: memory grows by a few floats per run, never by a run's Dataset, and no run file
+    is read (but those of a folder of snmpc 0.1, which has no records).
 
     Parameters
     ----------
@@ -936,8 +1307,9 @@ def summarize(out_dir: str | os.PathLike[str], *, write: bool = True) -> dict[st
     dict
         ``{"experiment", "source", "seed", "n_runs", "controllers": {name: summary}}``,
         each summary from :func:`summarize_records` plus ``n_missing`` (runs neither
-        finished nor failed, e.g. of an interrupted campaign) and, when runs failed,
-        ``first_error`` (the error of the first of them).
+        finished nor failed, e.g. of an interrupted campaign), ``n_damaged`` (runs whose
+        record or file is not what was written: ``--resume`` computes them again) and,
+        when runs failed, ``first_error`` (the error of the first of them).
 
     Raises
     ------
@@ -946,7 +1318,9 @@ def summarize(out_dir: str | os.PathLike[str], *, write: bool = True) -> dict[st
     ValueError
         If its ``campaign.json`` cannot be read.
     """
-    return _summarize_stored(_collect(out_dir), write)
+    if write:
+        return _summarize_to_disk(out_dir)[1]
+    return _summary(_scan(out_dir))
 
 
 def runs_dir(out_dir: str | os.PathLike[str]) -> Path:

@@ -45,8 +45,10 @@ from .._controllers import (
 from .._plant import Plant
 from .._problem import Problem
 from .._sampling import Sampler, as_sampler
-from .._simulate import VIOLATION_TOL, run_summary, simulate
+from .._simulate import VIOLATION_TOL, run_summary, run_summary_keys, simulate
+from .._transcription import ScenarioTranscription
 from .._validation import (
+    MAX_STEPS,
     as_finite_vector,
     check_buffer_size,
     check_choice,
@@ -469,10 +471,10 @@ class Experiment:
                 )
             set_("x0", x0)
         set_("duration", check_positive_real("duration", self.duration))
-        if self.duration / p.tau > 1e9:
+        if self.duration / p.tau > MAX_STEPS:
             raise ValueError(
                 f"duration={self.duration} is {self.duration / p.tau:.3g} sampling periods "
-                f"of tau={p.tau}: too long to simulate"
+                f"of tau={p.tau}: too long to simulate (at most {MAX_STEPS})"
             )
         set_("apply_steps", check_positive_int("apply_steps", self.apply_steps))
         if self.apply_steps > p.horizon:
@@ -499,6 +501,15 @@ class Experiment:
                     f"solver_options must be a dict, got {type(self.solver_options).__name__}"
                 )
             set_("solver_options", dict(self.solver_options))
+            # built once on the problem, so that a bad option fails here, with its name
+            ScenarioTranscription(
+                p,
+                n_scenarios=1,
+                rho=self.rho,
+                penalty=self.deterministic_penalty,
+                solver=self.solver,
+                solver_options=self.solver_options,
+            )
         if self.u_prev is not None:
             u = as_finite_vector("u_prev", self.u_prev, p.nu)
             set_("u_prev", p.check_inputs(u[None, :], "u_prev")[0])
@@ -841,6 +852,7 @@ class Experiment:
                 {**m.describe(), "unit": m.unit or self.units.get(m.name, "")}
                 for m in (*builtin, *self.metrics)
             ],
+            "figures": [*run_summary_keys(p.constraint_names), *(m.name for m in self.metrics)],
             "problem": (
                 f"{p.name}: states {', '.join(p.states)}; inputs {', '.join(p.inputs)}; "
                 f"uncertain {', '.join(p.parameters) or 'nothing'}; constraints "

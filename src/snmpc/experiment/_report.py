@@ -28,8 +28,8 @@ from typing import Any
 import numpy as np
 
 from .._plotting import draw_run
-from ._campaign import RUNS_CSV, SUMMARY_FILE, _collect, _Stored, _summarize_stored
-from ._storage import _atomic, read_run
+from ._campaign import RUNS_CSV, SUMMARY_FILE, _Stored, _summarize_to_disk
+from ._storage import DamagedRun, _atomic, folder_lock
 
 __all__ = ["write_report", "typical_run", "REPORT_DIR"]
 
@@ -114,11 +114,7 @@ def _save(fig: Any, path: Path) -> Path:
 
 
 def _values(st: _Stored, key: str) -> dict[str, np.ndarray]:
-    out = {}
-    for c in st.campaign.controllers:
-        vals = [st.records[c][i]["metrics"].get(key) for i in sorted(st.records[c])]
-        out[c] = np.array([np.nan if v is None else v for v in vals], dtype=float)
-    return out
+    return {c: st.accumulators[c].column(key) for c in st.campaign.controllers}
 
 
 def _share_hist(
@@ -225,7 +221,7 @@ def _margin_figure(st: _Stored, constraint: str, summary: dict[str, Any], path: 
 
 def _typical_figure(st: _Stored, controller: str, index: int, path: Path) -> Path:
     pres = st.campaign.presentation
-    run = read_run(st.run_file(controller, index))
+    run = st.read(controller, index)
     n = run.sizes["state"] + (1 if run.sizes.get("constraint", 0) else 0)
     fig = _new_figure(figsize=(9.0, 2.6 * (1 + math.ceil(n / (2 if n > 1 else 1)))))
     draw_run(
@@ -264,7 +260,11 @@ def _shown_metrics(pres: Mapping[str, Any]) -> list[dict[str, Any]]:
 
 
 def _markdown(
-    st: _Stored, summary: dict[str, Any], typical: int | None, figures: dict[str, str]
+    st: _Stored,
+    summary: dict[str, Any],
+    typical: int | None,
+    figures: dict[str, str],
+    unreadable: dict[str, str],
 ) -> str:
     c = st.campaign
     pres = c.presentation
@@ -383,6 +383,19 @@ def _markdown(
             + ", ".join(f"{ctrl}: {n}" for ctrl, n in missing.items() if n)
             + ".",
         ]
+    damaged = [(ctrl, i, e) for ctrl in c.controllers for i, e in sorted(st.damaged[ctrl].items())]
+    if damaged:
+        lines += [
+            "",
+            "### Damaged runs",
+            "",
+            "Their record or file is not what was written; they are left out of every "
+            "figure above, and `snmpc campaign ... --resume` computes them again.",
+            "",
+        ]
+        lines += [f"- {ctrl}, {run_label} {i}: {e}" for ctrl, i, e in damaged[:20]]
+        if len(damaged) > 20:
+            lines.append(f"- ... and {len(damaged) - 20} more (see `{RUNS_CSV}`)")
     failed = [(ctrl, i, e) for ctrl in c.controllers for i, e in sorted(st.errors[ctrl].items())]
     if failed:
         lines += ["", "### Failed runs", ""]
@@ -420,6 +433,8 @@ def _markdown(
                     f"  ![{_label(ctrl)}]({figures[ctrl]})",
                 ]
                 lines.append("")
+            elif ctrl in unreadable:
+                lines += [f"- {_label(ctrl)}: {unreadable[ctrl]}.", ""]
             else:
                 lines += [f"- {_label(ctrl)}: no stored run of {run_label} {typical}.", ""]
     links = [f"[`{n}`](../{n})" for n in (SUMMARY_FILE, RUNS_CSV)]
@@ -434,28 +449,6 @@ def _setting(value: Any) -> str:
     if isinstance(value, list) and all(isinstance(v, float | int) for v in value):
         return "[" + ", ".join(f"{v:.6g}" for v in value) + "]"
     return str(value)
-
-
-def _fallback_presentation(st: _Stored) -> dict[str, Any]:
-    """What a report can show of a folder whose experiment is unknown: built-in figures."""
-    keys: set[str] = set()
-    for by_run in st.records.values():
-        for record in by_run.values():
-            keys |= set(record["metrics"])
-    constraints = sorted(k[len("min_margin_") :] for k in keys if k.startswith("min_margin_"))
-    metrics = [
-        {"name": "closed_loop_cost", "label": "Closed-loop cost", "unit": "", "thresholds": []}
-    ]
-    metrics += [
-        {
-            "name": f"min_margin_{c}",
-            "label": f"Smallest margin of {c}",
-            "unit": "",
-            "thresholds": [],
-        }
-        for c in constraints
-    ]
-    return {"constraints": constraints, "metrics": metrics, "typical_by": "closed_loop_cost"}
 
 
 def write_report(out_dir: str | os.PathLike[str]) -> Path:
@@ -479,39 +472,41 @@ def write_report(out_dir: str | os.PathLike[str]) -> Path:
     FileNotFoundError
         When ``out_dir`` holds no campaign or no finished run at all.
     """
-    st = _collect(out_dir)
-    c = st.campaign
-    if not any(st.records[ctrl] for ctrl in c.controllers):
-        raise FileNotFoundError(f"the campaign in {out_dir} has no finished run to report")
-    if not c.presentation.get("metrics"):
-        c.presentation = {**_fallback_presentation(st), **c.presentation}
-    summary = _summarize_stored(st, write=True)
-    pres = c.presentation
-    folder = c.out / REPORT_DIR
-    folder.mkdir(parents=True, exist_ok=True)
-    n_label = f"{pres.get('run_label', 'run')}s"
+    from ._campaign import load_campaign
 
-    figures: dict[str, str] = {}
-    for m in _shown_metrics(pres):
-        name = f"metric_{m['name']}"
-        figures[name] = _metric_figure(st, m, n_label, folder / f"{name}.png").name
-    for con in pres.get("constraints", []):
-        name = f"margin_{con}"
-        figures[name] = _margin_figure(st, con, summary, folder / f"{name}.png").name
-    by = pres.get("typical_by", "closed_loop_cost")
-    values = {
-        ctrl: {
-            i: (np.nan if r["metrics"].get(by) is None else float(r["metrics"][by]))
-            for i, r in st.records[ctrl].items()
+    out = load_campaign(out_dir).out  # a folder that is no campaign fails here
+    with folder_lock(out, "snmpc report"):
+        st, summary = _summarize_to_disk(out)
+        c = st.campaign
+        if not any(len(st.accumulators[ctrl].index) for ctrl in c.controllers):
+            raise FileNotFoundError(f"the campaign in {out_dir} has no finished run to report")
+        pres = c.presentation
+        folder = c.out / REPORT_DIR
+        folder.mkdir(parents=True, exist_ok=True)
+        n_label = f"{pres.get('run_label', 'run')}s"
+
+        figures: dict[str, str] = {}
+        for m in _shown_metrics(pres):
+            name = f"metric_{m['name']}"
+            figures[name] = _metric_figure(st, m, n_label, folder / f"{name}.png").name
+        for con in pres.get("constraints", []):
+            name = f"margin_{con}"
+            figures[name] = _margin_figure(st, con, summary, folder / f"{name}.png").name
+        by = pres.get("typical_by", "closed_loop_cost")
+        values = {
+            ctrl: dict(zip(acc.index, acc.column(by).tolist(), strict=True))
+            for ctrl, acc in st.accumulators.items()
         }
-        for ctrl in c.controllers
-    }
-    typical = typical_run(values)
-    for ctrl in c.controllers:
-        if typical in st.records[ctrl] and st.run_file(ctrl, typical).is_file():
-            name = f"typical_{ctrl}.png"
-            figures[ctrl] = _typical_figure(st, ctrl, typical, folder / name).name
-    path = folder / "report.md"
-    text = _markdown(st, summary, typical, figures)
-    _atomic(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+        typical = typical_run(values)
+        unreadable: dict[str, str] = {}
+        for ctrl in c.controllers:
+            if typical in values[ctrl] and st.run_file(ctrl, typical).is_file():
+                name = f"typical_{ctrl}.png"
+                try:
+                    figures[ctrl] = _typical_figure(st, ctrl, typical, folder / name).name
+                except DamagedRun as exc:
+                    unreadable[ctrl] = str(exc)
+        path = folder / "report.md"
+        text = _markdown(st, summary, typical, figures, unreadable)
+        _atomic(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
     return path

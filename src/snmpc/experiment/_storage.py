@@ -9,8 +9,14 @@ Layout of a campaign folder ``DIR``::
     DIR/runs.csv, DIR/summary.json           rebuilt from the records by ``summarize``
 
 A run is finished when its record exists: the record is written after the run file, so
-a writer killed between the two leaves a run that ``--resume`` computes again. Folders
-of snmpc 0.1 (no records, run files named ``<label>_<iii>.nc``) are read too.
+a writer killed between the two leaves a run that ``--resume`` computes again. The record
+holds the run file's SHA-256 and a checksum of its own content: a truncated, replaced or
+patched file (or record) is found wherever it is read (:func:`verified_record`,
+:func:`read_run` with ``sha256``). Folders of snmpc 0.1 (no records, run files named
+``<label>_<iii>.nc``) are read too.
+
+``DIR/.snmpc.lock`` marks a folder in use (:func:`folder_lock`): the process id and host
+of its owner; a lock whose process is gone is stale and taken over.
 
 Every file is written to a temporary file in its own folder (``.<name>.<random>[.nc].tmp``),
 flushed to disk with ``fsync`` and moved into place with :func:`os.replace`, so a reader
@@ -20,16 +26,21 @@ by a killed writer are never taken for finished runs.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import re
+import socket
 import tempfile
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import xarray as xr
+
+from .._interrupt import shielded
 
 __all__ = [
     "ENGINE",
@@ -44,7 +55,15 @@ __all__ = [
     "remove_temporaries",
     "snmpc_version",
     "file_sha256",
+    "seal",
+    "verified_record",
+    "folder_lock",
+    "check_writable",
+    "atomic_write_set",
+    "LOCK_FILE",
 ]
+
+LOCK_FILE = ".snmpc.lock"
 
 #: xarray engine of the run files. The netCDF C library reads and writes a run in about
 #: 11 and 14 ms, where h5netcdf took 68 and 67 ms (benchmarks/README.md); it also reads
@@ -99,7 +118,15 @@ def atomic_write(path: str | os.PathLike[str], data: bytes | str) -> Path:
 
 
 def _atomic(path: str | os.PathLike[str], write: Callable[[str], None]) -> Path:
-    """Let ``write`` fill a temporary file beside ``path``, fsync it, rename it onto ``path``."""
+    """Let ``write`` fill a temporary file beside ``path``, fsync it, rename it onto ``path``.
+
+    A signal during the write waits for its end (:func:`snmpc._interrupt.shielded`).
+    """
+    with shielded():
+        return _atomic_unshielded(path, write)
+
+
+def _atomic_unshielded(path: str | os.PathLike[str], write: Callable[[str], None]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.name.endswith(".nc"):  # .run_0000.<random>.nc.tmp
@@ -127,6 +154,63 @@ def _atomic(path: str | os.PathLike[str], write: Callable[[str], None]) -> Path:
         raise
     _fsync_dir(path.parent)
     return path
+
+
+def check_writable(folder: str | os.PathLike[str]) -> Path:
+    """Create ``folder`` if needed and make sure a file can be written in it, or raise.
+
+    Done before the work starts, so that hours of computing do not end in a folder
+    that cannot take their results.
+
+    Raises
+    ------
+    OSError
+        If the folder cannot be made or written (its ``filename`` names the path).
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    fd, probe = tempfile.mkstemp(dir=folder, prefix=".snmpc-probe.", suffix=_TMP_SUFFIX)
+    os.close(fd)
+    os.unlink(probe)
+    return folder
+
+
+def atomic_write_set(
+    folder: str | os.PathLike[str], writers: dict[str, Callable[[str], None]]
+) -> None:
+    """Write several files of ``folder`` as one: all of them, or none.
+
+    Every ``writers[name](tmp)`` fills a temporary file first; only when all succeeded
+    are they renamed onto their names (a rename does not run out of space).
+    """
+    with shielded():
+        _write_set(Path(folder), writers)
+
+
+def _write_set(folder: Path, writers: dict[str, Callable[[str], None]]) -> None:
+    temporaries: dict[str, str] = {}
+    try:
+        for name, write in writers.items():
+            fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=_TMP_SUFFIX)
+            os.close(fd)
+            temporaries[name] = tmp
+            os.chmod(tmp, 0o666 & ~_current_umask())
+            write(tmp)
+            fd = os.open(tmp, os.O_RDWR)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        for name, tmp in temporaries.items():
+            os.replace(tmp, folder / name)
+    except BaseException:
+        for tmp in temporaries.values():
+            try:
+                os.unlink(tmp)
+            except FileNotFoundError:
+                pass
+        raise
+    _fsync_dir(folder)
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -234,25 +318,73 @@ def write_run(path: str | os.PathLike[str], ds: xr.Dataset) -> Path:
     return _atomic(path, lambda tmp: ds.to_netcdf(tmp, mode="w", engine=ENGINE))
 
 
-def read_run(path: str | os.PathLike[str]) -> xr.Dataset:
+class DamagedRun(ValueError):
+    """A run file or record that is not what was written (truncated, replaced, patched)."""
+
+
+def read_run(path: str | os.PathLike[str], sha256: str | None = None) -> xr.Dataset:
     """Read a run file written by :func:`write_run`, loaded into memory (the file is closed).
 
     Parameters
     ----------
     path : path-like
         The run file.
+    sha256 : str, optional
+        The SHA-256 its record holds; the file is checked against it first.
 
     Returns
     -------
     xarray.Dataset
         The run, with its attrs; string variables come back as strings.
+
+    Raises
+    ------
+    FileNotFoundError
+        If there is no file at ``path``.
+    DamagedRun
+        If the file is not the one its record describes, or not a readable netCDF file.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no run file {path}")
-    with xr.open_dataset(path, engine=ENGINE) as f:
-        ds = f.load()
+    if sha256 is not None and file_sha256(path) != sha256:
+        raise DamagedRun(f"run file {path} is damaged: it is not the file its record describes")
+    try:
+        with xr.open_dataset(path, engine=ENGINE) as f:
+            ds = f.load()
+    except (OSError, ValueError, RuntimeError) as exc:  # truncated or not netCDF at all
+        raise DamagedRun(f"run file {path} is damaged: {type(exc).__name__}") from None
     return ds
+
+
+def _digest(content: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
+
+
+def seal(record: dict[str, Any]) -> dict[str, Any]:
+    """``record`` with a ``checksum`` of the rest of its content (see :func:`verified_record`)."""
+    content = {k: v for k, v in record.items() if k != "checksum"}
+    return {**content, "checksum": _digest(content)}
+
+
+def verified_record(path: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The record at ``path`` if it is intact; ``None`` if there is none.
+
+    Raises
+    ------
+    DamagedRun
+        If the record cannot be read or its content does not match its checksum.
+    """
+    path = Path(path)
+    if not path.is_file():
+        return None
+    record = read_record(path)
+    if record is None or "checksum" not in record:
+        raise DamagedRun(f"record {path} is damaged: it is not a record snmpc wrote")
+    content = {k: v for k, v in record.items() if k != "checksum"}
+    if _digest(content) != record["checksum"]:
+        raise DamagedRun(f"record {path} is damaged: its content does not match its checksum")
+    return record
 
 
 def stored_runs(out_dir: str | os.PathLike[str]) -> dict[tuple[str, int], dict[str, Any]]:
@@ -323,3 +455,78 @@ def remove_temporaries(out_dir: str | os.PathLike[str]) -> list[Path]:
         except FileNotFoundError:  # pragma: no cover - raced with another cleaner
             pass
     return removed
+
+
+def _lock_holder(path: Path) -> dict[str, Any] | None:
+    try:
+        with open(path, encoding="utf-8") as fh:
+            holder = json.load(fh)
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    return holder if isinstance(holder, dict) and isinstance(holder.get("pid"), int) else None
+
+
+def _alive(holder: dict[str, Any]) -> bool:
+    if holder.get("host") != socket.gethostname():
+        return True  # another machine's process: this one cannot tell, so it is in use
+    try:
+        os.kill(holder["pid"], 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # pragma: no cover - another user's process
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def folder_lock(folder: str | os.PathLike[str], what: str) -> Iterator[None]:
+    """Hold ``folder`` for ``what`` (e.g. "snmpc campaign"): refuse it while another holds it.
+
+    The lock is ``folder/.snmpc.lock``, created exclusively with the owner's process id,
+    host and start time, and removed at the end. A lock whose process no longer runs on
+    this host is stale: it is taken over.
+
+    Parameters
+    ----------
+    folder : path-like
+        An existing folder.
+    what : str
+        What holds it, for the message another process gets.
+
+    Yields
+    ------
+    None
+        While the folder is held.
+
+    Raises
+    ------
+    ValueError
+        If a live process holds the folder (the message names it).
+    """
+    path = Path(folder) / LOCK_FILE
+    me = {"pid": os.getpid(), "host": socket.gethostname(), "what": what, "since": time.time()}
+    for _ in range(3):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            holder = _lock_holder(path)
+            if holder is not None and _alive(holder):
+                since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(holder.get("since", 0)))
+                raise ValueError(
+                    f"{folder} is in use by {holder.get('what', 'snmpc')} (process "
+                    f"{holder['pid']} on {holder.get('host')}, since {since}): wait for it, "
+                    f"or choose another folder (if that process is gone, delete {path})"
+                ) from None
+            path.unlink(missing_ok=True)  # stale, or half-written by a killed owner
+            continue
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(me, fh)
+        break
+    else:  # pragma: no cover - three stale locks in a row: another process raced us
+        raise ValueError(f"{folder} is being taken by another process; try again")
+    try:
+        yield
+    finally:
+        holder = _lock_holder(path)
+        if holder is not None and holder.get("pid") == os.getpid():
+            path.unlink(missing_ok=True)

@@ -1,0 +1,501 @@
+"""Reliability under interruption, damaged files, concurrent use, OS errors and scale.
+
+Each case of the reliability issue is kept here, so that a later change cannot bring it
+back: interrupts that a solve swallows, signals to a campaign and its workers, damaged
+run files and records, a folder used twice, OS errors, unreachable schedulers, values too
+large to run, a plant whose integration fails, and the smaller refusals. Most run the
+command line in a subprocess, as a user does, with the study file of
+``tests/studies/bioreactor.py`` or the built-in experiments.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import xarray as xr
+from click.testing import CliRunner
+
+import snmpc
+from snmpc._controller import Plan
+from snmpc.cli import main
+from snmpc.experiment import load_experiment, run_campaign, summarize
+from snmpc.experiment._storage import (
+    LOCK_FILE,
+    folder_lock,
+    record_path,
+    run_path,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+STUDY = f"{ROOT / 'tests' / 'studies' / 'bioreactor.py'}:experiment"
+CLI = [sys.executable, "-c", "import sys; from snmpc.cli import main; sys.exit(main())"]
+
+
+def _cli(*args: str, **kw) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=300, **kw)
+
+
+def _one_line(res, message: str, code: int = 1) -> None:
+    err = res.stderr if hasattr(res, "stderr") and res.stderr is not None else res.output
+    assert res.returncode == code if hasattr(res, "returncode") else res.exit_code == code
+    assert message in err, err
+    assert "Traceback" not in err, err
+    assert len(err.strip().splitlines()) == 1, err
+
+
+def _no_timing(folder: Path) -> pd.DataFrame:
+    table = pd.read_csv(folder / "runs.csv")
+    return table.drop(columns=[c for c in table.columns if "_ms_" in c])
+
+
+def _wait_for(condition, timeout: float = 120.0, period: float = 0.05) -> None:
+    t0 = time.monotonic()
+    while not condition():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError("timed out waiting")
+        time.sleep(period)
+
+
+# --------------------------------------------------------------------------- interrupts
+
+
+class SwallowsCtrlC:
+    """A controller whose solve receives Ctrl-C and swallows it, as CasADi's solvers do."""
+
+    name = "swallows"
+
+    def __init__(self, problem, at_update: int) -> None:
+        self.problem, self.at, self.updates = problem, at_update, 0
+
+    def reset(self, seed=None) -> None:
+        self.updates = 0
+
+    def plan(self, x, t, *, u_prev=None) -> Plan:
+        self.updates += 1
+        if self.updates == self.at:
+            try:
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.5)  # the signal arrives "inside the solve" ...
+            except KeyboardInterrupt:
+                pass  # ... which reports a failed solve and goes on
+        u = np.tile(self.problem.u_lb, (self.problem.horizon, 1))
+        timings = {"solve": 0.0, "update": 0.0, "batch": 0.0, "clustering": 0.0}
+        return Plan(
+            u=u, success=True, status="ok", iterations=1, slack=np.zeros(0), timings=timings
+        )
+
+
+def test_an_interrupt_a_solve_swallows_still_stops_the_closed_loop():
+    e = load_experiment(STUDY)
+    ctrl = SwallowsCtrlC(e.problem, at_update=3)
+    with pytest.raises(KeyboardInterrupt):
+        snmpc.simulate(ctrl, snmpc.Plant(e.problem), e.initial_state(0), n_steps=20)
+    assert ctrl.updates == 3  # it stopped at the update that swallowed the signal
+    # the handlers are restored: a later loop runs normally
+    run = snmpc.simulate(SwallowsCtrlC(e.problem, at_update=99), snmpc.Plant(e.problem),
+                         e.initial_state(0), n_steps=4)  # fmt: skip
+    assert run.sizes["step"] == 4
+
+
+BACKENDS = {"jobs 1": ["--jobs", "1"], "jobs 2": ["--jobs", "2"], "dask": ["--dask-local", "2"]}
+
+
+@pytest.mark.parametrize(
+    ("backend", "sig", "code"),
+    [
+        ("jobs 1", signal.SIGINT, 130),
+        ("jobs 1", signal.SIGTERM, 143),
+        ("jobs 2", signal.SIGINT, 130),
+        ("jobs 2", signal.SIGTERM, 143),
+        ("dask", signal.SIGINT, 130),  # a terminal's Ctrl-C reaches every worker too
+    ],
+)
+def test_a_signal_stops_a_campaign_promptly_and_nothing_half_done_is_finished(
+    tmp_path, backend, sig, code
+):
+    out, ref = tmp_path / "c", tmp_path / "ref"
+    args = ["campaign", "cancer", "--set", "preset=paper", "--duration", "4",
+            "--controllers", "nominal,clustered", "--runs", "8", "--no-progress"]  # fmt: skip
+    jobs = BACKENDS[backend]
+    proc = subprocess.Popen(
+        [*CLI, *args, *jobs, "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,  # a terminal's Ctrl-C reaches the whole process group
+    )
+    _wait_for(lambda: len(list(out.glob("runs/clustered/*.json"))) >= 1)
+    t0 = time.monotonic()
+    os.killpg(proc.pid, sig)
+    _, err = proc.communicate(timeout=60)
+    assert time.monotonic() - t0 < 10.0
+    assert proc.returncode == code, err
+    assert "interrupted" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1, err
+    assert not (out / "summary.json").exists() and not (out / LOCK_FILE).exists()
+    # every run stored as finished is a whole run: resuming ends with the uninterrupted study
+    assert _cli(*args, *jobs, "--out", str(out), "--resume").returncode == 0
+    assert _cli(*args, "--jobs", "1", "--out", str(ref)).returncode == 0
+    pd.testing.assert_frame_equal(_no_timing(out), _no_timing(ref))
+
+
+def test_simulate_stops_promptly_on_ctrl_c(tmp_path):
+    proc = subprocess.Popen(
+        [
+            *CLI,
+            "simulate",
+            "cancer",
+            "--controller",
+            "clustered",
+            "--solver",
+            "ipopt",
+            "--out",
+            str(tmp_path / "s"),
+        ],  # fmt: skip
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(4.0)  # into the closed loop (40 days with IPOPT take about 15 s)
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert time.monotonic() - t0 < 5.0 and proc.returncode == 130, err
+    assert not (tmp_path / "s" / "summary.json").exists()
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_workers_do_not_outlive_a_killed_campaign(tmp_path):
+    proc = subprocess.Popen(
+        [*CLI, "campaign", STUDY, "--controllers", "nominal,clustered", "--runs", "40",
+         "--jobs", "2", "--no-progress", "--out", str(tmp_path / "c")],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    _wait_for(lambda: len(list((tmp_path / "c").glob("runs/*/*.json"))) >= 2)
+    workers = [p for p in _children(proc.pid) if "loky" in Path(f"/proc/{p}/cmdline").read_text()]
+    assert workers, "no worker process found"
+    proc.kill()  # kill -9: the campaign cannot tell its workers
+    proc.wait()
+    _wait_for(lambda: not any(_alive(p) for p in workers), timeout=10.0)
+
+
+# --------------------------------------------------------------------------- damaged files
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    out = tmp_path_factory.mktemp("finished") / "c"
+    run_campaign(load_experiment(STUDY), ["nominal", "clustered"], 4, out, progress=False)
+    return out
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+@pytest.mark.parametrize(
+    "damage",
+    [
+        "truncated run file",
+        "garbage run file",
+        "patched run file",
+        "patched record",
+        "garbage record",
+    ],
+)
+def test_a_damaged_run_is_found_named_and_computed_again(finished, tmp_path, damage):
+    out = _copy(finished, tmp_path / "c")
+    nc, rec = run_path(out, "clustered", 2), record_path(out, "clustered", 2)
+    if damage == "truncated run file":
+        nc.write_bytes(nc.read_bytes()[:500])
+    elif damage == "garbage run file":
+        nc.write_bytes(b"not netCDF at all")
+    elif damage == "patched run file":  # one byte flipped: same size, other content
+        data = bytearray(nc.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        nc.write_bytes(bytes(data))
+    elif damage == "patched record":  # a number changed, the checksum left as it was
+        record = json.loads(rec.read_text())
+        record["metrics"]["closed_loop_cost"] += 1.0
+        rec.write_text(json.dumps(record))
+    else:
+        rec.write_text("{ not json")
+    if damage != "patched run file":  # a same-size patch is found where the file is read
+        summary = summarize(out)
+        assert summary["controllers"]["clustered"]["n_damaged"] == 1
+        assert summary["controllers"]["clustered"]["n_runs"] == 3
+        table = pd.read_csv(out / "runs.csv", keep_default_na=False)
+        assert (
+            table.loc[(table.controller == "clustered") & (table.run == 2), "error"]
+            .iloc[0]
+            .startswith("damaged")
+        )
+        res = CliRunner().invoke(main, ["report", str(out)])
+        assert res.exit_code == 0, res.output
+        assert "Damaged runs" in (out / "report" / "report.md").read_text()
+    # --resume finds it (the run file against its recorded SHA-256) and computes it again
+    args = ["campaign", STUDY, "--controllers", "nominal,clustered", "--runs", "4"]
+    res = CliRunner().invoke(main, [*args, "--no-progress", "--resume", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "1 damaged run(s)" in res.stderr and "clustered 2" in res.stderr
+    pd.testing.assert_frame_equal(_no_timing(out), _no_timing(finished))
+
+
+def test_reading_a_patched_run_file_is_refused(finished, tmp_path):
+    from snmpc.experiment._campaign import _scan
+    from snmpc.experiment._storage import DamagedRun
+
+    out = _copy(finished, tmp_path / "c")
+    nc = run_path(out, "nominal", 1)
+    data = bytearray(nc.read_bytes())
+    data[-100] ^= 0x01
+    nc.write_bytes(bytes(data))
+    st = _scan(out)
+    st.read("nominal", 0)  # an intact run reads
+    with pytest.raises(DamagedRun, match="not the file its record describes"):
+        st.read("nominal", 1)
+
+
+# --------------------------------------------------------------------------- the folder lock
+
+
+def test_a_folder_in_use_is_refused_and_a_stale_lock_taken_over(finished, tmp_path):
+    out = _copy(finished, tmp_path / "c")
+    before = (out / "campaign.json").read_text()
+    with folder_lock(out, "snmpc campaign"):
+        res = _cli("campaign", STUDY, "--runs", "2", "--out", str(out))
+        _one_line(res, f"is in use by snmpc campaign (process {os.getpid()}")
+        res = _cli("report", str(out))
+        _one_line(res, "is in use by snmpc campaign")
+    assert (out / "campaign.json").read_text() == before and not (out / LOCK_FILE).exists()
+    # a lock left by a process that is gone
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (out / LOCK_FILE).write_text(json.dumps({"pid": dead.pid, "host": socket.gethostname(),
+                                             "what": "snmpc campaign", "since": 0}))  # fmt: skip
+    assert _cli("report", str(out)).returncode == 0
+    assert not (out / LOCK_FILE).exists()
+
+
+# --------------------------------------------------------------------------- OS errors
+
+
+def test_os_errors_end_in_one_line_naming_the_path(tmp_path):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    res = _cli("simulate", "tanks", "--duration", "4", "--out", str(a_file / "sub"))
+    _one_line(res, f"cannot use {a_file / 'sub'}")
+    res = _cli("campaign", "tanks", "--runs", "1", "--out", str(a_file / "sub"))
+    _one_line(res, str(a_file))
+    res = _cli("replay", "cancer", "--schedule", str(ROOT / "tests/data/nominal_drug_delivery.csv"),
+               "--out", str(a_file / "traj.csv"))  # fmt: skip
+    _one_line(res, str(a_file))
+    # stdout on a full device
+    with open("/dev/full", "w") as full:
+        res = subprocess.run([*CLI, "examples"], stdout=full, stderr=subprocess.PIPE, text=True)
+    _one_line(res, "No space left on device")
+
+
+def test_a_full_disk_leaves_no_half_written_simulation(tmp_path, monkeypatch):
+    real = xr.Dataset.to_netcdf
+
+    def full(self, path=None, *args, **kwargs):
+        real(self, path, *args, **kwargs)
+        raise OSError(28, "No space left on device", str(path))
+
+    monkeypatch.setattr(xr.Dataset, "to_netcdf", full)
+    out = tmp_path / "sim"
+    res = CliRunner().invoke(main, ["simulate", "tanks", "--duration", "4", "--out", str(out)])
+    assert res.exit_code == 1 and "No space left on device" in res.output
+    assert "Traceback" not in res.output
+    assert list(out.iterdir()) == []  # neither trajectory.csv nor run.nc without the rest
+
+
+@pytest.mark.parametrize("command", ["replay", "campaign", "report"])
+def test_permission_denied_ends_in_one_line_naming_the_path(finished, tmp_path, monkeypatch,
+                                                            command):  # fmt: skip
+    import snmpc.experiment._storage as storage
+
+    def denied(src, dst):
+        raise PermissionError(13, "Permission denied", str(dst))
+
+    out = _copy(finished, tmp_path / "c") if command == "report" else tmp_path / "c"
+    args = {
+        "replay": ["replay", "cancer", "--schedule",
+                   str(ROOT / "tests/data/nominal_drug_delivery.csv"), "--out", str(out)],
+        "campaign": ["campaign", "tanks", "--runs", "1", "--no-progress", "--out", str(out)],
+        "report": ["report", str(out)],
+    }[command]  # fmt: skip
+    monkeypatch.setattr(storage.os, "replace", denied)
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 1 and "Permission denied" in res.output and str(out) in res.output
+    assert "Traceback" not in res.output and len(res.output.strip().splitlines()) == 1
+    assert not list(out.parent.glob("**/*.tmp"))  # no temporary left behind
+
+
+# --------------------------------------------------------------------------- schedulers
+
+
+def test_a_bad_scheduler_address_fails_fast_in_one_line_and_writes_nothing(tmp_path):
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    port = server.getsockname()[1]
+
+    def answer_garbage():
+        conn, _ = server.accept()
+        conn.sendall(b"HTTP/1.1 200 OK\r\n\r\n" + b"\xff" * 1024)
+        conn.close()
+
+    threading.Thread(target=answer_garbage, daemon=True).start()
+    out = tmp_path / "c"
+    t0 = time.monotonic()
+    res = _cli("campaign", "tanks", "--runs", "1", "--scheduler", f"tcp://127.0.0.1:{port}",
+               "--out", str(out))  # fmt: skip
+    _one_line(res, "not in Dask's protocol")
+    assert time.monotonic() - t0 < 30 and not out.exists()
+    server.close()
+
+
+# --------------------------------------------------------------------------- too large
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["simulate", "cancer", "--duration", "1e308"], "too long to simulate"),
+        (["simulate", "cancer", "--duration", "1e13"], "too long to simulate"),
+        (["simulate", "cancer", "--n-samples", "1000000000000"], "n_samples=1000000000000 is too"),
+        (["simulate", "cancer", "--horizon", "1000000"], "horizon=1000000 is too large"),
+        (["campaign", "cancer", "--runs", "1000000000"], "2000000000 runs is too large"),
+        (["simulate", "cancer", "--solver", "ampl"], "'ampl' does not solve here"),
+        (["simulate", "tanks", "--set", "solver_options={'ipopt.bogus': 1}"],
+         "No such IPOPT option: bogus"),
+        (["simulate", "tanks", "--out", ""], "the empty one would write into the current folder"),
+        (["campaign", "tanks", "--jobs", "2", "--dask-local", "2"], "--jobs"),
+    ],
+)  # fmt: skip
+def test_what_cannot_run_is_refused_quickly_in_one_line(tmp_path, args, message):
+    out = [] if "--out" in args else ["--out", str(tmp_path / "o")]
+    t0 = time.monotonic()
+    res = CliRunner().invoke(main, [*args, *out])
+    assert time.monotonic() - t0 < 20
+    assert res.exit_code != 0 and message in res.output, res.output
+    assert "Traceback" not in res.output and len(res.output.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_campaign_too_large_for_the_disk_is_refused_and_a_large_one_says_its_size(
+    tmp_path, monkeypatch, caplog
+):
+    import shutil
+
+    e = load_experiment(STUDY)
+    usage = shutil.disk_usage(tmp_path)
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage._replace(free=10_000_000))
+    with pytest.raises(ValueError, match=r"needs about .* GB .* kB per run\) and .* has 0.01 GB"):
+        run_campaign(e, ["nominal"], 1000, tmp_path / "c", progress=False)
+    assert not (tmp_path / "c").exists()
+    monkeypatch.undo()
+    from snmpc.experiment import _campaign
+
+    monkeypatch.setattr(_campaign, "LARGE", 2)
+    with caplog.at_level("WARNING", logger="snmpc"):
+        run_campaign(e, ["nominal"], 1, tmp_path / "d", progress=False)
+    assert "a campaign of 1 runs" not in caplog.text
+    with caplog.at_level("WARNING", logger="snmpc"):
+        run_campaign(e, ["nominal", "clustered"], 1, tmp_path / "e", progress=False)
+    assert "a campaign of 2 runs: about" in caplog.text and "GB on disk" in caplog.text
+
+
+# --------------------------------------------------------------------------- the plant
+
+
+def _exploding():
+    """dx/dt = a x^2: from x0 = 1 the state blows up at t = 1 / a."""
+    return snmpc.Problem(
+        states=["x"],
+        inputs=["u"],
+        parameters={"a": 1.0},
+        dynamics=lambda x, u, w: w[0] * x**2 + 0 * u,
+        stage_cost=lambda x, u, w: u[0] ** 2 + 0 * x[0],
+        tau=0.25,
+        horizon=2,
+        u_lb=[0.0],
+        u_ub=[1.0],
+    )
+
+
+def test_a_plant_whose_integration_fails_ends_the_run_cleanly(tmp_path):
+    p = _exploding()
+    run = snmpc.simulate(snmpc.NominalMPC(p), snmpc.Plant(p), [1.0], n_steps=12)
+    assert run.attrs["stopped"].startswith("the plant's")
+    assert 0 < run.sizes["step"] < 12 and np.all(np.isfinite(run["x"].values))
+    box = snmpc.UniformSampler.relative(p.w_nominal, 0.1)
+    e = snmpc.Experiment(problem=p, x0=[1.0], duration=3.0, apply_steps=1, plants=box,
+                         sampler=box)  # fmt: skip
+    summary = run_campaign(e, ["nominal"], 2, tmp_path / "c", progress=False)
+    s = summary["controllers"]["nominal"]
+    assert s["failed_runs"] == 2 and "RunStopped: the plant's" in s["first_error"]
+
+
+# --------------------------------------------------------------------------- smaller ones
+
+
+def test_campaign_files_missing_a_field_name_it(finished, tmp_path):
+    out = _copy(finished, tmp_path / "c")
+    manifest = json.loads((out / "campaign.json").read_text())
+    del manifest["controllers"]
+    (out / "campaign.json").write_text(json.dumps(manifest))
+    res = CliRunner().invoke(main, ["report", str(out)])
+    assert res.exit_code == 1 and "is not a campaign file: it has no 'controllers'" in res.output
+
+
+def test_help_says_what_leaving_out_resume_does_and_names_the_environment():
+    res = CliRunner().invoke(main, ["campaign", "--help"])
+    assert "stored runs of these controllers are deleted" in " ".join(res.output.split())
+    res = CliRunner().invoke(main, ["--help"])
+    text = " ".join(res.output.split())
+    assert "SNMPC_CACHE_DIR" in text and "SNMPC_JIT=0" in text
+
+
+def test_failed_samples_and_fallbacks_are_in_the_table_and_the_summary(finished):
+    table = pd.read_csv(finished / "runs.csv")
+    summary = json.loads((finished / "summary.json").read_text())
+    for key in ("failed_samples", "fallbacks", "slack_updates"):
+        assert key in table.columns
+        for c in ("nominal", "clustered"):
+            assert summary["controllers"][c][key] == int(table[table.controller == c][key].sum())
