@@ -12,6 +12,7 @@ any number of workers.
 from __future__ import annotations
 
 import multiprocessing
+import signal
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
@@ -19,6 +20,7 @@ import numpy as np
 
 from ._buffer import Batch
 from ._deterministic import DeterministicNMPC
+from ._interrupt import watch_owner
 from ._problem import Problem
 from ._transcription import Guess
 from ._validation import check_positive_int
@@ -30,6 +32,10 @@ _WORKER: DeterministicNMPC | None = None
 
 def _init_worker(problem: Problem, options: dict[str, Any]) -> None:
     global _WORKER
+    # Ctrl-C is the owner's to handle (it stops the loop and the pool); a worker whose
+    # owner is killed exits instead of waiting for work that never comes.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    watch_owner()
     _WORKER = DeterministicNMPC(problem, **options)
 
 

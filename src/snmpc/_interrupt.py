@@ -56,10 +56,14 @@ def shielded() -> Iterator[None]:
 
     An exception raised by a signal handler can land anywhere, also between a lock's
     acquire and the ``try`` that releases it; writing a run file (xarray takes a lock)
-    then deadlocks. Inside this block a signal is recorded; it is raised when the block
-    is left.
+    then deadlocks. Inside a solve it makes the solver fail the solve. Inside this block
+    a signal is recorded; it is raised when the block is left (after the solve, after
+    the file is whole).
     """
     global _SHIELD
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signals are handled in the main thread only: nothing to shield here
+        return
     _SHIELD += 1
     try:
         yield

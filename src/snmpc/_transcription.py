@@ -34,6 +34,7 @@ import casadi as ca
 import numpy as np
 
 from . import _jit
+from ._interrupt import shielded
 from ._problem import Problem
 from ._validation import check_choice, check_nonnegative_real, check_positive_int
 
@@ -813,7 +814,8 @@ class ScenarioTranscription:
             if key in guess.extra:
                 args[key] = guess.extra[key]
         try:
-            out = self.solver(**args)
+            with shielded():  # a Ctrl-C waits for the solve instead of failing it
+                out = self.solver(**args)
             stats = self.solver.stats()
             success = bool(stats.get("success", False))
             status = str(stats.get("return_status", "unknown"))
@@ -857,7 +859,8 @@ class ScenarioTranscription:
     ) -> tuple[np.ndarray, float, str, int] | None:
         """One ``sqpmethod`` call: ``(z, f, status, iterations)``, ``None`` if not converged."""
         try:
-            z, f, g = self._sqp(zf0, par)[:3]
+            with shielded():
+                z, f, g = self._sqp(zf0, par)[:3]
             stats = self._sqp.stats()
         except RuntimeError:  # a NaN in a function evaluation; stats() without a status
             return None
