@@ -45,7 +45,7 @@ from .._controllers import (
 from .._plant import Plant
 from .._problem import Problem
 from .._sampling import Sampler, as_sampler
-from .._simulate import VIOLATION_TOL, run_summary, run_summary_keys, simulate
+from .._simulate import SUMMARY_KEYS, VIOLATION_TOL, run_summary, run_summary_keys, simulate
 from .._transcription import ScenarioTranscription
 from .._validation import (
     MAX_STEPS,
@@ -305,7 +305,6 @@ _BUILTIN_HELP = {
 
 # -- the experiment ------------------------------------------------------------------------
 
-_MODEL_FIELDS = ("problem", "x0", "duration", "apply_steps", "plants", "sampler", "u_prev")
 _CONTROLLER_FIELDS = (
     "n_clusters",
     "n_samples",
@@ -318,6 +317,22 @@ _CONTROLLER_FIELDS = (
     "slack",
     "solver",
     "solver_options",
+)
+#: The settings a parameter (``--set``) can change: the others are objects (the problem,
+#: samplers, metrics) or records, set in Python.
+SETTABLE = (
+    "x0",
+    "duration",
+    "apply_steps",
+    "horizon",
+    "u_prev",
+    *_CONTROLLER_FIELDS,
+    "violation_tol",
+    "name",
+    "description",
+    "time_unit",
+    "run_label",
+    "typical_by",
 )
 
 
@@ -897,6 +912,7 @@ class Experiment:
                 "plants": repr(self.plants),
                 "sampler": repr(self.sampler),
                 "u_prev": None if self.u_prev is None else self.u_prev.tolist(),
+                "violation_tol": self.violation_tol,
                 **{k: getattr(self, k) for k in _CONTROLLER_FIELDS},
                 "metrics": [m.name for m in self.metrics],
                 "controllers": list(self.controllers),
@@ -928,24 +944,7 @@ def _nan(run: xr.Dataset) -> float:  # placeholder fn of the built-in metrics' d
 
 
 #: Names of the built-in figures of :func:`snmpc.run_summary` that are not per constraint.
-_RESERVED = frozenset(
-    {
-        "violated",
-        "max_violation",
-        "solve_ms_mean",
-        "solve_ms_std",
-        "update_ms_mean",
-        "batch_ms_mean",
-        "clustering_ms_mean",
-        "failed_solves",
-        "n_updates",
-        "failed_samples",
-        "fallbacks",
-        "slack_updates",
-        "slack_max",
-        "closed_loop_cost",
-    }
-)
+_RESERVED = frozenset(SUMMARY_KEYS)
 
 
 def _metrics(value: Any) -> tuple[Metric, ...]:

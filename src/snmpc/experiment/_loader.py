@@ -30,7 +30,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from ._experiment import Experiment
+from ._experiment import SETTABLE, Experiment
 
 __all__ = [
     "ENTRY_POINT_GROUP",
@@ -222,34 +222,6 @@ def load_experiment(spec: str, parameters: Mapping[str, Any] | None = None) -> E
         )
     source["parameters"] = params
     return experiment.replace(source=source)
-
-
-#: Settings of an experiment that a parameter (``--set``) can change: the others are
-#: objects (the problem, samplers, metrics) or records, set in Python.
-SETTABLE = (
-    "x0",
-    "duration",
-    "apply_steps",
-    "horizon",
-    "u_prev",
-    "n_clusters",
-    "n_samples",
-    "buffer_batches",
-    "eps_j",
-    "eps_g",
-    "rho",
-    "deterministic_penalty",
-    "stochastic_penalty",
-    "slack",
-    "solver",
-    "solver_options",
-    "violation_tol",
-    "name",
-    "description",
-    "time_unit",
-    "run_label",
-    "typical_by",
-)
 
 
 def _check_names(spec: str, params: Mapping[str, Any], own: set[str]) -> None:

@@ -136,15 +136,7 @@ def _atomic_unshielded(path: str | os.PathLike[str], write: Callable[[str], None
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=suffix)
     os.close(fd)
     try:
-        # mkstemp creates the file private (0600); results are meant to be shared, so
-        # give the file the permissions a plain open() would have.
-        os.chmod(tmp, 0o666 & ~_current_umask())
-        write(tmp)
-        fd = os.open(tmp, os.O_RDWR)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        _fill(tmp, write)
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -154,6 +146,19 @@ def _atomic_unshielded(path: str | os.PathLike[str], write: Callable[[str], None
         raise
     _fsync_dir(path.parent)
     return path
+
+
+def _fill(tmp: str, write: Callable[[str], None]) -> None:
+    """Let ``write`` fill the temporary file ``tmp`` and flush it to disk."""
+    # mkstemp creates the file private (0600); results are meant to be shared, so give
+    # the file the permissions a plain open() would have.
+    os.chmod(tmp, 0o666 & ~_current_umask())
+    write(tmp)
+    fd = os.open(tmp, os.O_RDWR)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def check_writable(folder: str | os.PathLike[str]) -> Path:
@@ -194,13 +199,7 @@ def _write_set(folder: Path, writers: dict[str, Callable[[str], None]]) -> None:
             fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=_TMP_SUFFIX)
             os.close(fd)
             temporaries[name] = tmp
-            os.chmod(tmp, 0o666 & ~_current_umask())
-            write(tmp)
-            fd = os.open(tmp, os.O_RDWR)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
+            _fill(tmp, write)
         for name, tmp in temporaries.items():
             os.replace(tmp, folder / name)
     except BaseException:
