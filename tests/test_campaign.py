@@ -211,6 +211,19 @@ def test_campaign_files_and_summary(tmp_path, study):
             for t in m.thresholds:
                 assert s[f"{m.name}_frac_below_{t:g}"] == np.mean(values < t)
 
+        lo, hi = s["violation_rate_ci95"]
+        assert lo <= s["violation_rate"] <= hi and hi - lo > 0.3  # 2 runs: a wide interval
+        lo, hi = s["closed_loop_cost_median_ci95"]
+        assert lo <= s["closed_loop_cost_median"] <= hi
+    # the controllers compared on the same runs, the clustered one the reference
+    paired = summary["paired"]
+    assert paired["reference"] == "clustered" and paired["nominal"]["n"] == 2
+    vio = {c: [float(np.max(read_run(run_path(out, c, i))["c"].values) > 1e-4) for i in range(2)]
+           for c in names}  # fmt: skip
+    a_only = sum(a and not b for a, b in zip(vio["nominal"], vio["clustered"], strict=True))
+    assert paired["nominal"]["violated"]["a_only"] == a_only
+    assert "closed_loop_cost" in paired["nominal"]
+
     # summarize rebuilds the same from the stored records, without reading a run file
     # (it only looks at their sizes: zeros in their place go unnoticed by it)
     (out / "summary.json").unlink()

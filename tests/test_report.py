@@ -80,13 +80,23 @@ def test_report_files_and_tables(campaign_dir):
         cells = dict(zip(head, [x.strip() for x in row.strip("|").split("|")], strict=True))
         assert cells["Solve mean (ms)"] == f"{s['solve_ms_mean']:.1f}"
         assert cells["Update mean (ms)"] == f"{s['update_ms_mean']:.1f}"
-        assert cells["Violation rate"] == f"{100 * s['violation_rate']:.1f} %"
-        assert cells["Closed-loop cost median"] == f"{s['closed_loop_cost_median']:.4g}"
+        lo, hi = s["violation_rate_ci95"]
+        assert cells["Violation rate"] == (
+            f"{100 * s['violation_rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
+        )
+        lo, hi = s["closed_loop_cost_median_ci95"]
+        assert cells["Closed-loop cost median"] == (
+            f"{s['closed_loop_cost_median']:.4g} [{lo:.3g}, {hi:.3g}]"
+        )
         assert cells["Updates relaxed"] == str(s["slack_updates"])
         for m in study.metrics:
             label = m.label or m.name
             unit = f" ({m.unit})" if m.unit else ""
-            assert cells[f"{label} median{unit}"] == f"{s[f'{m.name}_median']:.4g}"
+            lo, hi = s[f"{m.name}_median_ci95"]
+            assert (
+                cells[f"{label} median{unit}"]
+                == f"{s[f'{m.name}_median']:.4g} [{lo:.3g}, {hi:.3g}]"
+            )
             for t in m.thresholds:
                 expected = f"{100 * s[f'{m.name}_frac_below_{t:g}']:.1f} %"
                 assert cells[f"{label} < {t:g}{unit}"] == expected

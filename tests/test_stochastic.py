@@ -130,3 +130,29 @@ def test_bad_settings_are_refused(problem):
     )
     with pytest.raises(ValueError, match="nw=3"):
         sto.solve(X0, bad)
+
+
+@pytest.mark.parametrize(
+    ("rule", "factor"),
+    [("paper", 9.0), ("cantelli", 3.0), ("gaussian", 1.2815515655446004)],
+)
+def test_margin_rules_tighten_by_their_factor_of_the_std(problem, rule, factor):
+    from snmpc.nmpc import margin_factor
+
+    assert margin_factor(rule, 0.1) == pytest.approx(factor, rel=1e-12)
+    var_g, var_cost = 0.004**2, 4.0
+    sto = StochasticNMPC(problem, n_scenarios=1, eps_g=0.1, eps_j=0.1, rho=1e5, margin=rule)
+    scen = _one(problem.w_nominal, var_cost=var_cost, var_g=var_g)
+    np.testing.assert_allclose(sto.margins(scen), factor * 0.004, rtol=1e-12)
+    sol = sto.solve(X_ACTIVE, scen)
+    assert sol.success
+    # the plan keeps its prediction that far from the bound (or the slack makes up)
+    assert sol.g[0] + factor * 0.004 <= sol.slack.max() + 1e-7
+    # the cost's variance term is the same factor of std(J*)
+    pen = 1e5 * float(np.sum(sol.slack))
+    assert sol.objective == pytest.approx(sol.cost[0] + factor * 2.0 + pen, rel=1e-9)
+
+
+def test_an_unknown_margin_rule_is_refused(problem):
+    with pytest.raises(ValueError, match="unknown margin 'chebyshev'"):
+        StochasticNMPC(problem, n_scenarios=1, margin="chebyshev")

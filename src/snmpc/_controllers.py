@@ -240,6 +240,10 @@ _SCENARIO_PARAMETERS = """\
         ``q``; the buffer holds ``n_b = q * N_n`` samples.
     eps_j, eps_g : float, default 0.1
         Confidence parameters of the cost and constraint variance terms, in (0, 1).
+    margin : {"paper", "cantelli", "gaussian"}, default "paper"
+        Margin rule of those terms: ``(1 - eps)/eps``, ``sqrt((1 - eps)/eps)`` or
+        ``Phi^-1(1 - eps)`` times the within-cluster standard deviation (see
+        :mod:`snmpc.nmpc`).
     rho : float, default 10
         Slack penalty weight, in the batch problems and in the stochastic one unless
         ``batch_rho`` is given.
@@ -279,6 +283,7 @@ _SHARED = (
     "buffer_batches",
     "eps_j",
     "eps_g",
+    "margin",
     "rho",
     "batch_rho",
     "batch_penalty",
@@ -332,6 +337,7 @@ class ScenarioMPC:
         buffer_batches: int = 4,
         eps_j: float = 0.1,
         eps_g: float = 0.1,
+        margin: str = "paper",
         rho: float = 10.0,
         batch_rho: float | None = None,
         batch_penalty: str = "quadratic",
@@ -366,6 +372,7 @@ class ScenarioMPC:
             n_scenarios=n_scenarios,
             eps_j=eps_j,
             eps_g=eps_g,
+            margin=margin,
             rho=rho,
             penalty=stochastic_penalty,
             **common,
@@ -528,6 +535,7 @@ class ClusteredMPC(ScenarioMPC):
         buffer_batches: int = 4,
         eps_j: float = 0.1,
         eps_g: float = 0.1,
+        margin: str = "paper",
         rho: float = 10.0,
         batch_rho: float | None = None,
         batch_penalty: str = "quadratic",
@@ -586,6 +594,7 @@ class RandomScenarioMPC(ScenarioMPC):
         buffer_batches: int = 4,
         eps_j: float = 0.1,
         eps_g: float = 0.1,
+        margin: str = "paper",
         rho: float = 10.0,
         batch_rho: float | None = None,
         batch_penalty: str = "quadratic",
@@ -627,6 +636,7 @@ class FullScenarioMPC(ScenarioMPC):
         buffer_batches: int = 4,
         eps_j: float = 0.1,
         eps_g: float = 0.1,
+        margin: str = "paper",
         rho: float = 10.0,
         batch_rho: float | None = None,
         batch_penalty: str = "quadratic",

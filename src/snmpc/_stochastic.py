@@ -11,6 +11,17 @@ added to the reported objective. The constraint margins do act: each cluster's
 constraint is tightened by ``(1 - eps_g)/eps_g`` times its within-cluster standard
 deviation of ``g*``, per constraint component. With a vector slack the penalty is
 ``rho * sum_j mu_j``.
+
+Margin rules. The factor ``k(eps)`` in front of ``sqrt(sigma)`` is a choice
+(:data:`MARGINS`), for the cost terms (``eps_J``) and the constraints (``eps_g``) alike:
+
+* ``"paper"``: ``k = (1 - eps)/eps``, the paper's (9 at ``eps = 0.1``);
+* ``"cantelli"``: ``k = sqrt((1 - eps)/eps)`` (3 at 0.1). Cantelli's one-sided
+  Chebyshev inequality, ``P(X - E X >= k std X) <= 1 / (1 + k^2)``, makes
+  ``P(g > g_bar + k std g) <= eps`` for *any* distribution of ``g`` with that mean and
+  standard deviation when ``1 / (1 + k^2) = eps``: the distribution-free guarantee the
+  paper invokes through Mesbah (2014), with a third of its margin;
+* ``"gaussian"``: ``k = Phi^-1(1 - eps)`` (1.28 at 0.1), exact when ``g`` is Gaussian.
 """
 
 from __future__ import annotations
@@ -23,9 +34,37 @@ import numpy as np
 from ._clustering import ScenarioSet
 from ._problem import Problem
 from ._transcription import Guess, ScenarioTranscription, SolverStats
-from ._validation import check_open_unit, check_positive_int
+from ._validation import check_choice, check_open_unit, check_positive_int
 
-__all__ = ["StochasticNMPC", "ScenarioSolution"]
+__all__ = ["StochasticNMPC", "ScenarioSolution", "MARGINS", "margin_factor"]
+
+#: The margin rules: the factor ``k(eps)`` in front of a within-cluster standard deviation.
+MARGINS = ("paper", "cantelli", "gaussian")
+
+
+def margin_factor(rule: str, eps: float) -> float:
+    """The factor ``k(eps)`` of margin rule ``rule`` (see the module docstring).
+
+    Parameters
+    ----------
+    rule : {"paper", "cantelli", "gaussian"}
+        The rule.
+    eps : float
+        The confidence parameter, in (0, 1).
+
+    Returns
+    -------
+    float
+        ``(1 - eps)/eps``, ``sqrt((1 - eps)/eps)`` or ``Phi^-1(1 - eps)``.
+    """
+    check_choice("margin", rule, MARGINS)
+    if rule == "paper":
+        return (1.0 - eps) / eps
+    if rule == "cantelli":
+        return float(np.sqrt((1.0 - eps) / eps))
+    from scipy.stats import norm
+
+    return float(norm.ppf(1.0 - eps))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -85,6 +124,9 @@ class StochasticNMPC:
         NLP of its own size, built on first use and kept.
     eps_j, eps_g : float, default 0.1
         Confidence parameters in (0, 1).
+    margin : {"paper", "cantelli", "gaussian"}, default "paper"
+        Margin rule: the factor in front of the within-cluster standard deviations of
+        ``J*`` and ``g*`` (see the module docstring).
     rho : float, default 10
         Slack penalty weight.
     penalty : {"linear", "quadratic"}, default "linear"
@@ -105,6 +147,7 @@ class StochasticNMPC:
         n_scenarios: int,
         eps_j: float = 0.1,
         eps_g: float = 0.1,
+        margin: str = "paper",
         rho: float = 10.0,
         penalty: str = "linear",
         slack: str = "vector",
@@ -115,6 +158,10 @@ class StochasticNMPC:
         self.n_scenarios = check_positive_int("n_scenarios", n_scenarios)
         self.eps_j = check_open_unit("eps_j", eps_j)
         self.eps_g = check_open_unit("eps_g", eps_g)
+        self.margin = check_choice("margin", margin, MARGINS)
+        # the paper's rule keeps its exact expression (the studies' results to the bit)
+        self._k_g = margin_factor(self.margin, self.eps_g)
+        self._k_j = margin_factor(self.margin, self.eps_j)
         self._options: dict[str, Any] = {
             "rho": rho,
             "penalty": penalty,
@@ -143,7 +190,7 @@ class StochasticNMPC:
             tr.forget()
 
     def margins(self, scenarios: ScenarioSet) -> np.ndarray:
-        """Return the constraint margins ``(1 - eps_g)/eps_g * sqrt(var_g)``.
+        """Return the constraint margins ``k(eps_g) * sqrt(var_g)`` of the margin rule.
 
         Parameters
         ----------
@@ -156,7 +203,9 @@ class StochasticNMPC:
         ndarray, shape (n, nc)
             How much each representative's constraints are tightened.
         """
-        return (1.0 - self.eps_g) / self.eps_g * np.sqrt(scenarios.var_g)
+        if self.margin == "paper":
+            return (1.0 - self.eps_g) / self.eps_g * np.sqrt(scenarios.var_g)
+        return self._k_g * np.sqrt(scenarios.var_g)
 
     def solve(
         self, x: Any, scenarios: ScenarioSet, *, guess: Guess | None = None, u_prev: Any = None
@@ -217,7 +266,10 @@ class StochasticNMPC:
         U, X, slack = r.u, r.x, r.slack
         # The first n rows of the padded W are the scenarios' own parameters.
         costs, gs = r.cost[:n].copy(), r.g[:n].copy()
-        variance_terms = (1.0 - self.eps_j) / self.eps_j * np.sqrt(scenarios.var_cost)
+        if self.margin == "paper":
+            variance_terms = (1.0 - self.eps_j) / self.eps_j * np.sqrt(scenarios.var_cost)
+        else:
+            variance_terms = self._k_j * np.sqrt(scenarios.var_cost)
         pen = tr.rho * float(np.sum(slack**2) if tr.penalty == "quadratic" else np.sum(slack))
         objective = float(np.sum(scenarios.weights * (costs + variance_terms))) + pen
         return ScenarioSolution(

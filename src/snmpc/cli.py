@@ -35,6 +35,12 @@ _SETTING_OPTIONS: list[tuple[str, Any, str]] = [
     ("--buffer-batches", int, "q: batches kept in the FIFO buffer (n_b = q * N_n)."),
     ("--eps-j", float, "epsilon_J in (0,1): weight (1-eps)/eps of the cost deviation terms."),
     ("--eps-g", float, "epsilon_g in (0,1): constraint margin (1-eps)/eps * std(g*)."),
+    (
+        "--margin",
+        click.Choice(["paper", "cantelli", "gaussian"]),
+        "Margin rule of the variance terms: (1-eps)/eps (paper), sqrt((1-eps)/eps) "
+        "(Cantelli) or Phi^-1(1-eps) (Gaussian), times the within-cluster std.",
+    ),
     ("--rho", float, "Slack penalty weight of every controller's problems."),
     (
         "--slack",

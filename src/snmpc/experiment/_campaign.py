@@ -55,6 +55,7 @@ from .._controller import Controller, close_controller
 from .._interrupt import check as check_interrupt
 from .._interrupt import interruptible, shielded, watch_owner
 from ._experiment import Experiment, experiment_json
+from ._stats import mcnemar, median_interval, rate_interval, wilcoxon
 from ._storage import (
     LOCK_FILE,
     RUNS_DIR,
@@ -996,9 +997,11 @@ class _Accumulator:
         def mean_ms(part: str) -> float | None:
             return _finite(self.timing.get(f"{part}_sum", 0.0) / n) if n else None
 
+        violated = self.column("violated")
         out: dict[str, Any] = {
             "n_runs": n_runs,
-            "violation_rate": _finite(np.mean(self.column("violated"))) if n_runs else None,
+            "violation_rate": _finite(np.mean(violated)) if n_runs else None,
+            "violation_rate_ci95": rate_interval(int(np.nansum(violated > 0)), n_runs),
             "solve_ms_mean": mean_ms("solve"),
             "solve_ms_std": None,
             "update_ms_mean": mean_ms("update"),
@@ -1018,9 +1021,16 @@ class _Accumulator:
         for c in self.constraints:
             steps = self.column(f"violation_steps_{c}")
             out[f"violation_rate_{c}"] = _finite(np.mean(steps > 0)) if n_runs else None
+            out[f"violation_rate_{c}_ci95"] = rate_interval(int(np.sum(steps > 0)), n_runs)
         for spec in self.metrics:
             values = self.column(spec["name"])
             out.update(_distribution(spec["name"], values, spec.get("thresholds", ())))
+            out[f"{spec['name']}_median_ci95"] = median_interval(values)
+            for t in spec.get("thresholds", ()):
+                v = values[np.isfinite(values)]
+                out[f"{spec['name']}_frac_below_{t:g}_ci95"] = rate_interval(
+                    int(np.sum(v < t)), int(v.size)
+                )
         return out
 
 
@@ -1248,6 +1258,33 @@ def _scan(out_dir: str | os.PathLike[str], table: Any = None) -> _Stored:
     return _Stored(campaign, accumulators, errors, damaged)
 
 
+def _paired(st: _Stored) -> dict[str, Any]:
+    """Each controller against the reference (``clustered``, else the first) on the runs
+    both finished: McNemar on ``violated``, Wilcoxon on every distribution metric."""
+    names = st.campaign.controllers
+    if len(names) < 2:
+        return {}
+    ref = "clustered" if "clustered" in names else names[0]
+    base = st.accumulators[ref]
+    out: dict[str, Any] = {"reference": ref}
+    for name in names:
+        if name == ref:
+            continue
+        acc = st.accumulators[name]
+        common, ia, ib = np.intersect1d(
+            np.frombuffer(acc.index, dtype=np.int64),
+            np.frombuffer(base.index, dtype=np.int64),
+            return_indices=True,
+        )
+        tests: dict[str, Any] = {"n": int(common.size)}
+        tests["violated"] = mcnemar(acc.column("violated")[ia] > 0, base.column("violated")[ib] > 0)
+        for spec in acc.metrics:
+            k = spec["name"]
+            tests[k] = wilcoxon(acc.column(k)[ia], base.column(k)[ib])
+        out[name] = tests
+    return out
+
+
 def _summary(st: _Stored) -> dict[str, Any]:
     c = st.campaign
     per_controller: dict[str, Any] = {}
@@ -1265,6 +1302,7 @@ def _summary(st: _Stored) -> dict[str, Any]:
         "seed": c.seed,
         "n_runs": c.n_runs,
         "controllers": per_controller,
+        "paired": _paired(st),
     }
 
 

@@ -46,6 +46,7 @@ from .._plant import Plant
 from .._problem import Problem
 from .._sampling import Sampler, as_sampler
 from .._simulate import SUMMARY_KEYS, VIOLATION_TOL, run_summary, run_summary_keys, simulate
+from .._stochastic import MARGINS
 from .._transcription import ScenarioTranscription
 from .._validation import (
     MAX_STEPS,
@@ -271,6 +272,7 @@ def _scenario_options(e: Experiment, n_jobs: int) -> dict[str, Any]:
         "buffer_batches": e.buffer_batches,
         "eps_j": e.eps_j,
         "eps_g": e.eps_g,
+        "margin": e.margin,
         "rho": e.rho,
         "batch_penalty": e.deterministic_penalty,
         "stochastic_penalty": e.stochastic_penalty,
@@ -311,6 +313,7 @@ _CONTROLLER_FIELDS = (
     "buffer_batches",
     "eps_j",
     "eps_g",
+    "margin",
     "rho",
     "deterministic_penalty",
     "stochastic_penalty",
@@ -368,6 +371,10 @@ class Experiment:
         ``q``; the buffer holds ``n_b = q * N_n`` samples (at least ``n_clusters``).
     eps_j, eps_g : float, default 0.1
         Confidence parameters of the cost and constraint variance terms, in (0, 1).
+    margin : {"paper", "cantelli", "gaussian"}, default "paper"
+        Margin rule of those terms (see :mod:`snmpc.nmpc`): the paper's ``(1 - eps)/eps``,
+        Cantelli's ``sqrt((1 - eps)/eps)`` or the Gaussian ``Phi^-1(1 - eps)`` times the
+        within-cluster standard deviation.
     rho : float, default 10
         Slack penalty weight of every controller's problems.
     deterministic_penalty : {"quadratic", "linear"}, default "quadratic"
@@ -448,6 +455,7 @@ class Experiment:
     buffer_batches: int = 4
     eps_j: float = 0.1
     eps_g: float = 0.1
+    margin: str = "paper"
     rho: float = 10.0
     deterministic_penalty: str = "quadratic"
     stochastic_penalty: str = "linear"
@@ -505,6 +513,7 @@ class Experiment:
         check_buffer_size(self.n_clusters, self.n_samples, self.buffer_batches)
         set_("eps_j", check_open_unit("eps_j", self.eps_j))
         set_("eps_g", check_open_unit("eps_g", self.eps_g))
+        check_choice("margin", self.margin, MARGINS)
         set_("rho", check_nonnegative_real("rho", self.rho))
         check_choice("deterministic_penalty", self.deterministic_penalty, ("quadratic", "linear"))
         check_choice("stochastic_penalty", self.stochastic_penalty, ("quadratic", "linear"))

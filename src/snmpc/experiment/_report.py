@@ -331,10 +331,12 @@ def _markdown(
             _fmt(r["solve_ms_mean"]),
             _fmt(r["solve_ms_std"]),
             _fmt(r["update_ms_mean"]),
-            _fmt(r["violation_rate"], ".1f", percent=True),
+            _with_interval(r["violation_rate"], r.get("violation_rate_ci95"), percent=True),
         ]
         for m in shown:
-            cells.append(_fmt(r.get(f"{m['name']}_median"), ".4g"))
+            cells.append(
+                _with_interval(r.get(f"{m['name']}_median"), r.get(f"{m['name']}_median_ci95"))
+            )
             cells += [
                 _fmt(r.get(f"{m['name']}_frac_below_{t:g}"), ".1f", percent=True)
                 for t in m.get("thresholds", [])
@@ -375,6 +377,7 @@ def _markdown(
                     )
                     + " |"
                 )
+    lines += _paired_lines(summary.get("paired", {}), shown)
     missing = {ctrl: summary["controllers"][ctrl].get("n_missing", 0) for ctrl in c.controllers}
     if any(missing.values()):
         lines += [
@@ -440,6 +443,46 @@ def _markdown(
     links = [f"[`{n}`](../{n})" for n in (SUMMARY_FILE, RUNS_CSV)]
     lines += ["## Data", "", "Per-run table and summary: " + ", ".join(links) + ".", ""]
     return "\n".join(lines).rstrip() + "\n"
+
+
+def _with_interval(value: Any, ci: Any, percent: bool = False) -> str:
+    """A figure with its 95 % interval: ``73.0 % [63.2, 81.4]`` or ``0.0127 [0.0091, 0.021]``."""
+    if percent:
+        text = _fmt(value, ".1f", percent=True)
+        return text if not ci else f"{text} [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
+    text = _fmt(value, ".4g")
+    return text if not ci else f"{text} [{ci[0]:.3g}, {ci[1]:.3g}]"
+
+
+def _paired_lines(paired: dict[str, Any], shown: list[dict[str, Any]]) -> list[str]:
+    """The paired comparisons of each controller with the reference, as a table."""
+    ref = paired.get("reference")
+    others = [k for k in paired if k != "reference"]
+    if ref is None or not others:
+        return []
+    head = ["Controller", "Paired runs", f"Violates, not {ref} / {ref} only", "McNemar p"]
+    for m in shown:
+        head += [f"{m['label']}: median difference", "Wilcoxon p"]
+    lines = [
+        "",
+        f"### Paired comparisons with {ref}",
+        "",
+        f"On the runs both finished (the same true plants): McNemar's exact test on "
+        f"whether a run violates a constraint, Wilcoxon's signed-rank test on each "
+        f"metric (difference: the controller's value minus {ref}'s).",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|---|" + "---:|" * (len(head) - 1),
+    ]
+    for name in others:
+        t = paired[name]
+        v = t["violated"]
+        cells = [name, str(t["n"]), f"{v['a_only']} / {v['b_only']}", _fmt(v["p"], ".3g")]
+        for m in shown:
+            w = t.get(m["name"], {})
+            cells += [_fmt(w.get("median_difference"), ".4g"), _fmt(w.get("p"), ".3g")]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
 
 
 def _setting(value: Any) -> str:

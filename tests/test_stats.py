@@ -1,0 +1,74 @@
+"""Intervals and paired tests of the summaries, against closed forms and simulations."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from snmpc.experiment._stats import (
+    clopper_pearson_upper,
+    mcnemar,
+    median_interval,
+    rate_interval,
+    wilcoxon,
+)
+
+
+@pytest.mark.parametrize("n", [1, 10, 29, 100])
+def test_clopper_pearson_at_the_ends_has_its_closed_form(n):
+    lo, hi = rate_interval(0, n)
+    assert lo == 0.0 and hi == pytest.approx(1 - 0.025 ** (1 / n), rel=1e-9)
+    lo, hi = rate_interval(n, n)
+    assert hi == 1.0 and lo == pytest.approx(0.025 ** (1 / n), rel=1e-9)
+    assert clopper_pearson_upper(0, n, 0.95) == pytest.approx(1 - 0.05 ** (1 / n), rel=1e-9)
+    assert rate_interval(0, 0) is None
+
+
+def test_the_sample_size_that_certifies_eps_with_no_violation():
+    # N >= ln(1/beta) / ln(1/(1 - eps)) samples, none violating, certify eps at 1 - beta
+    for eps, beta in [(0.1, 0.05), (0.05, 0.01), (0.2, 0.1)]:
+        n = math.ceil(math.log(1 / beta) / math.log(1 / (1 - eps)))
+        assert clopper_pearson_upper(0, n, 1 - beta) <= eps
+        assert clopper_pearson_upper(0, n - 1, 1 - beta) > eps
+
+
+def test_rate_intervals_cover_the_rate():
+    rng = np.random.default_rng(0)
+    p, n, hits = 0.3, 60, 0
+    for _ in range(400):
+        lo, hi = rate_interval(int(rng.binomial(n, p)), n)
+        hits += lo <= p <= hi
+    assert 0.93 <= hits / 400 <= 1.0  # exact intervals are conservative
+
+
+def test_median_intervals_are_reproducible_and_cover_the_median():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=51)
+    a, b = median_interval(x), median_interval(x)
+    assert a == b and a[0] <= np.median(x) <= a[1]
+    hits = sum((ci := median_interval(rng.normal(size=50)))[0] <= 0.0 <= ci[1] for _ in range(200))
+    assert 0.88 <= hits / 200 <= 1.0
+    assert median_interval(np.array([np.nan, 1.0])) is None
+
+
+def test_mcnemar_counts_the_disagreements():
+    a = np.array([1, 1, 1, 1, 1, 0, 0, 1, 0, 0], dtype=bool)
+    b = np.array([0, 0, 0, 0, 0, 0, 0, 1, 1, 0], dtype=bool)
+    out = mcnemar(a, b)
+    assert (out["a_only"], out["b_only"]) == (5, 1)
+    assert out["p"] == pytest.approx(2 * (1 + 6) / 2**6, rel=1e-12)  # two-sided, 1 of 6
+    assert mcnemar(a, a) == {"a_only": 0, "b_only": 0, "p": 1.0}
+
+
+def test_wilcoxon_sees_a_shift_and_not_noise():
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=80)
+    assert wilcoxon(x + 0.5, x)["p"] < 1e-6 and wilcoxon(x + 0.5, x)["median_difference"] == (
+        pytest.approx(0.5)
+    )
+    assert wilcoxon(x, x)["p"] == 1.0
+    y = x + rng.normal(scale=1.0, size=80)
+    assert wilcoxon(y, x)["p"] > 0.001
+    assert wilcoxon(np.array([np.nan]), np.array([1.0]))["n"] == 0
