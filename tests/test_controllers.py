@@ -13,6 +13,7 @@ from snmpc import (
     ClusteredMPC,
     FullScenarioMPC,
     GaussianSampler,
+    NominalMPC,
     Plant,
     RandomScenarioMPC,
     ScenarioMPC,
@@ -272,3 +273,45 @@ def test_a_selector_of_ones_own_runs_in_the_scenario_controller(model, problem, 
     other = simulate(clustered, Plant(p, p.w_nominal * 1.1), x0, n_steps=n_steps, apply_steps=m,
                      seed=3)  # fmt: skip
     assert other["info_n_scenarios"].values.max() == 2.0
+
+
+# --------------------------------------------------------------------------- back-off
+
+
+def test_the_backoff_calibration_is_the_quantile_of_the_excess(problem, gauss):
+    from snmpc import BackoffMPC
+    from snmpc.nmpc import DeterministicNMPC
+
+    delta = BackoffMPC.calibrate(problem, X0, gauss, eps_g=0.2, n_samples=50, seed=4, rho=1e7)
+    nmpc = DeterministicNMPC(problem, rho=1e7)
+    plan = nmpc.solve(X0)
+    W = gauss.sample(np.random.default_rng(4), 50)
+    g0 = nmpc.transcription.evaluate(X0, plan.u, problem.w_nominal)[1]
+    excess = [nmpc.transcription.evaluate(X0, plan.u, w)[1] - g0 for w in W]
+    np.testing.assert_allclose(delta, np.maximum(0, np.quantile(excess, 0.8, axis=0)))
+    assert delta[0] > 0  # on the cancer example the lymphocytes vary across patients
+    with pytest.raises(ValueError, match="tightening must be >= 0"):
+        BackoffMPC(problem, delta=[-0.1])
+
+
+@pytest.mark.parametrize("model", ["cancer", "bioreactor"])
+def test_a_backoff_keeps_the_nominal_prediction_that_far_from_the_bound(model, problem, gauss):
+    from pathlib import Path
+
+    from snmpc import BackoffMPC
+    from snmpc.experiment import load_experiment
+
+    if model == "cancer":  # a state where the lymphocyte bound limits the chemotherapy
+        p, x0, rho = problem, np.array([0.8, 0.09, 0.3, 0.8]), 1e7
+    else:
+        root = Path(__file__).resolve().parent
+        e = load_experiment(f"{root / 'studies' / 'bioreactor.py'}:experiment")
+        p, x0, rho = e.problem, e.initial_state(0), 1e4
+    delta = np.full(p.nc, 0.02)
+    plain = NominalMPC(p, rho=rho).plan(x0, 0.0)
+    backed = BackoffMPC(p, delta=delta, rho=rho).plan(x0, 0.0)
+    tr = BackoffMPC(p, delta=delta, rho=rho).nmpc.transcription
+    g_plain = tr.evaluate(x0, plain.u, p.w_nominal)[1]
+    g_backed = tr.evaluate(x0, backed.u, p.w_nominal)[1]
+    assert np.all(g_backed + delta <= backed.slack.max() + 1e-6)
+    assert np.all(g_backed <= g_plain + 1e-9) and np.any(g_backed < g_plain - 1e-3)

@@ -6,7 +6,8 @@ The names a user meets, from a model to a study:
 * samplers -- :class:`GaussianSampler`, :class:`UniformSampler`, :class:`DataSampler`
   (or any :class:`Sampler`, or a function ``fn(rng, n)``);
 * controllers -- :class:`ClusteredMPC` (the paper's), the baselines :class:`NominalMPC`,
-  :class:`FullScenarioMPC`, :class:`RandomScenarioMPC`, :class:`UnsupervisedMPC`, and
+  :class:`BackoffMPC`, :class:`FullScenarioMPC`, :class:`RandomScenarioMPC`,
+  :class:`UnsupervisedMPC`, and
   :class:`ScenarioMPC` for a selection rule of your own; the :class:`Controller`
   protocol and its :class:`Plan`;
 * the closed loop -- :class:`Plant`, :func:`simulate`, :func:`run_summary`,
@@ -22,6 +23,7 @@ in :mod:`snmpc.examples` (not imported by ``import snmpc``).
 
 from ._controller import Controller as Controller
 from ._controller import Plan as Plan
+from ._controllers import BackoffMPC as BackoffMPC
 from ._controllers import ClusteredMPC as ClusteredMPC
 from ._controllers import FullScenarioMPC as FullScenarioMPC
 from ._controllers import NominalMPC as NominalMPC
@@ -45,6 +47,7 @@ from .experiment import write_report as write_report
 __version__ = "0.2.0"
 
 __all__ = [
+    "BackoffMPC",
     "ClusteredMPC",
     "Controller",
     "DataSampler",

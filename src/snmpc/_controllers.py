@@ -36,10 +36,11 @@ from ._selection import (
 )
 from ._stochastic import StochasticNMPC
 from ._transcription import Guess
-from ._validation import check_buffer_size, check_positive_int
+from ._validation import check_buffer_size, check_open_unit, check_positive_int
 
 __all__ = [
     "NominalMPC",
+    "BackoffMPC",
     "ScenarioMPC",
     "ClusteredMPC",
     "FullScenarioMPC",
@@ -128,6 +129,10 @@ class NominalMPC:
         Its options, passed to :class:`~snmpc.nmpc.DeterministicNMPC`.
     w : array_like, optional
         The parameter vector the controller believes in; nominal when omitted.
+    tightening : array_like, shape (nc,), optional
+        A constant back-off of the constraints (see :class:`BackoffMPC`).
+    name : str, optional
+        The controller's label in runs and reports; ``"nominal"`` by default.
 
     Raises
     ------
@@ -150,6 +155,8 @@ class NominalMPC:
         solver: str = "ipopt",
         solver_options: dict[str, Any] | None = None,
         w: Any = None,
+        tightening: Any = None,
+        name: str | None = None,
     ) -> None:
         self.problem = _check_problem(problem)
         self.w = problem.w_nominal.copy() if w is None else problem.check_parameters(w)
@@ -160,7 +167,12 @@ class NominalMPC:
             slack=slack,  # type: ignore[arg-type]
             solver=solver,
             solver_options=solver_options,
+            tightening=tightening,
         )
+        if name is not None:
+            if not isinstance(name, str) or not name:
+                raise TypeError(f"name must be a non-empty string, got {name!r}")
+            self.name = name
         self.solver = solver
         self._memory = _Fallback(problem)
 
@@ -225,6 +237,118 @@ class NominalMPC:
             },
             info=info,
         )
+
+
+class BackoffMPC(NominalMPC):
+    """Baseline: the nominal MPC with its constraints tightened by a constant back-off.
+
+    What a control engineer tries first: ``c(x, u, w_bar) + delta <= mu`` in every
+    prediction, ``delta`` fixed before the run. :meth:`calibrate` chooses it from samples.
+
+    Parameters
+    ----------
+    problem : Problem
+        The optimal control problem.
+    delta : array_like, shape (nc,)
+        The back-off of each constraint component, >= 0.
+    rho : float, default 10
+        Slack penalty weight.
+    penalty : {"quadratic", "linear"}, default "quadratic"
+        Slack penalty form.
+    slack : {"vector", "scalar"}, default "vector"
+        One slack per constraint component or one shared slack.
+    solver : str, default "ipopt"
+        CasADi ``nlpsol`` plugin, or ``"fast"``.
+    solver_options : dict, optional
+        Its options.
+
+    Raises
+    ------
+    ValueError
+        If ``delta`` does not have ``nc`` finite entries >= 0, or a setting is refused.
+    """
+
+    name = "backoff"
+
+    def __init__(
+        self,
+        problem: Problem,
+        *,
+        delta: Any,
+        rho: float = 10.0,
+        penalty: str = "quadratic",
+        slack: str = "vector",
+        solver: str = "ipopt",
+        solver_options: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__(
+            problem,
+            rho=rho,
+            penalty=penalty,
+            slack=slack,
+            solver=solver,
+            solver_options=solver_options,
+            tightening=delta,
+        )
+        self.delta = self.nmpc._margins[0].copy()
+
+    @staticmethod
+    def calibrate(
+        problem: Problem,
+        x0: Any,
+        sampler: Any,
+        *,
+        eps_g: float = 0.1,
+        n_samples: int = 200,
+        seed: int | np.random.SeedSequence = 0,
+        **nominal: Any,
+    ) -> np.ndarray:
+        """A back-off under which the nominal plan at ``x0`` holds with probability 1 - eps_g.
+
+        The nominal MPC's plan ``U*`` at ``x0`` is rolled out with ``n_samples`` draws of
+        ``sampler``; ``delta_j`` is the ``1 - eps_g`` quantile, over the draws, of how
+        much each constraint component's largest value along the horizon exceeds the
+        nominal prediction's, ``g_j(U*, w) - g_j(U*, w_bar)`` (at least zero). With that
+        back-off the nominal prediction keeps, at ``x0``, the margin that ``1 - eps_g`` of
+        the sampled plants need: an offline, one-state calibration, not a guarantee along
+        the run.
+
+        Parameters
+        ----------
+        problem : Problem
+            The optimal control problem.
+        x0 : array_like, shape (nx,)
+            The state to calibrate at (the study's initial state).
+        sampler : Sampler
+            What the controller believes about ``w``.
+        eps_g : float, default 0.1
+            Probability of violation the back-off is calibrated for.
+        n_samples : int, default 200
+            Draws of ``sampler``.
+        seed : int or SeedSequence, default 0
+            Seed of the draws.
+        **nominal : Any
+            Settings of the nominal MPC whose plan is calibrated (``rho``, ``penalty``,
+            ``slack``, ``solver``, ``solver_options``).
+
+        Returns
+        -------
+        ndarray, shape (nc,)
+            ``delta``.
+        """
+        eps_g = check_open_unit("eps_g", eps_g)
+        n_samples = check_positive_int("n_samples", n_samples)
+        x0 = problem.check_state(x0, "x0")
+        sampler = as_sampler(sampler, problem.nw, "sampler")
+        nmpc = DeterministicNMPC(problem, **nominal)
+        plan = nmpc.solve(x0)
+        W = sampler.sample(np.random.default_rng(seed), n_samples)
+        tr = nmpc.transcription
+        g0 = tr.evaluate(x0, plan.u, problem.w_nominal)[1]
+        excess = np.array([tr.evaluate(x0, plan.u, w)[1] - g0 for w in W])
+        if excess.size == 0:
+            return np.zeros(problem.nc)
+        return np.maximum(0.0, np.quantile(excess, 1.0 - eps_g, axis=0))
 
 
 _SCENARIO_PARAMETERS = """\

@@ -9,6 +9,7 @@ import numpy as np
 
 from ._problem import Problem
 from ._transcription import Guess, PenaltyForm, ScenarioTranscription, SlackMode, SolverStats
+from ._validation import as_finite_vector
 
 __all__ = ["DeterministicNMPC", "Solution"]
 
@@ -75,6 +76,9 @@ class DeterministicNMPC:
     solver_options : dict, optional
         Options for ``nlpsol`` (merged over quiet IPOPT defaults); with ``"fast"``,
         for the IPOPT fallback, and an ``"sqp"`` entry for the ``sqpmethod``.
+    tightening : array_like, shape (nc,), optional
+        A constant back-off ``delta``: the constraints become ``c + delta <= mu``
+        (``g*`` is still reported untightened). Zero when omitted.
     """
 
     def __init__(
@@ -86,6 +90,7 @@ class DeterministicNMPC:
         slack: SlackMode = "vector",
         solver: str = "ipopt",
         solver_options: dict[str, Any] | None = None,
+        tightening: Any = None,
     ) -> None:
         self.problem = problem
         self.transcription = ScenarioTranscription(
@@ -98,7 +103,13 @@ class DeterministicNMPC:
             solver_options=solver_options,
         )
         self._weights = np.ones(1)
-        self._margins = np.zeros((1, problem.nc))
+        if tightening is None:
+            self._margins = np.zeros((1, problem.nc))
+        else:
+            delta = as_finite_vector("tightening", tightening, problem.nc)
+            if np.any(delta < 0):
+                raise ValueError(f"tightening must be >= 0, got {delta.tolist()}")
+            self._margins = delta[None, :]
 
     def forget(self) -> None:
         """Make the next solve independent of the solves before it.

@@ -315,10 +315,12 @@ def replay(
     "--controller",
     default="nominal",
     show_default=True,
-    help="nominal: MPC with nominal parameters; clustered: the paper's supervised-"
-    "clustering SNMPC; full: every buffer sample as a scenario; random: n_cl random "
-    "buffer samples; unsupervised: KMeans on w instead of on (u*, J*, g*); or a "
-    "controller of the experiment's own.",
+    help="nominal: MPC with nominal parameters; nominal_linear: the same with the "
+    "stochastic problem's linear slack penalty; backoff: the nominal MPC with a constant "
+    "back-off calibrated for eps_g; clustered: the paper's supervised-clustering SNMPC; "
+    "full: every buffer sample as a scenario; random: n_cl random buffer samples; "
+    "unsupervised: KMeans on w instead of on (u*, J*, g*); or a controller of the "
+    "experiment's own.",
 )
 @click.option(
     "--run",
@@ -502,8 +504,9 @@ def echo_summary(summary: dict[str, Any], out: Path) -> None:
     "--controllers",
     default="nominal,clustered",
     show_default=True,
-    help="Comma-separated controllers, run on the same (paired) runs: nominal, clustered, "
-    "full, random, unsupervised, or the experiment's own.",
+    help="Comma-separated controllers, run on the same (paired) runs: nominal, "
+    "nominal_linear, backoff, clustered, full, random, unsupervised, or the experiment's "
+    "own.",
 )
 @click.option(
     "--runs",

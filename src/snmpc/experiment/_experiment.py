@@ -36,6 +36,7 @@ import xarray as xr
 
 from .._controller import Controller, close_controller
 from .._controllers import (
+    BackoffMPC,
     ClusteredMPC,
     FullScenarioMPC,
     NominalMPC,
@@ -73,6 +74,9 @@ __all__ = [
 PLANT_STREAM = 0
 CONTROLLER_STREAM = 1
 INITIAL_STATE_STREAM = 2
+CALIBRATION_STREAM = 3  # the back-off's offline samples: one draw for the whole study
+#: Samples the back-off is calibrated on (see :meth:`snmpc.BackoffMPC.calibrate`).
+BACKOFF_SAMPLES = 200
 
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*$")
 
@@ -254,15 +258,38 @@ class Metric:
 ControllerFactory = Callable[["Experiment", int], Controller]
 
 
+def _nominal_options(e: Experiment) -> dict[str, Any]:
+    return {
+        "rho": e.rho,
+        "penalty": e.deterministic_penalty,
+        "slack": e.slack,
+        "solver": e.solver,
+        "solver_options": e.solver_options,
+    }
+
+
 def _nominal(e: Experiment, n_jobs: int) -> Controller:
-    return NominalMPC(
+    return NominalMPC(e.problem, **_nominal_options(e))
+
+
+def _nominal_linear(e: Experiment, n_jobs: int) -> Controller:
+    """The nominal MPC with the stochastic problem's exact (linear) slack penalty."""
+    options = {**_nominal_options(e), "penalty": e.stochastic_penalty}
+    return NominalMPC(e.problem, name="nominal_linear", **options)
+
+
+def _backoff(e: Experiment, n_jobs: int) -> Controller:
+    """The nominal MPC with a back-off calibrated offline for ``eps_g`` at the initial state."""
+    delta = BackoffMPC.calibrate(
         e.problem,
-        rho=e.rho,
-        penalty=e.deterministic_penalty,
-        slack=e.slack,
-        solver=e.solver,
-        solver_options=e.solver_options,
+        e.initial_state(None),
+        e.sampler,
+        eps_g=e.eps_g,
+        n_samples=BACKOFF_SAMPLES,
+        seed=np.random.SeedSequence(0, spawn_key=(CALIBRATION_STREAM,)),
+        **_nominal_options(e),
     )
+    return BackoffMPC(e.problem, delta=delta, **_nominal_options(e))
 
 
 def _scenario_options(e: Experiment, n_jobs: int) -> dict[str, Any]:
@@ -285,6 +312,8 @@ def _scenario_options(e: Experiment, n_jobs: int) -> dict[str, Any]:
 
 BUILTIN_CONTROLLERS: dict[str, ControllerFactory] = {
     "nominal": _nominal,
+    "nominal_linear": _nominal_linear,
+    "backoff": _backoff,
     "clustered": lambda e, n: ClusteredMPC(
         e.problem, n_clusters=e.n_clusters, **_scenario_options(e, n)
     ),
@@ -298,6 +327,8 @@ BUILTIN_CONTROLLERS: dict[str, ControllerFactory] = {
 }
 _BUILTIN_HELP = {
     "nominal": "MPC with the nominal parameters",
+    "nominal_linear": "the nominal MPC with the stochastic problem's linear slack penalty",
+    "backoff": "the nominal MPC with a constant back-off calibrated for eps_g",
     "clustered": "the paper's SNMPC: supervised clustering on (u*, J*, g*)",
     "full": "every buffer sample as a scenario",
     "random": "n_cl random buffer samples",
@@ -607,8 +638,8 @@ class Experiment:
         Returns
         -------
         tuple of str
-            ``nominal``, ``clustered``, ``full``, ``random``, ``unsupervised``, then the
-            keys of ``controllers``.
+            ``nominal``, ``nominal_linear``, ``backoff``, ``clustered``, ``full``,
+            ``random``, ``unsupervised``, then the keys of ``controllers``.
         """
         return (*BUILTIN_CONTROLLERS, *self.controllers)
 

@@ -38,6 +38,8 @@ _ZOOM_SHARE = 0.1  # the zoom of a margin histogram spans this share of the full
 
 _COLORS = {
     "nominal": "tab:red",
+    "nominal_linear": "tab:orange",
+    "backoff": "tab:brown",
     "clustered": "black",
     "full": "tab:blue",
     "random": "tab:green",
@@ -45,6 +47,8 @@ _COLORS = {
 }
 _LABELS = {
     "nominal": "Nominal MPC",
+    "nominal_linear": "Nominal MPC (linear slack penalty)",
+    "backoff": "Nominal MPC with back-off",
     "clustered": "Stochastic MPC (clustered)",
     "full": "Stochastic MPC (all samples)",
     "random": "Stochastic MPC (random subset)",
