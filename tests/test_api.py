@@ -33,6 +33,7 @@ LAYERS = {
     "core": {
         "_validation", "_interrupt", "_problem", "_sampling", "_buffer", "_clustering",
         "_selection", "_plant", "_controller", "_simulate", "_schedule", "_plotting",
+        "_certificate",
     },
     "nlp": {"_transcription", "_jit"},
     "solvers": {"_deterministic", "_stochastic", "_batch"},

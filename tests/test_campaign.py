@@ -31,6 +31,7 @@ from snmpc.experiment import (
     summarize,
     summarize_records,
 )
+from snmpc.experiment._stats import rate_interval
 from snmpc.experiment._storage import (
     atomic_write,
     error_path,
@@ -213,6 +214,17 @@ def test_campaign_files_and_summary(tmp_path, study):
 
         lo, hi = s["violation_rate_ci95"]
         assert lo <= s["violation_rate"] <= hi and hi - lo > 0.3  # 2 runs: a wide interval
+        # the per-step violation frequency over the plants, from the run files
+        bad = np.array([np.any(r["c"].values > VIOLATION_TOL, axis=1) for r in runs])
+        assert s["step_violation_rate"] == pytest.approx(bad.mean(), rel=1e-12)
+        per_step = bad.mean(axis=0)
+        assert s["step_violation_rate_max"] == pytest.approx(per_step.max(), rel=1e-12)
+        assert s["step_violation_rate_max_step"] == int(np.argmax(per_step)) + 1
+        assert s["step_violation_rate_max_ci95"] == rate_interval(int(bad.sum(0).max()), 2)
+        # every plan certified, and the share from the runs' own bounds
+        upper = np.concatenate([r["cert_eps_upper"].values for r in runs])
+        assert s["certificate_checks"] == upper.size == s["n_updates"]
+        assert s["certified_share"] == pytest.approx(np.mean(upper <= study.eps_g), rel=1e-12)
         lo, hi = s["closed_loop_cost_median_ci95"]
         assert lo <= s["closed_loop_cost_median"] <= hi
     # the controllers compared on the same runs, the clustered one the reference

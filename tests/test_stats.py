@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
 from snmpc.experiment._stats import (
-    clopper_pearson_upper,
     mcnemar,
     median_interval,
     rate_interval,
@@ -22,16 +19,7 @@ def test_clopper_pearson_at_the_ends_has_its_closed_form(n):
     assert lo == 0.0 and hi == pytest.approx(1 - 0.025 ** (1 / n), rel=1e-9)
     lo, hi = rate_interval(n, n)
     assert hi == 1.0 and lo == pytest.approx(0.025 ** (1 / n), rel=1e-9)
-    assert clopper_pearson_upper(0, n, 0.95) == pytest.approx(1 - 0.05 ** (1 / n), rel=1e-9)
     assert rate_interval(0, 0) is None
-
-
-def test_the_sample_size_that_certifies_eps_with_no_violation():
-    # N >= ln(1/beta) / ln(1/(1 - eps)) samples, none violating, certify eps at 1 - beta
-    for eps, beta in [(0.1, 0.05), (0.05, 0.01), (0.2, 0.1)]:
-        n = math.ceil(math.log(1 / beta) / math.log(1 / (1 - eps)))
-        assert clopper_pearson_upper(0, n, 1 - beta) <= eps
-        assert clopper_pearson_upper(0, n - 1, 1 - beta) > eps
 
 
 def test_rate_intervals_cover_the_rate():

@@ -11,7 +11,7 @@ The names a user meets, from a model to a study:
   :class:`ScenarioMPC` for a selection rule of your own; the :class:`Controller`
   protocol and its :class:`Plan`;
 * the closed loop -- :class:`Plant`, :func:`simulate`, :func:`run_summary`,
-  :func:`plot_run`;
+  :func:`plot_run`, and the :class:`Certificate` of every plan's chance constraint;
 * studies -- :class:`Experiment`, :class:`Metric`, :func:`run_campaign`,
   :func:`write_report`.
 
@@ -21,6 +21,7 @@ study layer in :mod:`snmpc.experiment`; the paper's cancer study and a two-tank 
 in :mod:`snmpc.examples` (not imported by ``import snmpc``).
 """
 
+from ._certificate import Certificate as Certificate
 from ._controller import Controller as Controller
 from ._controller import Plan as Plan
 from ._controllers import BackoffMPC as BackoffMPC
@@ -48,6 +49,7 @@ __version__ = "0.2.0"
 
 __all__ = [
     "BackoffMPC",
+    "Certificate",
     "ClusteredMPC",
     "Controller",
     "DataSampler",

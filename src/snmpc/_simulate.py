@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
+from ._certificate import Certificate, certificate_rng
 from ._controller import TIMING_PARTS, Controller, Plan
 from ._interrupt import check, interruptible
 from ._plant import Plant
@@ -32,6 +33,7 @@ def simulate(
     seed: int | np.random.SeedSequence | None = None,
     u_prev: Any = None,
     violation_tol: float = VIOLATION_TOL,
+    certificate: Certificate | None = None,
 ) -> xr.Dataset:
     """Run one closed loop.
 
@@ -63,6 +65,10 @@ def simulate(
     violation_tol : float, default 1e-4
         A plant constraint value above it counts as a violation (recorded as the attr
         ``violation_tol``, which :func:`run_summary` uses).
+    certificate : Certificate, optional
+        Certifies every plan on fresh samples of the model (see :class:`Certificate`),
+        drawn from a generator of its own, a child of ``seed``: the controller's draws
+        and the run's inputs are the same with or without it.
 
     Returns
     -------
@@ -75,7 +81,10 @@ def simulate(
         each timing part, in seconds, and ``info_<key>`` for each scalar entry of the
         plans' ``info``. The attr ``stopped`` is empty for a complete run; when the
         plant's integration fails (or gives a state that is not finite), the run ends
-        there, with what was computed, and ``stopped`` says why.
+        there, with what was computed, and ``stopped`` says why. With a
+        ``certificate``: per update ``cert_eps_hat``, ``cert_eps_upper`` and
+        ``cert_time`` (not part of ``update_time``), and the attrs ``cert_samples``,
+        ``cert_beta`` and ``cert_eps``.
 
     Warns
     -----
@@ -124,6 +133,8 @@ def simulate(
     tol = check_positive_real("violation_tol", violation_tol)
     if m > problem.horizon:
         raise ValueError(f"apply_steps={m} exceeds the prediction horizon N={problem.horizon}")
+    if certificate is not None:
+        _check_certificate(certificate, problem)
 
     u_init = problem.check_inputs(problem.check_previous_input(u_prev)[None, :], "u_prev")[0]
 
@@ -131,15 +142,20 @@ def simulate(
     U = np.empty((n_steps, problem.nu))
     X[0] = x
     plans: list[tuple[float, Plan]] = []
+    certified: list[tuple[float, float, float]] = []
     k = 0
     stopped = ""
     with interruptible():
         controller.reset(seed)
+        cert_rng = None if certificate is None else certificate_rng(seed)
         while k < n_steps and not stopped:
             t = k * problem.tau
             plan = controller.plan(X[k], t, u_prev=U[k - 1] if k else u_init)
             check()  # a Ctrl-C that a solve swallowed stops the run here
             plans.append((t, plan))
+            if certificate is not None:
+                verdict = certificate.check(X[k], plan.u, cert_rng)
+                certified.append((verdict["eps_hat"], verdict["eps_upper"], verdict["time"]))
             for j in range(min(m, n_steps - k)):
                 U[k] = np.clip(plan.u[j], problem.u_lb, problem.u_ub)
                 stopped = _plant_step(plant, X, U, k)
@@ -154,7 +170,33 @@ def simulate(
     run = _to_dataset(controller, plant, X, U, C, (stage, terminal, u_init), plans, m)
     run.attrs["stopped"] = stopped
     run.attrs["violation_tol"] = tol
+    if certificate is not None:
+        cert = np.array(certified, dtype=float).reshape(-1, 3)
+        for j, key in enumerate(("cert_eps_hat", "cert_eps_upper", "cert_time")):
+            run[key] = (("update",), cert[:, j])
+        run.attrs["cert_samples"] = certificate.n_samples
+        run.attrs["cert_beta"] = certificate.beta
+        run.attrs["cert_eps"] = certificate.eps
     return run
+
+
+def _check_certificate(certificate: Any, problem: Any) -> None:
+    if not isinstance(certificate, Certificate):
+        raise TypeError(
+            f"certificate must be a snmpc.Certificate, got {type(certificate).__name__}"
+        )
+    c = certificate.problem
+    if (c.nx, c.nu, c.nw, c.nc, c.horizon) != (
+        problem.nx,
+        problem.nu,
+        problem.nw,
+        problem.nc,
+        problem.horizon,
+    ):
+        raise ValueError(
+            f"certificate is built on problem {c.name!r} of another size than the "
+            f"controller's {problem.name!r} (states, inputs, parameters, constraints, horizon)"
+        )
 
 
 def _plant_step(plant: Plant, X: np.ndarray, U: np.ndarray, k: int) -> str:
@@ -255,7 +297,12 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         ``slack_updates`` (updates whose plan relaxed a constraint, i.e. used a slack
         above ``violation_tol``) and ``slack_max`` (the largest slack of the run);
         ``closed_loop_cost``, the stage costs along the plant's trajectory plus the
-        terminal cost of its final state (NaN for a run stored without them); and per
+        terminal cost of its final state (NaN for a run stored without them);
+        ``n_steps`` (sampling periods) and ``violation_steps`` (those that end with
+        some constraint violated); ``certificate_checks`` (updates certified, 0 for a
+        run without a certificate), ``certified_updates`` (those whose bound met the
+        certificate's ``eps``), ``cert_eps_hat_mean`` and ``cert_eps_upper_mean``
+        (NaN without a certificate); and per
         constraint ``<name>``: ``violation_steps_<name>`` (sampling periods that end
         in a violation), ``violation_time_<name>`` (their duration, in the time unit
         of the problem), ``violation_max_<name>`` (largest value above zero, 0 if
@@ -281,6 +328,9 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         "slack_updates": int(np.sum(run["slack_max"].values > tol)),
         "slack_max": float(np.max(run["slack_max"].values)) if run.sizes["update"] else 0.0,
         "closed_loop_cost": closed_loop_cost(run),
+        "n_steps": int(c.shape[0]),
+        "violation_steps": int(np.sum(np.any(c > tol, axis=1))) if c.size else 0,
+        **_certificate_figures(run),
     }
     tau = float(run.attrs.get("tau", np.nan))
     for j, name in enumerate(str(v) for v in run["constraint"].values):
@@ -309,6 +359,12 @@ SUMMARY_KEYS = (
     "slack_updates",
     "slack_max",
     "closed_loop_cost",
+    "n_steps",
+    "violation_steps",
+    "certificate_checks",
+    "certified_updates",
+    "cert_eps_hat_mean",
+    "cert_eps_upper_mean",
 )
 CONSTRAINT_KEYS = ("violation_steps", "violation_time", "violation_max", "min_margin")
 
@@ -316,6 +372,24 @@ CONSTRAINT_KEYS = ("violation_steps", "violation_time", "violation_max", "min_ma
 def run_summary_keys(constraints: tuple[str, ...] | list[str]) -> list[str]:
     """The keys of :func:`run_summary` for a problem with these constraints, in order."""
     return [*SUMMARY_KEYS, *(f"{k}_{c}" for c in constraints for k in CONSTRAINT_KEYS)]
+
+
+def _certificate_figures(run: xr.Dataset) -> dict[str, float]:
+    if "cert_eps_upper" not in run:
+        return {
+            "certificate_checks": 0,
+            "certified_updates": 0,
+            "cert_eps_hat_mean": math.nan,
+            "cert_eps_upper_mean": math.nan,
+        }
+    upper = np.asarray(run["cert_eps_upper"].values, dtype=float)
+    eps = float(run.attrs["cert_eps"])
+    return {
+        "certificate_checks": int(upper.size),
+        "certified_updates": int(np.sum(upper <= eps)),
+        "cert_eps_hat_mean": float(np.mean(run["cert_eps_hat"].values)) if upper.size else math.nan,
+        "cert_eps_upper_mean": float(np.mean(upper)) if upper.size else math.nan,
+    }
 
 
 def _info_sum(run: xr.Dataset, var: str) -> int:

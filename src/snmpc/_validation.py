@@ -19,6 +19,15 @@ def check_positive_int(name: str, value: Any) -> int:
     return int(value)
 
 
+def check_nonnegative_int(name: str, value: Any) -> int:
+    """Return ``value`` as an int >= 0 or raise."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an integer, got {value!r}")
+    if value < 0:
+        raise ValueError(f"{name} must be >= 0, got {value}")
+    return int(value)
+
+
 def check_positive_real(name: str, value: Any) -> float:
     """Return ``value`` as a finite float > 0 or raise."""
     val = check_real(name, value)
@@ -150,6 +159,8 @@ def _try_solver(name: str) -> str:
             return "is not a plugin of this CasADi"
     except Exception:  # an unknown name can raise instead of returning False
         return "is not a plugin of this CasADi"
+    if name in _WRITES_FILES:
+        return _try_solver_elsewhere(name)
     x = ca.SX.sym("x")
     try:
         with _quiet():
@@ -157,6 +168,38 @@ def _try_solver(name: str) -> str:
             solver(x0=0.0)
     except Exception as exc:
         text = " ".join(str(exc).split())
+        return f"does not solve here ({text[-120:]})"
+    return ""
+
+
+#: Plugins that write their files into the current folder: tried in a process of their
+#: own, in a temporary folder, so that checking a setting leaves nothing behind.
+_WRITES_FILES = ("ampl",)
+
+
+def _try_solver_elsewhere(name: str) -> str:
+    import subprocess
+    import sys
+    import tempfile
+
+    code = (
+        "import casadi as ca; x = ca.SX.sym('x'); "
+        f"s = ca.nlpsol('probe', {name!r}, {{'x': x, 'f': (x - 1) ** 2}}); s(x0=0.0)"
+    )
+    with tempfile.TemporaryDirectory(prefix="snmpc-probe-") as folder:
+        try:
+            done = subprocess.run(
+                [sys.executable, "-c", code],
+                cwd=folder,
+                capture_output=True,
+                text=True,
+                timeout=60,
+                check=False,
+            )
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            return f"could not be tried ({exc})"
+    if done.returncode:
+        text = " ".join(done.stderr.split())
         return f"does not solve here ({text[-120:]})"
     return ""
 

@@ -54,6 +54,7 @@ import xarray as xr
 from .._controller import Controller, close_controller
 from .._interrupt import check as check_interrupt
 from .._interrupt import interruptible, shielded, watch_owner
+from .._simulate import VIOLATION_TOL
 from ._experiment import Experiment, experiment_json
 from ._stats import mcnemar, median_interval, rate_interval, wilcoxon
 from ._storage import (
@@ -242,6 +243,7 @@ def store_run(
             "sha256": file_sha256(path),
             "metrics": {k: _finite_or_none(v) for k, v in metrics.items()},
             "timing_sums": _timing_sums(run),
+            "violating_steps": _violating_steps(run),
         }
     )
     atomic_write(record_path(out_dir, controller, index), json.dumps(record, indent=1))
@@ -261,6 +263,17 @@ def _timing_sums(run: xr.Dataset) -> dict[str, float]:
         out[f"{part}_sum"] = float(np.sum(ms))
         out[f"{part}_sumsq"] = float(np.sum(ms * ms))
     return out
+
+
+def _violating_steps(run: xr.Dataset) -> list[int]:
+    """The sampling periods of a run that end with some constraint violated.
+
+    The per-step violation frequency over the plants (the chance constraint's own
+    measure) needs them; a run violates on few steps, so the list stays short.
+    """
+    c = np.asarray(run["c"].values, dtype=float)
+    tol = float(run.attrs.get("violation_tol", VIOLATION_TOL))
+    return np.flatnonzero(np.any(c > tol, axis=1)).tolist() if c.size else []
 
 
 class RunStopped(RuntimeError):
@@ -954,7 +967,17 @@ def _distribution(name: str, values: np.ndarray, thresholds: Iterable[float]) ->
     return out
 
 
-_TOTALS = ("failed_solves", "n_updates", "failed_samples", "fallbacks", "slack_updates")
+_TOTALS = (
+    "failed_solves",
+    "n_updates",
+    "failed_samples",
+    "fallbacks",
+    "slack_updates",
+    "n_steps",
+    "violation_steps",
+    "certificate_checks",
+    "certified_updates",
+)
 _TIMING = ("solve", "update", "batch", "clustering")
 
 
@@ -975,6 +998,9 @@ class _Accumulator:
         self.index = array("q")
         self.totals = dict.fromkeys(_TOTALS, 0.0)
         self.timing: dict[str, float] = {"n": 0.0}
+        # the runs by length, and per sampling period those violating at its end
+        self.lengths: dict[int, int] = {}
+        self.violating: array = array("q")
 
     def add(self, index: int, record: dict[str, Any]) -> None:
         figures = record["metrics"]
@@ -987,6 +1013,14 @@ class _Accumulator:
             self.totals[k] += 0.0 if v is None or not math.isfinite(float(v)) else float(v)
         for k, v in record["timing_sums"].items():
             self.timing[k] = self.timing.get(k, 0.0) + float(v)
+        n_steps, steps = figures.get("n_steps"), record.get("violating_steps")
+        if n_steps is not None and steps is not None:
+            n_steps = int(n_steps)
+            self.lengths[n_steps] = self.lengths.get(n_steps, 0) + 1
+            if len(self.violating) < n_steps:
+                self.violating.extend([0] * (n_steps - len(self.violating)))
+            for i in steps:
+                self.violating[int(i)] += 1
 
     def column(self, key: str) -> np.ndarray:
         return np.frombuffer(self.values[key], dtype=float) if key in self.values else np.empty(0)
@@ -1018,6 +1052,12 @@ class _Accumulator:
             m = self.timing["solve_sum"] / n
             var = max(0.0, self.timing["solve_sumsq"] / n - m * m)
             out["solve_ms_std"] = _finite(math.sqrt(var))
+        out.update(self._step_rates())
+        checks = int(self.totals["certificate_checks"])
+        passed = int(self.totals["certified_updates"])
+        out["certificate_checks"] = checks
+        out["certified_share"] = passed / checks if checks else None
+        out["certified_share_ci95"] = rate_interval(passed, checks)
         for c in self.constraints:
             steps = self.column(f"violation_steps_{c}")
             out[f"violation_rate_{c}"] = _finite(np.mean(steps > 0)) if n_runs else None
@@ -1031,6 +1071,36 @@ class _Accumulator:
                 out[f"{spec['name']}_frac_below_{t:g}_ci95"] = rate_interval(
                     int(np.sum(v < t)), int(v.size)
                 )
+        return out
+
+    def _step_rates(self) -> dict[str, Any]:
+        """The violation frequency per sampling period over the plants, pooled and worst.
+
+        The chance constraint bounds the probability of a violation at each step; its
+        estimate at step ``i`` is the share of the plants violating there, from
+        independent runs. The worst step's interval is that step's own: taking the
+        largest of many estimates biases it upwards, which makes the comparison with
+        ``eps_g`` conservative.
+        """
+        steps, bad = int(self.totals["n_steps"]), int(self.totals["violation_steps"])
+        out: dict[str, Any] = {
+            "step_violation_rate": bad / steps if steps else None,
+            "step_violation_rate_ci95": rate_interval(bad, steps),
+            "step_violation_rate_max": None,
+            "step_violation_rate_max_ci95": None,
+            "step_violation_rate_max_step": None,
+        }
+        if self.lengths:
+            ended = np.zeros(max(self.lengths) + 1, dtype=np.int64)
+            for n_steps, count in self.lengths.items():
+                ended[n_steps] += count
+            reached = np.cumsum(ended[::-1])[::-1][1:]  # runs lasting at least i + 1 steps
+            violating = np.frombuffer(self.violating, dtype=np.int64)[: reached.size]
+            rates = violating / np.maximum(reached, 1)
+            i = int(np.argmax(rates))
+            out["step_violation_rate_max"] = float(rates[i])
+            out["step_violation_rate_max_ci95"] = rate_interval(int(violating[i]), int(reached[i]))
+            out["step_violation_rate_max_step"] = i + 1
         return out
 
 
@@ -1132,6 +1202,7 @@ def _record_of_file(path: Path, experiment: Experiment | None) -> dict[str, Any]
     return {
         "metrics": {k: _finite_or_none(v) for k, v in metrics.items()},
         "timing_sums": _timing_sums(run),
+        "violating_steps": _violating_steps(run),
     }
 
 

@@ -26,6 +26,7 @@ import dataclasses
 import json
 import math
 import re
+import threading
 import uuid
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -34,6 +35,7 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
+from .._certificate import Certificate
 from .._controller import Controller, close_controller
 from .._controllers import (
     BackoffMPC,
@@ -50,10 +52,13 @@ from .._simulate import SUMMARY_KEYS, VIOLATION_TOL, run_summary, run_summary_ke
 from .._stochastic import MARGINS
 from .._transcription import ScenarioTranscription
 from .._validation import (
+    MAX_SAMPLES,
     MAX_STEPS,
     as_finite_vector,
     check_buffer_size,
     check_choice,
+    check_limit,
+    check_nonnegative_int,
     check_nonnegative_real,
     check_open_unit,
     check_positive_int,
@@ -336,6 +341,9 @@ _BUILTIN_HELP = {
 }
 
 
+#: Per thread, the certificates built (a few: one per experiment in use).
+_CERTIFICATES = threading.local()
+
 # -- the experiment ------------------------------------------------------------------------
 
 _CONTROLLER_FIELDS = (
@@ -362,6 +370,8 @@ SETTABLE = (
     "u_prev",
     *_CONTROLLER_FIELDS,
     "violation_tol",
+    "certify_samples",
+    "certify_beta",
     "name",
     "description",
     "time_unit",
@@ -425,6 +435,12 @@ class Experiment:
         move; zero clipped to the input bounds when omitted.
     violation_tol : float, default 1e-4
         A plant constraint value above it counts as a violation (same units as ``c``).
+    certify_samples : int, default 100
+        ``N_v``: every plan of every controller is certified on that many fresh samples
+        of ``sampler`` (:class:`~snmpc.Certificate`, at the level ``eps_g``); 0 turns the
+        certificate off. 29 samples certify ``eps_g = 0.1`` when none violates.
+    certify_beta : float, default 0.05
+        One minus the confidence of the certificate's bound.
     metrics : sequence of Metric or callable, or mapping of str to callable, default ()
         Figures of a run added to the built-in ones (closed-loop cost, violations per
         constraint, times, counts; see :func:`snmpc.run_summary`). A callable's name
@@ -495,6 +511,8 @@ class Experiment:
     solver_options: Mapping[str, Any] | None = None
     u_prev: Any = None
     violation_tol: float = VIOLATION_TOL
+    certify_samples: int = 100
+    certify_beta: float = 0.05
     metrics: Any = ()
     controllers: Mapping[str, ControllerFactory] = field(default_factory=dict)
     name: str | None = None
@@ -539,6 +557,9 @@ class Experiment:
             for k in ("plants", "sampler"):
                 _check_positive(p, getattr(self, k).sample(np.random.default_rng(1), 64), k)
         set_("violation_tol", check_positive_real("violation_tol", self.violation_tol))
+        set_("certify_samples", check_nonnegative_int("certify_samples", self.certify_samples))
+        check_limit("certify_samples", self.certify_samples, MAX_SAMPLES, "certificate samples")
+        set_("certify_beta", check_open_unit("certify_beta", self.certify_beta))
         for k in ("n_clusters", "n_samples", "buffer_batches"):
             set_(k, check_positive_int(k, getattr(self, k)))
         check_buffer_size(self.n_clusters, self.n_samples, self.buffer_batches)
@@ -836,6 +857,7 @@ class Experiment:
                 seed=controller_seed(seed, idx or 0),
                 u_prev=self.u_prev,
                 violation_tol=self.violation_tol,
+                certificate=self.certificate(),
             )
         finally:
             if isinstance(controller, str):  # built here: stopped here
@@ -844,6 +866,35 @@ class Experiment:
         run.attrs["study_seed"] = seed
         run.attrs["experiment"] = self.name
         return run
+
+    def certificate(self) -> Certificate | None:
+        """The certificate of every plan of this experiment's runs (``None`` when off).
+
+        One per thread, built on first use (its rollouts are one compiled CasADi map).
+
+        Returns
+        -------
+        Certificate or None
+            On ``certify_samples`` samples of ``sampler``, at the level ``eps_g``, with
+            the confidence ``1 - certify_beta`` and the tolerance ``violation_tol``.
+        """
+        if not self.certify_samples or not self.problem.nc:
+            return None
+        cache = _CERTIFICATES.__dict__.setdefault("built", {})
+        cert = cache.get(self._token)  # type: ignore[attr-defined]
+        if cert is None:
+            cert = Certificate(
+                self.problem,
+                self.sampler,
+                n_samples=self.certify_samples,
+                beta=self.certify_beta,
+                tol=self.violation_tol,
+                eps=self.eps_g,
+            )
+            if len(cache) >= 8:
+                cache.pop(next(iter(cache)))
+            cache[self._token] = cert  # type: ignore[attr-defined]
+        return cert
 
     def metrics_of(self, run: xr.Dataset) -> dict[str, float]:
         """Return every figure of one run: :func:`snmpc.run_summary`, then the experiment's.
@@ -953,6 +1004,8 @@ class Experiment:
                 "sampler": repr(self.sampler),
                 "u_prev": None if self.u_prev is None else self.u_prev.tolist(),
                 "violation_tol": self.violation_tol,
+                "certify_samples": self.certify_samples,
+                "certify_beta": self.certify_beta,
                 **{k: getattr(self, k) for k in _CONTROLLER_FIELDS},
                 "metrics": [m.name for m in self.metrics],
                 "controllers": list(self.controllers),

@@ -37,19 +37,6 @@ def rate_interval(k: int, n: int, level: float = LEVEL) -> list[float] | None:
     return [float(ci.low), float(ci.high)]
 
 
-def clopper_pearson_upper(k: int, n: int, confidence: float) -> float:
-    """The one-sided upper bound of a probability from ``k`` events in ``n`` trials.
-
-    ``P(p <= bound) >= confidence`` whatever ``p``: the ``confidence`` quantile of
-    ``Beta(k + 1, n - k)`` (1 when ``k = n``).
-    """
-    if k >= n:
-        return 1.0
-    from scipy.stats import beta
-
-    return float(beta.ppf(confidence, k + 1, n - k))
-
-
 def median_interval(values: np.ndarray, level: float = LEVEL) -> list[float] | None:
     """A bootstrap percentile interval of the median of ``values`` (finite ones only)."""
     v = np.asarray(values, dtype=float)

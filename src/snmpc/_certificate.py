@@ -1,0 +1,197 @@
+"""A chance-constraint certificate of a plan, at every update, for any model.
+
+After a controller has chosen its input sequence ``U``, :class:`Certificate` draws
+``N_v`` fresh parameter vectors from the controller's sampler (a generator of its own:
+the controller's samples do not change) and rolls ``U`` out from the measured state for
+each of them (rollouts, no solves; one vectorized CasADi call). The plan violates the
+constraints in a sample when some component exceeds the tolerance somewhere on the
+horizon. With ``k`` violating samples of ``N_v``:
+
+* ``eps_hat = k / N_v``, the empirical probability that the plan violates;
+* ``eps_upper``, the exact one-sided Clopper-Pearson bound: with probability at least
+  ``1 - beta`` over the draw, the true probability is below it. It is the ``1 - beta``
+  quantile of ``Beta(k + 1, N_v - k)``.
+
+How many samples. With no violating sample the bound is ``1 - beta^(1/N_v)``, so
+certifying a level ``eps`` with zero violations needs
+``N_v >= ln(1/beta) / ln(1/(1 - eps))``: 29 samples for ``eps = 0.1`` and
+``beta = 0.05``, 59 for ``eps = 0.05``, 459 for ``eps = 0.01`` (``beta = 0.01``).
+A few violations need more: the bound is then
+the ``1 - beta`` quantile above.
+
+The certificate is of the *prediction*: it says how the plan fares on the model with the
+controller's uncertainty, not on the true plant (which a campaign measures).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ._problem import Problem
+from ._sampling import as_sampler
+from ._validation import check_open_unit, check_positive_int, check_positive_real
+
+__all__ = ["Certificate", "certificate_rng", "clopper_pearson_upper", "samples_to_certify"]
+
+
+def clopper_pearson_upper(k: int, n: int, confidence: float) -> float:
+    """The one-sided upper bound of a probability from ``k`` events in ``n`` trials.
+
+    Parameters
+    ----------
+    k : int
+        Events.
+    n : int
+        Trials, >= 1.
+    confidence : float
+        ``1 - beta``: ``P(p <= bound) >= confidence`` whatever ``p``.
+
+    Returns
+    -------
+    float
+        The ``confidence`` quantile of ``Beta(k + 1, n - k)``; 1 when ``k = n``.
+    """
+    if k >= n:
+        return 1.0
+    from scipy.stats import beta
+
+    return float(beta.ppf(confidence, k + 1, n - k))
+
+
+def samples_to_certify(eps: float, beta: float) -> int:
+    """The fewest samples that certify ``eps`` at confidence ``1 - beta`` with none violating.
+
+    Parameters
+    ----------
+    eps : float
+        The probability level to certify, in (0, 1).
+    beta : float
+        One minus the confidence, in (0, 1).
+
+    Returns
+    -------
+    int
+        ``ceil(ln(1/beta) / ln(1/(1 - eps)))``.
+    """
+    eps, beta = check_open_unit("eps", eps), check_open_unit("beta", beta)
+    return int(np.ceil(np.log(1.0 / beta) / np.log(1.0 / (1.0 - eps))))
+
+
+class Certificate:
+    """The certificate of a plan: its violation probability on sampled models, with a bound.
+
+    Parameters
+    ----------
+    problem : Problem
+        The controller's problem (its predictor and constraints).
+    sampler : Sampler or callable
+        What the controller believes about ``w``; drawn from a generator of its own.
+    n_samples : int, default 100
+        ``N_v``, the fresh samples of each update (see the module docstring for how many
+        a level needs).
+    beta : float, default 0.05
+        One minus the confidence of the bound.
+    tol : float, default 1e-4
+        A constraint value above it counts as a violation.
+    eps : float, default 0.1
+        The level a plan is *certified* at when ``eps_upper <= eps`` (``eps_g``).
+
+    Raises
+    ------
+    TypeError, ValueError
+        If a setting is refused (the message names it).
+    """
+
+    def __init__(
+        self,
+        problem: Problem,
+        sampler: Any,
+        *,
+        n_samples: int = 100,
+        beta: float = 0.05,
+        tol: float = 1e-4,
+        eps: float = 0.1,
+    ) -> None:
+        self.problem = problem
+        self.sampler = as_sampler(sampler, problem.nw, "sampler")
+        self.n_samples = check_positive_int("n_samples", n_samples)
+        self.beta = check_open_unit("beta", beta)
+        self.tol = check_positive_real("tol", tol)
+        self.eps = check_open_unit("eps", eps)
+        p = problem
+        x0 = ca.SX.sym("x0", p.nx)
+        U = ca.SX.sym("U", p.nu, p.horizon)
+        w = ca.SX.sym("w", p.nw)
+        x, worst = x0, -ca.inf * ca.DM.ones(p.nc)
+        for k in range(p.horizon):
+            x = p.step(x, U[:, k], w)
+            if p.nc:
+                worst = ca.fmax(worst, p.constraints(x, U[:, k], w))
+        one = ca.Function("g_max", [x0, U, w], [worst if p.nc else ca.SX(0, 1)])
+        self._all = one.map(self.n_samples, [True, True, False], [False])
+
+    def check(self, x: np.ndarray, u: np.ndarray, rng: np.random.Generator) -> dict[str, float]:
+        """Certify the plan ``u`` at state ``x`` on fresh samples drawn from ``rng``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            The measured state.
+        u : ndarray, shape (N, nu)
+            The plan.
+        rng : numpy.random.Generator
+            The certificate's own generator.
+
+        Returns
+        -------
+        dict of str to float
+            ``eps_hat`` (the share of samples on which the plan violates), ``eps_upper``
+            (its Clopper-Pearson bound), ``certified`` (1.0 when ``eps_upper <= eps``)
+            and ``time`` (seconds).
+
+        Raises
+        ------
+        ValueError
+            If ``x`` or ``u`` does not have the problem's shape or is not finite.
+        """
+        t0 = time.perf_counter()
+        p = self.problem
+        x = p.check_state(x, "x")
+        u = np.asarray(u, dtype=float)
+        if u.shape != (p.horizon, p.nu) or not np.all(np.isfinite(u)):
+            raise ValueError(
+                f"the plan to certify must be a finite array of shape {(p.horizon, p.nu)}, "
+                f"got shape {u.shape}"
+            )
+        W = self.sampler.sample(rng, self.n_samples)
+        k = 0
+        if p.nc:
+            G = np.asarray(self._all(x, u.T, W.T)).reshape(p.nc, -1)
+            # a NaN rollout (the model blew up on a sample) counts against the plan
+            k = int(np.sum(~np.all(G <= self.tol, axis=0)))
+        upper = clopper_pearson_upper(k, self.n_samples, 1.0 - self.beta)
+        return {
+            "eps_hat": k / self.n_samples,
+            "eps_upper": upper,
+            "certified": float(upper <= self.eps),
+            "time": time.perf_counter() - t0,
+        }
+
+    def __repr__(self) -> str:
+        return f"Certificate(n_samples={self.n_samples}, beta={self.beta}, eps={self.eps})"
+
+
+def certificate_rng(seed: int | np.random.SeedSequence | None) -> np.random.Generator:
+    """The certificate's generator for a run whose controller is seeded with ``seed``.
+
+    A child of the controller's seed on a key of its own, so that certifying changes
+    none of the controller's draws.
+    """
+    if seed is None:
+        return np.random.default_rng()
+    seq = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+    return np.random.default_rng(np.random.SeedSequence(seq.entropy, spawn_key=(*seq.spawn_key, 7)))
