@@ -20,6 +20,7 @@ import pandas as pd
 import pytest
 import xarray as xr
 
+import snmpc
 import snmpc.experiment._campaign as campaign
 from snmpc import Experiment, run_summary
 from snmpc._simulate import VIOLATION_TOL
@@ -31,8 +32,11 @@ from snmpc.experiment import (
     summarize,
     summarize_records,
 )
+from snmpc.experiment._campaign import RUNS_CSV
 from snmpc.experiment._stats import rate_interval
 from snmpc.experiment._storage import (
+    LOCK_FILE,
+    RUNS_DIR,
     atomic_write,
     error_path,
     read_run,
@@ -500,3 +504,136 @@ def test_atomic_files_get_the_permissions_of_a_plain_open(tmp_path):
     finally:
         os.umask(mask)
     assert stat.S_IMODE(path.stat().st_mode) == stat.S_IMODE(plain.stat().st_mode) == 0o644
+
+
+# --------------------------------------------------------------------------- worker deaths
+
+_DYING_STUDY = """
+import json, os, time
+from snmpc import Metric
+from snmpc.examples import tanks
+
+LOG, MARK, KILLER, ONCE = {log!r}, {mark!r}, {killer}, {once}
+
+
+def dies(run):
+    i = int(run.attrs["run"])
+    start = time.time()
+    if i == KILLER and not (ONCE and os.path.exists(MARK)):
+        open(MARK, "w").close()
+        os._exit(9)  # as a crash in native code, or the kernel killing it for memory
+    time.sleep(0.3)
+    with open(LOG, "a") as fh:
+        fh.write(json.dumps([i, start, time.time()]) + "\\n")
+    return 0.0
+
+
+experiment = tanks.experiment(duration=4.0).replace(
+    metrics=[Metric("dies", dies)], certify_samples=0
+)
+"""
+
+
+def _dying_study(tmp_path, killer: int, once: bool) -> tuple[Experiment, Path]:
+    log = tmp_path / "calls.log"
+    path = tmp_path / "dying.py"
+    text = _DYING_STUDY.format(log=str(log), mark=str(tmp_path / "mark"), killer=killer, once=once)
+    path.write_text(text)
+    return load_experiment(f"{path}:experiment"), log
+
+
+def test_a_run_that_kills_its_worker_is_failed_and_the_others_finish(tmp_path):
+    e, log = _dying_study(tmp_path, killer=3, once=False)
+    summary = run_campaign(e, ["nominal"], 8, tmp_path / "c", jobs=2, progress=False)
+    s = summary["controllers"]["nominal"]
+    assert s["failed_runs"] == 1 and s["n_runs"] == 7
+    table = pd.read_csv(tmp_path / "c" / RUNS_CSV, keep_default_na=False)
+    failed = table[table.error != ""]
+    assert failed.run.tolist() == [3] and failed.error.iloc[0].startswith("worker lost")
+    assert sorted({json.loads(line)[0] for line in log.read_text().splitlines()}) == [
+        0, 1, 2, 4, 5, 6, 7,
+    ]  # fmt: skip
+
+
+def test_a_worker_killed_once_does_not_make_the_rest_run_one_at_a_time(tmp_path):
+    e, log = _dying_study(tmp_path, killer=0, once=True)
+    summary = run_campaign(e, ["nominal"], 10, tmp_path / "c", jobs=2, progress=False)
+    assert summary["controllers"]["nominal"]["failed_runs"] == 0
+    calls = sorted(json.loads(line) for line in log.read_text().splitlines())
+    assert [c[0] for c in calls] == list(range(10))
+    # after the crash the runs go on two at a time: some of their calls overlap
+    spans = sorted((start, end) for _, start, end in calls)
+    overlaps = sum(b[0] < a[1] for a, b in zip(spans, spans[1:], strict=False))
+    assert overlaps >= 3, spans
+
+
+def test_a_task_of_a_campaign_that_is_gone_writes_nothing(tmp_path, study):
+    run = study.replace(certify_samples=0).run("nominal", 0)
+    out = tmp_path / "c"
+    (out / RUNS_DIR / "nominal").mkdir(parents=True)
+    (out / LOCK_FILE).write_text('{"pid": 1, "since": 2}')
+    with pytest.raises(campaign.CampaignGone, match="no longer held"):
+        campaign.store_run(out, study, "nominal", 0, run, lease='{"pid": 1, "since": 1}')
+    assert list((out / RUNS_DIR / "nominal").iterdir()) == []
+    campaign.store_run(out, study, "nominal", 0, run, lease='{"pid": 1, "since": 2}')
+    assert record_path(out, "nominal", 0).is_file()
+
+
+class _Box:
+    """A sampler of one's own, as the Sampler protocol allows: no ``__repr__``."""
+
+    def __init__(self, lower, upper) -> None:
+        self.lower, self.upper, self.nw = np.asarray(lower), np.asarray(upper), len(lower)
+
+    def sample(self, rng, n):
+        return rng.uniform(self.lower, self.upper, size=(n, self.nw))
+
+
+def _resume(first: Experiment, second: Experiment, out: Path) -> str:
+    run_campaign(first, ["nominal"], 1, out, progress=False)
+    try:
+        run_campaign(second, ["nominal"], 2, out, resume=True, progress=False)
+    except ValueError as exc:
+        return str(exc)
+    return ""
+
+
+def test_a_resume_tells_studies_apart_by_what_they_draw_and_compute(tmp_path, study):
+    w = study.problem.w_nominal
+    study = study.replace(certify_samples=0)
+    box = lambda: _Box(0.9 * w, 1.1 * w)  # noqa: E731
+    same = study.replace(plants=box(), sampler=box())
+    assert _resume(same, study.replace(plants=box(), sampler=box()), tmp_path / "a") == ""
+    data = snmpc.DataSampler(np.tile(w, (5, 1)) * 0.9)
+    other = snmpc.DataSampler(np.tile(w, (5, 1)) * 1.1)
+    refused = _resume(study.replace(plants=data), study.replace(plants=other), tmp_path / "b")
+    assert refused.endswith("differs from the given one in plants_draws"), refused
+    metric = snmpc.Metric("answer", lambda run: 42.0)
+    changed = snmpc.Metric("answer", lambda run: 43.0)
+    plain = study.replace(typical_by="closed_loop_cost")
+    refused = _resume(
+        plain.replace(metrics=[metric]), plain.replace(metrics=[changed]), tmp_path / "c"
+    )
+    assert refused.endswith("in metrics_code"), refused
+
+
+def test_a_folder_of_an_older_version_resumes_when_its_new_settings_are_defaults(tmp_path, study):
+    out = tmp_path / "old"
+    run_campaign(study, ["nominal"], 1, out, progress=False)
+    manifest = json.loads((out / "campaign.json").read_text())
+    for key in ("margin", "certify_samples", "sampler_draws", "metrics_code"):
+        manifest["experiment"].pop(key)  # written before these existed
+    (out / "campaign.json").write_text(json.dumps(manifest))
+    run_campaign(study, ["nominal"], 2, out, resume=True, progress=False)
+    assert _finished(out) == {("nominal", 0), ("nominal", 1)}
+    with pytest.raises(ValueError, match="differs from the given one in margin"):
+        run_campaign(study.replace(margin="cantelli"), ["nominal"], 3, out, resume=True)
+
+
+def test_a_folder_of_a_newer_version_says_so(tmp_path, study):
+    run_campaign(study, ["nominal"], 1, tmp_path, progress=False)
+    manifest = json.loads((tmp_path / "campaign.json").read_text())
+    manifest["format"] = 99
+    (tmp_path / "campaign.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="newer snmpc .format 99"):
+        summarize(tmp_path)

@@ -277,6 +277,72 @@ class _Result:
     g: np.ndarray  # (n_s, nc): maximum over the horizon
 
 
+def _solver_settings(
+    solver: str, solver_options: dict[str, Any] | None, penalty: str
+) -> tuple[str, dict[str, Any], dict[str, Any] | None]:
+    """The NLP plugin, its options and (``solver="fast"``) the SQP's options."""
+    fast = solver == FAST
+    user = dict(solver_options or {})
+    sqp_user = user.pop("sqp", None) if fast else None
+    if sqp_user is not None and not isinstance(sqp_user, dict):
+        raise TypeError(f"solver_options['sqp'] must be a dict, got {type(sqp_user).__name__}")
+    plugin = "ipopt" if fast else solver
+    opts: dict[str, Any] = {"expand": True}
+    if plugin == "ipopt":
+        opts.update(_IPOPT_DEFAULTS)
+    opts.update(user)
+    if not fast:
+        return plugin, opts, None
+    qpsol, qpsol_options = _FAST_QPSOL[penalty]
+    sqp = {
+        "expand": True,
+        **_FAST_SQP_OPTIONS,
+        "qpsol": qpsol,
+        "qpsol_options": qpsol_options,
+        **(sqp_user or {}),
+    }
+    return plugin, opts, sqp
+
+
+def check_solver_options(
+    solver: str, solver_options: dict[str, Any] | None, penalty: str = "quadratic"
+) -> None:
+    """Raise, naming the option, if the solver refuses ``solver_options``.
+
+    Tried on a one-variable problem (no model, nothing compiled): CasADi checks the
+    options' names and types when a solver is made, whatever its problem.
+
+    Raises
+    ------
+    TypeError
+        If ``solver_options`` (or its ``"sqp"`` entry) is not a dict.
+    ValueError
+        If the solver refuses an option.
+    """
+    if solver_options is not None and not isinstance(solver_options, dict):
+        raise TypeError(f"solver_options must be a dict, got {type(solver_options).__name__}")
+    plugin, opts, sqp = _solver_settings(solver, solver_options, penalty)
+    x = ca.SX.sym("x")
+    nlp = {"x": x, "f": (x - 1) ** 2, "g": x}
+    try:
+        ca.nlpsol("snmpc_probe", plugin, nlp, opts)
+    except RuntimeError as exc:
+        given = {k: v for k, v in (solver_options or {}).items() if k != "sqp"}
+        raise ValueError(
+            f"solver {plugin!r} refused its options {given}: {_last_line(exc)}"
+        ) from None
+    if sqp is not None:
+        sqp = {k: v for k, v in sqp.items() if k not in ("jit", "jit_options", "compiler")}
+        with _silenced_stdout():
+            try:
+                ca.nlpsol("snmpc_probe", "sqpmethod", nlp, sqp)
+            except RuntimeError as exc:
+                raise ValueError(
+                    f"the fast solver refused its options (solver_options['sqp']): "
+                    f"{_last_line(exc)}"
+                ) from None
+
+
 class ScenarioTranscription:
     """Multiple-shooting NLP over ``n_scenarios`` predictions sharing one input sequence.
 
@@ -328,35 +394,18 @@ class ScenarioTranscription:
             raise TypeError(f"solver_options must be a dict, got {type(solver_options).__name__}")
         self.solver_name = solver
         self.fast = solver == FAST
-        user = dict(solver_options or {})
-        sqp_user = user.pop("sqp", None) if self.fast else None
-        if sqp_user is not None and not isinstance(sqp_user, dict):
-            raise TypeError(f"solver_options['sqp'] must be a dict, got {type(sqp_user).__name__}")
-        self._nlp_plugin = "ipopt" if self.fast else solver
-        opts: dict[str, Any] = {"expand": True}
-        if self._nlp_plugin == "ipopt":
-            opts.update(_IPOPT_DEFAULTS)
-        opts.update(user)
-        self.solver_options = opts
-        self.sqp_options: dict[str, Any] | None = None
+        self._nlp_plugin, self.solver_options, self.sqp_options = _solver_settings(
+            solver, solver_options, self.penalty
+        )
         # Compiled (from the cache of snmpc._jit) where it pays and is safe: the
         # deterministic problems, solved 25 times per update, with DAQP (a deserialized
         # qpOASES loses its print level); never when the caller set "jit" itself.
-        self._compile = False
-        if self.fast:
-            qpsol, qpsol_options = _FAST_QPSOL[self.penalty]
-            self.sqp_options = {
-                "expand": True,
-                **_FAST_SQP_OPTIONS,
-                "qpsol": qpsol,
-                "qpsol_options": qpsol_options,
-                **(sqp_user or {}),
-            }
-            self._compile = (
-                self.n_scenarios == 1
-                and self.sqp_options["qpsol"] == "daqp"
-                and "jit" not in (sqp_user or {})
-            )
+        self._compile = (
+            self.sqp_options is not None
+            and self.n_scenarios == 1
+            and self.sqp_options["qpsol"] == "daqp"
+            and "jit" not in (solver_options or {}).get("sqp", {})
+        )
         self._build()
 
     # -- construction ------------------------------------------------------------------

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import json
 import logging
 import math
@@ -113,6 +114,7 @@ class _Task:
     seed: int
     out_dir: str
     owner: int | None = None  # the campaign's process, when the workers are on this host
+    lease: str = ""  # the campaign's lock on the folder, as written there
 
     @property
     def key(self) -> tuple[str, int]:
@@ -123,7 +125,7 @@ class _Task:
         # first), the experiment goes with cloudpickle: the functions of a study file,
         # which worker processes cannot import, then travel by value.
         return (_task, (_pickled(self.experiment), self.controller, self.index, self.seed,
-                        self.out_dir, self.owner))  # fmt: skip
+                        self.out_dir, self.owner, self.lease))  # fmt: skip
 
 
 _PICKLED: dict[str, bytes] = {}
@@ -144,7 +146,13 @@ _UNPICKLED: dict[bytes, Experiment] = {}
 
 
 def _task(
-    blob: bytes, controller: str, index: int, seed: int, out_dir: str, owner: int | None
+    blob: bytes,
+    controller: str,
+    index: int,
+    seed: int,
+    out_dir: str,
+    owner: int | None,
+    lease: str = "",
 ) -> _Task:
     """Rebuild a task; a worker unpickles each experiment once, so its controllers stay
     cached across the tasks it runs."""
@@ -154,7 +162,19 @@ def _task(
     if experiment is None:
         _UNPICKLED.clear()
         experiment = _UNPICKLED[blob] = pickle.loads(blob)
-    return _Task(experiment, controller, index, seed, out_dir, owner)
+    return _Task(experiment, controller, index, seed, out_dir, owner, lease)
+
+
+def _lease(out_dir: str | os.PathLike[str]) -> str:
+    """The folder's lock as it reads now ('' when there is none, or it cannot be read)."""
+    try:
+        return (Path(out_dir) / LOCK_FILE).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError):
+        return ""
+
+
+class CampaignGone(RuntimeError):
+    """The campaign that handed out a task no longer holds its folder."""
 
 
 def _error_text(exc: BaseException) -> str:
@@ -163,11 +183,18 @@ def _error_text(exc: BaseException) -> str:
 
 
 def _record_failure(out_dir: str, controller: str, index: int, error: str, tb: str) -> None:
-    """Store the error record of a run and drop any stale run file of it."""
+    """Store the error record of a run and drop any stale run file of it.
+
+    When the folder refuses the record too (a full disk), the run is left without one:
+    it counts as failed in the campaign's tally and runs again on ``--resume``.
+    """
     record = {"controller": controller, "run": index, "error": error, "traceback": tb}
-    atomic_write(error_path(out_dir, controller, index), json.dumps(record, indent=2))
-    record_path(out_dir, controller, index).unlink(missing_ok=True)
-    run_path(out_dir, controller, index).unlink(missing_ok=True)
+    try:
+        record_path(out_dir, controller, index).unlink(missing_ok=True)
+        run_path(out_dir, controller, index).unlink(missing_ok=True)
+        atomic_write(error_path(out_dir, controller, index), json.dumps(record, indent=2))
+    except OSError as exc:
+        _log.warning("cannot store the failure of %s run %d: %s", controller, index, exc)
 
 
 def _result(task: _Task, error: str | None, failed_solves: int = 0) -> dict[str, Any]:
@@ -226,9 +253,19 @@ def store_run(
     controller: str,
     index: int,
     run: xr.Dataset,
+    *,
+    lease: str = "",
 ) -> dict[str, Any]:
-    """Write a run's file, then its record (figures and checksum); return the figures."""
+    """Write a run's file, then its record (figures and checksum); return the figures.
+
+    With a ``lease`` (the campaign's lock, as it read when the campaign took the
+    folder), nothing is written unless the folder's lock still reads so: a task that was
+    running when its campaign stopped (Dask cannot cancel a running task) must not
+    write into a folder that may be another campaign's by now.
+    """
     metrics = experiment.metrics_of(run)
+    if lease and _lease(out_dir) != lease:
+        raise CampaignGone(f"{out_dir} is no longer held by the campaign that ran this")
     run.attrs["controller"] = controller
     run.attrs["experiment_json"] = experiment_json(experiment)
     run.attrs["snmpc_version"] = snmpc_version()
@@ -294,15 +331,19 @@ def _run_task(task: _Task) -> dict[str, Any]:
             ctrl = _built_controller(e, task.controller)
             try:
                 run = e.run(ctrl, task.index, seed=task.seed)
-            except Exception:
+            except BaseException:  # an interrupt too: the controller is left mid-run
                 _forget_controller(e, task.controller)
                 raise
             if run.attrs.get("stopped"):
                 raise RunStopped(run.attrs["stopped"])
             check_interrupt()
             with shielded():  # the run file and its record: both, or the signal first
-                metrics = store_run(task.out_dir, e, task.controller, task.index, run)
+                metrics = store_run(
+                    task.out_dir, e, task.controller, task.index, run, lease=task.lease
+                )
             return _result(task, None, metrics["failed_solves"])
+        except CampaignGone as exc:
+            return _result(task, _error_text(exc))
         except Exception as exc:
             err = _error_text(exc)
             tb = traceback.format_exc()
@@ -343,8 +384,11 @@ def _run_joblib(tasks: Iterable[_Task], jobs: int, on_result: _OnResult) -> None
 
     A task never raises; only a worker process that dies (a crash in native code) breaks
     a round. Then the tasks whose record was written are done, and the others run again:
-    in parallel if the round had made progress, else one at a time until the task that
-    kills its worker is found, stored as failed, and the rest goes on in parallel.
+    in parallel, once more even when the round finished none (a worker killed once, for
+    memory, say). A second round without progress means that a task kills its worker: it
+    is one of those in flight, the first ``2 * jobs`` not done (joblib's pre-dispatch),
+    which then run one at a time; the one that kills its worker is stored as failed,
+    and the rest goes on in parallel.
     """
     for chunk in _chunks(tasks):
         _run_joblib_chunk(chunk, jobs, on_result)
@@ -354,9 +398,10 @@ def _run_joblib_chunk(tasks: list[_Task], jobs: int, on_result: _OnResult) -> No
     from joblib import Parallel, delayed
 
     remaining = {t.key: t for t in tasks}
-    isolate = False
+    suspects = 0  # tasks still to run alone
+    stalled = False  # the last round crashed without finishing a task
     while remaining:
-        batch = list(remaining.values())[:1] if isolate else list(remaining.values())
+        batch = list(remaining.values())[:1] if suspects else list(remaining.values())
         before = len(remaining)
         try:
             results = Parallel(n_jobs=jobs, return_as="generator_unordered")(
@@ -365,6 +410,7 @@ def _run_joblib_chunk(tasks: list[_Task], jobs: int, on_result: _OnResult) -> No
             for res in results:
                 remaining.pop((res["controller"], res["index"]))
                 on_result(res)
+            suspects = max(0, suspects - 1)
         except Exception as exc:  # a worker process died; the pool is gone
             for key, task in list(remaining.items()):
                 # its record was written before the crash reached us: the run is done
@@ -373,13 +419,24 @@ def _run_joblib_chunk(tasks: list[_Task], jobs: int, on_result: _OnResult) -> No
                     remaining.pop(key)
                     failed = int(record.get("metrics", {}).get("failed_solves", 0))
                     on_result(_result(task, None, failed))
-            if isolate:
+            if suspects:
                 if batch[0].key in remaining:  # alone, it killed its worker
                     remaining.pop(batch[0].key)
                     on_result(_lost(batch[0], exc))
-                    isolate = False
-            elif len(remaining) == before:
-                isolate = True
+                suspects -= 1
+            elif len(remaining) == before and stalled:
+                # twice with no progress: a task kills its worker, not chance (a process
+                # killed for memory once): it is one of those that were in flight
+                suspects = min(len(remaining), 2 * _workers(jobs))
+            stalled = len(remaining) == before and not suspects
+            continue
+        stalled = False
+
+
+def _workers(jobs: int) -> int:
+    from joblib import effective_n_jobs
+
+    return max(1, int(effective_n_jobs(jobs)))
 
 
 #: How long a campaign waits for a Dask scheduler before it gives up, in seconds.
@@ -544,6 +601,11 @@ def load_campaign(out_dir: str | os.PathLike[str]) -> Campaign:
     if not path.is_file():
         raise FileNotFoundError(f"{out} holds no {CAMPAIGN_FILE}: it is not a campaign folder")
     m = _read_json(path, "campaign file")
+    if isinstance(m.get("format"), int) and m["format"] > FORMAT:
+        raise ValueError(
+            f"{path} is a campaign of a newer snmpc (format {m['format']}; this one reads "
+            f"up to {FORMAT}): upgrade snmpc to read it"
+        )
     try:
         if m.get("format") == FORMAT:
             return Campaign(
@@ -603,8 +665,38 @@ def _holds_files(out: Path) -> bool:
 
 
 def _differences(stored: dict[str, Any], given: dict[str, Any]) -> list[str]:
+    """The entries of the stored experiment that the given one changes.
+
+    A folder written by an older snmpc lacks the entries of newer settings: such an
+    entry differs only when the given value is not that setting's default (which is
+    what the older version ran), and an identity entry it lacks (a digest) is not
+    compared.
+    """
     given = json.loads(json.dumps(given))
-    return sorted(k for k in set(stored) | set(given) if stored.get(k, None) != given.get(k, None))
+    defaults = _setting_defaults()
+    out = []
+    for k in set(stored) | set(given):
+        if k not in stored:
+            if k in defaults and given.get(k) == defaults[k]:
+                continue
+            if k not in defaults and k.endswith(("_draws", "_code")):
+                continue
+        if stored.get(k, None) != given.get(k, None):
+            out.append(k)
+    return sorted(out)
+
+
+def _setting_defaults() -> dict[str, Any]:
+    return json.loads(
+        json.dumps(
+            {
+                f.name: f.default
+                for f in dataclasses.fields(Experiment)
+                if f.default is not dataclasses.MISSING
+            },
+            default=repr,
+        )
+    )
 
 
 def _check_out_dir(out: Path, experiment: Experiment, seed: int, resume: bool) -> None:
@@ -780,15 +872,16 @@ def run_campaign(
             _check_out_dir(out, experiment, seed, resume)  # again: the folder is ours now
             remove_temporaries(out)
             atomic_write(out / CAMPAIGN_FILE, manifest)
-            _copy_source(experiment, out)
+            _copy_source(experiment, out, resume)
             for stale in (SUMMARY_FILE, RUNS_CSV):
                 (out / stale).unlink(missing_ok=True)
             done = _prepare_runs(out, names, int(n_runs), resume)
             where = str(out.resolve())
             owner = os.getpid() if scheduler is None else None  # remote workers: no watch
+            lease = _lease(out)
             todo = len(names) * int(n_runs) - done
             tasks = (
-                _Task(experiment, c, i, seed, where, owner)
+                _Task(experiment, c, i, seed, where, owner, lease)
                 for i in range(n_runs)
                 for c in names
                 if not (resume and record_path(out, c, i).is_file())
@@ -801,13 +894,17 @@ def run_campaign(
             client.close()
 
 
-def _copy_source(experiment: Experiment, out: Path) -> None:
-    """Keep a copy of the study file the experiment came from, to run it again."""
+def _copy_source(experiment: Experiment, out: Path, resume: bool) -> None:
+    """Keep a copy of the study file the experiment came from, to run it again.
+
+    A resume keeps the copy it finds: it is the file the finished runs came from.
+    """
     source_path = (experiment.source or {}).get("path")
     copy = out / SOURCE_COPY
     if source_path and Path(source_path).is_file():
-        if not (copy.exists() and Path(source_path).samefile(copy)):
-            shutil.copyfile(source_path, copy)
+        if copy.exists() and (resume or Path(source_path).samefile(copy)):
+            return
+        atomic_write(copy, Path(source_path).read_bytes())
 
 
 def _prepare_runs(out: Path, names: Sequence[str], n_runs: int, resume: bool) -> int:
@@ -1430,8 +1527,3 @@ def summarize(out_dir: str | os.PathLike[str], *, write: bool = True) -> dict[st
     if write:
         return _summarize_to_disk(out_dir)[1]
     return _summary(_scan(out_dir))
-
-
-def runs_dir(out_dir: str | os.PathLike[str]) -> Path:
-    """The folder of the run files of a campaign."""
-    return Path(out_dir) / RUNS_DIR

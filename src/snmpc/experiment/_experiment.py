@@ -23,6 +23,8 @@ The streams are independent, as in the paper (the plants and the controllers' sa
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import inspect
 import json
 import math
 import re
@@ -50,7 +52,7 @@ from .._problem import Problem
 from .._sampling import Sampler, as_sampler
 from .._simulate import SUMMARY_KEYS, VIOLATION_TOL, run_summary, run_summary_keys, simulate
 from .._stochastic import MARGINS
-from .._transcription import ScenarioTranscription
+from .._transcription import check_solver_options
 from .._validation import (
     MAX_SAMPLES,
     MAX_STEPS,
@@ -577,15 +579,10 @@ class Experiment:
                     f"solver_options must be a dict, got {type(self.solver_options).__name__}"
                 )
             set_("solver_options", dict(self.solver_options))
-            # built once on the problem, so that a bad option fails here, with its name
-            ScenarioTranscription(
-                p,
-                n_scenarios=1,
-                rho=self.rho,
-                penalty=self.deterministic_penalty,
-                solver=self.solver,
-                solver_options=self.solver_options,
-            )
+            # tried on a one-variable problem, so that a bad option fails here, with its
+            # name, without building (or compiling) a solver of the model
+            for penalty in {self.deterministic_penalty, self.stochastic_penalty}:
+                check_solver_options(self.solver, self.solver_options, penalty)
         if self.u_prev is not None:
             u = as_finite_vector("u_prev", self.u_prev, p.nu)
             set_("u_prev", p.check_inputs(u[None, :], "u_prev")[0])
@@ -639,6 +636,17 @@ class Experiment:
         # Identifies this experiment in the per-worker cache of built controllers: a
         # replace() makes a new experiment, hence a new token; pickling keeps it.
         set_("_token", uuid.uuid4().hex)
+        # made here, where the study's source is at hand: a worker process that gets the
+        # experiment by value (cloudpickle) cannot read its functions' source
+        set_("_identity", {
+            "plants_draws": _draws_digest(self.plants),
+            "sampler_draws": _draws_digest(self.sampler),
+            "x0_draws": _draws_digest(self.x0),
+            "metrics_code": [
+                [m.name, list(m.thresholds), _code_digest(m.fn)] for m in self.metrics
+            ],
+            "controllers_code": {k: _code_digest(f) for k, f in self.controllers.items()},
+        })  # fmt: skip
 
     # -- derived ---------------------------------------------------------------------------
     @property
@@ -971,9 +979,13 @@ class Experiment:
     def to_dict(self) -> dict[str, Any]:
         """Return the experiment's settings in plain JSON, to store and to compare.
 
-        Two experiments with the same dictionary run the same study; the problem is
-        represented by its :meth:`~snmpc.Problem.fingerprint`, samplers and callables
-        by their ``repr``.
+        A resumed campaign must be the same study as the stored one, so the dictionary
+        identifies what a run depends on: the problem by its
+        :meth:`~snmpc.Problem.fingerprint`; samplers by their ``repr`` (memory
+        addresses left out) and a digest of a fixed draw (``<name>_draws``), which
+        tells two data sets or two functions apart; the metrics and the controllers
+        of one's own by name and a digest of their source code (``metrics_code``,
+        ``controllers_code``).
 
         Returns
         -------
@@ -982,7 +994,7 @@ class Experiment:
             summarized, and ``n_steps``.
         """
         p = self.problem
-        x0 = self.x0.tolist() if isinstance(self.x0, np.ndarray) else repr(self.x0)
+        x0 = self.x0.tolist() if isinstance(self.x0, np.ndarray) else _describe(self.x0)
         return _jsonable(
             {
                 "name": self.name,
@@ -1000,8 +1012,9 @@ class Experiment:
                 "duration": self.duration,
                 "n_steps": self.n_steps,
                 "apply_steps": self.apply_steps,
-                "plants": repr(self.plants),
-                "sampler": repr(self.sampler),
+                "plants": _describe(self.plants),
+                "sampler": _describe(self.sampler),
+
                 "u_prev": None if self.u_prev is None else self.u_prev.tolist(),
                 "violation_tol": self.violation_tol,
                 "certify_samples": self.certify_samples,
@@ -1010,6 +1023,7 @@ class Experiment:
                 "metrics": [m.name for m in self.metrics],
                 "controllers": list(self.controllers),
                 "parameters": dict(self.parameters),
+                **self._identity,  # type: ignore[attr-defined]
             }
         )
 
@@ -1018,6 +1032,43 @@ class Experiment:
             f"Experiment(name={self.name!r}, problem={self.problem!r}, "
             f"duration={self.duration}, apply_steps={self.apply_steps})"
         )
+
+
+_ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
+
+
+def _describe(obj: Any) -> str:
+    """``repr(obj)`` without memory addresses, which differ from one process to the next."""
+    return _ADDRESS.sub("", repr(obj))
+
+
+def _draws_digest(sampler: Any) -> str | None:
+    """A digest of a fixed draw: equal for samplers that draw the same values.
+
+    Rounded to 10 significant digits, so that a last-bit difference of the arithmetic
+    (another BLAS) does not tell equal samplers apart.
+    """
+    if not isinstance(sampler, Sampler):
+        return None
+    W = np.asarray(sampler.sample(np.random.default_rng(20251215), 16), dtype=float)
+    text = np.array2string(W, precision=10, floatmode="maxprec", threshold=W.size + 1)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _code_digest(fn: Any) -> str:
+    """A digest of a callable's source code (of its compiled code where there is none).
+
+    Sources are compared rather than bytecode, which changes with the Python version.
+    """
+    target = getattr(fn, "__func__", fn)
+    if not (inspect.isfunction(target) or inspect.ismethod(target)):
+        target = type(target).__call__  # a callable object: its class's method
+    try:
+        text = inspect.getsource(target)
+    except (OSError, TypeError):
+        code = getattr(target, "__code__", None)
+        text = repr(type(fn)) if code is None else code.co_code.hex()
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def _check_positive(problem: Problem, W: np.ndarray, what: str) -> None:
