@@ -315,3 +315,84 @@ def test_a_backoff_keeps_the_nominal_prediction_that_far_from_the_bound(model, p
     g_backed = tr.evaluate(x0, backed.u, p.w_nominal)[1]
     assert np.all(g_backed + delta <= backed.slack.max() + 1e-6)
     assert np.all(g_backed <= g_plain + 1e-9) and np.any(g_backed < g_plain - 1e-3)
+
+
+# --------------------------------------------------------------------------- readings
+
+
+def _model(name, problem, gauss):
+    if name == "cancer":
+        return problem, X0, gauss, 5
+    p = tanks_mod.tanks_problem(horizon=8)
+    return p, tanks_mod.X0, UniformSampler.relative(p.w_nominal, 0.2), 1
+
+
+class _Recorder:
+    """The supervised selection, recording the samples ``w`` it is given."""
+
+    def __init__(self) -> None:
+        self.inner, self.seen = SupervisedSelector(2), []
+
+    def max_scenarios(self, n_b):
+        return self.inner.max_scenarios(n_b)
+
+    def select(self, data, rng):
+        self.seen.append(np.array(data.w))
+        return self.inner.select(data, rng)
+
+
+@pytest.mark.parametrize("model", ["cancer", "tanks"])
+def test_the_previous_buffer_reading_selects_from_the_batches_before(model, problem, gauss):
+    p, x0, sampler, m = _model(model, problem, gauss)
+    seen = {}
+    for reading in ("current", "previous"):
+        rec = _Recorder()
+        ctrl = ScenarioMPC(p, rec, sampler=sampler, n_samples=4, buffer_batches=2,
+                           buffer_reading=reading)  # fmt: skip
+        simulate(ctrl, Plant(p, p.w_nominal), x0, n_steps=3 * m, apply_steps=m, seed=2)
+        seen[reading] = rec.seen
+    cur, prev = seen["current"], seen["previous"]
+    # the same draws either way: batch k is rows 4k..4k+3 of the current reading's data
+    batches = [cur[0], cur[1][4:], cur[2][4:]]
+    np.testing.assert_array_equal(prev[0], batches[0])  # the first update: its own batch
+    np.testing.assert_array_equal(prev[1], batches[0])  # then only what came before
+    np.testing.assert_array_equal(prev[2], np.concatenate(batches[:2]))
+    assert len(cur[2]) == 8  # q = 2 batches of 4, the current one in them
+    with pytest.raises(ValueError, match="buffer_reading"):
+        ClusteredMPC(p, sampler=sampler, buffer_reading="last")
+
+
+@pytest.mark.parametrize("model", ["cancer", "tanks"])
+def test_standardization_can_be_switched_off(model, problem, gauss):
+    p, x0, sampler, m = _model(model, problem, gauss)
+    on = ClusteredMPC(p, sampler=sampler, n_clusters=2, n_samples=6, buffer_batches=1)
+    off = ClusteredMPC(p, sampler=sampler, n_clusters=2, n_samples=6, buffer_batches=1,
+                       standardize=False)  # fmt: skip
+    assert on.selector.standardize is True and off.selector.standardize is False
+    runs = [simulate(c, Plant(p, p.w_nominal), x0, n_steps=2 * m, apply_steps=m, seed=1)
+            for c in (on, off)]  # fmt: skip
+    assert all(bool(r["success"].all()) for r in runs)
+    with pytest.raises(TypeError, match="standardize must be a bool"):
+        ClusteredMPC(p, sampler=sampler, standardize="no")
+
+
+@pytest.mark.parametrize("model", ["cancer", "tanks"])
+def test_a_stepwise_slack_relaxes_each_step_on_its_own(model, problem, gauss):
+    from snmpc.nmpc import DeterministicNMPC
+
+    p, x0, _, _ = _model(model, problem, gauss)
+    # a start that violates the constraint whatever the inputs: lymphocytes below their
+    # bound (they fall further), an upper tank above its rim (it drains)
+    x0 = np.array(x0, dtype=float)
+    x0[1 if model == "cancer" else 0] = 0.03 if model == "cancer" else 2.0
+    vec = DeterministicNMPC(p, slack="vector", rho=1.0)
+    step = DeterministicNMPC(p, slack="stepwise", rho=1.0)
+    assert vec.transcription.n_slack == p.nc and step.transcription.n_slack == p.horizon
+    sol = step.solve(x0, p.w_nominal)
+    assert sol.success and sol.slack.shape == (p.horizon,)
+    tr = step.transcription
+    C = np.asarray(tr.rollout(x0, sol.u.T, p.w_nominal, p.check_previous_input(None))[2])
+    worst = np.maximum(0.0, C.max(axis=0))  # per step, over the constraint components
+    assert worst[0] > 1e-3 and np.ptp(worst) > 1e-3  # violated, by different amounts
+    # each step's slack covers that step's violation, and no more (it costs)
+    np.testing.assert_allclose(sol.slack, worst, atol=1e-3 * worst.max())

@@ -61,6 +61,17 @@ def test_controller_settings_default_to_the_papers(study):
     json.dumps(e.to_dict())  # plain JSON
     assert e.to_dict() == Experiment(**_kw(study)).to_dict()
     assert e.to_dict() != e.replace(rho=11.0).to_dict()
+    assert (e.buffer_reading, e.standardize, e.margin) == ("current", True, "paper")
+
+
+def test_the_readings_reach_the_controllers(study):
+    e = study.replace(buffer_reading="previous", standardize=False, slack="stepwise")
+    for name in ("clustered", "unsupervised", "full", "random"):
+        ctrl = e.controller(name)
+        assert ctrl.buffer_reading == "previous", name
+        assert ctrl.stochastic.transcription.n_slack == e.problem.horizon, name
+        if name in ("clustered", "unsupervised"):
+            assert ctrl.selector.standardize is False, name
 
 
 def _bad(study):
@@ -92,6 +103,11 @@ def _bad(study):
         ({"labels": {"Tcc": "coolant"}}, ValueError, "labels names 'Tcc', which is no state"),
         ({"units": {"nope": "K"}}, ValueError, "units names 'nope'"),
         ({"violation_tol": 0.0}, ValueError, "violation_tol must be > 0"),
+        ({"buffer_reading": "last"}, ValueError, "unknown buffer_reading 'last'"),
+        ({"standardize": "no"}, TypeError, "standardize must be a bool"),
+        ({"certify_samples": -1}, ValueError, "certify_samples must be >= 0"),
+        ({"certify_beta": 1.0}, ValueError, "certify_beta must lie in (0, 1)"),
+        ({"margin": "chebyshev"}, ValueError, "unknown margin 'chebyshev'"),
     ]
 
 

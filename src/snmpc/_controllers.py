@@ -36,7 +36,7 @@ from ._selection import (
 )
 from ._stochastic import StochasticNMPC
 from ._transcription import Guess
-from ._validation import check_buffer_size, check_open_unit, check_positive_int
+from ._validation import check_buffer_size, check_choice, check_open_unit, check_positive_int
 
 __all__ = [
     "NominalMPC",
@@ -120,8 +120,9 @@ class NominalMPC:
         Slack penalty weight.
     penalty : {"quadratic", "linear"}, default "quadratic"
         ``rho * mu**2`` (the paper's eq. nominalPb) or ``rho * mu``.
-    slack : {"vector", "scalar"}, default "vector"
-        One slack per constraint component or one shared slack.
+    slack : {"vector", "scalar", "stepwise"}, default "vector"
+        One slack per constraint component, one shared, or one per prediction step
+        (``"stepwise"``, shared by the components of that step).
     solver : str, default "ipopt"
         CasADi ``nlpsol`` plugin, or ``"fast"`` (see
         :class:`~snmpc.nmpc.DeterministicNMPC`).
@@ -255,8 +256,9 @@ class BackoffMPC(NominalMPC):
         Slack penalty weight.
     penalty : {"quadratic", "linear"}, default "quadratic"
         Slack penalty form.
-    slack : {"vector", "scalar"}, default "vector"
-        One slack per constraint component or one shared slack.
+    slack : {"vector", "scalar", "stepwise"}, default "vector"
+        One slack per constraint component, one shared, or one per prediction step
+        (``"stepwise"``, shared by the components of that step).
     solver : str, default "ipopt"
         CasADi ``nlpsol`` plugin, or ``"fast"``.
     solver_options : dict, optional
@@ -375,8 +377,14 @@ _SCENARIO_PARAMETERS = """\
         Separate slack weight for the batch problems.
     batch_penalty, stochastic_penalty : {"quadratic", "linear"}
         Penalty forms (paper: quadratic in the batch, linear in the stochastic problem).
-    slack : {"vector", "scalar"}, default "vector"
-        One slack per constraint component, or one shared.
+    slack : {"vector", "scalar", "stepwise"}, default "vector"
+        One slack per constraint component, one shared, or one per prediction step
+        (``"stepwise"``, shared by the components of that step).
+    buffer_reading : {"current", "previous"}, default "current"
+        Which samples an update selects from: the buffer with the batch just solved
+        (``"current"``), or the ``q`` batches before it (``"previous"``, the paper's
+        "available k-1 datasets"; the first update, with nothing before it, uses its
+        own batch).
     n_jobs : int, default 1
         Processes solving the batch (the results do not depend on it).
     solver : str, default "ipopt"
@@ -413,6 +421,7 @@ _SHARED = (
     "batch_penalty",
     "stochastic_penalty",
     "slack",
+    "buffer_reading",
     "n_jobs",
     "solver",
     "solver_options",
@@ -467,6 +476,7 @@ class ScenarioMPC:
         batch_penalty: str = "quadratic",
         stochastic_penalty: str = "linear",
         slack: str = "vector",
+        buffer_reading: str = "current",
         n_jobs: int = 1,
         solver: str = "ipopt",
         solver_options: dict[str, Any] | None = None,
@@ -507,6 +517,9 @@ class ScenarioMPC:
             rho=rho if batch_rho is None else batch_rho,
             penalty=batch_penalty,
             **common,
+        )
+        self.buffer_reading = check_choice(
+            "buffer_reading", buffer_reading, ("current", "previous")
         )
         self.buffer = FIFOBuffer(self.buffer_batches)
         self._memory = _Fallback(problem)
@@ -567,7 +580,9 @@ class ScenarioMPC:
         batch, batch_stats = self.batch.solve(
             x, W, t=t, u_guess=None if prev is None else prev.u, u_prev=u_prev
         )
-        self.buffer.push(batch)
+        previous = self.buffer_reading == "previous" and len(self.buffer) > 0
+        if not previous:
+            self.buffer.push(batch)
         t1 = time.perf_counter()
         if len(self.buffer):
             with _one_thread():
@@ -579,6 +594,8 @@ class ScenarioMPC:
                 var_cost=np.zeros(1),
                 var_g=np.zeros((1, p.nc)),
             )
+        if previous:
+            self.buffer.push(batch)
         t2 = time.perf_counter()
         sol = self.stochastic.solve(x, scenarios, guess=prev, u_prev=u_prev)
         u = self._memory.settle(t, sol.success, sol.u, sol.guess)
@@ -631,7 +648,11 @@ _CLUSTER_PARAMETERS = """\
     clusterer : object with ``fit_predict``, optional
         Replaces KMeans inside the clustering.
     random_state : int, default 0
-        Seed of the default KMeans."""
+        Seed of the default KMeans.
+    standardize : bool, default True
+        Z-score the features before clustering (see
+        :class:`~snmpc.clustering.SupervisedClustering`); ``False`` clusters them in
+        their own units."""
 
 
 class ClusteredMPC(ScenarioMPC):
@@ -655,6 +676,7 @@ class ClusteredMPC(ScenarioMPC):
         n_clusters: int = 3,
         clusterer: Any = None,
         random_state: int = 0,
+        standardize: bool = True,
         n_samples: int = 25,
         buffer_batches: int = 4,
         eps_j: float = 0.1,
@@ -665,11 +687,14 @@ class ClusteredMPC(ScenarioMPC):
         batch_penalty: str = "quadratic",
         stochastic_penalty: str = "linear",
         slack: str = "vector",
+        buffer_reading: str = "current",
         n_jobs: int = 1,
         solver: str = "ipopt",
         solver_options: dict[str, Any] | None = None,
     ) -> None:
         self.n_clusters = check_positive_int("n_clusters", n_clusters)
+        if not isinstance(standardize, bool | np.bool_):
+            raise TypeError(f"standardize must be a bool, got {standardize!r}")
         check_buffer_size(
             self.n_clusters,
             check_positive_int("n_samples", n_samples),
@@ -677,7 +702,12 @@ class ClusteredMPC(ScenarioMPC):
         )
         super().__init__(
             problem,
-            self._selector(self.n_clusters, clusterer=clusterer, random_state=random_state),
+            self._selector(
+                self.n_clusters,
+                clusterer=clusterer,
+                random_state=random_state,
+                standardize=standardize,
+            ),
             **_shared(locals()),
         )
 
@@ -724,6 +754,7 @@ class RandomScenarioMPC(ScenarioMPC):
         batch_penalty: str = "quadratic",
         stochastic_penalty: str = "linear",
         slack: str = "vector",
+        buffer_reading: str = "current",
         n_jobs: int = 1,
         solver: str = "ipopt",
         solver_options: dict[str, Any] | None = None,
@@ -766,6 +797,7 @@ class FullScenarioMPC(ScenarioMPC):
         batch_penalty: str = "quadratic",
         stochastic_penalty: str = "linear",
         slack: str = "vector",
+        buffer_reading: str = "current",
         n_jobs: int = 1,
         solver: str = "ipopt",
         solver_options: dict[str, Any] | None = None,

@@ -67,8 +67,9 @@ class DeterministicNMPC:
         Slack penalty weight.
     penalty : {"quadratic", "linear"}, default "quadratic"
         The paper's deterministic problem uses ``rho * mu**2``.
-    slack : {"vector", "scalar"}, default "vector"
-        One slack per constraint component, or one shared slack.
+    slack : {"vector", "scalar", "stepwise"}, default "vector"
+        One slack per constraint component, one shared, or one per prediction step
+        (``"stepwise"``, shared by the components of that step).
     solver : str, default "ipopt"
         Any CasADi ``nlpsol`` plugin, or ``"fast"``: a condensed SQP (qpOASES) whose
         result is kept only if it converged with the constraints satisfied, else IPOPT

@@ -131,8 +131,9 @@ class StochasticNMPC:
         Slack penalty weight.
     penalty : {"linear", "quadratic"}, default "linear"
         The paper's stochastic problem uses ``rho * mu``.
-    slack : {"vector", "scalar"}, default "vector"
-        One slack per constraint component, or one shared.
+    slack : {"vector", "scalar", "stepwise"}, default "vector"
+        One slack per constraint component, one shared, or one per prediction step
+        (``"stepwise"``, shared by the components of that step).
     solver : str, default "ipopt"
         Any CasADi ``nlpsol`` plugin, or ``"fast"`` (condensed SQP with IPOPT
         fallback, see :class:`~snmpc.ScenarioTranscription`).

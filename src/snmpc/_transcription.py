@@ -38,7 +38,7 @@ from ._interrupt import shielded
 from ._problem import Problem
 from ._validation import check_choice, check_nonnegative_real, check_positive_int
 
-SlackMode = Literal["scalar", "vector"]
+SlackMode = Literal["scalar", "vector", "stepwise"]
 PenaltyForm = Literal["quadratic", "linear"]
 
 #: The ``solver`` name of the condensed SQP with IPOPT fallback.
@@ -387,7 +387,7 @@ class ScenarioTranscription:
         self.n_scenarios = check_positive_int("n_scenarios", n_scenarios)
         self.rho = check_nonnegative_real("rho", rho)
         self.penalty = check_choice("penalty", penalty, ("quadratic", "linear"))
-        self.slack_mode = check_choice("slack", slack, ("scalar", "vector"))
+        self.slack_mode = check_choice("slack", slack, ("scalar", "vector", "stepwise"))
         if not isinstance(solver, str):
             raise TypeError(f"solver must be a CasADi nlpsol plugin name, got {solver!r}")
         if solver_options is not None and not isinstance(solver_options, dict):
@@ -433,7 +433,11 @@ class ScenarioTranscription:
         p = self.problem
         N, ns, nx, nc = p.horizon, self.n_scenarios, p.nx, p.nc
         xs, us = p.x_scale, p.u_scale
-        mu_c = ca.repmat(mu, nc, 1) if self.n_slack == 1 else mu
+        if self.slack_mode == "stepwise":  # step k's slack relaxes all of step k's rows
+            mu_step = [ca.repmat(mu[k], nc, 1) for k in range(N)] if nc else []
+        else:
+            mu_c = ca.repmat(mu, nc, 1) if self.n_slack == 1 else mu
+            mu_step = [mu_c] * N
         x_bounded = np.flatnonzero(np.isfinite(p.x_lb) | np.isfinite(p.x_ub))
         g_parts: list[ca.SX] = []
         lbg: list[np.ndarray] = []
@@ -459,7 +463,7 @@ class ScenarioTranscription:
                     ubg.append(np.zeros(nx))
                 J += p.stage(xn, uk, w, uk_prev)
                 if nc:
-                    g_parts.append(p.constraints(xn, uk, w) + margin[:, s] - mu_c)
+                    g_parts.append(p.constraints(xn, uk, w) + margin[:, s] - mu_step[k])
                     lbg.append(np.full(nc, -np.inf))
                     ubg.append(np.zeros(nc))
                 xk = xn
@@ -472,7 +476,7 @@ class ScenarioTranscription:
     def _build(self) -> None:
         p = self.problem
         N, ns, nx, nu, nw, nc = p.horizon, self.n_scenarios, p.nx, p.nu, p.nw, p.nc
-        self.n_slack = 0 if nc == 0 else (1 if self.slack_mode == "scalar" else nc)
+        self.n_slack = 0 if nc == 0 else {"scalar": 1, "vector": nc, "stepwise": N}[self.slack_mode]
         xs, us = p.x_scale, p.u_scale
 
         U = ca.SX.sym("U", nu, N)

@@ -44,8 +44,19 @@ _SETTING_OPTIONS: list[tuple[str, Any, str]] = [
     ("--rho", float, "Slack penalty weight of every controller's problems."),
     (
         "--slack",
-        click.Choice(["vector", "scalar"]),
-        "One slack per constraint component, or one shared.",
+        click.Choice(["vector", "scalar", "stepwise"]),
+        "One slack per constraint component, one shared, or one per prediction step.",
+    ),
+    (
+        "--buffer-reading",
+        click.Choice(["current", "previous"]),
+        "Select from the buffer with the batch just solved, or from the q batches "
+        "before it (the paper's 'available k-1 datasets').",
+    ),
+    (
+        "--standardize/--no-standardize",
+        None,
+        "Z-score the clustering features (default) or cluster them in their own units.",
     ),
     (
         "--deterministic-penalty",
@@ -113,9 +124,10 @@ def _settings_options(f: Callable[..., Any]) -> Callable[..., Any]:
         )
     ]
     for flag, kind, help_text in _SETTING_OPTIONS:
+        extra = {} if kind is None else {"type": kind}  # None: an on/off flag
         options.append(
             click.option(
-                flag, type=kind, default=None, help=help_text + " [default: the experiment's]"
+                flag, default=None, help=help_text + " [default: the experiment's]", **extra
             )
         )
     for opt in reversed(options):
@@ -132,7 +144,7 @@ def _parameters(kwargs: dict[str, Any]) -> dict[str, Any]:
         name, value = parse_assignment(text)
         params[name] = value
     for flag, _, _ in _SETTING_OPTIONS:
-        key = flag[2:].replace("-", "_")
+        key = flag.split("/")[0][2:].replace("-", "_")
         value = kwargs.pop(key, None)
         if value is None:
             continue

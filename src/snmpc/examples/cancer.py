@@ -220,6 +220,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     # chemotherapy (u1 free): the paper's nominal profile then has u1 = 5 throughout and
     # x2 on its bound, as in its Figure TheUnominal.
     "paper": {"rho": 1e7, "u_weights": (0.0, 1.0)},
+    # The same near-hard bound, with each input relative to its upper bound in |u|
+    # (u1/5 + u2/1): the immunotherapy is cheap but not free.
+    "relative": {"rho": 1e7, "u_weights": (0.2, 1.0)},
 }
 
 #: Section 4.2 of the paper: the values of the ``literal`` preset.
@@ -265,10 +268,11 @@ def experiment(
 
     Parameters
     ----------
-    preset : {"literal", "paper"}, default "literal"
+    preset : {"literal", "paper", "relative"}, default "literal"
         ``literal`` is Section 4.2 as written; ``paper`` sets ``rho = 1e7`` and
         ``u_weights = (0, 1)``, the reading under which the paper's figures appear
-        (REPRODUCTION.md).
+        (REPRODUCTION.md); ``relative`` keeps ``rho = 1e7`` and weighs each input by
+        its upper bound, ``u_weights = (0.2, 1)``.
     sigma : float, optional
         Standard deviation of ``nu``, for the patients and for the controllers' samples.
     rho_f : float, optional

@@ -311,6 +311,7 @@ def _scenario_options(e: Experiment, n_jobs: int) -> dict[str, Any]:
         "batch_penalty": e.deterministic_penalty,
         "stochastic_penalty": e.stochastic_penalty,
         "slack": e.slack,
+        "buffer_reading": e.buffer_reading,
         "n_jobs": n_jobs,
         "solver": e.solver,
         "solver_options": e.solver_options,
@@ -322,14 +323,14 @@ BUILTIN_CONTROLLERS: dict[str, ControllerFactory] = {
     "nominal_linear": _nominal_linear,
     "backoff": _backoff,
     "clustered": lambda e, n: ClusteredMPC(
-        e.problem, n_clusters=e.n_clusters, **_scenario_options(e, n)
+        e.problem, n_clusters=e.n_clusters, standardize=e.standardize, **_scenario_options(e, n)
     ),
     "full": lambda e, n: FullScenarioMPC(e.problem, **_scenario_options(e, n)),
     "random": lambda e, n: RandomScenarioMPC(
         e.problem, n_clusters=e.n_clusters, **_scenario_options(e, n)
     ),
     "unsupervised": lambda e, n: UnsupervisedMPC(
-        e.problem, n_clusters=e.n_clusters, **_scenario_options(e, n)
+        e.problem, n_clusters=e.n_clusters, standardize=e.standardize, **_scenario_options(e, n)
     ),
 }
 _BUILTIN_HELP = {
@@ -359,6 +360,8 @@ _CONTROLLER_FIELDS = (
     "deterministic_penalty",
     "stochastic_penalty",
     "slack",
+    "buffer_reading",
+    "standardize",
     "solver",
     "solver_options",
 )
@@ -424,8 +427,14 @@ class Experiment:
         Slack penalty form of the nominal MPC and of the batch problems.
     stochastic_penalty : {"quadratic", "linear"}, default "linear"
         Slack penalty form of the stochastic problem.
-    slack : {"vector", "scalar"}, default "vector"
-        One slack per constraint component, or one shared.
+    slack : {"vector", "scalar", "stepwise"}, default "vector"
+        One slack per constraint component, one shared, or one per prediction step
+        (``"stepwise"``, shared by the components of that step).
+    buffer_reading : {"current", "previous"}, default "current"
+        Whether an update selects from the buffer with its own batch, or from the ``q``
+        batches before it (see :class:`~snmpc.ScenarioMPC`).
+    standardize : bool, default True
+        Z-score the clustering features of the clustered and unsupervised SNMPC.
     solver : str, default "ipopt"
         NLP solver of every problem: a CasADi ``nlpsol`` plugin (``"ipopt"``, the
         paper's) or ``"fast"`` (condensed SQP kept only when it converges with the
@@ -509,6 +518,8 @@ class Experiment:
     deterministic_penalty: str = "quadratic"
     stochastic_penalty: str = "linear"
     slack: str = "vector"
+    buffer_reading: str = "current"
+    standardize: bool = True
     solver: str = "ipopt"
     solver_options: Mapping[str, Any] | None = None
     u_prev: Any = None
@@ -571,7 +582,11 @@ class Experiment:
         set_("rho", check_nonnegative_real("rho", self.rho))
         check_choice("deterministic_penalty", self.deterministic_penalty, ("quadratic", "linear"))
         check_choice("stochastic_penalty", self.stochastic_penalty, ("quadratic", "linear"))
-        check_choice("slack", self.slack, ("vector", "scalar"))
+        check_choice("slack", self.slack, ("vector", "scalar", "stepwise"))
+        check_choice("buffer_reading", self.buffer_reading, ("current", "previous"))
+        if not isinstance(self.standardize, bool | np.bool_):
+            raise TypeError(f"standardize must be a bool, got {self.standardize!r}")
+        set_("standardize", bool(self.standardize))
         check_solver(self.solver)
         if self.solver_options is not None:
             if not isinstance(self.solver_options, Mapping):
@@ -1014,7 +1029,6 @@ class Experiment:
                 "apply_steps": self.apply_steps,
                 "plants": _describe(self.plants),
                 "sampler": _describe(self.sampler),
-
                 "u_prev": None if self.u_prev is None else self.u_prev.tolist(),
                 "violation_tol": self.violation_tol,
                 "certify_samples": self.certify_samples,
