@@ -28,13 +28,17 @@ from click.testing import CliRunner
 
 import snmpc
 from snmpc._controller import Plan
+from snmpc._interrupt import Terminated, check, interruptible, shielded
 from snmpc.cli import main
 from snmpc.experiment import load_experiment, run_campaign, summarize
 from snmpc.experiment._storage import (
     LOCK_FILE,
+    atomic_write,
+    atomic_write_set,
     folder_lock,
     record_path,
     run_path,
+    write_run,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -106,6 +110,59 @@ def test_an_interrupt_a_solve_swallows_still_stops_the_closed_loop():
     run = snmpc.simulate(SwallowsCtrlC(e.problem, at_update=99), snmpc.Plant(e.problem),
                          e.initial_state(0), n_steps=4)  # fmt: skip
     assert run.sizes["step"] == 4
+
+
+def test_a_shield_outside_interruptible_lets_the_write_end_first(tmp_path):
+    # as `snmpc simulate` writes its files, after the closed loop's interruptible block
+    before = signal.getsignal(signal.SIGINT)
+    done = []
+
+    def slow(tmp: str) -> None:
+        Path(tmp).write_text("x")
+        if not done:
+            os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C while the first file is written
+        time.sleep(0.05)
+        done.append(tmp)
+
+    with pytest.raises(KeyboardInterrupt):
+        atomic_write_set(tmp_path, {"a.txt": slow, "b.txt": slow})
+    assert len(done) == 2 and (tmp_path / "a.txt").exists() and (tmp_path / "b.txt").exists()
+    assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_a_second_signal_is_not_held_back_by_a_shield():
+    # a solve that does not end: pressing Ctrl-C twice stops it
+    reached = []
+    with interruptible(), pytest.raises(KeyboardInterrupt), shielded():
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+        reached.append("after the first")
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+        reached.append("after the second")
+    assert reached == ["after the first"]
+
+
+def test_sigterm_wins_over_an_earlier_sigint():
+    # a SIGINT that a solve swallowed, then SIGTERM: the CLI exits with 143, not 130.
+    # BaseException is caught so that a KeyboardInterrupt fails this test, not the session.
+    with interruptible():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                os.kill(os.getpid(), sig)
+                time.sleep(0.05)
+            except (KeyboardInterrupt, Terminated):
+                pass  # swallowed
+        with pytest.raises(BaseException) as at_check:
+            check()
+        with pytest.raises(BaseException) as at_shield_end, shielded():
+            pass
+    with interruptible(), pytest.raises(BaseException) as at_second, shielded():
+        os.kill(os.getpid(), signal.SIGTERM)  # waits for the shield ...
+        time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGINT)  # ... until a second signal: still SIGTERM
+        time.sleep(0.05)
+    assert (at_check.type, at_shield_end.type, at_second.type) == (Terminated,) * 3
 
 
 BACKENDS = {"jobs 1": ["--jobs", "1"], "jobs 2": ["--jobs", "2"], "dask": ["--dask-local", "2"]}
@@ -310,6 +367,130 @@ def test_a_folder_in_use_is_refused_and_a_stale_lock_taken_over(finished, tmp_pa
     assert not (out / LOCK_FILE).exists()
 
 
+_RACER = """
+import os, sys, time
+from pathlib import Path
+from snmpc.experiment._storage import folder_lock
+
+def note(folder, text):
+    fd = os.open(os.path.join(folder, "log"), os.O_WRONLY | os.O_APPEND | os.O_CREAT)
+    os.write(fd, text.encode())
+    os.close(fd)
+
+print("ready", flush=True)
+for folder in sys.argv[1:]:
+    end = time.monotonic() + 120
+    while not os.path.exists(os.path.join(folder, "go")):  # spin: all start at once
+        if time.monotonic() > end:
+            sys.exit("no go")
+    try:
+        with folder_lock(folder, "race"):
+            note(folder, f"enter {os.getpid()}\\n")
+            time.sleep(0.2)
+            note(folder, f"exit {os.getpid()}\\n")
+        outcome = "held"
+    except ValueError as exc:
+        outcome = str(exc)
+    Path(folder, f".result.{os.getpid()}").write_text(outcome)
+    os.rename(os.path.join(folder, f".result.{os.getpid()}"),
+              os.path.join(folder, f"result.{os.getpid()}"))
+"""
+
+
+@pytest.mark.parametrize("stale", [False, True], ids=["free", "stale lock"])
+def test_the_folder_lock_is_held_by_one_process_at_a_time(tmp_path, stale):
+    racers, trials = 8, 5
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    folders = [tmp_path / f"t{i}" for i in range(trials)]
+    for folder in folders:
+        folder.mkdir()
+        if stale:  # left by a process that is gone: every racer finds it stale
+            (folder / LOCK_FILE).write_text(json.dumps({"pid": dead.pid, "what": "old",
+                                                        "host": socket.gethostname(),
+                                                        "since": 0}))  # fmt: skip
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _RACER, *map(str, folders)], stdout=subprocess.PIPE, text=True
+        )  # fmt: skip
+        for _ in range(racers)
+    ]
+    try:
+        for proc in procs:
+            assert proc.stdout.readline().strip() == "ready"
+        for folder in folders:
+            (folder / "go").touch()
+            _wait_for(lambda f=folder: len(list(f.glob("result.*"))) == racers, timeout=60)
+            holder = None
+            for line in (folder / "log").read_text().splitlines():
+                event, pid = line.split()
+                assert (event == "enter" and holder is None) or (
+                    event == "exit" and holder == pid
+                ), f"two processes held {folder} at once: {line!r} while {holder} held it"
+                holder = pid if event == "enter" else None
+            outcomes = [f.read_text() for f in folder.glob("result.*")]
+            assert "held" in outcomes
+            for refused in (o for o in outcomes if o != "held"):
+                assert refused.startswith(f"{folder} is in use by race (process "), refused
+            # released, and no takeover or temporary file left behind
+            assert not [p.name for p in folder.iterdir() if LOCK_FILE in p.name]
+    finally:
+        for proc in procs:
+            proc.kill()
+            proc.wait()
+
+
+def test_an_empty_lock_is_live_while_young_and_stale_when_old(tmp_path):
+    lock = tmp_path / LOCK_FILE
+    lock.write_text("")  # as a writer without hard links leaves it for a moment
+    with pytest.raises(ValueError, match=r"is in use by another process .*delete .*\.snmpc\.lock"):
+        with folder_lock(tmp_path, "test"):
+            pass
+    assert lock.exists()
+    old = time.time() - 3600
+    os.utime(lock, (old, old))  # its writer was killed an hour ago
+    with folder_lock(tmp_path, "test"):
+        assert json.loads(lock.read_text())["pid"] == os.getpid()
+    assert not lock.exists()
+
+
+def test_a_stale_lock_replaced_meanwhile_is_not_taken_over(tmp_path):
+    from snmpc.experiment._storage import _observe, _take_over
+
+    lock = tmp_path / LOCK_FILE
+    lock.write_text(json.dumps({"pid": 2**22 + 1, "host": "gone", "since": 0}))
+    stale = _observe(lock)
+    lock.unlink()  # another process took it over while this one looked ...
+    with folder_lock(tmp_path, "winner"):
+        live = lock.read_text()
+        # ... and this one, which saw it stale, must leave the winner's lock alone
+        assert not _take_over(lock, stale, json.dumps({"pid": 1, "what": "loser"}))
+        assert lock.read_text() == live
+        with pytest.raises(ValueError, match=f"is in use by winner \\(process {os.getpid()}"):
+            with folder_lock(tmp_path, "loser"):
+                pass
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_files_get_the_umask_permissions_without_changing_the_umask(tmp_path, monkeypatch):
+    # os.umask(0) to read it would leave the other threads' files world-writable
+    def no_umask(mask):
+        raise AssertionError("the process umask was changed")
+
+    real = os.umask
+    before = real(0o027)
+    try:
+        monkeypatch.setattr(os, "umask", no_umask)
+        atomic_write(tmp_path / "a.json", "{}")
+        atomic_write_set(tmp_path, {"b.csv": lambda tmp: Path(tmp).write_text("x")})
+        write_run(tmp_path / "run_0000.nc", xr.Dataset({"x": ("t", np.arange(3.0))}))
+        monkeypatch.undo()
+    finally:
+        real(before)
+    for name in ("a.json", "b.csv", "run_0000.nc"):
+        assert (tmp_path / name).stat().st_mode & 0o777 == 0o640, name
+
+
 # --------------------------------------------------------------------------- OS errors
 
 
@@ -470,6 +651,63 @@ def test_a_plant_whose_integration_fails_ends_the_run_cleanly(tmp_path):
     summary = run_campaign(e, ["nominal"], 2, tmp_path / "c", progress=False)
     s = summary["controllers"]["nominal"]
     assert s["failed_runs"] == 2 and "RunStopped: the plant's" in s["first_error"]
+
+
+# --------------------------------------------------------------------------- loading a study
+
+_BAD_STUDY = """\
+import snmpc.examples.tanks as tanks
+
+def keyerror(spread=0.1):
+    settings = {}
+    return tanks.experiment().replace(duration=settings["duration"])
+
+def attribute(spread=0.1):
+    return tanks.experiment().no_such_field
+
+def runtime(spread=0.1):
+    raise RuntimeError("the model does not build")
+"""
+
+
+@pytest.mark.parametrize(
+    ("name", "message"),
+    [
+        ("keyerror", "raised KeyError: 'duration' (line 5)"),
+        ("attribute", "raised AttributeError: 'Experiment' object has no attribute "
+                      "'no_such_field' (line 8)"),
+        ("runtime", "raised RuntimeError: the model does not build (line 11)"),
+    ],
+)  # fmt: skip
+def test_an_error_of_a_study_factory_is_one_line_with_its_line(tmp_path, monkeypatch, name,
+                                                              message):  # fmt: skip
+    study = tmp_path / "bad_study.py"
+    study.write_text(_BAD_STUDY)
+    spec = f"{study}:{name}"
+    with pytest.raises(ValueError) as info:
+        load_experiment(spec)
+    assert str(info.value) == f"{spec} {message}"
+    res = CliRunner().invoke(main, ["simulate", spec, "--out", str(tmp_path / "o")])
+    assert res.exit_code == 1
+    _one_line(res, f"{spec} {message}")
+    # a factory of an importable module: the line is the module's
+    (tmp_path / "pkg_bad_study.py").write_text(_BAD_STUDY)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(ValueError) as info:
+        load_experiment(f"pkg_bad_study:{name}")
+    assert str(info.value) == f"pkg_bad_study:{name} {message}"
+
+
+@pytest.mark.parametrize("name", ["source", "parameters", "problem", "plants"])
+@pytest.mark.parametrize("spec", ["tanks", STUDY], ids=["factory", "object"])
+def test_set_takes_the_settings_only(tmp_path, spec, name):
+    res = CliRunner().invoke(main, ["simulate", spec, "--set", f"{name}=None",
+                                    "--out", str(tmp_path / "o")])  # fmt: skip
+    _one_line(res, f"unknown parameter {name!r}")
+    assert "the experiment settings are x0, duration, apply_steps, horizon" in res.output
+    assert not (tmp_path / "o").exists()
+    with pytest.raises(TypeError, match=f"unknown parameter {name!r}"):
+        load_experiment(spec, {name: None})
 
 
 # --------------------------------------------------------------------------- smaller ones

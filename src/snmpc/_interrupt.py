@@ -1,14 +1,19 @@
-"""Interrupts that a solve cannot swallow: SIGINT and SIGTERM stop the work promptly.
+"""Interrupts that stop the work promptly and never land inside a solve or a write.
 
-CasADi checks for signals during a solve and, on Ctrl-C, ends that solve as failed: the
-``KeyboardInterrupt`` never reaches Python, the closed loop goes on and the run would be
-stored as finished with a solve it did not make. Inside :func:`interruptible` (in the main
-thread) a signal is *recorded* before anything else happens: the handler notes it and
-raises, so that pure Python code stops at once, and :func:`check` raises again at the
-next safe point (after every update and plant step of :func:`snmpc.simulate`) when a
-solve has swallowed the first raise. SIGINT raises :class:`KeyboardInterrupt`, SIGTERM
-:class:`Terminated`; neither is an ``Exception``, so no ``except Exception`` stores a run
-that was cut short.
+SIGINT raises :class:`KeyboardInterrupt`, SIGTERM :class:`Terminated`; neither is an
+``Exception``, so no ``except Exception`` stores a run that was cut short.
+
+Inside :func:`interruptible` (in the main thread) a signal is *recorded* before anything
+else happens: the handler notes it and raises, so that pure Python code stops at once.
+Code that catches the raise (a library's ``except BaseException``) leaves the signal
+recorded, and :func:`check` raises it again at the next safe point (after every update
+and plant step of :func:`snmpc.simulate`).
+
+Inside :func:`shielded` (around every solve and every file write) the first signal only
+waits: it is raised when the block ends, so a solve is not ended as failed and a file is
+not left half-written. A signal that finds another one recorded is raised at once, even
+inside a shield: pressing Ctrl-C twice stops a solve that does not end. Of several
+recorded signals, SIGTERM wins over SIGINT (the CLI then exits with 143, not 130).
 
 A worker process of a pool also watches the process that owns it
 (:func:`watch_owner`): when the owner is gone (killed with ``kill -9``, say) the worker
@@ -25,7 +30,7 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
-__all__ = ["Terminated", "interruptible", "shielded", "check", "pending", "watch_owner"]
+__all__ = ["Terminated", "interruptible", "shielded", "check", "watch_owner"]
 
 
 class Terminated(BaseException):
@@ -38,55 +43,54 @@ _DEPTH = 0
 _SHIELD = 0
 
 
-def _exception(signum: int) -> BaseException:
-    if signum == signal.SIGTERM:
+def _exception() -> BaseException:
+    """The exception of the recorded signals: SIGTERM if one came, else SIGINT."""
+    if signal.SIGTERM in _PENDING:
         return Terminated("terminated (SIGTERM)")
     return KeyboardInterrupt()
 
 
 def _handler(signum: int, frame: Any) -> None:
     _PENDING.append(signum)
-    if _SHIELD == 0:  # inside a shielded block the signal waits for its end
-        raise _exception(signum)
+    # A shield defers one signal; a second one means the user will not wait for it.
+    if _SHIELD == 0 or len(_PENDING) > 1:
+        raise _exception()
 
 
 @contextlib.contextmanager
 def shielded() -> Iterator[None]:
-    """Let a signal wait until the block ends (writing a file, holding a lock).
+    """Let a signal wait until the block ends (a solve, writing a file, holding a lock).
 
     An exception raised by a signal handler can land anywhere, also between a lock's
     acquire and the ``try`` that releases it; writing a run file (xarray takes a lock)
-    then deadlocks. Inside a solve it makes the solver fail the solve. Inside this block
-    a signal is recorded; it is raised when the block is left (after the solve, after
-    the file is whole).
+    then deadlocks, and a solve that receives it ends as failed. Inside this block the
+    first signal is recorded and raised when the block is left (after the solve, after
+    the file is whole); a second one is raised at once. The block enters
+    :func:`interruptible` itself, so that it shields outside one too (the files that
+    ``snmpc simulate`` writes after its closed loop).
     """
     global _SHIELD
     if threading.current_thread() is not threading.main_thread():
         yield  # signals are handled in the main thread only: nothing to shield here
         return
-    _SHIELD += 1
-    try:
-        yield
-    finally:
-        _SHIELD -= 1
-    if _SHIELD == 0:
-        check()
-
-
-def pending() -> int | None:
-    """The first signal received inside :func:`interruptible` and not raised yet, if any."""
-    return _PENDING[0] if _PENDING else None
+    with interruptible():
+        _SHIELD += 1
+        try:
+            yield
+        finally:
+            _SHIELD -= 1
+        if _SHIELD == 0:
+            check()
 
 
 def check() -> None:
     """Raise the exception of a signal received inside :func:`interruptible`, if any.
 
     A solve that caught the handler's own raise leaves the signal pending: this raises it
-    at the next safe point.
+    at the next safe point. Of several signals, a SIGTERM is raised.
     """
     if _PENDING:
-        signum = _PENDING[0]
-        raise _exception(signum)
+        raise _exception()
 
 
 @contextlib.contextmanager

@@ -209,7 +209,10 @@ def load_experiment(spec: str, parameters: Mapping[str, Any] | None = None) -> E
         }
         if not takes_all and sig is not None:
             _check_names(spec, params, set(sig.parameters))
-        experiment = obj(**own)
+        try:
+            experiment = obj(**own)
+        except Exception as exc:  # the study's own bug: one line, with its line
+            raise ValueError(f"{spec} raised {_one_line(exc, _source_file(obj, source))}") from None
         if not isinstance(experiment, Experiment):
             raise TypeError(f"{spec} returned {type(experiment).__name__}, not a snmpc.Experiment")
         rest = {k: v for k, v in params.items() if k not in own}
@@ -224,13 +227,25 @@ def load_experiment(spec: str, parameters: Mapping[str, Any] | None = None) -> E
     return experiment.replace(source=source)
 
 
-def _check_names(spec: str, params: Mapping[str, Any], own: set[str]) -> None:
-    """Refuse a parameter that is neither the factory's own nor an experiment setting."""
-    import dataclasses
+def _source_file(obj: Any, source: Mapping[str, Any]) -> Path | None:
+    """The file whose lines an error of the factory ``obj`` is told by."""
+    if "path" in source:  # the study file, also for a factory it imported
+        return Path(source["path"])
+    try:
+        found = inspect.getsourcefile(obj)
+    except TypeError:  # pragma: no cover - a builtin callable
+        return None
+    return Path(found) if found else None
 
-    fields = {f.name for f in dataclasses.fields(Experiment)} | {"horizon"}
+
+def _check_names(spec: str, params: Mapping[str, Any], own: set[str]) -> None:
+    """Refuse a parameter that is neither the factory's own nor an experiment setting.
+
+    Fields of :class:`Experiment` outside ``SETTABLE`` (``problem``, ``source``,
+    ``parameters``, ...) are not settings: they are the study itself, or its record.
+    """
     for name in params:
-        if name in own or name in fields:
+        if name in own or name in SETTABLE:
             continue
         if own:
             where = f"{spec} takes {', '.join(sorted(own))}"

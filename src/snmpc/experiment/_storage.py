@@ -16,7 +16,8 @@ patched file (or record) is found wherever it is read (:func:`verified_record`,
 ``<label>_<iii>.nc``) are read too.
 
 ``DIR/.snmpc.lock`` marks a folder in use (:func:`folder_lock`): the process id and host
-of its owner; a lock whose process is gone is stale and taken over.
+of its owner; a lock whose process is gone is stale and taken over, by one process only
+(``DIR/.snmpc.lock.takeover`` makes takeovers take turns).
 
 Every file is written to a temporary file in its own folder (``.<name>.<random>[.nc].tmp``),
 flushed to disk with ``fsync`` and moved into place with :func:`os.replace`, so a reader
@@ -27,10 +28,12 @@ by a killed writer are never taken for finished runs.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
 import re
+import secrets
 import socket
 import tempfile
 import time
@@ -87,10 +90,25 @@ def snmpc_version() -> str:
         return "unknown"
 
 
-def _current_umask() -> int:
-    mask = os.umask(0)  # the only way to read it is to set it
-    os.umask(mask)
-    return mask
+def _create_temporary(
+    folder: str | os.PathLike[str], prefix: str, suffix: str, mode: int = 0o666
+) -> str:
+    """Create a new empty file ``folder/<prefix><random><suffix>``; return its path.
+
+    Unlike :func:`tempfile.mkstemp` (private, 0600), the file gets the permissions a
+    plain ``open()`` gives (results are meant to be shared): the kernel applies the
+    umask to ``mode``. Reading the umask would mean setting it, for every thread.
+    """
+    for _ in range(100):
+        tmp = os.path.join(folder, f"{prefix}{secrets.token_hex(6)}{suffix}")
+        try:
+            os.close(os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, mode))
+        except FileExistsError:  # pragma: no cover - 48 random bits taken
+            continue
+        return tmp
+    raise FileExistsError(  # pragma: no cover
+        f"cannot create a temporary file in {folder}: every name tried exists"
+    )
 
 
 def atomic_write(path: str | os.PathLike[str], data: bytes | str) -> Path:
@@ -133,8 +151,7 @@ def _atomic_unshielded(path: str | os.PathLike[str], write: Callable[[str], None
         prefix, suffix = f".{path.name[:-3]}.", ".nc" + _TMP_SUFFIX
     else:  # .summary.json.<random>.tmp
         prefix, suffix = f".{path.name}.", _TMP_SUFFIX
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=suffix)
-    os.close(fd)
+    tmp = _create_temporary(path.parent, prefix, suffix)
     try:
         _fill(tmp, write)
         os.replace(tmp, path)
@@ -150,9 +167,6 @@ def _atomic_unshielded(path: str | os.PathLike[str], write: Callable[[str], None
 
 def _fill(tmp: str, write: Callable[[str], None]) -> None:
     """Let ``write`` fill the temporary file ``tmp`` and flush it to disk."""
-    # mkstemp creates the file private (0600); results are meant to be shared, so give
-    # the file the permissions a plain open() would have.
-    os.chmod(tmp, 0o666 & ~_current_umask())
     write(tmp)
     fd = os.open(tmp, os.O_RDWR)
     try:
@@ -196,8 +210,7 @@ def _write_set(folder: Path, writers: dict[str, Callable[[str], None]]) -> None:
     temporaries: dict[str, str] = {}
     try:
         for name, write in writers.items():
-            fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=_TMP_SUFFIX)
-            os.close(fd)
+            tmp = _create_temporary(folder, f".{name}.", _TMP_SUFFIX)
             temporaries[name] = tmp
             _fill(tmp, write)
         for name, tmp in temporaries.items():
@@ -438,9 +451,6 @@ def read_record(path: str | os.PathLike[str]) -> dict[str, Any] | None:
     return record if isinstance(record, dict) else None
 
 
-read_error = read_record
-
-
 def remove_temporaries(out_dir: str | os.PathLike[str]) -> list[Path]:
     """Delete the temporary files that killed writers left under ``out_dir``; return them."""
     root = Path(out_dir)
@@ -456,11 +466,50 @@ def remove_temporaries(out_dir: str | os.PathLike[str]) -> list[Path]:
     return removed
 
 
-def _lock_holder(path: Path) -> dict[str, Any] | None:
+#: An empty or unreadable lock younger than this (seconds) is taken for one that its
+#: owner is still writing (where the folder's filesystem has no hard links, or snmpc 0.x
+#: wrote it), not for a stale one.
+_LOCK_FRESH = 5.0
+#: A takeover of a stale lock holds ``.snmpc.lock.takeover`` for milliseconds; one
+#: older than this (seconds) was left by a taker that was killed.
+_TAKEOVER_STALE = 30.0
+#: How long (seconds) a process retries while others take a stale lock over.
+_LOCK_PATIENCE = 5.0
+_TAKEOVER = LOCK_FILE + ".takeover"
+# errno of os.link on a filesystem without hard links (FAT, some network shares)
+_NO_HARD_LINKS = frozenset(
+    getattr(errno, n) for n in ("EPERM", "EOPNOTSUPP", "ENOTSUP", "ENOSYS") if hasattr(errno, n)
+)
+
+_Seen = tuple[os.stat_result, bytes]
+
+
+def _observe(path: Path) -> _Seen | None:
+    """The file at ``path`` (its status and content), or ``None`` if there is none."""
     try:
-        with open(path, encoding="utf-8") as fh:
-            holder = json.load(fh)
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        with open(path, "rb") as fh:
+            return os.fstat(fh.fileno()), fh.read()
+    except FileNotFoundError:
+        return None
+    except OSError:  # unreadable: known by its status only
+        try:
+            return os.stat(path), b""
+        except FileNotFoundError:
+            return None
+
+
+def _same(a: _Seen | None, b: _Seen | None) -> bool:
+    """Whether two observations are of one file, unchanged."""
+    if a is None or b is None:
+        return False
+    key = ("st_ino", "st_dev", "st_size", "st_mtime_ns")
+    return all(getattr(a[0], k) == getattr(b[0], k) for k in key) and a[1] == b[1]
+
+
+def _lock_holder(data: bytes) -> dict[str, Any] | None:
+    try:
+        holder = json.loads(data.decode("utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError):
         return None
     return holder if isinstance(holder, dict) and isinstance(holder.get("pid"), int) else None
 
@@ -477,13 +526,103 @@ def _alive(holder: dict[str, Any]) -> bool:
     return True
 
 
+def _link(src: str | Path, dst: Path) -> bool:
+    """Give the file ``src`` the name ``dst`` unless ``dst`` exists (then ``False``)."""
+    try:
+        os.link(src, dst)
+    except FileExistsError:
+        return False
+    except OSError as exc:
+        if exc.errno not in _NO_HARD_LINKS:
+            raise
+        # No hard links: create exclusively, then write (a reader may see it empty for
+        # a moment; _LOCK_FRESH covers that).
+        try:
+            fd = os.open(dst, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            return False
+        with os.fdopen(fd, "wb") as fh, open(src, "rb") as content:
+            fh.write(content.read())
+    return True
+
+
+def _publish(path: Path, content: str) -> bool:
+    """Create ``path`` holding ``content`` unless it exists (then ``False``).
+
+    The content goes to a temporary file first, which is then hard-linked to ``path``:
+    the link fails if ``path`` exists, and no reader ever sees ``path`` half-written.
+    """
+    for _ in range(10):
+        tmp = _create_temporary(path.parent, f".{path.name}.", _TMP_SUFFIX, mode=0o644)
+        try:
+            with open(tmp, "w", encoding="utf-8") as fh:
+                fh.write(content)
+            return _link(tmp, path)
+        except FileNotFoundError:
+            # remove_temporaries (a campaign starting in the folder) took tmp away
+            if not path.parent.is_dir():
+                raise
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+    raise ValueError(f"{path.parent} is being taken by another process; try again")
+
+
+def _remove_if(path: Path, seen: _Seen) -> bool:
+    """Remove ``path`` if it still is the file ``seen``; whether it was removed.
+
+    The file is renamed to a name of its own first: of several processes, one only
+    wins the rename; the winner gives the file back if it is another one by then.
+    """
+    moved = path.with_name(f".{path.name}.{secrets.token_hex(6)}.stale{_TMP_SUFFIX}")
+    try:
+        os.rename(path, moved)
+    except FileNotFoundError:
+        return False
+    try:
+        if _same(_observe(moved), seen):
+            return True
+        with contextlib.suppress(FileNotFoundError):  # remove_temporaries was faster
+            _link(moved, path)  # a fresh file: its owner holds it
+        return False
+    finally:
+        moved.unlink(missing_ok=True)
+
+
+def _take_over(path: Path, seen: _Seen, content: str) -> bool:
+    """Replace the stale lock ``seen`` with ``content``; ``False`` if another was faster.
+
+    Takeovers take turns (``.snmpc.lock.takeover``), and each checks that the lock is
+    still the stale one it saw before removing it: two processes that both found it
+    stale cannot both remove a lock and the second remove the first one's new lock.
+    """
+    guard = path.with_name(_TAKEOVER)
+    if not _publish(guard, content):
+        other = _observe(guard)
+        if other is not None:
+            holder = _lock_holder(other[1])
+            age = time.time() - other[0].st_mtime
+            if age > _TAKEOVER_STALE or (holder is not None and not _alive(holder)):
+                _remove_if(guard, other)  # its taker was killed
+        return False
+    try:
+        if not _same(_observe(path), seen) or not _remove_if(path, seen):
+            return False  # released, or taken over before this process got its turn
+        return _publish(path, content)
+    finally:
+        mine = _observe(guard)
+        if mine is not None and mine[1] == content.encode("utf-8"):
+            guard.unlink(missing_ok=True)
+
+
 @contextlib.contextmanager
 def folder_lock(folder: str | os.PathLike[str], what: str) -> Iterator[None]:
     """Hold ``folder`` for ``what`` (e.g. "snmpc campaign"): refuse it while another holds it.
 
-    The lock is ``folder/.snmpc.lock``, created exclusively with the owner's process id,
-    host and start time, and removed at the end. A lock whose process no longer runs on
-    this host is stale: it is taken over.
+    The lock is ``folder/.snmpc.lock``, holding the owner's process id, host and start
+    time: written whole to a temporary file, then hard-linked to its name (which fails
+    when the lock exists), and removed at the end. A lock whose process no longer runs
+    on this host is stale: it is taken over, by one process only.
 
     Parameters
     ----------
@@ -504,28 +643,36 @@ def folder_lock(folder: str | os.PathLike[str], what: str) -> Iterator[None]:
     """
     path = Path(folder) / LOCK_FILE
     me = {"pid": os.getpid(), "host": socket.gethostname(), "what": what, "since": time.time()}
-    for _ in range(3):
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            holder = _lock_holder(path)
+    content = json.dumps(me)
+    deadline = time.monotonic() + _LOCK_PATIENCE
+    while not _publish(path, content):
+        seen = _observe(path)
+        if seen is not None:  # else released meanwhile: try again at once
+            holder = _lock_holder(seen[1])
             if holder is not None and _alive(holder):
                 since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(holder.get("since", 0)))
                 raise ValueError(
                     f"{folder} is in use by {holder.get('what', 'snmpc')} (process "
                     f"{holder['pid']} on {holder.get('host')}, since {since}): wait for it, "
                     f"or choose another folder (if that process is gone, delete {path})"
-                ) from None
-            path.unlink(missing_ok=True)  # stale, or half-written by a killed owner
-            continue
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(me, fh)
-        break
-    else:  # pragma: no cover - three stale locks in a row: another process raced us
-        raise ValueError(f"{folder} is being taken by another process; try again")
+                )
+            if holder is None and time.time() - seen[0].st_mtime < _LOCK_FRESH:
+                raise ValueError(
+                    f"{folder} is in use by another process (its lock was just created): "
+                    f"wait for it, or choose another folder (if that process is gone, "
+                    f"delete {path})"
+                )
+            if _take_over(path, seen, content):
+                break
+            time.sleep(0.01)  # another process is taking the stale lock over
+        if time.monotonic() > deadline:
+            raise ValueError(
+                f"{folder} is being taken by another process; try again (if none is, "
+                f"delete {path.with_name(_TAKEOVER)})"
+            )
     try:
         yield
     finally:
-        holder = _lock_holder(path)
-        if holder is not None and holder.get("pid") == os.getpid():
+        seen = _observe(path)
+        if seen is not None and seen[1] == content.encode("utf-8") and os.getpid() == me["pid"]:
             path.unlink(missing_ok=True)
