@@ -104,11 +104,12 @@ def test_nominal_closed_loop_under_the_paper_reading(data_dir):
     The paper's nominal closed loop (its Figure TheUnominal, the profile replayed above)
     keeps x2 at its bound 0.05, applies u1 = 5 throughout and ends with x1 inside the
     nominal histogram. On the nominal patient the plant is the controller's model, so
-    under the reading of the ``paper`` preset (g in cells, |u| weighing only u2) this
-    run does the same.
+    under the ``paper`` preset (rho = 1e7, |u| weighing only u2), solved with IPOPT as
+    in REPRODUCTION.md, this run does the same.
     """
-    problem = cm.cancer_problem(constraint_unit="cells", u_weights=(0.0, 1.0))
-    ds = simulate(NominalMPC(problem), Plant(problem), cm.X0, duration=40.0, apply_steps=5)
+    study = cm.experiment(preset="paper").replace(solver="ipopt", certify_samples=0)
+    assert (study.rho, study.parameters["u_weights"]) == (1e7, [0.0, 1.0])
+    ds = study.run("nominal")  # the nominal plant
     assert int(ds.sizes["step"]) == 200
     assert bool(ds["success"].all())
     x = ds["x"].values

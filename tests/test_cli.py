@@ -209,9 +209,9 @@ def test_set_and_explicit_options_combine(runner, tmp_path):
     assert "lower=[0.35," in summary["experiment"]["plants"]  # mu_max 0.5 (1 - 0.3)
     assert summary["experiment"]["n_samples"] == 5
     # the readings of the paper's open points, and a flag, reach the experiment
-    _ok(runner.invoke(main, ["simulate", f"{STUDY_FILE}:make", "--controller", "clustered",
-                             "--buffer-reading", "previous", "--no-standardize",
-                             "--slack", "stepwise", "--margin", "cantelli", "--out", str(out)]))  # fmt: skip
+    args = ["--controller", "clustered", "--buffer-reading", "previous", "--no-standardize",
+            "--slack", "stepwise", "--margin", "cantelli", "--out", str(out)]  # fmt: skip
+    _ok(runner.invoke(main, ["simulate", f"{STUDY_FILE}:make", *args]))
     e = json.loads((out / "summary.json").read_text())["experiment"]
     assert (e["buffer_reading"], e["standardize"], e["slack"], e["margin"]) == (
         "previous", False, "stepwise", "cantelli"

@@ -143,6 +143,21 @@ def test_a_second_signal_is_not_held_back_by_a_shield():
     assert reached == ["after the first"]
 
 
+def test_an_ignored_sigint_stays_ignored_in_a_shield():
+    # a batch worker ignores Ctrl-C (its owner handles it): its shielded solves must not
+    # start catching it, or the owner's Ctrl-C would fail the worker's task
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with shielded():
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+        check()  # nothing recorded
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def test_sigterm_wins_over_an_earlier_sigint():
     # a SIGINT that a solve swallowed, then SIGTERM: the CLI exits with 143, not 130.
     # BaseException is caught so that a KeyboardInterrupt fails this test, not the session.

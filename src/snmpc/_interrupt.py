@@ -97,7 +97,7 @@ def check() -> None:
 def interruptible() -> Iterator[None]:
     """Record SIGINT and SIGTERM inside the block (nested blocks share one recording).
 
-    Outside the main thread (a Dask worker's task thread) signals cannot be handled:
+    A signal that the process ignores (``SIG_IGN``) stays ignored. Outside the main thread (a Dask worker's task thread) signals cannot be handled:
     the block changes nothing there.
     """
     global _DEPTH
@@ -106,7 +106,13 @@ def interruptible() -> Iterator[None]:
         return
     if _DEPTH == 0:
         _PENDING.clear()
-        previous = {s: signal.signal(s, _handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        # A signal the process ignores stays ignored: a batch worker leaves Ctrl-C to its
+        # owner, a job started in the background by a shell has SIGINT ignored.
+        previous = {
+            s: signal.signal(s, _handler)
+            for s in (signal.SIGINT, signal.SIGTERM)
+            if signal.getsignal(s) is not signal.SIG_IGN
+        }
     _DEPTH += 1
     try:
         yield
