@@ -214,7 +214,10 @@ def test_set_and_explicit_options_combine(runner, tmp_path):
     _ok(runner.invoke(main, ["simulate", f"{STUDY_FILE}:make", *args]))
     e = json.loads((out / "summary.json").read_text())["experiment"]
     assert (e["buffer_reading"], e["standardize"], e["slack"], e["margin"]) == (
-        "previous", False, "stepwise", "cantelli"
+        "previous",
+        False,
+        "stepwise",
+        "cantelli",
     )
 
 

@@ -97,8 +97,9 @@ def check() -> None:
 def interruptible() -> Iterator[None]:
     """Record SIGINT and SIGTERM inside the block (nested blocks share one recording).
 
-    A signal that the process ignores (``SIG_IGN``) stays ignored. Outside the main thread (a Dask worker's task thread) signals cannot be handled:
-    the block changes nothing there.
+    A signal that the process ignores (``SIG_IGN``) stays ignored. Outside the main
+    thread (a Dask worker's task thread) signals cannot be handled: the block changes
+    nothing there.
     """
     global _DEPTH
     if threading.current_thread() is not threading.main_thread():
