@@ -33,7 +33,7 @@ from snmpc.experiment import (
     summarize_records,
 )
 from snmpc.experiment._campaign import RUNS_CSV
-from snmpc.experiment._stats import rate_interval
+from snmpc.experiment._stats import rate_interval, ratio_interval
 from snmpc.experiment._storage import (
     LOCK_FILE,
     RUNS_DIR,
@@ -221,6 +221,8 @@ def test_campaign_files_and_summary(tmp_path, study):
         # the per-step violation frequency over the plants, from the run files
         bad = np.array([np.any(r["c"].values > VIOLATION_TOL, axis=1) for r in runs])
         assert s["step_violation_rate"] == pytest.approx(bad.mean(), rel=1e-12)
+        # the steps of a run share its plant: the pooled rate's interval resamples runs
+        assert s["step_violation_rate_ci95"] == ratio_interval(bad.sum(1), [b.size for b in bad])
         per_step = bad.mean(axis=0)
         assert s["step_violation_rate_max"] == pytest.approx(per_step.max(), rel=1e-12)
         assert s["step_violation_rate_max_step"] == int(np.argmax(per_step)) + 1
@@ -577,6 +579,10 @@ def test_a_task_of_a_campaign_that_is_gone_writes_nothing(tmp_path, study):
     assert list((out / RUNS_DIR / "nominal").iterdir()) == []
     campaign.store_run(out, study, "nominal", 0, run, lease='{"pid": 1, "since": 2}')
     assert record_path(out, "nominal", 0).is_file()
+    # nor does its failure remove what the folder's campaign stored
+    campaign._record_failure(out, "nominal", 0, "boom", "", lease='{"pid": 1, "since": 1}')
+    assert record_path(out, "nominal", 0).is_file()
+    assert not error_path(out, "nominal", 0).exists()
 
 
 class _Box:
@@ -628,6 +634,10 @@ def test_a_folder_of_an_older_version_resumes_when_its_new_settings_are_defaults
     assert _finished(out) == {("nominal", 0), ("nominal", 1)}
     with pytest.raises(ValueError, match="differs from the given one in margin"):
         run_campaign(study.replace(margin="cantelli"), ["nominal"], 3, out, resume=True)
+    # the certificate changes no run: a resume may certify differently
+    run_campaign(study.replace(certify_samples=0), ["nominal"], 3, out, resume=True)
+    s = summarize(out)["controllers"]["nominal"]
+    assert s["n_runs"] == 3 and s["certificate_checks"] == 2 * s["n_updates"] // 3
 
 
 def test_a_folder_of_a_newer_version_says_so(tmp_path, study):

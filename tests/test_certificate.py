@@ -175,3 +175,34 @@ def test_bad_use_is_refused_before_the_run(study):
         study.replace(certify_samples=-1)
     with pytest.raises(ValueError, match="certify_beta"):
         study.replace(certify_beta=0.0)
+
+
+def test_a_sample_on_which_the_model_blows_up_counts_against_the_plan():
+    # x' = -w sqrt(x): finite after the first step, NaN once x has gone negative
+    p = snmpc.Problem(
+        name="drain",
+        states=["x"],
+        inputs=["u"],
+        parameters={"w": 1.0},
+        dynamics=lambda x, u, w: -w[0] * np.sqrt(x[0]) + u[0],
+        stage_cost=lambda x, u, w: u[0] ** 2,
+        path_constraints=lambda x, u, w: -1.0 - x[0],  # never binding while finite
+        tau=1.0,
+        horizon=4,
+        u_lb=[0.0],
+        u_ub=[1.0],
+    )
+    fast = snmpc.UniformSampler([5.0], [6.0])  # drains past zero within the horizon
+    cert = Certificate(p, fast, n_samples=10)
+    verdict = cert.check(np.array([4.0]), np.zeros((4, 1)), np.random.default_rng(0))
+    assert verdict["eps_hat"] == 1.0 and verdict["certified"] == 0.0
+
+
+def test_a_controller_of_another_horizon_gets_a_certificate_of_its_own(study):
+    short = study.problem.horizon - 2
+    cert = study.certificate(short)
+    assert cert.problem.horizon == short and study.certificate(short) is cert
+    assert study.certificate() is not cert
+    ctrl = snmpc.NominalMPC(study.problem.with_horizon(short))
+    run = study.run(ctrl, 0)
+    assert run.sizes["update"] == int(np.sum(np.isfinite(run["cert_eps_upper"].values)))

@@ -60,3 +60,13 @@ def test_wilcoxon_sees_a_shift_and_not_noise():
     y = x + rng.normal(scale=1.0, size=80)
     assert wilcoxon(y, x)["p"] > 0.001
     assert wilcoxon(np.array([np.nan]), np.array([1.0]))["n"] == 0
+
+
+def test_a_pooled_rate_resamples_runs_not_steps():
+    from snmpc.experiment._stats import ratio_interval
+
+    # one run of ten violates on all its 100 steps: the rate is 0.1, but from one plant
+    lo, hi = ratio_interval([100] + [0] * 9, [100] * 10)
+    assert lo == 0.0 and hi >= 0.3  # a steps-as-trials interval would be [0.08, 0.12]
+    assert ratio_interval([5, 5, 5], [10, 10, 10]) == [0.5, 0.5]
+    assert ratio_interval([1], [10]) is None and ratio_interval([0, 0], [0, 0]) is None

@@ -78,7 +78,8 @@ def samples_to_certify(eps: float, beta: float) -> int:
         ``ceil(ln(1/beta) / ln(1/(1 - eps)))``.
     """
     eps, beta = check_open_unit("eps", eps), check_open_unit("beta", beta)
-    return int(np.ceil(np.log(1.0 / beta) / np.log(1.0 / (1.0 - eps))))
+    # less a hair: a ratio that is an integer up to round-off needs no extra sample
+    return int(np.ceil(np.log(1.0 / beta) / np.log(1.0 / (1.0 - eps)) - 1e-9))
 
 
 class Certificate:
@@ -126,12 +127,14 @@ class Certificate:
         x0 = ca.SX.sym("x0", p.nx)
         U = ca.SX.sym("U", p.nu, p.horizon)
         w = ca.SX.sym("w", p.nw)
-        x, worst = x0, -ca.inf * ca.DM.ones(p.nc)
+        x, steps = x0, []
         for k in range(p.horizon):
             x = p.step(x, U[:, k], w)
-            if p.nc:
-                worst = ca.fmax(worst, p.constraints(x, U[:, k], w))
-        one = ca.Function("g_max", [x0, U, w], [worst if p.nc else ca.SX(0, 1)])
+            steps.append(p.constraints(x, U[:, k], w))
+        # every step's values, reduced in numpy: a running fmax would drop a NaN (a model
+        # that blows up on a sample), which must count against the plan
+        C = ca.horzcat(*steps) if p.nc else ca.SX(0, p.horizon)
+        one = ca.Function("g_all", [x0, U, w], [C])
         self._all = one.map(self.n_samples, [True, True, False], [False])
 
     def check(self, x: np.ndarray, u: np.ndarray, rng: np.random.Generator) -> dict[str, float]:
@@ -162,17 +165,17 @@ class Certificate:
         p = self.problem
         x = p.check_state(x, "x")
         u = np.asarray(u, dtype=float)
-        if u.shape != (p.horizon, p.nu) or not np.all(np.isfinite(u)):
+        if u.shape != (p.horizon, p.nu):
             raise ValueError(
-                f"the plan to certify must be a finite array of shape {(p.horizon, p.nu)}, "
-                f"got shape {u.shape}"
+                f"the plan to certify must have shape {(p.horizon, p.nu)}, got {u.shape}"
             )
+        if not np.all(np.isfinite(u)):
+            raise ValueError("the plan to certify is not finite")
         W = self.sampler.sample(rng, self.n_samples)
         k = 0
         if p.nc:
-            G = np.asarray(self._all(x, u.T, W.T)).reshape(p.nc, -1)
-            # a NaN rollout (the model blew up on a sample) counts against the plan
-            k = int(np.sum(~np.all(G <= self.tol, axis=0)))
+            G = np.asarray(self._all(x, u.T, W.T)).reshape(p.nc, self.n_samples, p.horizon)
+            k = int(np.sum(~np.all(G <= self.tol, axis=(0, 2))))
         upper = clopper_pearson_upper(k, self.n_samples, 1.0 - self.beta)
         return {
             "eps_hat": k / self.n_samples,

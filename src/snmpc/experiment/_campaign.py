@@ -56,8 +56,8 @@ from .._controller import Controller, close_controller
 from .._interrupt import check as check_interrupt
 from .._interrupt import interruptible, shielded, watch_owner
 from .._simulate import VIOLATION_TOL
-from ._experiment import Experiment, experiment_json
-from ._stats import mcnemar, median_interval, rate_interval, wilcoxon
+from ._experiment import _ADDRESS, Experiment, experiment_json
+from ._stats import mcnemar, median_interval, rate_interval, ratio_interval, wilcoxon
 from ._storage import (
     LOCK_FILE,
     RUNS_DIR,
@@ -182,12 +182,18 @@ def _error_text(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {msg}" if msg else type(exc).__name__
 
 
-def _record_failure(out_dir: str, controller: str, index: int, error: str, tb: str) -> None:
+def _record_failure(
+    out_dir: str, controller: str, index: int, error: str, tb: str, lease: str = ""
+) -> None:
     """Store the error record of a run and drop any stale run file of it.
 
     When the folder refuses the record too (a full disk), the run is left without one:
-    it counts as failed in the campaign's tally and runs again on ``--resume``.
+    it counts as failed in the campaign's tally and runs again on ``--resume``. With a
+    ``lease`` that the folder's lock no longer reads (see :func:`store_run`), nothing is
+    touched.
     """
+    if lease and _lease(out_dir) != lease:
+        return
     record = {"controller": controller, "run": index, "error": error, "traceback": tb}
     try:
         record_path(out_dir, controller, index).unlink(missing_ok=True)
@@ -283,6 +289,9 @@ def store_run(
             "violating_steps": _violating_steps(run),
         }
     )
+    if lease and _lease(out_dir) != lease:  # again: the run file took a while to write
+        run_path(out_dir, controller, index).unlink(missing_ok=True)
+        raise CampaignGone(f"{out_dir} is no longer held by the campaign that ran this")
     atomic_write(record_path(out_dir, controller, index), json.dumps(record, indent=1))
     error_path(out_dir, controller, index).unlink(missing_ok=True)
     return metrics
@@ -347,14 +356,14 @@ def _run_task(task: _Task) -> dict[str, Any]:
         except Exception as exc:
             err = _error_text(exc)
             tb = traceback.format_exc()
-            _record_failure(task.out_dir, task.controller, task.index, err, tb)
+            _record_failure(task.out_dir, task.controller, task.index, err, tb, task.lease)
             return _result(task, err)
 
 
 def _lost(task: _Task, exc: BaseException) -> dict[str, Any]:
     """The result of a task whose worker died: stored as a failed run."""
     err = f"worker lost: {_error_text(exc)}"
-    _record_failure(task.out_dir, task.controller, task.index, err, "")
+    _record_failure(task.out_dir, task.controller, task.index, err, "", task.lease)
     return _result(task, err)
 
 
@@ -670,20 +679,33 @@ def _differences(stored: dict[str, Any], given: dict[str, Any]) -> list[str]:
     A folder written by an older snmpc lacks the entries of newer settings: such an
     entry differs only when the given value is not that setting's default (which is
     what the older version ran), and an identity entry it lacks (a digest) is not
-    compared.
+    compared. The certificate's settings are never compared: they change no run.
     """
     given = json.loads(json.dumps(given))
     defaults = _setting_defaults()
     out = []
     for k in set(stored) | set(given):
+        if k in _NOT_COMPARED:
+            continue
         if k not in stored:
             if k in defaults and given.get(k) == defaults[k]:
                 continue
             if k not in defaults and k.endswith(("_draws", "_code")):
                 continue
-        if stored.get(k, None) != given.get(k, None):
+        if _without_addresses(stored.get(k)) != _without_addresses(given.get(k)):
             out.append(k)
     return sorted(out)
+
+
+#: Settings that change no run: the certificate is drawn on its own stream, beside the
+#: runs (a resumed campaign may certify its new runs differently; ``certificate_checks``
+#: counts what was certified).
+_NOT_COMPARED = ("certify_samples", "certify_beta")
+
+
+def _without_addresses(value: Any) -> Any:
+    """A stored repr without memory addresses (folders written before they were left out)."""
+    return _ADDRESS.sub("", value) if isinstance(value, str) else value
 
 
 def _setting_defaults() -> dict[str, Any]:
@@ -1090,6 +1112,7 @@ class _Accumulator:
         self.metrics = list(metrics)
         self.constraints = list(constraints)
         keys = ["violated", *(f"violation_steps_{c}" for c in constraints)]
+        keys += ["n_steps", "violation_steps", "certificate_checks", "certified_updates"]
         keys += [m["name"] for m in self.metrics if m["name"] not in keys]
         self.values: dict[str, array] = {k: array("d") for k in keys}
         self.index = array("q")
@@ -1154,7 +1177,9 @@ class _Accumulator:
         passed = int(self.totals["certified_updates"])
         out["certificate_checks"] = checks
         out["certified_share"] = passed / checks if checks else None
-        out["certified_share_ci95"] = rate_interval(passed, checks)
+        out["certified_share_ci95"] = ratio_interval(
+            self.column("certified_updates"), self.column("certificate_checks")
+        )
         for c in self.constraints:
             steps = self.column(f"violation_steps_{c}")
             out[f"violation_rate_{c}"] = _finite(np.mean(steps > 0)) if n_runs else None
@@ -1175,14 +1200,17 @@ class _Accumulator:
 
         The chance constraint bounds the probability of a violation at each step; its
         estimate at step ``i`` is the share of the plants violating there, from
-        independent runs. The worst step's interval is that step's own: taking the
-        largest of many estimates biases it upwards, which makes the comparison with
-        ``eps_g`` conservative.
+        independent runs (an exact interval). The pooled rate's steps share their runs'
+        plants: its interval resamples runs. The worst step's interval is that step's
+        own: taking the largest of many estimates biases it upwards, which makes the
+        comparison with ``eps_g`` conservative.
         """
         steps, bad = int(self.totals["n_steps"]), int(self.totals["violation_steps"])
         out: dict[str, Any] = {
             "step_violation_rate": bad / steps if steps else None,
-            "step_violation_rate_ci95": rate_interval(bad, steps),
+            "step_violation_rate_ci95": ratio_interval(
+                self.column("violation_steps"), self.column("n_steps")
+            ),
             "step_violation_rate_max": None,
             "step_violation_rate_max_ci95": None,
             "step_violation_rate_max_step": None,

@@ -23,6 +23,7 @@ The streams are independent, as in the paper (the plants and the controllers' sa
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import inspect
 import json
@@ -880,7 +881,7 @@ class Experiment:
                 seed=controller_seed(seed, idx or 0),
                 u_prev=self.u_prev,
                 violation_tol=self.violation_tol,
-                certificate=self.certificate(),
+                certificate=self.certificate(ctrl.problem.horizon),
             )
         finally:
             if isinstance(controller, str):  # built here: stopped here
@@ -890,10 +891,17 @@ class Experiment:
         run.attrs["experiment"] = self.name
         return run
 
-    def certificate(self) -> Certificate | None:
+    def certificate(self, horizon: int | None = None) -> Certificate | None:
         """The certificate of every plan of this experiment's runs (``None`` when off).
 
-        One per thread, built on first use (its rollouts are one compiled CasADi map).
+        One per thread and horizon, built on first use (its rollouts are one compiled
+        CasADi map).
+
+        Parameters
+        ----------
+        horizon : int, optional
+            The horizon of the plans to certify (a controller of one's own may plan over
+            another than the problem's); the problem's when omitted.
 
         Returns
         -------
@@ -903,11 +911,14 @@ class Experiment:
         """
         if not self.certify_samples or not self.problem.nc:
             return None
+        n = self.problem.horizon if horizon is None else check_positive_int("horizon", horizon)
         cache = _CERTIFICATES.__dict__.setdefault("built", {})
-        cert = cache.get(self._token)  # type: ignore[attr-defined]
+        key = (self._token, n)  # type: ignore[attr-defined]
+        cert = cache.get(key)
         if cert is None:
+            problem = self.problem if n == self.problem.horizon else self.problem.with_horizon(n)
             cert = Certificate(
-                self.problem,
+                problem,
                 self.sampler,
                 n_samples=self.certify_samples,
                 beta=self.certify_beta,
@@ -916,7 +927,7 @@ class Experiment:
             )
             if len(cache) >= 8:
                 cache.pop(next(iter(cache)))
-            cache[self._token] = cert  # type: ignore[attr-defined]
+            cache[key] = cert
         return cert
 
     def metrics_of(self, run: xr.Dataset) -> dict[str, float]:
@@ -1059,30 +1070,69 @@ def _describe(obj: Any) -> str:
 def _draws_digest(sampler: Any) -> str | None:
     """A digest of a fixed draw: equal for samplers that draw the same values.
 
-    Rounded to 10 significant digits, so that a last-bit difference of the arithmetic
+    Written to 10 significant digits, so that a last-bit difference of the arithmetic
     (another BLAS) does not tell equal samplers apart.
     """
     if not isinstance(sampler, Sampler):
         return None
     W = np.asarray(sampler.sample(np.random.default_rng(20251215), 16), dtype=float)
-    text = np.array2string(W, precision=10, floatmode="maxprec", threshold=W.size + 1)
+    text = ",".join(f"{v:.10g}" for v in W.ravel())
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def _code_digest(fn: Any) -> str:
-    """A digest of a callable's source code (of its compiled code where there is none).
+    """A digest of what a callable computes: its source code, and the values it carries.
 
-    Sources are compared rather than bytecode, which changes with the Python version.
+    Sources are compared rather than bytecode, which changes with the Python version. A
+    ``functools.partial`` adds its arguments; an object with ``__call__`` its class's
+    source and its repr; a class its source.
     """
-    target = getattr(fn, "__func__", fn)
-    if not (inspect.isfunction(target) or inspect.ismethod(target)):
-        target = type(target).__call__  # a callable object: its class's method
+    parts: list[str] = []
+
+    def add(obj: Any, depth: int = 0) -> None:
+        if depth > 3:
+            parts.append(_describe(obj))
+            return
+        if isinstance(obj, functools.partial):
+            add(obj.func, depth + 1)
+            parts.append(_describe((obj.args, sorted(obj.keywords.items()))))
+            return
+        target = getattr(obj, "__func__", obj)
+        if inspect.isfunction(target) or inspect.isclass(target):
+            parts.append(_source(target))
+            if inspect.isfunction(target):
+                closure = [c.cell_contents for c in target.__closure__ or () if _filled(c)]
+                parts.append(_describe((target.__defaults__, target.__kwdefaults__, closure)))
+            return
+        if inspect.isbuiltin(target) or not callable(target):
+            parts.append(_describe(target))
+            return
+        parts.append(_source(type(target)))  # a callable object: its class, its state
+        parts.append(_describe(target))
+
     try:
-        text = inspect.getsource(target)
-    except (OSError, TypeError):
-        code = getattr(target, "__code__", None)
-        text = repr(type(fn)) if code is None else code.co_code.hex()
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+        add(fn)
+    except Exception:  # a digest must never stop a study: fall back on the repr
+        parts = [_describe(fn)]
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:16]
+
+
+def _filled(cell: Any) -> bool:
+    try:
+        cell.cell_contents  # noqa: B018 - an empty cell raises
+    except ValueError:
+        return False
+    return True
+
+
+def _source(obj: Any) -> str:
+    try:
+        return inspect.getsource(obj)
+    except Exception:  # no file (a REPL, a file edited since), or a tokenizer error
+        code = getattr(obj, "__code__", None)
+        if code is None:
+            return _describe(obj)
+        return f"{code.co_code.hex()} {_describe(code.co_consts)} {code.co_names}"
 
 
 def _check_positive(problem: Problem, W: np.ndarray, what: str) -> None:

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["rate_interval", "median_interval", "mcnemar", "wilcoxon", "LEVEL"]
+__all__ = ["rate_interval", "median_interval", "ratio_interval", "mcnemar", "wilcoxon", "LEVEL"]
 
 #: Confidence level of every interval.
 LEVEL = 0.95
@@ -52,6 +52,31 @@ def median_interval(values: np.ndarray, level: float = LEVEL) -> list[float] | N
         medians[start : start + m] = np.median(v[idx], axis=1)
     alpha = (1.0 - level) / 2
     lo, hi = np.quantile(medians, [alpha, 1.0 - alpha])
+    return [float(lo), float(hi)]
+
+
+def ratio_interval(num: np.ndarray, den: np.ndarray, level: float = LEVEL) -> list[float] | None:
+    """A bootstrap interval of ``sum(num) / sum(den)``, resampling whole runs.
+
+    For a rate pooled over the steps (or updates) of many runs: the steps of one run
+    share its plant and are not independent trials, so the runs are what is resampled.
+    ``None`` with fewer than two runs or no denominator.
+    """
+    num, den = np.asarray(num, dtype=float), np.asarray(den, dtype=float)
+    keep = np.isfinite(num) & np.isfinite(den)
+    num, den = num[keep], den[keep]
+    if num.size < 2 or den.sum() <= 0:
+        return None
+    rng = np.random.default_rng(_BOOTSTRAP_SEED)
+    batch = max(1, min(BOOTSTRAP_RESAMPLES, 10_000_000 // num.size))
+    ratios = np.empty(BOOTSTRAP_RESAMPLES)
+    for start in range(0, BOOTSTRAP_RESAMPLES, batch):
+        m = min(batch, BOOTSTRAP_RESAMPLES - start)
+        idx = rng.integers(0, num.size, size=(m, num.size))
+        d = den[idx].sum(axis=1)
+        ratios[start : start + m] = np.where(d > 0, num[idx].sum(axis=1) / np.maximum(d, 1), 0)
+    alpha = (1.0 - level) / 2
+    lo, hi = np.quantile(ratios, [alpha, 1.0 - alpha])
     return [float(lo), float(hi)]
 
 
