@@ -10,11 +10,12 @@ for all, so that they are compared run by run) and one campaign of the clustered
 per variant: the margin rules ``cantelli`` and ``gaussian``, the buffer without the
 current batch, the clustering without standardization, the stepwise slack. Then it
 pools the seeds and prints one Markdown table: per controller or variant, the share of
-runs that violate a constraint and the per-step violation frequency over the plants
-(95 % Clopper-Pearson intervals), the metrics' medians (bootstrap intervals) and shares
-below their thresholds, the share of certified updates, the mean update time, and the
-exact McNemar p-value of the violations against the clustered SNMPC on the same plants.
-The table and the figures (JSON) are written to the output folder.
+runs that violate a constraint (95 % Clopper-Pearson interval) and the share of sampling
+periods that end in a violation (95 % bootstrap interval over runs), the metrics'
+medians (bootstrap intervals) and shares below their thresholds, the share of certified
+updates, the mean update time, and the exact McNemar p-value of the violations against
+the clustered SNMPC on the same plants. The table and the figures (JSON) are written to
+the output folder.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import numpy as np
 import pandas as pd
 
 from snmpc.experiment import load_experiment, parse_assignment, run_campaign
-from snmpc.experiment._stats import mcnemar, median_interval, rate_interval
+from snmpc.experiment._stats import mcnemar, median_interval, rate_interval, ratio_interval
 
 CONTROLLERS = ["clustered", "nominal", "nominal_linear", "backoff", "full", "random",
                "unsupervised"]  # fmt: skip
@@ -111,7 +112,9 @@ def _figures(rows: dict[str, list[Path]]) -> dict[str, dict[str, Any]]:
                 float(g.violated.astype(float).gt(0).mean()) for _, g in ok.groupby("seed_folder")
             ],
             "step_violation_rate": float(bad / steps) if steps else None,
-            "step_violation_rate_ci95": rate_interval(int(bad), int(steps)),
+            "step_violation_rate_ci95": ratio_interval(
+                ok.violation_steps.to_numpy(float), ok.n_steps.to_numpy(float)
+            ),
             "certified_share": float(certified / checks) if checks else None,
             "update_ms_mean": float(
                 (ok.update_ms_mean.astype(float) * ok.n_updates.astype(float)).sum()
