@@ -1,17 +1,21 @@
-"""Speed benchmark of the cancer example with the paper's settings (Section 4.2).
+"""Speed benchmark of the solvers on a set of models.
 
 Run from the repository root::
 
-    python -m benchmarks [--quick] [--out FILE.json] [--preset literal|paper]
+    python -m benchmarks [--quick] [--out FILE.json] [--model SPEC ...] [--set NAME=VALUE]
+                         [--solves-only] [--detail]
 
-It prints a table and writes the figures as JSON: the machine's load average; per-solve
-medians and 90th percentiles of the plain reference (CasADi Opti, IPOPT defaults, cold
-start), of ``solver="ipopt"`` and of ``solver="fast"`` on the same deterministic and
-stochastic (``n_cl``) problems, with the speed-ups against the reference and the
-fallback rate of the fast path; the accuracy check (objective of every solver against a
-tight-tolerance IPOPT from the same warm start, flagged above 1e-6 relative); the whole
-clustered update with 2 workers and 1; the update time against ``N_n`` and ``n_cl``;
-and the ``full`` controller (every buffer sample a scenario) against ``clustered``.
+For every model of :data:`MODEL_SET` (or the ``--model`` given: a registered experiment,
+``file.py:NAME`` or ``module:NAME``, with its ``--set`` parameters) it prints a table
+and writes the figures as JSON: the machine's load average; per-solve medians, 90th
+percentiles and means of the plain reference (CasADi Opti, IPOPT defaults, cold start),
+of ``solver="ipopt"`` and of ``solver="fast"`` on the same deterministic and stochastic
+(``n_cl``) problems, with the speed-ups against the reference, the fast path's fallback
+and skip rates and the reasons of its refusals; the accuracy check (objective of every
+solver against a tight-tolerance IPOPT from the same warm start, flagged above 1e-6
+relative); and the whole clustered update with ``fast`` and with IPOPT. ``--detail``
+adds the update with 1 worker, against ``N_n`` and ``n_cl``, and the ``full``
+controller (every buffer sample a scenario) against ``clustered``.
 """
 
 from __future__ import annotations
@@ -29,8 +33,7 @@ import numpy as np
 
 import snmpc
 from snmpc._controller import close_controller
-from snmpc.examples import cancer
-from snmpc.experiment import controller_seed
+from snmpc.experiment import controller_seed, load_experiment, parse_assignment
 
 from .cases import (
     ACCURACY_TOL,
@@ -51,7 +54,15 @@ from .cases import (
     stochastic_nmpc,
 )
 
-TARGETS_MS = {"deterministic": 1.0, "stochastic": 3.0, "update_2_workers": 20.0}
+#: The benchmark model set: (label, experiment, parameters), each model from another
+#: field; every module cites the source of its equations.
+MODEL_SET: list[tuple[str, str, dict[str, Any]]] = [
+    ("cancer-literal", "cancer", {"preset": "literal"}),
+    ("cancer-paper", "cancer", {"preset": "paper"}),
+    ("tanks", "tanks", {}),
+]
+#: Largest ratio of ``fast``'s mean solve time to IPOPT's: "fast" must never cost more.
+FAST_OVER_IPOPT_MAX = 1.10
 
 
 def _solvers(settings: snmpc.Experiment) -> dict[str, Any]:
@@ -66,15 +77,15 @@ def _solvers(settings: snmpc.Experiment) -> dict[str, Any]:
 def bench_solves(settings: snmpc.Experiment, quick: bool) -> dict[str, Any]:
     """Per-solve times and accuracy on the same problems for every solver."""
     t0 = time.perf_counter()
-    patients, updates, samples = (2, 4, 10) if quick else (4, 9, 25)
-    det_cases, sto_cases = make_cases(settings, patients=patients, updates=updates, samples=samples)
+    plants, updates, samples = (2, 4, 10) if quick else (4, 9, 25)
+    det_cases, sto_cases = make_cases(settings, plants=plants, updates=updates, samples=samples)
     S = _solvers(settings)
     P = S["problem"]
     s = settings
     reps = 1 if quick else 2
     out: dict[str, Any] = {
         "cases": {
-            "patients": patients,
+            "plants": plants,
             "updates": updates,
             "samples_per_update": samples,
             "deterministic": len(det_cases),
@@ -122,8 +133,12 @@ def bench_solves(settings: snmpc.Experiment, quick: bool) -> dict[str, Any]:
             "n_fast_better": int(np.sum(rel_fi < -ACCURACY_TOL)),
             "n_fast_worse": int(np.sum(rel_fi > ACCURACY_TOL)),
         }
-        block["target_ms"] = TARGETS_MS[kind]
-        block["target_met"] = bool(block["fast"]["median_ms"] <= TARGETS_MS[kind])
+        within = np.abs(relative_difference(res["fast"].objective, res["tight"].objective))
+        block["fast_share_within_tol"] = round(float(np.mean(within <= ACCURACY_TOL)), 4)
+        ipopt = block["ipopt"]
+        block["fast_over_ipopt_median"] = round(block["fast"]["median_ms"] / ipopt["median_ms"], 3)
+        block["fast_over_ipopt_mean"] = round(block["fast"]["mean_ms"] / ipopt["mean_ms"], 3)
+        block["fast_never_slower"] = bool(block["fast_over_ipopt_mean"] <= FAST_OVER_IPOPT_MAX)
         out[kind] = block
     return out
 
@@ -135,17 +150,17 @@ def _update_times(
     jobs: int,
     updates: int,
     skip: int,
-    patient: int = 0,
+    run: int = 0,
 ) -> dict[str, Any]:
-    """Closed loop of one patient: median whole update and its parts, after ``skip``."""
+    """Closed loop of one plant: median whole update and its parts, after ``skip``."""
     P = settings.problem
     ctrl = settings.controller(controller, n_jobs=jobs)
-    plant = snmpc.Plant(P, settings.plant_parameters(patient, SEED))
-    ctrl.reset(controller_seed(SEED, patient))
-    x = settings.initial_state(patient, SEED)
+    plant = snmpc.Plant(P, settings.plant_parameters(run, SEED))
+    ctrl.reset(controller_seed(SEED, run))
+    x = settings.initial_state(run, SEED)
     m = settings.apply_steps
     rows: list[dict[str, float]] = []
-    fallbacks = batch_fallbacks = 0.0
+    fallbacks = batch_fallbacks = skipped = batch_skipped = 0.0
     t_build = time.perf_counter()
     try:
         for j in range(updates):
@@ -154,6 +169,8 @@ def _update_times(
                 rows.append(plan.timings)
                 fallbacks += plan.info.get("fallback", 0.0)
                 batch_fallbacks += plan.info.get("batch_fallbacks", 0.0)
+                skipped += plan.info.get("sqp_skipped", 0.0)
+                batch_skipped += plan.info.get("batch_sqp_skipped", 0.0)
             x = plant.run(x, np.clip(plan.u[:m], P.u_lb, P.u_ub))[-1]
     finally:
         close_controller(ctrl)
@@ -168,10 +185,12 @@ def _update_times(
     if settings.solver == "fast":
         out["stochastic_fallback_rate"] = round(fallbacks / max(n, 1), 4)
         out["batch_fallback_rate"] = round(batch_fallbacks / max(n * settings.n_samples, 1), 4)
+        out["stochastic_skipped_rate"] = round(skipped / max(n, 1), 4)
+        out["batch_skipped_rate"] = round(batch_skipped / max(n * settings.n_samples, 1), 4)
     return out
 
 
-def bench_updates(settings: snmpc.Experiment, quick: bool) -> dict[str, Any]:
+def bench_updates(settings: snmpc.Experiment, quick: bool, detail: bool) -> dict[str, Any]:
     """Whole updates of the controllers in closed loop, in milliseconds."""
     updates, skip = (6, 2) if quick else (20, 2)
     fast = settings.replace(solver="fast")
@@ -179,15 +198,15 @@ def bench_updates(settings: snmpc.Experiment, quick: bool) -> dict[str, Any]:
     out: dict[str, Any] = {"updates_per_run": updates - skip, "skipped_first": skip}
     out["clustered"] = {
         "fast_2_workers": _update_times(fast, "clustered", jobs=2, updates=updates, skip=skip),
-        "fast_1_worker": _update_times(fast, "clustered", jobs=1, updates=updates, skip=skip),
         "ipopt_2_workers": _update_times(ipopt, "clustered", jobs=2, updates=updates, skip=skip),
     }
     c = out["clustered"]
-    c["target_ms"] = TARGETS_MS["update_2_workers"]
-    c["target_met"] = bool(c["fast_2_workers"]["update"] <= TARGETS_MS["update_2_workers"])
     c["speedup_fast_vs_ipopt_2_workers"] = round(
         c["ipopt_2_workers"]["update"] / c["fast_2_workers"]["update"], 2
     )
+    if not detail:
+        return out
+    c["fast_1_worker"] = _update_times(fast, "clustered", jobs=1, updates=updates, skip=skip)
     out["vs_n_samples"] = {
         str(n): _update_times(
             fast.replace(n_samples=n), "clustered", jobs=2, updates=updates, skip=skip
@@ -211,81 +230,112 @@ def bench_updates(settings: snmpc.Experiment, quick: bool) -> dict[str, Any]:
 
 def _row(name: str, d: dict[str, Any]) -> str:
     acc = d["accuracy_vs_tight"]
-    fb = f"{100 * d['fallback_rate']:.0f} %" if name == "fast" else "-"
+    fb = "-"
+    if name == "fast":
+        fb = f"{100 * d['fallback_rate']:.0f}/{100 * d['skipped_rate']:.0f} %"
     return (
-        f"  {name:10s} {d['median_ms']:9.3f} {d['p90_ms']:9.3f} {d['speedup_vs_reference']:8.1f}x"
-        f" {fb:>9s} {acc['max_abs_rel_diff']:12.1e} {acc['n_above_tol']:5d}"
-        f"{'  FLAG' if acc['flag'] else ''}"
+        f"  {name:10s} {d['median_ms']:9.3f} {d['p90_ms']:9.3f} {d['mean_ms']:9.3f}"
+        f" {d['speedup_vs_reference']:8.1f}x {fb:>10s} {acc['max_abs_rel_diff']:12.1e}"
+        f" {acc['n_above_tol']:5d}{'  FLAG' if acc['flag'] else ''}"
     )
 
 
-def print_table(res: dict[str, Any]) -> None:
-    """The figures as a plain-text table."""
-    print(f"snmpc benchmarks ({res['preset']} preset{', quick' if res['quick'] else ''})")
-    print(f"load average (1, 5, 15 min) at start {res['load_start']}, end {res['load_end']}")
+def print_table(label: str, res: dict[str, Any], quick: bool) -> None:
+    """The figures of one model as a plain-text table."""
+    print(f"\n=== {label}{' (quick)' if quick else ''} ===")
     sol = res["solves"]
     print(f"problems: {sol['cases']}")
     for kind in ("deterministic", "stochastic"):
         b = sol[kind]
-        print(f"\n{kind} solve (ms)    median       p90  speed-up  fallback  max|rel diff|  >1e-6")
+        print(
+            f"{kind} solve (ms)    median       p90      mean  speed-up  refused/skipped"
+            "  max|rel diff|  >1e-6"
+        )
         for name in ("reference", "ipopt", "fast"):
             print(_row(name, b[name]))
         fi = b["fast_vs_ipopt"]
         print(
-            f"  fast vs ipopt (same warm start): max|rel diff| {fi['max_abs_rel_diff']:.1e},"
-            f" {fi['n_fast_better']} better / {fi['n_fast_worse']} worse by > 1e-6;"
-            f" fast target <= {b['target_ms']} ms: {'met' if b['target_met'] else 'NOT met'}"
+            f"  fast: {b['fast_over_ipopt_median']:.2f}x ipopt's median,"
+            f" {b['fast_over_ipopt_mean']:.2f}x its mean"
+            f" ({'within' if b['fast_never_slower'] else 'ABOVE'} {FAST_OVER_IPOPT_MAX:.2f}x);"
+            f" {100 * b['fast_share_within_tol']:.1f} % within 1e-6 of tight IPOPT;"
+            f" vs ipopt: {fi['n_fast_better']} better / {fi['n_fast_worse']} worse by > 1e-6;"
+            f" refusals {b['fast']['refusals'] or 'none'}"
         )
     if "updates" not in res:
         return
     up = res["updates"]
-    print(f"\nwhole update (ms, median of {up['updates_per_run']} updates of one patient)")
-    print("  controller / setting           update     p90   batch  cluster  solve  fallbacks")
+    print(f"whole update (ms, median of {up['updates_per_run']} updates of one plant)")
+    print(
+        "  controller / setting           update     p90   batch  cluster  solve  refused/skipped"
+    )
 
-    def line(label: str, d: dict[str, Any]) -> None:
+    def line(text: str, d: dict[str, Any]) -> None:
         fb = ""
         if "batch_fallback_rate" in d:
-            fb = f"{100 * d['batch_fallback_rate']:.0f}%/{100 * d['stochastic_fallback_rate']:.0f}%"
+            fb = (
+                f"batch {100 * d['batch_fallback_rate']:.0f}/{100 * d['batch_skipped_rate']:.0f}%,"
+                f" stochastic {100 * d['stochastic_fallback_rate']:.0f}/"
+                f"{100 * d['stochastic_skipped_rate']:.0f}%"
+            )
         print(
-            f"  {label:30s} {d['update']:7.2f} {d['update_p90']:7.2f} {d['batch']:7.2f}"
+            f"  {text:30s} {d['update']:7.2f} {d['update_p90']:7.2f} {d['batch']:7.2f}"
             f" {d['clustering']:8.2f} {d['solve']:6.2f}  {fb}"
         )
 
     c = up["clustered"]
     line("clustered fast, 2 workers", c["fast_2_workers"])
-    line("clustered fast, 1 worker", c["fast_1_worker"])
     line("clustered ipopt, 2 workers", c["ipopt_2_workers"])
-    print(
-        f"  target <= {c['target_ms']} ms with 2 workers: {'met' if c['target_met'] else 'NOT met'}"
-    )
-    for n, d in up["vs_n_samples"].items():
+    if "fast_1_worker" in c:
+        line("clustered fast, 1 worker", c["fast_1_worker"])
+    for n, d in up.get("vs_n_samples", {}).items():
         line(f"N_n = {n} (fast, 2 workers)", d)
-    for k, d in up["vs_n_clusters"].items():
+    for k, d in up.get("vs_n_clusters", {}).items():
         line(f"n_cl = {k} (fast, 2 workers)", d)
-    f = up["full_vs_clustered"]
-    line(f"full, {f['n_scenarios_full']} scenarios (fast, 2 w.)", f["full_fast_2_workers"])
-    print("  (fallbacks: share of batch solves / of stochastic solves that IPOPT made)")
+    if "full_vs_clustered" in up:
+        f = up["full_vs_clustered"]
+        line(f"full, {f['n_scenarios_full']} scenarios (fast, 2 w.)", f["full_fast_2_workers"])
+
+
+def _models(args: argparse.Namespace) -> list[tuple[str, snmpc.Experiment]]:
+    """The experiments to benchmark: ``--model`` (with ``--set``), else the model set."""
+    params = dict(parse_assignment(a) for a in args.set)
+    if args.preset is not None:
+        args.model, params = args.model or ["cancer"], {**params, "preset": args.preset}
+    if args.model:
+        specs = [(spec if not params else f"{spec} {params}", spec, params) for spec in args.model]
+    else:
+        specs = MODEL_SET
+    return [(label, load_experiment(spec, dict(p))) for label, spec, p in specs]
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the benchmarks, print the table and write the JSON file."""
+    """Run the benchmarks, print the tables and write the JSON file."""
     ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="fewer problems and updates (< 2 min)")
+    ap.add_argument("--quick", action="store_true", help="fewer problems and updates")
     ap.add_argument("--out", type=Path, default=None, help="JSON output file")
     ap.add_argument(
-        "--preset",
-        default="literal",
-        help="settings preset: 'literal' (Section 4.2 of the paper, the Settings defaults; "
-        "default) or 'paper' (the one snmpc reproduce runs)",
+        "--model",
+        action="append",
+        default=[],
+        help="an experiment (registered name, file.py:NAME or module:NAME); repeat for "
+        "several; default: the whole model set",
+    )
+    ap.add_argument(
+        "--set", action="append", default=[], help="NAME=VALUE parameter of the --model given"
+    )
+    ap.add_argument(
+        "--preset", default=None, help="shorthand for --model cancer --set preset=PRESET"
     )
     ap.add_argument("--solves-only", action="store_true", help="skip the closed-loop updates")
+    ap.add_argument(
+        "--detail", action="store_true", help="updates with 1 worker, against N_n, n_cl, full"
+    )
     args = ap.parse_args(argv)
-    settings = cancer.experiment(preset=args.preset)
+    models = _models(args)
     t0 = time.perf_counter()
     res: dict[str, Any] = {
-        "preset": args.preset,
         "quick": bool(args.quick),
-        "settings": settings.to_dict(),
         "load_start": load_average(),
         "machine": {
             "python": platform.python_version(),
@@ -293,14 +343,21 @@ def main(argv: list[str] | None = None) -> int:
             "snmpc": snmpc.__version__,
             "cpus": __import__("os").cpu_count(),
         },
+        "models": {},
     }
-    res["solves"] = bench_solves(settings, args.quick)
-    if not args.solves_only:
-        res["updates"] = bench_updates(settings, args.quick)
+    for label, settings in models:
+        t_model = time.perf_counter()
+        one: dict[str, Any] = {"settings": settings.to_dict()}
+        one["solves"] = bench_solves(settings, args.quick)
+        if not args.solves_only:
+            one["updates"] = bench_updates(settings, args.quick, args.detail)
+        one["wall_s"] = round(time.perf_counter() - t_model, 1)
+        res["models"][label] = one
+        print_table(label, one, args.quick)
     res["load_end"] = load_average()
     res["wall_s"] = round(time.perf_counter() - t0, 1)
-    print_table(res)
-    print(f"\ntotal {res['wall_s']} s")
+    print(f"\nload average (1, 5, 15 min) at start {res['load_start']}, end {res['load_end']}")
+    print(f"total {res['wall_s']} s")
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(res, indent=2) + "\n")

@@ -1,8 +1,8 @@
 """Test problems of the benchmarks and the plain reference implementation.
 
 * :func:`make_cases` -- deterministic and stochastic problems as the controllers meet
-  them: states from nominal closed loops of a few patients, ``w`` drawn with
-  :class:`snmpc.GaussianSampler`, warm starts made as :class:`snmpc.ClusteredMPC` makes
+  them: states from nominal closed loops of a few of the experiment's plants, ``w``
+  drawn from the experiment's sampler, warm starts made as :class:`snmpc.ClusteredMPC` makes
   them (the batch from the previous stochastic plan rolled out with each sample, the
   stochastic problem from its previous solution, both shifted by ``m`` periods).
 * :class:`OptiReference` -- the approach the paper used: CasADi ``Opti``, multiple
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import casadi as ca
@@ -26,7 +26,7 @@ import snmpc.nmpc as nmpc
 from snmpc._transcription import Guess, ScenarioTranscription
 from snmpc.experiment import controller_seed
 
-#: Study seed of every benchmark: run k is patient k of the cancer study of seed 0.
+#: Study seed of every benchmark: run k is run k of the experiment's study of seed 0.
 SEED = 0
 
 
@@ -97,16 +97,16 @@ class StoCase:
 
 
 def make_cases(
-    settings: snmpc.Experiment, *, patients: int, updates: int, samples: int
+    settings: snmpc.Experiment, *, plants: int, updates: int, samples: int
 ) -> tuple[list[DetCase], list[StoCase]]:
     """Problems met along nominal closed loops (IPOPT), from the second update on.
 
     Parameters
     ----------
-    settings : Settings
-        The experiment settings (problem, weights, ``m``, clustering, seed).
-    patients : int
-        Closed loops, one per patient ``0 .. patients-1`` of study :data:`SEED`.
+    settings : snmpc.Experiment
+        The experiment (problem, plants, sampler, weights, ``m``, clustering).
+    plants : int
+        Closed loops, one per run ``0 .. plants-1`` of study :data:`SEED`.
     updates : int
         Updates per loop; the first (no warm start yet) gives no case.
     samples : int
@@ -115,8 +115,8 @@ def make_cases(
     Returns
     -------
     det, sto : list
-        ``patients * (updates-1) * samples`` deterministic and
-        ``patients * (updates-1)`` stochastic problems.
+        ``plants * (updates-1) * samples`` deterministic and
+        ``plants * (updates-1)`` stochastic problems.
     """
     P = settings.problem
     s = settings
@@ -126,7 +126,7 @@ def make_cases(
     m = s.apply_steps
     det_cases: list[DetCase] = []
     sto_cases: list[StoCase] = []
-    for k in range(patients):
+    for k in range(plants):
         plant = snmpc.Plant(P, s.plant_parameters(k, SEED))
         rng = np.random.default_rng(controller_seed(SEED, k))
         buffer = clustering.FIFOBuffer(s.buffer_batches)
@@ -291,17 +291,24 @@ class Results:
     success: np.ndarray
     method: list[str]
     u: list[np.ndarray]
+    refusal: list[str] = field(default_factory=list)  # Refusal names (fast path only)
 
     def summary(self) -> dict[str, Any]:
-        """Median and 90th percentile times (ms), success and fallback rates."""
+        """Median, 90th percentile and mean times (ms), success, fallback and skip rates."""
         t = self.time * 1e3
         n = len(self.method)
+        skipped = self.refusal.count("SKIPPED")
+        refused = self.method.count("ipopt-fallback") - skipped
+        reasons = {r: self.refusal.count(r) for r in sorted(set(self.refusal)) if r != "NONE"}
         return {
             "n": n,
             "median_ms": round(float(np.median(t)), 4),
             "p90_ms": round(float(np.percentile(t, 90)), 4),
+            "mean_ms": round(float(np.mean(t)), 4),
             "success_rate": round(float(np.mean(self.success)), 4),
-            "fallback_rate": round(self.method.count("ipopt-fallback") / max(n, 1), 4),
+            "fallback_rate": round(refused / max(n, 1), 4),
+            "skipped_rate": round(skipped / max(n, 1), 4),
+            "refusals": reasons,
         }
 
 
@@ -314,7 +321,7 @@ def det_objective(tr: ScenarioTranscription, case: DetCase, u: np.ndarray) -> fl
 def solve_det(nmpc: nmpc.DeterministicNMPC, cases: list[DetCase], *, reps: int = 1) -> Results:
     """Warm-started deterministic solves, as :class:`snmpc.nmpc.BatchSolver` makes them."""
     tr = nmpc.transcription
-    T, F, S, M, U = [], [], [], [], []
+    T, F, S, M, U, R = [], [], [], [], [], []
     for case in cases:
         guess = None if case.u0 is None else tr.guess_from_inputs(case.x, case.w, case.u0)
         best = np.inf
@@ -327,7 +334,8 @@ def solve_det(nmpc: nmpc.DeterministicNMPC, cases: list[DetCase], *, reps: int =
         S.append(sol.success)
         M.append(sol.stats.method)
         U.append(sol.u)
-    return Results(np.array(T), np.array(F), np.array(S), M, U)
+        R.append(sol.stats.refusal.name)
+    return Results(np.array(T), np.array(F), np.array(S), M, U, R)
 
 
 def sto_objective(nmpc: nmpc.StochasticNMPC, case: StoCase, u: np.ndarray) -> float:
@@ -338,7 +346,7 @@ def sto_objective(nmpc: nmpc.StochasticNMPC, case: StoCase, u: np.ndarray) -> fl
 
 def solve_sto(nmpc: nmpc.StochasticNMPC, cases: list[StoCase], *, reps: int = 1) -> Results:
     """Warm-started stochastic solves, as :class:`snmpc.ClusteredMPC` makes them."""
-    T, F, S, M, U = [], [], [], [], []
+    T, F, S, M, U, R = [], [], [], [], [], []
     for case in cases:
         best = np.inf
         for _ in range(reps):
@@ -350,7 +358,8 @@ def solve_sto(nmpc: nmpc.StochasticNMPC, cases: list[StoCase], *, reps: int = 1)
         S.append(sol.success)
         M.append(sol.stats.method)
         U.append(sol.u)
-    return Results(np.array(T), np.array(F), np.array(S), M, U)
+        R.append(sol.stats.refusal.name)
+    return Results(np.array(T), np.array(F), np.array(S), M, U, R)
 
 
 def solve_reference(

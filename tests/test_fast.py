@@ -16,7 +16,7 @@ from snmpc.cli import main
 from snmpc.clustering import FIFOBuffer, SupervisedClustering
 from snmpc.examples import cancer, tanks
 from snmpc.examples.cancer import X0, cancer_problem
-from snmpc.nmpc import BatchSolver, DeterministicNMPC, StochasticNMPC
+from snmpc.nmpc import BatchSolver, DeterministicNMPC, FastGate, Refusal, StochasticNMPC
 
 REL = 1e-6
 #: States met in a cancer closed loop: start, chemo on, lymphocytes near their bound.
@@ -127,6 +127,7 @@ def test_forced_sqp_failure_falls_back_to_ipopt_and_says_so():
     for w in W:
         a, b = ipopt.solve(X0, w), broken.solve(X0, w)
         assert b.stats.method == "ipopt-fallback" and a.stats.method == "ipopt"
+        assert b.stats.refusal is Refusal.ITERATION_LIMIT and a.stats.refusal is Refusal.NONE
         assert b.success and b.stats.status == a.stats.status
         # The fallback is the IPOPT solve from the same guess: the same result.
         np.testing.assert_array_equal(b.u, a.u)
@@ -153,6 +154,7 @@ def test_sqp_that_raises_is_caught_and_falls_back(monkeypatch):
     monkeypatch.setattr(nmpc.transcription, "_sqp", Raising())
     sol = nmpc.solve(X0)
     assert sol.success and sol.stats.method == "ipopt-fallback"
+    assert sol.stats.refusal is Refusal.EVALUATION_ERROR
 
 
 def test_fast_result_respects_the_bounds(det_pair, setting):
@@ -330,3 +332,93 @@ def test_the_clustered_controller_forgets_on_reset():
     ctrl.reset(0)
     assert sto._sqp is not before  # a fresh qpOASES memory
     assert ctrl.batch._local.transcription._sqp is batch_before  # DAQP: nothing to forget
+
+
+# --- the gate: a path that keeps being refused stops being tried ---------------------
+
+
+def test_gate_calibrates_then_probes_then_reopens():
+    gate = FastGate(window=4, min_acceptance=0.5, probe_every=3)
+    assert gate.plan(5).all()  # calibrating: every solve tries
+    gate.record(np.ones(4, bool), np.zeros(4, bool))
+    assert not gate.open and gate.acceptance == 0.0
+    plan = gate.plan(1)
+    # Probing: one solve in probe_every, counted across calls of any size.
+    tried = []
+    for n in (2, 1, 4, 2):
+        mask = gate.plan(n)
+        gate.record(mask, np.zeros(n, bool))
+        tried += mask.tolist()
+    assert tried == [False, False, True, False, False, True, False, False, True]
+    assert plan.tolist() == [False]
+    # Accepted probes reopen it once half the window is accepted.
+    while not gate.open:
+        mask = gate.plan(1)
+        gate.record(mask, mask)
+    assert gate.acceptance >= 0.5 and gate.plan(3).all()
+    gate.reset()
+    assert np.isnan(gate.acceptance) and gate.open
+
+
+@pytest.mark.parametrize(
+    "kwargs, word",
+    [({"window": 0}, "window"), ({"min_acceptance": 1.5}, "min_acceptance"),
+     ({"probe_every": -1}, "probe_every")],
+)  # fmt: skip
+def test_gate_rejects_bad_settings(kwargs, word):
+    with pytest.raises(ValueError, match=word):
+        FastGate(**kwargs)
+
+
+def _always_refused(problem):
+    """Options under which the SQP stops on its iteration limit: always refused."""
+    return {"solver": "fast", "solver_options": {"sqp": {"max_iter": 1}}}
+
+
+@pytest.mark.parametrize("model", ["cancer", "tanks"])
+def test_a_refused_sqp_stops_being_tried_and_ipopt_gives_the_same_result(model, request):
+    p = request.getfixturevalue(model)
+    ipopt = DeterministicNMPC(p)
+    fast = DeterministicNMPC(p, **_always_refused(p))
+    W = GaussianSampler(p.w_nominal, sigma=0.05).sample(np.random.default_rng(3), 30)
+    refusals = []
+    for w in W:
+        b = fast.solve(_x0(model), w)
+        refusals.append(b.stats.refusal)
+        # Refused or skipped, IPOPT solves from the same guess: the plain solver's result.
+        np.testing.assert_array_equal(b.u, ipopt.solve(_x0(model), w).u)
+        assert b.success
+    gate = fast.transcription.gate
+    assert refusals[: gate.window] == [Refusal.ITERATION_LIMIT] * gate.window
+    after = refusals[gate.window :]
+    assert after.count(Refusal.SKIPPED) == len(after) - len(after) // gate.probe_every
+    fast.forget()  # a new run calibrates afresh
+    assert fast.solve(_x0(model), W[0]).stats.refusal is Refusal.ITERATION_LIMIT
+
+
+def _x0(model):
+    return X0 if model == "cancer" else tanks.X0
+
+
+@pytest.mark.parametrize("model", ["cancer", "tanks"])
+def test_the_batch_gate_decides_in_sample_order_whatever_the_workers(model, request):
+    p = request.getfixturevalue(model)
+    W = GaussianSampler(p.w_nominal, sigma=0.05).sample(np.random.default_rng(4), 13)
+    runs = {}
+    for jobs in (1, 2):
+        with BatchSolver(p, n_jobs=jobs, **_always_refused(p)) as b:
+            runs[jobs] = [b.solve(_x0(model), W) for _ in range(4)]
+    for (b1, s1), (b2, s2) in zip(runs[1], runs[2], strict=True):
+        np.testing.assert_array_equal(b1.u, b2.u)
+        assert s1["refusals"] == s2["refusals"]
+        assert s1["n_fallback"] + s1["n_sqp_skipped"] == len(W)
+    stats = [s for _, s in runs[1]]
+    # A batch is planned as a whole: two batches of 13 fill the window of 20, then
+    # one solve in 20 is probed, counted across batches (the 20th, in the fourth).
+    assert [s["refusals"] for s in stats] == [
+        {"ITERATION_LIMIT": 13},
+        {"ITERATION_LIMIT": 13},
+        {"SKIPPED": 13},
+        {"ITERATION_LIMIT": 1, "SKIPPED": 12},
+    ]
+    assert stats[3]["n_fallback"] == 1 and stats[3]["n_sqp_skipped"] == 12

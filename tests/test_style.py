@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import enum
 import inspect
 import shutil
 import subprocess
@@ -64,4 +65,8 @@ def test_public_docstrings_follow_numpydoc(qualname):
         pytest.fail(f"{qualname} is not a class of snmpc")
     report = validate(f"{obj.__module__}.{obj.__qualname__}")
     errors = [(code, msg) for code, msg in report["errors"] if code in CHECKS]
+    if isinstance(obj, enum.EnumMeta):
+        # An enumeration is not constructed by users: its signature is the metaclass's.
+        errors = [(code, msg) for code, msg in errors if code != "PR01"]
+        assert all(isinstance(m.value, str) and m.value for m in obj), qualname
     assert not errors, f"{qualname}: {errors}"

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import multiprocessing
 import signal
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
@@ -22,7 +23,7 @@ from ._buffer import Batch
 from ._deterministic import DeterministicNMPC
 from ._interrupt import watch_owner
 from ._problem import Problem
-from ._transcription import Guess
+from ._transcription import FastGate, Guess, Refusal
 from ._validation import check_positive_int
 
 __all__ = ["BatchSolver"]
@@ -45,6 +46,7 @@ def _solve_chunk(
     W: np.ndarray,
     U0: np.ndarray | None,
     u_prev: np.ndarray | None = None,
+    try_sqp: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     nmpc = nmpc if nmpc is not None else _WORKER
     if nmpc is None:  # pragma: no cover - the initializer always runs first
@@ -59,6 +61,7 @@ def _solve_chunk(
         "time": np.empty(n),
         "iterations": np.empty(n, dtype=int),
         "fallback": np.zeros(n, dtype=bool),
+        "refusal": np.full(n, Refusal.NONE.name, dtype=object),
     }
     tr = nmpc.transcription
     # The condensed SQP of solver="fast" starts from the inputs alone: the states of the
@@ -69,7 +72,9 @@ def _solve_chunk(
             guess = lazy
         else:
             guess = tr.guess_from_inputs(x, w, U0)
-        sol = nmpc.solve(x, w, guess=guess, u_prev=u_prev)
+        sol = nmpc.solve(
+            x, w, guess=guess, u_prev=u_prev, try_sqp=None if try_sqp is None else try_sqp[j]
+        )
         out["u"][j] = sol.u
         out["cost"][j] = sol.cost
         out["g"][j] = sol.g
@@ -77,6 +82,7 @@ def _solve_chunk(
         out["time"][j] = sol.stats.solve_time
         out["iterations"][j] = sol.stats.iterations
         out["fallback"][j] = sol.stats.method == "ipopt-fallback"
+        out["refusal"][j] = sol.stats.refusal.name
     return out
 
 
@@ -122,6 +128,9 @@ class BatchSolver:
         # starts and gives the rollouts used for warm starts.
         self._local = DeterministicNMPC(problem, **self._options)
         self._pool: ProcessPoolExecutor | None = None
+        # Decided here for the whole batch, from the outcomes in sample order: a
+        # worker's own gate would see the solves that worker happened to get.
+        self.gate = FastGate()
 
     def _executor(self) -> ProcessPoolExecutor:
         if self._pool is None:
@@ -166,7 +175,9 @@ class BatchSolver:
         stats : dict
             ``n_failed``, ``solve_time_sum`` (s), ``iterations_mean`` and
             ``n_fallback`` (solves where the condensed SQP of ``solver="fast"`` was
-            not accepted and IPOPT solved; always 0 with another solver).
+            refused and IPOPT solved), ``n_sqp_skipped`` (solves where :attr:`gate`
+            left the SQP out and IPOPT solved), both 0 with another solver, and
+            ``refusals``: per :class:`Refusal` name, its number of solves.
         """
         p = self.problem
         x = p.check_state(x)
@@ -174,19 +185,25 @@ class BatchSolver:
         W = np.asarray(W, dtype=float)
         if W.ndim != 2 or W.shape[1] != p.nw or W.shape[0] < 1:
             raise ValueError(f"W must have shape (n >= 1, {p.nw}), got {W.shape}")
+        fast = self._local.transcription.fast
+        tried = self.gate.plan(W.shape[0]) if fast else None
         if self.n_jobs == 1 or W.shape[0] == 1:
-            res = _solve_chunk(self._local, x, W, u_guess, u_prev)
+            res = _solve_chunk(self._local, x, W, u_guess, u_prev, tried)
         else:
             # The calling process solves the first chunk itself while the workers solve
             # the others: it would only wait otherwise, and one chunk fewer crosses a pipe.
             chunks = np.array_split(np.arange(W.shape[0]), min(self.n_jobs, W.shape[0]))
+            mask = (lambda idx: None) if tried is None else (lambda idx: tried[idx])
             futures = [
-                self._executor().submit(_solve_chunk, None, x, W[idx], u_guess, u_prev)
+                self._executor().submit(_solve_chunk, None, x, W[idx], u_guess, u_prev, mask(idx))
                 for idx in chunks[1:]
             ]
-            parts = [_solve_chunk(self._local, x, W[chunks[0]], u_guess, u_prev)]
+            parts = [_solve_chunk(self._local, x, W[chunks[0]], u_guess, u_prev, mask(chunks[0]))]
             parts += [f.result() for f in futures]
             res = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
+        skipped = res["refusal"] == Refusal.SKIPPED.name
+        if tried is not None:
+            self.gate.record(tried, res["refusal"] == Refusal.NONE.name)
         ok = res["success"]
         batch = Batch(
             t=float(t),
@@ -201,7 +218,9 @@ class BatchSolver:
             "n_failed": float(np.sum(~ok)),
             "solve_time_sum": float(np.sum(res["time"])),
             "iterations_mean": float(np.mean(res["iterations"])),
-            "n_fallback": float(np.sum(res["fallback"])),
+            "n_fallback": float(np.sum(res["fallback"] & ~skipped)),
+            "n_sqp_skipped": float(np.sum(skipped)),
+            "refusals": dict(Counter(res["refusal"].tolist())),
         }
         return batch, stats
 
@@ -215,6 +234,7 @@ class BatchSolver:
         solved what before (see :meth:`ScenarioTranscription.forget`).
         """
         self._local.forget()
+        self.gate.reset()
 
     def close(self) -> None:
         """Stop the worker processes (they restart on the next parallel solve)."""

@@ -35,7 +35,7 @@ from ._selection import (
     UnsupervisedSelector,
 )
 from ._stochastic import StochasticNMPC
-from ._transcription import Guess
+from ._transcription import Guess, Refusal, SolverStats
 from ._validation import check_buffer_size, check_choice, check_open_unit, check_positive_int
 
 __all__ = [
@@ -76,6 +76,15 @@ def _check_problem(problem: Any) -> Problem:
     if not isinstance(problem, Problem):
         raise TypeError(f"problem must be a snmpc.Problem, got {type(problem).__name__}")
     return problem
+
+
+def _path_info(stats: SolverStats) -> dict[str, float]:
+    """Whether IPOPT solved after a refused condensed SQP, or without trying it."""
+    skipped = stats.refusal is Refusal.SKIPPED
+    return {
+        "fallback": float(stats.method == "ipopt-fallback" and not skipped),
+        "sqp_skipped": float(skipped),
+    }
 
 
 class _Fallback:
@@ -223,7 +232,7 @@ class NominalMPC:
         elapsed = time.perf_counter() - t0
         info: dict[str, Any] = {"predicted_cost": sol.cost}
         if self.solver == "fast":
-            info["fallback"] = float(sol.stats.method == "ipopt-fallback")
+            info.update(_path_info(sol.stats))
         return Plan(
             u=u,
             success=sol.success,
@@ -389,9 +398,11 @@ _SCENARIO_PARAMETERS = """\
         Processes solving the batch (the results do not depend on it).
     solver : str, default "ipopt"
         CasADi ``nlpsol`` plugin for every problem, or ``"fast"``: a condensed SQP
-        kept only when it converges with the constraints satisfied, else IPOPT (the
-        plan's ``info`` then counts the fallbacks: ``batch_fallbacks`` and
-        ``fallback`` for the stochastic solve).
+        kept only when it converges with the constraints satisfied, else IPOPT, and
+        tried only while it is accepted often enough (:class:`FastGate`); the plan's
+        ``info`` counts the solves IPOPT made: ``batch_fallbacks`` and
+        ``batch_sqp_skipped``, ``fallback`` and ``sqp_skipped`` for the stochastic
+        solve.
     solver_options : dict, optional
         Its options, for every problem."""
 
@@ -618,17 +629,18 @@ class ScenarioMPC:
                 "n_scenarios": float(scenarios.n),
                 "objective": sol.objective,
                 "max_margin": float(sol.margins.max()) if sol.margins.size else 0.0,
-                **self._fast_info(batch_stats, sol.stats.method),
+                **self._fast_info(batch_stats, sol.stats),
             },
         )
 
-    def _fast_info(self, batch_stats: dict[str, float], method: str) -> dict[str, float]:
-        """With ``solver="fast"``: how many solves the IPOPT fallback made (else nothing)."""
+    def _fast_info(self, batch_stats: dict[str, Any], stats: SolverStats) -> dict[str, float]:
+        """With ``solver="fast"``: how many solves IPOPT made, and why (else nothing)."""
         if self.solver != "fast":
             return {}
         return {
             "batch_fallbacks": batch_stats["n_fallback"],
-            "fallback": float(method == "ipopt-fallback"),
+            "batch_sqp_skipped": batch_stats["n_sqp_skipped"],
+            **_path_info(stats),
         }
 
     def close(self) -> None:

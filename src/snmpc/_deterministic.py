@@ -120,7 +120,13 @@ class DeterministicNMPC:
         self.transcription.forget()
 
     def solve(
-        self, x: Any, w: Any = None, *, guess: Guess | None = None, u_prev: Any = None
+        self,
+        x: Any,
+        w: Any = None,
+        *,
+        guess: Guess | None = None,
+        u_prev: Any = None,
+        try_sqp: bool | None = None,
     ) -> Solution:
         """Solve at state ``x`` for parameters ``w`` (nominal when ``None``).
 
@@ -137,6 +143,9 @@ class DeterministicNMPC:
         u_prev : array_like, shape (nu,), optional
             Input applied last on the plant, seen by a stage cost with a move penalty;
             :meth:`Problem.default_previous_input` when omitted.
+        try_sqp : bool, optional
+            With ``solver="fast"``: whether this solve tries the condensed SQP before
+            IPOPT; by default the transcription's :class:`FastGate` decides.
 
         Returns
         -------
@@ -163,6 +172,7 @@ class DeterministicNMPC:
             margins=self._margins,
             guess=guess,
             u_prev=p.check_previous_input(u_prev),
+            try_sqp=try_sqp,
         )
         U, X, slack = r.u, r.x, r.slack
         cost, g = float(r.cost[0]), r.g[0]

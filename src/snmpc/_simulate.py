@@ -292,8 +292,10 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         ``solve_ms_mean`` and ``solve_ms_std`` (final solve), ``update_ms_mean``,
         ``batch_ms_mean`` and ``clustering_ms_mean`` (per update, in milliseconds), the
         counts ``failed_solves`` and ``n_updates``;
-        ``failed_samples`` (batch solves that failed) and ``fallbacks`` (solves the
-        IPOPT fallback of ``solver="fast"`` made), 0 for controllers without them;
+        ``failed_samples`` (batch solves that failed), ``fallbacks`` (solves the
+        IPOPT fallback of ``solver="fast"`` made after a refused SQP) and
+        ``sqp_skipped`` (solves where its :class:`~snmpc.nmpc.FastGate` left the SQP
+        out), 0 for controllers without them;
         ``slack_updates`` (updates whose plan relaxed a constraint, i.e. used a slack
         above ``violation_tol``) and ``slack_max`` (the largest slack of the run);
         ``closed_loop_cost``, the stage costs along the plant's trajectory plus the
@@ -325,6 +327,8 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         "n_updates": int(run.sizes["update"]),
         "failed_samples": _info_sum(run, "info_failed_samples"),
         "fallbacks": _info_sum(run, "info_batch_fallbacks") + _info_sum(run, "info_fallback"),
+        "sqp_skipped": _info_sum(run, "info_batch_sqp_skipped")
+        + _info_sum(run, "info_sqp_skipped"),
         "slack_updates": int(np.sum(run["slack_max"].values > tol)),
         "slack_max": float(np.max(run["slack_max"].values)) if run.sizes["update"] else 0.0,
         "closed_loop_cost": closed_loop_cost(run),
@@ -356,6 +360,7 @@ SUMMARY_KEYS = (
     "n_updates",
     "failed_samples",
     "fallbacks",
+    "sqp_skipped",
     "slack_updates",
     "slack_max",
     "closed_loop_cost",

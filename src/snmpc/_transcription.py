@@ -14,7 +14,10 @@ built by :meth:`ScenarioTranscription._objective_and_constraints`), with the sta
 substituted by the rollout. ``sqpmethod`` with dense QPs (DAQP, or qpOASES with a linear
 slack penalty) solves it; its result is accepted only when the solver reports success
 *and* every constraint holds within ``1e-8``. Otherwise the multiple-shooting NLP is
-solved by IPOPT from the same guess; :attr:`SolverStats.method` tells which path solved.
+solved by IPOPT from the same guess; :attr:`SolverStats.method` tells which path solved
+and :attr:`SolverStats.refusal` why the SQP's result was refused. On a problem where the
+SQP is refused in most solves, a :class:`FastGate` stops trying it (one solve in 20
+probes it), so that ``"fast"`` costs little more than IPOPT alone.
 On non-convex problems the two methods can stop at different local optima from the same
 guess (about 1 % of the cancer example's paper-preset problems, benchmarks/README.md).
 """
@@ -23,9 +26,11 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import enum
 import os
 import sys
 import time
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -104,6 +109,111 @@ FAST_FLIP_ROUNDS = 3
 FAST_FORGET_REBUILD = 64
 #: Largest constraint violation (scaled units) at which an SQP result is accepted.
 FAST_MAX_VIOLATION = 1e-8
+
+
+class Refusal(enum.Enum):
+    """Why ``solver="fast"`` did not keep the condensed SQP's result.
+
+    Recorded per solve in :attr:`SolverStats.refusal`; each member's value is its
+    message. :attr:`NONE` when the SQP was accepted or is not used (another solver).
+    """
+
+    NONE = "accepted, or the condensed SQP is not used"
+    ITERATION_LIMIT = "the SQP reached its iteration limit"
+    QP_FAILURE = "the SQP stopped before converging (a QP failed)"
+    EVALUATION_ERROR = "a function evaluation failed (NaN or inf in the model)"
+    NON_FINITE = "the SQP returned a point that is not finite"
+    INFEASIBLE = "a constraint is violated by more than FAST_MAX_VIOLATION"
+    OUT_OF_BOUNDS = "a bound is violated by more than FAST_MAX_VIOLATION"
+    BETTER_VERTEX = "a neighbouring vertex stayed better after FAST_FLIP_ROUNDS restarts"
+    SKIPPED = "not tried: the SQP was refused in most recent solves of this problem"
+
+    @property
+    def message(self) -> str:
+        """The reason, in words."""
+        return self.value
+
+
+class FastGate:
+    """When ``solver="fast"`` tries the condensed SQP before IPOPT.
+
+    A refused SQP is paid on top of the IPOPT solve that follows, so on a problem where
+    it is refused in most solves the fast path costs more than IPOPT alone. The gate
+    tries it in every solve until ``window`` attempts are known (the calibration), then
+    as long as at least ``min_acceptance`` of the last ``window`` attempts were
+    accepted; below that it tries one solve in ``probe_every`` only, so that it
+    notices when the SQP starts being accepted again (as in a transient that ends).
+
+    The rule counts outcomes, never times: which path solves, and so every result,
+    depends on the sequence of problems alone, not on the machine's load.
+
+    Parameters
+    ----------
+    window : int, default 20
+        Attempts the acceptance rate is taken over.
+    min_acceptance : float, default 0.5
+        Acceptance rate below which the SQP is only probed.
+    probe_every : int, default 20
+        While probing, one solve in this many tries the SQP (a cost of at most
+        ``1 / probe_every`` of the solves twice paid).
+    """
+
+    def __init__(self, window: int = 20, min_acceptance: float = 0.5, probe_every: int = 20):
+        self.window = check_positive_int("window", window)
+        self.min_acceptance = float(min_acceptance)
+        if not 0.0 <= self.min_acceptance <= 1.0:
+            raise ValueError(f"min_acceptance must be in [0, 1], got {min_acceptance!r}")
+        self.probe_every = check_positive_int("probe_every", probe_every)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every outcome: the next solves calibrate afresh."""
+        self._outcomes: deque[bool] = deque(maxlen=self.window)
+        self._since_probe = 0
+
+    @property
+    def acceptance(self) -> float:
+        """Share of the last ``window`` attempts accepted (``nan`` before any)."""
+        return float(np.mean(self._outcomes)) if self._outcomes else float("nan")
+
+    @property
+    def open(self) -> bool:
+        """Whether every solve tries the SQP (calibrating, or accepted often enough)."""
+        return len(self._outcomes) < self.window or self.acceptance >= self.min_acceptance
+
+    def plan(self, n: int) -> np.ndarray:
+        """Which of the next solves try the SQP (then :meth:`record` them).
+
+        Parameters
+        ----------
+        n : int
+            Solves to plan, in the order they are recorded.
+
+        Returns
+        -------
+        ndarray of bool, shape (n,)
+            Whether each tries the condensed SQP.
+        """
+        if self.open:
+            return np.ones(n, dtype=bool)
+        ticks = self._since_probe + 1 + np.arange(n)
+        return ticks % self.probe_every == 0
+
+    def record(self, tried: np.ndarray, accepted: np.ndarray) -> None:
+        """Count the outcomes of solves planned by :meth:`plan`, in their order.
+
+        Parameters
+        ----------
+        tried : array_like of bool
+            The plan of these solves.
+        accepted : array_like of bool
+            Whether each one's SQP result was accepted (ignored where not tried).
+        """
+        tried = np.asarray(tried, dtype=bool).reshape(-1)
+        if not self.open:
+            self._since_probe = (self._since_probe + tried.size) % self.probe_every
+        for ok in np.asarray(accepted, dtype=bool).reshape(-1)[tried]:
+            self._outcomes.append(bool(ok))
 
 
 def _last_line(exc: BaseException) -> str:
@@ -206,6 +316,9 @@ class SolverStats:
         Which path solved: the ``nlpsol`` plugin name on the plain path; with
         ``solver="fast"``, ``"sqp"`` when the condensed SQP was accepted and
         ``"ipopt-fallback"`` when IPOPT solved the multiple-shooting NLP instead.
+    refusal : Refusal, default Refusal.NONE
+        With ``solver="fast"`` and ``method="ipopt-fallback"``: why the condensed SQP's
+        result was refused, or :attr:`Refusal.SKIPPED` when it was not tried.
     """
 
     success: bool
@@ -213,6 +326,7 @@ class SolverStats:
     iterations: int
     solve_time: float  # wall seconds spent in the solver call(s)
     method: str = "ipopt"
+    refusal: Refusal = Refusal.NONE
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -394,6 +508,9 @@ class ScenarioTranscription:
             raise TypeError(f"solver_options must be a dict, got {type(solver_options).__name__}")
         self.solver_name = solver
         self.fast = solver == FAST
+        #: Whether the sequential solves of this transcription try the condensed SQP
+        #: (a batch solver decides for its solves with a gate of its own).
+        self.gate = FastGate()
         self._nlp_plugin, self.solver_options, self.sqp_options = _solver_settings(
             solver, solver_options, self.penalty
         )
@@ -801,8 +918,13 @@ class ScenarioTranscription:
         guess: Guess,
         u_prev: np.ndarray | None = None,
         predict: bool = True,
+        try_sqp: bool | None = None,
     ) -> _Result:
-        """:meth:`solve`, plus ``J(u*, w_i)`` and ``g(u*, w_i)`` when ``predict``."""
+        """:meth:`solve`, plus ``J(u*, w_i)`` and ``g(u*, w_i)`` when ``predict``.
+
+        ``try_sqp`` (``solver="fast"``): whether to try the condensed SQP; ``None``
+        asks :attr:`gate` and records the outcome there.
+        """
         p = self.problem
         N, nu = p.horizon, p.nu
         W = np.asarray(w, float).reshape(self.n_scenarios, p.nw)
@@ -814,11 +936,20 @@ class ScenarioTranscription:
             else np.zeros(self.n_slack)
         )
         t0 = time.perf_counter()
+        refusal = Refusal.NONE
         if self.fast:
-            zf0 = np.concatenate([(guess.u / p.u_scale).reshape(-1), slack0])
-            accepted = self._solve_sqp(np.clip(zf0, self._fast_lbz, self._fast_ubz), par)
-            if accepted is not None:
-                zf, status, iters = accepted
+            gated = try_sqp is None
+            if gated:
+                try_sqp = bool(self.gate.plan(1)[0])
+            refusal = Refusal.SKIPPED
+            if try_sqp:
+                zf0 = np.concatenate([(guess.u / p.u_scale).reshape(-1), slack0])
+                sqp = self._solve_sqp(np.clip(zf0, self._fast_lbz, self._fast_ubz), par)
+                refusal = sqp if isinstance(sqp, Refusal) else Refusal.NONE
+            if gated:
+                self.gate.record(np.array([try_sqp]), np.array([refusal is Refusal.NONE]))
+            if refusal is Refusal.NONE:
+                zf, status, iters = sqp
                 elapsed = time.perf_counter() - t0
                 U = np.clip(zf[: nu * N].reshape(N, nu) * p.u_scale, p.u_lb, p.u_ub)
                 X, J, g = self._predict(x, U, W, u_prev)
@@ -839,7 +970,12 @@ class ScenarioTranscription:
             success, status = False, "non-finite solution"
         method = "ipopt-fallback" if self.fast else self.solver_name
         stats = SolverStats(
-            success=success, status=status, iterations=iters, solve_time=elapsed, method=method
+            success=success,
+            status=status,
+            iterations=iters,
+            solve_time=elapsed,
+            method=method,
+            refusal=refusal,
         )
         if predict:
             _, J, g = self._predict(x, U, W, u_prev)
@@ -886,8 +1022,8 @@ class ScenarioTranscription:
         }
         return np.asarray(out["x"]).reshape(-1), raw, success, status, iters
 
-    def _solve_sqp(self, zf0: np.ndarray, par: np.ndarray) -> tuple[np.ndarray, str, int] | None:
-        """The condensed SQP: ``(z*, status, iterations)`` if accepted, else ``None``.
+    def _solve_sqp(self, zf0: np.ndarray, par: np.ndarray) -> tuple[np.ndarray, str, int] | Refusal:
+        """The condensed SQP: ``(z*, status, iterations)`` if accepted, else why not.
 
         Accepted means: ``sqpmethod`` reports success, the constraints and bounds hold
         within :data:`FAST_MAX_VIOLATION`, and no single input at a bound does better
@@ -898,39 +1034,40 @@ class ScenarioTranscription:
         iters = 0
         for _ in range(FAST_FLIP_ROUNDS + 1):
             z = self._sqp_once(zf0, par)
-            if z is None:
-                return None
+            if isinstance(z, Refusal):
+                return z
             iters += z[3]
             better = self._better_vertex(z[0], z[1], par)
             if better is None:
                 return z[0], z[2], iters
             zf0 = better
-        return None
+        return Refusal.BETTER_VERTEX
 
     def _sqp_once(
         self, zf0: np.ndarray, par: np.ndarray
-    ) -> tuple[np.ndarray, float, str, int] | None:
-        """One ``sqpmethod`` call: ``(z, f, status, iterations)``, ``None`` if not converged."""
+    ) -> tuple[np.ndarray, float, str, int] | Refusal:
+        """One ``sqpmethod`` call: ``(z, f, status, iterations)``, or why it is refused."""
         try:
             with shielded():
                 z, f, g = self._sqp(zf0, par)[:3]
             stats = self._sqp.stats()
         except RuntimeError:  # a NaN in a function evaluation; stats() without a status
-            return None
+            return Refusal.EVALUATION_ERROR
         # The return status can read Solve_Succeeded after a failed QP: trust "success"
         # and check the constraints ourselves.
         if not stats.get("success", False):
-            return None
+            limit = "Maximum_Iterations" in str(stats.get("return_status", ""))
+            return Refusal.ITERATION_LIMIT if limit else Refusal.QP_FAILURE
         z = z.copy()
         if not np.all(np.isfinite(z)):
-            return None
+            return Refusal.NON_FINITE
         if self._fast_lbg.size:
             viol = np.max(np.maximum(g - self._fast_ubg, self._fast_lbg - g))
             if not viol <= FAST_MAX_VIOLATION:
-                return None
+                return Refusal.INFEASIBLE
         bound_viol = np.max(np.maximum(z - self._fast_ubz, self._fast_lbz - z))
         if not bound_viol <= FAST_MAX_VIOLATION:
-            return None
+            return Refusal.OUT_OF_BOUNDS
         status = str(stats.get("return_status", "Solve_Succeeded"))
         return z, float(f[0]), status, int(stats["iter_count"])
 
@@ -1029,13 +1166,14 @@ class ScenarioTranscription:
         which changes a result in its last digits (about 1e-13); through the clustering
         and the closed loop such differences can grow. The controllers call this in
         ``reset``, so that a run does not depend on the runs solved before it with the
-        same controller. It does nothing when no solve can depend on an earlier one.
+        same controller. The :attr:`gate` starts calibrating afresh, for the same reason.
 
         A CasADi function hands a released memory to its next user as it is, so the
         current one is kept checked out and a new one, initialized afresh, takes its
         place; every :data:`FAST_FORGET_REBUILD` calls the SQP is rebuilt (80 ms for a
         3-scenario problem of the cancer example), which frees them all.
         """
+        self.gate.reset()
         if not self.remembers:
             return
         if len(self._retired) >= FAST_FORGET_REBUILD:

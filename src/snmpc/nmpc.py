@@ -6,7 +6,9 @@
   variance terms of the cost and the constraint margins; :data:`MARGINS` and
   :func:`margin_factor` -- the margin rules (the paper's ``(1 - eps)/eps``, Cantelli's
   ``sqrt((1 - eps)/eps)``, the Gaussian ``Phi^-1(1 - eps)``);
-* :class:`Solution`, :class:`ScenarioSolution`, :class:`SolverStats` -- what they return.
+* :class:`Solution`, :class:`ScenarioSolution`, :class:`SolverStats` -- what they return;
+  :class:`Refusal` -- why ``solver="fast"`` refused its condensed SQP's result;
+  :class:`FastGate` -- when it tries that SQP at all.
 """
 
 from ._batch import BatchSolver as BatchSolver
@@ -16,12 +18,16 @@ from ._stochastic import MARGINS as MARGINS
 from ._stochastic import ScenarioSolution as ScenarioSolution
 from ._stochastic import StochasticNMPC as StochasticNMPC
 from ._stochastic import margin_factor as margin_factor
+from ._transcription import FastGate as FastGate
+from ._transcription import Refusal as Refusal
 from ._transcription import SolverStats as SolverStats
 
 __all__ = [
     "MARGINS",
     "BatchSolver",
     "DeterministicNMPC",
+    "FastGate",
+    "Refusal",
     "ScenarioSolution",
     "Solution",
     "SolverStats",
