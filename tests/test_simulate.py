@@ -354,3 +354,35 @@ def test_run_summary_per_constraint_figures(tanks):
     assert s["violation_max_overflow"] == pytest.approx(c.max())
     assert s["min_margin_overflow"] == pytest.approx(-c.max())
     assert s["failed_samples"] == 0 and s["fallbacks"] == 0
+
+
+@pytest.mark.parametrize("model", ["cancer", "tanks"])
+def test_worker_start_up_is_counted_apart_from_the_updates(model):
+    # The first update used to pay for starting the batch workers and building their
+    # solvers; simulate starts them before the loop and records that time apart.
+    from snmpc.examples import cancer as cancer_example
+    from snmpc.examples import tanks as tanks_example
+
+    study = {"cancer": cancer_example, "tanks": tanks_example}[model].experiment()
+    study = study.replace(n_samples=4, buffer_batches=1, certify_samples=0)
+    p = study.problem
+    ctrl = study.controller("clustered", n_jobs=2)
+    try:
+        plant = Plant(p, p.w_nominal)
+        run = simulate(ctrl, plant, study.initial_state(0, 0), n_steps=3 * study.apply_steps,
+                       apply_steps=study.apply_steps, seed=1)  # fmt: skip
+        first = float(run["update_time"].values[0])
+        assert run.attrs["startup_time"] > first  # spawning and imports take longer
+        again = simulate(ctrl, plant, study.initial_state(0, 0), n_steps=study.apply_steps,
+                         apply_steps=study.apply_steps, seed=1)  # fmt: skip
+        assert again.attrs["startup_time"] == 0.0  # the workers are running already
+    finally:
+        ctrl.close()
+    s = run_summary(run)
+    assert s["startup_s"] == run.attrs["startup_time"]
+    times = run["update_time"].values * 1e3
+    assert s["update_ms_median"] == pytest.approx(np.median(times))
+    assert s["update_ms_p95"] == pytest.approx(np.quantile(times, 0.95))
+    nominal = simulate(study.controller("nominal"), plant, study.initial_state(0, 0),
+                       n_steps=study.apply_steps, apply_steps=study.apply_steps)  # fmt: skip
+    assert nominal.attrs["startup_time"] == 0.0

@@ -12,7 +12,9 @@ any number of workers.
 from __future__ import annotations
 
 import multiprocessing
+import os
 import signal
+import time
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
@@ -38,6 +40,18 @@ def _init_worker(problem: Problem, options: dict[str, Any]) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     watch_owner()
     _WORKER = DeterministicNMPC(problem, **options)
+
+
+#: Seconds :meth:`BatchSolver.start` waits for every worker to answer.
+_START_TIMEOUT = 120.0
+
+
+def _worker_ready() -> int:
+    """A worker's process id, once its initializer has built its solver."""
+    if _WORKER is None:  # pragma: no cover - the initializer always runs first
+        raise RuntimeError("batch worker used before its initializer ran")
+    time.sleep(0.005)  # long enough that an idle sibling takes the next ping
+    return os.getpid()
 
 
 def _solve_chunk(
@@ -223,6 +237,25 @@ class BatchSolver:
             "refusals": dict(Counter(res["refusal"].tolist())),
         }
         return batch, stats
+
+    def start(self) -> float:
+        """Start the worker processes and wait until each has built its solver.
+
+        Returns
+        -------
+        float
+            Wall seconds it took; 0 without workers or when they are running already.
+        """
+        if self.n_jobs == 1 or self._pool is not None:
+            return 0.0
+        t0 = time.perf_counter()
+        pool, seen = self._executor(), set()
+        # Each worker answers once its initializer has built the solver; a worker
+        # that is ready early may answer several pings, so ask until all have.
+        while len(seen) < self.n_jobs - 1 and time.perf_counter() - t0 < _START_TIMEOUT:
+            pings = [pool.submit(_worker_ready) for _ in range(self.n_jobs - 1)]
+            seen.update(f.result() for f in pings)
+        return time.perf_counter() - t0
 
     def forget(self) -> None:
         """Make the next batch independent of the batches before it, in this process.

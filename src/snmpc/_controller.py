@@ -9,7 +9,7 @@ import numpy as np
 
 from ._problem import Problem
 
-__all__ = ["Controller", "Plan", "TIMING_PARTS", "close_controller"]
+__all__ = ["Controller", "Plan", "TIMING_PARTS", "close_controller", "start_controller"]
 
 #: Per-update timing parts every controller reports, in seconds.
 TIMING_PARTS = ("batch", "clustering", "solve", "update")
@@ -100,6 +100,12 @@ class Controller(Protocol):  # numpydoc ignore=PR01
             The input sequence over the horizon and how it was obtained.
         """
         ...
+
+
+def start_controller(ctrl: object) -> float:
+    """Start what a controller runs besides itself, if it can; the seconds it took."""
+    start = getattr(ctrl, "start", None)
+    return float(start()) if callable(start) else 0.0
 
 
 def close_controller(ctrl: object) -> None:

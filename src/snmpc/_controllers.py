@@ -643,6 +643,20 @@ class ScenarioMPC:
             **_path_info(stats),
         }
 
+    def start(self) -> float:
+        """Start the batch worker processes and build their solvers now.
+
+        Otherwise the first update pays for them (process start, imports, solver
+        builds: about a second), which is start-up, not control: :func:`snmpc.simulate`
+        calls this before its first update and records the time as ``startup_time``.
+
+        Returns
+        -------
+        float
+            Wall seconds it took (0 when the workers were running already).
+        """
+        return self.batch.start()
+
     def close(self) -> None:
         """Stop the batch worker processes."""
         self.batch.close()

@@ -11,7 +11,7 @@ import numpy as np
 import xarray as xr
 
 from ._certificate import Certificate, certificate_rng
-from ._controller import TIMING_PARTS, Controller, Plan
+from ._controller import TIMING_PARTS, Controller, Plan, start_controller
 from ._interrupt import check, interruptible
 from ._plant import Plant
 from ._validation import MAX_STEPS, check_limit, check_positive_int, check_positive_real
@@ -81,7 +81,10 @@ def simulate(
         each timing part, in seconds, and ``info_<key>`` for each scalar entry of the
         plans' ``info``. The attr ``stopped`` is empty for a complete run; when the
         plant's integration fails (or gives a state that is not finite), the run ends
-        there, with what was computed, and ``stopped`` says why. With a
+        there, with what was computed, and ``stopped`` says why. The attr
+        ``startup_time`` holds the seconds the controller's ``start()`` took (its
+        worker processes and their solvers, before the first update: apart from
+        ``update_time``; 0 for a controller without workers). With a
         ``certificate``: per update ``cert_eps_hat``, ``cert_eps_upper`` and
         ``cert_time`` (not part of ``update_time``), and the attrs ``cert_samples``,
         ``cert_beta`` and ``cert_eps``.
@@ -147,6 +150,7 @@ def simulate(
     stopped = ""
     with interruptible():
         controller.reset(seed)
+        startup = start_controller(controller)
         cert_rng = None if certificate is None else certificate_rng(seed)
         while k < n_steps and not stopped:
             t = k * problem.tau
@@ -170,6 +174,7 @@ def simulate(
     run = _to_dataset(controller, plant, X, U, C, (stage, terminal, u_init), plans, m)
     run.attrs["stopped"] = stopped
     run.attrs["violation_tol"] = tol
+    run.attrs["startup_time"] = startup
     if certificate is not None:
         cert = np.array(certified, dtype=float).reshape(-1, 3)
         for j, key in enumerate(("cert_eps_hat", "cert_eps_upper", "cert_time")):
@@ -289,8 +294,11 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         ``violated`` (1.0 when a plant constraint value exceeds the run's
         ``violation_tol``, :data:`VIOLATION_TOL` by default, else 0.0),
         ``max_violation`` (largest positive constraint value, 0 if none),
-        ``solve_ms_mean`` and ``solve_ms_std`` (final solve), ``update_ms_mean``,
-        ``batch_ms_mean`` and ``clustering_ms_mean`` (per update, in milliseconds), the
+        ``solve_ms_mean``, ``solve_ms_std``, ``solve_ms_median`` and ``solve_ms_p95``
+        (final solve), ``update_ms_mean``, ``update_ms_median``, ``update_ms_p95``,
+        ``batch_ms_mean`` and ``clustering_ms_mean`` (per update, in milliseconds),
+        ``startup_s`` (seconds spent starting the controller's workers before the
+        first update, apart from the updates; NaN for a run stored without it), the
         counts ``failed_solves`` and ``n_updates``;
         ``failed_samples`` (batch solves that failed), ``fallbacks`` (solves the
         IPOPT fallback of ``solver="fast"`` made after a refused SQP) and
@@ -320,7 +328,12 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         "max_violation": max(0.0, max_c) if c.size else 0.0,
         "solve_ms_mean": float(np.mean(solve_ms)),
         "solve_ms_std": float(np.std(solve_ms)),
+        "solve_ms_median": _quantile(solve_ms, 0.5),
+        "solve_ms_p95": _quantile(solve_ms, 0.95),
         "update_ms_mean": float(np.mean(run["update_time"].values * 1e3)),
+        "update_ms_median": _quantile(run["update_time"].values * 1e3, 0.5),
+        "update_ms_p95": _quantile(run["update_time"].values * 1e3, 0.95),
+        "startup_s": float(run.attrs.get("startup_time", np.nan)),
         "batch_ms_mean": float(np.mean(run["batch_time"].values * 1e3)),
         "clustering_ms_mean": float(np.mean(run["clustering_time"].values * 1e3)),
         "failed_solves": int(np.sum(~run["success"].values.astype(bool))),
@@ -347,13 +360,22 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
     return out
 
 
+def _quantile(values: np.ndarray, q: float) -> float:
+    return float(np.quantile(values, q)) if values.size else float("nan")
+
+
 #: The figures of :func:`run_summary` that do not depend on the constraints, in order.
 SUMMARY_KEYS = (
     "violated",
     "max_violation",
     "solve_ms_mean",
     "solve_ms_std",
+    "solve_ms_median",
+    "solve_ms_p95",
     "update_ms_mean",
+    "update_ms_median",
+    "update_ms_p95",
+    "startup_s",
     "batch_ms_mean",
     "clustering_ms_mean",
     "failed_solves",

@@ -1091,6 +1091,8 @@ _TOTALS = (
     "n_updates",
     "failed_samples",
     "fallbacks",
+    "sqp_skipped",
+    "startup_s",
     "slack_updates",
     "n_steps",
     "violation_steps",
@@ -1166,6 +1168,8 @@ class _Accumulator:
             "n_updates": int(self.totals["n_updates"]),
             "failed_samples": int(self.totals["failed_samples"]),
             "fallbacks": int(self.totals["fallbacks"]),
+            "sqp_skipped": int(self.totals["sqp_skipped"]),
+            "startup_s_total": round(self.totals["startup_s"], 3),
             "slack_updates": int(self.totals["slack_updates"]),
         }
         if n:
@@ -1260,8 +1264,10 @@ def summarize_records(
         ``solve_ms_std`` -- mean and (population) standard deviation, in ms, of the final
         optimization's time over *all* updates of all runs --, ``update_ms_mean``,
         ``batch_ms_mean``, ``clustering_ms_mean`` (means over all updates); the totals
-        ``failed_solves``, ``failed_samples``, ``fallbacks``, ``slack_updates`` (updates
-        that relaxed a constraint) and ``n_updates``; and per metric ``m``: ``m_mean``,
+        ``failed_solves``, ``failed_samples``, ``fallbacks``, ``sqp_skipped``,
+        ``slack_updates`` (updates that relaxed a constraint) and ``n_updates``;
+        ``startup_s_total``, the seconds the controllers spent starting their workers
+        before the first updates (apart from every update time); and per metric ``m``: ``m_mean``,
         ``m_median``, ``m_p10``, ``m_p90`` and ``m_frac_below_<t>`` per threshold.
         Figures of an empty list are ``None``.
 
