@@ -346,6 +346,24 @@ def test_reused_controllers_give_the_runs_of_new_ones(tmp_path, solver, study):
             xr.testing.assert_equal(_science(read_run(run_path(tmp_path, c, i))), _science(fresh))
 
 
+def test_every_controller_of_a_campaign_is_built_once_per_worker(tmp_path, monkeypatch, study):
+    # Tasks cycle through the controllers run by run: a cache smaller than their
+    # number rebuilt a controller at every task.
+    names = ["nominal", "nominal_linear", "backoff", "clustered", "random", "unsupervised"]
+    campaign._BUILT.__dict__.pop("cache", None)
+    built: list[str] = []
+    original = Experiment.controller
+
+    def counting(self, name, **kw):
+        built.append(name)
+        return original(self, name, **kw)
+
+    monkeypatch.setattr(Experiment, "controller", counting)
+    e = study.replace(n_samples=3, buffer_batches=1, certify_samples=0)
+    run_campaign(e, names, 2, tmp_path, jobs=1, progress=False)
+    assert sorted(built) == sorted(names)
+
+
 def test_a_run_that_raises_drops_its_controller(tmp_path, monkeypatch, study):
     campaign._BUILT.__dict__.pop("cache", None)
 

@@ -213,9 +213,10 @@ def _result(task: _Task, error: str | None, failed_solves: int = 0) -> dict[str,
 
 
 # Per thread, since a Dask worker may run several tasks at once in threads and a
-# controller is not reentrant.
+# controller is not reentrant. A campaign's tasks cycle through its controllers, so
+# a cache smaller than their number rebuilds one at every task (seconds each).
 _BUILT = threading.local()
-_BUILT_MAX = 4
+_BUILT_MAX = 16
 
 
 def _thread_cache() -> OrderedDict[tuple[str, str], Controller]:
