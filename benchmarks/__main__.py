@@ -60,6 +60,9 @@ MODEL_SET: list[tuple[str, str, dict[str, Any]]] = [
     ("cancer-literal", "cancer", {"preset": "literal"}),
     ("cancer-paper", "cancer", {"preset": "paper"}),
     ("tanks", "tanks", {}),
+    ("cstr", "cstr", {}),
+    ("cartpole", "cartpole", {}),
+    ("bioreactor", "bioreactor", {}),
 ]
 #: Largest ratio of ``fast``'s mean solve time to IPOPT's: "fast" must never cost more.
 FAST_OVER_IPOPT_MAX = 1.10

@@ -43,8 +43,9 @@ LAYERS = {
                    "experiment._storage", "experiment._campaign", "experiment._report",
                    "experiment._stats"},
     "package": {"__init__"},
-    "cli": {"cli"},
-    "plugins": {"examples", "examples.cancer", "examples.tanks", "examples._reproduce"},
+    "cli": {"cli", "__main__"},
+    "plugins": {"examples", "examples.cancer", "examples.tanks", "examples._reproduce",
+                "examples.cstr", "examples.cartpole", "examples.bioreactor"},
 }  # fmt: skip
 ORDER = list(LAYERS)
 
@@ -140,7 +141,9 @@ def test_import_snmpc_loads_neither_the_examples_nor_the_cli_nor_pyplot():
 
 
 def test_examples_are_written_with_the_public_api():
-    for name in ("examples.cancer", "examples.tanks"):
+    for name in sorted(m for m in LAYERS["plugins"] if m.startswith("examples.")):
+        if name == "examples._reproduce":  # the cancer plug-in's command, on the CLI
+            continue
         used = _imports(MODULES[name])
         assert used <= {"__init__", "experiment"}, (name, used)
 

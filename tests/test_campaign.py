@@ -665,3 +665,12 @@ def test_a_folder_of_a_newer_version_says_so(tmp_path, study):
     (tmp_path / "campaign.json").write_text(json.dumps(manifest))
     with pytest.raises(ValueError, match="newer snmpc .format 99"):
         summarize(tmp_path)
+
+
+@pytest.mark.parametrize("backend", [{"dask_local": 2}, {"scheduler": "tcp://127.0.0.1:1"}])
+def test_dask_backends_without_dask_say_what_to_install(tmp_path, monkeypatch, backend, study):
+    monkeypatch.setattr(campaign, "_has_dask", lambda: False)
+    out = tmp_path / "study"
+    with pytest.raises(ValueError, match=r"pip install 'snmpc\[dask\]'"):
+        run_campaign(study, ["nominal"], 1, out, progress=False, **backend)
+    assert not out.exists()  # refused before anything was written

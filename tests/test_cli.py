@@ -58,7 +58,7 @@ def test_examples_lists_the_registered_experiments_one_line_each(runner):
     res = _ok(runner.invoke(main, ["examples"]))
     lines = res.output.strip().splitlines()
     names = [line.split()[0] for line in lines]
-    assert names == ["cancer", "tanks"]
+    assert names == ["bioreactor", "cancer", "cartpole", "cstr", "tanks"]
     assert all(len(line.split(None, 1)[1]) > 20 for line in lines)
 
 
@@ -417,3 +417,15 @@ def test_every_option_of_every_command_is_explained():
         assert res.exit_code == 0
         for option in _options(command):
             assert option.opts[0] in res.output, (name, option.opts[0])
+
+
+def test_python_dash_m_snmpc_is_the_command_line():
+    import subprocess
+    import sys
+
+    import snmpc
+
+    res = subprocess.run([sys.executable, "-m", "snmpc", "--version"], capture_output=True,
+                         text=True, timeout=120)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == f"snmpc, version {snmpc.__version__}"

@@ -32,6 +32,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import importlib.util
 import json
 import logging
 import math
@@ -449,6 +450,11 @@ def _workers(jobs: int) -> int:
     return max(1, int(effective_n_jobs(jobs)))
 
 
+def _has_dask() -> bool:
+    """Whether dask.distributed, an optional dependency, can be imported."""
+    return importlib.util.find_spec("distributed") is not None
+
+
 #: How long a campaign waits for a Dask scheduler before it gives up, in seconds.
 SCHEDULER_TIMEOUT = 10
 
@@ -782,6 +788,12 @@ def _validate(
         raise ValueError(f"scheduler must be a Dask scheduler address, got {scheduler!r}")
     if dask_local is not None:
         check_positive_int("dask_local", dask_local)
+    if (scheduler is not None or dask_local is not None) and not _has_dask():
+        flag = "scheduler" if scheduler is not None else "dask_local"
+        raise ValueError(
+            f"{flag} needs dask.distributed, which is not installed: "
+            "pip install 'snmpc[dask]' (or run with jobs instead)"
+        )
     if (scheduler is not None or dask_local is not None) and jobs != 1:
         raise ValueError("jobs applies to the joblib backend only; with Dask leave jobs=1")
     for name, flag in (("resume", resume), ("progress", progress)):
