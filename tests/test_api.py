@@ -41,7 +41,7 @@ LAYERS = {
     "facades": {"nmpc", "clustering"},
     "experiment": {"experiment", "experiment._experiment", "experiment._loader",
                    "experiment._storage", "experiment._campaign", "experiment._report",
-                   "experiment._stats"},
+                   "experiment._stats", "experiment._sweep"},
     "package": {"__init__"},
     "cli": {"cli", "__main__"},
     "plugins": {"examples", "examples.cancer", "examples.tanks", "examples._reproduce",

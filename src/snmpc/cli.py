@@ -642,5 +642,151 @@ def report(directory: Path) -> None:
     click.echo(f"wrote {path} and its figures")
 
 
+def _grid(values: tuple[str, ...]) -> dict[str, Any]:
+    from .experiment import parse_assignment
+
+    axes: dict[str, Any] = {}
+    for text in values:
+        name, value = parse_assignment(text)
+        if name in axes:
+            raise ValueError(f"--grid {name} is given twice")
+        axes[name] = value if isinstance(value, (tuple, list)) else (value,)
+    if not axes:
+        raise ValueError("give at least one --grid NAME=V1,V2,...")
+    return axes
+
+
+@main.command()
+@_experiment_argument()
+@click.option(
+    "--grid",
+    "grid_values",
+    multiple=True,
+    metavar="NAME=V1,V2,...",
+    help="A setting to vary and its values (n_clusters, n_samples, buffer_batches, eps_g, "
+    "...). Repeatable: the points are every combination.",
+)
+@click.option(
+    "--controllers",
+    default="clustered",
+    show_default=True,
+    help="Comma-separated controllers run at every point (add full for the cost yardstick "
+    "of --recommend).",
+)
+@click.option("--runs", type=click.IntRange(min=1), default=20, show_default=True,
+              help="Runs per controller and point, the same plants at every point.")  # fmt: skip
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Study seed.")  # fmt: skip
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False),
+    callback=_out_path,
+    required=True,
+    help="Sweep folder: sweep.json, points/<point>/ (a campaign each), sweep.nc, figures/.",
+)
+@click.option("--recommend", is_flag=True,
+              help="Print the point the selection rule picks, with the evidence.")  # fmt: skip
+@click.option("--eps", type=float, default=None,
+              help="Violation level of --recommend [default: the experiment's eps_g].")  # fmt: skip
+@click.option("--cost-within", type=float, default=0.05, show_default=True,
+              help="Relative cost margin over the yardstick, for --recommend.")  # fmt: skip
+@click.option("--budget-ms", type=float, default=None,
+              help="Largest mean update time of --recommend, in ms.")  # fmt: skip
+@click.option(
+    "--criterion",
+    type=click.Choice(["step", "run"]),
+    default="step",
+    show_default=True,
+    help="Violation figure --recommend bounds: the worst period's share of violating "
+    "plants (step) or the share of runs that ever violate (run).",
+)
+@backend_options
+@_settings_options
+@_errors_as_messages
+def sweep(
+    experiment: str,
+    grid_values: tuple[str, ...],
+    controllers: str,
+    runs: int,
+    seed: int,
+    out: Path,
+    recommend: bool,
+    eps: float | None,
+    cost_within: float,
+    budget_ms: float | None,
+    criterion: str,
+    **kwargs: Any,
+) -> None:
+    """Run a campaign at every point of a grid of settings and compare them.
+
+    The plants are paired across points. Writes one campaign per point, sweep.nc (every
+    summary figure over the grid, with its interval) and figures; --resume continues.
+    """
+    from .experiment._sweep import Grid, plot_sweep, run_sweep
+    from .experiment._sweep import recommend as pick
+
+    backend = {k: kwargs.pop(k) for k in ("jobs", "scheduler", "dask_local", "resume")}
+    progress = not kwargs.pop("no_progress")
+    if backend["jobs"] is not None and (backend["scheduler"] or backend["dask_local"]):
+        raise ValueError(
+            "--jobs sizes the joblib pool; with --scheduler or --dask-local leave it out"
+        )
+    grid = Grid(_grid(grid_values))
+    study = _load(experiment, kwargs)
+    names = _controller_list(controllers)
+    if recommend:  # its arguments are checked before the sweep runs, not after
+        pick_eps = study.eps_g if eps is None else eps
+        pick(_dry_dataset(grid, names), eps=pick_eps, cost_within=cost_within,
+             budget_ms=budget_ms, criterion=criterion)  # fmt: skip
+    ds = run_sweep(study, grid, names, runs, out, seed=seed, jobs=backend["jobs"] or 1,
+                   scheduler=backend["scheduler"], dask_local=backend["dask_local"],
+                   resume=backend["resume"], progress=progress)  # fmt: skip
+    plot_sweep(ds, out / "figures")
+    for point in grid.points():
+        figures = ds.sel(point)
+        for name in names:
+            f = figures.sel(controller=name)
+            click.echo(
+                f"{Grid.folder(point)} {name}: violation_rate {float(f['violation_rate']):.3f} "
+                f"[{float(f['violation_rate_ci95_low']):.3f}, "
+                f"{float(f['violation_rate_ci95_high']):.3f}], closed_loop_cost_median "
+                f"{float(f['closed_loop_cost_median']):.4g}, update_ms_mean "
+                f"{float(f['update_ms_mean']):.1f}"
+            )
+    click.echo(f"wrote {out}/sweep.nc and {out}/figures", err=True)
+    if recommend:
+        choice = pick(ds, eps=pick_eps, cost_within=cost_within, budget_ms=budget_ms,
+                      criterion=criterion)  # fmt: skip
+        click.echo(f"rule: {choice['rule']}")
+        for folder, r in choice["evidence"].items():
+            verdict = "PASS" if r["passes"] else "fail"
+            click.echo(
+                f"  {verdict} {folder}: violation upper {r['violation_upper']:.3f} "
+                f"({'ok' if r['violations_ok'] else 'too high'}), cost {r['cost']:.4g} vs "
+                f"{r['yardstick']:.4g} ({'ok' if r['cost_ok'] else 'too high'}), update "
+                f"{r['update_ms']:.1f} ms ({'ok' if r['time_ok'] else 'over budget'})"
+            )
+        if choice["point"] is None:
+            click.echo(
+                "recommended: none of the points meets the rule (without any violation, "
+                f"{choice['runs_needed']} runs are needed to show a level of {pick_eps:g})"
+            )
+        else:
+            click.echo(f"recommended: {Grid.folder(choice['point'])}")
+
+
+def _dry_dataset(grid: Any, names: list[str]) -> Any:
+    """An empty sweep dataset of this grid: :func:`recommend` checks its arguments on it."""
+    import numpy as np
+    import xarray as xr
+
+    shape = (*grid.shape, len(names))
+    dims = (*grid.names, "controller")
+    keys = ("violation_rate_ci95_high", "step_violation_rate_max_ci95_high",
+            "closed_loop_cost_median", "update_ms_mean")  # fmt: skip
+    coords = {**{k: list(v) for k, v in grid.axes.items()}, "controller": names}
+    return xr.Dataset({k: (dims, np.full(shape, np.nan)) for k in keys}, coords=coords)
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

@@ -8,6 +8,9 @@
 * :func:`run_campaign` -- every controller on the same (paired) runs, one stored file
   per run, on joblib or Dask, resumable; :func:`summarize` rebuilds the summary of a
   campaign folder and :func:`write_report` its figures and Markdown report;
+* :func:`run_sweep` -- a campaign at every point of a :class:`Grid` of settings, the
+  runs paired across points, the summaries as one dataset (:func:`load_sweep`);
+  :func:`recommend` -- the selection rule; :func:`plot_sweep` -- its figures;
 * :func:`plant_seed`, :func:`controller_seed`, :func:`initial_state_seed` -- the seed
   streams of a run.
 
@@ -29,20 +32,30 @@ from ._loader import load_experiment as load_experiment
 from ._loader import parse_assignment as parse_assignment
 from ._loader import registered_experiments as registered_experiments
 from ._report import write_report as write_report
+from ._sweep import Grid as Grid
+from ._sweep import load_sweep as load_sweep
+from ._sweep import plot_sweep as plot_sweep
+from ._sweep import recommend as recommend
+from ._sweep import run_sweep as run_sweep
 
 __all__ = [
     "BUILTIN_CONTROLLERS",
     "Campaign",
     "Experiment",
+    "Grid",
     "Metric",
     "controller_seed",
     "initial_state_seed",
     "load_campaign",
     "load_experiment",
+    "load_sweep",
     "parse_assignment",
     "plant_seed",
+    "plot_sweep",
+    "recommend",
     "registered_experiments",
     "run_campaign",
+    "run_sweep",
     "summarize",
     "summarize_records",
     "write_report",

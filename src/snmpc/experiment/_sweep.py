@@ -1,0 +1,490 @@
+"""Sweeps: one campaign per point of a grid of settings, their summaries as one dataset.
+
+A sweep runs the same study at every point of a grid of experiment settings (for
+instance ``n_clusters x n_samples x buffer_batches``): each point is a campaign of its
+own, in ``DIR/points/<name>=<value>,.../``, stored, resumable and run on joblib or Dask
+as any campaign is. The runs are paired across points: run ``k`` of every point has the
+same true plant and initial state (the study seed fixes them), so that two points are
+compared plant by plant. Only the summaries are kept in memory (a few hundred floats
+per point and controller); ``DIR/sweep.nc`` gathers them into one xarray dataset with a
+dimension per grid parameter and one for the controllers, each summary figure a
+variable, its 95 % interval as ``<figure>_ci95_low`` and ``<figure>_ci95_high``.
+
+:func:`recommend` applies a documented selection rule to the dataset, and
+:func:`plot_sweep` draws each figure against each parameter and the trade-off of
+closed-loop cost, violations and update time.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import xarray as xr
+
+from .._validation import check_positive_int
+from ._campaign import run_campaign
+from ._experiment import SETTABLE, Experiment
+from ._storage import atomic_write
+
+__all__ = [
+    "SWEEP_FILE", "Grid", "run_sweep", "load_sweep", "recommend", "plot_sweep", "runs_to_show",
+]  # fmt: skip
+
+#: The dataset of a sweep, in its folder.
+SWEEP_FILE = "sweep.nc"
+#: The description of a sweep (grid, controllers, runs, seed), in its folder.
+SWEEP_JSON = "sweep.json"
+#: Settings a grid may not vary: they define the study, not a controller's tuning.
+_NOT_GRIDDED = {"name", "description", "time_unit", "run_label", "typical_by", "x0"}
+
+
+@dataclass(frozen=True)
+class Grid:
+    """The points of a sweep: every combination of the values of each setting.
+
+    Parameters
+    ----------
+    axes : mapping of str to sequence
+        Per experiment setting (``n_clusters``, ``n_samples``, ``buffer_batches``,
+        ``eps_g``, ...), its values, distinct and at least one; the order of the
+        settings is the order of the dataset's dimensions.
+    """
+
+    axes: Mapping[str, Sequence[Any]]
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.axes, Mapping) or not self.axes:
+            raise ValueError(f"a grid needs at least one setting, got {self.axes!r}")
+        clean: dict[str, tuple[Any, ...]] = {}
+        for name, values in self.axes.items():
+            if name not in SETTABLE or name in _NOT_GRIDDED:
+                allowed = ", ".join(s for s in SETTABLE if s not in _NOT_GRIDDED)
+                raise ValueError(f"cannot sweep {name!r}: a grid varies one of {allowed}")
+            if isinstance(values, (str, bytes)) or not isinstance(values, Sequence):
+                values = (values,)
+            values = tuple(values)
+            if not values:
+                raise ValueError(f"grid setting {name!r} has no value")
+            if len(set(map(repr, values))) != len(values):
+                raise ValueError(f"grid setting {name!r} repeats a value: {list(values)}")
+            clean[name] = values
+        object.__setattr__(self, "axes", clean)
+
+    @property
+    def names(self) -> list[str]:
+        """The settings varied, in order."""
+        return list(self.axes)
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """Values per setting."""
+        return tuple(len(v) for v in self.axes.values())
+
+    def points(self) -> list[dict[str, Any]]:
+        """Every point, the last setting varying fastest."""
+        return [
+            dict(zip(self.axes, combo, strict=True))
+            for combo in itertools.product(*self.axes.values())
+        ]
+
+    @staticmethod
+    def folder(point: Mapping[str, Any]) -> str:
+        """The campaign folder name of a point: ``name=value,...``."""
+        return ",".join(f"{k}={_text(v)}" for k, v in point.items())
+
+
+def _text(v: Any) -> str:
+    text = f"{v:g}" if isinstance(v, float) else str(v)
+    return "".join(c if c.isalnum() or c in "._-+" else "_" for c in text)
+
+
+def run_sweep(
+    experiment: Experiment,
+    grid: Grid | Mapping[str, Sequence[Any]],
+    controllers: Sequence[str],
+    n_runs: int,
+    out_dir: str | os.PathLike[str],
+    *,
+    seed: int = 0,
+    jobs: int = 1,
+    scheduler: str | None = None,
+    dask_local: int | None = None,
+    resume: bool = False,
+    progress: bool = True,
+) -> xr.Dataset:
+    """Run a campaign at every point of ``grid`` and gather their summaries.
+
+    Parameters
+    ----------
+    experiment : Experiment
+        The study; each point is ``experiment.replace(**point)``.
+    grid : Grid or mapping of str to sequence
+        The settings varied and their values.
+    controllers : sequence of str
+        The controllers of every point (as :func:`run_campaign` takes them).
+    n_runs : int
+        Runs per controller and point, the same plants at every point.
+    out_dir : path-like
+        The sweep's folder: ``sweep.json``, ``points/<point>/`` (one campaign each)
+        and, at the end, ``sweep.nc``.
+    seed : int, default 0
+        Study seed, the same at every point (the runs are paired across points).
+    jobs, scheduler, dask_local
+        Where each campaign runs (see :func:`run_campaign`).
+    resume : bool, default False
+        Keep the runs already stored and compute only the others; the grid may grow.
+    progress : bool, default True
+        Show each campaign's progress bar.
+
+    Returns
+    -------
+    xarray.Dataset
+        The summaries, as written to ``out_dir/sweep.nc``.
+
+    Raises
+    ------
+    ValueError, TypeError
+        For a bad grid, setting value or argument; raised before anything is written,
+        since every point's experiment is built first.
+    """
+    grid = grid if isinstance(grid, Grid) else Grid(grid)
+    if not isinstance(experiment, Experiment):
+        raise TypeError(f"experiment must be an Experiment, got {type(experiment).__name__}")
+    n_runs = check_positive_int("n_runs", n_runs)
+    names = list(controllers)
+    for name in names:
+        if name not in experiment.controller_names:
+            raise ValueError(
+                f"unknown controller {name!r}: choose from {', '.join(experiment.controller_names)}"
+            )
+    # Every point is validated (Experiment checks its settings) before any work starts.
+    studies = []
+    for point in grid.points():
+        try:
+            studies.append((point, experiment.replace(**point)))
+        except (ValueError, TypeError) as exc:
+            raise type(exc)(f"grid point {Grid.folder(point)}: {exc}") from None
+    out = Path(out_dir)
+    description = {
+        "experiment": experiment.name,
+        "grid": {k: list(v) for k, v in grid.axes.items()},
+        "controllers": names,
+        "n_runs": n_runs,
+        "seed": int(seed),
+    }
+    _check_folder(out, description, resume)
+    atomic_write(out / SWEEP_JSON, json.dumps(description, indent=2, default=repr) + "\n")
+    summaries: dict[str, dict[str, Any]] = {}
+    for point, study in studies:
+        folder = out / "points" / Grid.folder(point)
+        summary = run_campaign(
+            study, names, n_runs, folder, seed=seed, jobs=jobs, scheduler=scheduler,
+            dask_local=dask_local, resume=resume and (folder / "campaign.json").is_file(),
+            progress=progress,
+        )  # fmt: skip
+        summaries[Grid.folder(point)] = summary["controllers"]
+    ds = _dataset(grid, names, summaries, description)
+    atomic_write(out / SWEEP_FILE, ds.to_netcdf())
+    return ds
+
+
+def _check_folder(out: Path, description: dict[str, Any], resume: bool) -> None:
+    stored = out / SWEEP_JSON
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out_dir {str(out)!r} is a file, not a folder")
+    if not stored.is_file():
+        return
+    old = json.loads(stored.read_text())
+    same = {k: old.get(k) == description[k] for k in ("experiment", "seed")}
+    if not all(same.values()):
+        what = ", ".join(k for k, ok in same.items() if not ok)
+        raise ValueError(f"{str(out)!r} holds a sweep of another {what}: give another out_dir")
+    if not resume and old != description:
+        raise ValueError(
+            f"{str(out)!r} holds another sweep (grid, controllers or runs differ): give "
+            "resume=True to extend it, or another out_dir"
+        )
+
+
+def _dataset(
+    grid: Grid,
+    controllers: list[str],
+    summaries: dict[str, dict[str, dict[str, Any]]],
+    description: dict[str, Any],
+) -> xr.Dataset:
+    """One variable per numeric summary figure, over the grid and the controllers."""
+    shape = (*grid.shape, len(controllers))
+    data: dict[str, np.ndarray] = {}
+    for index in itertools.product(*(range(n) for n in grid.shape)):
+        point = {k: grid.axes[k][i] for k, i in zip(grid.names, index, strict=True)}
+        per_controller = summaries[Grid.folder(point)]
+        for j, name in enumerate(controllers):
+            for key, value in per_controller.get(name, {}).items():
+                for var, v in _numbers(key, value):
+                    if var not in data:
+                        data[var] = np.full(shape, np.nan)
+                    data[var][(*index, j)] = v
+    dims = (*grid.names, "controller")
+    coords: dict[str, Any] = {k: list(v) for k, v in grid.axes.items()}
+    coords["controller"] = controllers
+    ds = xr.Dataset({k: (dims, v) for k, v in sorted(data.items())}, coords=coords)
+    ds.attrs["sweep"] = json.dumps(description, default=repr)
+    return ds
+
+
+def _numbers(key: str, value: Any) -> list[tuple[str, float]]:
+    if isinstance(value, bool):
+        return [(key, float(value))]
+    if isinstance(value, (int, float)):
+        return [(key, float(value))]
+    if value is None and not key.endswith("_ci95"):
+        return [(key, math.nan)]
+    if key.endswith("_ci95"):
+        low, high = (math.nan, math.nan) if value is None else value
+        return [(f"{key}_low", float(low)), (f"{key}_high", float(high))]
+    return []
+
+
+def load_sweep(out_dir: str | os.PathLike[str]) -> xr.Dataset:
+    """The dataset of a finished sweep (``out_dir/sweep.nc``), loaded in memory.
+
+    Parameters
+    ----------
+    out_dir : path-like
+        The sweep's folder.
+
+    Returns
+    -------
+    xarray.Dataset
+        Its summaries, over the grid and the controllers.
+
+    Raises
+    ------
+    FileNotFoundError
+        If the folder holds no finished sweep.
+    """
+    path = Path(out_dir) / SWEEP_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"no {SWEEP_FILE} in {str(out_dir)!r}: run the sweep first")
+    with xr.open_dataset(path) as ds:
+        return ds.load()
+
+
+def _grid_names(ds: xr.Dataset) -> list[str]:
+    return [str(d) for d in ds.dims if d != "controller"]
+
+
+def recommend(
+    ds: xr.Dataset,
+    *,
+    eps: float,
+    controller: str = "clustered",
+    reference: str = "full",
+    cost_within: float = 0.05,
+    budget_ms: float | None = None,
+    criterion: str = "step",
+) -> dict[str, Any]:
+    """The smallest grid point that meets the chance constraint at a near-best cost.
+
+    The rule, point by point, for ``controller``:
+
+    1. **violations**: the upper end of the 95 % interval of the violation figure is at
+       most ``eps`` -- with ``criterion="step"`` the worst sampling period's share of
+       violating plants (``step_violation_rate_max``, the closed-loop estimate of the
+       chance constraint), with ``"run"`` the share of runs that ever violate;
+    2. **cost**: the median closed-loop cost is at most ``(1 + cost_within)`` times
+       the ``reference`` controller's at the same point when the sweep has it, else
+       times the smallest median cost of the points that pass rule 1 (the cost is
+       taken as positive: lower is better);
+    3. **time**: the mean update time is at most ``budget_ms`` (when given).
+
+    Among the points that pass, the smallest one in the order of the grid's settings
+    (the first setting first: with ``n_clusters`` then ``n_samples``, the fewest
+    clusters, then the fewest samples) is recommended.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A sweep's dataset (:func:`run_sweep`, :func:`load_sweep`).
+    eps : float
+        The violation level asked for, in ``(0, 1)``: usually the controllers' ``eps_g``.
+    controller : str, default "clustered"
+        The controller being tuned.
+    reference : str, default "full"
+        The controller whose cost is the yardstick (every buffer sample a scenario).
+    cost_within : float, default 0.05
+        Relative cost margin allowed over the yardstick, >= 0.
+    budget_ms : float, optional
+        Largest mean update time, in ms.
+    criterion : {"step", "run"}, default "step"
+        Which violation figure rule 1 bounds.
+
+    Returns
+    -------
+    dict
+        ``point`` (the recommended settings, ``None`` when no point passes), ``rule``
+        (the rule in words), ``evidence``: per point (its folder name) the figures
+        and which rules it passes, and ``runs_needed`` (:func:`runs_to_show`).
+
+    Raises
+    ------
+    ValueError
+        If ``eps``, ``cost_within``, ``budget_ms``, ``criterion`` or ``controller``
+        is bad.
+    """
+    if not (isinstance(eps, (int, float)) and 0.0 < float(eps) < 1.0):
+        raise ValueError(f"eps must be in (0, 1), got {eps!r}")
+    if not (isinstance(cost_within, (int, float)) and cost_within >= 0):
+        raise ValueError(f"cost_within must be >= 0, got {cost_within!r}")
+    if budget_ms is not None and not (isinstance(budget_ms, (int, float)) and budget_ms > 0):
+        raise ValueError(f"budget_ms must be > 0, got {budget_ms!r}")
+    figures = {"step": "step_violation_rate_max_ci95_high", "run": "violation_rate_ci95_high"}
+    if criterion not in figures:
+        raise ValueError(f"criterion must be 'step' or 'run', got {criterion!r}")
+    names = [str(c) for c in ds["controller"].values]
+    if controller not in names:
+        raise ValueError(f"the sweep has no controller {controller!r}: it has {', '.join(names)}")
+    grid = _grid_names(ds)
+    sel = ds.sel(controller=controller)
+    ref = ds.sel(controller=reference) if reference in names else None
+    rows = []
+    for index in itertools.product(*(range(ds.sizes[g]) for g in grid)):
+        at = dict(zip(grid, index, strict=True))
+        point = {g: ds[g].values[i].item() for g, i in at.items()}
+        here = sel.isel(at)
+        row = {
+            "point": point,
+            "violation_upper": float(here[figures[criterion]]),
+            "cost": float(here["closed_loop_cost_median"]),
+            "update_ms": float(here["update_ms_mean"]),
+            "reference_cost": float(ref.isel(at)["closed_loop_cost_median"]) if ref else math.nan,
+        }
+        rows.append(row)
+    passes_violation = [r["violation_upper"] <= eps for r in rows]
+    best = min(
+        (r["cost"] for r, ok in zip(rows, passes_violation, strict=True) if ok), default=math.nan
+    )
+    for r, ok in zip(rows, passes_violation, strict=True):
+        yardstick = r["reference_cost"] if math.isfinite(r["reference_cost"]) else best
+        r["yardstick"] = yardstick
+        r["violations_ok"] = bool(ok)
+        r["cost_ok"] = bool(
+            math.isfinite(yardstick) and r["cost"] <= yardstick + cost_within * abs(yardstick)
+        )
+        r["time_ok"] = bool(budget_ms is None or r["update_ms"] <= budget_ms)
+        r["passes"] = r["violations_ok"] and r["cost_ok"] and r["time_ok"]
+    chosen = next((r["point"] for r in rows if r["passes"]), None)  # grid order = smallest first
+    rule = (
+        f"{controller}: upper 95 % bound of {figures[criterion][:-10]} <= {eps:g}; median "
+        f"closed-loop cost <= (1 + {cost_within:g}) x "
+        + (f"{reference}'s at the same point" if ref is not None else "the best passing point's")
+        + (f"; mean update <= {budget_ms:g} ms" if budget_ms is not None else "")
+        + f"; the first passing point in the order of {', '.join(grid)}"
+    )
+    return {
+        "point": chosen,
+        "rule": rule,
+        "evidence": {Grid.folder(r["point"]): r for r in rows},
+        "runs_needed": runs_to_show(eps),
+    }
+
+
+def runs_to_show(eps: float) -> int:
+    """Runs without a violation needed before the 95 % interval's upper end is <= ``eps``.
+
+    Parameters
+    ----------
+    eps : float
+        The violation level, in ``(0, 1)``.
+
+    Returns
+    -------
+    int
+        The smallest ``n`` with the Clopper-Pearson upper bound of ``0 / n`` at most
+        ``eps``: fewer runs cannot pass rule 1 of :func:`recommend`, whatever happens.
+    """
+    # The upper end of the two-sided 95 % interval of 0 / n is 1 - 0.025^(1/n).
+    return math.ceil(math.log(0.025) / math.log(1.0 - eps) - 1e-9)
+
+
+def plot_sweep(ds: xr.Dataset, out_dir: str | os.PathLike[str]) -> list[Path]:
+    """Figures of a sweep: each figure against each parameter, and the trade-offs.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A sweep's dataset.
+    out_dir : path-like
+        Folder of the PNG files (created when missing).
+
+    Returns
+    -------
+    list of pathlib.Path
+        The files written: ``sweep_<figure>_vs_<parameter>.png`` (one line per
+        controller and combination of the other parameters, with the 95 % interval
+        where the figure has one) and ``sweep_tradeoff.png`` (median closed-loop cost
+        against violations, the mean update time as colour, the points no other point
+        beats in all three circled).
+    """
+    from ._report import _new_figure as _figure
+    from ._report import _save
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    grid = _grid_names(ds)
+    shown = [v for v in ("violation_rate", "step_violation_rate_max", "closed_loop_cost_median",
+                         "update_ms_mean", "certified_share") if v in ds]  # fmt: skip
+    files = []
+    for figure in shown:
+        for param in grid:
+            fig = _figure(figsize=(6, 4))
+            ax = fig.add_subplot()
+            others = [g for g in grid if g != param]
+            for name in ds["controller"].values:
+                sub = ds.sel(controller=name)
+                for combo in itertools.product(*(range(ds.sizes[g]) for g in others)):
+                    line = sub.isel(dict(zip(others, combo, strict=True)))
+                    label = ", ".join([str(name), *(f"{g}={line[g].item()}" for g in others)])
+                    x, y = line[param].values, line[figure].values
+                    ax.plot(x, y, marker="o", label=label)
+                    if f"{figure}_ci95_low" in line:
+                        ax.fill_between(x, line[f"{figure}_ci95_low"].values,
+                                        line[f"{figure}_ci95_high"].values, alpha=0.15)  # fmt: skip
+            ax.set_xlabel(param)
+            ax.set_ylabel(figure)
+            ax.legend(fontsize=6)
+            files.append(_save(fig, out / f"sweep_{figure}_vs_{param}.png"))
+    fig = _figure(figsize=(6, 4))
+    ax = fig.add_subplot()
+    cost = ds["closed_loop_cost_median"].values.reshape(-1)
+    viol = ds["violation_rate"].values.reshape(-1)
+    ms = ds["update_ms_mean"].values.reshape(-1)
+    art = ax.scatter(viol, cost, c=ms, cmap="viridis")
+    front = _pareto(np.stack([viol, cost, ms], axis=1))
+    ax.scatter(viol[front], cost[front], s=120, facecolors="none", edgecolors="red",
+               label="not beaten in cost, violations and time")  # fmt: skip
+    fig.colorbar(art, ax=ax, label="update ms (mean)")
+    ax.set_xlabel("violation rate (runs)")
+    ax.set_ylabel("closed-loop cost (median)")
+    ax.legend(fontsize=7)
+    files.append(_save(fig, out / "sweep_tradeoff.png"))
+    return files
+
+
+def _pareto(values: np.ndarray) -> np.ndarray:
+    """Rows that no other row beats in every column (lower is better), NaN rows out."""
+    ok = np.all(np.isfinite(values), axis=1)
+    keep = np.zeros(len(values), dtype=bool)
+    for i in np.flatnonzero(ok):
+        others = values[ok]
+        beaten = np.any(np.all(others <= values[i], axis=1) & np.any(others < values[i], axis=1))
+        keep[i] = not beaten
+    return keep
