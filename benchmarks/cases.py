@@ -23,7 +23,6 @@ import numpy as np
 import snmpc
 import snmpc.clustering as clustering
 import snmpc.nmpc as nmpc
-from snmpc._transcription import Guess, ScenarioTranscription
 from snmpc.experiment import controller_seed
 
 #: Study seed of every benchmark: run k is run k of the experiment's study of seed 0.
@@ -93,7 +92,7 @@ class StoCase:
 
     x: np.ndarray
     scenarios: clustering.ScenarioSet
-    guess: Guess | None
+    guess: Any  # a solution's ``guess`` (shifted), or None
 
 
 def make_cases(
@@ -186,7 +185,7 @@ def stochastic_arrays(
 class OptiReference:
     """The paper's approach: ``casadi.Opti``, multiple shooting, IPOPT defaults, cold start.
 
-    The same problem as :class:`ScenarioTranscription` (vector slack) written
+    The same problem as :class:`snmpc.nmpc.MultipleShootingForm` (vector slack) written
     the plain way: MX symbols, states as decision variables with ``X[:, 0] == x0``, no
     scaling, no ``expand``, every solve started from mid-range inputs and their
     predicted states (nothing from the previous solve).
@@ -253,7 +252,9 @@ class OptiReference:
         )
         self.opti = opti
         self.n_scenarios = n_scenarios
-        self._rollout = ScenarioTranscription(p, n_scenarios=1, rho=rho, penalty=penalty).rollout
+        self._rollout = nmpc.MultipleShootingForm(
+            p, n_scenarios=1, rho=rho, penalty=penalty
+        ).rollout
 
     def solve(
         self, x: np.ndarray, W: np.ndarray, weights: np.ndarray, margins: np.ndarray
@@ -312,8 +313,12 @@ class Results:
         }
 
 
-def det_objective(tr: ScenarioTranscription, case: DetCase, u: np.ndarray) -> float:
-    """The deterministic NLP's objective at ``u`` (slack at its best)."""
+def det_objective(tr: Any, case: DetCase, u: np.ndarray) -> float:
+    """The deterministic NLP's objective at ``u`` (slack at its best).
+
+    ``tr`` is a deterministic problem's :class:`snmpc.nmpc.MultipleShootingForm` or its
+    ``DeterministicNMPC.transcription`` (both have ``problem`` and ``objective``).
+    """
     nc = tr.problem.nc
     return tr.objective(case.x, case.w[None, :], weights=np.ones(1), margins=np.zeros((1, nc)), u=u)
 
@@ -341,7 +346,7 @@ def solve_det(nmpc: nmpc.DeterministicNMPC, cases: list[DetCase], *, reps: int =
 def sto_objective(nmpc: nmpc.StochasticNMPC, case: StoCase, u: np.ndarray) -> float:
     """The stochastic NLP's objective at ``u`` (slack at its best, padded scenarios)."""
     W, weights, M = stochastic_arrays(nmpc, case)
-    return nmpc.transcription.objective(case.x, W, weights=weights, margins=M, u=u)
+    return nmpc.transcription.form.objective(case.x, W, weights=weights, margins=M, u=u)
 
 
 def solve_sto(nmpc: nmpc.StochasticNMPC, cases: list[StoCase], *, reps: int = 1) -> Results:

@@ -75,9 +75,10 @@ def _det_args(tr: ScenarioTranscription, case: DetCase) -> dict[str, Any]:
     p = tr.problem
     g = tr.guess_from_inputs(case.x, case.w, case.u0)
     z0 = np.concatenate([(g.u / p.u_scale).reshape(-1), (g.x[:, 1:] / p.x_scale).reshape(-1)])
-    z0 = np.clip(np.concatenate([z0, np.zeros(tr.n_slack)]), tr._lbz, tr._ubz)
-    par = tr._parameters(case.x, case.w[None, :], np.ones(1), np.zeros((1, p.nc)))
-    return {"x0": z0, "p": par, "lbx": tr._lbz, "ubx": tr._ubz, "lbg": tr._lbg, "ubg": tr._ubg}
+    form = tr.form
+    z0 = np.clip(np.concatenate([z0, np.zeros(tr.n_slack)]), form.lbz, form.ubz)
+    par = form.parameters(case.x, case.w[None, :], np.ones(1), np.zeros((1, p.nc)))
+    return {"x0": z0, "p": par, **form.bounds}
 
 
 def _u_of(tr: ScenarioTranscription, z: Any) -> np.ndarray:
@@ -509,17 +510,16 @@ def lever_vertex_check(
     tr = det.transcription
     F0, F1, T0, T1 = [], [], [], []
     for c in cases:
-        par = tr._parameters(c.x, c.w[None, :], np.ones(1), np.zeros((1, P.nc)))
+        par = tr.form.parameters(c.x, c.w[None, :], np.ones(1), np.zeros((1, P.nc)))
+        cf = tr.form.condensed
         z0 = np.clip(
-            np.append((c.u0 / P.u_scale).reshape(-1), np.zeros(tr.n_slack)),
-            tr._fast_lbz,
-            tr._fast_ubz,
+            np.append((c.u0 / P.u_scale).reshape(-1), np.zeros(tr.n_slack)), cf.lbz, cf.ubz
         )
         t0 = time.perf_counter()
-        once = tr._sqp_once(z0, par)
+        once = tr.sqp.once(z0, par)
         T0.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        full = tr._solve_sqp(z0, par)
+        full = tr.sqp.attempt(z0, par)
         T1.append(time.perf_counter() - t0)
         nU = P.nu * P.horizon
         F0.append(np.inf if once is None else det_objective(tr, c, _u_of(tr, once[0][:nU])))
@@ -547,7 +547,8 @@ def lever_python_overhead(
     det = deterministic_nmpc(P, s, solver="fast")
     tr = det.transcription
     inner: list[float] = []
-    buffered = tr._sqp
+    sqp = tr.sqp
+    buffered = sqp._sqp  # the buffered call, timed from inside (a lever measurement)
     real = tr.fast_solver
 
     class Timed:
@@ -562,7 +563,7 @@ def lever_python_overhead(
 
     guesses = [tr.guess_from_inputs(c.x, c.w, c.u0) for c in det_cases]
     T = []
-    tr._sqp = Timed()
+    sqp._sqp = Timed()
     try:
         for c, g in zip(det_cases, guesses, strict=True):
             n0 = len(inner)
@@ -570,19 +571,15 @@ def lever_python_overhead(
             det.solve(c.x, c.w, guess=g)
             T.append((time.perf_counter() - t0, sum(inner[n0:])))
     finally:
-        tr._sqp = buffered
+        sqp._sqp = buffered
     total = np.array([t for t, _ in T])
     in_sqp = np.array([i for _, i in T])
     # Bounds converted from numpy at every call, or once as DM.
     c = det_cases[0]
-    par = tr._parameters(c.x, c.w[None, :], np.ones(1), np.zeros((1, P.nc)))
-    z0 = np.clip(np.append((c.u0 / P.u_scale).reshape(-1), 0.0), tr._fast_lbz, tr._fast_ubz)
-    np_bounds = {
-        "lbx": tr._fast_lbz,
-        "ubx": tr._fast_ubz,
-        "lbg": tr._fast_lbg,
-        "ubg": tr._fast_ubg,
-    }
+    par = tr.form.parameters(c.x, c.w[None, :], np.ones(1), np.zeros((1, P.nc)))
+    cf = tr.form.condensed
+    z0 = np.clip(np.append((c.u0 / P.u_scale).reshape(-1), 0.0), cf.lbz, cf.ubz)
+    np_bounds = cf.bounds
     dm_bounds = {k: ca.DM(v) for k, v in np_bounds.items()}
 
     def rate(f: Any, n: int = 300) -> float:
@@ -613,10 +610,10 @@ def lever_python_overhead(
             rate(lambda: [ev.evaluate(sc.x, U, w) for w in W]), 1
         ),
         f"J*, g* of {s.n_clusters} scenarios: one call of all rollouts (us)": round(
-            rate(lambda: ev._rollout_all(sc.x, U.T, W.T, P.default_previous_input())), 1
+            rate(lambda: ev.form.rollout_all(sc.x, U.T, W.T, P.default_previous_input())), 1
         ),
         f"J*, g* of {s.n_clusters} scenarios: the same through Function.buffer (us)": round(
-            rate(lambda: ev._predict(sc.x, U, W)), 1
+            rate(lambda: ev.form.predict(sc.x, U, W)), 1
         ),
         "warm-start rollout per batch sample, guess_from_inputs (us)": round(
             rate(lambda: tr.guess_from_inputs(c.x, c.w, c.u0)), 1

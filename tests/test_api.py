@@ -1,8 +1,9 @@
 """The shape of the package: one layer above the other, a curated public API, keywords.
 
-* the modules form the layers of Figure 1 -- core, NLP forms, solvers, controllers,
-  experiments, then the command line and the examples -- and import only downwards,
-  with no cycle; ``import snmpc`` loads neither the examples nor the command line;
+* the modules form the layers of Figure 1 -- core, NLP forms, solvers, the NMPC
+  problems, controllers, experiments, then the command line and the examples -- and
+  import only downwards, with no cycle; the NLP forms build no solver; ``import
+  snmpc`` loads neither the examples nor the command line;
 * the top-level API is about twenty names, the internals are exported nowhere, and
   nothing outside ``examples/`` names the cancer example;
 * every public function and method rejects an unknown keyword (the python-control rule):
@@ -35,8 +36,9 @@ LAYERS = {
         "_selection", "_plant", "_controller", "_simulate", "_schedule", "_plotting",
         "_certificate",
     },
-    "nlp": {"_transcription", "_jit"},
-    "solvers": {"_deterministic", "_stochastic", "_batch"},
+    "nlp": {"_nlp"},
+    "solvers": {"_jit", "_solvers", "_transcription"},
+    "nmpc": {"_deterministic", "_stochastic", "_batch"},
     "controllers": {"_controllers"},
     "facades": {"nmpc", "clustering"},
     "experiment": {"experiment", "experiment._experiment", "experiment._loader",
@@ -106,6 +108,14 @@ def test_modules_import_only_their_layer_and_below(name):
     mine = ORDER.index(_layer(name))
     for target in _imports(MODULES[name]):
         assert ORDER.index(_layer(target)) <= mine, f"{name} ({_layer(name)}) imports {target}"
+
+
+def test_the_nlp_forms_build_no_solver():
+    # The problem description apart from the solver (acados' split): _nlp makes CasADi
+    # expressions and Functions, never an nlpsol, qpsol or conic.
+    text = MODULES["_nlp"].read_text()
+    assert not re.search(r"\b(nlpsol|qpsol|conic)\(", text)
+    assert _imports(MODULES["_nlp"]) <= LAYERS["core"]
 
 
 def test_no_import_cycle():

@@ -151,7 +151,7 @@ def test_sqp_that_raises_is_caught_and_falls_back(monkeypatch):
         def stats(self):  # pragma: no cover - never reached
             return {}
 
-    monkeypatch.setattr(nmpc.transcription, "_sqp", Raising())
+    monkeypatch.setattr(nmpc.transcription.sqp, "_sqp", Raising())
     sol = nmpc.solve(X0)
     assert sol.success and sol.stats.method == "ipopt-fallback"
     assert sol.stats.refusal is Refusal.EVALUATION_ERROR
@@ -245,9 +245,10 @@ def test_a_better_neighbouring_vertex_restarts_the_sqp():
     guess = tr.guess_from_inputs(x, w, u0)
     a, b = ipopt.solve(x, w, guess=guess), fast.solve(x, w, guess=guess)
     assert b.stats.method == "sqp"
-    par = tr._parameters(x, w[None, :], np.ones(1), np.zeros((1, 1)))
-    z0 = np.clip(np.append((u0 / p.u_scale).reshape(-1), 0.0), tr._fast_lbz, tr._fast_ubz)
-    alone = tr._sqp_once(z0, par)
+    par = tr.form.parameters(x, w[None, :], np.ones(1), np.zeros((1, 1)))
+    cf = tr.form.condensed
+    z0 = np.clip(np.append((u0 / p.u_scale).reshape(-1), 0.0), cf.lbz, cf.ubz)
+    alone = tr.sqp.once(z0, par)
     assert alone is not None
     f_alone = _det_objective(fast, x, w, alone[0][:-1].reshape(p.horizon, p.nu) * p.u_scale)
     f_ipopt, f_fast = _det_objective(fast, x, w, a.u), _det_objective(fast, x, w, b.u)
@@ -328,10 +329,10 @@ def test_the_clustered_controller_forgets_on_reset():
     sto = ctrl.stochastic.transcription
     assert sto.sqp_options["qpsol"] == "qpoases" and sto.remembers
     assert ctrl.batch._local.transcription.sqp_options["qpsol"] == "daqp"
-    before, batch_before = sto._sqp, ctrl.batch._local.transcription._sqp
+    before, batch_before = sto.sqp._sqp, ctrl.batch._local.transcription.sqp._sqp
     ctrl.reset(0)
-    assert sto._sqp is not before  # a fresh qpOASES memory
-    assert ctrl.batch._local.transcription._sqp is batch_before  # DAQP: nothing to forget
+    assert sto.sqp._sqp is not before  # a fresh qpOASES memory
+    assert ctrl.batch._local.transcription.sqp._sqp is batch_before  # DAQP: nothing to forget
 
 
 # --- the gate: a path that keeps being refused stops being tried ---------------------

@@ -8,28 +8,51 @@
   ``sqrt((1 - eps)/eps)``, the Gaussian ``Phi^-1(1 - eps)``);
 * :class:`Solution`, :class:`ScenarioSolution`, :class:`SolverStats` -- what they return;
   :class:`Refusal` -- why ``solver="fast"`` refused its condensed SQP's result;
-  :class:`FastGate` -- when it tries that SQP at all.
+  :class:`FastGate` -- when it tries that SQP at all;
+* the solver layer under them: the NLP forms :class:`MultipleShootingForm` and
+  :class:`CondensedForm` (the problem description, no solver), and the solvers behind
+  one interface (:class:`Solver`: ``setup(form)``, then ``solve(form, instance, guess)``
+  gives an :class:`Outcome`) -- :class:`IpoptSolver` (any ``nlpsol`` plugin on the
+  multiple-shooting form), :class:`CondensedSQP` (the condensed SQP, which refuses
+  doubtful results) and :class:`Fallback` (one solver tried, another where it refuses:
+  ``solver="fast"`` is ``Fallback(CondensedSQP(), IpoptSolver())``).
 """
 
 from ._batch import BatchSolver as BatchSolver
 from ._deterministic import DeterministicNMPC as DeterministicNMPC
 from ._deterministic import Solution as Solution
+from ._nlp import CondensedForm as CondensedForm
+from ._nlp import Instance as Instance
+from ._nlp import MultipleShootingForm as MultipleShootingForm
+from ._solvers import CondensedSQP as CondensedSQP
+from ._solvers import Fallback as Fallback
+from ._solvers import FastGate as FastGate
+from ._solvers import IpoptSolver as IpoptSolver
+from ._solvers import Outcome as Outcome
+from ._solvers import Refusal as Refusal
+from ._solvers import Solver as Solver
+from ._solvers import SolverStats as SolverStats
 from ._stochastic import MARGINS as MARGINS
 from ._stochastic import ScenarioSolution as ScenarioSolution
 from ._stochastic import StochasticNMPC as StochasticNMPC
 from ._stochastic import margin_factor as margin_factor
-from ._transcription import FastGate as FastGate
-from ._transcription import Refusal as Refusal
-from ._transcription import SolverStats as SolverStats
 
 __all__ = [
     "MARGINS",
     "BatchSolver",
+    "CondensedForm",
+    "CondensedSQP",
     "DeterministicNMPC",
+    "Fallback",
     "FastGate",
+    "Instance",
+    "IpoptSolver",
+    "MultipleShootingForm",
+    "Outcome",
     "Refusal",
     "ScenarioSolution",
     "Solution",
+    "Solver",
     "SolverStats",
     "StochasticNMPC",
     "margin_factor",

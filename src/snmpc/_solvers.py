@@ -1,0 +1,916 @@
+"""Solvers of the NLP forms: small objects behind one interface, and their composition.
+
+A solver takes a form (``snmpc._nlp``), an :class:`~snmpc._nlp.Instance` of it and a
+:class:`~snmpc._nlp.Guess`, and returns an :class:`Outcome`: the inputs, the states
+where it solved them, the slack, its multipliers and a :class:`SolverStats`, whose
+:attr:`SolverStats.refusal` says why a result was refused. Solvers wrap solvers, as in
+diffrax (an ``AbstractWrappedSolver``): :class:`Fallback` tries its primary and, when it
+refuses its result, solves with its secondary; its :class:`FastGate` stops trying a
+primary that keeps being refused.
+
+* :class:`IpoptSolver` -- any CasADi ``nlpsol`` plugin (IPOPT by default) on the
+  multiple-shooting form;
+* :class:`CondensedSQP` -- ``sqpmethod`` with dense QPs (DAQP, or qpOASES with a linear
+  slack penalty) on the condensed form; its result is accepted only when the solver
+  reports success *and* every constraint holds within ``1e-8`` *and* no neighbouring
+  vertex is better (after at most :data:`FAST_FLIP_ROUNDS` restarts from one);
+* :class:`Fallback` -- ``solver="fast"`` is ``Fallback(CondensedSQP(), IpoptSolver())``.
+
+On non-convex problems the two methods can stop at different local optima from the same
+guess (about 1 % of the cancer example's paper-preset problems, benchmarks/README.md).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import enum
+import os
+import sys
+import time
+from collections import deque
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from . import _jit
+from ._interrupt import shielded
+from ._nlp import FAST_MAX_VIOLATION, Buffered, Guess, Instance, MultipleShootingForm
+from ._validation import check_positive_int
+
+__all__ = [
+    "CondensedSQP",
+    "FastGate",
+    "Fallback",
+    "IpoptSolver",
+    "Outcome",
+    "Refusal",
+    "Solver",
+    "SolverStats",
+]
+
+_IPOPT_DEFAULTS: dict[str, Any] = {
+    # IPOPT steps through regions where the model is not defined (an exponential that
+    # overflows): it recovers, and the warnings would flood the user's terminal.
+    "show_eval_warnings": False,
+    "ipopt.print_level": 0,
+    "ipopt.sb": "yes",
+    "ipopt.tol": 1e-8,
+    "ipopt.max_iter": 500,
+    "print_time": False,
+}
+
+# Condensed SQP of ``solver="fast"``: dense QPs in (U, mu) with a limited-memory BFGS
+# Hessian (benchmarks/README.md: with the exact Hessian, eigen-clipping often fails to
+# converge on the near-zero curvature of these problems, and costs more per iteration).
+# The dual tolerance is absolute: with slack weights up to 1e7 the multipliers make a
+# Lagrangian gradient below 1e-10 unreachable in double precision, and the SQP would stop
+# on a tiny step instead (min_step_size 0: stop on the KKT tolerance or max_iter only).
+_FAST_SQP_OPTIONS: dict[str, Any] = {
+    "hessian_approximation": "limited-memory",
+    # 5 instead of CasADi's 10: 11 % faster on the paper preset's deterministic problems
+    # (12.5 instead of 13.4 iterations), the same optima; 20 made 5 % of them fail.
+    "lbfgs_memory": 5,
+    "max_iter": 100,
+    "min_step_size": 0.0,
+    "tol_pr": 1e-10,
+    "tol_du": 1e-6,
+    "print_header": False,
+    "print_iteration": False,
+    "print_status": False,
+    "print_time": False,
+    "show_eval_warnings": False,  # a rejected SQP is silent: IPOPT takes over
+}
+#: QP solver of the condensed SQP, by slack penalty form. DAQP keeps no state between
+#: calls, so a solve never depends on the solves before it; with a linear penalty (the
+#: slack's curvature then comes from BFGS alone, with gradients of order rho) it stops
+#: on its iteration limit in 40-55 % of the paper preset's stochastic problems, where
+#: qpOASES converges on all (benchmarks/README.md). qpOASES, however, hot-starts each QP
+#: from the working set of the previous one, across calls too: its results depend, in
+#: the last digits, on what was solved before (see :meth:`ScenarioTranscription.forget`).
+_FAST_QPSOL: dict[str, tuple[str, dict[str, Any]]] = {
+    # DAQP's default tolerances (1e-6 primal, 1e-12 zero) are loose for these SQPs: once
+    # a state of the cancer example is below 1e-8 the QP gradients are that small, and
+    # the SQP ran to its iteration limit in a quarter of such solves.
+    "quadratic": (
+        "daqp",
+        {
+            "error_on_fail": False,
+            "daqp": {"primal_tol": 1e-12, "dual_tol": 1e-14, "zero_tol": 1e-14},
+        },
+    ),
+    "linear": ("qpoases", {"printLevel": "none", "sparse": False, "error_on_fail": False}),
+}
+#: QP solvers measured to give the same result whatever was solved before.
+_STATELESS_QPSOL = frozenset({"daqp", "qrqp"})
+#: Restarts of the SQP from a better neighbouring vertex before giving up on it.
+FAST_FLIP_ROUNDS = 3
+#: Memories kept checked out by :meth:`ScenarioTranscription.forget` before a rebuild.
+FAST_FORGET_REBUILD = 64
+
+
+class Refusal(enum.Enum):
+    """Why ``solver="fast"`` did not keep the condensed SQP's result.
+
+    Recorded per solve in :attr:`SolverStats.refusal`; each member's value is its
+    message. :attr:`NONE` when the SQP was accepted or is not used (another solver).
+    """
+
+    NONE = "accepted, or the condensed SQP is not used"
+    ITERATION_LIMIT = "the SQP reached its iteration limit"
+    QP_FAILURE = "the SQP stopped before converging (a QP failed)"
+    EVALUATION_ERROR = "a function evaluation failed (NaN or inf in the model)"
+    NON_FINITE = "the SQP returned a point that is not finite"
+    INFEASIBLE = "a constraint is violated by more than FAST_MAX_VIOLATION"
+    OUT_OF_BOUNDS = "a bound is violated by more than FAST_MAX_VIOLATION"
+    BETTER_VERTEX = "a neighbouring vertex stayed better after FAST_FLIP_ROUNDS restarts"
+    SKIPPED = "not tried: the SQP was refused in most recent solves of this problem"
+
+    @property
+    def message(self) -> str:
+        """The reason, in words."""
+        return self.value
+
+
+class FastGate:
+    """When ``solver="fast"`` tries the condensed SQP before IPOPT.
+
+    A refused SQP is paid on top of the IPOPT solve that follows, so on a problem where
+    it is refused in most solves the fast path costs more than IPOPT alone. The gate
+    tries it in every solve until ``window`` attempts are known (the calibration), then
+    as long as at least ``min_acceptance`` of the last ``window`` attempts were
+    accepted; below that it tries one solve in ``probe_every`` only, so that it
+    notices when the SQP starts being accepted again (as in a transient that ends).
+
+    The rule counts outcomes, never times: which path solves, and so every result,
+    depends on the sequence of problems alone, not on the machine's load.
+
+    Parameters
+    ----------
+    window : int, default 20
+        Attempts the acceptance rate is taken over.
+    min_acceptance : float, default 0.5
+        Acceptance rate below which the SQP is only probed.
+    probe_every : int, default 20
+        While probing, one solve in this many tries the SQP (a cost of at most
+        ``1 / probe_every`` of the solves twice paid).
+    """
+
+    def __init__(self, window: int = 20, min_acceptance: float = 0.5, probe_every: int = 20):
+        self.window = check_positive_int("window", window)
+        self.min_acceptance = float(min_acceptance)
+        if not 0.0 <= self.min_acceptance <= 1.0:
+            raise ValueError(f"min_acceptance must be in [0, 1], got {min_acceptance!r}")
+        self.probe_every = check_positive_int("probe_every", probe_every)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every outcome: the next solves calibrate afresh."""
+        self._outcomes: deque[bool] = deque(maxlen=self.window)
+        self._since_probe = 0
+
+    @property
+    def acceptance(self) -> float:
+        """Share of the last ``window`` attempts accepted (``nan`` before any)."""
+        return float(np.mean(self._outcomes)) if self._outcomes else float("nan")
+
+    @property
+    def open(self) -> bool:
+        """Whether every solve tries the SQP (calibrating, or accepted often enough)."""
+        return len(self._outcomes) < self.window or self.acceptance >= self.min_acceptance
+
+    def plan(self, n: int) -> np.ndarray:
+        """Which of the next solves try the SQP (then :meth:`record` them).
+
+        Parameters
+        ----------
+        n : int
+            Solves to plan, in the order they are recorded.
+
+        Returns
+        -------
+        ndarray of bool, shape (n,)
+            Whether each tries the condensed SQP.
+        """
+        if self.open:
+            return np.ones(n, dtype=bool)
+        ticks = self._since_probe + 1 + np.arange(n)
+        return ticks % self.probe_every == 0
+
+    def record(self, tried: np.ndarray, accepted: np.ndarray) -> None:
+        """Count the outcomes of solves planned by :meth:`plan`, in their order.
+
+        Parameters
+        ----------
+        tried : array_like of bool
+            The plan of these solves.
+        accepted : array_like of bool
+            Whether each one's SQP result was accepted (ignored where not tried).
+        """
+        tried = np.asarray(tried, dtype=bool).reshape(-1)
+        if not self.open:
+            self._since_probe = (self._since_probe + tried.size) % self.probe_every
+        for ok in np.asarray(accepted, dtype=bool).reshape(-1)[tried]:
+            self._outcomes.append(bool(ok))
+
+
+def _last_line(exc: BaseException) -> str:
+    """What went wrong in a CasADi error, in one line, without source locations.
+
+    An unknown option gets its name and CasADi's closest suggestion.
+    """
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    for k, line in enumerate(lines):
+        if "Unknown option" in line or "No such" in line:
+            text = line.rsplit(".cpp:", 1)[-1].split(": ", 1)[-1]
+            near = [ln for ln in lines[k + 1 :] if ln.startswith(">")]
+            if near:
+                text += f" (did you mean {near[0][1:].split()[0]}?)"
+            return text
+    text = lines[-1] if lines else type(exc).__name__
+    return text.rsplit(".cpp:", 1)[-1].split(": ", 1)[-1] if ".cpp:" in text else text
+
+
+@contextlib.contextmanager
+def _silenced_stdout() -> Iterator[None]:
+    """Send what C code prints to stdout to /dev/null (qpOASES prints a banner when built)."""
+    try:
+        fd = sys.__stdout__.fileno() if sys.__stdout__ is not None else 1
+        saved = os.dup(fd)
+    except (OSError, ValueError, AttributeError):  # no usable stdout: nothing to silence
+        yield
+        return
+    libc = ctypes.CDLL(None)
+    sys.stdout.flush()
+    libc.fflush(None)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+        yield
+    finally:
+        libc.fflush(None)
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(devnull)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SolverStats:
+    """How one NLP solve went.
+
+    Parameters
+    ----------
+    success : bool
+        Whether the solver that produced the result reported convergence.
+    status : str
+        That solver's return status (or the error that stopped it).
+    iterations : int
+        Its iteration count (-1 when it raised).
+    solve_time : float
+        Wall seconds spent in the solver calls, an SQP attempt and its fallback
+        included.
+    method : str, default "ipopt"
+        Which solver produced the result: the ``nlpsol`` plugin name for
+        :class:`IpoptSolver`, ``"sqp"`` for :class:`CondensedSQP`; a :class:`Fallback`
+        whose secondary solved appends ``"-fallback"`` (``solver="fast"``:
+        ``"ipopt-fallback"``).
+    refusal : Refusal, default Refusal.NONE
+        Why the result of a refusing solver (the condensed SQP) was refused: for a
+        :class:`Fallback` whose secondary solved, the primary's reason, or
+        :attr:`Refusal.SKIPPED` when the gate left it out.
+    """
+
+    success: bool
+    status: str
+    iterations: int
+    solve_time: float  # wall seconds spent in the solver call(s)
+    method: str = "ipopt"
+    refusal: Refusal = Refusal.NONE
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What one solver call gives.
+
+    Parameters
+    ----------
+    u : ndarray, shape (N, nu), or None
+        Optimal inputs in physical units, inside their bounds; ``None`` when the solver
+        refused its result (then :attr:`SolverStats.refusal` says why).
+    x : ndarray, shape (n_s, N+1, nx), or None
+        The predicted states the solver computed (the multiple-shooting states), or
+        ``None`` where they are the predictor's rollout of ``u`` (a condensed solver).
+    slack : ndarray or None
+        Optimal slack.
+    raw : dict of str to ndarray
+        Warm-start data for the next solve (IPOPT's multipliers ``lam_x0``, ``lam_g0``).
+    stats : SolverStats
+        How the solve went.
+    """
+
+    u: np.ndarray | None
+    x: np.ndarray | None
+    slack: np.ndarray | None
+    raw: dict[str, np.ndarray]
+    stats: SolverStats
+
+    @property
+    def accepted(self) -> bool:
+        """Whether the solver kept its result (``u`` is given)."""
+        return self.u is not None
+
+
+class Solver:
+    """The interface of the solvers: :meth:`setup` for a form, then :meth:`solve` it.
+
+    A solver is made from its options alone; :meth:`setup` builds (or compiles) what it
+    needs for one :class:`~snmpc._nlp.MultipleShootingForm`, once, and :meth:`solve`
+    calls it on an instance. One solver object serves one form at a time (a
+    :meth:`solve` with another form sets it up again).
+    """
+
+    #: The name recorded in :attr:`SolverStats.method`.
+    name = "solver"
+
+    def setup(self, form: MultipleShootingForm) -> None:
+        """Build what solving ``form`` needs (done once per form).
+
+        Parameters
+        ----------
+        form : MultipleShootingForm
+            The problem's multiple-shooting form (a condensed solver condenses it).
+        """
+        raise NotImplementedError
+
+    def solve(self, form: MultipleShootingForm, instance: Instance, guess: Guess) -> Outcome:
+        """Solve ``instance`` of ``form`` from ``guess``.
+
+        Parameters
+        ----------
+        form : MultipleShootingForm
+            The problem.
+        instance : Instance
+            State, scenarios and parameter vector.
+        guess : Guess
+            Primal warm start (and multipliers in ``guess.extra``).
+
+        Returns
+        -------
+        Outcome
+            The result, or a refusal.
+        """
+        raise NotImplementedError
+
+    @property
+    def remembers(self) -> bool:
+        """Whether a solve can depend on the solves before it (see :meth:`forget`)."""
+        return False
+
+    def forget(self) -> None:
+        """Make the next solve independent of every solve before it."""
+
+
+class IpoptSolver(Solver):
+    """A CasADi ``nlpsol`` plugin (IPOPT by default) on the multiple-shooting form.
+
+    Starts from the guess's inputs and states (the rollout of the inputs when it has
+    none) and IPOPT's multipliers when the guess has them; its result is never refused.
+
+    Parameters
+    ----------
+    plugin : str, default "ipopt"
+        Any ``nlpsol`` plugin name.
+    options : dict, optional
+        Its options, merged over ``{"expand": True}`` and, for IPOPT, quiet defaults.
+    """
+
+    def __init__(self, plugin: str = "ipopt", options: dict[str, Any] | None = None) -> None:
+        if not isinstance(plugin, str):
+            raise TypeError(f"solver must be a CasADi nlpsol plugin name, got {plugin!r}")
+        self.plugin = plugin
+        self.name = plugin
+        #: The options given to ``nlpsol``, defaults included.
+        self.options = self.settings(plugin, options)
+        #: The ``nlpsol`` Function, once set up.
+        self.function: ca.Function | None = None
+        self._form: MultipleShootingForm | None = None
+
+    @staticmethod
+    def settings(plugin: str, options: dict[str, Any] | None) -> dict[str, Any]:
+        """The options ``nlpsol`` gets: ``options`` over the defaults.
+
+        Parameters
+        ----------
+        plugin : str
+            The ``nlpsol`` plugin.
+        options : dict, optional
+            The caller's options.
+
+        Returns
+        -------
+        dict
+            ``{"expand": True}``, IPOPT's quiet defaults for ``"ipopt"``, then
+            ``options``.
+        """
+        opts: dict[str, Any] = {"expand": True}
+        if plugin == "ipopt":
+            opts.update(_IPOPT_DEFAULTS)
+        opts.update(options or {})
+        return opts
+
+    def setup(self, form: MultipleShootingForm) -> None:
+        """Create the ``nlpsol`` Function of ``form`` (once).
+
+        Parameters
+        ----------
+        form : MultipleShootingForm
+            The problem.
+
+        Raises
+        ------
+        ValueError
+            If the plugin refuses an option.
+        """
+        if form is self._form:
+            return
+        try:
+            self.function = ca.nlpsol("snmpc_nlp", self.plugin, form.nlp, self.options)
+        except RuntimeError as exc:  # an unknown option, a bad value: name it
+            raise ValueError(
+                f"solver {self.plugin!r} refused its options: {_last_line(exc)}"
+            ) from None
+        self._form = form
+        self._bounds = form.bounds
+        self._nz, self._ng = form.n_z, form.lbg.size
+
+    def solve(self, form: MultipleShootingForm, instance: Instance, guess: Guess) -> Outcome:
+        """Solve the multiple-shooting NLP from ``guess``.
+
+        Parameters
+        ----------
+        form : MultipleShootingForm
+            The problem.
+        instance : Instance
+            State, scenarios and parameter vector.
+        guess : Guess
+            Primal warm start; ``lam_x0`` and ``lam_g0`` in ``guess.extra`` are passed on.
+
+        Returns
+        -------
+        Outcome
+            Inputs, shooting states, slack and multipliers; ``stats.success`` false when
+            the plugin did not converge, raised, or returned non-finite inputs.
+        """
+        t0 = time.perf_counter()
+        self.setup(form)
+        assert self.function is not None
+        z0 = form.start(instance, guess)
+        args: dict[str, Any] = {"x0": z0, "p": instance.par, **self._bounds}
+        for key in ("lam_x0", "lam_g0"):
+            if key in guess.extra:
+                args[key] = guess.extra[key]
+        try:
+            with shielded():  # a Ctrl-C waits for the solve instead of failing it
+                out = self.function(**args)
+            stats = self.function.stats()
+            success = bool(stats.get("success", False))
+            status = str(stats.get("return_status", "unknown"))
+            iters = int(stats.get("iter_count", -1))
+        except RuntimeError as exc:  # e.g. NaN in a function evaluation
+            out = {
+                "x": ca.DM(z0),
+                "lam_x": ca.DM.zeros(self._nz),
+                "lam_g": ca.DM.zeros(self._ng),
+            }
+            success, status, iters = False, f"error: {exc}".splitlines()[0][:200], -1
+        raw = {
+            "lam_x0": np.asarray(out["lam_x"]).reshape(-1),
+            "lam_g0": np.asarray(out["lam_g"]).reshape(-1),
+        }
+        U, X, slack = form.split(np.asarray(out["x"]).reshape(-1), instance.x)
+        if not np.all(np.isfinite(U)):
+            success, status = False, "non-finite solution"
+        stats = SolverStats(
+            success=success,
+            status=status,
+            iterations=iters,
+            solve_time=time.perf_counter() - t0,
+            method=self.name,
+        )
+        return Outcome(U, X, slack, raw, stats)
+
+
+class CondensedSQP(Solver):
+    """``sqpmethod`` with dense QPs on the condensed form, refusing doubtful results.
+
+    Accepted means: ``sqpmethod`` reports success, the constraints and bounds hold within
+    :data:`FAST_MAX_VIOLATION`, and no single input at a bound does better at its other
+    bound (the problems often have bang-bang optima, and an active-set SQP started from a
+    shifted plan can stop one switching period away from a better one). When one does,
+    the SQP restarts from it, at most :data:`FAST_FLIP_ROUNDS` times. Otherwise the
+    :class:`Outcome` carries the :class:`Refusal`.
+
+    Parameters
+    ----------
+    options : dict, optional
+        Merged over the ``sqpmethod`` defaults (limited-memory BFGS, DAQP QPs for a
+        quadratic slack penalty, qpOASES for a linear one).
+    compile : bool, optional
+        Whether to compile the solver (from the cache of ``snmpc._jit``); by default
+        where it pays and is safe: a single scenario, DAQP, and no ``"jit"`` option.
+    """
+
+    name = "sqp"
+
+    def __init__(self, options: dict[str, Any] | None = None, *, compile: bool | None = None):
+        if options is not None and not isinstance(options, dict):
+            raise TypeError(f"solver_options['sqp'] must be a dict, got {type(options).__name__}")
+        self.user_options = dict(options or {})
+        self._compile_choice = compile
+        #: The ``sqpmethod`` options, defaults included (once set up).
+        self.options: dict[str, Any] | None = None
+        #: The ``sqpmethod`` Function, once set up.
+        self.function: ca.Function | None = None
+        #: Whether the function is compiled where possible (once set up).
+        self.compile = False
+        self._form: MultipleShootingForm | None = None
+
+    @staticmethod
+    def settings(penalty: str, options: dict[str, Any] | None) -> dict[str, Any]:
+        """The ``sqpmethod`` options: ``options`` over the defaults of the penalty form.
+
+        Parameters
+        ----------
+        penalty : {"quadratic", "linear"}
+            The slack penalty form, which chooses the QP solver.
+        options : dict, optional
+            The caller's options.
+
+        Returns
+        -------
+        dict
+            The options ``nlpsol`` gets.
+        """
+        qpsol, qpsol_options = _FAST_QPSOL[penalty]
+        return {
+            "expand": True,
+            **_FAST_SQP_OPTIONS,
+            "qpsol": qpsol,
+            "qpsol_options": qpsol_options,
+            **(options or {}),
+        }
+
+    def setup(self, form: MultipleShootingForm) -> None:
+        """Condense ``form`` and create (or load compiled) its SQP, once.
+
+        Parameters
+        ----------
+        form : MultipleShootingForm
+            The problem.
+
+        Raises
+        ------
+        ValueError
+            If ``sqpmethod`` refuses an option.
+        """
+        if form is self._form:
+            return
+        self.options = self.settings(form.penalty, self.user_options)
+        # Compiled (from the cache of snmpc._jit) where it pays and is safe: the
+        # deterministic problems, solved 25 times per update, with DAQP (a deserialized
+        # qpOASES loses its print level); never when the caller set "jit" itself.
+        if self._compile_choice is None:
+            self.compile = (
+                form.n_scenarios == 1
+                and self.options["qpsol"] == "daqp"
+                and "jit" not in self.user_options
+            )
+        else:
+            self.compile = bool(self._compile_choice)
+        cf = form.condensed
+        self._condensed = cf
+        self._problem = form.problem
+        self._lbz, self._ubz, self._lbg, self._ubg = cf.lbz, cf.ubz, cf.lbg, cf.ubg
+        self._build()
+        self._form = form
+
+    def _build(self) -> None:
+        """Create the condensed SQP solver, with a fresh memory for its QP solver."""
+        assert self.options is not None
+        nlp, opts = self._condensed.nlp, self.options
+        with _silenced_stdout():  # qpOASES prints a banner for every new memory
+            try:
+                self.function = ca.nlpsol("snmpc_fast", "sqpmethod", nlp, opts)
+            except RuntimeError as exc:
+                raise ValueError(
+                    f"the fast solver refused its options (solver_options['sqp']): "
+                    f"{_last_line(exc)}"
+                ) from None
+            if self.compile:
+                fast = _jit.compiled(
+                    self.function,
+                    lambda: ca.nlpsol(
+                        "snmpc_fast", "sqpmethod", nlp, {**opts, **_jit.jit_options()}
+                    ),
+                    label=f"problem {self._problem.name!r}",
+                )
+                if fast is not None:
+                    self.function = fast
+        self._retired: list[Buffered] = []
+        self._new_memory()
+
+    def _new_memory(self) -> None:
+        assert self.function is not None
+        with _silenced_stdout():
+            self._sqp = Buffered(self.function)
+        # The bounds never change: set once (x0 and p are written at every call).
+        self._sqp.set(None, None, self._lbz, self._ubz, self._lbg, self._ubg)
+
+    def solve(self, form: MultipleShootingForm, instance: Instance, guess: Guess) -> Outcome:
+        """Solve the condensed NLP from the guess's inputs and slack.
+
+        Parameters
+        ----------
+        form : MultipleShootingForm
+            The problem (condensed here).
+        instance : Instance
+            State, scenarios and parameter vector.
+        guess : Guess
+            Warm start; its states are not used.
+
+        Returns
+        -------
+        Outcome
+            Inputs and slack, the states left to the rollout (``x=None``); or, refused,
+            ``u=None`` and the reason in ``stats.refusal``.
+        """
+        t0 = time.perf_counter()
+        self.setup(form)
+        result = self.attempt(self._condensed.start(guess), instance.par)
+        elapsed = time.perf_counter() - t0
+        if isinstance(result, Refusal):
+            stats = SolverStats(
+                success=False,
+                status=result.name,
+                iterations=-1,
+                solve_time=elapsed,
+                method=self.name,
+                refusal=result,
+            )
+            return Outcome(None, None, None, {}, stats)
+        zf, status, iters = result
+        p = form.problem
+        nU = p.nu * p.horizon
+        U = np.clip(zf[:nU].reshape(p.horizon, p.nu) * p.u_scale, p.u_lb, p.u_ub)
+        stats = SolverStats(
+            success=True, status=status, iterations=iters, solve_time=elapsed, method=self.name
+        )
+        return Outcome(U, None, zf[nU:].copy(), {}, stats)
+
+    def attempt(self, zf0: np.ndarray, par: np.ndarray) -> tuple[np.ndarray, str, int] | Refusal:
+        """The SQP with its acceptance checks: ``(z*, status, iterations)``, or why not.
+
+        Parameters
+        ----------
+        zf0 : ndarray
+            Start, a point of the condensed form inside its bounds.
+        par : ndarray
+            The NLP parameter vector.
+
+        Returns
+        -------
+        tuple or Refusal
+            The accepted point, the return status and the iterations of every restart;
+            or the :class:`Refusal`.
+        """
+        assert self.function is not None
+        iters = 0
+        for _ in range(FAST_FLIP_ROUNDS + 1):
+            z = self.once(zf0, par)
+            if isinstance(z, Refusal):
+                return z
+            iters += z[3]
+            better = self._better_vertex(z[0], z[1], par)
+            if better is None:
+                return z[0], z[2], iters
+            zf0 = better
+        return Refusal.BETTER_VERTEX
+
+    def once(
+        self, zf0: np.ndarray, par: np.ndarray
+    ) -> tuple[np.ndarray, float, str, int] | Refusal:
+        """One ``sqpmethod`` call, without the vertex check.
+
+        Parameters
+        ----------
+        zf0 : ndarray
+            Start, a point of the condensed form inside its bounds.
+        par : ndarray
+            The NLP parameter vector.
+
+        Returns
+        -------
+        tuple or Refusal
+            ``(z, f, status, iterations)``, or why the result is refused.
+        """
+        try:
+            with shielded():
+                z, f, g = self._sqp(zf0, par)[:3]
+            stats = self._sqp.stats()
+        except RuntimeError:  # a NaN in a function evaluation; stats() without a status
+            return Refusal.EVALUATION_ERROR
+        # The return status can read Solve_Succeeded after a failed QP: trust "success"
+        # and check the constraints ourselves.
+        if not stats.get("success", False):
+            limit = "Maximum_Iterations" in str(stats.get("return_status", ""))
+            return Refusal.ITERATION_LIMIT if limit else Refusal.QP_FAILURE
+        z = z.copy()
+        if not np.all(np.isfinite(z)):
+            return Refusal.NON_FINITE
+        if self._lbg.size:
+            viol = np.max(np.maximum(g - self._ubg, self._lbg - g))
+            if not viol <= FAST_MAX_VIOLATION:
+                return Refusal.INFEASIBLE
+        bound_viol = np.max(np.maximum(z - self._ubz, self._lbz - z))
+        if not bound_viol <= FAST_MAX_VIOLATION:
+            return Refusal.OUT_OF_BOUNDS
+        status = str(stats.get("return_status", "Solve_Succeeded"))
+        return z, float(f[0]), status, int(stats["iter_count"])
+
+    def _better_vertex(self, z: np.ndarray, f: float, par: np.ndarray) -> np.ndarray | None:
+        """A start for the SQP at a neighbouring vertex with a lower objective, or ``None``.
+
+        The problems here often have bang-bang optima, and an active-set SQP started
+        from a shifted plan can stop at a local optimum whose switching time is one
+        period away from a better one, which IPOPT, from the same guess, finds. Each
+        input on a bound next to a switch (the same input at the previous or next
+        period is not on that bound) is moved to its other bound, and the
+        slack-eliminated objective of these candidates is evaluated, a few per call;
+        the best that lowers the SQP's objective ``f`` by more than ``1e-8``
+        (relative) is returned.
+        """
+        p = self._problem
+        nu, N = p.nu, p.horizon
+        nU = nu * N
+        u = z[:nU]
+        lb, ub = self._lbz[:nU], self._ubz[:nU]
+        tol = 1e-9 * np.maximum(1.0, ub - lb)
+        finite = np.isfinite(lb) & np.isfinite(ub)
+        at_lb = (finite & (u - lb <= tol)).reshape(N, nu)
+        at_ub = (finite & (ub - u <= tol)).reshape(N, nu)
+        # On a bound, and the previous or the next period is not on the same bound.
+        same_prev = np.ones((N, nu), dtype=bool)
+        same_next = np.ones((N, nu), dtype=bool)
+        same_prev[1:] = (at_lb[1:] & at_lb[:-1]) | (at_ub[1:] & at_ub[:-1])
+        same_next[:-1] = (at_lb[:-1] & at_lb[1:]) | (at_ub[:-1] & at_ub[1:])
+        if N == 1:
+            same_prev[:] = same_next[:] = False
+        idx = np.flatnonzero(((at_lb | at_ub) & ~(same_prev & same_next)).reshape(-1))
+        if idx.size == 0:
+            return None
+        at_lb_flat = at_lb.reshape(-1)
+        best, best_phi = None, f - 1e-8 * max(1.0, abs(f))
+        k = self._condensed.vertex_batch
+        for start in range(0, idx.size, k):
+            chunk = idx[start : start + k]
+            cand = np.repeat(u[:, None], k, axis=1)
+            cols = np.arange(chunk.size)
+            cand[chunk, cols] = np.where(at_lb_flat[chunk], ub[chunk], lb[chunk])
+            # cand is (nU, k): its column-major nonzeros are cand.T row by row.
+            phi, viol, mu = self._condensed.vertex_objectives(cand.T, par)
+            phi, viol = phi[: chunk.size], viol[: chunk.size]
+            phi = np.where(viol <= FAST_MAX_VIOLATION, phi, np.inf)
+            j = int(np.argmin(phi))
+            if phi[j] < best_phi:
+                best_phi = phi[j]
+                best = np.concatenate([cand[:, j], mu.reshape(k, self._condensed.n_slack)[j]])
+        return best
+
+    @property
+    def remembers(self) -> bool:
+        """Whether a solve can depend on the solves before it (see :meth:`forget`)."""
+        qpsol = (self.options or self.settings("quadratic", self.user_options))["qpsol"]
+        return qpsol not in _STATELESS_QPSOL
+
+    def forget(self) -> None:
+        """Make the next solve independent of every solve before it.
+
+        DAQP keeps nothing between calls. qpOASES (the QP solver with a linear slack
+        penalty) starts each QP from the working set of the previous one, including the
+        last QP of the previous call, which changes a result in its last digits (about
+        1e-13); through the clustering and the closed loop such differences can grow.
+
+        A CasADi function hands a released memory to its next user as it is, so the
+        current one is kept checked out and a new one, initialized afresh, takes its
+        place; every :data:`FAST_FORGET_REBUILD` calls the SQP is rebuilt (80 ms for a
+        3-scenario problem of the cancer example), which frees them all.
+        """
+        if not self.remembers or self._form is None:
+            return
+        if len(self._retired) >= FAST_FORGET_REBUILD:
+            self._build()
+        else:
+            self._retired.append(self._sqp)
+            self._new_memory()
+
+
+class Fallback(Solver):
+    """Try ``primary``; where it refuses its result, solve with ``secondary``.
+
+    A solver that wraps two solvers (diffrax's ``AbstractWrappedSolver``):
+    ``solver="fast"`` is ``Fallback(CondensedSQP(), IpoptSolver())``. Both start from the
+    same guess, so a refused or skipped primary gives the secondary's own result. A
+    refused primary is paid on top of the secondary, so ``gate`` stops trying a primary
+    that keeps being refused (:class:`FastGate`).
+
+    Parameters
+    ----------
+    primary : Solver
+        Tried first.
+    secondary : Solver
+        Solves where the primary refused or was not tried.
+    gate : FastGate, optional
+        When the primary is tried; a new :class:`FastGate` when omitted.
+    """
+
+    def __init__(self, primary: Solver, secondary: Solver, gate: FastGate | None = None):
+        for role, s in (("primary", primary), ("secondary", secondary)):
+            if not isinstance(s, Solver):
+                raise TypeError(f"{role} must be a snmpc solver, got {type(s).__name__}")
+        self.primary = primary
+        self.secondary = secondary
+        self.gate = FastGate() if gate is None else gate
+        self.name = f"{primary.name}|{secondary.name}"
+
+    def setup(self, form: MultipleShootingForm) -> None:
+        """Set both solvers up for ``form`` (the secondary first).
+
+        Parameters
+        ----------
+        form : MultipleShootingForm
+            The problem.
+        """
+        self.secondary.setup(form)
+        self.primary.setup(form)
+
+    def solve(
+        self,
+        form: MultipleShootingForm,
+        instance: Instance,
+        guess: Guess,
+        attempt: bool | None = None,
+    ) -> Outcome:
+        """The primary's result if it keeps it, else the secondary's.
+
+        Parameters
+        ----------
+        form : MultipleShootingForm
+            The problem.
+        instance : Instance
+            State, scenarios and parameter vector.
+        guess : Guess
+            Warm start, the same for both.
+        attempt : bool, optional
+            Whether to try the primary; by default :attr:`gate` decides and records the
+            outcome.
+
+        Returns
+        -------
+        Outcome
+            The primary's, or the secondary's with ``"-fallback"`` appended to its
+            method and the primary's refusal (:attr:`Refusal.SKIPPED` when not tried).
+        """
+        t0 = time.perf_counter()
+        gated = attempt is None
+        if gated:
+            attempt = bool(self.gate.plan(1)[0])
+        refusal = Refusal.SKIPPED
+        if attempt:
+            first = self.primary.solve(form, instance, guess)
+            refusal = Refusal.NONE if first.accepted else first.stats.refusal
+        if gated:
+            self.gate.record(np.array([attempt]), np.array([refusal is Refusal.NONE]))
+        if refusal is Refusal.NONE:
+            return first
+        second = self.secondary.solve(form, instance, guess)
+        stats = replace(
+            second.stats,
+            solve_time=time.perf_counter() - t0,
+            method=f"{second.stats.method}-fallback",
+            refusal=refusal if second.accepted else second.stats.refusal,
+        )
+        return Outcome(second.u, second.x, second.slack, second.raw, stats)
+
+    @property
+    def remembers(self) -> bool:
+        """Whether either solver remembers (see :meth:`Solver.forget`)."""
+        return self.primary.remembers or self.secondary.remembers
+
+    def forget(self) -> None:
+        """Reset the gate (it calibrates afresh) and make both solvers forget."""
+        self.gate.reset()
+        self.primary.forget()
+        self.secondary.forget()
