@@ -6,7 +6,8 @@
 * ``solver="fast"`` is ``Fallback(CondensedSQP(), IpoptSolver())``: composed by hand on a
   form, it gives what :class:`DeterministicNMPC` gives;
 * the forms' accessors are read-only copies, and the condensed form is the
-  multiple-shooting one with the states substituted.
+  multiple-shooting one with the states substituted;
+* ``solver="fatrop"`` solves the stage-wise form to IPOPT's optimum.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ from snmpc.nmpc import (
     Refusal,
     Solver,
     SolverStats,
+    StochasticNMPC,
+    StructuredSolver,
 )
 
 
@@ -198,3 +201,68 @@ def test_fallback_refuses_what_is_not_a_solver():
         Fallback("ipopt", IpoptSolver())
     with pytest.raises(TypeError, match="nlpsol plugin name"):
         IpoptSolver(3)
+
+
+# --- the stage-wise form and fatrop ------------------------------------------------------
+
+
+def _objective(tr, x, W, weights, margins, u):
+    return tr.objective(x, W, weights=weights, margins=margins, u=u)
+
+
+def test_fatrop_on_the_stagewise_form_finds_ipopts_optimum(tanks):
+    problems = _problems(tanks, tanks_mod.X0, n=4)
+    ipopt, fatrop = DeterministicNMPC(tanks), DeterministicNMPC(tanks, solver="fatrop")
+    assert isinstance(fatrop.transcription.backend, StructuredSolver)
+    tr = ipopt.transcription
+    one, zero = np.ones(1), np.zeros((1, tanks.nc))
+    for x, w in problems:
+        a, b = ipopt.solve(x, w), fatrop.solve(x, w)
+        assert b.success and b.stats.method == "fatrop"
+        fa = _objective(tr, x, w[None, :], one, zero, a.u)
+        fb = _objective(tr, x, w[None, :], one, zero, b.u)
+        assert abs(fb - fa) <= 1e-6 * abs(fa)
+        assert np.all(b.u >= tanks.u_lb) and np.all(b.u <= tanks.u_ub)
+
+
+def test_fatrop_solves_the_scenario_problem(tanks):
+    from snmpc.clustering import ScenarioSet
+
+    W = GaussianSampler(tanks.w_nominal, sigma=0.1).sample(np.random.default_rng(2), 3)
+    sc = ScenarioSet(
+        w=W,
+        weights=np.array([0.5, 0.3, 0.2]),
+        var_cost=np.zeros(3),
+        var_g=np.full((3, tanks.nc), 1e-4),
+    )
+    ipopt = StochasticNMPC(tanks, n_scenarios=3)
+    fatrop = StochasticNMPC(tanks, n_scenarios=3, solver="fatrop")
+    a, b = ipopt.solve(tanks_mod.X0, sc), fatrop.solve(tanks_mod.X0, sc)
+    assert b.success
+    tr = ipopt.transcription
+    M = ipopt.margins(sc)
+    fa = _objective(tr, tanks_mod.X0, W, sc.weights, M, a.u)
+    fb = _objective(tr, tanks_mod.X0, W, sc.weights, M, b.u)
+    assert abs(fb - fa) <= 1e-6 * abs(fa)
+
+
+def test_the_stagewise_form_reorders_the_same_problem(tanks):
+    form = _form(tanks, n_scenarios=2)
+    sf = form.stagewise
+    assert sf is form.stagewise
+    p = tanks
+    assert len(sf.nx) == p.horizon + 1 and sum(sf.nu) == p.nu * p.horizon
+    assert sf.nlp["x"].numel() == sum(sf.nx) + sum(sf.nu)
+    assert sf.nlp["g"].numel() == len(sf.equality) == sum(sf.ng) + sum(sf.nx[1:])
+    # A point of the form and back: the guess's inputs and states.
+    W = np.repeat(p.w_nominal[None, :], 2, axis=0)
+    inst = form.instance(tanks_mod.X0, W, weights=np.full(2, 0.5), margins=np.zeros((2, p.nc)))
+    guess = form.initial_guess(tanks_mod.X0, W)
+    U, X, slack = sf.split(sf.start(inst, guess))
+    np.testing.assert_allclose(U, guess.u)
+    np.testing.assert_allclose(X, guess.x)
+    assert slack.shape == (form.n_slack,)
+    with pytest.raises(NotImplementedError, match="stepwise"):
+        _ = MultipleShootingForm(
+            p, n_scenarios=1, rho=1.0, penalty="quadratic", slack="stepwise"
+        ).stagewise

@@ -33,6 +33,7 @@ from ._problem import Problem
 from ._validation import check_choice, check_nonnegative_real, check_positive_int
 
 __all__ = [
+    "StagewiseForm",
     "CondensedForm",
     "FAST_MAX_VIOLATION",
     "Guess",
@@ -308,6 +309,7 @@ class MultipleShootingForm:
         self._nz = z.numel()
         self._sym = (U, mu, x0, W, prob, margin, u_prev, par)
         self._condensed: CondensedForm | None = None
+        self._stagewise: StagewiseForm | None = None
 
         # Single-shooting rollout of the predictor: J* and g* are *defined* as J(u*, w)
         # and g(u*, w), so they are evaluated on the prediction from x, not on the
@@ -391,6 +393,16 @@ class MultipleShootingForm:
         if self._condensed is None:
             self._condensed = CondensedForm(self)
         return self._condensed
+
+    @property
+    def stagewise(self) -> StagewiseForm:
+        """The same problem ordered stage by stage, for structure-exploiting solvers.
+
+        Built on first use, then kept; see :class:`StagewiseForm`.
+        """
+        if self._stagewise is None:
+            self._stagewise = StagewiseForm(self)
+        return self._stagewise
 
     # -- instances and guesses ---------------------------------------------------------
     def parameters(
@@ -856,3 +868,175 @@ class CondensedForm:
         """
         phi, viol, mu = self._vertex_buf(candidates, par)
         return phi, viol, mu
+
+
+class StagewiseForm:
+    """The multiple-shooting NLP ordered stage by stage, as fatrop and HPIPM take it.
+
+    Stage ``k`` has the states ``(x_k^1, ..., x_k^ns, mu_k)`` (the scaled states of every
+    scenario and the slack, carried from stage to stage by ``mu_{k+1} = mu_k``) and, for
+    ``k < N``, the scaled inputs ``u_k``; its constraints are first the dynamics to stage
+    ``k+1``, then its path constraints ``c(F(x_k, u_k), u_k) + margin - mu_k <= 0`` (and,
+    at stage 0, ``x_0^s = x0``). The stage cost is written on ``F(x_k, u_k)``, so every
+    term stays inside its stage. The same problem as the multiple-shooting form, with the
+    same parameter vector (:meth:`MultipleShootingForm.parameters`), the same optima.
+
+    Parameters
+    ----------
+    form : MultipleShootingForm
+        The form it reorders. A slack per prediction step (``slack="stepwise"``) and a
+        stage cost that sees the previous input are not supported.
+
+    Raises
+    ------
+    NotImplementedError
+        For those two cases.
+    """
+
+    def __init__(self, form: MultipleShootingForm) -> None:
+        p = form.problem
+        if form.slack_mode == "stepwise":
+            raise NotImplementedError("the stage-wise form has no stepwise slack yet")
+        if p.uses_previous_input:
+            raise NotImplementedError("the stage-wise form has no previous-input cost yet")
+        self.form = form
+        self.problem = p
+        N, ns, nx, nu, nc = p.horizon, form.n_scenarios, p.nx, p.nu, p.nc
+        xs, us = p.x_scale, p.u_scale
+        nm = form.n_slack
+        _, _, x0, W, prob, margin, _, par = form._sym
+        X = [[ca.SX.sym(f"x{k}_{s}", nx) for s in range(ns)] for k in range(N + 1)]
+        M = [ca.SX.sym(f"mu{k}", nm) for k in range(N + 1)]
+        U = [ca.SX.sym(f"u{k}", nu) for k in range(N)]
+        x_lb = np.where(np.isfinite(p.x_lb), p.x_lb / xs, -np.inf)
+        x_ub = np.where(np.isfinite(p.x_ub), p.x_ub / xs, np.inf)
+        z: list[ca.SX] = []
+        lbz: list[np.ndarray] = []
+        ubz: list[np.ndarray] = []
+        g: list[ca.SX] = []
+        lbg: list[np.ndarray] = []
+        ubg: list[np.ndarray] = []
+        J = [ca.SX(0) for _ in range(ns)]
+        for k in range(N + 1):
+            z += [*X[k], M[k]]
+            free = np.full(nx, np.inf)
+            lbz += [(-free if k == 0 else x_lb)] * ns + [np.zeros(nm)]
+            ubz += [(free if k == 0 else x_ub)] * ns + [np.full(nm, np.inf)]
+            if k == N:
+                break
+            z.append(U[k])
+            lbz.append(p.u_lb / us)
+            ubz.append(p.u_ub / us)
+            uk = U[k] * us
+            nxt = [p.step(X[k][s] * xs, uk, W[:, s]) for s in range(ns)]
+            g.append(ca.vertcat(*X[k + 1], M[k + 1]) - ca.vertcat(*[xn / xs for xn in nxt], M[k]))
+            lbg.append(np.zeros(ns * nx + nm))
+            ubg.append(np.zeros(ns * nx + nm))
+            if k == 0:
+                g.append(ca.vertcat(*[X[0][s] - x0 / xs for s in range(ns)]))
+                lbg.append(np.zeros(ns * nx))
+                ubg.append(np.zeros(ns * nx))
+            mu_c = ca.repmat(M[k], nc, 1) if nm == 1 else M[k]
+            for s in range(ns):
+                J[s] += p.stage(nxt[s], uk, W[:, s], uk)
+                if nc:
+                    g.append(p.constraints(nxt[s], uk, W[:, s]) + margin[:, s] - mu_c)
+                    lbg.append(np.full(nc, -np.inf))
+                    ubg.append(np.zeros(nc))
+        cost = ca.SX(0)
+        for s in range(ns):
+            cost += prob[s] * (J[s] + p.terminal(X[N][s] * xs, W[:, s]))
+        if nm:
+            mu = M[N]
+            cost += form.rho * (ca.sumsqr(mu) if form.penalty == "quadratic" else ca.sum1(mu))
+        self._nlp = {"x": ca.vertcat(*z), "p": par, "f": cost, "g": ca.vertcat(*g)}
+        self._lbz, self._ubz = np.concatenate(lbz), np.concatenate(ubz)
+        self._lbg, self._ubg = np.concatenate(lbg), np.concatenate(ubg)
+        #: Stages and their sizes (states, inputs, path constraints), stage 0 to N.
+        self.N = N
+        self.nx = [ns * nx + nm] * (N + 1)
+        self.nu = [nu] * N + [0]
+        self.ng = [ns * nx + ns * nc] + [ns * nc] * (N - 1) + [0]
+
+    @property
+    def nlp(self) -> dict[str, ca.SX]:
+        """The NLP as ``nlpsol`` takes it: ``x``, ``p``, ``f`` and ``g``, stage by stage."""
+        return dict(self._nlp)
+
+    @property
+    def bounds(self) -> dict[str, np.ndarray]:
+        """``lbx``, ``ubx``, ``lbg`` and ``ubg`` as ``nlpsol`` takes them (copies)."""
+        return {
+            "lbx": self._lbz.copy(),
+            "ubx": self._ubz.copy(),
+            "lbg": self._lbg.copy(),
+            "ubg": self._ubg.copy(),
+        }
+
+    @property
+    def equality(self) -> list[bool]:
+        """Which constraints are equalities (the dynamics and the initial state)."""
+        return [bool(v) for v in self._lbg == self._ubg]
+
+    def start(self, instance: Instance, guess: Guess) -> np.ndarray:
+        """The guess as a point of this form, inside the bounds.
+
+        Parameters
+        ----------
+        instance : Instance
+            The instance solved.
+        guess : Guess
+            A warm start (states rolled out from its inputs when it has none).
+
+        Returns
+        -------
+        ndarray
+            ``z0``, clipped to the bounds.
+        """
+        f, p = self.form, self.problem
+        ns = f.n_scenarios
+        gx = guess.x
+        if gx.shape[0] == 0:
+            gx = f.predict(instance.x, guess.u, instance.W)[0]
+        if gx.shape[0] != ns:
+            gx = np.repeat(gx[:1], ns, axis=0)
+        gx = gx.copy()
+        gx[:, 0] = instance.x
+        mu = f.slack_start(guess)
+        parts: list[np.ndarray] = []
+        for k in range(p.horizon + 1):
+            parts += [gx[s, k] / p.x_scale for s in range(ns)] + [mu]
+            if k < p.horizon:
+                parts.append(guess.u[k] / p.u_scale)
+        return np.clip(np.concatenate(parts), self._lbz, self._ubz)
+
+    def split(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A point of this form in physical units.
+
+        Parameters
+        ----------
+        z : ndarray
+            A point of the form.
+
+        Returns
+        -------
+        u : ndarray, shape (N, nu)
+            Inputs, clipped to their bounds.
+        X : ndarray, shape (n_s, N+1, nx)
+            States of every scenario.
+        slack : ndarray, shape (n_slack,)
+            The slack of the last stage.
+        """
+        p, ns = self.problem, self.form.n_scenarios
+        N, nx, nu = p.horizon, p.nx, p.nu
+        nm = self.form.n_slack
+        width = ns * nx + nm + nu
+        U = np.empty((N, nu))
+        X = np.empty((ns, N + 1, nx))
+        for k in range(N + 1):
+            block = z[k * width : k * width + ns * nx]
+            X[:, k] = block.reshape(ns, nx) * p.x_scale
+            if k < N:
+                U[k] = z[k * width + ns * nx + nm : (k + 1) * width] * p.u_scale
+        slack = z[N * width + ns * nx : N * width + ns * nx + nm].copy()
+        return np.clip(U, p.u_lb, p.u_ub), X, slack

@@ -14,6 +14,8 @@ primary that keeps being refused.
   slack penalty) on the condensed form; its result is accepted only when the solver
   reports success *and* every constraint holds within ``1e-8`` *and* no neighbouring
   vertex is better (after at most :data:`FAST_FLIP_ROUNDS` restarts from one);
+* :class:`StructuredSolver` -- fatrop, or ``sqpmethod`` with HPIPM QPs, on the
+  stage-wise form (the multiple-shooting NLP ordered stage by stage);
 * :class:`Fallback` -- ``solver="fast"`` is ``Fallback(CondensedSQP(), IpoptSolver())``.
 
 On non-convex problems the two methods can stop at different local optima from the same
@@ -38,7 +40,7 @@ import numpy as np
 
 from . import _jit
 from ._interrupt import shielded
-from ._nlp import FAST_MAX_VIOLATION, Buffered, Guess, Instance, MultipleShootingForm
+from ._nlp import FAST_MAX_VIOLATION, Buffered, Guess, Instance, MultipleShootingForm, StagewiseForm
 from ._validation import check_positive_int
 
 __all__ = [
@@ -50,6 +52,7 @@ __all__ = [
     "Refusal",
     "Solver",
     "SolverStats",
+    "StructuredSolver",
 ]
 
 _IPOPT_DEFAULTS: dict[str, Any] = {
@@ -501,6 +504,140 @@ class IpoptSolver(Solver):
             method=self.name,
         )
         return Outcome(U, X, slack, raw, stats)
+
+
+#: Methods of :class:`StructuredSolver`: the ``nlpsol`` plugin and its default options.
+STRUCTURED_METHODS: dict[str, tuple[str, dict[str, Any]]] = {
+    "fatrop": (
+        "fatrop",
+        {"fatrop": {"print_level": 0, "tol": 1e-8, "max_iter": 500}},
+    ),
+    "sqp-hpipm": (
+        "sqpmethod",
+        {
+            "hessian_approximation": "exact",
+            "max_iter": 100,
+            "tol_pr": 1e-10,
+            "tol_du": 1e-6,
+            "print_header": False,
+            "print_iteration": False,
+            "print_status": False,
+        },
+    ),
+}
+
+
+class StructuredSolver(Solver):
+    """A structure-exploiting method on the stage-wise form of the problem.
+
+    ``method="fatrop"`` (``solver="fatrop"``): fatrop's interior-point method;
+    ``"sqp-hpipm"``: ``sqpmethod`` with the exact Hessian and HPIPM's Riccati-based QPs,
+    which is not offered by name: it often fails to converge on the cancer example's
+    problems (benchmarks/README.md). Both take the problem ordered stage by stage
+    (:class:`~snmpc._nlp.StagewiseForm`) with its stage sizes, and never refuse a result
+    (``stats.success`` says whether they converged).
+
+    Parameters
+    ----------
+    method : {"fatrop", "sqp-hpipm"}, default "fatrop"
+        The method.
+    options : dict, optional
+        ``nlpsol`` options over its defaults.
+    """
+
+    def __init__(self, method: str = "fatrop", options: dict[str, Any] | None = None):
+        if method not in STRUCTURED_METHODS:
+            raise ValueError(f"method must be one of {sorted(STRUCTURED_METHODS)}, got {method!r}")
+        self.name = method
+        self.plugin, defaults = STRUCTURED_METHODS[method]
+        self.user_options = dict(options or {})
+        self._defaults = defaults
+        #: The ``nlpsol`` Function, once set up.
+        self.function: ca.Function | None = None
+        self._form: MultipleShootingForm | None = None
+
+    def _options(self, sf: StagewiseForm) -> dict[str, Any]:
+        shape = {"N": sf.N, "nx": sf.nx, "nu": sf.nu, "ng": sf.ng}
+        opts: dict[str, Any] = {"expand": True, "print_time": False, **self._defaults}
+        if self.plugin == "fatrop":
+            opts.update(structure_detection="manual", equality=sf.equality, **shape)
+        else:
+            opts.update(qpsol="hpipm", qpsol_options={"error_on_fail": False, **shape})
+        opts.update(self.user_options)
+        return opts
+
+    def setup(self, form: MultipleShootingForm) -> None:
+        """Reorder ``form`` stage by stage and create the solver (once).
+
+        Parameters
+        ----------
+        form : MultipleShootingForm
+            The problem.
+
+        Raises
+        ------
+        ValueError
+            If the solver refuses an option.
+        NotImplementedError
+            If the problem has no stage-wise form (see
+            :class:`~snmpc._nlp.StagewiseForm`).
+        """
+        if form is self._form:
+            return
+        sf = form.stagewise
+        try:
+            self.function = ca.nlpsol("snmpc_structured", self.plugin, sf.nlp, self._options(sf))
+        except RuntimeError as exc:
+            raise ValueError(
+                f"solver {self.name!r} refused its options: {_last_line(exc)}"
+            ) from None
+        self._stagewise = sf
+        self._bounds = sf.bounds
+        self._form = form
+
+    def solve(self, form: MultipleShootingForm, instance: Instance, guess: Guess) -> Outcome:
+        """Solve the stage-wise NLP from ``guess``.
+
+        Parameters
+        ----------
+        form : MultipleShootingForm
+            The problem.
+        instance : Instance
+            State, scenarios and parameter vector.
+        guess : Guess
+            Primal warm start.
+
+        Returns
+        -------
+        Outcome
+            Inputs, states and slack; ``stats.success`` false when the method did not
+            converge or raised.
+        """
+        t0 = time.perf_counter()
+        self.setup(form)
+        assert self.function is not None
+        z0 = self._stagewise.start(instance, guess)
+        try:
+            with shielded():
+                out = self.function(x0=z0, p=instance.par, **self._bounds)
+            stats = self.function.stats()
+            success = bool(stats.get("success", False))
+            status = str(stats.get("return_status", "unknown"))
+            iters = int(stats.get("iter_count", -1))
+            z = np.asarray(out["x"]).reshape(-1)
+        except RuntimeError as exc:
+            z, success, status, iters = z0, False, f"error: {exc}".splitlines()[0][:200], -1
+        U, X, slack = self._stagewise.split(z)
+        if not np.all(np.isfinite(U)):
+            success, status = False, "non-finite solution"
+        stats = SolverStats(
+            success=success,
+            status=status,
+            iterations=iters,
+            solve_time=time.perf_counter() - t0,
+            method=self.name,
+        )
+        return Outcome(U, X, slack, {}, stats)
 
 
 class CondensedSQP(Solver):

@@ -34,7 +34,15 @@ from ._nlp import SlackMode as SlackMode
 from ._problem import Problem
 from ._solvers import FAST_FLIP_ROUNDS as FAST_FLIP_ROUNDS
 from ._solvers import FAST_FORGET_REBUILD as FAST_FORGET_REBUILD
-from ._solvers import CondensedSQP, Fallback, IpoptSolver, Solver, _last_line, _silenced_stdout
+from ._solvers import (
+    CondensedSQP,
+    Fallback,
+    IpoptSolver,
+    Solver,
+    StructuredSolver,
+    _last_line,
+    _silenced_stdout,
+)
 from ._solvers import FastGate as FastGate
 from ._solvers import Refusal as Refusal
 from ._solvers import SolverStats as SolverStats
@@ -86,12 +94,16 @@ def make_solver(solver: str, solver_options: dict[str, Any] | None) -> Solver:
     Returns
     -------
     Solver
-        :class:`IpoptSolver`, or ``Fallback(CondensedSQP(...), IpoptSolver(...))``.
+        :class:`IpoptSolver`; for ``"fatrop"`` a :class:`StructuredSolver` (the
+        plugin needs the problem's stages); for ``"fast"``
+        ``Fallback(CondensedSQP(...), IpoptSolver(...))``.
     """
     if not isinstance(solver, str):
         raise TypeError(f"solver must be a CasADi nlpsol plugin name, got {solver!r}")
     if solver_options is not None and not isinstance(solver_options, dict):
         raise TypeError(f"solver_options must be a dict, got {type(solver_options).__name__}")
+    if solver == "fatrop":  # only with the structure it needs
+        return StructuredSolver(solver, solver_options)
     if solver != FAST:
         return IpoptSolver(solver, solver_options)
     user = dict(solver_options or {})
@@ -116,6 +128,8 @@ def check_solver_options(
     """
     if solver_options is not None and not isinstance(solver_options, dict):
         raise TypeError(f"solver_options must be a dict, got {type(solver_options).__name__}")
+    if solver == "fatrop":  # its options are checked with the problem's stages
+        return
     plugin, opts, sqp = _solver_settings(solver, solver_options, penalty)
     x = ca.SX.sym("x")
     nlp = {"x": x, "f": (x - 1) ** 2, "g": x}
@@ -199,10 +213,11 @@ class ScenarioTranscription:
         #: Whether the sequential solves of this transcription try the condensed SQP
         #: (a batch solver decides for its solves with a gate of its own).
         self.gate = backend.gate if isinstance(backend, Fallback) else FastGate()
-        ipopt = backend.secondary if isinstance(backend, Fallback) else backend
-        assert isinstance(ipopt, IpoptSolver)
-        self._ipopt = ipopt
-        self.solver_options = ipopt.options
+        base = backend.secondary if isinstance(backend, Fallback) else backend
+        self._base = base
+        self.solver_options = (
+            base.options if isinstance(base, IpoptSolver) else dict(solver_options or {})
+        )
         sqp = backend.primary if isinstance(backend, Fallback) else None
         self.sqp = sqp if isinstance(sqp, CondensedSQP) else None
         self.sqp_options = None if self.sqp is None else self.sqp.options
@@ -211,8 +226,9 @@ class ScenarioTranscription:
     @property
     def solver(self) -> ca.Function:
         """The ``nlpsol`` Function of the multiple-shooting NLP (IPOPT with ``"fast"``)."""
-        assert self._ipopt.function is not None
-        return self._ipopt.function
+        function = getattr(self._base, "function", None)
+        assert isinstance(function, ca.Function)
+        return function
 
     @property
     def fast_solver(self) -> ca.Function | None:

@@ -139,7 +139,8 @@ def check_solver(name: object) -> str:
     """
     if not isinstance(name, str):
         raise TypeError(f"solver must be a string, got {type(name).__name__}")
-    if name == "fast":
+    # "fatrop" solves the stage-wise form only (snmpc._solvers.StructuredSolver)
+    if name in ("fast", "fatrop"):
         return name
     if name not in _SOLVERS:
         _SOLVERS[name] = _try_solver(name)

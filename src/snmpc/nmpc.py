@@ -9,13 +9,15 @@
 * :class:`Solution`, :class:`ScenarioSolution`, :class:`SolverStats` -- what they return;
   :class:`Refusal` -- why ``solver="fast"`` refused its condensed SQP's result;
   :class:`FastGate` -- when it tries that SQP at all;
-* the solver layer under them: the NLP forms :class:`MultipleShootingForm` and
-  :class:`CondensedForm` (the problem description, no solver), and the solvers behind
-  one interface (:class:`Solver`: ``setup(form)``, then ``solve(form, instance, guess)``
-  gives an :class:`Outcome`) -- :class:`IpoptSolver` (any ``nlpsol`` plugin on the
-  multiple-shooting form), :class:`CondensedSQP` (the condensed SQP, which refuses
-  doubtful results) and :class:`Fallback` (one solver tried, another where it refuses:
-  ``solver="fast"`` is ``Fallback(CondensedSQP(), IpoptSolver())``).
+* the solver layer under them: the NLP forms :class:`MultipleShootingForm`, its
+  :class:`CondensedForm` and :class:`StagewiseForm` (the problem description, no
+  solver), and the solvers behind one interface (:class:`Solver`: ``setup(form)``, then
+  ``solve(form, instance, guess)`` gives an :class:`Outcome`) -- :class:`IpoptSolver`
+  (any ``nlpsol`` plugin on the multiple-shooting form), :class:`CondensedSQP` (the
+  condensed SQP, which refuses doubtful results), :class:`StructuredSolver` (fatrop on
+  the stage-wise form, ``solver="fatrop"``) and :class:`Fallback` (one solver tried,
+  another where it refuses: ``solver="fast"`` is
+  ``Fallback(CondensedSQP(), IpoptSolver())``).
 """
 
 from ._batch import BatchSolver as BatchSolver
@@ -24,6 +26,7 @@ from ._deterministic import Solution as Solution
 from ._nlp import CondensedForm as CondensedForm
 from ._nlp import Instance as Instance
 from ._nlp import MultipleShootingForm as MultipleShootingForm
+from ._nlp import StagewiseForm as StagewiseForm
 from ._solvers import CondensedSQP as CondensedSQP
 from ._solvers import Fallback as Fallback
 from ._solvers import FastGate as FastGate
@@ -32,6 +35,7 @@ from ._solvers import Outcome as Outcome
 from ._solvers import Refusal as Refusal
 from ._solvers import Solver as Solver
 from ._solvers import SolverStats as SolverStats
+from ._solvers import StructuredSolver as StructuredSolver
 from ._stochastic import MARGINS as MARGINS
 from ._stochastic import ScenarioSolution as ScenarioSolution
 from ._stochastic import StochasticNMPC as StochasticNMPC
@@ -54,6 +58,8 @@ __all__ = [
     "Solution",
     "Solver",
     "SolverStats",
+    "StagewiseForm",
+    "StructuredSolver",
     "StochasticNMPC",
     "margin_factor",
 ]
