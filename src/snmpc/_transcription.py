@@ -6,6 +6,8 @@ problem instance is a re-solve, never a rebuild) and the solver named by ``solve
 
 * any CasADi ``nlpsol`` plugin (``"ipopt"`` by default): an
   :class:`~snmpc._solvers.IpoptSolver` on the multiple-shooting form;
+* ``"fatrop"``: a :class:`~snmpc._solvers.StructuredSolver`, fatrop on the
+  :class:`~snmpc._nlp.StagewiseForm` (the multiple-shooting NLP stage by stage);
 * ``"fast"``: ``Fallback(CondensedSQP(), IpoptSolver())`` -- the condensed SQP, whose
   result is accepted only when the solver reports success *and* every constraint holds
   within ``1e-8``, else IPOPT on the multiple-shooting NLP from the same guess;
@@ -153,7 +155,13 @@ def check_solver_options(
 
 
 class ScenarioTranscription:
-    """Multiple-shooting NLP over ``n_scenarios`` predictions sharing one input sequence.
+    """The scenario problem's form and its solver, as the NMPC classes use them.
+
+    A thin facade: :attr:`form` is the problem's
+    :class:`~snmpc._nlp.MultipleShootingForm` (``n_scenarios`` predictions sharing one
+    input sequence), :attr:`backend` the solver object ``solver`` names
+    (:func:`make_solver`); :meth:`solve` hands an instance of the form to the solver and
+    adds ``J(u*, w_i)`` and ``g(u*, w_i)`` on the predictor's rollout.
 
     Parameters
     ----------
@@ -172,7 +180,8 @@ class ScenarioTranscription:
         Any CasADi ``nlpsol`` plugin, ``"ipopt"`` by default; or ``"fast"``: the
         condensed SQP (DAQP QPs; qpOASES with ``penalty="linear"``), accepted only when
         it converges with the constraints satisfied, else IPOPT on the
-        multiple-shooting NLP from the same guess.
+        multiple-shooting NLP from the same guess; or ``"fatrop"``: fatrop on the
+        problem's stage-wise form.
     solver_options : dict, optional
         Options passed to ``nlpsol``; IPOPT's are merged over quiet defaults. With
         ``"fast"`` they go to the IPOPT fallback, except an ``"sqp"`` entry: a dict
