@@ -74,6 +74,8 @@ def _solvers(settings: snmpc.Experiment) -> dict[str, Any]:
     variants = {"ipopt": {}, "fast": {"solver": "fast"}, "tight": {"solver_options": TIGHT_IPOPT}}
     det = {name: deterministic_nmpc(P, s, **kw) for name, kw in variants.items()}
     sto = {name: stochastic_nmpc(P, s, **kw) for name, kw in variants.items()}
+    # As in a controller: the scenario problem's fast path follows the batch's gate.
+    sto["fast"].follow_gate(det["fast"].transcription.gate)
     return {"problem": P, "det": det, "sto": sto}
 
 

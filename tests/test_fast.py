@@ -338,36 +338,50 @@ def test_the_clustered_controller_forgets_on_reset():
 # --- the gate: a path that keeps being refused stops being tried ---------------------
 
 
-def test_gate_calibrates_then_probes_then_reopens():
-    gate = FastGate(window=4, min_acceptance=0.5, probe_every=3)
+def test_gate_calibrates_then_probes_ever_less_often_then_reopens():
+    gate = FastGate(window=4, min_acceptance=0.5, probe_every=3, calibrate=2, probe_max=6)
     assert gate.plan(5).all()  # calibrating: every solve tries
-    gate.record(np.ones(4, bool), np.zeros(4, bool))
-    assert not gate.open and gate.acceptance == 0.0
-    plan = gate.plan(1)
-    # Probing: one solve in probe_every, counted across calls of any size.
+    gate.record(np.ones(2, bool), np.array([True, False]))
+    assert gate.open  # one of two accepted: at the threshold
+    gate.record(np.ones(1, bool), np.zeros(1, bool))
+    assert not gate.open and gate.acceptance == pytest.approx(1 / 3)
+    # Probing: a refused probe doubles the interval (3, then 6, at most 6), counted
+    # across calls of any size, one probe per call at most.
     tried = []
-    for n in (2, 1, 4, 2):
+    for n in (2, 1, 4, 3, 5, 2):
         mask = gate.plan(n)
+        assert mask.sum() <= 1
         gate.record(mask, np.zeros(n, bool))
         tried += mask.tolist()
-    assert tried == [False, False, True, False, False, True, False, False, True]
-    assert plan.tolist() == [False]
-    # Accepted probes reopen it once half the window is accepted.
+    assert [i for i, t in enumerate(tried) if t] == [2, 8, 14]
+    assert gate.probe_interval == 6
+    # An accepted probe reopens it, and it calibrates again.
     while not gate.open:
         mask = gate.plan(1)
         gate.record(mask, mask)
-    assert gate.acceptance >= 0.5 and gate.plan(3).all()
+    assert gate.acceptance == 1.0 and gate.plan(3).all() and gate.probe_interval == 3
     gate.reset()
     assert np.isnan(gate.acceptance) and gate.open
+
+
+def test_a_calibrating_gate_follows_a_closed_prior():
+    prior = FastGate(calibrate=2)
+    gate = FastGate(prior=prior)
+    assert gate.open
+    prior.record(np.ones(2, bool), np.zeros(2, bool))
+    assert not prior.open and not gate.open  # the batch refused: so does the scenario one
+    gate.record(np.array([True]), np.array([True]))  # ... until its own probe pays
+    assert gate.open
 
 
 @pytest.mark.parametrize(
     "kwargs, word",
     [({"window": 0}, "window"), ({"min_acceptance": 1.5}, "min_acceptance"),
-     ({"probe_every": -1}, "probe_every")],
+     ({"probe_every": -1}, "probe_every"), ({"calibrate": 30}, "calibrate=30"),
+     ({"probe_max": 5}, "probe_max=5"), ({"prior": "batch"}, "prior")],
 )  # fmt: skip
 def test_gate_rejects_bad_settings(kwargs, word):
-    with pytest.raises(ValueError, match=word):
+    with pytest.raises((ValueError, TypeError), match=word):
         FastGate(**kwargs)
 
 
@@ -389,10 +403,9 @@ def test_a_refused_sqp_stops_being_tried_and_ipopt_gives_the_same_result(model, 
         # Refused or skipped, IPOPT solves from the same guess: the plain solver's result.
         np.testing.assert_array_equal(b.u, ipopt.solve(_x0(model), w).u)
         assert b.success
-    gate = fast.transcription.gate
-    assert refusals[: gate.window] == [Refusal.ITERATION_LIMIT] * gate.window
-    after = refusals[gate.window :]
-    assert after.count(Refusal.SKIPPED) == len(after) - len(after) // gate.probe_every
+    # Three refusals close the gate; the 20th solve after that probes, in vain.
+    IL, SK = Refusal.ITERATION_LIMIT, Refusal.SKIPPED
+    assert refusals == [IL] * 3 + [SK] * 19 + [IL] + [SK] * 7
     fast.forget()  # a new run calibrates afresh
     assert fast.solve(_x0(model), W[0]).stats.refusal is Refusal.ITERATION_LIMIT
 
@@ -414,12 +427,27 @@ def test_the_batch_gate_decides_in_sample_order_whatever_the_workers(model, requ
         assert s1["refusals"] == s2["refusals"]
         assert s1["n_fallback"] + s1["n_sqp_skipped"] == len(W)
     stats = [s for _, s in runs[1]]
-    # A batch is planned as a whole: two batches of 13 fill the window of 20, then
-    # one solve in 20 is probed, counted across batches (the 20th, in the fourth).
+    # A batch is planned as a whole: the first calibrates (13 refusals close the gate),
+    # the 20th solve after it probes (in the third batch), the next probe is 40 later.
     assert [s["refusals"] for s in stats] == [
-        {"ITERATION_LIMIT": 13},
         {"ITERATION_LIMIT": 13},
         {"SKIPPED": 13},
         {"ITERATION_LIMIT": 1, "SKIPPED": 12},
+        {"SKIPPED": 13},
     ]
-    assert stats[3]["n_fallback"] == 1 and stats[3]["n_sqp_skipped"] == 12
+    assert stats[2]["n_fallback"] == 1 and stats[2]["n_sqp_skipped"] == 12
+
+
+@pytest.mark.parametrize("model", ["cancer", "tanks"])
+def test_the_scenario_problem_follows_the_batch_that_was_refused(model, request):
+    # The batch's N_n refusals of the first update close its gate; the scenario solve of
+    # that update then goes to IPOPT straight away instead of calibrating on its own.
+    p = request.getfixturevalue(model)
+    ctrl = ClusteredMPC(p, sampler=GaussianSampler(p.w_nominal, sigma=0.05), n_samples=4,
+                        buffer_batches=1, n_clusters=2, **_always_refused(p))  # fmt: skip
+    ctrl.reset(0)
+    plan = ctrl.plan(_x0(model), 0.0)
+    assert plan.info["batch_fallbacks"] == 4 and plan.info["batch_sqp_skipped"] == 0
+    assert plan.info["sqp_skipped"] == 1 and plan.info["fallback"] == 0
+    ctrl.reset(0)  # a new run calibrates afresh, batch first
+    assert ctrl.plan(_x0(model), 0.0).info["batch_fallbacks"] == 4

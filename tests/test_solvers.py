@@ -97,7 +97,8 @@ def test_a_primary_that_always_refuses_gives_the_secondary_alone(model, request)
     opts = {"ipopt.tol": 1e-10}
     alone = _run(IpoptSolver("ipopt", opts), form, problems)
     refuser = AlwaysRefuses(Refusal.INFEASIBLE)
-    composed = _run(Fallback(refuser, IpoptSolver("ipopt", opts)), form, problems)
+    always = FastGate(min_acceptance=0.0)  # never closes: every solve tries the primary
+    composed = _run(Fallback(refuser, IpoptSolver("ipopt", opts), gate=always), form, problems)
     for a, b in zip(alone, composed, strict=True):
         _assert_same(a, b)
         assert b.stats.method == "ipopt-fallback" and b.stats.refusal is Refusal.INFEASIBLE

@@ -529,6 +529,9 @@ class ScenarioMPC:
             penalty=batch_penalty,
             **common,
         )
+        # The scenario problem calibrates on the batch's solves of the same model: by the
+        # first scenario solve the batch has tried the fast path N_n times.
+        self.stochastic.follow_gate(self.batch.gate)
         self.buffer_reading = check_choice(
             "buffer_reading", buffer_reading, ("current", "previous")
         )

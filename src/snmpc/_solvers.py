@@ -142,11 +142,18 @@ class FastGate:
     """When ``solver="fast"`` tries the condensed SQP before IPOPT.
 
     A refused SQP is paid on top of the IPOPT solve that follows, so on a problem where
-    it is refused in most solves the fast path costs more than IPOPT alone. The gate
-    tries it in every solve until ``window`` attempts are known (the calibration), then
-    as long as at least ``min_acceptance`` of the last ``window`` attempts were
-    accepted; below that it tries one solve in ``probe_every`` only, so that it
-    notices when the SQP starts being accepted again (as in a transient that ends).
+    it is refused in most solves the fast path costs more than IPOPT alone. The rule:
+
+    * **calibration**: the first ``calibrate`` solves try it; from then on it is tried
+      while at least ``min_acceptance`` of the last ``window`` attempts were accepted
+      (so three refusals in the first three solves close the gate at once);
+    * **probes**: a closed gate tries one solve after ``probe_every`` solves; each
+      refused probe doubles that interval, up to ``probe_max``, so that a model on which
+      the SQP never pays soon costs IPOPT's time alone; an accepted probe reopens the
+      gate, which calibrates again;
+    * **prior**: while calibrating, a gate follows a closed ``prior`` gate (the scenario
+      problem of a controller follows its batch, which has seen ``N_n`` solves of the
+      same model by its first update).
 
     The rule counts outcomes, never times: which path solves, and so every result,
     depends on the sequence of problems alone, not on the machine's load.
@@ -158,22 +165,46 @@ class FastGate:
     min_acceptance : float, default 0.5
         Acceptance rate below which the SQP is only probed.
     probe_every : int, default 20
-        While probing, one solve in this many tries the SQP (a cost of at most
-        ``1 / probe_every`` of the solves twice paid).
+        Solves from the gate's closing to its first probe.
+    calibrate : int, default 3
+        Attempts before the acceptance rate decides, ``<= window``.
+    probe_max : int, default 320
+        Longest interval between probes, ``>= probe_every``.
+    prior : FastGate, optional
+        The gate a calibrating gate follows when it is closed.
     """
 
-    def __init__(self, window: int = 20, min_acceptance: float = 0.5, probe_every: int = 20):
+    def __init__(
+        self,
+        window: int = 20,
+        min_acceptance: float = 0.5,
+        probe_every: int = 20,
+        *,
+        calibrate: int = 3,
+        probe_max: int = 320,
+        prior: FastGate | None = None,
+    ):
         self.window = check_positive_int("window", window)
         self.min_acceptance = float(min_acceptance)
         if not 0.0 <= self.min_acceptance <= 1.0:
             raise ValueError(f"min_acceptance must be in [0, 1], got {min_acceptance!r}")
         self.probe_every = check_positive_int("probe_every", probe_every)
+        self.calibrate = check_positive_int("calibrate", calibrate)
+        if self.calibrate > self.window:
+            raise ValueError(f"calibrate={calibrate} exceeds window={window}")
+        self.probe_max = check_positive_int("probe_max", probe_max)
+        if self.probe_max < self.probe_every:
+            raise ValueError(f"probe_max={probe_max} is below probe_every={probe_every}")
+        if prior is not None and not isinstance(prior, FastGate):
+            raise TypeError(f"prior must be a FastGate, got {type(prior).__name__}")
+        self.prior = prior
         self.reset()
 
     def reset(self) -> None:
         """Forget every outcome: the next solves calibrate afresh."""
         self._outcomes: deque[bool] = deque(maxlen=self.window)
         self._since_probe = 0
+        self._interval = self.probe_every
 
     @property
     def acceptance(self) -> float:
@@ -183,7 +214,16 @@ class FastGate:
     @property
     def open(self) -> bool:
         """Whether every solve tries the SQP (calibrating, or accepted often enough)."""
-        return len(self._outcomes) < self.window or self.acceptance >= self.min_acceptance
+        if len(self._outcomes) < self.calibrate:
+            # a closed prior rules until this gate's own SQP has been accepted once
+            follows = self.prior is not None and self.prior is not self and not any(self._outcomes)
+            return not follows or self.prior.open
+        return self.acceptance >= self.min_acceptance
+
+    @property
+    def probe_interval(self) -> int:
+        """Solves between two probes of a closed gate, now."""
+        return self._interval
 
     def plan(self, n: int) -> np.ndarray:
         """Which of the next solves try the SQP (then :meth:`record` them).
@@ -196,12 +236,11 @@ class FastGate:
         Returns
         -------
         ndarray of bool, shape (n,)
-            Whether each tries the condensed SQP.
+            Whether each tries the condensed SQP (a closed gate: at most one probe).
         """
         if self.open:
             return np.ones(n, dtype=bool)
-        ticks = self._since_probe + 1 + np.arange(n)
-        return ticks % self.probe_every == 0
+        return self._since_probe + 1 + np.arange(n) == self._interval
 
     def record(self, tried: np.ndarray, accepted: np.ndarray) -> None:
         """Count the outcomes of solves planned by :meth:`plan`, in their order.
@@ -214,10 +253,26 @@ class FastGate:
             Whether each one's SQP result was accepted (ignored where not tried).
         """
         tried = np.asarray(tried, dtype=bool).reshape(-1)
-        if not self.open:
-            self._since_probe = (self._since_probe + tried.size) % self.probe_every
-        for ok in np.asarray(accepted, dtype=bool).reshape(-1)[tried]:
-            self._outcomes.append(bool(ok))
+        accepted = np.asarray(accepted, dtype=bool).reshape(-1)
+        if self.open:
+            for ok in accepted[tried]:
+                self._outcomes.append(bool(ok))
+            if not self.open:  # just closed: the probes start from here
+                self._since_probe, self._interval = 0, self.probe_every
+            return
+        probes = np.flatnonzero(tried)
+        if probes.size == 0:
+            self._since_probe += tried.size
+            return
+        j = int(probes[0])
+        self._since_probe = tried.size - 1 - j
+        if accepted[j]:  # the SQP pays again: calibrate afresh, from this success
+            self._outcomes.clear()
+            self._outcomes.append(True)
+            self._interval = self.probe_every
+        else:
+            self._outcomes.append(False)
+            self._interval = min(2 * self._interval, self.probe_max)
 
 
 def _last_line(exc: BaseException) -> str:

@@ -33,6 +33,7 @@ import numpy as np
 
 from ._clustering import ScenarioSet
 from ._problem import Problem
+from ._solvers import FastGate
 from ._transcription import Guess, ScenarioTranscription, SolverStats
 from ._validation import check_choice, check_open_unit, check_positive_int
 
@@ -174,13 +175,30 @@ class StochasticNMPC:
             problem, n_scenarios=self.n_scenarios, **self._options
         )
         self._larger: dict[int, ScenarioTranscription] = {}
+        self._gate_prior: FastGate | None = None
 
     def _transcription_for(self, n: int) -> ScenarioTranscription:
         if n <= self.n_scenarios:
             return self.transcription
         if n not in self._larger:
             self._larger[n] = ScenarioTranscription(self.problem, n_scenarios=n, **self._options)
+            self._larger[n].gate.prior = self._gate_prior
         return self._larger[n]
+
+    def follow_gate(self, prior: FastGate | None) -> None:
+        """Let the fast path's gates follow ``prior`` while they calibrate.
+
+        Parameters
+        ----------
+        prior : FastGate or None
+            Typically the gate of the batch of the same controller (see
+            :class:`~snmpc.nmpc.FastGate`); ``None`` to calibrate alone.
+        """
+        if prior is not None and not isinstance(prior, FastGate):
+            raise TypeError(f"prior must be a FastGate, got {type(prior).__name__}")
+        self._gate_prior = prior
+        for tr in (self.transcription, *self._larger.values()):
+            tr.gate.prior = prior
 
     def forget(self) -> None:
         """Make the next solve independent of the solves before it.
