@@ -163,7 +163,41 @@ class Instance:
     u_prev: np.ndarray
 
 
-class MultipleShootingForm:
+class _Bounded:
+    """The bounds of a form's decision vector and constraints, read-only (copies)."""
+
+    _lbz: np.ndarray
+    _ubz: np.ndarray
+    _lbg: np.ndarray
+    _ubg: np.ndarray
+
+    @property
+    def lbz(self) -> np.ndarray:
+        """Lower bounds of ``z`` (scaled; a copy)."""
+        return self._lbz.copy()
+
+    @property
+    def ubz(self) -> np.ndarray:
+        """Upper bounds of ``z`` (scaled; a copy)."""
+        return self._ubz.copy()
+
+    @property
+    def lbg(self) -> np.ndarray:
+        """Lower bounds of the constraints ``g`` (a copy)."""
+        return self._lbg.copy()
+
+    @property
+    def ubg(self) -> np.ndarray:
+        """Upper bounds of the constraints ``g`` (a copy)."""
+        return self._ubg.copy()
+
+    @property
+    def bounds(self) -> dict[str, np.ndarray]:
+        """``lbx``, ``ubx``, ``lbg`` and ``ubg`` as ``nlpsol`` takes them (copies)."""
+        return {"lbx": self.lbz, "ubx": self.ubz, "lbg": self.lbg, "ubg": self.ubg}
+
+
+class MultipleShootingForm(_Bounded):
     """The multiple-shooting NLP over ``n_scenarios`` predictions sharing one input sequence.
 
     Built once from the problem: CasADi expressions, decision vector layout, bounds,
@@ -361,31 +395,6 @@ class MultipleShootingForm:
     def n_z(self) -> int:
         """Length of the decision vector."""
         return self._nz
-
-    @property
-    def lbz(self) -> np.ndarray:
-        """Lower bounds of ``z`` (scaled; a copy)."""
-        return self._lbz.copy()
-
-    @property
-    def ubz(self) -> np.ndarray:
-        """Upper bounds of ``z`` (scaled; a copy)."""
-        return self._ubz.copy()
-
-    @property
-    def lbg(self) -> np.ndarray:
-        """Lower bounds of the constraints ``g`` (a copy)."""
-        return self._lbg.copy()
-
-    @property
-    def ubg(self) -> np.ndarray:
-        """Upper bounds of the constraints ``g`` (a copy)."""
-        return self._ubg.copy()
-
-    @property
-    def bounds(self) -> dict[str, np.ndarray]:
-        """``lbx``, ``ubx``, ``lbg`` and ``ubg`` as ``nlpsol`` takes them (copies)."""
-        return {"lbx": self.lbz, "ubx": self.ubz, "lbg": self.lbg, "ubg": self.ubg}
 
     @property
     def condensed(self) -> CondensedForm:
@@ -705,7 +714,7 @@ class MultipleShootingForm:
         return float(J), g
 
 
-class CondensedForm:
+class CondensedForm(_Bounded):
     """The condensed NLP in ``z = (vec U, mu)``: the states are the predictor's rollout.
 
     Built from a :class:`MultipleShootingForm` (its :attr:`~MultipleShootingForm.condensed`)
@@ -782,31 +791,6 @@ class CondensedForm:
     def n_z(self) -> int:
         """Length of the decision vector, ``N nu + n_slack``."""
         return self._lbz.size
-
-    @property
-    def lbz(self) -> np.ndarray:
-        """Lower bounds of ``z`` (scaled; a copy)."""
-        return self._lbz.copy()
-
-    @property
-    def ubz(self) -> np.ndarray:
-        """Upper bounds of ``z`` (scaled; a copy)."""
-        return self._ubz.copy()
-
-    @property
-    def lbg(self) -> np.ndarray:
-        """Lower bounds of the constraints ``g`` (a copy)."""
-        return self._lbg.copy()
-
-    @property
-    def ubg(self) -> np.ndarray:
-        """Upper bounds of the constraints ``g`` (a copy)."""
-        return self._ubg.copy()
-
-    @property
-    def bounds(self) -> dict[str, np.ndarray]:
-        """``lbx``, ``ubx``, ``lbg`` and ``ubg`` as ``nlpsol`` takes them (copies)."""
-        return {"lbx": self.lbz, "ubx": self.ubz, "lbg": self.lbg, "ubg": self.ubg}
 
     # -- evaluations -------------------------------------------------------------------
     def start(self, guess: Guess) -> np.ndarray:

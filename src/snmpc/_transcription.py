@@ -246,40 +246,11 @@ class ScenarioTranscription:
 
     # -- helpers -----------------------------------------------------------------------
     def initial_guess(self, x: np.ndarray, w: np.ndarray) -> Guess:
-        """Inputs at mid-range, states from the rollout of that input at each scenario.
-
-        Parameters
-        ----------
-        x : ndarray, shape (nx,)
-            Initial state.
-        w : ndarray, shape (nw,) or (n, nw)
-            Parameters of each scenario.
-
-        Returns
-        -------
-        Guess
-            Mid-range inputs and their predicted states, one prediction per row of
-            ``w``.
-        """
+        """Mid-range inputs and their prediction: :meth:`MultipleShootingForm.initial_guess`."""
         return self.form.initial_guess(x, w)
 
     def guess_from_inputs(self, x: np.ndarray, w: np.ndarray, U: np.ndarray) -> Guess:
-        """A guess that follows the predictor's rollout of ``U`` in every scenario.
-
-        Parameters
-        ----------
-        x : ndarray, shape (nx,)
-            Initial state.
-        w : ndarray, shape (nw,) or (n, nw)
-            Parameters of each scenario.
-        U : ndarray, shape (N, nu)
-            Input sequence.
-
-        Returns
-        -------
-        Guess
-            ``U`` and its predicted states ``(n, N+1, nx)``, without slack.
-        """
+        """``U`` and its rollout at ``w``: :meth:`MultipleShootingForm.guess_from_inputs`."""
         return self.form.guess_from_inputs(x, w, U)
 
     def _predict(
@@ -356,34 +327,7 @@ class ScenarioTranscription:
         u: np.ndarray,
         u_prev: np.ndarray | None = None,
     ) -> float:
-        """The NLP's objective at inputs ``u``, with the slack at its best value for them.
-
-        ``sum_i p_i J(u, w_i) + penalty(mu*)`` where ``mu*`` is the smallest slack that
-        satisfies the (tightened) constraints along the rollouts of ``u``: the value
-        every solver of this problem minimizes, so a fair measure of how good a
-        returned ``u`` is, whatever its solver did with the slack (IPOPT may return a
-        slack slightly below zero, within its bound relaxation).
-
-        Parameters
-        ----------
-        x : ndarray, shape (nx,)
-            Initial state.
-        w : ndarray, shape (n_s, nw)
-            Parameters of each scenario.
-        weights : ndarray, shape (n_s,)
-            Scenario probabilities.
-        margins : ndarray, shape (n_s, nc)
-            Constraint tightening of each scenario.
-        u : ndarray, shape (N, nu)
-            Input sequence.
-        u_prev : ndarray, shape (nu,), optional
-            Input applied before the first period (see :meth:`solve`).
-
-        Returns
-        -------
-        float
-            The objective; ``inf`` if ``u`` violates a state bound on a rollout.
-        """
+        """The objective at ``u``, slack at its best (:meth:`MultipleShootingForm.objective`)."""
         return self.form.objective(x, w, weights=weights, margins=margins, u=u, u_prev=u_prev)
 
     def _solve(
@@ -443,24 +387,5 @@ class ScenarioTranscription:
     def evaluate(
         self, x: np.ndarray, U: np.ndarray, w: np.ndarray, u_prev: np.ndarray | None = None
     ) -> tuple[float, np.ndarray]:
-        """``J(u, w)`` and ``g(u, w)`` (one entry per constraint component) from state ``x``.
-
-        Parameters
-        ----------
-        x : ndarray, shape (nx,)
-            Initial state.
-        U : ndarray, shape (N, nu)
-            Input sequence.
-        w : ndarray, shape (nw,)
-            Parameters.
-        u_prev : ndarray, shape (nu,), optional
-            Input applied before the first period (see :meth:`solve`).
-
-        Returns
-        -------
-        cost : float
-            ``J(u, w)`` on the rollout, without slack penalty.
-        g : ndarray, shape (nc,)
-            Each constraint component's maximum over the horizon.
-        """
+        """``J(u, w)`` and ``g(u, w)`` from state ``x``: :meth:`MultipleShootingForm.evaluate`."""
         return self.form.evaluate(x, U, w, u_prev)
