@@ -451,3 +451,20 @@ def test_the_scenario_problem_follows_the_batch_that_was_refused(model, request)
     assert plan.info["sqp_skipped"] == 1 and plan.info["fallback"] == 0
     ctrl.reset(0)  # a new run calibrates afresh, batch first
     assert ctrl.plan(_x0(model), 0.0).info["batch_fallbacks"] == 4
+
+
+def test_a_closed_gate_keeps_probing_batches_longer_than_its_interval():
+    # An exact match of the probe tick could be skipped over by a long batch, and the
+    # gate would never probe again.
+    gate = FastGate()
+    probes = []
+    for _ in range(12):
+        mask = gate.plan(60)
+        probes.append(int(mask.sum()))
+        gate.record(mask, np.zeros(60, bool))
+    # intervals 20, 40, 80, 160, 320 solves: probes in batches 2, 3, 4, 7 and 12
+    assert probes == [60, 1, 1, 1, 0, 0, 1, 0, 0, 0, 0, 1]
+    for _ in range(6):  # the next probe, within 320 solves, is accepted: it reopens
+        mask = gate.plan(60)
+        gate.record(mask, mask)
+    assert gate.open

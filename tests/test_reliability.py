@@ -752,3 +752,29 @@ def test_failed_samples_and_fallbacks_are_in_the_table_and_the_summary(finished)
         assert key in table.columns
         for c in ("nominal", "clustered"):
             assert summary["controllers"][c][key] == int(table[table.controller == c][key].sum())
+
+
+@pytest.mark.parametrize("model", ["cancer", "tanks"])
+def test_a_batch_whose_worker_died_starts_a_new_pool_next_time(model, request):
+    import os
+    import signal as signals
+    from concurrent.futures.process import BrokenProcessPool
+
+    from snmpc import GaussianSampler
+    from snmpc.nmpc import BatchSolver
+
+    p = request.getfixturevalue(model)
+    W = GaussianSampler(p.w_nominal, sigma=0.05).sample(np.random.default_rng(0), 4)
+    from snmpc.examples import cancer as cancer_example
+    from snmpc.examples import tanks as tanks_example
+
+    x0 = {"cancer": cancer_example.X0, "tanks": tanks_example.X0}[model]
+    with BatchSolver(p, n_jobs=2) as batch:
+        assert batch.start() > 0 and batch.start() == 0.0  # started once
+        reference, _ = batch.solve(x0, W)
+        for pid in list(batch._pool._processes):
+            os.kill(pid, signals.SIGKILL)
+        with pytest.raises(BrokenProcessPool):
+            batch.solve(x0, W)
+        again, _ = batch.solve(x0, W)  # a fresh pool
+        np.testing.assert_array_equal(again.u, reference.u)

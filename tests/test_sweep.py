@@ -201,3 +201,53 @@ def test_plot_sweep_draws_every_figure_against_every_parameter(tmp_path):
     names = sorted(p.name for p in files)
     assert "sweep_tradeoff.png" in names
     assert "sweep_closed_loop_cost_median_vs_n_clusters.png" in names
+
+
+def test_the_smallest_point_is_picked_whatever_the_listed_order():
+    ds = _synthetic(upper=[0.05] * 3, cost=[1.0] * 3, ms=[1, 2, 3], ref_cost=[1.0] * 3)
+    ds = ds.assign_coords(n_clusters=[3, 1, 2])
+    assert recommend(ds, eps=0.1)["point"] == {"n_clusters": 1}
+
+
+def test_a_point_without_a_cost_does_not_block_the_others():
+    ds = _synthetic(upper=[0.05] * 3, cost=[np.nan, 1.0, 1.0], ms=[1, 2, 3])
+    assert recommend(ds, eps=0.1)["point"] == {"n_clusters": 2}
+
+
+@pytest.mark.parametrize("values", [((0.0, 1.0),), ({"a": 1},)])
+def test_a_grid_takes_scalar_values_only(values):
+    with pytest.raises(ValueError, match="not a number or a string"):
+        Grid({"u_prev": values})
+
+
+def test_grid_values_from_numpy_and_distinct_floats_get_distinct_folders():
+    grid = Grid({"eps_g": np.array([0.1234567, 0.1234568])})
+    assert grid.axes["eps_g"] == (0.1234567, 0.1234568)
+    assert len({Grid.folder(p) for p in grid.points()}) == 2
+
+
+def test_an_interrupted_sweep_leaves_no_dataset_behind(tmp_path, monkeypatch):
+    import snmpc.experiment._sweep as sweep_module
+
+    run_sweep(STUDIES["tanks"], {"n_clusters": (1,)}, ["nominal"], 1, tmp_path, progress=False)
+    assert (tmp_path / SWEEP_FILE).is_file()
+    calls = []
+
+    def interrupted(*args, **kwargs):
+        calls.append(1)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweep_module, "run_campaign", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(STUDIES["tanks"], {"n_clusters": (1, 2)}, ["nominal"], 1, tmp_path,
+                  resume=True, progress=False)  # fmt: skip
+    assert calls and not (tmp_path / SWEEP_FILE).exists()
+
+
+def test_the_command_line_splits_text_values():
+    from snmpc.cli import _grid
+
+    assert _grid(("margin=paper,cantelli", "n_clusters=3")) == {
+        "margin": ("paper", "cantelli"),
+        "n_clusters": (3,),
+    }

@@ -17,6 +17,7 @@ import signal
 import time
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 import numpy as np
@@ -213,7 +214,11 @@ class BatchSolver:
                 for idx in chunks[1:]
             ]
             parts = [_solve_chunk(self._local, x, W[chunks[0]], u_guess, u_prev, mask(chunks[0]))]
-            parts += [f.result() for f in futures]
+            try:
+                parts += [f.result() for f in futures]
+            except BrokenProcessPool:  # a worker died: the next batch starts a new pool
+                self._discard_pool()
+                raise
             res = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
         skipped = res["refusal"] == Refusal.SKIPPED.name
         if tried is not None:
@@ -249,13 +254,28 @@ class BatchSolver:
         if self.n_jobs == 1 or self._pool is not None:
             return 0.0
         t0 = time.perf_counter()
-        pool, seen = self._executor(), set()
-        # Each worker answers once its initializer has built the solver; a worker
-        # that is ready early may answer several pings, so ask until all have.
-        while len(seen) < self.n_jobs - 1 and time.perf_counter() - t0 < _START_TIMEOUT:
-            pings = [pool.submit(_worker_ready) for _ in range(self.n_jobs - 1)]
-            seen.update(f.result() for f in pings)
+        try:
+            pool, seen = self._executor(), set()
+            # Each worker answers once its initializer has built the solver; a worker
+            # that is ready early may answer several pings, so ask until all have.
+            while len(seen) < self.n_jobs - 1:
+                left = _START_TIMEOUT - (time.perf_counter() - t0)
+                if left <= 0:
+                    raise RuntimeError(
+                        f"{self.n_jobs - 1 - len(seen)} of the {self.n_jobs - 1} batch "
+                        f"workers did not start within {_START_TIMEOUT:g} s"
+                    )
+                pings = [pool.submit(_worker_ready) for _ in range(self.n_jobs - 1)]
+                seen.update(f.result(timeout=left) for f in pings)
+        except BaseException:  # a broken or interrupted start: the next call starts afresh
+            self._discard_pool()
+            raise
         return time.perf_counter() - t0
+
+    def _discard_pool(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
 
     def forget(self) -> None:
         """Make the next batch independent of the batches before it, in this process.

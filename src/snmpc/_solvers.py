@@ -240,7 +240,13 @@ class FastGate:
         """
         if self.open:
             return np.ones(n, dtype=bool)
-        return self._since_probe + 1 + np.arange(n) == self._interval
+        mask = np.zeros(n, dtype=bool)
+        # the first solve at or past the interval: a batch longer than the interval,
+        # or one that ends past it, probes too (an exact match could be skipped over)
+        k = max(0, self._interval - self._since_probe - 1)
+        if k < n:
+            mask[k] = True
+        return mask
 
     def record(self, tried: np.ndarray, accepted: np.ndarray) -> None:
         """Count the outcomes of solves planned by :meth:`plan`, in their order.

@@ -650,6 +650,8 @@ def _grid(values: tuple[str, ...]) -> dict[str, Any]:
         name, value = parse_assignment(text)
         if name in axes:
             raise ValueError(f"--grid {name} is given twice")
+        if isinstance(value, str) and "," in value:  # text values: margin=paper,cantelli
+            value = tuple(parse_assignment(f"{name}={part}")[1] for part in value.split(","))
         axes[name] = value if isinstance(value, (tuple, list)) else (value,)
     if not axes:
         raise ValueError("give at least one --grid NAME=V1,V2,...")

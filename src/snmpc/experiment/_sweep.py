@@ -68,15 +68,26 @@ class Grid:
             if name not in SETTABLE or name in _NOT_GRIDDED:
                 allowed = ", ".join(s for s in SETTABLE if s not in _NOT_GRIDDED)
                 raise ValueError(f"cannot sweep {name!r}: a grid varies one of {allowed}")
+            if isinstance(values, np.ndarray):
+                values = values.tolist()
             if isinstance(values, (str, bytes)) or not isinstance(values, Sequence):
                 values = (values,)
-            values = tuple(values)
+            values = tuple(v.item() if isinstance(v, np.generic) else v for v in values)
             if not values:
                 raise ValueError(f"grid setting {name!r} has no value")
+            for v in values:
+                if not isinstance(v, (bool, int, float, str)):
+                    raise ValueError(
+                        f"grid setting {name!r}: {v!r} is not a number or a string (a "
+                        "sweep's coordinates are scalars)"
+                    )
             if len(set(map(repr, values))) != len(values):
                 raise ValueError(f"grid setting {name!r} repeats a value: {list(values)}")
             clean[name] = values
         object.__setattr__(self, "axes", clean)
+        folders = [Grid.folder(p) for p in self.points()]
+        if len(set(folders)) != len(folders):  # pragma: no cover - repr is injective here
+            raise ValueError("two grid points would share a folder name")
 
     @property
     def names(self) -> list[str]:
@@ -102,7 +113,7 @@ class Grid:
 
 
 def _text(v: Any) -> str:
-    text = f"{v:g}" if isinstance(v, float) else str(v)
+    text = repr(v) if isinstance(v, float) else str(v)  # repr: distinct floats, distinct names
     return "".join(c if c.isalnum() or c in "._-+" else "_" for c in text)
 
 
@@ -182,6 +193,8 @@ def run_sweep(
     }
     _check_folder(out, description, resume)
     atomic_write(out / SWEEP_JSON, json.dumps(description, indent=2, default=repr) + "\n")
+    # until this sweep ends, no dataset: an older one would pass for its result
+    (out / SWEEP_FILE).unlink(missing_ok=True)
     summaries: dict[str, dict[str, Any]] = {}
     for point, study in studies:
         folder = out / "points" / Grid.folder(point)
@@ -306,9 +319,9 @@ def recommend(
        taken as positive: lower is better);
     3. **time**: the mean update time is at most ``budget_ms`` (when given).
 
-    Among the points that pass, the smallest one in the order of the grid's settings
-    (the first setting first: with ``n_clusters`` then ``n_samples``, the fewest
-    clusters, then the fewest samples) is recommended.
+    Among the points that pass, the smallest one is recommended, comparing the values
+    of the grid's settings in their order (the first setting first: with
+    ``n_clusters`` then ``n_samples``, the fewest clusters, then the fewest samples).
 
     Parameters
     ----------
@@ -369,9 +382,9 @@ def recommend(
         }
         rows.append(row)
     passes_violation = [r["violation_upper"] <= eps for r in rows]
-    best = min(
-        (r["cost"] for r, ok in zip(rows, passes_violation, strict=True) if ok), default=math.nan
-    )
+    finite = [r["cost"] for r, ok in zip(rows, passes_violation, strict=True)
+              if ok and math.isfinite(r["cost"])]  # fmt: skip
+    best = min(finite, default=math.nan)
     for r, ok in zip(rows, passes_violation, strict=True):
         yardstick = r["reference_cost"] if math.isfinite(r["reference_cost"]) else best
         r["yardstick"] = yardstick
@@ -381,13 +394,13 @@ def recommend(
         )
         r["time_ok"] = bool(budget_ms is None or r["update_ms"] <= budget_ms)
         r["passes"] = r["violations_ok"] and r["cost_ok"] and r["time_ok"]
-    chosen = next((r["point"] for r in rows if r["passes"]), None)  # grid order = smallest first
+    chosen = next((r["point"] for r in _smallest_first(rows, grid) if r["passes"]), None)
     rule = (
         f"{controller}: upper 95 % bound of {figures[criterion][:-10]} <= {eps:g}; median "
         f"closed-loop cost <= (1 + {cost_within:g}) x "
         + (f"{reference}'s at the same point" if ref is not None else "the best passing point's")
         + (f"; mean update <= {budget_ms:g} ms" if budget_ms is not None else "")
-        + f"; the first passing point in the order of {', '.join(grid)}"
+        + f"; the smallest passing point by {', '.join(grid)}"
     )
     return {
         "point": chosen,
@@ -395,6 +408,14 @@ def recommend(
         "evidence": {Grid.folder(r["point"]): r for r in rows},
         "runs_needed": runs_to_show(eps),
     }
+
+
+def _smallest_first(rows: list[dict[str, Any]], grid: list[str]) -> list[dict[str, Any]]:
+    """The points by their values, the first setting first (listed order if not comparable)."""
+    try:
+        return sorted(rows, key=lambda r: tuple(r["point"][g] for g in grid))
+    except TypeError:
+        return rows
 
 
 def runs_to_show(eps: float) -> int:
