@@ -251,3 +251,11 @@ def test_the_command_line_splits_text_values():
         "margin": ("paper", "cantelli"),
         "n_clusters": (3,),
     }
+
+
+def test_bad_rule_arguments_stop_the_command_before_the_sweep(tmp_path):
+    out = tmp_path / "sw"
+    res = CliRunner().invoke(main, ["sweep", "tanks", "--grid", "n_clusters=1", "--out",
+                                    str(out), "--recommend", "--eps", "2"])  # fmt: skip
+    assert res.exit_code == 1 and "eps must be in (0, 1), got 2.0" in res.output
+    assert not out.exists()

@@ -173,9 +173,9 @@ class ScenarioTranscription:
         Slack penalty weight (>= 0).
     penalty : {"quadratic", "linear"}
         ``rho * sum(mu**2)`` or ``rho * sum(mu)``.
-    slack : {"scalar", "vector"}
-        One slack shared by every constraint component (the paper's notation) or one
-        per component (its vectorized implementation).
+    slack : {"scalar", "vector", "stepwise"}
+        One slack shared by every constraint component (the paper's notation), one per
+        component (its vectorized implementation) or one per prediction step.
     solver : str
         Any CasADi ``nlpsol`` plugin, ``"ipopt"`` by default; or ``"fast"``: the
         condensed SQP (DAQP QPs; qpOASES with ``penalty="linear"``), accepted only when

@@ -724,7 +724,7 @@ def sweep(
     The plants are paired across points. Writes one campaign per point, sweep.nc (every
     summary figure over the grid, with its interval) and figures; --resume continues.
     """
-    from .experiment._sweep import Grid, plot_sweep, run_sweep
+    from .experiment._sweep import Grid, check_rule, plot_sweep, run_sweep
     from .experiment._sweep import recommend as pick
 
     backend = {k: kwargs.pop(k) for k in ("jobs", "scheduler", "dask_local", "resume")}
@@ -738,8 +738,7 @@ def sweep(
     names = _controller_list(controllers)
     if recommend:  # its arguments are checked before the sweep runs, not after
         pick_eps = study.eps_g if eps is None else eps
-        pick(_dry_dataset(grid, names), eps=pick_eps, cost_within=cost_within,
-             budget_ms=budget_ms, criterion=criterion)  # fmt: skip
+        check_rule(pick_eps, cost_within, budget_ms, criterion, "clustered", names)
     ds = run_sweep(study, grid, names, runs, out, seed=seed, jobs=backend["jobs"] or 1,
                    scheduler=backend["scheduler"], dask_local=backend["dask_local"],
                    resume=backend["resume"], progress=progress)  # fmt: skip
@@ -775,19 +774,6 @@ def sweep(
             )
         else:
             click.echo(f"recommended: {Grid.folder(choice['point'])}")
-
-
-def _dry_dataset(grid: Any, names: list[str]) -> Any:
-    """An empty sweep dataset of this grid: :func:`recommend` checks its arguments on it."""
-    import numpy as np
-    import xarray as xr
-
-    shape = (*grid.shape, len(names))
-    dims = (*grid.names, "controller")
-    keys = ("violation_rate_ci95_high", "step_violation_rate_max_ci95_high",
-            "closed_loop_cost_median", "update_ms_mean")  # fmt: skip
-    coords = {**{k: list(v) for k, v in grid.axes.items()}, "controller": names}
-    return xr.Dataset({k: (dims, np.full(shape, np.nan)) for k in keys}, coords=coords)
 
 
 if __name__ == "__main__":  # pragma: no cover

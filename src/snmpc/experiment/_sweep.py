@@ -36,6 +36,7 @@ from ._storage import atomic_write
 
 __all__ = [
     "SWEEP_FILE", "Grid", "run_sweep", "load_sweep", "recommend", "plot_sweep", "runs_to_show",
+    "check_rule",
 ]  # fmt: skip
 
 #: The dataset of a sweep, in its folder.
@@ -254,9 +255,7 @@ def _dataset(
 
 
 def _numbers(key: str, value: Any) -> list[tuple[str, float]]:
-    if isinstance(value, bool):
-        return [(key, float(value))]
-    if isinstance(value, (int, float)):
+    if isinstance(value, (int, float)):  # bool too
         return [(key, float(value))]
     if value is None and not key.endswith("_ci95"):
         return [(key, math.nan)]
@@ -353,18 +352,8 @@ def recommend(
         If ``eps``, ``cost_within``, ``budget_ms``, ``criterion`` or ``controller``
         is bad.
     """
-    if not (isinstance(eps, (int, float)) and 0.0 < float(eps) < 1.0):
-        raise ValueError(f"eps must be in (0, 1), got {eps!r}")
-    if not (isinstance(cost_within, (int, float)) and cost_within >= 0):
-        raise ValueError(f"cost_within must be >= 0, got {cost_within!r}")
-    if budget_ms is not None and not (isinstance(budget_ms, (int, float)) and budget_ms > 0):
-        raise ValueError(f"budget_ms must be > 0, got {budget_ms!r}")
-    figures = {"step": "step_violation_rate_max_ci95_high", "run": "violation_rate_ci95_high"}
-    if criterion not in figures:
-        raise ValueError(f"criterion must be 'step' or 'run', got {criterion!r}")
     names = [str(c) for c in ds["controller"].values]
-    if controller not in names:
-        raise ValueError(f"the sweep has no controller {controller!r}: it has {', '.join(names)}")
+    figure = check_rule(eps, cost_within, budget_ms, criterion, controller, names)
     grid = _grid_names(ds)
     sel = ds.sel(controller=controller)
     ref = ds.sel(controller=reference) if reference in names else None
@@ -375,7 +364,7 @@ def recommend(
         here = sel.isel(at)
         row = {
             "point": point,
-            "violation_upper": float(here[figures[criterion]]),
+            "violation_upper": float(here[figure]),
             "cost": float(here["closed_loop_cost_median"]),
             "update_ms": float(here["update_ms_mean"]),
             "reference_cost": float(ref.isel(at)["closed_loop_cost_median"]) if ref else math.nan,
@@ -396,7 +385,7 @@ def recommend(
         r["passes"] = r["violations_ok"] and r["cost_ok"] and r["time_ok"]
     chosen = next((r["point"] for r in _smallest_first(rows, grid) if r["passes"]), None)
     rule = (
-        f"{controller}: upper 95 % bound of {figures[criterion][:-10]} <= {eps:g}; median "
+        f"{controller}: upper 95 % bound of {figure[:-10]} <= {eps:g}; median "
         f"closed-loop cost <= (1 + {cost_within:g}) x "
         + (f"{reference}'s at the same point" if ref is not None else "the best passing point's")
         + (f"; mean update <= {budget_ms:g} ms" if budget_ms is not None else "")
@@ -408,6 +397,51 @@ def recommend(
         "evidence": {Grid.folder(r["point"]): r for r in rows},
         "runs_needed": runs_to_show(eps),
     }
+
+
+_RULE_FIGURES = {"step": "step_violation_rate_max_ci95_high", "run": "violation_rate_ci95_high"}
+
+
+def check_rule(
+    eps: Any,
+    cost_within: Any,
+    budget_ms: Any,
+    criterion: Any,
+    controller: str,
+    controllers: Sequence[str],
+) -> str:
+    """Check the arguments of :func:`recommend`; the violation figure rule 1 bounds.
+
+    Parameters
+    ----------
+    eps, cost_within, budget_ms, criterion, controller
+        As :func:`recommend` takes them.
+    controllers : sequence of str
+        The controllers of the sweep.
+
+    Returns
+    -------
+    str
+        The dataset variable of the criterion's upper bound.
+
+    Raises
+    ------
+    ValueError
+        If an argument is bad, or ``controller`` is not among ``controllers``.
+    """
+    if not (isinstance(eps, (int, float)) and 0.0 < float(eps) < 1.0):
+        raise ValueError(f"eps must be in (0, 1), got {eps!r}")
+    if not (isinstance(cost_within, (int, float)) and cost_within >= 0):
+        raise ValueError(f"cost_within must be >= 0, got {cost_within!r}")
+    if budget_ms is not None and not (isinstance(budget_ms, (int, float)) and budget_ms > 0):
+        raise ValueError(f"budget_ms must be > 0, got {budget_ms!r}")
+    if criterion not in _RULE_FIGURES:
+        raise ValueError(f"criterion must be 'step' or 'run', got {criterion!r}")
+    if controller not in controllers:
+        raise ValueError(
+            f"the sweep has no controller {controller!r}: it has {', '.join(controllers)}"
+        )
+    return _RULE_FIGURES[criterion]
 
 
 def _smallest_first(rows: list[dict[str, Any]], grid: list[str]) -> list[dict[str, Any]]:
