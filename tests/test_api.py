@@ -26,6 +26,7 @@ import snmpc
 import snmpc.clustering
 import snmpc.experiment
 import snmpc.nmpc
+import snmpc.realtime
 
 SRC = Path(snmpc.__file__).resolve().parent
 
@@ -34,13 +35,13 @@ LAYERS = {
     "core": {
         "_validation", "_interrupt", "_problem", "_sampling", "_buffer", "_clustering",
         "_selection", "_plant", "_controller", "_simulate", "_schedule", "_plotting",
-        "_certificate",
+        "_certificate", "_realtime",
     },
     "nlp": {"_nlp"},
     "solvers": {"_jit", "_solvers", "_transcription"},
     "nmpc": {"_deterministic", "_stochastic", "_batch"},
     "controllers": {"_controllers"},
-    "facades": {"nmpc", "clustering"},
+    "facades": {"nmpc", "clustering", "realtime"},
     "experiment": {"experiment", "experiment._experiment", "experiment._loader",
                    "experiment._storage", "experiment._campaign", "experiment._report",
                    "experiment._stats", "experiment._sweep"},
@@ -170,7 +171,7 @@ def test_the_top_level_api_is_curated():
     names = set(snmpc.__all__)
     assert 18 <= len(names) <= 25, sorted(names)
     assert {"Problem", "ClusteredMPC", "Experiment", "simulate", "run_campaign"} <= names
-    for module in (snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment):
+    for module in (snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment, snmpc.realtime):
         assert not INTERNALS & set(module.__all__), module.__name__
         for name in module.__all__:
             assert hasattr(module, name), (module.__name__, name)
@@ -186,9 +187,19 @@ def test_nothing_outside_the_examples_names_the_cancer_example():
     assert offenders == []
 
 
+def _own_members(cls):
+    """A class's members with those of its private snmpc bases (which users never see)."""
+    members = {}
+    for klass in reversed(cls.__mro__):
+        private = klass.__module__.startswith("snmpc") and klass.__name__.startswith("_")
+        if klass is cls or private:
+            members.update(vars(klass))
+    return members.items()
+
+
 def _public_callables():
     seen = set()
-    for module in (snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment):
+    for module in (snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment, snmpc.realtime):
         for name in module.__all__:
             obj = getattr(module, name)
             if id(obj) in seen or not callable(obj):
@@ -198,7 +209,7 @@ def _public_callables():
                 if obj.__module__ == "typing" or getattr(obj, "_is_protocol", False):
                     continue
                 yield f"{name}", obj
-                for meth, member in vars(obj).items():
+                for meth, member in _own_members(obj):
                     if not meth.startswith("_") and inspect.isfunction(member):
                         yield f"{name}.{meth}", member
             elif inspect.isfunction(obj):

@@ -16,6 +16,7 @@ import snmpc
 import snmpc.clustering
 import snmpc.experiment
 import snmpc.nmpc
+import snmpc.realtime
 
 ROOT = Path(__file__).resolve().parents[1]
 # Checked numpydoc rules: a docstring exists, every parameter is documented and none that
@@ -39,14 +40,24 @@ def test_ruff_format_is_applied():
     assert res.returncode == 0, res.stdout + res.stderr
 
 
+def _own_members(cls):
+    """A class's members with those of its private snmpc bases (which users never see)."""
+    members = {}
+    for klass in reversed(cls.__mro__):
+        private = klass.__module__.startswith("snmpc") and klass.__name__.startswith("_")
+        if klass is cls or private:
+            members.update(vars(klass))
+    return members.items()
+
+
 def _public_objects():
-    for module in (snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment):
+    for module in (snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment, snmpc.realtime):
         for name in module.__all__:
             obj = getattr(module, name)
             if inspect.isclass(obj) or inspect.isfunction(obj):
                 yield f"{module.__name__}.{name}", obj
                 if inspect.isclass(obj):
-                    for meth, member in vars(obj).items():
+                    for meth, member in _own_members(obj):
                         if not meth.startswith("_") and inspect.isfunction(member):
                             yield f"{module.__name__}.{name}.{meth}", member
     from snmpc.examples import cancer, tanks

@@ -16,8 +16,9 @@ import os
 import signal
 import time
 from collections import Counter
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -29,7 +30,7 @@ from ._problem import Problem
 from ._transcription import FastGate, Guess, Refusal
 from ._validation import check_positive_int
 
-__all__ = ["BatchSolver"]
+__all__ = ["BatchSolver", "Deadline", "PendingBatch"]
 
 _WORKER: DeterministicNMPC | None = None
 
@@ -62,19 +63,23 @@ def _solve_chunk(
     U0: np.ndarray | None,
     u_prev: np.ndarray | None = None,
     try_sqp: np.ndarray | None = None,
+    stop_at: float | None = None,
 ) -> dict[str, np.ndarray]:
+    """Solve the rows of ``W`` in order; with ``stop_at`` (``time.time()`` seconds, one
+    clock for every process of the machine), none is started after it."""
     nmpc = nmpc if nmpc is not None else _WORKER
     if nmpc is None:  # pragma: no cover - the initializer always runs first
         raise RuntimeError("batch worker used before its initializer ran")
     p = nmpc.problem
     n = W.shape[0]
     out = {
-        "u": np.empty((n, p.horizon, p.nu)),
-        "cost": np.empty(n),
-        "g": np.empty((n, p.nc)),
+        "u": np.full((n, p.horizon, p.nu), np.nan),
+        "cost": np.full(n, np.nan),
+        "g": np.full((n, p.nc), np.nan),
         "success": np.zeros(n, dtype=bool),
-        "time": np.empty(n),
-        "iterations": np.empty(n, dtype=int),
+        "solved": np.zeros(n, dtype=bool),
+        "time": np.zeros(n),
+        "iterations": np.zeros(n, dtype=int),
         "fallback": np.zeros(n, dtype=bool),
         "refusal": np.full(n, Refusal.NONE.name, dtype=object),
     }
@@ -83,6 +88,8 @@ def _solve_chunk(
     # warm start are rolled out only if the IPOPT fallback needs them.
     lazy = None if U0 is None else Guess(u=U0, x=np.zeros((0, p.horizon + 1, p.nx)))
     for j, w in enumerate(W):
+        if stop_at is not None and time.time() >= stop_at:
+            break  # the deadline passed: the rest of the chunk is missed
         if U0 is None or tr.fast:
             guess = lazy
         else:
@@ -98,7 +105,81 @@ def _solve_chunk(
         out["iterations"][j] = sol.stats.iterations
         out["fallback"][j] = sol.stats.method == "ipopt-fallback"
         out["refusal"][j] = sol.stats.refusal.name
+        out["solved"][j] = True
     return out
+
+
+@dataclass(frozen=True)
+class Deadline:
+    """The time a batch may take: what is solved by then is used, the rest is missed.
+
+    Parameters
+    ----------
+    ms : float
+        The budget, in milliseconds, from the batch's start.
+    iteration_ms : float, optional
+        With it, the *simulated* clock: every sample is solved, and a sample counts as
+        ready when the solver iterations of the samples before it and its own, at
+        ``iteration_ms`` each (the batch's cost per iteration on the machine modelled,
+        its workers included), fit in ``ms`` -- deterministic, the same on every
+        machine and for any number of workers. Without it, the wall clock: a sample not
+        started by the deadline is not solved.
+    """
+
+    ms: float
+    iteration_ms: float | None = None
+
+    @property
+    def simulated(self) -> bool:
+        """Whether the simulated clock decides what is ready."""
+        return self.iteration_ms is not None
+
+    def ready(self, solved: np.ndarray, iterations: np.ndarray) -> np.ndarray:
+        """Which samples count as solved by the deadline.
+
+        Parameters
+        ----------
+        solved : ndarray of bool, shape (n,)
+            The samples whose solve ran, in sample order.
+        iterations : ndarray of int, shape (n,)
+            Their solver iterations.
+
+        Returns
+        -------
+        ndarray of bool, shape (n,)
+            The samples ready by the deadline.
+        """
+        if not self.simulated:
+            return solved.copy()
+        spent = np.cumsum(np.maximum(iterations, 1)) * float(self.iteration_ms)
+        return solved & (spent <= self.ms + 1e-12)
+
+
+@dataclass(eq=False)
+class PendingBatch:
+    """A batch started by :meth:`BatchSolver.submit`; :meth:`BatchSolver.collect` ends it.
+
+    Attributes
+    ----------
+    x : ndarray, shape (nx,)
+        The state every problem starts from.
+    W : ndarray, shape (n, nw)
+        The samples.
+    t : float
+        Time of the update it is for.
+    submitted : float
+        ``time.perf_counter()`` at its start.
+    """
+
+    x: np.ndarray
+    W: np.ndarray
+    t: float
+    submitted: float
+    chunks: list[np.ndarray]
+    futures: list[Future[dict[str, np.ndarray]]]
+    local: dict[str, np.ndarray] | None
+    tried: np.ndarray | None
+    deadline: Deadline | None
 
 
 class BatchSolver:
@@ -110,7 +191,12 @@ class BatchSolver:
         The optimal control problem.
     n_jobs : int, default 1
         Processes solving the batch: the calling one and ``n_jobs - 1`` worker
-        processes; ``1`` solves in the calling process only.
+        processes; ``1`` solves in the calling process only. With ``background``,
+        ``n_jobs`` worker processes and none of it in the calling process.
+    background : bool, default False
+        Solve every batch in worker processes, so that :meth:`submit` returns at once
+        and the caller is free until :meth:`collect` (the ``mode="async"`` of the
+        scenario controllers).
     rho, penalty, slack, solver, solver_options
         Passed to :class:`DeterministicNMPC` (the paper: ``rho * mu**2``).
 
@@ -124,6 +210,7 @@ class BatchSolver:
         problem: Problem,
         *,
         n_jobs: int = 1,
+        background: bool = False,
         rho: float = 10.0,
         penalty: str = "quadratic",
         slack: str = "vector",
@@ -132,6 +219,10 @@ class BatchSolver:
     ) -> None:
         self.problem = problem
         self.n_jobs = check_positive_int("n_jobs", n_jobs)
+        if not isinstance(background, bool | np.bool_):
+            raise TypeError(f"background must be a bool, got {background!r}")
+        self.background = bool(background)
+        self._workers = self.n_jobs if self.background else self.n_jobs - 1
         self._options = {
             "rho": rho,
             "penalty": penalty,
@@ -152,7 +243,7 @@ class BatchSolver:
             # "spawn": forking a process that already runs threads (dask, joblib, BLAS)
             # can deadlock; the one-off start cost is paid once per controller.
             self._pool = ProcessPoolExecutor(
-                max_workers=self.n_jobs - 1,
+                max_workers=self._workers,
                 mp_context=multiprocessing.get_context("spawn"),
                 initializer=_init_worker,
                 initargs=(self.problem, self._options),
@@ -167,7 +258,8 @@ class BatchSolver:
         t: float = 0.0,
         u_guess: np.ndarray | None = None,
         u_prev: np.ndarray | None = None,
-    ) -> tuple[Batch, dict[str, float]]:
+        deadline: Deadline | None = None,
+    ) -> tuple[Batch, dict[str, Any]]:
         """Solve one deterministic problem per row of ``W`` at state ``x``.
 
         Parameters
@@ -182,17 +274,61 @@ class BatchSolver:
             Input sequence every sample is warm-started from.
         u_prev : ndarray, shape (nu,), optional
             Input applied last on the plant, seen by a stage cost with a move penalty.
+        deadline : Deadline, optional
+            Use what is solved by then (see :class:`Deadline`).
 
         Returns
         -------
         batch : Batch
-            The samples whose solve succeeded, with their ``u*``, ``J*`` and ``g*``.
+            The samples whose solve succeeded (by the deadline), with their ``u*``,
+            ``J*`` and ``g*``.
         stats : dict
-            ``n_failed``, ``solve_time_sum`` (s), ``iterations_mean`` and
-            ``n_fallback`` (solves where the condensed SQP of ``solver="fast"`` was
-            refused and IPOPT solved), ``n_sqp_skipped`` (solves where :attr:`gate`
-            left the SQP out and IPOPT solved), both 0 with another solver, and
-            ``refusals``: per :class:`Refusal` name, its number of solves.
+            ``n_failed``, ``n_missed`` (samples not solved by the deadline, 0 without
+            one), ``solve_time_sum`` (s), ``iterations_mean``, ``n_fallback`` (solves
+            where the condensed SQP of ``solver="fast"`` was refused and IPOPT
+            solved), ``n_sqp_skipped`` (solves where :attr:`gate` left the SQP out and
+            IPOPT solved), both 0 with another solver, ``wait_time`` (s the caller
+            waited in :meth:`collect`) and ``refusals``: per :class:`Refusal` name, its
+            number of solves.
+        """
+        return self.collect(
+            self.submit(x, W, t=t, u_guess=u_guess, u_prev=u_prev, deadline=deadline)
+        )
+
+    def submit(
+        self,
+        x: np.ndarray,
+        W: np.ndarray,
+        *,
+        t: float = 0.0,
+        u_guess: np.ndarray | None = None,
+        u_prev: np.ndarray | None = None,
+        deadline: Deadline | None = None,
+    ) -> PendingBatch:
+        """Start a batch; :meth:`collect` gives its result.
+
+        With ``background`` every problem goes to the workers and this returns at
+        once; otherwise the calling process solves its share here.
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            State every problem starts from.
+        W : ndarray, shape (n, nw)
+            Parameter samples.
+        t : float
+            Time of the update the batch is for.
+        u_guess : ndarray, shape (N, nu), optional
+            Input sequence every sample is warm-started from.
+        u_prev : ndarray, shape (nu,), optional
+            Input applied last on the plant.
+        deadline : Deadline, optional
+            The batch's budget from now.
+
+        Returns
+        -------
+        PendingBatch
+            The batch under way.
         """
         p = self.problem
         x = p.check_state(x)
@@ -200,48 +336,132 @@ class BatchSolver:
         W = np.asarray(W, dtype=float)
         if W.ndim != 2 or W.shape[1] != p.nw or W.shape[0] < 1:
             raise ValueError(f"W must have shape (n >= 1, {p.nw}), got {W.shape}")
+        if deadline is not None and not isinstance(deadline, Deadline):
+            raise TypeError(f"deadline must be a Deadline, got {deadline!r}")
+        submitted = time.perf_counter()
+        wall = deadline is not None and not deadline.simulated
+        stop_at = time.time() + deadline.ms / 1e3 if wall else None  # type: ignore[union-attr]
         fast = self._local.transcription.fast
         tried = self.gate.plan(W.shape[0]) if fast else None
-        if self.n_jobs == 1 or W.shape[0] == 1:
-            res = _solve_chunk(self._local, x, W, u_guess, u_prev, tried)
-        else:
-            # The calling process solves the first chunk itself while the workers solve
-            # the others: it would only wait otherwise, and one chunk fewer crosses a pipe.
-            chunks = np.array_split(np.arange(W.shape[0]), min(self.n_jobs, W.shape[0]))
-            mask = (lambda idx: None) if tried is None else (lambda idx: tried[idx])
-            futures = [
-                self._executor().submit(_solve_chunk, None, x, W[idx], u_guess, u_prev, mask(idx))
-                for idx in chunks[1:]
-            ]
-            parts = [_solve_chunk(self._local, x, W[chunks[0]], u_guess, u_prev, mask(chunks[0]))]
-            try:
-                parts += [f.result() for f in futures]
-            except BrokenProcessPool:  # a worker died: the next batch starts a new pool
-                self._discard_pool()
-                raise
-            res = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
+        mask = (lambda idx: None) if tried is None else (lambda idx: tried[idx])
+        n = W.shape[0]
+        pending = PendingBatch(x, W, float(t), submitted, [], [], None, tried, deadline)
+        if self._workers == 0 or (n == 1 and not self.background):
+            pending.chunks = [np.arange(n)]
+            pending.local = _solve_chunk(
+                self._local, x, W, u_guess, u_prev, mask(np.arange(n)), stop_at
+            )
+            return pending
+        # Without background workers the calling process solves the first chunk itself
+        # while the workers solve the others: it would only wait otherwise, and one chunk
+        # fewer crosses a pipe.
+        chunks = np.array_split(np.arange(n), min(self._workers + (not self.background), n))
+        remote = chunks if self.background else chunks[1:]
+        pending.chunks = chunks
+        pending.futures = [
+            self._executor().submit(
+                _solve_chunk, None, x, W[idx], u_guess, u_prev, mask(idx), stop_at
+            )
+            for idx in remote
+        ]
+        if not self.background:
+            pending.local = _solve_chunk(
+                self._local, x, W[chunks[0]], u_guess, u_prev, mask(chunks[0]), stop_at
+            )
+        return pending
+
+    def collect(self, pending: PendingBatch) -> tuple[Batch, dict[str, Any]]:
+        """Wait for a batch started by :meth:`submit` and return it.
+
+        Parameters
+        ----------
+        pending : PendingBatch
+            What :meth:`submit` returned.
+
+        Returns
+        -------
+        batch : Batch
+            As :meth:`solve` returns it.
+        stats : dict
+            As :meth:`solve` returns them.
+        """
+        t0 = time.perf_counter()
+        parts = [] if pending.local is None else [pending.local]
+        try:
+            parts += [f.result() for f in pending.futures]
+        except BrokenProcessPool:  # a worker died: the next batch starts a new pool
+            self._discard_pool()
+            raise
+        finally:
+            pending.futures = []
+        wait = time.perf_counter() - t0
+        res = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
+        solved = res["solved"]
         skipped = res["refusal"] == Refusal.SKIPPED.name
-        if tried is not None:
-            self.gate.record(tried, res["refusal"] == Refusal.NONE.name)
-        ok = res["success"]
+        if pending.tried is not None:  # the gate counts what was tried, whenever it ended
+            self.gate.record(pending.tried[solved], (res["refusal"] == Refusal.NONE.name)[solved])
+        ready = (
+            solved
+            if pending.deadline is None
+            else pending.deadline.ready(solved, res["iterations"])
+        )
+        ok = res["success"] & ready
+        W = pending.W
         batch = Batch(
-            t=float(t),
-            x=x,
+            t=pending.t,
+            x=pending.x,
             w=W[ok],
             u=res["u"][ok],
             cost=res["cost"][ok],
             g=res["g"][ok],
-            n_failed=int(np.sum(~ok)),
+            n_failed=int(np.sum(ready & ~res["success"])),
         )
         stats = {
-            "n_failed": float(np.sum(~ok)),
+            "n_failed": float(np.sum(ready & ~res["success"])),
+            "n_missed": float(np.sum(~ready)),
             "solve_time_sum": float(np.sum(res["time"])),
-            "iterations_mean": float(np.mean(res["iterations"])),
-            "n_fallback": float(np.sum(res["fallback"] & ~skipped)),
-            "n_sqp_skipped": float(np.sum(skipped)),
-            "refusals": dict(Counter(res["refusal"].tolist())),
+            "iterations_mean": float(np.mean(res["iterations"][solved])) if solved.any() else 0.0,
+            "n_fallback": float(np.sum(res["fallback"] & ~skipped & ready)),
+            "n_sqp_skipped": float(np.sum(skipped & ready)),
+            "wait_time": wait,
+            "refusals": dict(Counter(res["refusal"][solved].tolist())),
         }
         return batch, stats
+
+    def discard(self, pending: PendingBatch | None) -> None:
+        """Drop a batch under way (its workers' chunks are cancelled or left to end).
+
+        Parameters
+        ----------
+        pending : PendingBatch or None
+            What :meth:`submit` returned; nothing happens for ``None``.
+        """
+        if pending is None:
+            return
+        for f in pending.futures:
+            f.cancel()
+        pending.futures = []
+
+    def predict_state(self, x: np.ndarray, U: np.ndarray, steps: int) -> np.ndarray:
+        """The state the nominal model predicts after the first ``steps`` rows of ``U``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            Initial state.
+        U : ndarray, shape (N, nu)
+            Input sequence over the horizon.
+        steps : int
+            Sampling periods to predict, at most ``N``.
+
+        Returns
+        -------
+        ndarray, shape (nx,)
+            The predicted state, with the controller's own predictor.
+        """
+        p = self.problem
+        guess = self._local.transcription.guess_from_inputs(x, p.w_nominal, U)
+        return np.asarray(guess.x[0, steps], dtype=float)
 
     def start(self) -> float:
         """Start the worker processes and wait until each has built its solver.
@@ -251,21 +471,21 @@ class BatchSolver:
         float
             Wall seconds it took; 0 without workers or when they are running already.
         """
-        if self.n_jobs == 1 or self._pool is not None:
+        if self._workers == 0 or self._pool is not None:
             return 0.0
         t0 = time.perf_counter()
         try:
             pool, seen = self._executor(), set()
             # Each worker answers once its initializer has built the solver; a worker
             # that is ready early may answer several pings, so ask until all have.
-            while len(seen) < self.n_jobs - 1:
+            while len(seen) < self._workers:
                 left = _START_TIMEOUT - (time.perf_counter() - t0)
                 if left <= 0:
                     raise RuntimeError(
-                        f"{self.n_jobs - 1 - len(seen)} of the {self.n_jobs - 1} batch "
+                        f"{self._workers - len(seen)} of the {self._workers} batch "
                         f"workers did not start within {_START_TIMEOUT:g} s"
                     )
-                pings = [pool.submit(_worker_ready) for _ in range(self.n_jobs - 1)]
+                pings = [pool.submit(_worker_ready) for _ in range(self._workers)]
                 seen.update(f.result(timeout=left) for f in pings)
         except BaseException:  # a broken or interrupted start: the next call starts afresh
             self._discard_pool()

@@ -11,8 +11,9 @@ from ._problem import Problem
 
 __all__ = ["Controller", "Plan", "TIMING_PARTS", "close_controller", "start_controller"]
 
-#: Per-update timing parts every controller reports, in seconds.
-TIMING_PARTS = ("batch", "clustering", "solve", "update")
+#: Per-update timing parts every controller reports, in seconds; ``latency`` (from the
+#: measurement to the inputs) is ``update`` where a controller does not give it.
+TIMING_PARTS = ("batch", "clustering", "solve", "update", "latency")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -35,7 +36,10 @@ class Plan:
     slack : ndarray
         Optimal slack ``mu`` of the final optimization (empty without constraints).
     timings : dict of str to float
-        Seconds spent in each part of :data:`TIMING_PARTS`; ``update`` is the whole call.
+        Seconds spent in each part of :data:`TIMING_PARTS`; ``update`` is the whole call,
+        ``latency`` the part of it before the inputs were known (work the controller
+        does after that for its next update, such as starting the next batch in the
+        background, is not latency).
     info : dict, optional
         Controller-specific figures (failed batch samples, buffer size, ...); the
         closed loop records the scalar ones as ``info_<key>``.

@@ -15,12 +15,14 @@ same controller with another selector. A rule of your own needs no subclass:
 from __future__ import annotations
 
 import contextlib
+import threading
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from ._batch import BatchSolver
+from ._batch import BatchSolver, Deadline, PendingBatch
 from ._buffer import FIFOBuffer
 from ._clustering import ScenarioSet
 from ._controller import Plan
@@ -36,7 +38,13 @@ from ._selection import (
 )
 from ._stochastic import StochasticNMPC
 from ._transcription import Guess, Refusal, SolverStats
-from ._validation import check_buffer_size, check_choice, check_open_unit, check_positive_int
+from ._validation import (
+    check_buffer_size,
+    check_choice,
+    check_open_unit,
+    check_positive_int,
+    check_timing,
+)
 
 __all__ = [
     "NominalMPC",
@@ -72,6 +80,13 @@ def _one_thread() -> contextlib.AbstractContextManager[Any]:
     return _THREADPOOLS.limit(limits=1)
 
 
+def _state_scale(p: Problem) -> np.ndarray:
+    """Per state, the width of its bounds (1 where unbounded): a prediction error in units
+    that compare across states."""
+    width = np.asarray(p.x_ub, dtype=float) - np.asarray(p.x_lb, dtype=float)
+    return np.where(np.isfinite(width) & (width > 0), width, 1.0)
+
+
 def _check_problem(problem: Any) -> Problem:
     if not isinstance(problem, Problem):
         raise TypeError(f"problem must be a snmpc.Problem, got {type(problem).__name__}")
@@ -85,6 +100,64 @@ def _path_info(stats: SolverStats) -> dict[str, float]:
         "fallback": float(stats.method == "ipopt-fallback" and not skipped),
         "sqp_skipped": float(skipped),
     }
+
+
+@dataclass(frozen=True)
+class _Ready:
+    """What an update needs from its batch: the representatives, and how they came."""
+
+    x: np.ndarray
+    scenarios: ScenarioSet
+    stats: dict[str, Any]
+    buffer_size: int
+    batch_time: float
+    clustering_time: float
+
+
+class _Ahead:
+    """The next update's batch and clustering, run by a thread while the plant runs.
+
+    The thread also predicts the state and starts the batch, so that the inputs of the
+    update reach the plant first.
+    """
+
+    def __init__(self, ctrl: ScenarioMPC, x: np.ndarray, t: float, u: np.ndarray) -> None:
+        self._ctrl = ctrl
+        self._pending: PendingBatch | None = None
+        self._cancelled = False
+        self._lock = threading.Lock()
+        self._out: _Ready | None = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(
+            target=self._run, args=(x, t, u), name="snmpc-ahead", daemon=True
+        )
+        self._thread.start()
+
+    def _run(self, x: np.ndarray, t: float, u: np.ndarray) -> None:
+        try:
+            pending = self._ctrl._submit_next(x, t, u)
+            with self._lock:
+                self._pending = pending
+                if self._cancelled or pending is None:
+                    self._ctrl.batch.discard(pending)
+                    return
+            self._out = self._ctrl._gather(pending)
+        except BaseException as exc:  # raised in the update that needs it
+            self._error = exc
+
+    def result(self) -> _Ready | None:
+        """The batch and its representatives; ``None`` when there was nothing to start."""
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._out
+
+    def abandon(self) -> None:
+        """Cancel what has not started, and wait for the thread to end."""
+        with self._lock:
+            self._cancelled = True
+            self._ctrl.batch.discard(self._pending)
+        self._thread.join()
 
 
 class _Fallback:
@@ -118,7 +191,100 @@ class _Fallback:
         return np.concatenate([self.u[k:], np.repeat(self.u[-1:], k, axis=0)], axis=0)
 
 
-class NominalMPC:
+class _Loop:
+    """The loop of a plant that runs on its own clock: ``start()``, ``update(x, t)``, ``close()``.
+
+    :func:`snmpc.simulate` calls :meth:`plan` and applies the inputs itself; a real
+    plant calls :meth:`update` at each update time and applies what it returns.
+    """
+
+    problem: Problem
+    apply_steps: int
+    _started: bool = False
+    _applied: np.ndarray | None = None
+    #: The plan of the last :meth:`update` (``None`` before any).
+    last_plan: Plan | None = None
+
+    def _init_loop(self, apply_steps: int) -> None:
+        self.apply_steps = check_positive_int("apply_steps", apply_steps)
+        if self.apply_steps > self.problem.horizon:
+            raise ValueError(
+                f"apply_steps={self.apply_steps} exceeds the prediction horizon "
+                f"N={self.problem.horizon}"
+            )
+
+    def _start(self) -> float:
+        return 0.0
+
+    def start(self) -> float:
+        """Get ready for the first update: start the workers and build their solvers.
+
+        Returns
+        -------
+        float
+            Wall seconds it took (0 when there is nothing to start).
+        """
+        elapsed = self._start()
+        self._started = True
+        return elapsed
+
+    def update(self, x: Any, t: float, *, u_prev: Any = None) -> np.ndarray:
+        """Return the inputs to apply from time ``t`` until the next update.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            State measured on the plant at ``t``.
+        t : float
+            Time of the measurement since the start of the run (units of
+            ``problem.tau``); the next update is expected ``apply_steps`` periods later.
+        u_prev : array_like, shape (nu,), optional
+            The input applied last on the plant; the last one this controller returned
+            when omitted (before any: the problem's default previous input).
+
+        Returns
+        -------
+        ndarray, shape (apply_steps, nu)
+            One input per sampling period, clipped to the input bounds; the plan it
+            comes from is :attr:`last_plan`.
+
+        Raises
+        ------
+        RuntimeError
+            If :meth:`start` was not called (or :meth:`close` was called since).
+        """
+        if not self._started:
+            raise RuntimeError(
+                f"{type(self).__name__}.update() before start(): call start() once before "
+                "the loop, so that the first update does not pay for starting the workers"
+            )
+        if u_prev is None and self._applied is not None:
+            u_prev = self._applied
+        plan = self.plan(  # type: ignore[attr-defined] - every controller defines it
+            np.asarray(x, dtype=float), float(t), u_prev=u_prev
+        )
+        p = self.problem
+        U = np.clip(plan.u[: self.apply_steps], p.u_lb, p.u_ub)
+        self._applied = U[-1].copy()
+        self.last_plan = plan
+        return U
+
+    def _forget_loop(self) -> None:
+        self._applied = None
+        self.last_plan = None
+
+    def close(self) -> None:
+        """Stop what :meth:`start` started; :meth:`update` needs :meth:`start` again."""
+        self._started = False
+
+    def __enter__(self) -> Any:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class NominalMPC(_Loop):
     """Deterministic NMPC with the nominal parameters: the paper's baseline.
 
     Parameters
@@ -143,6 +309,8 @@ class NominalMPC:
         A constant back-off of the constraints (see :class:`BackoffMPC`).
     name : str, optional
         The controller's label in runs and reports; ``"nominal"`` by default.
+    apply_steps : int, default 1
+        Inputs :meth:`update` returns, one per sampling period until the next update.
 
     Raises
     ------
@@ -167,8 +335,10 @@ class NominalMPC:
         w: Any = None,
         tightening: Any = None,
         name: str | None = None,
+        apply_steps: int = 1,
     ) -> None:
         self.problem = _check_problem(problem)
+        self._init_loop(apply_steps)
         self.w = problem.w_nominal.copy() if w is None else problem.check_parameters(w)
         self.nmpc = DeterministicNMPC(
             problem,
@@ -197,6 +367,7 @@ class NominalMPC:
         """
         self._memory.reset()
         self.nmpc.forget()
+        self._forget_loop()
 
     def plan(self, x: np.ndarray, t: float, *, u_prev: np.ndarray | None = None) -> Plan:
         """Solve the nominal problem at ``x``, warm-started from the shifted last plan.
@@ -244,6 +415,7 @@ class NominalMPC:
                 "clustering": 0.0,
                 "solve": sol.stats.solve_time,
                 "update": elapsed,
+                "latency": elapsed,
             },
             info=info,
         )
@@ -272,6 +444,8 @@ class BackoffMPC(NominalMPC):
         CasADi ``nlpsol`` plugin, or ``"fast"``.
     solver_options : dict, optional
         Its options.
+    apply_steps : int, default 1
+        Inputs :meth:`update` returns, one per sampling period until the next update.
 
     Raises
     ------
@@ -291,6 +465,7 @@ class BackoffMPC(NominalMPC):
         slack: str = "vector",
         solver: str = "ipopt",
         solver_options: dict[str, Any] | None = None,
+        apply_steps: int = 1,
     ) -> None:
         super().__init__(
             problem,
@@ -300,6 +475,7 @@ class BackoffMPC(NominalMPC):
             solver=solver,
             solver_options=solver_options,
             tightening=delta,
+            apply_steps=apply_steps,
         )
         self.delta = self.nmpc._margins[0].copy()
 
@@ -404,7 +580,29 @@ _SCENARIO_PARAMETERS = """\
         ``batch_sqp_skipped``, ``fallback`` and ``sqp_skipped`` for the stochastic
         solve.
     solver_options : dict, optional
-        Its options, for every problem."""
+        Its options, for every problem.
+    apply_steps : int, default 1
+        ``m``, inputs applied per update: :meth:`update` returns them, and in
+        ``mode="async"`` the next update is expected ``m`` periods later.
+    mode : {"sync", "async"}, default "sync"
+        ``"sync"``: every update solves its batch after the measurement.
+        ``"async"``: the batch of the next update is solved by ``n_jobs`` background
+        worker processes while the plant runs the ``m`` inputs, at the state the
+        nominal model predicts for then; at the update only the clustering and the
+        stochastic solve (at the measured state) remain. The samples drawn are the
+        same as in ``"sync"``.
+    deadline_ms : float, optional
+        The batch's budget (from the update's start in ``"sync"``, from the previous
+        update in ``"async"``): the samples solved by then are used, the others are
+        missed and counted (``info["batch_missed"]``) -- an anytime controller.
+    iteration_ms : float, optional
+        The simulated clock of ``deadline_ms``: a sample is ready when the solver
+        iterations of the samples before it and its own, at ``iteration_ms`` each, fit
+        in the deadline, so that a run is deterministic (needed with ``deadline_ms``
+        unless ``clock="wall"``).
+    clock : {"simulated", "wall"}, default "simulated"
+        ``"wall"``: for a real plant, the deadline is measured in wall time (what is
+        ready then depends on the machine and its load)."""
 
 _SCENARIO_RAISES = """\
     Raises
@@ -416,7 +614,8 @@ _SCENARIO_RAISES = """\
     ValueError
         If a count is below one, the number of representatives exceeds the buffer
         size ``n_b``, the sampler draws another number of parameters than the problem
-        has, or ``eps_j`` or ``eps_g`` is outside (0, 1)."""
+        has, ``eps_j`` or ``eps_g`` is outside (0, 1), ``apply_steps`` exceeds the
+        horizon, or ``deadline_ms`` on the simulated clock lacks ``iteration_ms``."""
 
 
 #: The keyword arguments every scenario controller passes on to :class:`ScenarioMPC`.
@@ -436,6 +635,11 @@ _SHARED = (
     "n_jobs",
     "solver",
     "solver_options",
+    "apply_steps",
+    "mode",
+    "deadline_ms",
+    "iteration_ms",
+    "clock",
 )
 
 
@@ -454,7 +658,7 @@ def _scenario_doc(summary: str, own: str = "") -> str:
     )
 
 
-class ScenarioMPC:
+class ScenarioMPC(_Loop):
     __doc__ = _scenario_doc(
         "Stochastic NMPC over representatives chosen from a buffer of solved samples.\n\n"
         "    The update of the paper's Figure 1 with any selection rule: ``N_n`` samples\n"
@@ -491,6 +695,11 @@ class ScenarioMPC:
         n_jobs: int = 1,
         solver: str = "ipopt",
         solver_options: dict[str, Any] | None = None,
+        apply_steps: int = 1,
+        mode: str = "sync",
+        deadline_ms: float | None = None,
+        iteration_ms: float | None = None,
+        clock: str = "simulated",
         name: str | None = None,
     ) -> None:
         self.problem = _check_problem(problem)
@@ -510,6 +719,10 @@ class ScenarioMPC:
         n_scenarios = selector.max_scenarios(n_b)
         check_positive_int(f"{type(selector).__name__}.max_scenarios({n_b})", n_scenarios)
         self.sampler = as_sampler(sampler, problem.nw, "sampler")
+        self._init_loop(apply_steps)
+        self.mode, self.deadline_ms, self.iteration_ms, self.clock = check_timing(
+            mode, deadline_ms, iteration_ms, clock
+        )
         self.solver = solver
         common = {"slack": slack, "solver": solver, "solver_options": solver_options}
         self.stochastic = StochasticNMPC(
@@ -525,6 +738,7 @@ class ScenarioMPC:
         self.batch = BatchSolver(
             problem,
             n_jobs=n_jobs,
+            background=self.mode == "async",
             rho=rho if batch_rho is None else batch_rho,
             penalty=batch_penalty,
             **common,
@@ -538,6 +752,7 @@ class ScenarioMPC:
         self.buffer = FIFOBuffer(self.buffer_batches)
         self._memory = _Fallback(problem)
         self._rng = np.random.default_rng(0)
+        self._ahead: _Ahead | None = None
 
     # -- controller interface ------------------------------------------------------------
     def reset(self, seed: int | np.random.SeedSequence | None = None) -> None:
@@ -550,11 +765,13 @@ class ScenarioMPC:
             ``N_n`` uncertainties at each update (and the selector's, for a random
             selection); fresh entropy when ``None``.
         """
+        self._drop_pending()  # first: its thread may still push into the buffer
         self.buffer.clear()
         self._memory.reset()
         self._rng = np.random.default_rng(seed)
         self.batch.forget()
         self.stochastic.forget()
+        self._forget_loop()
 
     def plan(self, x: np.ndarray, t: float, *, u_prev: np.ndarray | None = None) -> Plan:
         """Run one update of Figure 1 at state ``x`` and time ``t``.
@@ -590,10 +807,63 @@ class ScenarioMPC:
         x = p.check_state(x)
         u_prev = p.check_previous_input(u_prev)
         prev = self._memory.shifted_guess(t)
-        W = self.sampler.sample(self._rng, self.n_samples)
-        batch, batch_stats = self.batch.solve(
-            x, W, t=t, u_guess=None if prev is None else prev.u, u_prev=u_prev
+        ahead, self._ahead = self._ahead, None
+        # the batch and the clustering ran while the plant did
+        ready = None if ahead is None else ahead.result()
+        prefetched = ready is not None
+        if ready is None:
+            W = self.sampler.sample(self._rng, self.n_samples)
+            ready = self._gather(
+                self.batch.submit(
+                    x, W, t=t, u_guess=None if prev is None else prev.u, u_prev=u_prev,
+                    deadline=self._deadline(),
+                )
+            )  # fmt: skip
+        t1 = time.perf_counter()
+        sol = self.stochastic.solve(x, ready.scenarios, guess=prev, u_prev=u_prev)
+        u = self._memory.settle(t, sol.success, sol.u, sol.guess)
+        t2 = time.perf_counter()
+        if self.mode == "async":
+            self._ahead = _Ahead(self, x, t, u)
+        t3 = time.perf_counter()
+        stats = ready.stats
+        info = {
+            "failed_samples": stats["n_failed"],
+            "buffer_size": float(ready.buffer_size),
+            "n_scenarios": float(ready.scenarios.n),
+            "objective": sol.objective,
+            "max_margin": float(sol.margins.max()) if sol.margins.size else 0.0,
+            **self._fast_info(stats, sol.stats),
+        }
+        if self.deadline_ms is not None:
+            info["batch_missed"] = stats["n_missed"]
+        if self.mode == "async":
+            info["batch_wait_ms"] = 1e3 * (t1 - t0) if prefetched else 0.0
+            info["prefetched"] = float(prefetched)
+            info["prediction_error"] = (
+                float(np.linalg.norm((ready.x - x) / _state_scale(p))) if prefetched else 0.0
+            )
+        return Plan(
+            u=u,
+            success=sol.success,
+            status=sol.stats.status,
+            iterations=sol.stats.iterations,
+            slack=sol.slack,
+            timings={
+                "batch": ready.batch_time,
+                "clustering": ready.clustering_time,
+                "solve": sol.stats.solve_time,
+                "update": t3 - t0,
+                "latency": t2 - t0,
+            },
+            info=info,
         )
+
+    def _gather(self, pending: PendingBatch) -> _Ready:
+        """Wait for a batch, push it into the buffer and select the representatives:
+        everything of an update that does not depend on its measured state."""
+        p = self.problem
+        batch, stats = self.batch.collect(pending)
         previous = self.buffer_reading == "previous" and len(self.buffer) > 0
         if not previous:
             self.buffer.push(batch)
@@ -610,31 +880,47 @@ class ScenarioMPC:
             )
         if previous:
             self.buffer.push(batch)
-        t2 = time.perf_counter()
-        sol = self.stochastic.solve(x, scenarios, guess=prev, u_prev=u_prev)
-        u = self._memory.settle(t, sol.success, sol.u, sol.guess)
-        t3 = time.perf_counter()
-        return Plan(
-            u=u,
-            success=sol.success,
-            status=sol.stats.status,
-            iterations=sol.stats.iterations,
-            slack=sol.slack,
-            timings={
-                "batch": t1 - t0,
-                "clustering": t2 - t1,
-                "solve": sol.stats.solve_time,
-                "update": t3 - t0,
-            },
-            info={
-                "failed_samples": batch_stats["n_failed"],
-                "buffer_size": float(len(self.buffer)),
-                "n_scenarios": float(scenarios.n),
-                "objective": sol.objective,
-                "max_margin": float(sol.margins.max()) if sol.margins.size else 0.0,
-                **self._fast_info(batch_stats, sol.stats),
-            },
+        return _Ready(
+            x=pending.x,
+            scenarios=scenarios,
+            stats=stats,
+            buffer_size=len(self.buffer),
+            batch_time=t1 - pending.submitted,  # in "async", while the plant ran
+            clustering_time=time.perf_counter() - t1,
         )
+
+    def _deadline(self) -> Deadline | None:
+        if self.deadline_ms is None:
+            return None
+        return Deadline(self.deadline_ms, self.iteration_ms if self.clock == "simulated" else None)
+
+    def _submit_next(self, x: np.ndarray, t: float, u: np.ndarray) -> PendingBatch | None:
+        """Start the next update's batch, at the state predicted ``apply_steps`` periods on
+        (``None`` when the prediction is not finite: the next update solves at its
+        measurement).
+
+        The draws are the ones the next update would make in ``"sync"`` (the same
+        generator, in the same order: the batch's samples here, the selector's in the
+        thread, before the next update draws again), and so are the warm start and the
+        previous input: only the starting state differs, predicted instead of measured.
+        """
+        p, m = self.problem, self.apply_steps
+        U = np.clip(u, p.u_lb, p.u_ub)
+        x_next = self.batch.predict_state(x, U, m)
+        if not np.all(np.isfinite(x_next)):
+            return None
+        t_next = t + m * p.tau
+        prev = self._memory.shifted_guess(t_next)
+        W = self.sampler.sample(self._rng, self.n_samples)
+        return self.batch.submit(
+            x_next, W, t=t_next, u_guess=None if prev is None else prev.u, u_prev=U[m - 1],
+            deadline=self._deadline(),
+        )  # fmt: skip
+
+    def _drop_pending(self) -> None:
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None:
+            ahead.abandon()
 
     def _fast_info(self, batch_stats: dict[str, Any], stats: SolverStats) -> dict[str, float]:
         """With ``solver="fast"``: how many solves IPOPT made, and why (else nothing)."""
@@ -646,29 +932,16 @@ class ScenarioMPC:
             **_path_info(stats),
         }
 
-    def start(self) -> float:
-        """Start the batch worker processes and build their solvers now.
-
-        Otherwise the first update pays for them (process start, imports, solver
-        builds: about a second), which is start-up, not control: :func:`snmpc.simulate`
-        calls this before its first update and records the time as ``startup_time``.
-
-        Returns
-        -------
-        float
-            Wall seconds it took (0 when the workers were running already).
-        """
+    def _start(self) -> float:
+        # Otherwise the first update pays for the workers (process start, imports,
+        # solver builds: about a second), which is start-up, not control.
         return self.batch.start()
 
     def close(self) -> None:
-        """Stop the batch worker processes."""
+        """Stop the batch worker processes, dropping a batch under way."""
+        self._drop_pending()
         self.batch.close()
-
-    def __enter__(self) -> ScenarioMPC:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+        super().close()
 
 
 _CLUSTER_PARAMETERS = """\
@@ -720,6 +993,11 @@ class ClusteredMPC(ScenarioMPC):
         n_jobs: int = 1,
         solver: str = "ipopt",
         solver_options: dict[str, Any] | None = None,
+        apply_steps: int = 1,
+        mode: str = "sync",
+        deadline_ms: float | None = None,
+        iteration_ms: float | None = None,
+        clock: str = "simulated",
     ) -> None:
         self.n_clusters = check_positive_int("n_clusters", n_clusters)
         if not isinstance(standardize, bool | np.bool_):
@@ -787,6 +1065,11 @@ class RandomScenarioMPC(ScenarioMPC):
         n_jobs: int = 1,
         solver: str = "ipopt",
         solver_options: dict[str, Any] | None = None,
+        apply_steps: int = 1,
+        mode: str = "sync",
+        deadline_ms: float | None = None,
+        iteration_ms: float | None = None,
+        clock: str = "simulated",
     ) -> None:
         self.n_clusters = check_positive_int("n_clusters", n_clusters)
         check_buffer_size(
@@ -830,6 +1113,11 @@ class FullScenarioMPC(ScenarioMPC):
         n_jobs: int = 1,
         solver: str = "ipopt",
         solver_options: dict[str, Any] | None = None,
+        apply_steps: int = 1,
+        mode: str = "sync",
+        deadline_ms: float | None = None,
+        iteration_ms: float | None = None,
+        clock: str = "simulated",
     ) -> None:
         super().__init__(
             problem,

@@ -90,6 +90,50 @@ class Plant:
         out = self._integrator(x0=x, u=np.concatenate([u, self.w]))
         return np.asarray(out["xf"]).reshape(-1)
 
+    def advance(self, x: Any, u: Any, dt: float) -> np.ndarray:
+        """Return the state after ``dt`` (at most one sampling period) with ``u`` held.
+
+        What a plant on its own clock needs when an input arrives inside a period.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            State at the start.
+        u : array_like, shape (nu,)
+            Input held, inside the input bounds.
+        dt : float
+            Duration, in ``[0, tau]``.
+
+        Returns
+        -------
+        ndarray, shape (nx,)
+            The state after ``dt``.
+
+        Raises
+        ------
+        ValueError
+            If ``dt`` is outside ``[0, tau]``, or ``x`` or ``u`` is refused as by
+            :meth:`step`.
+        """
+        p = self.problem
+        dt = float(dt)
+        if not 0.0 <= dt <= p.tau * (1 + 1e-12):
+            raise ValueError(f"dt={dt} is outside [0, tau={p.tau}]")
+        x = p.check_state(x)
+        u = p.check_inputs(np.atleast_2d(u))[0]
+        if dt == 0.0:
+            return x
+        if getattr(self, "_scaled", None) is None:
+            # the same CVODES over [0, 1], its right-hand side scaled by the duration
+            xs, us = ca.MX.sym("x", p.nx), ca.MX.sym("u", p.nu + p.nw + 1)
+            rhs = us[-1] * p.f(xs, us[: p.nu], us[p.nu : p.nu + p.nw])
+            self._scaled = ca.integrator(
+                "plant_dt", "cvodes", {"x": xs, "u": us, "ode": rhs}, 0.0, 1.0,
+                {"abstol": self.atol, "reltol": self.rtol, "max_num_steps": 100000},
+            )  # fmt: skip
+        out = self._scaled(x0=x, u=np.concatenate([u, self.w, [dt]]))
+        return np.asarray(out["xf"]).reshape(-1)
+
     def run(self, x0: Any, u: Any) -> np.ndarray:
         """Return the states under a piecewise-constant input schedule.
 

@@ -29,7 +29,7 @@ def simulate(
     *,
     duration: float | None = None,
     n_steps: int | None = None,
-    apply_steps: int = 1,
+    apply_steps: int | None = None,
     seed: int | np.random.SeedSequence | None = None,
     u_prev: Any = None,
     violation_tol: float = VIOLATION_TOL,
@@ -53,9 +53,11 @@ def simulate(
         Simulated time; rounded up to whole sampling periods.
     n_steps : int, optional
         Number of sampling periods (instead of ``duration``).
-    apply_steps : int, default 1
+    apply_steps : int, optional
         Inputs applied per update (the paper's ``m``, 5 in its study; at most the
-        horizon ``N``).
+        horizon ``N``); the controller's own ``apply_steps`` when omitted, else 1. A
+        controller in ``mode="async"`` plans its next batch for that many periods on,
+        so another value is refused.
     seed : int or SeedSequence, optional
         Seed for the controller's own random draws, passed to its ``reset``.
     u_prev : array_like, shape (nu,), optional
@@ -103,7 +105,8 @@ def simulate(
     ValueError
         If plant and controller are built on problems of different sizes, ``x0`` is
         not a finite state, ``duration``, ``n_steps`` or ``apply_steps`` is not
-        positive, or ``apply_steps`` exceeds the horizon.
+        positive, ``apply_steps`` exceeds the horizon, or differs from an
+        asynchronous controller's.
     """
     problem = controller.problem
     if plant.problem is not problem and (
@@ -132,7 +135,13 @@ def simulate(
     n_steps = check_limit(
         "n_steps", check_positive_int("n_steps", n_steps), MAX_STEPS, "periods of a run"
     )
-    m = check_positive_int("apply_steps", apply_steps)
+    own = getattr(controller, "apply_steps", None)
+    m = check_positive_int("apply_steps", (own or 1) if apply_steps is None else apply_steps)
+    if getattr(controller, "mode", "sync") == "async" and own is not None and m != own:
+        raise ValueError(
+            f"apply_steps={m}, but controller {controller.name!r} runs in mode='async' with "
+            f"apply_steps={own}: it solves each next batch for {own} periods on"
+        )
     tol = check_positive_real("violation_tol", violation_tol)
     if m > problem.horizon:
         raise ValueError(f"apply_steps={m} exceeds the prediction horizon N={problem.horizon}")
@@ -217,6 +226,12 @@ def _plant_step(plant: Plant, X: np.ndarray, U: np.ndarray, k: int) -> str:
     return ""
 
 
+def _timing(plan: Plan, part: str) -> float:
+    """A timing part of a plan; a controller that gives no latency waited for nothing."""
+    default = plan.timings.get("update", 0.0) if part == "latency" else 0.0
+    return float(plan.timings.get(part, default))
+
+
 def _to_dataset(
     controller: Controller,
     plant: Plant,
@@ -248,10 +263,7 @@ def _to_dataset(
         ),
     }
     for part in TIMING_PARTS:
-        data[f"{part}_time"] = (
-            ("update",),
-            np.array([pl.timings.get(part, 0.0) for _, pl in plans]),
-        )
+        data[f"{part}_time"] = (("update",), np.array([_timing(pl, part) for _, pl in plans]))
     extra_keys = sorted({k for _, pl in plans for k, v in pl.info.items() if np.isscalar(v)})
     for key in extra_keys:
         data[f"info_{key}"] = (
@@ -296,11 +308,15 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         ``max_violation`` (largest positive constraint value, 0 if none),
         ``solve_ms_mean``, ``solve_ms_std``, ``solve_ms_median`` and ``solve_ms_p95``
         (final solve), ``update_ms_mean``, ``update_ms_median``, ``update_ms_p95``,
+        ``latency_ms_median`` and ``latency_ms_p99`` (from the measurement to the
+        inputs: the whole update of a synchronous controller, the clustering and the
+        stochastic solve -- and any wait for the batch -- of an asynchronous one),
         ``batch_ms_mean`` and ``clustering_ms_mean`` (per update, in milliseconds),
         ``startup_s`` (seconds spent starting the controller's workers before the
         first update, apart from the updates; NaN for a run stored without it), the
         counts ``failed_solves`` and ``n_updates``;
-        ``failed_samples`` (batch solves that failed), ``fallbacks`` (solves the
+        ``failed_samples`` (batch solves that failed), ``batch_missed`` (samples not
+        solved by a controller's ``deadline_ms``, 0 without one), ``fallbacks`` (solves the
         IPOPT fallback of ``solver="fast"`` made after a refused SQP) and
         ``sqp_skipped`` (solves where its :class:`~snmpc.nmpc.FastGate` left the SQP
         out), 0 for controllers without them;
@@ -323,6 +339,8 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
     tol = float(run.attrs.get("violation_tol", VIOLATION_TOL))
     max_c = float(c.max()) if c.size else -math.inf
     solve_ms = run["solve_time"].values * 1e3
+    # a run stored before the latency was recorded: its updates were synchronous
+    latency_ms = run["latency_time" if "latency_time" in run else "update_time"].values * 1e3
     out = {
         "violated": float(max_c > tol),
         "max_violation": max(0.0, max_c) if c.size else 0.0,
@@ -333,12 +351,15 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         "update_ms_mean": float(np.mean(run["update_time"].values * 1e3)),
         "update_ms_median": _quantile(run["update_time"].values * 1e3, 0.5),
         "update_ms_p95": _quantile(run["update_time"].values * 1e3, 0.95),
+        "latency_ms_median": _quantile(latency_ms, 0.5),
+        "latency_ms_p99": _quantile(latency_ms, 0.99),
         "startup_s": float(run.attrs.get("startup_time", np.nan)),
         "batch_ms_mean": float(np.mean(run["batch_time"].values * 1e3)),
         "clustering_ms_mean": float(np.mean(run["clustering_time"].values * 1e3)),
         "failed_solves": int(np.sum(~run["success"].values.astype(bool))),
         "n_updates": int(run.sizes["update"]),
         "failed_samples": _info_sum(run, "info_failed_samples"),
+        "batch_missed": _info_sum(run, "info_batch_missed"),
         "fallbacks": _info_sum(run, "info_batch_fallbacks") + _info_sum(run, "info_fallback"),
         "sqp_skipped": _info_sum(run, "info_batch_sqp_skipped")
         + _info_sum(run, "info_sqp_skipped"),
@@ -375,12 +396,15 @@ SUMMARY_KEYS = (
     "update_ms_mean",
     "update_ms_median",
     "update_ms_p95",
+    "latency_ms_median",
+    "latency_ms_p99",
     "startup_s",
     "batch_ms_mean",
     "clustering_ms_mean",
     "failed_solves",
     "n_updates",
     "failed_samples",
+    "batch_missed",
     "fallbacks",
     "sqp_skipped",
     "slack_updates",

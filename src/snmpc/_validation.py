@@ -131,6 +131,32 @@ def check_buffer_size(n_clusters: int, n_samples: int, buffer_batches: int) -> i
 _SOLVERS: dict[str, str] = {}  # plugin -> "" when it solves here, else why not
 
 
+def check_timing(
+    mode: Any, deadline_ms: Any, iteration_ms: Any, clock: Any
+) -> tuple[str, float | None, float | None, str]:
+    """The real-time settings of a scenario controller, checked together.
+
+    ``deadline_ms`` on the simulated clock needs ``iteration_ms`` (the modelled cost of
+    an iteration), which means nothing on the wall clock.
+    """
+    mode = check_choice("mode", mode, ("sync", "async"))
+    clock = check_choice("clock", clock, ("simulated", "wall"))
+    if deadline_ms is not None:
+        deadline_ms = check_positive_real("deadline_ms", deadline_ms)
+    if iteration_ms is not None:
+        iteration_ms = check_positive_real("iteration_ms", iteration_ms)
+    if clock == "wall" and iteration_ms is not None:
+        raise ValueError(
+            f"iteration_ms={iteration_ms} models the simulated clock; clock='wall' measures"
+        )
+    if deadline_ms is not None and clock == "simulated" and iteration_ms is None:
+        raise ValueError(
+            f"deadline_ms={deadline_ms} on the simulated clock needs iteration_ms, the "
+            "modelled milliseconds per solver iteration of the batch (or clock='wall')"
+        )
+    return mode, deadline_ms, iteration_ms, clock
+
+
 def check_solver(name: object) -> str:
     """Return ``name`` if it is ``"fast"`` or an NLP solver plugin that solves here, or raise.
 

@@ -75,6 +75,27 @@ _SETTING_OPTIONS: list[tuple[str, Any, str]] = [
         "converges with the constraints satisfied, else IPOPT; see benchmarks/README.md) "
         "or another CasADi nlpsol plugin.",
     ),
+    (
+        "--mode",
+        click.Choice(["sync", "async"]),
+        "sync: each batch solved after the measurement; async: the next batch solved in "
+        "background workers while the plant runs, at the predicted state.",
+    ),
+    (
+        "--deadline-ms",
+        float,
+        "Budget of each batch in ms: the samples solved by then are used, the rest missed.",
+    ),
+    (
+        "--iteration-ms",
+        float,
+        "Simulated clock of --deadline-ms: modelled ms per solver iteration of a batch.",
+    ),
+    (
+        "--clock",
+        click.Choice(["simulated", "wall"]),
+        "What measures --deadline-ms: the simulated clock (deterministic) or the wall clock.",
+    ),
 ]
 
 

@@ -68,6 +68,7 @@ from .._validation import (
     check_positive_real,
     check_real,
     check_solver,
+    check_timing,
 )
 
 __all__ = [
@@ -273,6 +274,7 @@ def _nominal_options(e: Experiment) -> dict[str, Any]:
         "slack": e.slack,
         "solver": e.solver,
         "solver_options": e.solver_options,
+        "apply_steps": e.apply_steps,
     }
 
 
@@ -316,6 +318,11 @@ def _scenario_options(e: Experiment, n_jobs: int) -> dict[str, Any]:
         "n_jobs": n_jobs,
         "solver": e.solver,
         "solver_options": e.solver_options,
+        "apply_steps": e.apply_steps,
+        "mode": e.mode,
+        "deadline_ms": e.deadline_ms,
+        "iteration_ms": e.iteration_ms,
+        "clock": e.clock,
     }
 
 
@@ -350,6 +357,8 @@ _CERTIFICATES = threading.local()
 
 # -- the experiment ------------------------------------------------------------------------
 
+#: The real-time settings of the scenario controllers.
+_TIMING = ("mode", "deadline_ms", "iteration_ms", "clock")
 _CONTROLLER_FIELDS = (
     "n_clusters",
     "n_samples",
@@ -365,7 +374,11 @@ _CONTROLLER_FIELDS = (
     "standardize",
     "solver",
     "solver_options",
+    *_TIMING,
 )
+#: The real-time settings as they are when not given: a campaign stored before they
+#: existed ran with them, and keeps its identity.
+_TIMING_DEFAULTS = {"mode": "sync", "deadline_ms": None, "iteration_ms": None, "clock": "simulated"}
 #: The settings a parameter (``--set``) can change: the others are objects (the problem,
 #: samplers, metrics) or records, set in Python.
 SETTABLE = (
@@ -442,6 +455,19 @@ class Experiment:
         constraints satisfied, else IPOPT; see benchmarks/README.md for where it pays).
     solver_options : dict, optional
         Options of the solver, for every problem.
+    mode : {"sync", "async"}, default "sync"
+        Whether the scenario controllers solve each batch after the measurement, or
+        the next one in the background while the plant runs (see
+        :class:`~snmpc.ScenarioMPC`).
+    deadline_ms : float, optional
+        The batch's budget of the scenario controllers: what is solved by then is
+        used, the rest missed and counted (``batch_missed``).
+    iteration_ms : float, optional
+        The simulated clock of ``deadline_ms``: modelled milliseconds per solver
+        iteration of a batch (needed with ``deadline_ms`` unless ``clock="wall"``).
+    clock : {"simulated", "wall"}, default "simulated"
+        What measures ``deadline_ms``: the simulated clock (deterministic) or the wall
+        clock (for a real plant; runs then depend on the machine).
     u_prev : array_like, optional
         The input applied before a run, from which a move penalty measures the first
         move; zero clipped to the input bounds when omitted.
@@ -523,6 +549,10 @@ class Experiment:
     standardize: bool = True
     solver: str = "ipopt"
     solver_options: Mapping[str, Any] | None = None
+    mode: str = "sync"
+    deadline_ms: float | None = None
+    iteration_ms: float | None = None
+    clock: str = "simulated"
     u_prev: Any = None
     violation_tol: float = VIOLATION_TOL
     certify_samples: int = 100
@@ -588,6 +618,9 @@ class Experiment:
         if not isinstance(self.standardize, bool | np.bool_):
             raise TypeError(f"standardize must be a bool, got {self.standardize!r}")
         set_("standardize", bool(self.standardize))
+        timing = check_timing(self.mode, self.deadline_ms, self.iteration_ms, self.clock)
+        for k, v in zip(_TIMING, timing, strict=True):
+            set_(k, v)
         check_solver(self.solver)
         if self.solver_options is not None:
             if not isinstance(self.solver_options, Mapping):
@@ -1044,7 +1077,11 @@ class Experiment:
                 "violation_tol": self.violation_tol,
                 "certify_samples": self.certify_samples,
                 "certify_beta": self.certify_beta,
-                **{k: getattr(self, k) for k in _CONTROLLER_FIELDS},
+                **{
+                    k: getattr(self, k)
+                    for k in _CONTROLLER_FIELDS
+                    if k not in _TIMING_DEFAULTS or getattr(self, k) != _TIMING_DEFAULTS[k]
+                },
                 "metrics": [m.name for m in self.metrics],
                 "controllers": list(self.controllers),
                 "parameters": dict(self.parameters),
