@@ -25,6 +25,7 @@ import pytest
 import snmpc
 import snmpc.clustering
 import snmpc.experiment
+import snmpc.interop
 import snmpc.nmpc
 
 SRC = Path(snmpc.__file__).resolve().parent
@@ -41,6 +42,7 @@ LAYERS = {
     "nmpc": {"_deterministic", "_stochastic", "_batch"},
     "controllers": {"_controllers"},
     "facades": {"nmpc", "clustering"},
+    "interop": {"interop", "interop._dompc", "interop._fmu"},
     "experiment": {"experiment", "experiment._experiment", "experiment._loader",
                    "experiment._storage", "experiment._campaign", "experiment._report",
                    "experiment._stats", "experiment._sweep"},
@@ -188,7 +190,7 @@ def test_nothing_outside_the_examples_names_the_cancer_example():
 
 def _public_callables():
     seen = set()
-    for module in (snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment):
+    for module in (snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment, snmpc.interop):
         for name in module.__all__:
             obj = getattr(module, name)
             if id(obj) in seen or not callable(obj):

@@ -15,6 +15,7 @@ from numpydoc.validate import validate
 import snmpc
 import snmpc.clustering
 import snmpc.experiment
+import snmpc.interop
 import snmpc.nmpc
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,7 +41,7 @@ def test_ruff_format_is_applied():
 
 
 def _public_objects():
-    for module in (snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment):
+    for module in (snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment, snmpc.interop):
         for name in module.__all__:
             obj = getattr(module, name)
             if inspect.isclass(obj) or inspect.isfunction(obj):
