@@ -4,8 +4,8 @@
   nonlinear constraints, sampling period, horizon, uncertainty values) as an
   :class:`snmpc.Problem`, returned in a :class:`DoMPCConversion` with a sampler of
   do-mpc's parameter scenarios;
-* :class:`FMUPlant` -- an FMU (FMI 2 or 3, model exchange or co-simulation, read with
-  fmpy) as the true plant of a closed loop, wherever a :class:`snmpc.Plant` goes.
+* :class:`FMUPlant` -- an FMU (FMI 2 or 3, model exchange, read with fmpy) as the
+  true plant of a closed loop, wherever a :class:`snmpc.Plant` goes.
 
 do-mpc and fmpy are optional (``pip install "snmpc[interop]"``); they are imported
 only when these are called.
@@ -13,5 +13,6 @@ only when these are called.
 
 from ._dompc import DoMPCConversion as DoMPCConversion
 from ._dompc import from_do_mpc as from_do_mpc
+from ._fmu import FMUPlant as FMUPlant
 
-__all__ = ["DoMPCConversion", "from_do_mpc"]
+__all__ = ["DoMPCConversion", "FMUPlant", "from_do_mpc"]
