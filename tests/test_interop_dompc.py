@@ -258,3 +258,21 @@ def test_a_missing_do_mpc_says_how_to_install_it(monkeypatch):
     monkeypatch.setitem(sys.modules, "do_mpc", None)  # import do_mpc then fails
     with pytest.raises(ModuleNotFoundError, match=r'pip install "snmpc\[interop\]"'):
         from_do_mpc(object())
+
+
+def test_the_readme_example_runs_as_written(dompc, monkeypatch, capsys):
+    import re
+    from pathlib import Path
+
+    pytest.importorskip("fmpy", reason='fmpy is an extra: pip install "snmpc[interop]"')
+    root = Path(__file__).resolve().parents[1]
+    readme = (root / "README.md").read_text()
+    section = readme.split("## Models from do-mpc and FMUs", 1)[1]
+    block = re.search(r"```py\n(.*?)```", section, flags=re.S).group(1)
+    model, mpc = dompc
+    namespace = {"model": model, "mpc": mpc}
+    monkeypatch.chdir(root)  # the FMU's path is relative to the repository
+    exec(compile(block, "README.md", "exec"), namespace)
+    assert namespace["run"].attrs["stopped"] == ""
+    assert namespace["controller"].problem is namespace["converted"].problem
+    assert "nx=4, nu=2, nw=2" in capsys.readouterr().out
