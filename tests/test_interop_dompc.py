@@ -276,3 +276,27 @@ def test_the_readme_example_runs_as_written(dompc, monkeypatch, capsys):
     assert namespace["run"].attrs["stopped"] == ""
     assert namespace["controller"].problem is namespace["converted"].problem
     assert "nx=4, nu=2, nw=2" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("symvar", ["SX", "MX"])
+def test_vector_variables_and_mx_models_are_converted(symvar):
+    model = do_mpc.model.Model("continuous", symvar)
+    pos = model.set_variable("_x", "pos", shape=(2, 1))
+    force = model.set_variable("_u", "f")
+    a = model.set_variable("_p", "a")
+    model.set_rhs("pos", ca.vertcat(pos[1], -a * pos[0] + force))
+    model.setup()
+    mpc = do_mpc.controller.MPC(model)
+    mpc.settings.n_horizon, mpc.settings.t_step = 5, 0.1
+    mpc.set_objective(lterm=ca.sumsqr(model.x["pos"]), mterm=ca.sumsqr(model.x["pos"]))
+    mpc.set_rterm(f=0.1)
+    mpc.bounds["lower", "_u", "f"], mpc.bounds["upper", "_u", "f"] = -1.0, 1.0
+    mpc.set_nl_cons("pos", model.x["pos"], ub=np.array([2.0, np.inf]))  # inf: no bound
+    mpc.set_uncertainty_values(a=[1.0, 2.0])
+    converted = from_do_mpc(model, mpc)
+    p = converted.problem
+    assert p.states == ("pos_0", "pos_1") and p.constraint_names == ("pos_0",)
+    assert converted.scenarios.tolist() == [[1.0], [2.0]]
+    np.testing.assert_allclose(np.asarray(p.f([1.0, 2.0], [0.5], [2.0])).ravel(), [2.0, -1.5])
+    assert float(p.constraints([3.0, 0.0], [0.0], [1.0])) == pytest.approx(1.0)
+    assert p.move_penalty.tolist() == [0.1]
