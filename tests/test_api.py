@@ -25,8 +25,14 @@ import pytest
 import snmpc
 import snmpc.clustering
 import snmpc.experiment
+import snmpc.interop
 import snmpc.nmpc
 import snmpc.realtime
+
+#: The modules whose ``__all__`` users import from.
+MODULES_OF_THE_API = (
+    snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment, snmpc.realtime, snmpc.interop,
+)  # fmt: skip
 
 SRC = Path(snmpc.__file__).resolve().parent
 
@@ -42,6 +48,7 @@ LAYERS = {
     "nmpc": {"_deterministic", "_stochastic", "_batch"},
     "controllers": {"_controllers"},
     "facades": {"nmpc", "clustering", "realtime"},
+    "interop": {"interop", "interop._dompc", "interop._fmu"},
     "experiment": {"experiment", "experiment._experiment", "experiment._loader",
                    "experiment._storage", "experiment._campaign", "experiment._report",
                    "experiment._stats", "experiment._sweep"},
@@ -171,7 +178,7 @@ def test_the_top_level_api_is_curated():
     names = set(snmpc.__all__)
     assert 18 <= len(names) <= 25, sorted(names)
     assert {"Problem", "ClusteredMPC", "Experiment", "simulate", "run_campaign"} <= names
-    for module in (snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment, snmpc.realtime):
+    for module in MODULES_OF_THE_API:
         assert not INTERNALS & set(module.__all__), module.__name__
         for name in module.__all__:
             assert hasattr(module, name), (module.__name__, name)
@@ -199,7 +206,7 @@ def _own_members(cls):
 
 def _public_callables():
     seen = set()
-    for module in (snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment, snmpc.realtime):
+    for module in MODULES_OF_THE_API:
         for name in module.__all__:
             obj = getattr(module, name)
             if id(obj) in seen or not callable(obj):

@@ -15,8 +15,14 @@ from numpydoc.validate import validate
 import snmpc
 import snmpc.clustering
 import snmpc.experiment
+import snmpc.interop
 import snmpc.nmpc
 import snmpc.realtime
+
+#: The modules whose ``__all__`` users import from.
+MODULES_OF_THE_API = (
+    snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment, snmpc.realtime, snmpc.interop,
+)  # fmt: skip
 
 ROOT = Path(__file__).resolve().parents[1]
 # Checked numpydoc rules: a docstring exists, every parameter is documented and none that
@@ -51,7 +57,7 @@ def _own_members(cls):
 
 
 def _public_objects():
-    for module in (snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment, snmpc.realtime):
+    for module in MODULES_OF_THE_API:
         for name in module.__all__:
             obj = getattr(module, name)
             if inspect.isclass(obj) or inspect.isfunction(obj):
