@@ -429,3 +429,28 @@ def test_python_dash_m_snmpc_is_the_command_line():
                          text=True, timeout=120)  # fmt: skip
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == f"snmpc, version {snmpc.__version__}"
+
+
+@pytest.mark.parametrize(
+    ("study", "extra"),
+    [
+        ("cancer", ["--set", "preset=paper", *FAST_CANCER]),
+        ("tanks", ["--duration", "8", "--n-samples", "4"]),
+    ],
+)
+def test_campaign_in_async_mode_with_a_simulated_deadline(runner, tmp_path, study, extra):
+    out = tmp_path / "c"
+    args = ["campaign", study, *extra, "--controllers", "clustered", "--runs", "1", "--jobs", "1",
+            "--mode", "async", "--deadline-ms", "5", "--iteration-ms", "1", "--solver", "fast",
+            "--no-progress", "--out", str(out)]  # fmt: skip
+    _ok(runner.invoke(main, args))
+    table = pd.read_csv(out / "runs.csv")
+    assert table["batch_missed"].iloc[0] > 0
+    assert table["latency_ms_median"].iloc[0] > 0
+    config = json.loads((out / "campaign.json").read_text())
+    assert config["experiment"]["mode"] == "async" and config["experiment"]["deadline_ms"] == 5
+
+
+def test_a_deadline_without_its_clock_is_refused_in_one_line(runner):
+    res = runner.invoke(main, ["campaign", "tanks", "--deadline-ms", "5", "--out", "x"])
+    _one_line_error(res, "deadline_ms=5.0 on the simulated clock needs iteration_ms")

@@ -282,6 +282,18 @@ class FIFOBuffer:
         """Remove every batch."""
         self._batches.clear()
 
+    def copy(self) -> FIFOBuffer:
+        """A buffer of the same capacity holding the same batches (which never change).
+
+        Returns
+        -------
+        FIFOBuffer
+            Pushing into it leaves this one as it is.
+        """
+        other = FIFOBuffer(self.capacity)
+        other._batches.extend(self._batches)
+        return other
+
     @property
     def batches(self) -> tuple[Batch, ...]:
         """The batches held, oldest first.

@@ -109,7 +109,7 @@ class _Ready:
     x: np.ndarray
     scenarios: ScenarioSet
     stats: dict[str, Any]
-    buffer_size: int
+    buffer: FIFOBuffer
     batch_time: float
     clustering_time: float
 
@@ -141,7 +141,9 @@ class _Ahead:
                 if self._cancelled or pending is None:
                     self._ctrl.batch.discard(pending)
                     return
-            self._out = self._ctrl._gather(pending)
+            # into a copy: the update that uses it makes it the buffer, and an update
+            # that never comes (the end of a run) leaves the buffer as it was
+            self._out = self._ctrl._gather(pending, self._ctrl.buffer.copy())
         except BaseException as exc:  # raised in the update that needs it
             self._error = exc
 
@@ -811,13 +813,16 @@ class ScenarioMPC(_Loop):
         # the batch and the clustering ran while the plant did
         ready = None if ahead is None else ahead.result()
         prefetched = ready is not None
-        if ready is None:
+        if ready is not None:
+            self.buffer = ready.buffer
+        else:
             W = self.sampler.sample(self._rng, self.n_samples)
             ready = self._gather(
                 self.batch.submit(
                     x, W, t=t, u_guess=None if prev is None else prev.u, u_prev=u_prev,
                     deadline=self._deadline(),
-                )
+                ),
+                self.buffer,
             )  # fmt: skip
         t1 = time.perf_counter()
         sol = self.stochastic.solve(x, ready.scenarios, guess=prev, u_prev=u_prev)
@@ -829,7 +834,7 @@ class ScenarioMPC(_Loop):
         stats = ready.stats
         info = {
             "failed_samples": stats["n_failed"],
-            "buffer_size": float(ready.buffer_size),
+            "buffer_size": float(len(self.buffer)),
             "n_scenarios": float(ready.scenarios.n),
             "objective": sol.objective,
             "max_margin": float(sol.margins.max()) if sol.margins.size else 0.0,
@@ -854,23 +859,23 @@ class ScenarioMPC(_Loop):
                 "clustering": ready.clustering_time,
                 "solve": sol.stats.solve_time,
                 "update": t3 - t0,
-                "latency": t2 - t0,
+                "latency": (t2 if self.mode == "async" else t3) - t0,
             },
             info=info,
         )
 
-    def _gather(self, pending: PendingBatch) -> _Ready:
-        """Wait for a batch, push it into the buffer and select the representatives:
+    def _gather(self, pending: PendingBatch, buffer: FIFOBuffer) -> _Ready:
+        """Wait for a batch, push it into ``buffer`` and select the representatives:
         everything of an update that does not depend on its measured state."""
         p = self.problem
         batch, stats = self.batch.collect(pending)
-        previous = self.buffer_reading == "previous" and len(self.buffer) > 0
+        previous = self.buffer_reading == "previous" and len(buffer) > 0
         if not previous:
-            self.buffer.push(batch)
+            buffer.push(batch)
         t1 = time.perf_counter()
-        if len(self.buffer):
+        if len(buffer):
             with _one_thread():
-                scenarios = self.selector.select(self.buffer.data(), self._rng)
+                scenarios = self.selector.select(buffer.data(), self._rng)
         else:  # every sample failed so far: fall back on the nominal parameters
             scenarios = ScenarioSet(
                 w=p.w_nominal[None, :],
@@ -879,12 +884,12 @@ class ScenarioMPC(_Loop):
                 var_g=np.zeros((1, p.nc)),
             )
         if previous:
-            self.buffer.push(batch)
+            buffer.push(batch)
         return _Ready(
             x=pending.x,
             scenarios=scenarios,
             stats=stats,
-            buffer_size=len(self.buffer),
+            buffer=buffer,
             batch_time=t1 - pending.submitted,  # in "async", while the plant ran
             clustering_time=time.perf_counter() - t1,
         )

@@ -188,8 +188,8 @@ class Plant:
             satisfied); ``nc`` may be 0.
         """
         p = self.problem
-        if p.nc == 0:
-            return np.zeros((U.shape[0], 0))
+        if p.nc == 0 or U.shape[0] == 0:  # CasADi maps nothing over zero periods
+            return np.zeros((U.shape[0], p.nc))
         C = p.constraints.map(U.shape[0])(X[1:].T, U.T, np.tile(self.w[:, None], U.shape[0]))
         return np.asarray(C).T.reshape(U.shape[0], p.nc)
 

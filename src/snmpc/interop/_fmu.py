@@ -272,9 +272,42 @@ class FMUPlant(Plant):
         RuntimeError
             If an FMU call or the integration fails, or the plant was closed.
         """
+        return self.advance(x, u, self.problem.tau)
+
+    def advance(self, x: Any, u: Any, dt: float) -> np.ndarray:
+        """Return the state after ``dt`` (at most one sampling period) with ``u`` held.
+
+        What :class:`~snmpc.realtime.WallClockPlant` calls when an input arrives inside
+        a period; the FMU's time advances by ``dt``.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            State at the start, written into the FMU's states.
+        u : array_like, shape (nu,)
+            Input held, inside the input bounds.
+        dt : float
+            Duration, in ``[0, tau]``.
+
+        Returns
+        -------
+        ndarray, shape (nx,)
+            The state after ``dt``, in the problem's order.
+
+        Raises
+        ------
+        ValueError
+            If ``dt`` is outside ``[0, tau]``, or ``x`` or ``u`` is refused as by
+            :meth:`step`.
+        RuntimeError
+            If an FMU call or the integration fails, or the plant was closed.
+        """
         from scipy.integrate import solve_ivp
 
         p = self.problem
+        dt = float(dt)
+        if not 0.0 <= dt <= p.tau * (1 + 1e-12):
+            raise ValueError(f"dt={dt} is outside [0, tau={p.tau}]")
         x = p.check_state(x)
         u = p.check_inputs(np.atleast_2d(u))[0]
         if self._fmu is None:
@@ -286,7 +319,7 @@ class FMUPlant(Plant):
             self._set_real(self._vr_u, u)
             sol = solve_ivp(
                 self._derivatives,
-                (t0, t0 + p.tau),
+                (t0, t0 + dt),
                 x_fmu,
                 method=self.method,
                 rtol=self.rtol,
@@ -296,7 +329,7 @@ class FMUPlant(Plant):
             raise RuntimeError(f"the FMU failed at t={t0:g}: {exc}") from None
         if not sol.success:
             raise RuntimeError(f"the integration of the FMU failed at t={t0:g}: {sol.message}")
-        self.time = t0 + p.tau
+        self.time = t0 + dt
         return sol.y[:, -1][self._perm].copy()
 
     def run(self, x0: Any, u: Any) -> np.ndarray:
