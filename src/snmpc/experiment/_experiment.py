@@ -274,18 +274,17 @@ def _nominal_options(e: Experiment) -> dict[str, Any]:
         "slack": e.slack,
         "solver": e.solver,
         "solver_options": e.solver_options,
-        "apply_steps": e.apply_steps,
     }
 
 
 def _nominal(e: Experiment, n_jobs: int) -> Controller:
-    return NominalMPC(e.problem, **_nominal_options(e))
+    return NominalMPC(e.problem, apply_steps=e.apply_steps, **_nominal_options(e))
 
 
 def _nominal_linear(e: Experiment, n_jobs: int) -> Controller:
     """The nominal MPC with the stochastic problem's exact (linear) slack penalty."""
     options = {**_nominal_options(e), "penalty": e.stochastic_penalty}
-    return NominalMPC(e.problem, name="nominal_linear", **options)
+    return NominalMPC(e.problem, name="nominal_linear", apply_steps=e.apply_steps, **options)
 
 
 def _backoff(e: Experiment, n_jobs: int) -> Controller:
@@ -299,7 +298,7 @@ def _backoff(e: Experiment, n_jobs: int) -> Controller:
         seed=np.random.SeedSequence(0, spawn_key=(CALIBRATION_STREAM,)),
         **_nominal_options(e),
     )
-    return BackoffMPC(e.problem, delta=delta, **_nominal_options(e))
+    return BackoffMPC(e.problem, delta=delta, apply_steps=e.apply_steps, **_nominal_options(e))
 
 
 def _scenario_options(e: Experiment, n_jobs: int) -> dict[str, Any]:
