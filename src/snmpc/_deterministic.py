@@ -55,7 +55,7 @@ class Solution:
 
 
 class DeterministicNMPC:
-    """``min_u J(u, w) + rho * ||mu||^2  s.t.  c(x(i), u(i-1), w) <= mu, mu >= 0``.
+    """``min_u J(u, w) + rho * ||mu||^2`` subject to ``c(x(i), u(i-1), w) <= mu, mu >= 0``.
 
     Built once; :meth:`solve` re-solves for any state and parameter vector.
 

@@ -832,7 +832,7 @@ def run_campaign(
     resume: bool = False,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Run every controller on runs ``0 .. n_runs-1`` of an experiment and store each run.
+    """Run every controller on runs ``0`` to ``n_runs - 1`` of an experiment, storing each run.
 
     Parameters
     ----------
