@@ -8,6 +8,7 @@ notebooks executed at every build; a failing cell fails the build.
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -24,7 +25,7 @@ import snmpc  # noqa: E402
 
 project = "snmpc"
 author = "snmpc developers"
-copyright = "snmpc developers"  # noqa: A001
+copyright = "snmpc developers"
 version = release = snmpc.__version__
 
 extensions = [
@@ -39,6 +40,8 @@ exclude_patterns = ["_build", "jupyter_execute", "**.ipynb_checkpoints"]
 templates_path = ["_templates"]
 
 # --- the API reference: one page per public name, from the numpydoc docstrings
+# (made anew at every build, so that no page of a name since removed is left behind)
+shutil.rmtree(Path(__file__).parent / "generated", ignore_errors=True)
 autosummary_generate = True
 autosummary_imported_members = True  # the public names live in private modules
 autosummary_ignore_module_all = False  # a module's public names are its __all__
