@@ -41,7 +41,7 @@ LAYERS = {
     "core": {
         "_validation", "_interrupt", "_problem", "_sampling", "_buffer", "_clustering",
         "_selection", "_plant", "_controller", "_simulate", "_schedule", "_plotting",
-        "_certificate", "_realtime",
+        "_certificate", "_realtime", "_adaptive",
     },
     "nlp": {"_nlp"},
     "solvers": {"_jit", "_solvers", "_transcription"},

@@ -265,3 +265,18 @@ def test_run_realtime_drives_the_loop_against_a_plant_on_its_own_clock(model):
     assert ctrl.batch._pool is None  # closed at the end
     summary = snmpc.run_summary(run)
     assert summary["n_updates"] == 3 and summary["latency_ms_median"] > 0
+
+
+def test_the_readme_example_runs_as_written(capsys):
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme.split("## Real-time operation", 1)[1].split("\n## ", 1)[0]
+    block = re.search(r"```py\n(.*?)```", section, flags=re.S).group(1)
+    namespace: dict = {}
+    exec(compile(block, "README.md", "exec"), namespace)
+    assert namespace["run"].attrs["stopped"] == ""
+    assert namespace["u"].shape == (1, 1)
+    latency, delay = capsys.readouterr().out.strip().splitlines()[-1].split()
+    assert float(latency) > 0 and float(delay) >= 0

@@ -15,6 +15,7 @@ same controller with another selector. A rule of your own needs no subclass:
 from __future__ import annotations
 
 import contextlib
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -22,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from ._adaptive import AdaptiveSampleSize, as_sample_size
 from ._batch import BatchSolver, Deadline, PendingBatch
 from ._buffer import FIFOBuffer
 from ._clustering import ScenarioSet
@@ -110,6 +112,9 @@ class _Ready:
     scenarios: ScenarioSet
     stats: dict[str, Any]
     buffer: FIFOBuffer
+    n_samples: int
+    next_n_samples: int
+    stability: float
     batch_time: float
     clustering_time: float
 
@@ -547,8 +552,12 @@ _SCENARIO_PARAMETERS = """\
         :class:`~snmpc.UniformSampler`, :class:`~snmpc.DataSampler`, any object with
         ``nw`` and ``sample(rng, n)``, or a function ``fn(rng, n)``). Required: no
         distribution suits every model.
-    n_samples : int, default 25
-        ``N_n``, deterministic problems solved per update.
+    n_samples : int, "auto" or AdaptiveSampleSize, default 25
+        ``N_n``, deterministic problems solved per update; ``"auto"`` (an
+        :class:`~snmpc.clustering.AdaptiveSampleSize` with its defaults, or one of
+        your own) grows it while the clustering of consecutive updates is unstable
+        and shrinks it when it is stable, recorded per update as
+        ``info["n_samples"]`` and ``info["cluster_stability"]``.
     buffer_batches : int, default 4
         ``q``; the buffer holds ``n_b = q * N_n`` samples.
     eps_j, eps_g : float, default 0.1
@@ -683,7 +692,7 @@ class ScenarioMPC(_Loop):
         selector: Selector,
         *,
         sampler: Sampler | Any,
-        n_samples: int = 25,
+        n_samples: int | str | AdaptiveSampleSize = 25,
         buffer_batches: int = 4,
         eps_j: float = 0.1,
         eps_g: float = 0.1,
@@ -715,9 +724,12 @@ class ScenarioMPC(_Loop):
             if not isinstance(name, str) or not name:
                 raise TypeError(f"name must be a non-empty string, got {name!r}")
             self.name = name
-        self.n_samples = check_positive_int("n_samples", n_samples)
+        self.sample_size, low, high = as_sample_size(n_samples)
+        #: ``N_n`` of the next update (with ``n_samples="auto"``, the policy's choice).
+        self.n_samples = low if self.sample_size is None else self.sample_size.start
         self.buffer_batches = check_positive_int("buffer_batches", buffer_batches)
-        n_b = self.n_samples * self.buffer_batches
+        check_buffer_size(1, high, self.buffer_batches)
+        n_b = high * self.buffer_batches
         n_scenarios = selector.max_scenarios(n_b)
         check_positive_int(f"{type(selector).__name__}.max_scenarios({n_b})", n_scenarios)
         self.sampler = as_sampler(sampler, problem.nw, "sampler")
@@ -769,6 +781,9 @@ class ScenarioMPC(_Loop):
         """
         self._drop_pending()  # first: its thread may still push into the buffer
         self.buffer.clear()
+        if self.sample_size is not None:
+            self.sample_size.reset()
+            self.n_samples = self.sample_size.n
         self._memory.reset()
         self._rng = np.random.default_rng(seed)
         self.batch.forget()
@@ -824,6 +839,7 @@ class ScenarioMPC(_Loop):
                 ),
                 self.buffer,
             )  # fmt: skip
+        self.n_samples = ready.next_n_samples
         t1 = time.perf_counter()
         sol = self.stochastic.solve(x, ready.scenarios, guess=prev, u_prev=u_prev)
         u = self._memory.settle(t, sol.success, sol.u, sol.guess)
@@ -842,6 +858,9 @@ class ScenarioMPC(_Loop):
         }
         if self.deadline_ms is not None:
             info["batch_missed"] = stats["n_missed"]
+        if self.sample_size is not None:
+            info["n_samples"] = float(ready.n_samples)
+            info["cluster_stability"] = ready.stability
         if self.mode == "async":
             info["batch_wait_ms"] = 1e3 * (t1 - t0) if prefetched else 0.0
             info["prefetched"] = float(prefetched)
@@ -885,11 +904,20 @@ class ScenarioMPC(_Loop):
             )
         if previous:
             buffer.push(batch)
+        next_n, stability = pending.W.shape[0], math.nan
+        if self.sample_size is not None:
+            next_n = self.sample_size.update(
+                buffer.data() if len(buffer) else None, scenarios, stats
+            )
+            stability = self.sample_size.stability
         return _Ready(
             x=pending.x,
             scenarios=scenarios,
             stats=stats,
             buffer=buffer,
+            n_samples=pending.W.shape[0],
+            next_n_samples=next_n,
+            stability=stability,
             batch_time=t1 - pending.submitted,  # in "async", while the plant ran
             clustering_time=time.perf_counter() - t1,
         )
@@ -984,7 +1012,7 @@ class ClusteredMPC(ScenarioMPC):
         clusterer: Any = None,
         random_state: int = 0,
         standardize: bool = True,
-        n_samples: int = 25,
+        n_samples: int | str | AdaptiveSampleSize = 25,
         buffer_batches: int = 4,
         eps_j: float = 0.1,
         eps_g: float = 0.1,
@@ -1009,7 +1037,7 @@ class ClusteredMPC(ScenarioMPC):
             raise TypeError(f"standardize must be a bool, got {standardize!r}")
         check_buffer_size(
             self.n_clusters,
-            check_positive_int("n_samples", n_samples),
+            as_sample_size(n_samples)[1],
             check_positive_int("buffer_batches", buffer_batches),
         )
         super().__init__(
@@ -1056,7 +1084,7 @@ class RandomScenarioMPC(ScenarioMPC):
         *,
         sampler: Sampler | Any,
         n_clusters: int = 3,
-        n_samples: int = 25,
+        n_samples: int | str | AdaptiveSampleSize = 25,
         buffer_batches: int = 4,
         eps_j: float = 0.1,
         eps_g: float = 0.1,
@@ -1079,7 +1107,7 @@ class RandomScenarioMPC(ScenarioMPC):
         self.n_clusters = check_positive_int("n_clusters", n_clusters)
         check_buffer_size(
             self.n_clusters,
-            check_positive_int("n_samples", n_samples),
+            as_sample_size(n_samples)[1],
             check_positive_int("buffer_batches", buffer_batches),
         )
         super().__init__(
@@ -1104,7 +1132,7 @@ class FullScenarioMPC(ScenarioMPC):
         problem: Problem,
         *,
         sampler: Sampler | Any,
-        n_samples: int = 25,
+        n_samples: int | str | AdaptiveSampleSize = 25,
         buffer_batches: int = 4,
         eps_j: float = 0.1,
         eps_g: float = 0.1,

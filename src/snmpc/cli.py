@@ -25,13 +25,33 @@ import click
 
 from .experiment._storage import atomic_write
 
+
+class _CountOrAuto(click.ParamType):
+    name = "N|auto"
+
+    def convert(self, value: Any, param: Any, ctx: Any) -> int | str:
+        if isinstance(value, int) or value == "auto":
+            return value
+        try:
+            return int(value)
+        except (TypeError, ValueError):
+            self.fail(f"expected an integer or 'auto', got {value!r}", param, ctx)
+
+
+_COUNT_OR_AUTO = _CountOrAuto()
+
 #: Experiment settings given as options, with their help; ``None`` keeps the experiment's.
 _SETTING_OPTIONS: list[tuple[str, Any, str]] = [
     ("--duration", float, "Simulated time of a run, in the problem's time unit."),
     ("--apply-steps", int, "m: inputs of each plan applied before the next update."),
     ("--horizon", int, "N: prediction horizon in sampling periods."),
     ("--n-clusters", int, "n_cl: representatives (clusters) in the stochastic problem."),
-    ("--n-samples", int, "N_n: deterministic problems solved per update."),
+    (
+        "--n-samples",
+        _COUNT_OR_AUTO,
+        "N_n: deterministic problems solved per update, or 'auto' (grown while the "
+        "clustering is unstable, within --set n_samples_bounds=(low,high)).",
+    ),
     ("--buffer-batches", int, "q: batches kept in the FIFO buffer (n_b = q * N_n)."),
     ("--eps-j", float, "epsilon_J in (0,1): weight (1-eps)/eps of the cost deviation terms."),
     ("--eps-g", float, "epsilon_g in (0,1): constraint margin (1-eps)/eps * std(g*)."),

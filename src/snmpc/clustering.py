@@ -8,9 +8,12 @@
 * the selection strategies of the scenario controllers: the :class:`Selector` protocol,
   :class:`SupervisedSelector`, :class:`UnsupervisedSelector`, :class:`RandomSelector`,
   :class:`AllSamplesSelector`, and :func:`check_selector`, the checks a selector of your
-  own must pass.
+  own must pass;
+* :class:`AdaptiveSampleSize` -- ``n_samples="auto"``: the batch size of each update,
+  grown while the clustering of consecutive updates is unstable.
 """
 
+from ._adaptive import AdaptiveSampleSize as AdaptiveSampleSize
 from ._buffer import Batch as Batch
 from ._buffer import BufferData as BufferData
 from ._buffer import FIFOBuffer as FIFOBuffer
@@ -27,6 +30,7 @@ from ._selection import UnsupervisedSelector as UnsupervisedSelector
 from ._selection import check_selector as check_selector
 
 __all__ = [
+    "AdaptiveSampleSize",
     "AllSamplesSelector",
     "Batch",
     "BufferData",

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
+from .._adaptive import AdaptiveSampleSize, as_sample_size
 from .._certificate import Certificate
 from .._controller import Controller, close_controller
 from .._controllers import (
@@ -301,10 +302,20 @@ def _backoff(e: Experiment, n_jobs: int) -> Controller:
     return BackoffMPC(e.problem, delta=delta, apply_steps=e.apply_steps, **_nominal_options(e))
 
 
+def _sample_size(e: Experiment) -> int | AdaptiveSampleSize:
+    """``N_n``, or with ``n_samples="auto"`` a fresh policy (each controller has its own)."""
+    if e.n_samples != "auto":
+        return e.n_samples
+    low, high = e.n_samples_bounds
+    return AdaptiveSampleSize(
+        low, high, budget_ms=e.sample_budget_ms, iteration_ms=e.iteration_ms, clock=e.clock
+    )
+
+
 def _scenario_options(e: Experiment, n_jobs: int) -> dict[str, Any]:
     return {
         "sampler": e.sampler,
-        "n_samples": e.n_samples,
+        "n_samples": _sample_size(e),
         "buffer_batches": e.buffer_batches,
         "eps_j": e.eps_j,
         "eps_g": e.eps_g,
@@ -361,6 +372,8 @@ _TIMING = ("mode", "deadline_ms", "iteration_ms", "clock")
 _CONTROLLER_FIELDS = (
     "n_clusters",
     "n_samples",
+    "n_samples_bounds",
+    "sample_budget_ms",
     "buffer_batches",
     "eps_j",
     "eps_g",
@@ -375,9 +388,16 @@ _CONTROLLER_FIELDS = (
     "solver_options",
     *_TIMING,
 )
-#: The real-time settings as they are when not given: a campaign stored before they
-#: existed ran with them, and keeps its identity.
-_TIMING_DEFAULTS = {"mode": "sync", "deadline_ms": None, "iteration_ms": None, "clock": "simulated"}
+#: Settings added after campaigns were first stored, as they are when not given: a
+#: campaign stored before they existed ran with them, and keeps its identity.
+_LATER_DEFAULTS = {
+    "mode": "sync",
+    "deadline_ms": None,
+    "iteration_ms": None,
+    "clock": "simulated",
+    "n_samples_bounds": (10, 50),
+    "sample_budget_ms": None,
+}
 #: The settings a parameter (``--set``) can change: the others are objects (the problem,
 #: samplers, metrics) or records, set in Python.
 SETTABLE = (
@@ -424,8 +444,15 @@ class Experiment:
         What the controllers believe: draws the ``N_n`` samples of every update.
     n_clusters : int, default 3
         ``n_cl``, representatives of the clustered (and unsupervised, random) SNMPC.
-    n_samples : int, default 25
-        ``N_n``, deterministic problems solved per update.
+    n_samples : int or "auto", default 25
+        ``N_n``, deterministic problems solved per update; ``"auto"`` adapts it at
+        every update to how stable the clustering is (see
+        :class:`~snmpc.clustering.AdaptiveSampleSize`).
+    n_samples_bounds : (int, int), default (10, 50)
+        With ``n_samples="auto"``: the smallest and largest ``N_n``.
+    sample_budget_ms : float, optional
+        With ``n_samples="auto"``: the most a batch may cost, on the clock of
+        ``iteration_ms`` and ``clock``.
     buffer_batches : int, default 4
         ``q``; the buffer holds ``n_b = q * N_n`` samples (at least ``n_clusters``).
     eps_j, eps_g : float, default 0.1
@@ -535,7 +562,9 @@ class Experiment:
     plants: Any
     sampler: Any
     n_clusters: int = 3
-    n_samples: int = 25
+    n_samples: int | str = 25
+    n_samples_bounds: tuple[int, int] = (10, 50)
+    sample_budget_ms: float | None = None
     buffer_batches: int = 4
     eps_j: float = 0.1
     eps_g: float = 0.1
@@ -603,9 +632,16 @@ class Experiment:
         set_("certify_samples", check_nonnegative_int("certify_samples", self.certify_samples))
         check_limit("certify_samples", self.certify_samples, MAX_SAMPLES, "certificate samples")
         set_("certify_beta", check_open_unit("certify_beta", self.certify_beta))
-        for k in ("n_clusters", "n_samples", "buffer_batches"):
+        for k in ("n_clusters", "buffer_batches"):
             set_(k, check_positive_int(k, getattr(self, k)))
-        check_buffer_size(self.n_clusters, self.n_samples, self.buffer_batches)
+        if self.n_samples != "auto":
+            set_("n_samples", check_positive_int("n_samples", self.n_samples))
+        bounds = self.n_samples_bounds
+        if not (isinstance(bounds, Sequence) and not isinstance(bounds, str) and len(bounds) == 2):
+            raise TypeError(f"n_samples_bounds must be a pair (low, high), got {bounds!r}")
+        set_("n_samples_bounds", tuple(check_positive_int("n_samples_bounds", b) for b in bounds))
+        if self.sample_budget_ms is not None:
+            set_("sample_budget_ms", check_positive_real("sample_budget_ms", self.sample_budget_ms))
         set_("eps_j", check_open_unit("eps_j", self.eps_j))
         set_("eps_g", check_open_unit("eps_g", self.eps_g))
         check_choice("margin", self.margin, MARGINS)
@@ -620,6 +656,9 @@ class Experiment:
         timing = check_timing(self.mode, self.deadline_ms, self.iteration_ms, self.clock)
         for k, v in zip(_TIMING, timing, strict=True):
             set_(k, v)
+        # the policy checks its own settings, and the buffer is checked at its smallest
+        low = as_sample_size(_sample_size(self))[1]
+        check_buffer_size(self.n_clusters, low, self.buffer_batches)
         check_solver(self.solver)
         if self.solver_options is not None:
             if not isinstance(self.solver_options, Mapping):
@@ -1079,7 +1118,7 @@ class Experiment:
                 **{
                     k: getattr(self, k)
                     for k in _CONTROLLER_FIELDS
-                    if k not in _TIMING_DEFAULTS or getattr(self, k) != _TIMING_DEFAULTS[k]
+                    if k not in _LATER_DEFAULTS or getattr(self, k) != _LATER_DEFAULTS[k]
                 },
                 "metrics": [m.name for m in self.metrics],
                 "controllers": list(self.controllers),
