@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from snmpc import Problem
+from snmpc import Plant, Problem
 from snmpc.examples.cancer import cancer_problem
 from snmpc.examples.tanks import tanks_problem
-from snmpc.nmpc import DeterministicNMPC
+from snmpc.nmpc import BatchSolver, DeterministicNMPC
 
 DATA = Path(__file__).parent / "data"
 
@@ -42,3 +43,26 @@ def tanks_nmpc(tanks: Problem) -> DeterministicNMPC:
 def cancer_nmpc(cancer: Problem) -> DeterministicNMPC:
     """A deterministic NMPC on the cancer problem (IPOPT), shared by read-only tests."""
     return DeterministicNMPC(cancer)
+
+
+class PredictorPlant(Plant):
+    """A plant that is the controllers' nominal predictor: nothing to mispredict.
+
+    It has a predictor of its own: an asynchronous controller's runs in its background
+    thread while the plant steps, and a predictor is not meant to be shared across
+    threads.
+    """
+
+    def __init__(self, problem: Problem) -> None:
+        super().__init__(problem)
+        self._predictor = BatchSolver(problem)
+
+    def step(self, x, u):
+        U = np.tile(np.asarray(u, dtype=float), (self.problem.horizon, 1))
+        return self._predictor.predict_state(x, U, 1)
+
+
+@pytest.fixture(scope="session")
+def predictor_plant():
+    """:class:`PredictorPlant`, for a closed loop whose state the controller predicts exactly."""
+    return PredictorPlant

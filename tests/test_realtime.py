@@ -14,7 +14,6 @@ import pytest
 import snmpc
 from snmpc import ClusteredMPC, NominalMPC, Plant, simulate
 from snmpc.examples import cancer, tanks
-from snmpc.nmpc import BatchSolver
 from snmpc.realtime import Deadline, WallClockPlant, run_realtime
 
 MODELS = ("cancer", "tanks")
@@ -30,35 +29,19 @@ def _study(name: str) -> snmpc.Experiment:
     )
 
 
-class _PredictorPlant(Plant):
-    """A plant that is the controllers' nominal predictor: nothing to mispredict.
-
-    It has a predictor of its own: the controller's runs in the background thread
-    while the plant steps, and a predictor is not meant to be shared across threads.
-    """
-
-    def __init__(self, problem: snmpc.Problem) -> None:
-        super().__init__(problem)
-        self._predictor = BatchSolver(problem)
-
-    def step(self, x, u):
-        U = np.tile(np.asarray(u, dtype=float), (self.problem.horizon, 1))
-        return self._predictor.predict_state(x, U, 1)
-
-
 def _controller(e: snmpc.Experiment, **timing) -> ClusteredMPC:
     return e.replace(**timing).controller("clustered", n_jobs=2)
 
 
 @pytest.mark.parametrize("model", MODELS)
-def test_async_with_an_exact_prediction_is_the_synchronous_controller(model):
+def test_async_with_an_exact_prediction_is_the_synchronous_controller(model, predictor_plant):
     e = _study(model)
     runs, buffers = {}, {}
     for mode in ("sync", "async"):
         ctrl = _controller(e, mode=mode)
         try:
             runs[mode] = simulate(
-                ctrl, _PredictorPlant(e.problem), e.initial_state(0), n_steps=e.n_steps, seed=3
+                ctrl, predictor_plant(e.problem), e.initial_state(0), n_steps=e.n_steps, seed=3
             )
             buffers[mode] = ctrl.buffer.data()
         finally:
