@@ -440,13 +440,14 @@ def test_python_dash_m_snmpc_is_the_command_line():
 )
 def test_campaign_in_async_mode_with_a_simulated_deadline(runner, tmp_path, study, extra):
     out = tmp_path / "c"
-    args = ["campaign", study, *extra, "--controllers", "clustered", "--runs", "1", "--jobs", "1",
+    # in campaign workers of their own: the controller's batch workers are grandchildren
+    args = ["campaign", study, *extra, "--controllers", "clustered", "--runs", "2", "--jobs", "2",
             "--mode", "async", "--deadline-ms", "5", "--iteration-ms", "1", "--solver", "fast",
             "--no-progress", "--out", str(out)]  # fmt: skip
     _ok(runner.invoke(main, args))
     table = pd.read_csv(out / "runs.csv")
-    assert table["batch_missed"].iloc[0] > 0
-    assert table["latency_ms_median"].iloc[0] > 0
+    assert (table["error"].fillna("") == "").all(), table["error"].tolist()
+    assert (table["batch_missed"] > 0).all() and (table["latency_ms_median"] > 0).all()
     config = json.loads((out / "campaign.json").read_text())
     assert config["experiment"]["mode"] == "async" and config["experiment"]["deadline_ms"] == 5
 

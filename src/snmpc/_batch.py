@@ -44,6 +44,9 @@ def _init_worker(problem: Problem, options: dict[str, Any]) -> None:
     _WORKER = DeterministicNMPC(problem, **options)
 
 
+#: The start methods a child of ``multiprocessing`` knows.
+_PLAIN_METHODS = (None, "spawn", "fork", "forkserver")
+
 #: Seconds :meth:`BatchSolver.start` waits for every worker to answer.
 _START_TIMEOUT = 120.0
 
@@ -240,6 +243,16 @@ class BatchSolver:
 
     def _executor(self) -> ProcessPoolExecutor:
         if self._pool is None:
+            if multiprocessing.current_process().daemon:
+                raise RuntimeError(
+                    f"{self._workers} batch worker process(es) cannot start in a daemonic "
+                    "process (a Dask worker, by default): use n_jobs=1 in mode='sync' there, "
+                    "run the campaign with --jobs, or set distributed.worker.daemon to False"
+                )
+            if multiprocessing.get_start_method(allow_none=True) not in _PLAIN_METHODS:
+                # in a joblib (loky) worker: a spawned child is told to start the way
+                # its parent does, and a plain child knows no "loky"
+                multiprocessing.set_start_method("spawn", force=True)
             # "spawn": forking a process that already runs threads (dask, joblib, BLAS)
             # can deadlock; the one-off start cost is paid once per controller.
             self._pool = ProcessPoolExecutor(

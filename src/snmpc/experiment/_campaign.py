@@ -512,11 +512,14 @@ def _ignoring_sigint() -> Iterator[None]:
 def _run_dask_local(tasks: Iterable[_Task], n_workers: int, on_result: _OnResult) -> None:
     import logging
 
+    import dask
     from dask.distributed import Client, LocalCluster
 
     # The workers leave Ctrl-C to this process, which closes them: started with SIGINT
-    # ignored (a disposition a child keeps), they do not print a traceback each.
-    with _ignoring_sigint():
+    # ignored (a disposition a child keeps), they do not print a traceback each. Not
+    # daemonic, so that a controller may start batch workers of its own (mode="async");
+    # a task's worker exits when this process is gone (watch_owner).
+    with _ignoring_sigint(), dask.config.set({"distributed.worker.daemon": False}):
         cluster = LocalCluster(
             n_workers=n_workers,
             threads_per_worker=1,
