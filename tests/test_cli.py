@@ -455,3 +455,18 @@ def test_campaign_in_async_mode_with_a_simulated_deadline(runner, tmp_path, stud
 def test_a_deadline_without_its_clock_is_refused_in_one_line(runner):
     res = runner.invoke(main, ["campaign", "tanks", "--deadline-ms", "5", "--out", "x"])
     _one_line_error(res, "deadline_ms=5.0 on the simulated clock needs iteration_ms")
+
+
+def test_an_async_campaign_in_worker_processes_exits_when_done(tmp_path):
+    # the campaign's workers keep their controllers, whose batch workers are the
+    # grandchildren of this command: at exit they are shut down, not waited for forever
+    import subprocess
+    import sys
+
+    out = tmp_path / "c"
+    cmd = [sys.executable, "-m", "snmpc", "campaign", "tanks", "--duration", "6",
+           "--n-samples", "4", "--controllers", "clustered", "--runs", "2", "--jobs", "2",
+           "--mode", "async", "--no-progress", "--out", str(out)]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (pd.read_csv(out / "runs.csv")["error"].fillna("") == "").all()

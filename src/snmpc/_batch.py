@@ -12,6 +12,7 @@ any number of workers.
 from __future__ import annotations
 
 import multiprocessing
+import multiprocessing.util
 import os
 import signal
 import time
@@ -261,6 +262,12 @@ class BatchSolver:
                 initializer=_init_worker,
                 initargs=(self.problem, self._options),
             )
+            # A process that multiprocessing (or joblib) started joins its children at
+            # exit before Python shuts executors down: without this a campaign worker
+            # whose cached controller still has its workers waits for them forever.
+            self._finalizer = multiprocessing.util.Finalize(
+                None, self._pool.shutdown, kwargs={"cancel_futures": True}, exitpriority=100
+            )
         return self._pool
 
     def solve(
@@ -509,6 +516,7 @@ class BatchSolver:
         if self._pool is not None:
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = None
+            self._finalizer.cancel()
 
     def forget(self) -> None:
         """Make the next batch independent of the batches before it, in this process.
@@ -527,6 +535,7 @@ class BatchSolver:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+            self._finalizer.cancel()
 
     def __enter__(self) -> BatchSolver:
         return self

@@ -1002,7 +1002,11 @@ def _run_all(
     dask_local: int | None,
     progress: bool,
 ) -> None:
-    from tqdm.auto import tqdm
+    # tqdm.auto warns in a notebook without ipywidgets even when the bar is off
+    if progress:
+        from tqdm.auto import tqdm
+    else:
+        from tqdm import tqdm
 
     counts = {"failed_runs": 0, "failed_solves": 0}
     with tqdm(
