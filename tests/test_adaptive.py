@@ -141,3 +141,21 @@ def test_auto_is_a_setting_of_the_experiment_and_the_command_line():
     res = CliRunner().invoke(main, ["campaign", "tanks", "--n-samples", "some", "--out", "x"])
     assert res.exit_code != 0 and "expected an integer or 'auto', got 'some'" in res.output
     assert isinstance(snmpc.clustering.AdaptiveSampleSize(), AdaptiveSampleSize)
+
+
+def test_a_sweep_compares_auto_with_fixed_sample_sizes(tmp_path):
+    import xarray as xr
+    from click.testing import CliRunner
+
+    from snmpc.cli import main
+
+    out = tmp_path / "sweep"
+    args = ["sweep", "tanks", "--duration", "6", "--controllers", "clustered",
+            "--grid", "n_samples=4,auto", "--set", "n_samples_bounds=(4,8)", "--runs", "2",
+            "--no-progress", "--out", str(out)]  # fmt: skip
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 0, res.output
+    assert "n_samples=auto clustered: violation_rate" in res.output
+    with xr.open_dataset(out / "sweep.nc") as ds:
+        assert [str(v) for v in ds["n_samples"].values] == ["4", "auto"]
+        assert np.all(np.isfinite(ds["closed_loop_cost_median"].values))

@@ -785,7 +785,8 @@ def sweep(
                    resume=backend["resume"], progress=progress)  # fmt: skip
     plot_sweep(ds, out / "figures")
     for point in grid.points():
-        figures = ds.sel(point)
+        # by position: a grid of mixed values (10, 25, "auto") has text coordinates
+        figures = ds.isel({k: list(grid.axes[k]).index(v) for k, v in point.items()})
         for name in names:
             f = figures.sel(controller=name)
             click.echo(
