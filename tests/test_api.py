@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from api_walk import MODULES_OF_THE_API, own_members
 
 import snmpc
 import snmpc.clustering
@@ -28,11 +29,6 @@ import snmpc.experiment
 import snmpc.interop
 import snmpc.nmpc
 import snmpc.realtime
-
-#: The modules whose ``__all__`` users import from.
-MODULES_OF_THE_API = (
-    snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment, snmpc.realtime, snmpc.interop,
-)  # fmt: skip
 
 SRC = Path(snmpc.__file__).resolve().parent
 
@@ -194,16 +190,6 @@ def test_nothing_outside_the_examples_names_the_cancer_example():
     assert offenders == []
 
 
-def _own_members(cls):
-    """A class's members with those of its private snmpc bases (which users never see)."""
-    members = {}
-    for klass in reversed(cls.__mro__):
-        private = klass.__module__.startswith("snmpc") and klass.__name__.startswith("_")
-        if klass is cls or private:
-            members.update(vars(klass))
-    return members.items()
-
-
 def _public_callables():
     seen = set()
     for module in MODULES_OF_THE_API:
@@ -216,7 +202,7 @@ def _public_callables():
                 if obj.__module__ == "typing" or getattr(obj, "_is_protocol", False):
                     continue
                 yield f"{name}", obj
-                for meth, member in _own_members(obj):
+                for meth, member in own_members(obj):
                     if not meth.startswith("_") and inspect.isfunction(member):
                         yield f"{name}.{meth}", member
             elif inspect.isfunction(obj):

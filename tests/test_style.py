@@ -10,19 +10,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from api_walk import MODULES_OF_THE_API, own_members
 from numpydoc.validate import validate
-
-import snmpc
-import snmpc.clustering
-import snmpc.experiment
-import snmpc.interop
-import snmpc.nmpc
-import snmpc.realtime
-
-#: The modules whose ``__all__`` users import from.
-MODULES_OF_THE_API = (
-    snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment, snmpc.realtime, snmpc.interop,
-)  # fmt: skip
 
 ROOT = Path(__file__).resolve().parents[1]
 # Checked numpydoc rules: a docstring exists, every parameter is documented and none that
@@ -46,16 +35,6 @@ def test_ruff_format_is_applied():
     assert res.returncode == 0, res.stdout + res.stderr
 
 
-def _own_members(cls):
-    """A class's members with those of its private snmpc bases (which users never see)."""
-    members = {}
-    for klass in reversed(cls.__mro__):
-        private = klass.__module__.startswith("snmpc") and klass.__name__.startswith("_")
-        if klass is cls or private:
-            members.update(vars(klass))
-    return members.items()
-
-
 def _public_objects():
     for module in MODULES_OF_THE_API:
         for name in module.__all__:
@@ -63,7 +42,7 @@ def _public_objects():
             if inspect.isclass(obj) or inspect.isfunction(obj):
                 yield f"{module.__name__}.{name}", obj
                 if inspect.isclass(obj):
-                    for meth, member in _own_members(obj):
+                    for meth, member in own_members(obj):
                         if not meth.startswith("_") and inspect.isfunction(member):
                             yield f"{module.__name__}.{name}.{meth}", member
     from snmpc.examples import cancer, tanks

@@ -157,15 +157,16 @@ class Plant:
         ValueError
             If ``x0`` or ``u`` has the wrong shape, a value that is not finite, or
             ``u`` lies outside the input bounds.
+        RuntimeError
+            If the integration fails.
         """
         p = self.problem
         x = p.check_state(x0, "x0")
         U = p.check_inputs(u)
         X = np.empty((U.shape[0] + 1, p.nx))
         X[0] = x
-        for k, uk in enumerate(U):
-            out = self._integrator(x0=X[k], u=np.concatenate([uk, self.w]))
-            X[k + 1] = np.asarray(out["xf"]).reshape(-1)
+        for k, uk in enumerate(U):  # step(): a subclass's own integration runs the schedule
+            X[k + 1] = self.step(X[k], uk)
         return X
 
     def constraint_values(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:

@@ -332,39 +332,5 @@ class FMUPlant(Plant):
         self.time = t0 + dt
         return sol.y[:, -1][self._perm].copy()
 
-    def run(self, x0: Any, u: Any) -> np.ndarray:
-        """Return the states under a piecewise-constant input schedule.
-
-        Parameters
-        ----------
-        x0 : array_like, shape (nx,)
-            Initial state.
-        u : array_like, shape (n, nu)
-            Input of each sampling period, inside the input bounds; a 1-D array is
-            read as one column when ``nu == 1``.
-
-        Returns
-        -------
-        ndarray, shape (n+1, nx)
-            ``x0`` followed by the state at the end of each period.
-
-        Raises
-        ------
-        TypeError
-            If ``x0`` is not numeric.
-        ValueError
-            If ``x0`` or ``u`` has the wrong shape, a value that is not finite, or
-            ``u`` lies outside the input bounds.
-        RuntimeError
-            If an FMU call or the integration fails.
-        """
-        p = self.problem
-        U = p.check_inputs(u)
-        X = np.empty((U.shape[0] + 1, p.nx))
-        X[0] = p.check_state(x0, "x0")
-        for k, uk in enumerate(U):
-            X[k + 1] = self.step(X[k], uk)
-        return X
-
     def __repr__(self) -> str:
         return f"FMUPlant({os.path.basename(self.path)!r}, problem={self.problem.name!r})"
