@@ -263,3 +263,36 @@ def test_the_readme_example_runs_as_written(capsys):
     assert namespace["u"].shape == (1, 1)
     latency, delay = capsys.readouterr().out.strip().splitlines()[-1].split()
     assert float(latency) > 0 and float(delay) >= 0
+
+
+def test_async_refresh_puts_the_batch_solved_at_the_measured_state_in_the_buffer(predictor_plant):
+    # with an exact prediction the refreshed batch is the prefetched one: nothing changes
+    e = _study("tanks")
+    runs = {}
+    for refresh in (False, True):
+        ctrl = e.replace(mode="async", async_refresh=refresh).controller("clustered", n_jobs=2)
+        try:
+            runs[refresh] = simulate(
+                ctrl, predictor_plant(e.problem), e.initial_state(0), n_steps=8, seed=2
+            )
+        finally:
+            ctrl.close()
+    np.testing.assert_allclose(runs[True]["x"].values, runs[False]["x"].values, rtol=1e-9)
+    # against the true plant the newest batch in the buffer starts where the plant was
+    ctrl = e.replace(mode="async", async_refresh=True).controller("clustered", n_jobs=2)
+    try:
+        plant = Plant(e.problem, e.plant_parameters(3))
+        x = e.initial_state(3)
+        ctrl.reset(1)
+        ctrl.start()
+        for k in range(3):
+            U = ctrl.update(x, k * e.apply_steps * e.problem.tau)
+            measured = x.copy()
+            for u in U:
+                x = plant.step(x, u)
+        ready = ctrl._ahead.result()  # the next update's buffer, made in the background
+        newest = ready.buffer.batches[-2]  # before the next update's own batch
+        np.testing.assert_array_equal(newest.x, measured)
+        assert ready.buffer.batches[-1].t == 3 * e.apply_steps * e.problem.tau
+    finally:
+        ctrl.close()

@@ -184,6 +184,8 @@ class PendingBatch:
     local: dict[str, np.ndarray] | None
     tried: np.ndarray | None
     deadline: Deadline | None
+    u_guess: np.ndarray | None = None
+    u_prev: np.ndarray | None = None
 
 
 class BatchSolver:
@@ -365,7 +367,9 @@ class BatchSolver:
         tried = self.gate.plan(W.shape[0]) if fast else None
         mask = (lambda idx: None) if tried is None else (lambda idx: tried[idx])
         n = W.shape[0]
-        pending = PendingBatch(x, W, float(t), submitted, [], [], None, tried, deadline)
+        pending = PendingBatch(
+            x, W, float(t), submitted, [], [], None, tried, deadline, u_guess, u_prev
+        )
         if self._workers == 0 or (n == 1 and not self.background):
             pending.chunks = [np.arange(n)]
             pending.local = _solve_chunk(

@@ -282,6 +282,24 @@ class FIFOBuffer:
         """Remove every batch."""
         self._batches.clear()
 
+    def replace_newest(self, batch: Batch) -> None:
+        """Put ``batch`` in place of the newest batch held (the same update solved again).
+
+        Parameters
+        ----------
+        batch : Batch
+            Its ``t`` must be the newest batch's.
+
+        Raises
+        ------
+        ValueError
+            If the buffer is empty or its newest batch is of another time.
+        """
+        if not self._batches or self._batches[-1].t != batch.t:
+            held = self._batches[-1].t if self._batches else None
+            raise ValueError(f"the newest batch held is of t={held}, not t={batch.t}")
+        self._batches[-1] = batch
+
     def copy(self) -> FIFOBuffer:
         """A buffer of the same capacity holding the same batches (which never change).
 

@@ -109,6 +109,7 @@ class _Ready:
     """What an update needs from its batch: the representatives, and how they came."""
 
     x: np.ndarray
+    pending: PendingBatch
     scenarios: ScenarioSet
     stats: dict[str, Any]
     buffer: FIFOBuffer
@@ -123,32 +124,58 @@ class _Ahead:
     """The next update's batch and clustering, run by a thread while the plant runs.
 
     The thread also predicts the state and starts the batch, so that the inputs of the
-    update reach the plant first.
+    update reach the plant first; with ``async_refresh`` it first solves the update's
+    own batch again at the measured state, for the buffer of the updates after it.
     """
 
-    def __init__(self, ctrl: ScenarioMPC, x: np.ndarray, t: float, u: np.ndarray) -> None:
+    def __init__(
+        self,
+        ctrl: ScenarioMPC,
+        x: np.ndarray,
+        t: float,
+        u: np.ndarray,
+        refresh: PendingBatch | None,
+    ) -> None:
         self._ctrl = ctrl
-        self._pending: PendingBatch | None = None
+        self._pending: list[PendingBatch] = []
         self._cancelled = False
         self._lock = threading.Lock()
         self._out: _Ready | None = None
         self._error: BaseException | None = None
         self._thread = threading.Thread(
-            target=self._run, args=(x, t, u), name="snmpc-ahead", daemon=True
+            target=self._run, args=(x, t, u, refresh), name="snmpc-ahead", daemon=True
         )
         self._thread.start()
 
-    def _run(self, x: np.ndarray, t: float, u: np.ndarray) -> None:
+    def _started(self, pending: PendingBatch | None) -> bool:
+        with self._lock:
+            if pending is not None:
+                self._pending.append(pending)
+            if self._cancelled or pending is None:
+                for p in self._pending:
+                    self._ctrl.batch.discard(p)
+                return False
+        return True
+
+    def _run(self, x: np.ndarray, t: float, u: np.ndarray, refresh: PendingBatch | None) -> None:
+        ctrl = self._ctrl
         try:
-            pending = self._ctrl._submit_next(x, t, u)
-            with self._lock:
-                self._pending = pending
-                if self._cancelled or pending is None:
-                    self._ctrl.batch.discard(pending)
+            again = None
+            if refresh is not None:  # the same samples, warm start and input, at x
+                again = ctrl.batch.submit(
+                    x, refresh.W, t=refresh.t, u_guess=refresh.u_guess, u_prev=refresh.u_prev
+                )
+                if not self._started(again):
                     return
+            pending = ctrl._submit_next(x, t, u)
+            if not self._started(pending):
+                return
             # into a copy: the update that uses it makes it the buffer, and an update
             # that never comes (the end of a run) leaves the buffer as it was
-            self._out = self._ctrl._gather(pending, self._ctrl.buffer.copy())
+            buffer = ctrl.buffer.copy()
+            if again is not None:
+                buffer.replace_newest(ctrl.batch.collect(again)[0])
+            self._out = ctrl._gather(pending, buffer)  # type: ignore[arg-type]
         except BaseException as exc:  # raised in the update that needs it
             self._error = exc
 
@@ -163,7 +190,8 @@ class _Ahead:
         """Cancel what has not started, and wait for the thread to end."""
         with self._lock:
             self._cancelled = True
-            self._ctrl.batch.discard(self._pending)
+            for p in self._pending:
+                self._ctrl.batch.discard(p)
         self._thread.join()
 
 
@@ -613,7 +641,12 @@ _SCENARIO_PARAMETERS = """\
         unless ``clock="wall"``).
     clock : {"simulated", "wall"}, default "simulated"
         ``"wall"``: for a real plant, the deadline is measured in wall time (what is
-        ready then depends on the machine and its load)."""
+        ready then depends on the machine and its load).
+    async_refresh : bool, default False
+        In ``"async"``: once an update's inputs are out, solve its batch again at the
+        measured state, in the background, so that the buffer of the updates after it
+        holds batches solved where the plant was (twice the background work; the
+        update itself still clusters the batch solved at the prediction)."""
 
 _SCENARIO_RAISES = """\
     Raises
@@ -651,6 +684,7 @@ _SHARED = (
     "deadline_ms",
     "iteration_ms",
     "clock",
+    "async_refresh",
 )
 
 
@@ -711,6 +745,7 @@ class ScenarioMPC(_Loop):
         deadline_ms: float | None = None,
         iteration_ms: float | None = None,
         clock: str = "simulated",
+        async_refresh: bool = False,
         name: str | None = None,
     ) -> None:
         self.problem = _check_problem(problem)
@@ -737,6 +772,9 @@ class ScenarioMPC(_Loop):
         self.mode, self.deadline_ms, self.iteration_ms, self.clock = check_timing(
             mode, deadline_ms, iteration_ms, clock
         )
+        if not isinstance(async_refresh, bool | np.bool_):
+            raise TypeError(f"async_refresh must be a bool, got {async_refresh!r}")
+        self.async_refresh = bool(async_refresh)
         self.solver = solver
         common = {"slack": slack, "solver": solver, "solver_options": solver_options}
         self.stochastic = StochasticNMPC(
@@ -845,7 +883,8 @@ class ScenarioMPC(_Loop):
         u = self._memory.settle(t, sol.success, sol.u, sol.guess)
         t2 = time.perf_counter()
         if self.mode == "async":
-            self._ahead = _Ahead(self, x, t, u)
+            refresh = ready.pending if prefetched and self.async_refresh else None
+            self._ahead = _Ahead(self, x, t, u, refresh)
         t3 = time.perf_counter()
         stats = ready.stats
         info = {
@@ -912,6 +951,7 @@ class ScenarioMPC(_Loop):
             stability = self.sample_size.stability
         return _Ready(
             x=pending.x,
+            pending=pending,
             scenarios=scenarios,
             stats=stats,
             buffer=buffer,
@@ -1031,6 +1071,7 @@ class ClusteredMPC(ScenarioMPC):
         deadline_ms: float | None = None,
         iteration_ms: float | None = None,
         clock: str = "simulated",
+        async_refresh: bool = False,
     ) -> None:
         self.n_clusters = check_positive_int("n_clusters", n_clusters)
         if not isinstance(standardize, bool | np.bool_):
@@ -1103,6 +1144,7 @@ class RandomScenarioMPC(ScenarioMPC):
         deadline_ms: float | None = None,
         iteration_ms: float | None = None,
         clock: str = "simulated",
+        async_refresh: bool = False,
     ) -> None:
         self.n_clusters = check_positive_int("n_clusters", n_clusters)
         check_buffer_size(
@@ -1151,6 +1193,7 @@ class FullScenarioMPC(ScenarioMPC):
         deadline_ms: float | None = None,
         iteration_ms: float | None = None,
         clock: str = "simulated",
+        async_refresh: bool = False,
     ) -> None:
         super().__init__(
             problem,

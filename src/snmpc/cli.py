@@ -116,6 +116,12 @@ _SETTING_OPTIONS: list[tuple[str, Any, str]] = [
         click.Choice(["simulated", "wall"]),
         "What measures --deadline-ms: the simulated clock (deterministic) or the wall clock.",
     ),
+    (
+        "--async-refresh/--no-async-refresh",
+        None,
+        "With --mode async: solve each update's batch again at the measured state, in the "
+        "background, for the buffer of the later updates.",
+    ),
 ]
 
 

@@ -333,6 +333,7 @@ def _scenario_options(e: Experiment, n_jobs: int) -> dict[str, Any]:
         "deadline_ms": e.deadline_ms,
         "iteration_ms": e.iteration_ms,
         "clock": e.clock,
+        "async_refresh": e.async_refresh,
     }
 
 
@@ -387,6 +388,7 @@ _CONTROLLER_FIELDS = (
     "solver",
     "solver_options",
     *_TIMING,
+    "async_refresh",
 )
 #: Settings added after campaigns were first stored, as they are when not given: a
 #: campaign stored before they existed ran with them, and keeps its identity.
@@ -397,6 +399,7 @@ _LATER_DEFAULTS = {
     "clock": "simulated",
     "n_samples_bounds": (10, 50),
     "sample_budget_ms": None,
+    "async_refresh": False,
 }
 #: The settings a parameter (``--set``) can change: the others are objects (the problem,
 #: samplers, metrics) or records, set in Python.
@@ -494,6 +497,9 @@ class Experiment:
     clock : {"simulated", "wall"}, default "simulated"
         What measures ``deadline_ms``: the simulated clock (deterministic) or the wall
         clock (for a real plant; runs then depend on the machine).
+    async_refresh : bool, default False
+        In ``mode="async"``: solve each update's batch again at the measured state, in
+        the background, for the buffer of the updates after it.
     u_prev : array_like, optional
         The input applied before a run, from which a move penalty measures the first
         move; zero clipped to the input bounds when omitted.
@@ -581,6 +587,7 @@ class Experiment:
     deadline_ms: float | None = None
     iteration_ms: float | None = None
     clock: str = "simulated"
+    async_refresh: bool = False
     u_prev: Any = None
     violation_tol: float = VIOLATION_TOL
     certify_samples: int = 100
@@ -656,6 +663,9 @@ class Experiment:
         timing = check_timing(self.mode, self.deadline_ms, self.iteration_ms, self.clock)
         for k, v in zip(_TIMING, timing, strict=True):
             set_(k, v)
+        if not isinstance(self.async_refresh, bool | np.bool_):
+            raise TypeError(f"async_refresh must be a bool, got {self.async_refresh!r}")
+        set_("async_refresh", bool(self.async_refresh))
         # the policy checks its own settings, and the buffer is checked at its smallest
         low = as_sample_size(_sample_size(self))[1]
         check_buffer_size(self.n_clusters, low, self.buffer_batches)
