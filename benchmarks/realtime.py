@@ -2,6 +2,9 @@
 
 Usage: python -m benchmarks.realtime [--quick] [--out FILE.json] [--model SPEC ...]
 
+Modes: ``sync``, ``async`` and ``async+refresh`` (``async_refresh=True``: each batch
+solved again at the measured state, in the background).
+
 For each model, side by side in one process:
 
 * **latency**, the time from a measurement to its inputs, against a plant that runs on
@@ -48,8 +51,8 @@ def measure(spec: str, params: dict, period_s: float, runs: int, duration: float
         e = e.replace(duration=duration)
     out: dict = {"model": spec, "params": params, "period_s": period_s, "runs": runs,
                  "apply_steps": e.apply_steps, "n_steps": e.n_steps}  # fmt: skip
-    for mode in ("sync", "async"):
-        ex = e.replace(mode=mode)
+    for mode in ("sync", "async", "async+refresh"):
+        ex = e.replace(mode=mode.split("+")[0], async_refresh=mode.endswith("refresh"))
         lat, first, delay, cost, upd_wall, n_upd = [], [], [], [], 0.0, 0
         for i in range(runs):
             plant = snmpc.Plant(e.problem, e.plant_parameters(i))

@@ -43,6 +43,7 @@ import signal
 import threading
 import traceback
 import uuid
+import warnings
 from array import array
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -415,12 +416,16 @@ def _run_joblib_chunk(tasks: list[_Task], jobs: int, on_result: _OnResult) -> No
         batch = list(remaining.values())[:1] if suspects else list(remaining.values())
         before = len(remaining)
         try:
-            results = Parallel(n_jobs=jobs, return_as="generator_unordered")(
-                delayed(_run_task)(t) for t in batch
-            )
-            for res in results:
-                remaining.pop((res["controller"], res["index"]))
-                on_result(res)
+            with warnings.catch_warnings():
+                # an interrupt closes the generator with tasks in flight: joblib's warning
+                # that it cancelled them would add lines to the campaign's one-line message
+                warnings.filterwarnings("ignore", message=r".*tasks which were still being")
+                results = Parallel(n_jobs=jobs, return_as="generator_unordered")(
+                    delayed(_run_task)(t) for t in batch
+                )
+                for res in results:
+                    remaining.pop((res["controller"], res["index"]))
+                    on_result(res)
             suspects = max(0, suspects - 1)
         except Exception as exc:  # a worker process died; the pool is gone
             for key, task in list(remaining.items()):
