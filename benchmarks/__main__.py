@@ -76,7 +76,14 @@ def _solvers(settings: snmpc.Experiment) -> dict[str, Any]:
     sto = {name: stochastic_nmpc(P, s, **kw) for name, kw in variants.items()}
     # As in a controller: the scenario problem's fast path follows the batch's gate.
     sto["fast"].follow_gate(det["fast"].transcription.gate)
-    return {"problem": P, "det": det, "sto": sto}
+    # fatrop on the stage-wise form, where the problem is one it takes
+    try:
+        det["fatrop"] = deterministic_nmpc(P, s, solver="fatrop")
+        sto["fatrop"] = stochastic_nmpc(P, s, solver="fatrop")
+        unsupported = ""
+    except (ValueError, NotImplementedError) as exc:
+        unsupported = " ".join(str(exc).split())
+    return {"problem": P, "det": det, "sto": sto, "fatrop_unsupported": unsupported}
 
 
 def bench_solves(settings: snmpc.Experiment, quick: bool) -> dict[str, Any]:
@@ -125,7 +132,8 @@ def bench_solves(settings: snmpc.Experiment, quick: bool) -> dict[str, Any]:
         res["reference"] = solve_reference(ref, cases, obj, arrays)
         ref_med = float(np.median(res["reference"].time))
         block: dict[str, Any] = {}
-        for name in ("reference", "ipopt", "fast"):
+        names = ("reference", "ipopt", "fast", *(("fatrop",) if "fatrop" in solvers else ()))
+        for name in names:
             summ = res[name].summary()
             summ["speedup_vs_reference"] = round(ref_med / max(np.median(res[name].time), 1e-12), 2)
             summ["accuracy_vs_tight"] = accuracy(res[name], res["tight"])
@@ -144,6 +152,12 @@ def bench_solves(settings: snmpc.Experiment, quick: bool) -> dict[str, Any]:
         block["fast_over_ipopt_median"] = round(block["fast"]["median_ms"] / ipopt["median_ms"], 3)
         block["fast_over_ipopt_mean"] = round(block["fast"]["mean_ms"] / ipopt["mean_ms"], 3)
         block["fast_never_slower"] = bool(block["fast_over_ipopt_mean"] <= FAST_OVER_IPOPT_MAX)
+        if "fatrop" in block:
+            block["fatrop_over_ipopt_median"] = round(
+                block["fatrop"]["median_ms"] / ipopt["median_ms"], 3
+            )
+        else:
+            block["fatrop_unsupported"] = S["fatrop_unsupported"]
         out[kind] = block
     return out
 
@@ -256,8 +270,11 @@ def print_table(label: str, res: dict[str, Any], quick: bool) -> None:
             f"{kind} solve (ms)    median       p90      mean  speed-up  refused/skipped"
             "  max|rel diff|  >1e-6"
         )
-        for name in ("reference", "ipopt", "fast"):
-            print(_row(name, b[name]))
+        for name in ("reference", "ipopt", "fast", "fatrop"):
+            if name in b:
+                print(_row(name, b[name]))
+        if "fatrop_unsupported" in b:
+            print(f"  fatrop: not run ({b['fatrop_unsupported']})")
         fi = b["fast_vs_ipopt"]
         print(
             f"  fast: {b['fast_over_ipopt_median']:.2f}x ipopt's median,"
