@@ -20,7 +20,7 @@ from sklearn.metrics import adjusted_rand_score
 
 from ._buffer import BufferData
 from ._clustering import ScenarioSet
-from ._validation import check_choice, check_positive_int, check_positive_real
+from ._validation import check_clock, check_positive_int, check_positive_real
 
 __all__ = ["AdaptiveSampleSize"]
 
@@ -95,16 +95,9 @@ class AdaptiveSampleSize:
             raise ValueError(
                 f"need 0 < unstable <= stable <= 1, got unstable={unstable}, stable={stable}"
             )
-        self.clock = check_choice("clock", clock, ("simulated", "wall"))
-        self.budget_ms = None if budget_ms is None else check_positive_real("budget_ms", budget_ms)
-        self.iteration_ms = (
-            None if iteration_ms is None else check_positive_real("iteration_ms", iteration_ms)
+        self.budget_ms, self.iteration_ms, self.clock = check_clock(
+            "budget_ms", budget_ms, iteration_ms, clock
         )
-        if self.budget_ms is not None and self.clock == "simulated" and self.iteration_ms is None:
-            raise ValueError(
-                f"budget_ms={budget_ms} on the simulated clock needs iteration_ms, the "
-                "modelled milliseconds per solver iteration (or clock='wall')"
-            )
         self.reset()
 
     def reset(self) -> None:

@@ -116,9 +116,7 @@ class Plant:
             :meth:`step`.
         """
         p = self.problem
-        dt = float(dt)
-        if not 0.0 <= dt <= p.tau * (1 + 1e-12):
-            raise ValueError(f"dt={dt} is outside [0, tau={p.tau}]")
+        dt = self._check_duration(dt)
         x = p.check_state(x)
         u = p.check_inputs(np.atleast_2d(u))[0]
         if dt == 0.0:
@@ -133,6 +131,14 @@ class Plant:
             )  # fmt: skip
         out = self._scaled(x0=x, u=np.concatenate([u, self.w, [dt]]))
         return np.asarray(out["xf"]).reshape(-1)
+
+    def _check_duration(self, dt: Any) -> float:
+        """``dt`` as a float in ``[0, tau]`` (what :meth:`advance` integrates), or raise."""
+        tau = self.problem.tau
+        dt = float(dt)
+        if not 0.0 <= dt <= tau * (1 + 1e-12):
+            raise ValueError(f"dt={dt} is outside [0, tau={tau}]")
+        return dt
 
     def run(self, x0: Any, u: Any) -> np.ndarray:
         """Return the states under a piecewise-constant input schedule.

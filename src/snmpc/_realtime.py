@@ -22,8 +22,8 @@ import xarray as xr
 from ._controller import Controller, Plan, close_controller, start_controller
 from ._interrupt import check, interruptible
 from ._plant import Plant
-from ._simulate import _to_dataset
-from ._validation import MAX_STEPS, check_limit, check_positive_int, check_positive_real
+from ._simulate import _to_dataset, loop_length
+from ._validation import check_positive_real
 
 __all__ = ["WallClockPlant", "run_realtime"]
 
@@ -305,22 +305,13 @@ def run_realtime(
         If not exactly one of ``duration`` and ``n_steps`` is given.
     ValueError
         If ``period_s``, ``duration``, ``n_steps`` or ``apply_steps`` is not positive,
-        or ``apply_steps`` differs from an asynchronous controller's.
+        ``apply_steps`` exceeds the horizon, or differs from an asynchronous
+        controller's.
     """
     p = controller.problem
     x = p.check_state(x0, "x0")
     period_s = check_positive_real("period_s", period_s)
-    if (duration is None) == (n_steps is None):
-        raise TypeError("give exactly one of duration or n_steps")
-    if n_steps is None:
-        n_steps = int(np.ceil(check_positive_real("duration", duration) / p.tau - 1e-9))
-    n_steps = check_limit(
-        "n_steps", check_positive_int("n_steps", n_steps), MAX_STEPS, "periods of a run"
-    )
-    own = getattr(controller, "apply_steps", None)
-    m = check_positive_int("apply_steps", (own or 1) if apply_steps is None else apply_steps)
-    if getattr(controller, "mode", "sync") == "async" and own is not None and m != own:
-        raise ValueError(f"apply_steps={m}, but controller {controller.name!r} plans for {own}")
+    n_steps, m = loop_length(controller, duration, n_steps, apply_steps)
     u_init = p.check_inputs(p.check_previous_input(u_prev)[None, :], "u_prev")[0]
     update = getattr(controller, "update", None)
     plans: list[tuple[float, Plan]] = []

@@ -122,29 +122,8 @@ def simulate(
             f"[{problem.x_lb[j]}, {problem.x_ub[j]}]: the first predictions are infeasible",
             stacklevel=2,
         )
-    if (duration is None) == (n_steps is None):
-        raise TypeError("give exactly one of duration or n_steps")
-    if n_steps is None:
-        duration = check_positive_real("duration", duration)
-        if duration / problem.tau > MAX_STEPS:  # before the rounding overflows
-            raise ValueError(
-                f"duration={duration} is {duration / problem.tau:.3g} sampling periods: "
-                f"too long to simulate (at most {MAX_STEPS})"
-            )
-        n_steps = int(math.ceil(duration / problem.tau - 1e-9))
-    n_steps = check_limit(
-        "n_steps", check_positive_int("n_steps", n_steps), MAX_STEPS, "periods of a run"
-    )
-    own = getattr(controller, "apply_steps", None)
-    m = check_positive_int("apply_steps", (own or 1) if apply_steps is None else apply_steps)
-    if getattr(controller, "mode", "sync") == "async" and own is not None and m != own:
-        raise ValueError(
-            f"apply_steps={m}, but controller {controller.name!r} runs in mode='async' with "
-            f"apply_steps={own}: it solves each next batch for {own} periods on"
-        )
+    n_steps, m = loop_length(controller, duration, n_steps, apply_steps)
     tol = check_positive_real("violation_tol", violation_tol)
-    if m > problem.horizon:
-        raise ValueError(f"apply_steps={m} exceeds the prediction horizon N={problem.horizon}")
     if certificate is not None:
         _check_certificate(certificate, problem)
 
@@ -192,6 +171,40 @@ def simulate(
         run.attrs["cert_beta"] = certificate.beta
         run.attrs["cert_eps"] = certificate.eps
     return run
+
+
+def loop_length(
+    controller: Controller, duration: Any, n_steps: Any, apply_steps: Any
+) -> tuple[int, int]:
+    """The sampling periods of a closed loop and the inputs applied per update, checked.
+
+    ``apply_steps`` defaults to the controller's own (else 1); an asynchronous controller,
+    which solves each next batch that many periods on, refuses another value.
+    """
+    problem = controller.problem
+    if (duration is None) == (n_steps is None):
+        raise TypeError("give exactly one of duration or n_steps")
+    if n_steps is None:
+        duration = check_positive_real("duration", duration)
+        if duration / problem.tau > MAX_STEPS:  # before the rounding overflows
+            raise ValueError(
+                f"duration={duration} is {duration / problem.tau:.3g} sampling periods: "
+                f"too long to simulate (at most {MAX_STEPS})"
+            )
+        n_steps = int(math.ceil(duration / problem.tau - 1e-9))
+    n_steps = check_limit(
+        "n_steps", check_positive_int("n_steps", n_steps), MAX_STEPS, "periods of a run"
+    )
+    own = getattr(controller, "apply_steps", None)
+    m = check_positive_int("apply_steps", (own or 1) if apply_steps is None else apply_steps)
+    if getattr(controller, "mode", "sync") == "async" and own is not None and m != own:
+        raise ValueError(
+            f"apply_steps={m}, but controller {controller.name!r} runs in mode='async' with "
+            f"apply_steps={own}: it solves each next batch for {own} periods on"
+        )
+    if m > problem.horizon:
+        raise ValueError(f"apply_steps={m} exceeds the prediction horizon N={problem.horizon}")
+    return n_steps, m
 
 
 def _check_certificate(certificate: Any, problem: Any) -> None:

@@ -131,28 +131,40 @@ def check_buffer_size(n_clusters: int, n_samples: int, buffer_batches: int) -> i
 _SOLVERS: dict[str, str] = {}  # plugin -> "" when it solves here, else why not
 
 
+def check_clock(
+    name: str, budget_ms: Any, iteration_ms: Any, clock: Any
+) -> tuple[float | None, float | None, str]:
+    """A time budget ``name`` of a batch and the clock that measures it, checked together.
+
+    On the simulated clock a budget needs ``iteration_ms``, the modelled cost of an
+    iteration; on the wall clock it is measured.
+    """
+    clock = check_choice("clock", clock, ("simulated", "wall"))
+    if budget_ms is not None:
+        budget_ms = check_positive_real(name, budget_ms)
+    if iteration_ms is not None:
+        iteration_ms = check_positive_real("iteration_ms", iteration_ms)
+    if budget_ms is not None and clock == "simulated" and iteration_ms is None:
+        raise ValueError(
+            f"{name}={budget_ms} on the simulated clock needs iteration_ms, the "
+            "modelled milliseconds per solver iteration of the batch (or clock='wall')"
+        )
+    return budget_ms, iteration_ms, clock
+
+
 def check_timing(
     mode: Any, deadline_ms: Any, iteration_ms: Any, clock: Any
 ) -> tuple[str, float | None, float | None, str]:
     """The real-time settings of a scenario controller, checked together.
 
-    ``deadline_ms`` on the simulated clock needs ``iteration_ms`` (the modelled cost of
-    an iteration), which means nothing on the wall clock.
+    ``deadline_ms`` on the simulated clock needs ``iteration_ms`` (the modelled cost of an
+    iteration), which means nothing on the wall clock.
     """
     mode = check_choice("mode", mode, ("sync", "async"))
-    clock = check_choice("clock", clock, ("simulated", "wall"))
-    if deadline_ms is not None:
-        deadline_ms = check_positive_real("deadline_ms", deadline_ms)
-    if iteration_ms is not None:
-        iteration_ms = check_positive_real("iteration_ms", iteration_ms)
+    deadline_ms, iteration_ms, clock = check_clock("deadline_ms", deadline_ms, iteration_ms, clock)
     if clock == "wall" and iteration_ms is not None:
         raise ValueError(
             f"iteration_ms={iteration_ms} models the simulated clock; clock='wall' measures"
-        )
-    if deadline_ms is not None and clock == "simulated" and iteration_ms is None:
-        raise ValueError(
-            f"deadline_ms={deadline_ms} on the simulated clock needs iteration_ms, the "
-            "modelled milliseconds per solver iteration of the batch (or clock='wall')"
         )
     return mode, deadline_ms, iteration_ms, clock
 

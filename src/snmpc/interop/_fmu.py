@@ -305,9 +305,7 @@ class FMUPlant(Plant):
         from scipy.integrate import solve_ivp
 
         p = self.problem
-        dt = float(dt)
-        if not 0.0 <= dt <= p.tau * (1 + 1e-12):
-            raise ValueError(f"dt={dt} is outside [0, tau={p.tau}]")
+        dt = self._check_duration(dt)
         x = p.check_state(x)
         u = p.check_inputs(np.atleast_2d(u))[0]
         if self._fmu is None:
