@@ -12,7 +12,7 @@ import xarray as xr
 
 from ._certificate import Certificate, certificate_rng
 from ._controller import TIMING_PARTS, Controller, Plan, start_controller
-from ._interrupt import check, interruptible
+from ._interrupt import check, interruptible, shielded
 from ._plant import Plant
 from ._validation import MAX_STEPS, check_limit, check_positive_int, check_positive_real
 
@@ -230,7 +230,10 @@ def _plant_step(plant: Plant, X: np.ndarray, U: np.ndarray, k: int) -> str:
     """Integrate period ``k`` into ``X[k + 1]``; the reason, if the integrator failed."""
     tau = plant.problem.tau
     try:
-        X[k + 1] = plant.step(X[k], U[k])
+        # as a solve is: a signal raised inside CVODES' right-hand side would end the
+        # step as failed (and CVODES print why); it is raised once the step is done
+        with shielded():
+            X[k + 1] = plant.step(X[k], U[k])
     except RuntimeError as exc:  # CVODES gave up (a state underflowed, a stiff blow-up)
         reason = " ".join(str(exc).split())[-200:]
         return f"the plant's integration failed over [{k * tau:g}, {(k + 1) * tau:g}]: {reason}"
