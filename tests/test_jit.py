@@ -1,30 +1,47 @@
-"""The compiled condensed SQP (snmpc._jit): the same results bit for bit, and its cache."""
+"""The compiled condensed SQP (snmpc._jit): compiled in the background, the same results
+bit for bit, and its cache, keyed per problem."""
 
 from __future__ import annotations
+
+import os
+import re
+import time
 
 import numpy as np
 import pytest
 
 from snmpc import GaussianSampler, _jit
-from snmpc.examples import cancer
+from snmpc.examples import cancer, tanks
 from snmpc.examples.cancer import X0
 from snmpc.nmpc import DeterministicNMPC, StochasticNMPC
 
 STATES = [X0, np.array([0.8, 0.12, 0.6, 1.1]), np.array([0.3, 0.06, 0.2, 1.4])]
+needs_gcc = pytest.mark.skipif(not _jit.enabled(), reason="no C compiler here")
 
 
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
     monkeypatch.setenv(_jit.CACHE_ENV, str(tmp_path / "cache"))
     monkeypatch.delenv(_jit.JIT_ENV, raising=False)
+    monkeypatch.setattr(_jit, "_warned", False)
     return tmp_path / "cache"
 
 
-def _solves(nmpc, p):
+def _sqp(nmpc):
+    return nmpc.transcription.backend.primary
+
+
+def _solves(nmpc, p, x0=X0, states=STATES):
     W = GaussianSampler(p.w_nominal).sample(np.random.default_rng(3), 3)
-    plan = DeterministicNMPC(p, rho=1e3).solve(X0).guess.shifted(5).u
+    plan = DeterministicNMPC(p, rho=1e3).solve(x0).guess.shifted(5).u
     tr = nmpc.transcription
-    return [nmpc.solve(x, w, guess=tr.guess_from_inputs(x, w, plan)).u for x in STATES for w in W]
+    return [nmpc.solve(x, w, guess=tr.guess_from_inputs(x, w, plan)).u for x in states for w in W]
+
+
+MODELS = {
+    "cancer": lambda: (cancer.experiment(preset="paper"), X0, STATES),
+    "tanks": lambda: (tanks.experiment(), tanks.X0, [tanks.X0, 0.8 * tanks.X0]),
+}
 
 
 def test_compiled_solver_gives_the_inputs_of_the_uncompiled_one_bit_for_bit(
@@ -35,34 +52,117 @@ def test_compiled_solver_gives_the_inputs_of_the_uncompiled_one_bit_for_bit(
     work = tmp_path / "work"
     work.mkdir()
     monkeypatch.chdir(work)
+    monkeypatch.setenv(_jit.JIT_ENV, "wait")  # compiled before the first solve
+    gcc = _jit.enabled()
     compiled = DeterministicNMPC(p, rho=s.rho, solver="fast")
+    assert _sqp(compiled).compiled == gcc
     assert list(work.iterdir()) == []  # no generated source left in the working folder
     monkeypatch.setenv(_jit.JIT_ENV, "0")
     plain = DeterministicNMPC(p, rho=s.rho, solver="fast")
-    monkeypatch.delenv(_jit.JIT_ENV)
+    assert not _sqp(plain).compiled
     # with a C compiler the cache holds the compiled solver; without, nothing
-    assert len(list(cache.glob("sqp-*.casadi"))) == (1 if _jit.enabled() else 0)
+    assert len(list(cache.glob("sqp-*.casadi"))) == (1 if gcc else 0)
     for a, b in zip(_solves(compiled, p), _solves(plain, p), strict=True):
         np.testing.assert_array_equal(a, b)
 
 
-def test_a_second_build_loads_the_cache_and_a_damaged_entry_is_rebuilt(cache):
+@needs_gcc
+@pytest.mark.parametrize("model", sorted(MODELS))
+def test_the_compile_runs_in_the_background_and_changes_no_result(cache, capfd, model):
+    s, x0, states = MODELS[model]()
+    p = s.problem
+    t0 = time.perf_counter()
+    nmpc = DeterministicNMPC(p, rho=s.rho, solver="fast")
+    built = time.perf_counter() - t0
+    sqp = _sqp(nmpc)
+    assert not sqp.compiled and sqp._compiling is not None
+    assert sqp._compiling.process is not None  # this process started the compile
+    err = capfd.readouterr().err
+    assert err.count("compiling the fast solver") == 1 and "in the background" in err
+    # a second controller of the same problem waits for that compile, starts no other
+    twin = DeterministicNMPC(p, rho=s.rho, solver="fast")
+    assert _sqp(twin)._compiling is not None and _sqp(twin)._compiling.process is None
+    assert "compiling" not in capfd.readouterr().err
+    before = _solves(nmpc, p, x0, states)  # uncompiled, while the compiler runs
+    assert sqp.wait_compiled(timeout=600) and _sqp(twin).wait_compiled(timeout=60)
+    assert built < 5.0  # the controller did not wait for the compile
+    after, other = _solves(nmpc, p, x0, states), _solves(twin, p, x0, states)
+    for a, b, c in zip(before, after, other, strict=True):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)
+    entries = list(cache.glob("sqp-*"))
+    assert sorted(e.name.split(".", 1)[1] for e in entries) == ["casadi", "casadi.seconds"]
+    # another problem is another entry; its message estimates from this compile's time
+    other = DeterministicNMPC(p, rho=2 * s.rho, solver="fast")
+    assert re.search(r"in the background \(about \d+ s;", capfd.readouterr().err)
+    _sqp(other)._compiling.process.kill()  # not needed further
+    _sqp(other)._compiling.process.wait()
+
+
+@needs_gcc
+def test_a_second_build_loads_the_cache_and_a_damaged_entry_is_rebuilt(cache, monkeypatch):
+    monkeypatch.setenv(_jit.JIT_ENV, "wait")
     s = cancer.experiment(preset="literal")
     p = s.problem
     first = DeterministicNMPC(p, rho=s.rho, solver="fast")
     entries = list(cache.glob("sqp-*.casadi"))
-    if not _jit.enabled():  # no C compiler here: the uncompiled path, and no cache
-        assert entries == []
-        return
     assert len(entries) == 1
     stamp = entries[0].stat().st_mtime_ns
+    monkeypatch.delenv(_jit.JIT_ENV)  # a cached entry is used at once in either mode
     second = DeterministicNMPC(p, rho=s.rho, solver="fast")
+    assert _sqp(second).compiled
     assert entries[0].stat().st_mtime_ns == stamp  # loaded, not compiled again
     np.testing.assert_array_equal(_solves(first, p)[0], _solves(second, p)[0])
     entries[0].write_bytes(b"not a solver")
+    monkeypatch.setenv(_jit.JIT_ENV, "wait")
     third = DeterministicNMPC(p, rho=s.rho, solver="fast")
-    assert entries[0].stat().st_size > 1000
+    assert _sqp(third).compiled and entries[0].stat().st_size > 1000
     np.testing.assert_array_equal(_solves(first, p)[0], _solves(third, p)[0])
+
+
+@needs_gcc
+def test_a_failed_compile_is_recorded_once_and_the_solver_runs_uncompiled(cache, monkeypatch):
+    monkeypatch.setattr(_jit, "FLAGS", ["-O1", "--no-such-gcc-flag"])
+    s = tanks.experiment()
+    nmpc = DeterministicNMPC(s.problem, rho=s.rho, solver="fast")
+    with pytest.warns(RuntimeWarning, match="compiling the fast solver failed"):
+        assert not _sqp(nmpc).wait_compiled(timeout=120)
+    assert _sqp(nmpc)._compiling is None
+    (failed,) = cache.glob("sqp-*.failed")
+    assert failed.read_text().strip()  # the reason
+    assert not list(cache.glob("sqp-*.lock")) and not list(cache.glob("sqp-*.casadi"))
+    # a later controller does not try again, and solves uncompiled
+    monkeypatch.setattr(_jit, "_warned", False)
+    with pytest.warns(RuntimeWarning, match="failed before"):
+        again = DeterministicNMPC(s.problem, rho=s.rho, solver="fast")
+    assert _sqp(again)._compiling is None and not _sqp(again).compiled
+    assert again.solve(tanks.X0).success
+
+
+@needs_gcc
+def test_a_stale_lock_is_taken_over_and_a_vanished_compiler_is_noticed(cache, monkeypatch):
+    s = tanks.experiment()
+    monkeypatch.setenv(_jit.JIT_ENV, "0")
+    plain = DeterministicNMPC(s.problem, rho=s.rho, solver="fast")
+    path = _jit.entry(_sqp(plain).function)
+    lock = path.with_name(path.name + ".lock")
+    cache.mkdir(parents=True)
+    # a lock another process holds now: wait for its entry, uncompiled meanwhile
+    lock.write_bytes(b"")
+    monkeypatch.delenv(_jit.JIT_ENV)
+    waiter = DeterministicNMPC(s.problem, rho=s.rho, solver="fast")
+    job = _sqp(waiter)._compiling
+    assert job is not None and job.process is None and job.wait(timeout=0.3) is None
+    lock.unlink()  # that process ended without an entry (killed)
+    with pytest.warns(RuntimeWarning, match="stopped without a result"):
+        assert not _sqp(waiter).wait_compiled(timeout=5)
+    # a lock left by a compile killed long ago is taken over
+    lock.write_bytes(b"")
+    old = time.time() - 2 * _jit.STALE_LOCK_S
+    os.utime(lock, (old, old))
+    monkeypatch.setenv(_jit.JIT_ENV, "wait")
+    taker = DeterministicNMPC(s.problem, rho=s.rho, solver="fast")
+    assert _sqp(taker).compiled and not lock.exists()
 
 
 def test_only_deterministic_daqp_problems_are_compiled_and_the_switch_is_honoured(

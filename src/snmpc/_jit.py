@@ -1,50 +1,84 @@
-"""Compiled condensed SQPs of ``solver="fast"``, kept in a cache on disk.
+"""Compiled condensed SQPs of ``solver="fast"``, built in the background, cached on disk.
 
-CasADi can compile the functions an NLP solver evaluates (``jit``): the SQP of a
-deterministic problem of the cancer example then takes 0.51 instead of 0.94 ms, with the
-same result to the last bit (``-O2`` without ``-march`` and without contracting ``a*b+c``
-into fused multiply-adds, so the compiled code does the SX virtual machine's operations
-in its order; ``tests/test_jit.py``). Compiling takes seconds (tens of seconds for a large
-problem: benchmarks/README.md) and says so on stderr, so a compiled solver is saved with
-its binary embedded (``jit_serialize="embed"``) under the hash of the uncompiled one,
-and every later process on the machine loads it in 0.03 s.
+CasADi can compile the functions an NLP solver evaluates (``jit``), which makes the SQP
+of a deterministic problem faster with the same result to the last bit: ``-O1`` without
+``-march`` and without contracting ``a*b+c`` into fused multiply-adds, so the compiled
+code does the SX virtual machine's operations in their order (``tests/test_jit.py``).
+Compiling takes from seconds to a minute or more, depending on the problem
+(benchmarks/README.md), so it never holds up a solve:
+
+* :func:`request` starts the compile in a **separate process** and returns a
+  :class:`Compile`; the caller keeps solving with the uncompiled solver and swaps in the
+  compiled one when :meth:`Compile.poll` returns it. The two give the same bits, so when
+  the swap happens changes no result.
+* The compiled solver is saved with its binary embedded (``jit_serialize="embed"``) in
+  the cache folder, **keyed per problem**: by the hash of the uncompiled solver (its
+  functions, options and CasADi version), the platform and the compiler flags. Any
+  change of the model, horizon, weights or solver options is a new entry; every later
+  process on the machine that solves the same problem loads it in milliseconds.
+* One process compiles a given entry at a time (a lock file next to it); the others,
+  the batch workers and campaign workers of the same study, wait for its result while
+  they solve uncompiled. A compile that fails leaves a ``.failed`` file with the reason,
+  and that problem is then solved uncompiled (delete the file to try again).
 
 Without a C compiler (``gcc`` on the path), or with ``SNMPC_JIT=0`` in the environment,
-the uncompiled solver is used: slower, the same results. ``SNMPC_CACHE_DIR`` sets the
-cache folder (default ``$XDG_CACHE_HOME/snmpc`` or ``~/.cache/snmpc``).
+nothing is compiled: slower, the same results. ``SNMPC_JIT=wait`` compiles before the
+first solve instead (benchmarks time the compiled solver so). ``SNMPC_CACHE_DIR`` sets
+the cache folder (default ``$XDG_CACHE_HOME/snmpc`` or ``~/.cache/snmpc``).
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+import pickle
 import platform
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
 import warnings
-from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 
-__all__ = ["JIT_ENV", "CACHE_ENV", "enabled", "cache_dir", "compiled"]
+__all__ = ["JIT_ENV", "CACHE_ENV", "enabled", "waits", "cache_dir", "request", "Compile"]
 
 JIT_ENV = "SNMPC_JIT"
 CACHE_ENV = "SNMPC_CACHE_DIR"
-#: Compiler flags: optimized, but every floating-point operation as written.
-FLAGS = ["-O2", "-ffp-contract=off"]
+#: Compiler flags: every floating-point operation as written. ``-O2`` took 8 times as
+#: long to compile the larger problems of the model set for a few per cent of speed.
+FLAGS = ["-O1", "-ffp-contract=off"]
 _OFF = {"0", "false", "no", "off"}
+_WAIT = "wait"
 _JIT_NAME = "snmpc_jit"
+#: A lock older than this is taken for the leftover of a killed compile.
+STALE_LOCK_S = 3600.0
+#: Shortest interval between two looks at the cache while a compile runs.
+POLL_S = 0.1
+#: Compiles one process runs at a time; the others wait their turn (a study that builds
+#: many problems must not start as many compilers at once).
+MAX_RUNNING = 1
+_RUNNING: list[Compile] = []
 _warned = False
+
+
+def _setting() -> str:
+    return os.environ.get(JIT_ENV, "1").strip().lower()
 
 
 def enabled() -> bool:
     """Whether condensed SQPs are compiled: a C compiler is found and not switched off."""
-    if os.environ.get(JIT_ENV, "1").strip().lower() in _OFF:
+    if _setting() in _OFF:
         return False
     return shutil.which("gcc") is not None
+
+
+def waits() -> bool:
+    """Whether a compile is waited for before the first solve (``SNMPC_JIT=wait``)."""
+    return _setting() == _WAIT
 
 
 def cache_dir() -> Path:
@@ -57,72 +91,296 @@ def cache_dir() -> Path:
 
 def jit_options() -> dict[str, object]:
     """The CasADi options that compile an NLP solver's functions with :data:`FLAGS`."""
-    tmp = tempfile.gettempdir()
     return {
         "jit": True,
         "compiler": "shell",
         "jit_serialize": "embed",
-        # the objects go to the temporary folder (the C source, to the working folder
-        # whatever this says, is removed by compiled())
         "jit_name": _JIT_NAME,
-        "jit_options": {"flags": list(FLAGS), "verbose": False, "directory": tmp + os.sep},
+        # where a loaded solver keeps its binary's files while it lives, not the
+        # user's working folder
+        "jit_options": {
+            "flags": list(FLAGS),
+            "verbose": False,
+            "directory": tempfile.gettempdir() + os.sep,
+        },
     }
 
 
-def compiled(
-    plain: ca.Function, build: Callable[[], ca.Function], label: str = ""
-) -> ca.Function | None:
-    """The compiled version of solver ``plain``: from the cache, or ``build()`` and stored.
+def entry(plain: ca.Function) -> Path:
+    """The cache file of the compiled version of solver ``plain``.
 
     Parameters
     ----------
     plain : casadi.Function
-        The uncompiled solver; its serialization names the cache entry.
-    build : callable
-        Returns the same solver built with :func:`jit_options`.
-    label : str, optional
-        What the solver is for (the problem's name), in the message of a compile.
+        The uncompiled solver; its serialization names the entry.
 
     Returns
     -------
-    casadi.Function or None
-        The compiled solver, or ``None`` when compiling is off or fails (a warning says
-        why, once per process); the caller then keeps ``plain``.
+    pathlib.Path
+        ``<cache>/sqp-<hash>.casadi``.
     """
-    if not enabled():
-        return None
     # A shared home folder may serve machines of another kind: they get their own entry.
     where = [ca.__version__, sys.platform, platform.machine(), " ".join(FLAGS)]
     key = hashlib.sha256("\n".join([*where, plain.serialize()]).encode()).hexdigest()[:32]
-    path = cache_dir() / f"sqp-{key}.casadi"
+    return cache_dir() / f"sqp-{key}.casadi"
+
+
+class Compile:
+    """The compile of one solver: running in a background process, or waited for.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The cache entry it writes.
+    process : subprocess.Popen, optional
+        The compiling process, when this one started it (else another process does).
+    label : str
+        What is compiled, for messages.
+    """
+
+    def __init__(self, path: Path, process: subprocess.Popen[bytes] | None, label: str):
+        self.path = path
+        self.process = process
+        self.label = label
+        #: Whether the job waits for a free compile slot of this process.
+        self.queued = False
+        self.payload: dict[str, Any] = {}
+        self.started = time.perf_counter()
+        #: Whether the compile is over (the solver is loaded, or it failed).
+        self.done = False
+        self._next_look = 0.0
+
+    def poll(self) -> ca.Function | None:
+        """The compiled solver once it is ready, else ``None`` (also after a failure).
+
+        Looks at the cache at most every :data:`POLL_S` seconds, so it can be called
+        before every solve.
+        """
+        if self.done:
+            return None
+        now = time.perf_counter()
+        if now < self._next_look:
+            return None
+        self._next_look = now + POLL_S
+        return self._look()
+
+    def wait(self, timeout: float | None = None) -> ca.Function | None:
+        """Block until the compile is over; the compiled solver, or ``None``.
+
+        Parameters
+        ----------
+        timeout : float, optional
+            Seconds to wait at most.
+        """
+        end = None if timeout is None else time.perf_counter() + timeout
+        while not self.done:
+            solver = self._look()
+            if solver is not None or self.done:
+                return solver
+            if end is not None and time.perf_counter() >= end:
+                return None
+            time.sleep(0.05)
+        return None
+
+    def _look(self) -> ca.Function | None:
+        if self.queued:
+            self._launch()
+            if self.queued and not self.path.is_file():
+                return None
+        # Whether it runs is asked first: the entry is written before the compiling
+        # process ends, so a compile seen over has left its entry or its reason.
+        running = self.process.poll() is None if self.process is not None else _locked(self.path)
+        if self.path.is_file():
+            self.done = True
+            self._reap()
+            try:
+                return ca.Function.load(str(self.path))
+            except Exception as exc:  # damaged: the next process compiles it again
+                self.path.unlink(missing_ok=True)
+                _warn_once(f"the compiled solver in {self.path} was unreadable ({_brief(exc)})")
+                return None
+        failed = _failed(self.path)
+        if failed.is_file():
+            self.done = True
+            self._reap()
+            _warn_once(f"compiling the fast solver failed ({_read(failed)}; {failed})")
+        elif not running:  # ended without an entry or a reason: killed
+            self.done = True
+            if self.process is not None:
+                _lock(self.path).unlink(missing_ok=True)
+            _warn_once(f"compiling the fast solver of {self.label} stopped without a result")
+        return None
+
+    def _reap(self) -> None:
+        if self.process is not None:
+            self.process.wait()
+            if self in _RUNNING:
+                _RUNNING.remove(self)
+
+    def _launch(self) -> None:
+        """Start the queued compile once fewer than :data:`MAX_RUNNING` of ours run.
+
+        The lock is taken only here, so a queued job whose solver is dropped holds up
+        no other process; if another process holds it, this one waits for its entry.
+        """
+        for job in list(_RUNNING):
+            if job.process is not None and job.process.poll() is not None:
+                job.process.wait()
+                _RUNNING.remove(job)
+        if len(_RUNNING) >= MAX_RUNNING or self.path.is_file():
+            return
+        self.queued = False
+        lock = _lock(self.path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            if lock.is_file() and time.time() - lock.stat().st_mtime > STALE_LOCK_S:
+                lock.unlink(missing_ok=True)
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:  # another process compiles it: wait for its entry
+            return
+        except OSError as exc:  # an unwritable cache
+            self.done = True
+            _warn_once(f"cannot compile into {self.path.parent} ({_brief(exc)})")
+            return
+        with os.fdopen(fd, "wb") as f:  # the lock carries the job to the compiler
+            pickle.dump(self.payload, f)
+        # A user must see why the solver gets faster later, or why the first solve waits.
+        how = (
+            f"waiting for it ({JIT_ENV}=wait)"
+            if waits()
+            else "the uncompiled solver runs meanwhile, same results"
+        )
+        print(
+            f"snmpc: compiling the fast solver of {self.label} in the background "
+            f"({_estimate(self.path.parent, self.payload['size'])}; {how}; cached per "
+            f"problem in {self.path.parent}; {JIT_ENV}=0 skips it)",
+            file=sys.stderr,
+            flush=True,
+        )
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "snmpc._jit", str(lock)],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env={**os.environ, JIT_ENV: "1"},
+            # its own session: a Ctrl-C of the study does not kill a compile half-way
+            start_new_session=True,
+        )
+        self.started = time.perf_counter()
+        _RUNNING.append(self)
+
+
+def request(
+    plain: ca.Function, nlp: dict[str, ca.SX], options: dict[str, Any], label: str = ""
+) -> ca.Function | Compile | None:
+    """The compiled version of solver ``plain``, or its compile under way.
+
+    Parameters
+    ----------
+    plain : casadi.Function
+        The uncompiled ``nlpsol`` solver; its serialization names the cache entry.
+    nlp : dict of str to casadi.SX
+        Its problem (``x``, ``p``, ``f``, ``g``), as given to ``nlpsol``.
+    options : dict
+        Its ``nlpsol`` options, without the compiler's (:func:`jit_options` adds them).
+    label : str, optional
+        What the solver is for (the problem's name), in messages.
+
+    Returns
+    -------
+    casadi.Function, Compile or None
+        The compiled solver from the cache (or, with ``SNMPC_JIT=wait``, just
+        compiled); a :class:`Compile` to poll while it is built in the background; or
+        ``None`` when compiling is off or failed for this problem before.
+    """
+    if not enabled():
+        return None
+    path = entry(plain)
+    label = label or repr(plain.name())
     if path.is_file():
         try:
             return ca.Function.load(str(path))
         except Exception:  # a damaged entry: compile again
             path.unlink(missing_ok=True)
-    # CasADi writes the generated C source of an NLP solver's functions to the working
-    # folder whatever the compiler's "directory"; it is not needed once compiled.
-    here = Path.cwd()
-    before = set(here.glob(f"{_JIT_NAME}*.c"))
-    # A user must see why the first solve waits: a large problem takes tens of seconds.
-    print(
-        f"snmpc: compiling the fast solver of {label or plain.name()!r} for this machine, once "
-        f"(cached in {cache_dir()}; {JIT_ENV}=0 skips it)...",
-        file=sys.stderr,
-        flush=True,
-    )
-    t0 = time.perf_counter()
-    try:
-        solver = build()
-    except Exception as exc:  # no working compiler, missing headers, ...
-        _warn_once(f"compiling the fast solver failed ({_brief(exc)}); using it uncompiled")
+    if _failed(path).is_file():
+        _warn_once(f"compiling the fast solver of {label} failed before ({_failed(path)})")
         return None
-    finally:
-        for leftover in set(here.glob(f"{_JIT_NAME}*.c")) - before:
-            leftover.unlink(missing_ok=True)
-    print(f"snmpc: compiled in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+    job = _start(path, nlp, options, label)
+    if waits():
+        return job.wait()
+    return job
+
+
+def _start(path: Path, nlp: dict[str, ca.SX], options: dict[str, Any], label: str) -> Compile:
+    """The compile of ``path``: started, queued behind this process's, or another's."""
+    names = [k for k in ("x", "p") if k in nlp]
+    problem = ca.Function("nlp", [nlp[k] for k in names], [nlp["f"], nlp["g"]], names, ["f", "g"])
+    job = Compile(path, None, label)
+    job.payload = {
+        "problem": problem.serialize(),
+        "options": {**options, **jit_options()},
+        "path": str(path),
+        "size": problem.n_instructions(),
+    }
+    job.queued = True
+    job._launch()
+    return job
+
+
+def _estimate(folder: Path, size: int) -> str:
+    """About how long a compile of a problem of ``size`` instructions takes here.
+
+    From the compiles of this cache folder (seconds per instruction, their median);
+    without any, the range the model set spans (benchmarks/README.md).
+    """
+    rates = []
+    for f in folder.glob("sqp-*.casadi.seconds"):
+        try:
+            seconds, n = f.read_text().split()
+            rates.append(float(seconds) / max(int(n), 1))
+        except (OSError, ValueError):
+            continue
+    if not rates:
+        return "seconds to a minute"
+    rates.sort()
+    return f"about {max(1, round(rates[len(rates) // 2] * size))} s"
+
+
+def _lock(path: Path) -> Path:
+    return path.with_name(path.name + ".lock")
+
+
+def _failed(path: Path) -> Path:
+    return path.with_name(path.name + ".failed")
+
+
+def _seconds(path: Path) -> Path:
+    return path.with_name(path.name + ".seconds")
+
+
+def _locked(path: Path) -> bool:
+    return _lock(path).is_file()
+
+
+def _read(path: Path) -> str:
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
+        return path.read_text().strip()[:200]
+    except OSError:
+        return "reason unreadable"
+
+
+def _compile_job(lock: Path) -> int:
+    """Build the compiled solver of the job in ``lock`` and store it; 0 on success."""
+    payload = pickle.loads(lock.read_bytes())
+    path = Path(payload["path"])
+    work = tempfile.mkdtemp(prefix="snmpc-jit-")
+    try:
+        # CasADi writes the generated C source to the working folder
+        os.chdir(work)
+        problem = ca.Function.deserialize(payload["problem"])
+        t0 = time.perf_counter()
+        solver = ca.nlpsol("snmpc_fast", "sqpmethod", problem, payload["options"])
+        _seconds(path).write_text(f"{time.perf_counter() - t0:.2f} {payload['size']}\n")
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         os.close(fd)
         try:
@@ -130,13 +388,17 @@ def compiled(
             mask = os.umask(0)  # mkstemp makes the file private; give it open()'s mode
             os.umask(mask)
             os.chmod(tmp, 0o666 & ~mask)
-            os.replace(tmp, path)  # concurrent writers of one key write the same solver
+            os.replace(tmp, path)  # atomic: a reader sees no entry or a whole one
         finally:
             if os.path.exists(tmp):
                 os.unlink(tmp)
-    except Exception as exc:  # an unwritable cache: compiled again by the next process
-        _warn_once(f"could not store the compiled solver in {path.parent} ({_brief(exc)})")
-    return solver
+        return 0
+    except Exception as exc:
+        _failed(path).write_text(_brief(exc) + "\n")
+        return 1
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+        lock.unlink(missing_ok=True)
 
 
 def _brief(exc: BaseException) -> str:
@@ -149,7 +411,12 @@ def _warn_once(message: str) -> None:
     if not _warned:
         _warned = True
         warnings.warn(
-            f"snmpc: {message} (same results, slower). Set {JIT_ENV}=0 to skip compiling.",
+            f"snmpc: {message}; the solver runs uncompiled (same results, slower). "
+            f"Set {JIT_ENV}=0 to skip compiling.",
             RuntimeWarning,
             stacklevel=3,
         )
+
+
+if __name__ == "__main__":
+    sys.exit(_compile_job(Path(sys.argv[1])))

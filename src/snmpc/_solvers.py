@@ -33,6 +33,7 @@ import time
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -734,6 +735,8 @@ class CondensedSQP(Solver):
         self.function: ca.Function | None = None
         #: Whether the function is compiled where possible (once set up).
         self.compile = False
+        self._compiling: _jit.Compile | None = None
+        self._compiled_path: Path | None = None
         self._form: MultipleShootingForm | None = None
 
     @staticmethod
@@ -788,6 +791,8 @@ class CondensedSQP(Solver):
             )
         else:
             self.compile = bool(self._compile_choice)
+        self._compiling = None
+        self._compiled_path = None
         cf = form.condensed
         self._condensed = cf
         self._problem = form.problem
@@ -800,25 +805,64 @@ class CondensedSQP(Solver):
         assert self.options is not None
         nlp, opts = self._condensed.nlp, self.options
         with _silenced_stdout():  # qpOASES prints a banner for every new memory
-            try:
-                self.function = ca.nlpsol("snmpc_fast", "sqpmethod", nlp, opts)
-            except RuntimeError as exc:
-                raise ValueError(
-                    f"the fast solver refused its options (solver_options['sqp']): "
-                    f"{_last_line(exc)}"
-                ) from None
-            if self.compile:
-                fast = _jit.compiled(
-                    self.function,
-                    lambda: ca.nlpsol(
-                        "snmpc_fast", "sqpmethod", nlp, {**opts, **_jit.jit_options()}
-                    ),
-                    label=f"problem {self._problem.name!r}",
-                )
-                if fast is not None:
-                    self.function = fast
+            if self._compiled_path is not None:  # a rebuild: a new copy of the compiled one
+                self.function = ca.Function.load(str(self._compiled_path))
+            else:
+                try:
+                    self.function = ca.nlpsol("snmpc_fast", "sqpmethod", nlp, opts)
+                except RuntimeError as exc:
+                    raise ValueError(
+                        f"the fast solver refused its options (solver_options['sqp']): "
+                        f"{_last_line(exc)}"
+                    ) from None
+                if self.compile and self._compiling is None:
+                    job = _jit.request(
+                        self.function, nlp, opts, label=f"problem {self._problem.name!r}"
+                    )
+                    if isinstance(job, _jit.Compile):
+                        self._compiling = job
+                    elif job is not None:
+                        self._adopt(job, _jit.entry(self.function))
+                        return
         self._retired: list[Buffered] = []
         self._new_memory()
+
+    def _adopt(self, compiled: ca.Function, path: Path) -> None:
+        """Solve with the compiled solver from now on (it gives the same bits)."""
+        self.function = compiled
+        self._compiled_path = path
+        self._compiling = None
+        self._retired = []
+        self._new_memory()
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the solver in use is the compiled one."""
+        return self._compiled_path is not None
+
+    def wait_compiled(self, timeout: float | None = None) -> bool:
+        """Wait for a compile under way and use its solver; whether it is compiled now.
+
+        Parameters
+        ----------
+        timeout : float, optional
+            Seconds to wait at most.
+
+        Returns
+        -------
+        bool
+            :attr:`compiled`.
+        """
+        if self._compiling is not None:
+            self._take(self._compiling.wait(timeout))
+        return self.compiled
+
+    def _take(self, fast: ca.Function | None) -> None:
+        assert self._compiling is not None
+        if fast is not None:
+            self._adopt(fast, self._compiling.path)
+        elif self._compiling.done:  # failed: uncompiled for good
+            self._compiling = None
 
     def _new_memory(self) -> None:
         assert self.function is not None
@@ -847,6 +891,8 @@ class CondensedSQP(Solver):
         """
         t0 = time.perf_counter()
         self.setup(form)
+        if self._compiling is not None:  # compiled in the background: swap it in when ready
+            self._take(self._compiling.poll())
         result = self.attempt(self._condensed.start(guess), instance.par)
         elapsed = time.perf_counter() - t0
         if isinstance(result, Refusal):

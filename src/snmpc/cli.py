@@ -273,8 +273,9 @@ class _Group(click.Group):
 
 
 _EPILOG = (
-    "Environment: SNMPC_CACHE_DIR is the folder of the compiled fast solvers (default "
-    "~/.cache/snmpc); SNMPC_JIT=0 runs them uncompiled (slower, the same results)."
+    "Environment: SNMPC_CACHE_DIR is the folder of the compiled fast solvers, one per "
+    "problem (default ~/.cache/snmpc), compiled in the background; SNMPC_JIT=0 runs them "
+    "uncompiled (slower, the same results), SNMPC_JIT=wait compiles before the first solve."
 )
 
 
