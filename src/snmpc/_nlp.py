@@ -857,41 +857,48 @@ class CondensedForm(_Bounded):
 class StagewiseForm:
     """The multiple-shooting NLP ordered stage by stage, as fatrop and HPIPM take it.
 
-    Stage ``k`` has the states ``(x_k^1, ..., x_k^ns, mu_k)`` (the scaled states of every
-    scenario and the slack, carried from stage to stage by ``mu_{k+1} = mu_k``) and, for
-    ``k < N``, the scaled inputs ``u_k``; its constraints are first the dynamics to stage
-    ``k+1``, then its path constraints ``c(F(x_k, u_k), u_k) + margin - mu_k <= 0`` (and,
-    at stage 0, ``x_0^s = x0``). The stage cost is written on ``F(x_k, u_k)``, so every
-    term stays inside its stage. The same problem as the multiple-shooting form, with the
-    same parameter vector (:meth:`MultipleShootingForm.parameters`), the same optima.
+    Stage ``k`` has the states ``(x_k^1, ..., x_k^ns, v_k, mu_k)`` and, for ``k < N``,
+    the controls ``(u_k, s_k)``:
+
+    * ``x_k^s``, the scaled states of every scenario;
+    * ``v_k = u_{k-1}`` (scaled as the inputs, ``v_0`` the input applied before the
+      first period), only where the stage cost sees the previous input (a move
+      penalty), so that its term of step ``k`` stays inside stage ``k``;
+    * ``mu_k``, the slack of the modes ``"scalar"`` and ``"vector"``, carried from stage
+      to stage by ``mu_{k+1} = mu_k``;
+    * ``u_k``, the scaled inputs;
+    * ``s_k``, the slack of step ``k`` in the mode ``"stepwise"`` (one per step, shared
+      by the components of that step, as in the multiple-shooting form).
+
+    Its constraints are first the dynamics to stage ``k+1`` (``v_{k+1} = u_k`` among
+    them), then, at stage 0, ``x_0^s = x0`` and ``v_0 = u_prev``, then its path
+    constraints ``c(F(x_k, u_k), u_k) + margin - mu_k <= 0`` (``- s_k`` in the mode
+    ``"stepwise"``). The stage cost is written on ``F(x_k, u_k)``, so every term stays
+    inside its stage. The same problem as the multiple-shooting form, with the same
+    parameter vector (:meth:`MultipleShootingForm.parameters`), the same optima.
 
     Parameters
     ----------
     form : MultipleShootingForm
-        The form it reorders. A slack per prediction step (``slack="stepwise"``) and a
-        stage cost that sees the previous input are not supported.
-
-    Raises
-    ------
-    NotImplementedError
-        For those two cases.
+        The form it reorders.
     """
 
     def __init__(self, form: MultipleShootingForm) -> None:
         p = form.problem
-        if form.slack_mode == "stepwise":
-            raise NotImplementedError("the stage-wise form has no stepwise slack yet")
-        if p.uses_previous_input:
-            raise NotImplementedError("the stage-wise form has no previous-input cost yet")
         self.form = form
         self.problem = p
         N, ns, nx, nu, nc = p.horizon, form.n_scenarios, p.nx, p.nu, p.nc
         xs, us = p.x_scale, p.u_scale
-        nm = form.n_slack
-        _, _, x0, W, prob, margin, _, par = form._sym
+        stepwise = form.slack_mode == "stepwise" and form.n_slack > 0
+        nm = 0 if stepwise else form.n_slack  # slack carried as a state
+        nsc = 1 if stepwise else 0  # slack of the step, a control
+        nv = nu if p.uses_previous_input else 0
+        _, _, x0, W, prob, margin, u_prev, par = form._sym
         X = [[ca.SX.sym(f"x{k}_{s}", nx) for s in range(ns)] for k in range(N + 1)]
+        V = [ca.SX.sym(f"v{k}", nv) for k in range(N + 1)]
         M = [ca.SX.sym(f"mu{k}", nm) for k in range(N + 1)]
         U = [ca.SX.sym(f"u{k}", nu) for k in range(N)]
+        S = [ca.SX.sym(f"s{k}", nsc) for k in range(N)]
         x_lb = np.where(np.isfinite(p.x_lb), p.x_lb / xs, -np.inf)
         x_ub = np.where(np.isfinite(p.x_ub), p.x_ub / xs, np.inf)
         z: list[ca.SX] = []
@@ -902,27 +909,40 @@ class StagewiseForm:
         ubg: list[np.ndarray] = []
         J = [ca.SX(0) for _ in range(ns)]
         for k in range(N + 1):
-            z += [*X[k], M[k]]
+            z += [*X[k], V[k], M[k]]
             free = np.full(nx, np.inf)
-            lbz += [(-free if k == 0 else x_lb)] * ns + [np.zeros(nm)]
-            ubz += [(free if k == 0 else x_ub)] * ns + [np.full(nm, np.inf)]
+            # v_k is fixed by its equality (u_prev may lie outside the input bounds):
+            # bounds on it would only add barrier terms to fatrop's iterations.
+            lbz += [(-free if k == 0 else x_lb)] * ns + [np.full(nv, -np.inf), np.zeros(nm)]
+            ubz += [(free if k == 0 else x_ub)] * ns + [np.full(nv, np.inf), np.full(nm, np.inf)]
             if k == N:
                 break
-            z.append(U[k])
-            lbz.append(p.u_lb / us)
-            ubz.append(p.u_ub / us)
+            z += [U[k], S[k]]
+            lbz += [p.u_lb / us, np.zeros(nsc)]
+            ubz += [p.u_ub / us, np.full(nsc, np.inf)]
             uk = U[k] * us
             nxt = [p.step(X[k][s] * xs, uk, W[:, s]) for s in range(ns)]
-            g.append(ca.vertcat(*X[k + 1], M[k + 1]) - ca.vertcat(*[xn / xs for xn in nxt], M[k]))
-            lbg.append(np.zeros(ns * nx + nm))
-            ubg.append(np.zeros(ns * nx + nm))
+            g.append(
+                ca.vertcat(*X[k + 1], V[k + 1], M[k + 1])
+                - ca.vertcat(*[xn / xs for xn in nxt], *([U[k]] if nv else []), M[k])
+            )
+            lbg.append(np.zeros(ns * nx + nv + nm))
+            ubg.append(np.zeros(ns * nx + nv + nm))
             if k == 0:
-                g.append(ca.vertcat(*[X[0][s] - x0 / xs for s in range(ns)]))
-                lbg.append(np.zeros(ns * nx))
-                ubg.append(np.zeros(ns * nx))
-            mu_c = ca.repmat(M[k], nc, 1) if nm == 1 else M[k]
+                init = [X[0][s] - x0 / xs for s in range(ns)]
+                if nv:
+                    init.append(V[0] - u_prev / us)
+                g.append(ca.vertcat(*init))
+                lbg.append(np.zeros(ns * nx + nv))
+                ubg.append(np.zeros(ns * nx + nv))
+            if stepwise:
+                mu_c = ca.repmat(S[k], nc, 1)
+            else:
+                mu_c = ca.repmat(M[k], nc, 1) if nm == 1 else M[k]
+            # Without a move penalty the stage cost ignores its last argument.
+            uk_prev = V[k] * us if nv else uk
             for s in range(ns):
-                J[s] += p.stage(nxt[s], uk, W[:, s], uk)
+                J[s] += p.stage(nxt[s], uk, W[:, s], uk_prev)
                 if nc:
                     g.append(p.constraints(nxt[s], uk, W[:, s]) + margin[:, s] - mu_c)
                     lbg.append(np.full(nc, -np.inf))
@@ -930,17 +950,18 @@ class StagewiseForm:
         cost = ca.SX(0)
         for s in range(ns):
             cost += prob[s] * (J[s] + p.terminal(X[N][s] * xs, W[:, s]))
-        if nm:
-            mu = M[N]
+        if form.n_slack:
+            mu = ca.vertcat(*S) if stepwise else M[N]
             cost += form.rho * (ca.sumsqr(mu) if form.penalty == "quadratic" else ca.sum1(mu))
         self._nlp = {"x": ca.vertcat(*z), "p": par, "f": cost, "g": ca.vertcat(*g)}
         self._lbz, self._ubz = np.concatenate(lbz), np.concatenate(ubz)
         self._lbg, self._ubg = np.concatenate(lbg), np.concatenate(ubg)
-        #: Stages and their sizes (states, inputs, path constraints), stage 0 to N.
+        self._nv, self._nm, self._nsc = nv, nm, nsc
+        #: Stages and their sizes (states, controls, path constraints), stage 0 to N.
         self.N = N
-        self.nx = [ns * nx + nm] * (N + 1)
-        self.nu = [nu] * N + [0]
-        self.ng = [ns * nx + ns * nc] + [ns * nc] * (N - 1) + [0]
+        self.nx = [ns * nx + nv + nm] * (N + 1)
+        self.nu = [nu + nsc] * N + [0]
+        self.ng = [ns * nx + nv + ns * nc] + [ns * nc] * (N - 1) + [0]
 
     @property
     def nlp(self) -> dict[str, ca.SX]:
@@ -968,7 +989,7 @@ class StagewiseForm:
         Parameters
         ----------
         instance : Instance
-            The instance solved.
+            The instance solved (its ``u_prev`` is ``v_0``).
         guess : Guess
             A warm start (states rolled out from its inputs when it has none).
 
@@ -978,7 +999,7 @@ class StagewiseForm:
             ``z0``, clipped to the bounds.
         """
         f, p = self.form, self.problem
-        ns = f.n_scenarios
+        N, ns = p.horizon, f.n_scenarios
         gx = guess.x
         if gx.shape[0] == 0:
             gx = f.predict(instance.x, guess.u, instance.W)[0]
@@ -987,11 +1008,14 @@ class StagewiseForm:
         gx = gx.copy()
         gx[:, 0] = instance.x
         mu = f.slack_start(guess)
+        mu_state = mu if self._nm else np.zeros(0)
+        u = guess.u / p.u_scale
+        v = np.concatenate([instance.u_prev[None, :] / p.u_scale, u], axis=0)[:, : self._nv]
         parts: list[np.ndarray] = []
-        for k in range(p.horizon + 1):
-            parts += [gx[s, k] / p.x_scale for s in range(ns)] + [mu]
-            if k < p.horizon:
-                parts.append(guess.u[k] / p.u_scale)
+        for k in range(N + 1):
+            parts += [gx[s, k] / p.x_scale for s in range(ns)] + [v[k], mu_state]
+            if k < N:
+                parts += [u[k], mu[k : k + self._nsc]]
         return np.clip(np.concatenate(parts), self._lbz, self._ubz)
 
     def split(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -1009,18 +1033,26 @@ class StagewiseForm:
         X : ndarray, shape (n_s, N+1, nx)
             States of every scenario.
         slack : ndarray, shape (n_slack,)
-            The slack of the last stage.
+            The slack as :meth:`MultipleShootingForm.split` orders it: the last stage's
+            ``mu_N``, or the ``s_k`` of every step.
         """
         p, ns = self.problem, self.form.n_scenarios
         N, nx, nu = p.horizon, p.nx, p.nu
-        nm = self.form.n_slack
-        width = ns * nx + nm + nu
+        nv, nm, nsc = self._nv, self._nm, self._nsc
+        n_state = ns * nx + nv + nm
+        width = n_state + nu + nsc
         U = np.empty((N, nu))
         X = np.empty((ns, N + 1, nx))
+        steps = np.empty(N * nsc)
         for k in range(N + 1):
-            block = z[k * width : k * width + ns * nx]
-            X[:, k] = block.reshape(ns, nx) * p.x_scale
+            at = k * width
+            X[:, k] = z[at : at + ns * nx].reshape(ns, nx) * p.x_scale
             if k < N:
-                U[k] = z[k * width + ns * nx + nm : (k + 1) * width] * p.u_scale
-        slack = z[N * width + ns * nx : N * width + ns * nx + nm].copy()
+                U[k] = z[at + n_state : at + n_state + nu] * p.u_scale
+                steps[k * nsc : (k + 1) * nsc] = z[at + n_state + nu : at + width]
+        if nsc:
+            slack = steps
+        else:
+            at = N * width + ns * nx + nv
+            slack = z[at : at + nm].copy()
         return np.clip(U, p.u_lb, p.u_ub), X, slack

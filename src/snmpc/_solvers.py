@@ -639,9 +639,6 @@ class StructuredSolver(Solver):
         ------
         ValueError
             If the solver refuses an option.
-        NotImplementedError
-            If the problem has no stage-wise form (see
-            :class:`~snmpc._nlp.StagewiseForm`).
         """
         if form is self._form:
             return
