@@ -73,19 +73,22 @@ def test_the_compile_runs_in_the_background_and_changes_no_result(cache, capfd, 
     p = s.problem
     t0 = time.perf_counter()
     nmpc = DeterministicNMPC(p, rho=s.rho, solver="fast")
-    built = time.perf_counter() - t0
     sqp = _sqp(nmpc)
+    assert sqp._compiling is None and not list(cache.glob("*"))  # asked at the first success
+    assert nmpc.solve(x0).stats.method == "sqp"
+    waited = time.perf_counter() - t0
     assert not sqp.compiled and sqp._compiling is not None
     assert sqp._compiling.process is not None  # this process started the compile
     err = capfd.readouterr().err
     assert err.count("compiling the fast solver") == 1 and "in the background" in err
     # a second controller of the same problem waits for that compile, starts no other
     twin = DeterministicNMPC(p, rho=s.rho, solver="fast")
+    twin.solve(x0)
     assert _sqp(twin)._compiling is not None and _sqp(twin)._compiling.process is None
     assert "compiling" not in capfd.readouterr().err
     before = _solves(nmpc, p, x0, states)  # uncompiled, while the compiler runs
     assert sqp.wait_compiled(timeout=600) and _sqp(twin).wait_compiled(timeout=60)
-    assert built < 5.0  # the controller did not wait for the compile
+    assert waited < 5.0  # the first solve did not wait for the compile
     after, other = _solves(nmpc, p, x0, states), _solves(twin, p, x0, states)
     for a, b, c in zip(before, after, other, strict=True):
         np.testing.assert_array_equal(a, b)
@@ -94,6 +97,7 @@ def test_the_compile_runs_in_the_background_and_changes_no_result(cache, capfd, 
     assert sorted(e.name.split(".", 1)[1] for e in entries) == ["casadi", "casadi.seconds"]
     # another problem is another entry; its message estimates from this compile's time
     other = DeterministicNMPC(p, rho=2 * s.rho, solver="fast")
+    _sqp(other).wait_compiled(timeout=0)  # asks for it without a solve
     assert re.search(r"in the background \(about \d+ s;", capfd.readouterr().err)
     _sqp(other)._compiling.process.kill()  # not needed further
     _sqp(other)._compiling.process.wait()
@@ -125,6 +129,7 @@ def test_a_failed_compile_is_recorded_once_and_the_solver_runs_uncompiled(cache,
     monkeypatch.setattr(_jit, "FLAGS", ["-O1", "--no-such-gcc-flag"])
     s = tanks.experiment()
     nmpc = DeterministicNMPC(s.problem, rho=s.rho, solver="fast")
+    assert nmpc.solve(tanks.X0).stats.method == "sqp"
     with pytest.warns(RuntimeWarning, match="compiling the fast solver failed"):
         assert not _sqp(nmpc).wait_compiled(timeout=120)
     assert _sqp(nmpc)._compiling is None
@@ -133,10 +138,10 @@ def test_a_failed_compile_is_recorded_once_and_the_solver_runs_uncompiled(cache,
     assert not list(cache.glob("sqp-*.lock")) and not list(cache.glob("sqp-*.casadi"))
     # a later controller does not try again, and solves uncompiled
     monkeypatch.setattr(_jit, "_warned", False)
+    again = DeterministicNMPC(s.problem, rho=s.rho, solver="fast")
     with pytest.warns(RuntimeWarning, match="failed before"):
-        again = DeterministicNMPC(s.problem, rho=s.rho, solver="fast")
+        assert again.solve(tanks.X0).success
     assert _sqp(again)._compiling is None and not _sqp(again).compiled
-    assert again.solve(tanks.X0).success
 
 
 @needs_gcc
@@ -151,6 +156,7 @@ def test_a_stale_lock_is_taken_over_and_a_vanished_compiler_is_noticed(cache, mo
     lock.write_bytes(b"")
     monkeypatch.delenv(_jit.JIT_ENV)
     waiter = DeterministicNMPC(s.problem, rho=s.rho, solver="fast")
+    waiter.solve(tanks.X0)
     job = _sqp(waiter)._compiling
     assert job is not None and job.process is None and job.wait(timeout=0.3) is None
     lock.unlink()  # that process ended without an entry (killed)
@@ -163,6 +169,20 @@ def test_a_stale_lock_is_taken_over_and_a_vanished_compiler_is_noticed(cache, mo
     monkeypatch.setenv(_jit.JIT_ENV, "wait")
     taker = DeterministicNMPC(s.problem, rho=s.rho, solver="fast")
     assert _sqp(taker).compiled and not lock.exists()
+
+
+@needs_gcc
+@pytest.mark.parametrize("model", sorted(MODELS))
+def test_a_problem_on_which_the_sqp_is_refused_is_not_compiled(cache, model):
+    s, x0, _ = MODELS[model]()
+    # one SQP iteration: every result is refused at its iteration limit
+    nmpc = DeterministicNMPC(
+        s.problem, rho=s.rho, solver="fast", solver_options={"sqp": {"max_iter": 1}}
+    )
+    for _ in range(3):
+        sol = nmpc.solve(x0)
+        assert sol.success and sol.stats.method == "ipopt-fallback"
+    assert _sqp(nmpc)._compiling is None and not list(cache.glob("*"))
 
 
 def test_only_deterministic_daqp_problems_are_compiled_and_the_switch_is_honoured(

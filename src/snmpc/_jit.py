@@ -39,12 +39,23 @@ import sys
 import tempfile
 import time
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import casadi as ca
 
-__all__ = ["JIT_ENV", "CACHE_ENV", "enabled", "waits", "cache_dir", "request", "Compile"]
+__all__ = [
+    "JIT_ENV",
+    "CACHE_ENV",
+    "enabled",
+    "waits",
+    "cache_dir",
+    "cached",
+    "entry",
+    "request",
+    "Compile",
+]
 
 JIT_ENV = "SNMPC_JIT"
 CACHE_ENV = "SNMPC_CACHE_DIR"
@@ -125,6 +136,11 @@ def entry(plain: ca.Function) -> Path:
     return cache_dir() / f"sqp-{key}.casadi"
 
 
+def cached(plain: ca.Function) -> bool:
+    """Whether the compiled version of solver ``plain`` is in the cache (and used)."""
+    return enabled() and entry(plain).is_file()
+
+
 class Compile:
     """The compile of one solver: running in a background process, or waited for.
 
@@ -150,19 +166,20 @@ class Compile:
         self.done = False
         self._next_look = 0.0
 
-    def poll(self) -> ca.Function | None:
-        """The compiled solver once it is ready, else ``None`` (also after a failure).
-
-        Looks at the cache at most every :data:`POLL_S` seconds, so it can be called
-        before every solve.
-        """
+    def due(self) -> bool:
+        """Whether :meth:`poll` should look again: at most every :data:`POLL_S` seconds,
+        so that a caller can ask before every solve."""
         if self.done:
-            return None
+            return False
         now = time.perf_counter()
         if now < self._next_look:
-            return None
+            return False
         self._next_look = now + POLL_S
-        return self._look()
+        return True
+
+    def poll(self) -> ca.Function | None:
+        """The compiled solver if it is ready now, else ``None`` (also after a failure)."""
+        return None if self.done else self._look()
 
     def wait(self, timeout: float | None = None) -> ca.Function | None:
         """Block until the compile is over; the compiled solver, or ``None``.
@@ -197,7 +214,7 @@ class Compile:
                 return ca.Function.load(str(self.path))
             except Exception as exc:  # damaged: the next process compiles it again
                 self.path.unlink(missing_ok=True)
-                _warn_once(f"the compiled solver in {self.path} was unreadable ({_brief(exc)})")
+                _warn_once(f"the compiled solver in {self.path} was unusable ({_brief(exc)})")
                 return None
         failed = _failed(self.path)
         if failed.is_file():
@@ -275,6 +292,9 @@ def request(
 ) -> ca.Function | Compile | None:
     """The compiled version of solver ``plain``, or its compile under way.
 
+    Only for solvers that survive a save and load unchanged: CasADi restores a loaded
+    qpOASES without its print level, and it would print every QP.
+
     Parameters
     ----------
     plain : casadi.Function
@@ -334,7 +354,7 @@ def _estimate(folder: Path, size: int) -> str:
     without any, the range the model set spans (benchmarks/README.md).
     """
     rates = []
-    for f in folder.glob("sqp-*.casadi.seconds"):
+    for f in folder.glob("sqp-*.seconds"):
         try:
             seconds, n = f.read_text().split()
             rates.append(float(seconds) / max(int(n), 1))
@@ -375,23 +395,12 @@ def _compile_job(lock: Path) -> int:
     path = Path(payload["path"])
     work = tempfile.mkdtemp(prefix="snmpc-jit-")
     try:
-        # CasADi writes the generated C source to the working folder
-        os.chdir(work)
+        os.chdir(work)  # CasADi writes the generated C source to the working folder
         problem = ca.Function.deserialize(payload["problem"])
         t0 = time.perf_counter()
         solver = ca.nlpsol("snmpc_fast", "sqpmethod", problem, payload["options"])
         _seconds(path).write_text(f"{time.perf_counter() - t0:.2f} {payload['size']}\n")
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        os.close(fd)
-        try:
-            solver.save(tmp)
-            mask = os.umask(0)  # mkstemp makes the file private; give it open()'s mode
-            os.umask(mask)
-            os.chmod(tmp, 0o666 & ~mask)
-            os.replace(tmp, path)  # atomic: a reader sees no entry or a whole one
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        _store(path, solver.save)
         return 0
     except Exception as exc:
         _failed(path).write_text(_brief(exc) + "\n")
@@ -399,6 +408,21 @@ def _compile_job(lock: Path) -> int:
     finally:
         shutil.rmtree(work, ignore_errors=True)
         lock.unlink(missing_ok=True)
+
+
+def _store(path: Path, save: Callable[[str], None]) -> None:
+    """Write ``path`` atomically, by ``save(tmp)`` and a rename."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        save(tmp)
+        mask = os.umask(0)  # mkstemp makes the file private; give it open()'s mode
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)
+        os.replace(tmp, path)  # atomic: a reader sees no entry or a whole one
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def _brief(exc: BaseException) -> str:

@@ -733,6 +733,7 @@ class CondensedSQP(Solver):
         #: Whether the function is compiled where possible (once set up).
         self.compile = False
         self._compiling: _jit.Compile | None = None
+        self._requested = False
         self._compiled_path: Path | None = None
         self._form: MultipleShootingForm | None = None
 
@@ -777,18 +778,20 @@ class CondensedSQP(Solver):
         if form is self._form:
             return
         self.options = self.settings(form.penalty, self.user_options)
-        # Compiled (from the cache of snmpc._jit) where it pays and is safe: the
-        # deterministic problems, solved 25 times per update, with DAQP (a deserialized
-        # qpOASES loses its print level); never when the caller set "jit" itself.
+        # Compiled (snmpc._jit) where it pays and is safe: with DAQP, whose QPs are a
+        # small part of an iteration (with qpOASES they dominate, and the compiled
+        # scenario problems measured no faster: benchmarks/README.md) and which survives
+        # a save and load; never when the caller set "jit" itself. The compile is asked
+        # for at the first accepted result, so a problem on which the SQP is refused
+        # (and soon skipped) costs no compile.
         if self._compile_choice is None:
             self.compile = (
-                form.n_scenarios == 1
-                and self.options["qpsol"] == "daqp"
-                and "jit" not in self.user_options
+                self.options["qpsol"] in _STATELESS_QPSOL and "jit" not in self.user_options
             )
         else:
             self.compile = bool(self._compile_choice)
         self._compiling = None
+        self._requested = False
         self._compiled_path = None
         cf = form.condensed
         self._condensed = cf
@@ -800,29 +803,43 @@ class CondensedSQP(Solver):
     def _build(self) -> None:
         """Create the condensed SQP solver, with a fresh memory for its QP solver."""
         assert self.options is not None
-        nlp, opts = self._condensed.nlp, self.options
         with _silenced_stdout():  # qpOASES prints a banner for every new memory
             if self._compiled_path is not None:  # a rebuild: a new copy of the compiled one
                 self.function = ca.Function.load(str(self._compiled_path))
             else:
                 try:
-                    self.function = ca.nlpsol("snmpc_fast", "sqpmethod", nlp, opts)
+                    self.function = ca.nlpsol(
+                        "snmpc_fast", "sqpmethod", self._condensed.nlp, self.options
+                    )
                 except RuntimeError as exc:
                     raise ValueError(
                         f"the fast solver refused its options (solver_options['sqp']): "
                         f"{_last_line(exc)}"
                     ) from None
-                if self.compile and self._compiling is None:
-                    job = _jit.request(
-                        self.function, nlp, opts, label=f"problem {self._problem.name!r}"
-                    )
-                    if isinstance(job, _jit.Compile):
-                        self._compiling = job
-                    elif job is not None:
-                        self._adopt(job, _jit.entry(self.function))
-                        return
         self._retired: list[Buffered] = []
         self._new_memory()
+        # from the cache at once; compiled before the first solve when asked to wait
+        # (benchmarks time the compiled solver only); otherwise at the first success
+        if self.compile and (_jit.waits() or _jit.cached(self.function)):
+            self._request()
+
+    def _request(self) -> None:
+        """Ask for the compiled solver (once): from the cache, or compiled meanwhile."""
+        if self._requested or not self.compile:
+            return
+        self._requested = True
+        assert self.function is not None
+        with _silenced_stdout():
+            job = _jit.request(
+                self.function,
+                self._condensed.nlp,
+                self.options,
+                label=f"problem {self._problem.name!r}",
+            )
+        if isinstance(job, _jit.Compile):
+            self._compiling = job
+        elif job is not None:
+            self._adopt(job, _jit.entry(self.function))
 
     def _adopt(self, compiled: ca.Function, path: Path) -> None:
         """Solve with the compiled solver from now on (it gives the same bits)."""
@@ -830,7 +847,8 @@ class CondensedSQP(Solver):
         self._compiled_path = path
         self._compiling = None
         self._retired = []
-        self._new_memory()
+        with _silenced_stdout():
+            self._new_memory()
 
     @property
     def compiled(self) -> bool:
@@ -838,7 +856,7 @@ class CondensedSQP(Solver):
         return self._compiled_path is not None
 
     def wait_compiled(self, timeout: float | None = None) -> bool:
-        """Wait for a compile under way and use its solver; whether it is compiled now.
+        """Ask for the compiled solver, wait for it and use it; whether it is in use.
 
         Parameters
         ----------
@@ -850,15 +868,18 @@ class CondensedSQP(Solver):
         bool
             :attr:`compiled`.
         """
+        self._request()
         if self._compiling is not None:
-            self._take(self._compiling.wait(timeout))
+            with _silenced_stdout():
+                self._take(self._compiling.wait(timeout))
         return self.compiled
 
     def _take(self, fast: ca.Function | None) -> None:
-        assert self._compiling is not None
+        job = self._compiling
+        assert job is not None
         if fast is not None:
-            self._adopt(fast, self._compiling.path)
-        elif self._compiling.done:  # failed: uncompiled for good
+            self._adopt(fast, job.path)
+        elif job.done:  # failed: uncompiled for good
             self._compiling = None
 
     def _new_memory(self) -> None:
@@ -888,8 +909,10 @@ class CondensedSQP(Solver):
         """
         t0 = time.perf_counter()
         self.setup(form)
-        if self._compiling is not None:  # compiled in the background: swap it in when ready
-            self._take(self._compiling.poll())
+        job = self._compiling
+        if job is not None and job.due():  # compiled in the background: swap it in when ready
+            with _silenced_stdout():  # a new qpOASES prints a banner
+                self._take(job.poll())
         result = self.attempt(self._condensed.start(guess), instance.par)
         elapsed = time.perf_counter() - t0
         if isinstance(result, Refusal):
@@ -902,6 +925,7 @@ class CondensedSQP(Solver):
                 refusal=result,
             )
             return Outcome(None, None, None, {}, stats)
+        self._request()  # the SQP pays on this problem: compile it
         zf, status, iters = result
         p = form.problem
         nU = p.nu * p.horizon
