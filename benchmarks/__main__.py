@@ -46,9 +46,8 @@ from .cases import (
     load_average,
     make_cases,
     relative_difference,
-    solve_det,
+    side_by_side,
     solve_reference,
-    solve_sto,
     sto_objective,
     stochastic_arrays,
     stochastic_nmpc,
@@ -124,11 +123,11 @@ def bench_solves(settings: snmpc.Experiment, quick: bool) -> dict[str, Any]:
         return sto_objective(sto_tight, case, u)
 
     kinds = {
-        "deterministic": (det_cases, S["det"], solve_det, ref_det, det_obj, det_arrays),
-        "stochastic": (sto_cases, S["sto"], solve_sto, ref_sto, sto_obj, sto_arrays),
+        "deterministic": (det_cases, S["det"], ref_det, det_obj, det_arrays),
+        "stochastic": (sto_cases, S["sto"], ref_sto, sto_obj, sto_arrays),
     }
-    for kind, (cases, solvers, solve, ref, obj, arrays) in kinds.items():
-        res = {name: solve(nmpc, cases, reps=reps) for name, nmpc in solvers.items()}
+    for kind, (cases, solvers, ref, obj, arrays) in kinds.items():
+        res = side_by_side(solvers, cases, reps=reps)
         res["reference"] = solve_reference(ref, cases, obj, arrays)
         ref_med = float(np.median(res["reference"].time))
         block: dict[str, Any] = {}

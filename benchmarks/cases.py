@@ -323,24 +323,16 @@ def det_objective(tr: Any, case: DetCase, u: np.ndarray) -> float:
     return tr.objective(case.x, case.w[None, :], weights=np.ones(1), margins=np.zeros((1, nc)), u=u)
 
 
-def solve_det(nmpc: nmpc.DeterministicNMPC, cases: list[DetCase], *, reps: int = 1) -> Results:
-    """Warm-started deterministic solves, as :class:`snmpc.nmpc.BatchSolver` makes them."""
+def _det_once(nmpc: nmpc.DeterministicNMPC, case: DetCase, reps: int) -> tuple[Any, ...]:
     tr = nmpc.transcription
-    T, F, S, M, U, R = [], [], [], [], [], []
-    for case in cases:
-        guess = None if case.u0 is None else tr.guess_from_inputs(case.x, case.w, case.u0)
-        best = np.inf
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            sol = nmpc.solve(case.x, case.w, guess=guess)
-            best = min(best, time.perf_counter() - t0)
-        T.append(best)
-        F.append(det_objective(tr, case, sol.u))
-        S.append(sol.success)
-        M.append(sol.stats.method)
-        U.append(sol.u)
-        R.append(sol.stats.refusal.name)
-    return Results(np.array(T), np.array(F), np.array(S), M, U, R)
+    guess = None if case.u0 is None else tr.guess_from_inputs(case.x, case.w, case.u0)
+    best = np.inf
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        sol = nmpc.solve(case.x, case.w, guess=guess)
+        best = min(best, time.perf_counter() - t0)
+    obj = det_objective(tr, case, sol.u)
+    return best, obj, sol.success, sol.stats.method, sol.u, sol.stats.refusal.name
 
 
 def sto_objective(nmpc: nmpc.StochasticNMPC, case: StoCase, u: np.ndarray) -> float:
@@ -349,22 +341,44 @@ def sto_objective(nmpc: nmpc.StochasticNMPC, case: StoCase, u: np.ndarray) -> fl
     return nmpc.transcription.form.objective(case.x, W, weights=weights, margins=M, u=u)
 
 
+def _sto_once(nmpc: nmpc.StochasticNMPC, case: StoCase, reps: int) -> tuple[Any, ...]:
+    best = np.inf
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        sol = nmpc.solve(case.x, case.scenarios, guess=case.guess)
+        best = min(best, time.perf_counter() - t0)
+    obj = sto_objective(nmpc, case, sol.u)
+    return best, obj, sol.success, sol.stats.method, sol.u, sol.stats.refusal.name
+
+
+def _results(rows: list[tuple[Any, ...]]) -> Results:
+    T, F, S, M, U, R = zip(*rows, strict=True) if rows else ([],) * 6
+    return Results(np.array(T), np.array(F), np.array(S), list(M), list(U), list(R))
+
+
+def side_by_side(solvers: dict[str, Any], cases: list[Any], *, reps: int = 1) -> dict[str, Results]:
+    """Every solver on every case, interleaved case by case.
+
+    Each solver sees the cases in their order (its fast path's gate the same sequence
+    as alone), and a drift of the machine's load during the run falls on all of them
+    alike instead of on whichever solver ran last.
+    """
+    once = _det_once if cases and isinstance(cases[0], DetCase) else _sto_once
+    rows: dict[str, list[tuple[Any, ...]]] = {name: [] for name in solvers}
+    for case in cases:
+        for name, solver in solvers.items():
+            rows[name].append(once(solver, case, reps))
+    return {name: _results(r) for name, r in rows.items()}
+
+
+def solve_det(nmpc: nmpc.DeterministicNMPC, cases: list[DetCase], *, reps: int = 1) -> Results:
+    """Warm-started deterministic solves, as :class:`snmpc.nmpc.BatchSolver` makes them."""
+    return _results([_det_once(nmpc, case, reps) for case in cases])
+
+
 def solve_sto(nmpc: nmpc.StochasticNMPC, cases: list[StoCase], *, reps: int = 1) -> Results:
     """Warm-started stochastic solves, as :class:`snmpc.ClusteredMPC` makes them."""
-    T, F, S, M, U, R = [], [], [], [], [], []
-    for case in cases:
-        best = np.inf
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            sol = nmpc.solve(case.x, case.scenarios, guess=case.guess)
-            best = min(best, time.perf_counter() - t0)
-        T.append(best)
-        F.append(sto_objective(nmpc, case, sol.u))
-        S.append(sol.success)
-        M.append(sol.stats.method)
-        U.append(sol.u)
-        R.append(sol.stats.refusal.name)
-    return Results(np.array(T), np.array(F), np.array(S), M, U, R)
+    return _results([_sto_once(nmpc, case, reps) for case in cases])
 
 
 def solve_reference(

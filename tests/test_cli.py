@@ -62,6 +62,27 @@ def test_examples_lists_the_registered_experiments_one_line_each(runner):
     assert all(len(line.split(None, 1)[1]) > 20 for line in lines)
 
 
+# --------------------------------------------------------------------------- cache
+
+
+def test_cache_lists_and_clears_the_compiled_solvers_but_not_a_compile_under_way(
+    runner, tmp_path, monkeypatch
+):
+    folder = tmp_path / "cache"
+    folder.mkdir()
+    monkeypatch.setenv("SNMPC_CACHE_DIR", str(folder))
+    (folder / "sqp-a.casadi").write_bytes(b"x" * 2**20)
+    (folder / "sqp-a.casadi.seconds").write_text("3.1 4000\n")
+    (folder / "sqp-b.casadi.failed").write_text("RuntimeError: no compiler\n")
+    (folder / "sqp-c.casadi.lock").write_bytes(b"")  # a compile under way
+    out = _ok(runner.invoke(main, ["cache"])).output
+    assert f"{folder}: 1 compiled solvers, 1.0 MiB; 1 compiling now" in out
+    assert "failed: sqp-b.casadi: RuntimeError: no compiler" in out
+    out = _ok(runner.invoke(main, ["cache", "--clear"])).output
+    assert out.strip() == f"removed 3 files from {folder}"
+    assert [f.name for f in folder.iterdir()] == ["sqp-c.casadi.lock"]
+
+
 # --------------------------------------------------------------------------- replay
 
 

@@ -55,6 +55,8 @@ __all__ = [
     "entry",
     "request",
     "Compile",
+    "contents",
+    "clear",
 ]
 
 JIT_ENV = "SNMPC_JIT"
@@ -423,6 +425,46 @@ def _store(path: Path, save: Callable[[str], None]) -> None:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def contents() -> dict[str, Any]:
+    """What the cache folder holds: compiled solvers, compiles under way, failures.
+
+    Returns
+    -------
+    dict
+        ``folder``, ``solvers`` (count), ``bytes`` (their size), ``compiling`` (count)
+        and ``failed`` (entry name to the reason).
+    """
+    folder = cache_dir()
+    solvers = list(folder.glob("sqp-*.casadi")) if folder.is_dir() else []
+    return {
+        "folder": folder,
+        "solvers": len(solvers),
+        "bytes": sum(f.stat().st_size for f in solvers),
+        "compiling": len(list(folder.glob("sqp-*.lock"))) if folder.is_dir() else 0,
+        "failed": {
+            f.name.removesuffix(".failed"): _read(f)
+            for f in (folder.glob("sqp-*.failed") if folder.is_dir() else [])
+        },
+    }
+
+
+def clear() -> int:
+    """Remove the compiled solvers and the records of compiles; the number of files.
+
+    A compile under way (its lock younger than :data:`STALE_LOCK_S`) is left to finish.
+    """
+    folder = cache_dir()
+    if not folder.is_dir():
+        return 0
+    removed = 0
+    for f in folder.glob("sqp-*"):
+        young = f.suffix == ".lock" and time.time() - f.stat().st_mtime < STALE_LOCK_S
+        if f.is_file() and not young:
+            f.unlink(missing_ok=True)
+            removed += 1
+    return removed
 
 
 def _brief(exc: BaseException) -> str:

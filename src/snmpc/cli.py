@@ -316,6 +316,27 @@ def examples() -> None:
         click.echo(f"{name:<12} {text}")
 
 
+# -- cache ------------------------------------------------------------------------------
+@main.command()
+@click.option("--clear", is_flag=True, help="Remove the compiled solvers (compiled again if used).")
+@_errors_as_messages
+def cache(clear: bool) -> None:
+    """Show (or clear) the cache of compiled fast solvers, one entry per problem."""
+    from . import _jit
+
+    if clear:
+        click.echo(f"removed {_jit.clear()} files from {_jit.cache_dir()}")
+        return
+    c = _jit.contents()
+    click.echo(
+        f"{c['folder']}: {c['solvers']} compiled solvers, {c['bytes'] / 2**20:.1f} MiB; "
+        f"{c['compiling']} compiling now; compiling "
+        + ("on" if _jit.enabled() else f"off ({_jit.JIT_ENV}=0 or no gcc)")
+    )
+    for name, reason in c["failed"].items():
+        click.echo(f"failed: {name}: {reason}")
+
+
 # -- replay -----------------------------------------------------------------------------
 @main.command()
 @_experiment_argument()
