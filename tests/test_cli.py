@@ -467,7 +467,7 @@ def test_campaign_in_async_mode_with_a_simulated_deadline(runner, tmp_path, stud
             "--no-progress", "--out", str(out)]  # fmt: skip
     _ok(runner.invoke(main, args))
     table = pd.read_csv(out / "runs.csv")
-    assert (table["error"].fillna("") == "").all(), table["error"].tolist()
+    assert table["error"].isna().all(), table["error"].tolist()
     assert (table["batch_missed"] > 0).all() and (table["latency_ms_median"] > 0).all()
     config = json.loads((out / "campaign.json").read_text())
     assert config["experiment"]["mode"] == "async" and config["experiment"]["deadline_ms"] == 5
@@ -490,4 +490,4 @@ def test_an_async_campaign_in_worker_processes_exits_when_done(tmp_path):
            "--mode", "async", "--no-progress", "--out", str(out)]  # fmt: skip
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
-    assert (pd.read_csv(out / "runs.csv")["error"].fillna("") == "").all()
+    assert pd.read_csv(out / "runs.csv")["error"].isna().all()
