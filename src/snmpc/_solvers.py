@@ -19,7 +19,7 @@ primary that keeps being refused.
 * :class:`Fallback` -- ``solver="fast"`` is ``Fallback(CondensedSQP(), IpoptSolver())``.
 
 On non-convex problems the two methods can stop at different local optima from the same
-guess (about 1 % of the cancer example's paper-preset problems, benchmarks/README.md).
+guess (on some of the cancer example's paper-preset problems: benchmarks/README.md).
 """
 
 from __future__ import annotations
@@ -75,8 +75,9 @@ _IPOPT_DEFAULTS: dict[str, Any] = {
 # on a tiny step instead (min_step_size 0: stop on the KKT tolerance or max_iter only).
 _FAST_SQP_OPTIONS: dict[str, Any] = {
     "hessian_approximation": "limited-memory",
-    # 5 instead of CasADi's 10: 11 % faster on the paper preset's deterministic problems
-    # (12.5 instead of 13.4 iterations), the same optima; 20 made 5 % of them fail.
+    # 5 instead of CasADi's 10: fewer iterations and faster on the paper preset's
+    # deterministic problems, with the same optima, while 20 made some of them fail
+    # (benchmarks/README.md, "What each lever measured").
     "lbfgs_memory": 5,
     "max_iter": 100,
     "min_step_size": 0.0,
@@ -90,15 +91,17 @@ _FAST_SQP_OPTIONS: dict[str, Any] = {
 }
 #: QP solver of the condensed SQP, by slack penalty form. DAQP keeps no state between
 #: calls, so a solve never depends on the solves before it; with a linear penalty (the
-#: slack's curvature then comes from BFGS alone, with gradients of order rho) it stops
-#: on its iteration limit in 40-55 % of the paper preset's stochastic problems, where
-#: qpOASES converges on all (benchmarks/README.md). qpOASES, however, hot-starts each QP
-#: from the working set of the previous one, across calls too: its results depend, in
-#: the last digits, on what was solved before (see :meth:`ScenarioTranscription.forget`).
+#: slack's curvature then comes from BFGS alone, with gradients of order rho) it often
+#: stops on its iteration limit on the paper preset's stochastic problems, where qpOASES
+#: converges on all (benchmarks/README.md, "The fast path"). qpOASES, however, hot-starts
+#: each QP from the working set of the previous one, across calls too: its results
+#: depend, in the last digits, on what was solved before (see
+#: :meth:`ScenarioTranscription.forget`).
 _FAST_QPSOL: dict[str, tuple[str, dict[str, Any]]] = {
     # DAQP's default tolerances (1e-6 primal, 1e-12 zero) are loose for these SQPs: once
     # a state of the cancer example is below 1e-8 the QP gradients are that small, and
-    # the SQP ran to its iteration limit in a quarter of such solves.
+    # the SQP often ran to its iteration limit in such solves, each then paid again by
+    # IPOPT (benchmarks/README.md, "The fast path").
     "quadratic": (
         "daqp",
         {
@@ -1065,13 +1068,15 @@ class CondensedSQP(Solver):
 
         DAQP keeps nothing between calls. qpOASES (the QP solver with a linear slack
         penalty) starts each QP from the working set of the previous one, including the
-        last QP of the previous call, which changes a result in its last digits (about
-        1e-13); through the clustering and the closed loop such differences can grow.
+        last QP of the previous call, which changes a result in its last digits
+        (benchmarks/README.md, "The fast path"); through the clustering and the closed
+        loop such differences can grow.
 
         A CasADi function hands a released memory to its next user as it is, so the
         current one is kept checked out and a new one, initialized afresh, takes its
-        place; every :data:`FAST_FORGET_REBUILD` calls the SQP is rebuilt (80 ms for a
-        3-scenario problem of the cancer example), which frees them all.
+        place; every :data:`FAST_FORGET_REBUILD` calls the SQP is rebuilt, which frees
+        them all (a rebuild costs far more than a fresh memory, hence not at every call:
+        benchmarks/README.md, "The fast path").
         """
         if not self.remembers or self._form is None:
             return
