@@ -200,10 +200,10 @@ class SupervisedClustering:
     ``J*``, or all ``g*`` columns) counts as constant: an input that every sample
     holds on the same bound differs between samples only by the solver's tolerance,
     and z-scoring would blow that round-off up into a feature as heavy as a real
-    one. This puts
-    ``J*`` (of order 1e2-1e3 in the cancer example) and each ``g*`` component on the
-    same footing as each single input value; without it ``J*`` alone would decide
-    the clustering. Note that the ``N * nu`` input columns together then weigh
+    one. This puts ``J*`` (orders of magnitude larger than the inputs in the cancer
+    example) and each ``g*`` component on the same footing as each single input value;
+    without it ``J*`` alone would decide the clustering (REPRODUCTION.md, the
+    ablation). Note that the ``N * nu`` input columns together then weigh
     ``N * nu`` times more than ``J*`` (and than each ``g*`` component): every
     coordinate of the paper's triplet ``(u*, J*, g*)`` counts once, which is the
     triplet read literally. Pass ``standardize=False`` and pre-scaled data to weigh

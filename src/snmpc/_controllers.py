@@ -1007,7 +1007,8 @@ class ScenarioMPC(_Loop):
 
     def _start(self) -> float:
         # Otherwise the first update pays for the workers (process start, imports,
-        # solver builds: about a second), which is start-up, not control.
+        # solver builds: benchmarks/README.md, "What each lever measured"), which is
+        # start-up, not control.
         return self.batch.start()
 
     def close(self) -> None:

@@ -54,10 +54,10 @@ FAST_MAX_VIOLATION = 1e-8
 class Buffered:
     """A CasADi Function called through preallocated arrays (``Function.buffer``).
 
-    A call from Python converts every argument and result: about 40 us for a small
-    function, 100 us for the SQP (benchmarks/README.md). Through the buffer it costs a
-    few microseconds. Dense inputs and outputs only; :attr:`res` holds views of the
-    results, valid until the next call.
+    A call from Python converts every argument and result, much of what a call of a
+    small function costs; through the buffer nothing is converted (benchmarks/README.md,
+    "What each lever measured"). Dense inputs and outputs only; :attr:`res` holds views
+    of the results, valid until the next call.
     """
 
     def __init__(self, f: ca.Function) -> None:

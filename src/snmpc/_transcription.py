@@ -375,11 +375,12 @@ class ScenarioTranscription:
         IPOPT and the DAQP QPs of the fast path keep nothing between calls. qpOASES
         (the fast path's QP solver with a linear slack penalty) starts each QP from the
         working set of the previous one, including the last QP of the previous call,
-        which changes a result in its last digits (about 1e-13); through the clustering
-        and the closed loop such differences can grow. The controllers call this in
-        ``reset``, so that a run does not depend on the runs solved before it with the
-        same controller. The :attr:`gate` starts calibrating afresh, for the same reason
-        (see :meth:`CondensedSQP.forget <snmpc._solvers.CondensedSQP.forget>`).
+        which changes a result in its last digits (benchmarks/README.md, "The fast
+        path"); through the clustering and the closed loop such differences can grow.
+        The controllers call this in ``reset``, so that a run does not depend on the
+        runs solved before it with the same controller. The :attr:`gate` starts
+        calibrating afresh, for the same reason (see
+        :meth:`CondensedSQP.forget <snmpc._solvers.CondensedSQP.forget>`).
         """
         self.gate.reset()
         self.backend.forget()

@@ -68,9 +68,10 @@ __all__ = [
 
 LOCK_FILE = ".snmpc.lock"
 
-#: xarray engine of the run files. The netCDF C library reads and writes a run in about
-#: 11 and 14 ms, where h5netcdf took 68 and 67 ms (benchmarks/README.md); it also reads
-#: the files h5netcdf wrote for earlier versions.
+#: xarray engine of the run files. The netCDF C library reads and writes a run several
+#: times faster than h5netcdf, which a summary or report of every run pays for
+#: (benchmarks/README.md, "The 100-patient study"); it also reads the files h5netcdf
+#: wrote for earlier versions.
 ENGINE = "netcdf4"
 
 RUNS_DIR = "runs"
