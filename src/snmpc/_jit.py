@@ -4,8 +4,8 @@ CasADi can compile the functions an NLP solver evaluates (``jit``), which makes 
 of a deterministic problem faster with the same result to the last bit: ``-O1`` without
 ``-march`` and without contracting ``a*b+c`` into fused multiply-adds, so the compiled
 code does the SX virtual machine's operations in their order (``tests/test_jit.py``).
-Compiling takes from seconds to a minute or more, depending on the problem
-(benchmarks/README.md), so it never holds up a solve:
+Compiling can take longer than a whole closed loop, more so on larger problems
+(benchmarks/README.md, "The fast path"), so it never holds up a solve:
 
 * :func:`request` starts the compile in a **separate process** and returns a
   :class:`Compile`; the caller keeps solving with the uncompiled solver and swaps in the
@@ -15,7 +15,8 @@ Compiling takes from seconds to a minute or more, depending on the problem
   the cache folder, **keyed per problem**: by the hash of the uncompiled solver (its
   functions, options and CasADi version), the platform and the compiler flags. Any
   change of the model, horizon, weights or solver options is a new entry; every later
-  process on the machine that solves the same problem loads it in milliseconds.
+  process on the machine that solves the same problem loads it, far faster than a
+  compile (benchmarks/README.md).
 * One process compiles a given entry at a time (a lock file next to it); the others,
   the batch workers and campaign workers of the same study, wait for its result while
   they solve uncompiled. A compile that fails leaves a ``.failed`` file with the reason,
@@ -61,8 +62,9 @@ __all__ = [
 
 JIT_ENV = "SNMPC_JIT"
 CACHE_ENV = "SNMPC_CACHE_DIR"
-#: Compiler flags: every floating-point operation as written. ``-O2`` took 8 times as
-#: long to compile the larger problems of the model set for a few per cent of speed.
+#: Compiler flags: every floating-point operation as written; ``-O1``, since ``-O2``
+#: compiled the larger problems of the model set far more slowly for little speed
+#: (benchmarks/README.md).
 FLAGS = ["-O1", "-ffp-contract=off"]
 _OFF = {"0", "false", "no", "off"}
 _WAIT = "wait"
