@@ -216,7 +216,8 @@ def _result(task: _Task, error: str | None, failed_solves: int = 0) -> dict[str,
 
 # Per thread, since a Dask worker may run several tasks at once in threads and a
 # controller is not reentrant. A campaign's tasks cycle through its controllers, so
-# a cache smaller than their number rebuilds one at every task (seconds each).
+# a cache smaller than their number rebuilds one at every task, each build a sizeable
+# part of a run (benchmarks/README.md, "The 100-patient study").
 _BUILT = threading.local()
 _BUILT_MAX = 16
 
@@ -954,9 +955,10 @@ def _prepare_runs(out: Path, names: Sequence[str], n_runs: int, resume: bool) ->
     """Clear the grid's stored files (but, with ``resume``, its finished runs); return how
     many runs are finished.
 
-    One pass over each controller's folder, without holding its listing: a campaign of a
-    million runs starts in seconds. A finished run whose record or file is damaged (its
-    record's checksum, its file's SHA-256) is removed and run again.
+    One pass over each controller's folder, without holding its listing: the start of a
+    campaign of a million runs neither keeps a million names nor reads a folder twice. A
+    finished run whose record or file is damaged (its record's checksum, its file's
+    SHA-256) is removed and run again.
     """
     done = 0
     damaged: list[str] = []
