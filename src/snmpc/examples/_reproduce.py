@@ -10,7 +10,8 @@ import click
 from ..cli import _errors_as_messages, _out_path, backend_options, run_and_echo
 from .cancer import PRESETS
 
-#: ``--quick``: a small version of the study for CI and demos (under a minute).
+#: ``--quick``: a small version of the study for CI and demos (its wall time:
+#: benchmarks/README.md, "The 100-patient study").
 QUICK = {"patients": 4, "duration": 10.0}
 
 

@@ -27,7 +27,7 @@ hard bounds ``X, P, V >= 0``, ``S >= -0.01`` and ``P <= 3``. The nominal control
 keeps the substrate near the Haldane optimum ``sqrt(K_m K_i) = 0.5``, where the
 biomass grows fastest, then lets it run out so that ``X`` stops at the limit, and
 feeds just enough to hold it there: from do-mpc's initial state the constraint is
-reached after about 80 h and stays active to the end of the batch (150 h).
+reached part-way through the batch and stays active to its end (150 h).
 
 References
 ----------
