@@ -217,7 +217,7 @@ def _result(task: _Task, error: str | None, failed_solves: int = 0) -> dict[str,
 # Per thread, since a Dask worker may run several tasks at once in threads and a
 # controller is not reentrant. A campaign's tasks cycle through its controllers, so
 # a cache smaller than their number rebuilds one at every task, each build a sizeable
-# part of a run (benchmarks/README.md, "The 100-patient study").
+# part of a run (benchmarks/README.md, the study's steps under "Results").
 _BUILT = threading.local()
 _BUILT_MAX = 16
 

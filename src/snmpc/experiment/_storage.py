@@ -70,8 +70,8 @@ LOCK_FILE = ".snmpc.lock"
 
 #: xarray engine of the run files. The netCDF C library reads and writes a run several
 #: times faster than h5netcdf, which a summary or report of every run pays for
-#: (benchmarks/README.md, "The 100-patient study"); it also reads the files h5netcdf
-#: wrote for earlier versions.
+#: (benchmarks/README.md, the study's steps under "Results"); it also reads the files
+#: h5netcdf wrote for earlier versions.
 ENGINE = "netcdf4"
 
 RUNS_DIR = "runs"
