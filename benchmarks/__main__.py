@@ -145,8 +145,10 @@ def bench_solves(settings: snmpc.Experiment, quick: bool) -> dict[str, Any]:
             "n_fast_better": int(np.sum(rel_fi < -ACCURACY_TOL)),
             "n_fast_worse": int(np.sum(rel_fi > ACCURACY_TOL)),
         }
+        usable = np.asarray(res["tight"].success, dtype=bool) & np.isfinite(res["tight"].objective)
         within = np.abs(relative_difference(res["fast"].objective, res["tight"].objective))
-        block["fast_share_within_tol"] = round(float(np.mean(within <= ACCURACY_TOL)), 4)
+        block["fast_share_within_tol"] = round(float(np.mean(within[usable] <= ACCURACY_TOL)), 4)
+        block["tight_failed"] = int(np.sum(~usable))
         ipopt = block["ipopt"]
         block["fast_over_ipopt_median"] = round(block["fast"]["median_ms"] / ipopt["median_ms"], 3)
         block["fast_over_ipopt_mean"] = round(block["fast"]["mean_ms"] / ipopt["mean_ms"], 3)
@@ -279,7 +281,9 @@ def print_table(label: str, res: dict[str, Any], quick: bool) -> None:
             f"  fast: {b['fast_over_ipopt_median']:.2f}x ipopt's median,"
             f" {b['fast_over_ipopt_mean']:.2f}x its mean"
             f" ({'within' if b['fast_never_slower'] else 'ABOVE'} {FAST_OVER_IPOPT_MAX:.2f}x);"
-            f" {100 * b['fast_share_within_tol']:.1f} % within 1e-6 of tight IPOPT;"
+            f" {100 * b['fast_share_within_tol']:.1f} % within 1e-6 of tight IPOPT"
+            + (f" (which failed on {b['tight_failed']}, left out)" if b.get("tight_failed") else "")
+            + ";"
             f" vs ipopt: {fi['n_fast_better']} better / {fi['n_fast_worse']} worse by > 1e-6;"
             f" refusals {b['fast']['refusals'] or 'none'}"
         )

@@ -405,13 +405,20 @@ def relative_difference(a: np.ndarray, ref: np.ndarray) -> np.ndarray:
 
 
 def accuracy(results: Results, tight: Results) -> dict[str, Any]:
-    """How far a solver's objectives are from the tight reference's, on the same cases."""
-    rel = relative_difference(results.objective, tight.objective)
+    """How far a solver's objectives are from the tight reference's, on the same cases.
+
+    Cases where the reference itself did not converge to a finite objective are left out
+    and counted (``n_reference_failed``): there is nothing to measure against.
+    """
+    usable = np.asarray(tight.success, dtype=bool) & np.isfinite(tight.objective)
+    rel = relative_difference(results.objective[usable], tight.objective[usable])
     absrel = np.abs(rel)
+    absrel[~np.isfinite(absrel)] = np.inf  # a solver's own non-finite objective
     return {
-        "max_abs_rel_diff": float(np.max(absrel)),
-        "max_rel_worse": float(max(0.0, np.max(rel))),
+        "max_abs_rel_diff": float(np.max(absrel)) if absrel.size else float("nan"),
+        "max_rel_worse": float(max(0.0, np.max(rel))) if rel.size else float("nan"),
         "n_above_tol": int(np.sum(absrel > ACCURACY_TOL)),
         "n_worse_above_tol": int(np.sum(rel > ACCURACY_TOL)),
+        "n_reference_failed": int(np.sum(~usable)),
         "flag": bool(np.any(absrel > ACCURACY_TOL)),
     }
