@@ -16,6 +16,7 @@ from snmpc.cli import main
 from snmpc.clustering import FIFOBuffer, SupervisedClustering
 from snmpc.examples import cancer, tanks
 from snmpc.examples.cancer import X0, cancer_problem
+from snmpc.experiment import load_experiment
 from snmpc.nmpc import BatchSolver, DeterministicNMPC, FastGate, Refusal, StochasticNMPC
 
 REL = 1e-6
@@ -468,3 +469,94 @@ def test_a_closed_gate_keeps_probing_batches_longer_than_its_interval():
         mask = gate.plan(60)
         gate.record(mask, mask)
     assert gate.open
+
+
+# --- the Hessian of the scenario problems' SQP (hessian="auto") ----------------------
+
+
+def _closed_loop_scenarios(model, n):
+    """``n`` scenario problems of a nominal closed loop of ``model``, with warm starts
+    as the controller makes them (the previous scenario solution shifted)."""
+    s = load_experiment(model)
+    p = s.problem
+    plant = Plant(p, s.plant_parameters(0, 0))
+    sampler, rng = s.sampler, np.random.default_rng(3)
+    nominal = DeterministicNMPC(p, rho=s.rho, penalty=s.deterministic_penalty)
+    buffer = FIFOBuffer(s.buffer_batches)
+    x, out = s.initial_state(0, 0), []
+    for _ in range(n):
+        batch, _ = BatchSolver(p, rho=s.rho, penalty=s.deterministic_penalty).solve(
+            x, sampler.sample(rng, 8)
+        )
+        buffer.push(batch)
+        scenarios = SupervisedClustering(3, random_state=0).fit(buffer.data()).scenarios_
+        out.append((x.copy(), scenarios))
+        x = plant.run(x, np.clip(nominal.solve(x).u[: s.apply_steps], p.u_lb, p.u_ub))[-1]
+    return s, out
+
+
+def _scenario_solves(nmpc, problems):
+    guess, out = None, []
+    for x, sc in problems:
+        sol = nmpc.solve(x, sc, guess=guess)
+        guess = sol.guess.shifted(1) if sol.success else None
+        out.append(sol)
+    return out
+
+
+@pytest.mark.parametrize(
+    ("model", "chosen"),
+    [("cartpole", "exact"), ("bioreactor", "exact"), ("cancer", "limited-memory"),
+     ("tanks", "limited-memory")],
+)  # fmt: skip
+def test_the_scenario_sqp_chooses_its_hessian_by_counted_work(model, chosen):
+    from snmpc._solvers import HESSIAN_CALIBRATION
+
+    s, problems = _closed_loop_scenarios(model, HESSIAN_CALIBRATION + 3)
+    p = s.problem
+    opts = {"n_scenarios": 3, "rho": s.rho, "penalty": s.stochastic_penalty}
+    auto = StochasticNMPC(p, solver="fast", **opts)
+    lbfgs = StochasticNMPC(
+        p, solver="fast", solver_options={"sqp": {"hessian_approximation": "limited-memory"}},
+        **opts,
+    )  # fmt: skip
+    ipopt = StochasticNMPC(p, **opts)
+    sqp = auto.transcription.sqp
+    assert sqp.hessian is None and lbfgs.transcription.sqp.hessian == "limited-memory"
+    a, b = _scenario_solves(auto, problems), _scenario_solves(lbfgs, problems)
+    assert sqp.hessian == chosen
+    k = HESSIAN_CALIBRATION
+    for x, y in zip(a[:k], b[:k], strict=True):  # while choosing: the limited-memory results
+        np.testing.assert_array_equal(x.u, y.u)
+    if chosen == "limited-memory":
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x.u, y.u)
+    tr, guess = ipopt.transcription, None
+    for (x, sc), sol in zip(problems, a, strict=True):
+        ref = ipopt.solve(x, sc, guess=guess)
+        guess = sol.guess.shifted(1)
+        M = ipopt.margins(sc)
+        f = tr.objective(x, sc.w, weights=sc.weights, margins=M, u=sol.u)
+        f_ref = tr.objective(x, sc.w, weights=sc.weights, margins=M, u=ref.u)
+        assert f <= f_ref + 1e-6 * abs(f_ref) or sol.stats.method == "ipopt-fallback"
+    # forget() chooses again: a run after it equals a new solver's
+    auto.forget()
+    assert sqp.hessian is None
+    fresh = StochasticNMPC(p, solver="fast", **opts)
+    for x, y in zip(_scenario_solves(auto, problems), _scenario_solves(fresh, problems),
+                    strict=True):  # fmt: skip
+        np.testing.assert_array_equal(x.u, y.u)
+
+
+def test_the_hessian_choice_is_checked_and_left_to_a_user_who_sets_it():
+    from snmpc._solvers import CondensedSQP
+
+    with pytest.raises(ValueError, match="hessian must be 'auto' or 'limited-memory'"):
+        CondensedSQP(hessian="newton")
+    s = tanks.experiment()
+    own = StochasticNMPC(
+        s.problem, n_scenarios=3, rho=s.rho, penalty="linear", solver="fast",
+        solver_options={"sqp": {"hessian_approximation": "exact"}},
+    )  # fmt: skip
+    assert own.transcription.sqp.hessian == "exact"  # no choosing: as the user set it
+    assert own.transcription.sqp._exact is None

@@ -117,6 +117,21 @@ _STATELESS_QPSOL = frozenset({"daqp", "qrqp"})
 FAST_FLIP_ROUNDS = 3
 #: Memories kept checked out by :meth:`ScenarioTranscription.forget` before a rebuild.
 FAST_FORGET_REBUILD = 64
+#: The exact-Hessian variant of the condensed SQP (eigenvalues clipped to keep its QPs
+#: convex), tried beside the limited-memory one by ``hessian="auto"``.
+EXACT_HESSIAN: dict[str, Any] = {
+    "hessian_approximation": "exact",
+    "convexify_strategy": "eigen-clip",
+    "convexify_margin": 1e-6,
+    # where it pays it converges in a few iterations; a refusal then costs little
+    "max_iter": 20,
+}
+#: Attempts on which ``hessian="auto"`` solves both variants before it chooses.
+HESSIAN_CALIBRATION = 3
+#: How much cheaper the exact Hessian's work must be counted to be chosen: its
+#: iterations also pay an eigendecomposition and, where the counts were compared with
+#: times, more than their instructions (benchmarks/README.md).
+HESSIAN_MARGIN = 2.0
 
 
 class Refusal(enum.Enum):
@@ -719,16 +734,40 @@ class CondensedSQP(Solver):
         quadratic slack penalty, qpOASES for a linear one).
     compile : bool, optional
         Whether to compile the solver (from the cache of ``snmpc._jit``); by default
-        where it pays and is safe: a single scenario, DAQP, and no ``"jit"`` option.
+        where it pays and is safe: DAQP QPs and no ``"jit"`` option.
+    hessian : {"auto", "limited-memory"}, default "auto"
+        ``"auto"``, for problems of several scenarios whose QPs qpOASES solves (the
+        scenario problems) and unless ``options`` set ``"hessian_approximation"``: the first
+        :data:`HESSIAN_CALIBRATION` attempts also solve with the exact Hessian
+        (:data:`EXACT_HESSIAN`), their results being the limited-memory SQP's; from then
+        on the exact Hessian is used if it was accepted on all of them and its work,
+        iterations times the instructions of the functions an iteration evaluates, was
+        at most 1 / :data:`HESSIAN_MARGIN` of the limited-memory SQP's (a refusal
+        counting ``max_iter`` iterations). Counts, not times: the choice depends on the
+        problems alone. :meth:`forget` makes it again.
     """
 
     name = "sqp"
 
-    def __init__(self, options: dict[str, Any] | None = None, *, compile: bool | None = None):
+    def __init__(
+        self,
+        options: dict[str, Any] | None = None,
+        *,
+        compile: bool | None = None,
+        hessian: str = "auto",
+    ):
         if options is not None and not isinstance(options, dict):
             raise TypeError(f"solver_options['sqp'] must be a dict, got {type(options).__name__}")
+        if hessian not in ("auto", "limited-memory"):
+            raise ValueError(f"hessian must be 'auto' or 'limited-memory', got {hessian!r}")
         self.user_options = dict(options or {})
         self._compile_choice = compile
+        self._hessian = hessian
+        #: Which Hessian solves: ``"limited-memory"``, ``"exact"``, or ``None`` while
+        #: ``hessian="auto"`` calibrates (once set up).
+        self.hessian: str | None = "limited-memory"
+        self._exact: Buffered | None = None
+        self._exact_function: ca.Function | None = None
         #: The ``sqpmethod`` options, defaults included (once set up).
         self.options: dict[str, Any] | None = None
         #: The ``sqpmethod`` Function, once set up.
@@ -796,6 +835,14 @@ class CondensedSQP(Solver):
         self._compiling = None
         self._requested = False
         self._compiled_path = None
+        # Only the scenario problems: a controller solves them itself, in their order,
+        # where a batch's problems are spread over its workers.
+        self._auto = (
+            self._hessian == "auto"
+            and form.n_scenarios > 1
+            and self.options["qpsol"] == "qpoases"
+            and "hessian_approximation" not in self.user_options
+        )
         cf = form.condensed
         self._condensed = cf
         self._problem = form.problem
@@ -819,8 +866,19 @@ class CondensedSQP(Solver):
                         f"the fast solver refused its options (solver_options['sqp']): "
                         f"{_last_line(exc)}"
                     ) from None
+        self._exact_function = None
+        if self._auto:
+            work = {
+                k: self.function.get_function(k).n_instructions()  # type: ignore[union-attr]
+                for k in ("nlp_fg", "nlp_grad", "nlp_jac_fg")
+            }
+            #: instructions an iteration evaluates (limited-memory; exact once built)
+            self._work = [sum(work.values()), np.inf]
         self._retired: list[Buffered] = []
         self._new_memory()
+        self._calibrate()
+        if self._auto:  # built with the solver, so that no solve waits for it
+            self._build_exact()
         # from the cache at once; compiled before the first solve when asked to wait
         # (benchmarks time the compiled solver only); otherwise at the first success
         if self.compile and (_jit.waits() or _jit.cached(self.function)):
@@ -889,8 +947,55 @@ class CondensedSQP(Solver):
         assert self.function is not None
         with _silenced_stdout():
             self._sqp = Buffered(self.function)
+            self._exact = None if self._exact_function is None else Buffered(self._exact_function)
         # The bounds never change: set once (x0 and p are written at every call).
-        self._sqp.set(None, None, self._lbz, self._ubz, self._lbg, self._ubg)
+        for sqp in (self._sqp, self._exact):
+            if sqp is not None:
+                sqp.set(None, None, self._lbz, self._ubz, self._lbg, self._ubg)
+
+    def _calibrate(self) -> None:
+        """Start choosing the Hessian afresh (``hessian="auto"``)."""
+        assert self.options is not None
+        own = "exact" if self.options["hessian_approximation"] == "exact" else "limited-memory"
+        self.hessian = None if self._auto else own
+        self._trials: list[tuple[float, float]] = []
+
+    def _build_exact(self) -> None:
+        """Create the exact-Hessian SQP and count what one of its iterations evaluates."""
+        assert self.options is not None
+        with _silenced_stdout():
+            self._exact_function = ca.nlpsol(
+                "snmpc_fast_exact",
+                "sqpmethod",
+                self._condensed.nlp,
+                {**self.options, **EXACT_HESSIAN},
+            )
+            self._exact = Buffered(self._exact_function)
+        self._exact.set(None, None, self._lbz, self._ubz, self._lbg, self._ubg)
+        self._work[1] = (
+            self._work[0] + self._exact_function.get_function("nlp_hess_l").n_instructions()
+        )
+
+    def _trial(self, lbfgs: tuple[np.ndarray, str, int] | Refusal, zf0: Any, par: Any) -> None:
+        """Count one calibration attempt; after the last, choose the Hessian.
+
+        The exact Hessian is solved only when it can win: when the limited-memory SQP's
+        work on this problem buys at least one of its iterations.
+        """
+        assert self.options is not None
+        lbfgs_work = self._work[0] * float(
+            self.options["max_iter"] if isinstance(lbfgs, Refusal) else lbfgs[2]
+        )
+        exact_work = np.inf
+        if lbfgs_work >= HESSIAN_MARGIN * self._work[1]:
+            exact = self.attempt(zf0, par, self._exact)
+            if not isinstance(exact, Refusal):
+                exact_work = self._work[1] * float(exact[2])
+        self._trials.append((lbfgs_work, exact_work))
+        if len(self._trials) >= HESSIAN_CALIBRATION:
+            lbfgs_total, exact_total = np.sum(self._trials, axis=0)
+            cheaper = HESSIAN_MARGIN * exact_total <= lbfgs_total
+            self.hessian = "exact" if cheaper else "limited-memory"
 
     def solve(self, form: MultipleShootingForm, instance: Instance, guess: Guess) -> Outcome:
         """Solve the condensed NLP from the guess's inputs and slack.
@@ -916,7 +1021,13 @@ class CondensedSQP(Solver):
         if job is not None and job.due():  # compiled in the background: swap it in when ready
             with _silenced_stdout():  # a new qpOASES prints a banner
                 self._take(job.poll())
-        result = self.attempt(self._condensed.start(guess), instance.par)
+        zf0 = self._condensed.start(guess)
+        if self._exact is not None and self.hessian == "exact":
+            result = self.attempt(zf0, instance.par, self._exact)
+        else:
+            result = self.attempt(zf0, instance.par)
+            if self.hessian is None:  # calibrating: the exact Hessian's work is counted
+                self._trial(result, zf0, instance.par)
         elapsed = time.perf_counter() - t0
         if isinstance(result, Refusal):
             stats = SolverStats(
@@ -938,7 +1049,9 @@ class CondensedSQP(Solver):
         )
         return Outcome(U, None, zf[nU:].copy(), {}, stats)
 
-    def attempt(self, zf0: np.ndarray, par: np.ndarray) -> tuple[np.ndarray, str, int] | Refusal:
+    def attempt(
+        self, zf0: np.ndarray, par: np.ndarray, sqp: Buffered | None = None
+    ) -> tuple[np.ndarray, str, int] | Refusal:
         """The SQP with its acceptance checks: ``(z*, status, iterations)``, or why not.
 
         Parameters
@@ -947,6 +1060,8 @@ class CondensedSQP(Solver):
             Start, a point of the condensed form inside its bounds.
         par : ndarray
             The NLP parameter vector.
+        sqp : Buffered, optional
+            The SQP to call (the limited-memory one by default).
 
         Returns
         -------
@@ -957,7 +1072,7 @@ class CondensedSQP(Solver):
         assert self.function is not None
         iters = 0
         for _ in range(FAST_FLIP_ROUNDS + 1):
-            z = self.once(zf0, par)
+            z = self.once(zf0, par, sqp)
             if isinstance(z, Refusal):
                 return z
             iters += z[3]
@@ -968,7 +1083,7 @@ class CondensedSQP(Solver):
         return Refusal.BETTER_VERTEX
 
     def once(
-        self, zf0: np.ndarray, par: np.ndarray
+        self, zf0: np.ndarray, par: np.ndarray, sqp: Buffered | None = None
     ) -> tuple[np.ndarray, float, str, int] | Refusal:
         """One ``sqpmethod`` call, without the vertex check.
 
@@ -978,16 +1093,19 @@ class CondensedSQP(Solver):
             Start, a point of the condensed form inside its bounds.
         par : ndarray
             The NLP parameter vector.
+        sqp : Buffered, optional
+            The SQP to call (the limited-memory one by default).
 
         Returns
         -------
         tuple or Refusal
             ``(z, f, status, iterations)``, or why the result is refused.
         """
+        sqp = self._sqp if sqp is None else sqp
         try:
             with shielded():
-                z, f, g = self._sqp(zf0, par)[:3]
-            stats = self._sqp.stats()
+                z, f, g = sqp(zf0, par)[:3]
+            stats = sqp.stats()
         except RuntimeError:  # a NaN in a function evaluation; stats() without a status
             return Refusal.EVALUATION_ERROR
         # The return status can read Solve_Succeeded after a failed QP: trust "success"
@@ -1078,12 +1196,15 @@ class CondensedSQP(Solver):
         them all (a rebuild costs far more than a fresh memory, hence not at every call:
         benchmarks/README.md, "The fast path").
         """
-        if not self.remembers or self._form is None:
+        if self._form is None:
+            return
+        self._calibrate()  # the Hessian is chosen again from this run's problems
+        if not self.remembers:
             return
         if len(self._retired) >= FAST_FORGET_REBUILD:
             self._build()
         else:
-            self._retired.append(self._sqp)
+            self._retired += [self._sqp] + ([self._exact] if self._exact is not None else [])
             self._new_memory()
 
 
