@@ -766,6 +766,7 @@ class CondensedSQP(Solver):
         #: Which Hessian solves: ``"limited-memory"``, ``"exact"``, or ``None`` while
         #: ``hessian="auto"`` calibrates (once set up).
         self.hessian: str | None = "limited-memory"
+        self.rechosen = False
         self._exact: Buffered | None = None
         self._exact_function: ca.Function | None = None
         #: The ``sqpmethod`` options, defaults included (once set up).
@@ -980,7 +981,8 @@ class CondensedSQP(Solver):
         """Count one calibration attempt; after the last, choose the Hessian.
 
         The exact Hessian is solved only when it can win: when the limited-memory SQP's
-        work on this problem buys at least one of its iterations.
+        work on this problem buys at least one of its iterations. A trial it cannot win
+        (or where it is refused) decides for the limited-memory SQP at once.
         """
         assert self.options is not None
         lbfgs_work = self._work[0] * float(
@@ -992,10 +994,15 @@ class CondensedSQP(Solver):
             if not isinstance(exact, Refusal):
                 exact_work = self._work[1] * float(exact[2])
         self._trials.append((lbfgs_work, exact_work))
-        if len(self._trials) >= HESSIAN_CALIBRATION:
+        if not np.isfinite(exact_work):  # the exact Hessian must pay on every trial
+            self.hessian = "limited-memory"
+        elif len(self._trials) >= HESSIAN_CALIBRATION:
             lbfgs_total, exact_total = np.sum(self._trials, axis=0)
             cheaper = HESSIAN_MARGIN * exact_total <= lbfgs_total
             self.hessian = "exact" if cheaper else "limited-memory"
+            #: Whether the choice has just switched to the exact Hessian (a
+            #: :class:`Fallback` then forgets its gate's outcomes).
+            self.rechosen = cheaper
 
     def solve(self, form: MultipleShootingForm, instance: Instance, guess: Guess) -> Outcome:
         """Solve the condensed NLP from the guess's inputs and slack.
@@ -1284,6 +1291,13 @@ class Fallback(Solver):
             refusal = Refusal.NONE if first.accepted else first.stats.refusal
         if gated:
             self.gate.record(np.array([attempt]), np.array([refusal is Refusal.NONE]))
+            if getattr(self.primary, "rechosen", False):
+                # The primary now solves another way, accepted on every problem it was
+                # tried on: its earlier refusals say nothing, and (counted as one
+                # success) a closed gate of another problem no longer rules it.
+                self.primary.rechosen = False  # type: ignore[attr-defined]
+                self.gate.reset()
+                self.gate.record(np.ones(1, dtype=bool), np.ones(1, dtype=bool))
         if refusal is Refusal.NONE:
             return first
         second = self.secondary.solve(form, instance, guess)
