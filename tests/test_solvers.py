@@ -241,16 +241,21 @@ def test_fatrop_on_the_stagewise_form_finds_ipopts_optimum(tanks):
         assert np.all(b.u >= tanks.u_lb) and np.all(b.u <= tanks.u_ub)
 
 
-def test_fatrop_solves_the_scenario_problem(tanks):
+def _three_scenarios(p):
     from snmpc.clustering import ScenarioSet
 
-    W = GaussianSampler(tanks.w_nominal, sigma=0.1).sample(np.random.default_rng(2), 3)
-    sc = ScenarioSet(
+    W = GaussianSampler(p.w_nominal, sigma=0.1).sample(np.random.default_rng(2), 3)
+    return ScenarioSet(
         w=W,
         weights=np.array([0.5, 0.3, 0.2]),
         var_cost=np.zeros(3),
-        var_g=np.full((3, tanks.nc), 1e-4),
+        var_g=np.full((3, p.nc), 1e-4),
     )
+
+
+def test_fatrop_solves_the_scenario_problem(tanks):
+    sc = _three_scenarios(tanks)
+    W = sc.w
     ipopt = StochasticNMPC(tanks, n_scenarios=3)
     fatrop = StochasticNMPC(tanks, n_scenarios=3, solver="fatrop")
     a, b = ipopt.solve(tanks_mod.X0, sc), fatrop.solve(tanks_mod.X0, sc)
@@ -327,16 +332,9 @@ def test_fatrop_finds_ipopts_optimum_with_a_move_penalty(model):
 
 
 def test_fatrop_solves_the_scenario_problem_with_a_move_penalty():
-    from snmpc.clustering import ScenarioSet
-
     p = bioreactor_mod.bioreactor_problem()
-    W = GaussianSampler(p.w_nominal, sigma=0.1).sample(np.random.default_rng(2), 3)
-    sc = ScenarioSet(
-        w=W,
-        weights=np.array([0.5, 0.3, 0.2]),
-        var_cost=np.zeros(3),
-        var_g=np.full((3, p.nc), 1e-4),
-    )
+    sc = _three_scenarios(p)
+    W = sc.w
     u_prev = np.array([0.15])
     ipopt = StochasticNMPC(p, n_scenarios=3)
     fatrop = StochasticNMPC(p, n_scenarios=3, solver="fatrop")
