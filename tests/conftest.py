@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -14,11 +13,6 @@ from snmpc.examples.tanks import tanks_problem
 from snmpc.nmpc import BatchSolver, DeterministicNMPC
 
 DATA = Path(__file__).parent / "data"
-
-# The suite solves uncompiled: compiles started in the background by tests of other
-# things would only add CPU load, and lines on stderr, to them (and to the commands they
-# run); tests/test_jit.py switches compiling on where it tests it.
-os.environ.setdefault("SNMPC_JIT", "0")
 
 
 @pytest.fixture(scope="session")

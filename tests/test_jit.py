@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
 import time
 
 import numpy as np
@@ -17,7 +16,7 @@ from snmpc.examples.cancer import X0
 from snmpc.nmpc import DeterministicNMPC, StochasticNMPC
 
 STATES = [X0, np.array([0.8, 0.12, 0.6, 1.1]), np.array([0.3, 0.06, 0.2, 1.4])]
-needs_gcc = pytest.mark.skipif(shutil.which("gcc") is None, reason="no C compiler here")
+needs_gcc = pytest.mark.skipif(not _jit.enabled(), reason="no C compiler here")
 
 
 @pytest.fixture
