@@ -71,12 +71,11 @@ def test_compiled_solver_gives_the_inputs_of_the_uncompiled_one_bit_for_bit(
 def test_the_compile_runs_in_the_background_and_changes_no_result(cache, capfd, model):
     s, x0, states = MODELS[model]()
     p = s.problem
-    t0 = time.perf_counter()
     nmpc = DeterministicNMPC(p, rho=s.rho, solver="fast")
     sqp = _sqp(nmpc)
     assert sqp._compiling is None and not list(cache.glob("*"))  # asked at the first success
     assert nmpc.solve(x0).stats.method == "sqp"
-    waited = time.perf_counter() - t0
+    # the first solve did not wait for the compile: it runs, the solver is uncompiled
     assert not sqp.compiled and sqp._compiling is not None
     assert sqp._compiling.process is not None  # this process started the compile
     err = capfd.readouterr().err
@@ -88,7 +87,6 @@ def test_the_compile_runs_in_the_background_and_changes_no_result(cache, capfd, 
     assert "compiling" not in capfd.readouterr().err
     before = _solves(nmpc, p, x0, states)  # uncompiled, while the compiler runs
     assert sqp.wait_compiled(timeout=600) and _sqp(twin).wait_compiled(timeout=60)
-    assert waited < 5.0  # the first solve did not wait for the compile
     after, other = _solves(nmpc, p, x0, states), _solves(twin, p, x0, states)
     for a, b, c in zip(before, after, other, strict=True):
         np.testing.assert_array_equal(a, b)

@@ -52,7 +52,6 @@ __all__ = [
     "enabled",
     "waits",
     "cache_dir",
-    "cached",
     "entry",
     "request",
     "Compile",
@@ -140,11 +139,6 @@ def entry(plain: ca.Function) -> Path:
     return cache_dir() / f"sqp-{key}.casadi"
 
 
-def cached(plain: ca.Function) -> bool:
-    """Whether the compiled version of solver ``plain`` is in the cache (and used)."""
-    return enabled() and entry(plain).is_file()
-
-
 class Compile:
     """The compile of one solver: running in a background process, or waited for.
 
@@ -165,7 +159,6 @@ class Compile:
         #: Whether the job waits for a free compile slot of this process.
         self.queued = False
         self.payload: dict[str, Any] = {}
-        self.started = time.perf_counter()
         #: Whether the compile is over (the solver is loaded, or it failed).
         self.done = False
         self._next_look = 0.0
@@ -246,8 +239,7 @@ class Compile:
         """
         for job in list(_RUNNING):
             if job.process is not None and job.process.poll() is not None:
-                job.process.wait()
-                _RUNNING.remove(job)
+                job._reap()
         if len(_RUNNING) >= MAX_RUNNING or self.path.is_file():
             return
         self.queued = False
@@ -287,22 +279,21 @@ class Compile:
             # its own session: a Ctrl-C of the study does not kill a compile half-way
             start_new_session=True,
         )
-        self.started = time.perf_counter()
         _RUNNING.append(self)
 
 
 def request(
-    plain: ca.Function, nlp: dict[str, ca.SX], options: dict[str, Any], label: str = ""
+    path: Path, nlp: dict[str, ca.SX], options: dict[str, Any], label: str = ""
 ) -> ca.Function | Compile | None:
-    """The compiled version of solver ``plain``, or its compile under way.
+    """The compiled solver of cache entry ``path``, or its compile under way.
 
     Only for solvers that survive a save and load unchanged: CasADi restores a loaded
     qpOASES without its print level, and it would print every QP.
 
     Parameters
     ----------
-    plain : casadi.Function
-        The uncompiled ``nlpsol`` solver; its serialization names the cache entry.
+    path : pathlib.Path
+        The entry, :func:`entry` of the uncompiled ``nlpsol`` solver.
     nlp : dict of str to casadi.SX
         Its problem (``x``, ``p``, ``f``, ``g``), as given to ``nlpsol``.
     options : dict
@@ -319,8 +310,7 @@ def request(
     """
     if not enabled():
         return None
-    path = entry(plain)
-    label = label or repr(plain.name())
+    label = label or path.name
     if path.is_file():
         try:
             return ca.Function.load(str(path))
@@ -439,16 +429,15 @@ def contents() -> dict[str, Any]:
         and ``failed`` (entry name to the reason).
     """
     folder = cache_dir()
-    solvers = list(folder.glob("sqp-*.casadi")) if folder.is_dir() else []
+    if not folder.is_dir():
+        return {"folder": folder, "solvers": 0, "bytes": 0, "compiling": 0, "failed": {}}
+    solvers = list(folder.glob("sqp-*.casadi"))
     return {
         "folder": folder,
         "solvers": len(solvers),
         "bytes": sum(f.stat().st_size for f in solvers),
-        "compiling": len(list(folder.glob("sqp-*.lock"))) if folder.is_dir() else 0,
-        "failed": {
-            f.name.removesuffix(".failed"): _read(f)
-            for f in (folder.glob("sqp-*.failed") if folder.is_dir() else [])
-        },
+        "compiling": len(list(folder.glob("sqp-*.lock"))),
+        "failed": {f.name.removesuffix(".failed"): _read(f) for f in folder.glob("sqp-*.failed")},
     }
 
 

@@ -417,6 +417,9 @@ class Solver:
 
     #: The name recorded in :attr:`SolverStats.method`.
     name = "solver"
+    #: Whether the solver has just changed how it solves (a :class:`Fallback` wrapping
+    #: it then forgets its gate's outcomes and clears this).
+    rechosen = False
 
     def setup(self, form: MultipleShootingForm) -> None:
         """Build what solving ``form`` needs (done once per form).
@@ -766,7 +769,6 @@ class CondensedSQP(Solver):
         #: Which Hessian solves: ``"limited-memory"``, ``"exact"``, or ``None`` while
         #: ``hessian="auto"`` calibrates (once set up).
         self.hessian: str | None = "limited-memory"
-        self.rechosen = False
         self._exact: Buffered | None = None
         self._exact_function: ca.Function | None = None
         #: The ``sqpmethod`` options, defaults included (once set up).
@@ -777,6 +779,7 @@ class CondensedSQP(Solver):
         self.compile = False
         self._compiling: _jit.Compile | None = None
         self._requested = False
+        self._entry: Path | None = None
         self._compiled_path: Path | None = None
         self._form: MultipleShootingForm | None = None
 
@@ -835,6 +838,7 @@ class CondensedSQP(Solver):
             self.compile = bool(self._compile_choice)
         self._compiling = None
         self._requested = False
+        self._entry = None
         self._compiled_path = None
         # Only the scenario problems: a controller solves them itself, in their order,
         # where a batch's problems are spread over its workers.
@@ -868,22 +872,17 @@ class CondensedSQP(Solver):
                         f"{_last_line(exc)}"
                     ) from None
         self._exact_function = None
-        if self._auto:
-            work = {
-                k: self.function.get_function(k).n_instructions()  # type: ignore[union-attr]
-                for k in ("nlp_fg", "nlp_grad", "nlp_jac_fg")
-            }
-            #: instructions an iteration evaluates (limited-memory; exact once built)
-            self._work = [sum(work.values()), np.inf]
+        if self._auto:  # built with the solver, so that no solve waits for it
+            self._build_exact()
         self._retired: list[Buffered] = []
         self._new_memory()
         self._calibrate()
-        if self._auto:  # built with the solver, so that no solve waits for it
-            self._build_exact()
-        # from the cache at once; compiled before the first solve when asked to wait
-        # (benchmarks time the compiled solver only); otherwise at the first success
-        if self.compile and (_jit.waits() or _jit.cached(self.function)):
-            self._request()
+        if self.compile and not self._requested and _jit.enabled():
+            self._entry = _jit.entry(self.function)
+            # from the cache at once; compiled before the first solve when asked to wait
+            # (benchmarks time the compiled solver only); otherwise at the first success
+            if _jit.waits() or self._entry.is_file():
+                self._request()
 
     def _request(self) -> None:
         """Ask for the compiled solver (once): from the cache, or compiled meanwhile."""
@@ -891,17 +890,15 @@ class CondensedSQP(Solver):
             return
         self._requested = True
         assert self.function is not None
+        path = self._entry if self._entry is not None else _jit.entry(self.function)
         with _silenced_stdout():
             job = _jit.request(
-                self.function,
-                self._condensed.nlp,
-                self.options,
-                label=f"problem {self._problem.name!r}",
+                path, self._condensed.nlp, self.options, label=f"problem {self._problem.name!r}"
             )
         if isinstance(job, _jit.Compile):
             self._compiling = job
         elif job is not None:
-            self._adopt(job, _jit.entry(self.function))
+            self._adopt(job, path)
 
     def _adopt(self, compiled: ca.Function, path: Path) -> None:
         """Solve with the compiled solver from now on (it gives the same bits)."""
@@ -962,8 +959,8 @@ class CondensedSQP(Solver):
         self._trials: list[tuple[float, float]] = []
 
     def _build_exact(self) -> None:
-        """Create the exact-Hessian SQP and count what one of its iterations evaluates."""
-        assert self.options is not None
+        """Create the exact-Hessian SQP and count what an iteration of each evaluates."""
+        assert self.options is not None and self.function is not None
         with _silenced_stdout():
             self._exact_function = ca.nlpsol(
                 "snmpc_fast_exact",
@@ -971,11 +968,13 @@ class CondensedSQP(Solver):
                 self._condensed.nlp,
                 {**self.options, **EXACT_HESSIAN},
             )
-            self._exact = Buffered(self._exact_function)
-        self._exact.set(None, None, self._lbz, self._ubz, self._lbg, self._ubg)
-        self._work[1] = (
-            self._work[0] + self._exact_function.get_function("nlp_hess_l").n_instructions()
+        lbfgs = sum(
+            self.function.get_function(k).n_instructions()
+            for k in ("nlp_fg", "nlp_grad", "nlp_jac_fg")
         )
+        hess = self._exact_function.get_function("nlp_hess_l").n_instructions()
+        #: instructions an iteration evaluates: limited-memory, exact
+        self._work = (lbfgs, lbfgs + hess)
 
     def _trial(self, lbfgs: tuple[np.ndarray, str, int] | Refusal, zf0: Any, par: Any) -> None:
         """Count one calibration attempt; after the last, choose the Hessian.
@@ -1000,9 +999,7 @@ class CondensedSQP(Solver):
             lbfgs_total, exact_total = np.sum(self._trials, axis=0)
             cheaper = HESSIAN_MARGIN * exact_total <= lbfgs_total
             self.hessian = "exact" if cheaper else "limited-memory"
-            #: Whether the choice has just switched to the exact Hessian (a
-            #: :class:`Fallback` then forgets its gate's outcomes).
-            self.rechosen = cheaper
+            self.rechosen = cheaper  # switched to the exact Hessian
 
     def solve(self, form: MultipleShootingForm, instance: Instance, guess: Guess) -> Outcome:
         """Solve the condensed NLP from the guess's inputs and slack.
@@ -1291,11 +1288,11 @@ class Fallback(Solver):
             refusal = Refusal.NONE if first.accepted else first.stats.refusal
         if gated:
             self.gate.record(np.array([attempt]), np.array([refusal is Refusal.NONE]))
-            if getattr(self.primary, "rechosen", False):
+            if self.primary.rechosen:
                 # The primary now solves another way, accepted on every problem it was
                 # tried on: its earlier refusals say nothing, and (counted as one
                 # success) a closed gate of another problem no longer rules it.
-                self.primary.rechosen = False  # type: ignore[attr-defined]
+                self.primary.rechosen = False
                 self.gate.reset()
                 self.gate.record(np.ones(1, dtype=bool), np.ones(1, dtype=bool))
         if refusal is Refusal.NONE:
