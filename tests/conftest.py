@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,14 @@ from snmpc.examples.tanks import tanks_problem
 from snmpc.nmpc import BatchSolver, DeterministicNMPC
 
 DATA = Path(__file__).parent / "data"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # A shell without job control starts a background job with SIGINT ignored, and the
+    # library keeps an ignored SIGINT ignored (a batch worker leaves Ctrl-C to its
+    # owner): the interrupt tests, and the processes they start, need it handled.
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="session")
