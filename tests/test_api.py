@@ -213,7 +213,9 @@ def _public_callables():
 VAR_KEYWORD = {"Experiment.replace"}
 
 
-@pytest.mark.parametrize(("qualname", "obj"), list(_public_callables()), ids=lambda v: str(v))
+@pytest.mark.parametrize(
+    ("qualname", "obj"), [pytest.param(q, o, id=q) for q, o in _public_callables()]
+)
 def test_unknown_keywords_are_refused(qualname, obj):
     sig = inspect.signature(obj)
     takes_any = any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values())
