@@ -308,6 +308,24 @@ def test_bad_n_clusters_fails_at_fit_time(n_clusters, exc):
         est.fit(data)
 
 
+@pytest.mark.parametrize(("n_init", "exc"), [(0, ValueError), (1.5, TypeError), (None, TypeError)])
+def test_bad_n_init_fails_at_fit_time(n_init, exc):
+    data, _ = crossed_buffer(0)
+    est = SupervisedClustering(2, n_init=n_init)
+    assert est.n_init is n_init
+    with pytest.raises(exc, match="n_init"):
+        est.fit(data)
+
+
+@pytest.mark.parametrize("cls", [SupervisedClustering, UnsupervisedClustering])
+def test_n_init_is_the_default_kmeans_own_and_leaves_a_users_clusterer_alone(cls):
+    data, _ = crossed_buffer(0)
+    assert cls(2).fit(data).clusterer_.n_init == 10
+    assert cls(2, n_init=1).fit(data).clusterer_.n_init == 1
+    mine = KMeans(2, n_init=4, random_state=0)
+    assert cls(2, clusterer=mine, n_init=1).fit(data).clusterer_.n_init == 4
+
+
 def test_bad_standardize_fails_at_fit_time():
     data, _ = crossed_buffer(0)
     with pytest.raises(TypeError, match="standardize"):

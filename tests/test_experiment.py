@@ -62,16 +62,18 @@ def test_controller_settings_default_to_the_papers(study):
     assert e.to_dict() == Experiment(**_kw(study)).to_dict()
     assert e.to_dict() != e.replace(rho=11.0).to_dict()
     assert (e.buffer_reading, e.standardize, e.margin) == ("current", True, "paper")
+    assert e.n_init == 10
 
 
 def test_the_readings_reach_the_controllers(study):
-    e = study.replace(buffer_reading="previous", standardize=False, slack="stepwise")
+    e = study.replace(buffer_reading="previous", standardize=False, slack="stepwise", n_init=2)
     for name in ("clustered", "unsupervised", "full", "random"):
         ctrl = e.controller(name)
         assert ctrl.buffer_reading == "previous", name
         assert ctrl.stochastic.transcription.n_slack == e.problem.horizon, name
         if name in ("clustered", "unsupervised"):
             assert ctrl.selector.standardize is False, name
+            assert ctrl.selector.n_init == 2, name
 
 
 def _bad(study):
@@ -105,6 +107,8 @@ def _bad(study):
         ({"violation_tol": 0.0}, ValueError, "violation_tol must be > 0"),
         ({"buffer_reading": "last"}, ValueError, "unknown buffer_reading 'last'"),
         ({"standardize": "no"}, TypeError, "standardize must be a bool"),
+        ({"n_init": 0}, ValueError, "n_init must be >= 1, got 0"),
+        ({"n_init": 2.5}, TypeError, "n_init must be an integer, got 2.5"),
         ({"certify_samples": -1}, ValueError, "certify_samples must be >= 0"),
         ({"certify_beta": 1.0}, ValueError, "certify_beta must lie in (0, 1)"),
         ({"margin": "chebyshev"}, ValueError, "unknown margin 'chebyshev'"),

@@ -213,12 +213,12 @@ class SupervisedClustering:
     the parts differently.
 
     Clustering map. By default ``KMeans(n_clusters=k, random_state=random_state,
-    n_init=10)``, where ``k`` is ``n_clusters`` capped at the number of distinct
+    n_init=n_init)``, where ``k`` is ``n_clusters`` capped at the number of distinct
     feature rows (so that KMeans is never asked for more clusters than points).
     Any object with ``fit_predict`` may be passed instead; it is cloned
     (:func:`sklearn.base.clone`) before each fit, so the object passed is never
-    changed, and it keeps its own settings: ``n_clusters`` and ``random_state`` are
-    then not used, except that a clone whose own ``n_clusters`` parameter exceeds the
+    changed, and it keeps its own settings: ``n_clusters``, ``random_state`` and
+    ``n_init`` are then not used, except that a clone whose own ``n_clusters`` parameter exceeds the
     number of distinct rows is set to that number. Samples labelled ``-1`` (noise,
     e.g. from DBSCAN) are left out of every cluster: they get label -1 and the
     weights are shares of the clustered samples only. When every feature row is the
@@ -238,6 +238,9 @@ class SupervisedClustering:
         Z-score the feature columns before clustering.
     random_state : int, RandomState instance or None, default 0
         Seed of the default KMeans.
+    n_init : int, default 10
+        Initializations of the default KMeans, the best of which is kept; each costs
+        about as much as one fit (benchmarks/README.md: the clustering's time).
 
     Attributes
     ----------
@@ -271,11 +274,13 @@ class SupervisedClustering:
         clusterer: Any = None,
         standardize: bool = True,
         random_state: Any = 0,
+        n_init: int = 10,
     ) -> None:
         self.n_clusters = n_clusters
         self.clusterer = clusterer
         self.standardize = standardize
         self.random_state = random_state
+        self.n_init = n_init
 
     def _features(self, data: BufferData) -> np.ndarray:
         """Return the rows to cluster: the labels ``(u*, J*, g*)``."""
@@ -303,15 +308,16 @@ class SupervisedClustering:
         Raises
         ------
         TypeError
-            If ``data`` is not a :class:`BufferData`, ``n_clusters`` is not an
-            integer, ``standardize`` is not a bool or ``clusterer`` has no
+            If ``data`` is not a :class:`BufferData`, ``n_clusters`` or ``n_init`` is
+            not an integer, ``standardize`` is not a bool or ``clusterer`` has no
             ``fit_predict``.
         ValueError
-            If ``data`` is empty, ``n_clusters < 1``, or the clusterer returns labels
-            of the wrong shape or leaves every sample out.
+            If ``data`` is empty, ``n_clusters < 1``, ``n_init < 1``, or the clusterer
+            returns labels of the wrong shape or leaves every sample out.
         """
         data = _check_data(data)
         n_clusters = check_positive_int("n_clusters", self.n_clusters)
+        n_init = check_positive_int("n_init", self.n_init)
         if not isinstance(self.standardize, bool | np.bool_):
             raise TypeError(f"standardize must be a bool, got {self.standardize!r}")
         if self.clusterer is not None and not callable(
@@ -335,7 +341,7 @@ class SupervisedClustering:
                 fitted = KMeans(
                     n_clusters=min(n_clusters, n_distinct),
                     random_state=self.random_state,
-                    n_init=10,
+                    n_init=n_init,
                 )
             else:
                 fitted = clone(self.clusterer)
@@ -375,6 +381,8 @@ class UnsupervisedClustering(SupervisedClustering):
         Z-score the columns of ``w`` before clustering.
     random_state : int, RandomState instance or None, default 0
         Seed of the default KMeans.
+    n_init : int, default 10
+        Initializations of the default KMeans.
 
     Attributes
     ----------

@@ -1028,7 +1028,10 @@ _CLUSTER_PARAMETERS = """\
     standardize : bool, default True
         Z-score the features before clustering (see
         :class:`~snmpc.clustering.SupervisedClustering`); ``False`` clusters them in
-        their own units."""
+        their own units.
+    n_init : int, default 10
+        Initializations of the default KMeans, the best of which is kept: most of the
+        clustering's time (benchmarks/README.md)."""
 
 
 class ClusteredMPC(ScenarioMPC):
@@ -1053,6 +1056,7 @@ class ClusteredMPC(ScenarioMPC):
         clusterer: Any = None,
         random_state: int = 0,
         standardize: bool = True,
+        n_init: int = 10,
         n_samples: int | str | AdaptiveSampleSize = 25,
         buffer_batches: int = 4,
         eps_j: float = 0.1,
@@ -1089,6 +1093,7 @@ class ClusteredMPC(ScenarioMPC):
                 clusterer=clusterer,
                 random_state=random_state,
                 standardize=standardize,
+                n_init=n_init,
             ),
             **_shared(locals()),
         )

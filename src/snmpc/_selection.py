@@ -98,13 +98,16 @@ class SupervisedSelector:
         Seed of the default KMeans.
     standardize : bool, default True
         Z-score the label columns before clustering.
+    n_init : int, default 10
+        Initializations of the default KMeans.
 
     Raises
     ------
     TypeError
-        If ``n_clusters`` is not an integer or ``clusterer`` has no ``fit_predict``.
+        If ``n_clusters`` or ``n_init`` is not an integer or ``clusterer`` has no
+        ``fit_predict``.
     ValueError
-        If ``n_clusters < 1``.
+        If ``n_clusters < 1`` or ``n_init < 1``.
     """
 
     _clustering = SupervisedClustering
@@ -116,8 +119,10 @@ class SupervisedSelector:
         clusterer: Any = None,
         random_state: Any = 0,
         standardize: bool = True,
+        n_init: int = 10,
     ) -> None:
         self.n_clusters = check_positive_int("n_clusters", n_clusters)
+        self.n_init = check_positive_int("n_init", n_init)
         if clusterer is not None and not callable(getattr(clusterer, "fit_predict", None)):
             raise TypeError(f"clusterer must have a fit_predict method, got {clusterer!r}")
         self.clusterer = clusterer
@@ -160,6 +165,7 @@ class SupervisedSelector:
                 clusterer=self.clusterer,
                 random_state=self.random_state,
                 standardize=self.standardize,
+                n_init=self.n_init,
             )
             .fit(data)
             .scenarios_
@@ -182,13 +188,16 @@ class UnsupervisedSelector(SupervisedSelector):
         Seed of the default KMeans.
     standardize : bool, default True
         Z-score each parameter before clustering.
+    n_init : int, default 10
+        Initializations of the default KMeans.
 
     Raises
     ------
     TypeError
-        If ``n_clusters`` is not an integer or ``clusterer`` has no ``fit_predict``.
+        If ``n_clusters`` or ``n_init`` is not an integer or ``clusterer`` has no
+        ``fit_predict``.
     ValueError
-        If ``n_clusters < 1``.
+        If ``n_clusters < 1`` or ``n_init < 1``.
     """
 
     _clustering = UnsupervisedClustering

@@ -78,6 +78,7 @@ _SETTING_OPTIONS: list[tuple[str, Any, str]] = [
         None,
         "Z-score the clustering features (default) or cluster them in their own units.",
     ),
+    ("--n-init", int, "Initializations of the clustering's KMeans (the best is kept)."),
     (
         "--deterministic-penalty",
         click.Choice(["quadratic", "linear"]),

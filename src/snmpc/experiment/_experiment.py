@@ -312,6 +312,11 @@ def _sample_size(e: Experiment) -> int | AdaptiveSampleSize:
     )
 
 
+def _cluster_options(e: Experiment) -> dict[str, Any]:
+    """The clustering settings of the clustered and unsupervised SNMPC."""
+    return {"n_clusters": e.n_clusters, "standardize": e.standardize, "n_init": e.n_init}
+
+
 def _scenario_options(e: Experiment, n_jobs: int) -> dict[str, Any]:
     return {
         "sampler": e.sampler,
@@ -342,14 +347,14 @@ BUILTIN_CONTROLLERS: dict[str, ControllerFactory] = {
     "nominal_linear": _nominal_linear,
     "backoff": _backoff,
     "clustered": lambda e, n: ClusteredMPC(
-        e.problem, n_clusters=e.n_clusters, standardize=e.standardize, **_scenario_options(e, n)
+        e.problem, **_cluster_options(e), **_scenario_options(e, n)
     ),
     "full": lambda e, n: FullScenarioMPC(e.problem, **_scenario_options(e, n)),
     "random": lambda e, n: RandomScenarioMPC(
         e.problem, n_clusters=e.n_clusters, **_scenario_options(e, n)
     ),
     "unsupervised": lambda e, n: UnsupervisedMPC(
-        e.problem, n_clusters=e.n_clusters, standardize=e.standardize, **_scenario_options(e, n)
+        e.problem, **_cluster_options(e), **_scenario_options(e, n)
     ),
 }
 _BUILTIN_HELP = {
@@ -385,6 +390,7 @@ _CONTROLLER_FIELDS = (
     "slack",
     "buffer_reading",
     "standardize",
+    "n_init",
     "solver",
     "solver_options",
     *_TIMING,
@@ -400,6 +406,7 @@ _LATER_DEFAULTS = {
     "n_samples_bounds": (10, 50),
     "sample_budget_ms": None,
     "async_refresh": False,
+    "n_init": 10,
 }
 #: The settings a parameter (``--set``) can change: the others are objects (the problem,
 #: samplers, metrics) or records, set in Python.
@@ -478,6 +485,8 @@ class Experiment:
         batches before it (see :class:`~snmpc.ScenarioMPC`).
     standardize : bool, default True
         Z-score the clustering features of the clustered and unsupervised SNMPC.
+    n_init : int, default 10
+        Initializations of their KMeans, the best of which is kept.
     solver : str, default "ipopt"
         NLP solver of every problem: a CasADi ``nlpsol`` plugin (``"ipopt"``, the
         paper's) or ``"fast"`` (condensed SQP kept only when it converges with the
@@ -581,6 +590,7 @@ class Experiment:
     slack: str = "vector"
     buffer_reading: str = "current"
     standardize: bool = True
+    n_init: int = 10
     solver: str = "ipopt"
     solver_options: Mapping[str, Any] | None = None
     mode: str = "sync"
@@ -639,7 +649,7 @@ class Experiment:
         set_("certify_samples", check_nonnegative_int("certify_samples", self.certify_samples))
         check_limit("certify_samples", self.certify_samples, MAX_SAMPLES, "certificate samples")
         set_("certify_beta", check_open_unit("certify_beta", self.certify_beta))
-        for k in ("n_clusters", "buffer_batches"):
+        for k in ("n_clusters", "buffer_batches", "n_init"):
             set_(k, check_positive_int(k, getattr(self, k)))
         if self.n_samples != "auto":
             set_("n_samples", check_positive_int("n_samples", self.n_samples))
