@@ -386,3 +386,26 @@ def test_worker_start_up_is_counted_apart_from_the_updates(model):
     nominal = simulate(study.controller("nominal"), plant, study.initial_state(0, 0),
                        n_steps=study.apply_steps, apply_steps=study.apply_steps)  # fmt: skip
     assert nominal.attrs["startup_time"] == 0.0
+
+
+@pytest.mark.parametrize("model", ["cancer", "tanks"])
+def test_the_plant_integrates_the_problems_dynamics_with_its_true_parameters(model, request):
+    import casadi as ca
+
+    p = request.getfixturevalue(model)
+    w = p.w_nominal * np.linspace(0.9, 1.1, p.nw)  # not the nominal ones
+    plant = Plant(p, w)
+    # the reference: CVODES on the MX expression graph, the parameters as a parameter
+    x, u, ws = ca.MX.sym("x", p.nx), ca.MX.sym("u", p.nu), ca.MX.sym("w", p.nw)
+    ref = ca.integrator("ref", "cvodes", {"x": x, "u": u, "p": ws, "ode": p.f(x, u, ws)},
+                        0.0, p.tau, {"abstol": 1e-12, "reltol": 1e-10})  # fmt: skip
+    rng = np.random.default_rng(3)
+    xk = np.asarray(X0 if model == "tanks" else [0.6, 0.8, 0.0, 0.0], dtype=float)
+    for _ in range(5):
+        uk = rng.uniform(p.u_lb, p.u_ub)
+        want = np.asarray(ref(x0=xk, u=uk, p=w)["xf"]).ravel()
+        got = plant.step(xk, uk)
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-11)
+        np.testing.assert_allclose(plant.advance(xk, uk, p.tau), got, rtol=1e-9, atol=1e-11)
+        xk = got
+    assert not np.allclose(xk, Plant(p).step(xk, uk))  # the true parameters matter

@@ -48,18 +48,23 @@ class Plant:
         self.w = problem.w_nominal.copy() if w is None else problem.check_parameters(w, "w")
         self.rtol = check_positive_real("rtol", rtol)
         self.atol = check_positive_real("atol", atol)
-        x = ca.MX.sym("x", problem.nx)
-        u = ca.MX.sym("u", problem.nu)
-        w_sym = ca.MX.sym("w", problem.nw)
-        dae = {"x": x, "u": ca.vertcat(u, w_sym), "ode": problem.f(x, u, w_sym)}
-        self._integrator = ca.integrator(
-            "plant",
-            "cvodes",
-            dae,
-            0.0,
-            problem.tau,
+        self._integrator = self._cvodes("plant", problem.tau, scaled=False)
+        self._scaled: ca.Function | None = None
+
+    def _cvodes(self, name: str, t_end: float, *, scaled: bool) -> ca.Function:
+        """CVODES over ``[0, t_end]``; ``scaled``: the right-hand side times a last input.
+
+        In SX, as the problem's dynamics are written: CVODES evaluates them and their
+        Jacobian at every internal step, and through MX symbols each evaluation costs
+        more (benchmarks/README.md, "The plant").
+        """
+        p = self.problem
+        x, u = ca.SX.sym("x", p.nx), ca.SX.sym("u", p.nu + p.nw + int(scaled))
+        rhs = p.f(x, u[: p.nu], u[p.nu : p.nu + p.nw])
+        return ca.integrator(
+            name, "cvodes", {"x": x, "u": u, "ode": rhs * u[-1] if scaled else rhs}, 0.0, t_end,
             {"abstol": self.atol, "reltol": self.rtol, "max_num_steps": 100000},
-        )
+        )  # fmt: skip
 
     def step(self, x: Any, u: Any) -> np.ndarray:
         """Return the state after one sampling period from ``x`` with ``u`` held.
@@ -123,12 +128,7 @@ class Plant:
             return x
         if getattr(self, "_scaled", None) is None:
             # the same CVODES over [0, 1], its right-hand side scaled by the duration
-            xs, us = ca.MX.sym("x", p.nx), ca.MX.sym("u", p.nu + p.nw + 1)
-            rhs = us[-1] * p.f(xs, us[: p.nu], us[p.nu : p.nu + p.nw])
-            self._scaled = ca.integrator(
-                "plant_dt", "cvodes", {"x": xs, "u": us, "ode": rhs}, 0.0, 1.0,
-                {"abstol": self.atol, "reltol": self.rtol, "max_num_steps": 100000},
-            )  # fmt: skip
+            self._scaled = self._cvodes("plant_dt", 1.0, scaled=True)
         out = self._scaled(x0=x, u=np.concatenate([u, self.w, [dt]]))
         return np.asarray(out["xf"]).reshape(-1)
 
