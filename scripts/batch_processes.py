@@ -1,7 +1,7 @@
 """A clustered update's batch in one process or two: where the batch's time goes.
 
-One-off measurement quoted in benchmarks/README.md ("What was not reached"): the cancer
-example (paper preset), one plant, ``fast``, 20 updates with the first 2 left out, with
+One-off measurement quoted in benchmarks/README.md ("The batch in two processes"): the
+cancer example (paper preset), one plant, ``fast``, 20 updates with the first 2 left out, with
 ``n_jobs`` 1 and 2. Per batch (medians): the time of the calling process's own chunk
 (all 25 problems with one process, 13 with two), the wait for the worker's chunk, and the
 sum of the 25 solve times. Run from the repository root:

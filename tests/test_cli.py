@@ -231,7 +231,8 @@ def test_set_and_explicit_options_combine(runner, tmp_path):
     assert summary["experiment"]["n_samples"] == 5
     # the readings of the paper's open points, and a flag, reach the experiment
     args = ["--controller", "clustered", "--buffer-reading", "previous", "--no-standardize",
-            "--slack", "stepwise", "--margin", "cantelli", "--out", str(out)]  # fmt: skip
+            "--slack", "stepwise", "--margin", "cantelli", "--n-init", "2",
+            "--out", str(out)]  # fmt: skip
     _ok(runner.invoke(main, ["simulate", f"{STUDY_FILE}:make", *args]))
     e = json.loads((out / "summary.json").read_text())["experiment"]
     assert (e["buffer_reading"], e["standardize"], e["slack"], e["margin"]) == (
@@ -240,6 +241,7 @@ def test_set_and_explicit_options_combine(runner, tmp_path):
         "stepwise",
         "cantelli",
     )
+    assert e["n_init"] == 2
 
 
 @pytest.mark.parametrize("spec", ["cancer", STUDY], ids=["cancer", "study-file"])

@@ -378,34 +378,6 @@ def test_user_clusterer_is_not_mutated():
     assert adjusted_rand_score(partitions(groups)[0], est.labels_) == 1.0
 
 
-class ThreadsSeen(KMeans):
-    """A KMeans that records the OpenMP threads it may use while it fits."""
-
-    seen: list[int] = []
-
-    def fit_predict(self, X, y=None, sample_weight=None):
-        ThreadsSeen.seen.append(openmp_threads())
-        return super().fit_predict(X, y, sample_weight)
-
-
-def openmp_threads() -> int:
-    from threadpoolctl import ThreadpoolController
-
-    return ThreadpoolController().select(user_api="openmp").info()[0]["num_threads"]
-
-
-@pytest.mark.parametrize(("per_group", "one_thread"), [(10, True), (70, False)])
-def test_kmeans_on_one_chunk_of_rows_runs_on_one_thread(per_group, one_thread):
-    data, groups = crossed_buffer(per_group=per_group)  # 40 rows, or 280 (over 256)
-    outside = openmp_threads()
-    ThreadsSeen.seen = []
-    fitted = SupervisedClustering(2, clusterer=ThreadsSeen(2, n_init=10, random_state=0))
-    labels = fitted.fit(data).labels_
-    assert ThreadsSeen.seen == [1 if one_thread else outside]
-    assert openmp_threads() == outside  # given back after the fit
-    assert adjusted_rand_score(partitions(groups)[0], labels) == 1.0
-
-
 def test_user_clusterer_asking_too_many_clusters_is_capped_on_the_clone():
     rows = np.array([0, 1, 1, 0])
     data = make_data(rows[:, None] * 1.0, np.repeat(rows[:, None, None], N, axis=1), rows + 1.0)

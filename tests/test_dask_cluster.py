@@ -23,7 +23,11 @@ from snmpc.cli import main
 from snmpc.experiment._storage import read_run, run_path
 
 DASK = shutil.which("dask", path=str(Path(sys.executable).parent)) or shutil.which("dask")
-pytestmark = pytest.mark.skipif(DASK is None, reason="the dask command line is not installed")
+pytestmark = [
+    pytest.mark.skipif(DASK is None, reason="the dask command line is not installed"),
+    # one test process starts the cluster (a module fixture each process would repeat)
+    pytest.mark.xdist_group("dask-cluster"),
+]
 
 STUDY = ["tanks", "--duration", "6", "--buffer-batches", "1", "--set", "n_samples=3",
          "--set", "certify_samples=10"]  # fmt: skip

@@ -22,6 +22,8 @@ import snmpc.experiment
 import snmpc.nmpc
 
 ROOT = Path(__file__).resolve().parents[1]
+# One process builds the site (a module fixture each process would repeat).
+pytestmark = pytest.mark.xdist_group("docs")
 #: The build command of the README's "Documentation" section (output folder aside).
 COMMAND = "python -m sphinx -W --keep-going -b html docs/site docs/site/_build/html"
 

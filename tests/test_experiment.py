@@ -63,6 +63,9 @@ def test_controller_settings_default_to_the_papers(study):
     assert e.to_dict() != e.replace(rho=11.0).to_dict()
     assert (e.buffer_reading, e.standardize, e.margin) == ("current", True, "paper")
     assert e.n_init == 10
+    # a setting added later is left out of the record at its default: a campaign stored
+    # before it existed keeps its identity; set, it is recorded
+    assert "n_init" not in e.to_dict() and e.replace(n_init=3).to_dict()["n_init"] == 3
 
 
 def test_the_readings_reach_the_controllers(study):

@@ -408,4 +408,4 @@ def test_the_plant_integrates_the_problems_dynamics_with_its_true_parameters(mod
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-11)
         np.testing.assert_allclose(plant.advance(xk, uk, p.tau), got, rtol=1e-9, atol=1e-11)
         xk = got
-    assert not np.allclose(xk, Plant(p).step(xk, uk))  # the true parameters matter
+    assert not np.allclose(plant.step(xk, uk), Plant(p).step(xk, uk))  # the true w matters

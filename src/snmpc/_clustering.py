@@ -18,8 +18,6 @@ selections of the baseline controllers that use every sample or a random subset.
 
 from __future__ import annotations
 
-import contextlib
-import functools
 import numbers
 from dataclasses import dataclass
 from typing import Any
@@ -27,7 +25,6 @@ from typing import Any
 import numpy as np
 from sklearn.base import clone
 from sklearn.cluster import KMeans
-from threadpoolctl import ThreadpoolController
 
 from ._buffer import BufferData
 from ._sampling import _check_rng
@@ -239,8 +236,8 @@ class SupervisedClustering:
     random_state : int, RandomState instance or None, default 0
         Seed of the default KMeans.
     n_init : int, default 10
-        Initializations of the default KMeans, the best of which is kept; each costs
-        about as much as one fit (benchmarks/README.md: the clustering's time).
+        Initializations of the default KMeans, the best of which is kept: the
+        clustering's time grows about linearly with it (benchmarks/README.md).
 
     Attributes
     ----------
@@ -350,9 +347,7 @@ class SupervisedClustering:
                 )
                 if isinstance(own_k, numbers.Integral) and own_k > n_distinct:
                     fitted.set_params(n_clusters=n_distinct)
-            with _one_thread_for_one_chunk(fitted, len(data)):
-                raw = fitted.fit_predict(features)
-            raw = _check_raw_labels(raw, len(data), fitted)
+            raw = _check_raw_labels(fitted.fit_predict(features), len(data), fitted)
 
         labels = _relabel(raw)
         self.clusterer_ = fitted
@@ -403,29 +398,6 @@ class UnsupervisedClustering(SupervisedClustering):
     def _blocks(self, data: BufferData) -> list[slice]:
         """Each parameter is its own scale (they span many orders of magnitude)."""
         return [slice(j, j + 1) for j in range(data.w.shape[1])]
-
-
-#: Rows of one chunk of scikit-learn's KMeans (``sklearn.cluster._k_means_common``).
-KMEANS_CHUNK = 256
-
-
-@functools.cache
-def _threadpools() -> ThreadpoolController:
-    return ThreadpoolController()
-
-
-def _one_thread_for_one_chunk(fitted: Any, n_rows: int) -> contextlib.AbstractContextManager:
-    """One OpenMP thread for a KMeans whose rows fit in one of its chunks.
-
-    scikit-learn's KMeans splits the rows into chunks of 256 and gives each OpenMP thread
-    whole chunks: a buffer of one chunk keeps every thread but one idle, and starting and
-    joining them, ten times per fit, costs more than the fit wherever the cores are busy
-    (the batch workers, a campaign's other runs). The labels are the same: the one chunk
-    is computed by one thread either way.
-    """
-    if isinstance(fitted, KMeans) and n_rows <= KMEANS_CHUNK:
-        return _threadpools().limit(limits=1, user_api="openmp")
-    return contextlib.nullcontext()
 
 
 #: Relative spread below which a feature column counts as constant.
