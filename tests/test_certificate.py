@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 import math
 
+import casadi as ca
 import numpy as np
 import pytest
 
@@ -184,7 +185,7 @@ def test_a_sample_on_which_the_model_blows_up_counts_against_the_plan():
         states=["x"],
         inputs=["u"],
         parameters={"w": 1.0},
-        dynamics=lambda x, u, w: -w[0] * np.sqrt(x[0]) + u[0],
+        dynamics=lambda x, u, w: -w[0] * ca.sqrt(x[0]) + u[0],
         stage_cost=lambda x, u, w: u[0] ** 2,
         path_constraints=lambda x, u, w: -1.0 - x[0],  # never binding while finite
         tau=1.0,
