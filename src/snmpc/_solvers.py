@@ -852,6 +852,15 @@ class CondensedSQP(Solver):
         self._condensed = cf
         self._problem = form.problem
         self._lbz, self._ubz, self._lbg, self._ubg = cf.lbz, cf.ubz, cf.lbg, cf.ubg
+        nU = form.problem.nu * form.problem.horizon
+        lb, ub = self._lbz[:nU], self._ubz[:nU]
+        # what the vertex check compares a solution's inputs with, fixed per problem
+        self._vertex_bounds = (
+            lb,
+            ub,
+            1e-9 * np.maximum(1.0, ub - lb),
+            np.isfinite(lb) & np.isfinite(ub),
+        )
         self._build()
         self._form = form
 
@@ -1142,33 +1151,28 @@ class CondensedSQP(Solver):
         the best that lowers the SQP's objective ``f`` by more than ``1e-8``
         (relative) is returned.
         """
-        p = self._problem
-        nu, N = p.nu, p.horizon
-        nU = nu * N
-        u = z[:nU]
-        lb, ub = self._lbz[:nU], self._ubz[:nU]
-        tol = 1e-9 * np.maximum(1.0, ub - lb)
-        finite = np.isfinite(lb) & np.isfinite(ub)
-        at_lb = (finite & (u - lb <= tol)).reshape(N, nu)
-        at_ub = (finite & (ub - u <= tol)).reshape(N, nu)
-        # On a bound, and the previous or the next period is not on the same bound.
-        same_prev = np.ones((N, nu), dtype=bool)
-        same_next = np.ones((N, nu), dtype=bool)
-        same_prev[1:] = (at_lb[1:] & at_lb[:-1]) | (at_ub[1:] & at_ub[:-1])
-        same_next[:-1] = (at_lb[:-1] & at_lb[1:]) | (at_ub[:-1] & at_ub[1:])
+        lb, ub, tol, finite = self._vertex_bounds
+        N, nu = self._problem.horizon, self._problem.nu
+        u = z[: lb.size]
+        at_lb = finite & (u - lb <= tol)
+        at_ub = finite & (ub - u <= tol)
+        lb2, ub2 = at_lb.reshape(N, nu), at_ub.reshape(N, nu)
+        # same[k]: periods k-1 and k on the same bound (none before the first, after the
+        # last); a candidate is on a bound and differs from the previous or the next period
+        same = np.ones((N + 1, nu), dtype=bool)
+        same[1:N] = (lb2[1:] & lb2[:-1]) | (ub2[1:] & ub2[:-1])
         if N == 1:
-            same_prev[:] = same_next[:] = False
-        idx = np.flatnonzero(((at_lb | at_ub) & ~(same_prev & same_next)).reshape(-1))
+            same[:] = False
+        idx = np.flatnonzero((at_lb | at_ub) & ~(same[:-1] & same[1:]).reshape(-1))
         if idx.size == 0:
             return None
-        at_lb_flat = at_lb.reshape(-1)
         best, best_phi = None, f - 1e-8 * max(1.0, abs(f))
         k = self._condensed.vertex_batch
         for start in range(0, idx.size, k):
             chunk = idx[start : start + k]
             cand = np.repeat(u[:, None], k, axis=1)
             cols = np.arange(chunk.size)
-            cand[chunk, cols] = np.where(at_lb_flat[chunk], ub[chunk], lb[chunk])
+            cand[chunk, cols] = np.where(at_lb[chunk], ub[chunk], lb[chunk])
             # cand is (nU, k): its column-major nonzeros are cand.T row by row.
             phi, viol, mu = self._condensed.vertex_objectives(cand.T, par)
             phi, viol = phi[: chunk.size], viol[: chunk.size]
