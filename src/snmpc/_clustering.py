@@ -215,10 +215,10 @@ class SupervisedClustering:
     Any object with ``fit_predict`` may be passed instead; it is cloned
     (:func:`sklearn.base.clone`) before each fit, so the object passed is never
     changed, and it keeps its own settings: ``n_clusters``, ``random_state`` and
-    ``n_init`` are then not used, except that a clone whose own ``n_clusters`` parameter exceeds the
-    number of distinct rows is set to that number. Samples labelled ``-1`` (noise,
-    e.g. from DBSCAN) are left out of every cluster: they get label -1 and the
-    weights are shares of the clustered samples only. When every feature row is the
+    ``n_init`` are then not used, except that a clone whose own ``n_clusters``
+    parameter exceeds the number of distinct rows is set to that number. Samples
+    labelled ``-1`` (noise, e.g. from DBSCAN) are left out of every cluster: they get
+    label -1 and the weights are shares of the clustered samples only. When every feature row is the
     same, no clusterer is called: all samples form one cluster.
 
     Clusters that end up empty are dropped, so at most ``n_clusters`` (default

@@ -126,7 +126,7 @@ class Plant:
         u = p.check_inputs(np.atleast_2d(u))[0]
         if dt == 0.0:
             return x
-        if getattr(self, "_scaled", None) is None:
+        if self._scaled is None:
             # the same CVODES over [0, 1], its right-hand side scaled by the duration
             self._scaled = self._cvodes("plant_dt", 1.0, scaled=True)
         out = self._scaled(x0=x, u=np.concatenate([u, self.w, [dt]]))
