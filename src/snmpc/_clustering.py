@@ -218,8 +218,8 @@ class SupervisedClustering:
     ``n_init`` are then not used, except that a clone whose own ``n_clusters``
     parameter exceeds the number of distinct rows is set to that number. Samples
     labelled ``-1`` (noise, e.g. from DBSCAN) are left out of every cluster: they get
-    label -1 and the weights are shares of the clustered samples only. When every feature row is the
-    same, no clusterer is called: all samples form one cluster.
+    label -1 and the weights are shares of the clustered samples only. When every
+    feature row is the same, no clusterer is called: all samples form one cluster.
 
     Clusters that end up empty are dropped, so at most ``n_clusters`` (default
     clusterer) representatives are returned, numbered in the order in which their
