@@ -778,3 +778,30 @@ def test_a_batch_whose_worker_died_starts_a_new_pool_next_time(model, request):
             batch.solve(x0, W)
         again, _ = batch.solve(x0, W)  # a fresh pool
         np.testing.assert_array_equal(again.u, reference.u)
+
+
+# --------------------------------------------------------------------------- inputs from files
+
+
+@pytest.mark.parametrize(
+    "encode",
+    [
+        lambda text: b"\xef\xbb\xbf" + text.replace("\n", "\r\n").encode(),  # a spreadsheet
+        lambda text: b"\xef\xbb\xbf" + text.encode(),
+        lambda text: text.replace("\n", "\r\n").encode(),
+    ],
+    ids=["bom and crlf", "bom", "crlf"],
+)
+def test_a_schedule_saved_by_a_spreadsheet_reads_as_the_plain_one(tmp_path, cancer, encode):
+    from snmpc._schedule import read_schedule
+
+    plain = ROOT / "tests/data/nominal_drug_delivery.csv"
+    saved = tmp_path / "saved.csv"
+    saved.write_bytes(encode(plain.read_text()))
+    np.testing.assert_array_equal(read_schedule(saved, cancer), read_schedule(plain, cancer))
+    out, ref = tmp_path / "traj.csv", tmp_path / "ref.csv"
+    for schedule, path in ((saved, out), (plain, ref)):
+        res = CliRunner().invoke(main, ["replay", "cancer", "--schedule", str(schedule),
+                                        "--out", str(path)])  # fmt: skip
+        assert res.exit_code == 0, res.output
+    assert out.read_text() == ref.read_text()

@@ -39,7 +39,9 @@ def read_schedule(path: str | Path, problem: Problem) -> np.ndarray:
     if not path.is_file():
         raise FileNotFoundError(f"schedule file not found: {path}")
     try:
-        text = path.read_text(encoding="utf-8")
+        # utf-8-sig: spreadsheets save CSV with a byte-order mark, which would otherwise
+        # be read as part of the first column's name; CRLF line ends are read as newlines
+        text = path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError:
         raise ValueError(f"malformed schedule file {path}: it is not UTF-8 text") from None
     rows = [row for row in csv.reader(io.StringIO(text))]
