@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -600,6 +601,14 @@ def test_a_bad_scheduler_address_fails_fast_in_one_line_and_writes_nothing(tmp_p
         (["simulate", "cancer", "--solver", "ampl"], "'ampl' does not solve here"),
         (["simulate", "tanks", "--set", "solver_options={'ipopt.bogus': 1}"],
          "No such IPOPT option: bogus"),
+        (["simulate", "tanks", "--set", "solver_options={'ipopt.max_iter': 'abc'}"],
+         "refused option 'ipopt.max_iter'='abc' (solver_options): type mismatch, an integer"),
+        (["simulate", "cancer", "--solver", "fast", "--set",
+          "solver_options={'print_time': False, 'ipopt.tol': 'small'}"],
+         "refused option 'ipopt.tol'='small' (solver_options): type mismatch, a number"),
+        (["simulate", "tanks", "--solver", "fast", "--set",
+          "solver_options={'sqp': {'max_iter': 'abc'}}"],
+         "refused option 'max_iter'='abc' (solver_options['sqp'])"),
         (["simulate", "tanks", "--out", ""], "the empty one would write into the current folder"),
         (["campaign", "tanks", "--jobs", "2", "--dask-local", "2"], "--jobs"),
     ],
@@ -805,3 +814,68 @@ def test_a_schedule_saved_by_a_spreadsheet_reads_as_the_plain_one(tmp_path, canc
                                         "--out", str(path)])  # fmt: skip
         assert res.exit_code == 0, res.output
     assert out.read_text() == ref.read_text()
+
+
+# --------------------------------------------------------------------------- samplers
+
+
+class _Drifting:
+    """A sampler that passes its trial draw of two rows and goes wrong on larger draws."""
+
+    def __init__(self, nominal: np.ndarray, fault: str) -> None:
+        self.nominal, self.nw, self.fault = nominal, nominal.size, fault
+
+    def sample(self, rng, n):
+        W = np.tile(self.nominal, (n, 1)) * rng.uniform(0.9, 1.1, (n, self.nw))
+        if n <= 2:
+            return W
+        return W[:-1] if self.fault == "row short" else -W
+
+
+@pytest.mark.parametrize("model", ["tanks", "cancer"])
+@pytest.mark.parametrize(
+    ("fault", "error", "message"),
+    [
+        ("row short", ValueError, r"sampler: _Drifting.sample\(rng, 4\) returned shape "
+                                  r"\(3, {nw}\), expected \(4, {nw}\)"),
+        ("negative", ValueError, r"sampler: _Drifting.sample\(rng, 4\) drew {name}=-[0-9.e+-]+ "
+                                 r"<= 0 \(row 0\), but the problem's parameters are positive"),
+        ("none", TypeError, r"plants: plants\(rng, 1\) returned None, expected an array of "
+                            r"shape \(1, {nw}\)"),
+    ],
+)  # fmt: skip
+def test_a_sampler_that_goes_wrong_at_run_time_is_named_with_the_shape(
+    request, model, fault, error, message
+):
+    from snmpc._sampling import as_sampler
+
+    p = request.getfixturevalue(model)
+    message = message.format(nw=p.nw, name=p.parameters[0])
+    x0 = {"tanks": snmpc.examples.tanks.X0, "cancer": snmpc.examples.cancer.X0}[model]
+    if fault == "row short":  # as the controller draws at its first update
+        ctrl = snmpc.ClusteredMPC(p, sampler=_Drifting(p.w_nominal, fault), n_samples=4,
+                                  n_clusters=2)  # fmt: skip
+        with pytest.raises(error, match=message):
+            snmpc.simulate(ctrl, snmpc.Plant(p), x0, n_steps=2)
+    elif fault == "negative":  # a problem of positive parameters
+        sampler = as_sampler(_Drifting(p.w_nominal, fault), p.nw, "sampler",
+                             positive=p.positive_parameters, names=p.parameters)  # fmt: skip
+        with pytest.raises(error, match=message):
+            sampler.sample(np.random.default_rng(0), 4)
+    else:  # a plants function returning None for some runs
+        box = snmpc.UniformSampler.relative(p.w_nominal, 0.1)
+
+        def plants(rng, n):
+            W = box.sample(rng, n)
+            return None if n == 1 and W[0, 0] > p.w_nominal[0] else W
+
+        e = snmpc.Experiment(problem=p, x0=x0, duration=2 * p.tau, apply_steps=1,
+                             plants=plants, sampler=box)  # fmt: skip
+        failed = []
+        for k in range(8):
+            try:
+                e.plant_parameters(k)
+            except error as exc:
+                failed.append(str(exc))
+        assert 0 < len(failed) < 8
+        assert all(re.fullmatch(message, text) for text in failed), failed

@@ -22,6 +22,8 @@ predictor's rollout, which is how the paper defines them.
 
 from __future__ import annotations
 
+import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -135,23 +137,71 @@ def check_solver_options(
     plugin, opts, sqp = _solver_settings(solver, solver_options, penalty)
     x = ca.SX.sym("x")
     nlp = {"x": x, "f": (x - 1) ** 2, "g": x}
+    user = {k: v for k, v in (solver_options or {}).items() if k != "sqp"}
     try:
         ca.nlpsol("snmpc_probe", plugin, nlp, opts)
     except RuntimeError as exc:
-        given = {k: v for k, v in (solver_options or {}).items() if k != "sqp"}
-        raise ValueError(
-            f"solver {plugin!r} refused its options {given}: {_last_line(exc)}"
-        ) from None
+
+        def alone(one: dict[str, Any]) -> None:
+            ca.nlpsol("snmpc_probe", plugin, nlp, _solver_settings(solver, one, penalty)[1])
+
+        raise ValueError(f"solver {plugin!r} {_refused_option(exc, user, alone)}") from None
     if sqp is not None:
         sqp = {k: v for k, v in sqp.items() if k not in ("jit", "jit_options", "compiler")}
+        given = (solver_options or {}).get("sqp") or {}
+
+        def alone_sqp(one: dict[str, Any]) -> None:
+            opts = CondensedSQP.settings(penalty, one)
+            opts = {k: v for k, v in opts.items() if k not in ("jit", "jit_options", "compiler")}
+            ca.nlpsol("snmpc_probe", "sqpmethod", nlp, opts)
+
         with _silenced_stdout():
             try:
                 ca.nlpsol("snmpc_probe", "sqpmethod", nlp, sqp)
             except RuntimeError as exc:
-                raise ValueError(
-                    f"the fast solver refused its options (solver_options['sqp']): "
-                    f"{_last_line(exc)}"
-                ) from None
+                what = _refused_option(exc, given, alone_sqp, "solver_options['sqp']")
+                raise ValueError(f"the fast solver {what}") from None
+
+
+#: What CasADi's failed type assertions mean, as the user would say it.
+_EXPECTED = {
+    "is_int()": "an integer",
+    "is_double()": "a number",
+    "is_string()": "a string",
+    "is_bool()": "a bool",
+    "is_dict()": "a dict",
+}
+
+
+def _refused_option(
+    exc: RuntimeError,
+    given: dict[str, Any],
+    alone: Callable[[dict[str, Any]], None],
+    where: str = "solver_options",
+) -> str:
+    """``refused option 'k'=v (<why>)``: the option named, even where CasADi does not.
+
+    IPOPT's type errors ("type mismatch") do not name the option; each option given is
+    then tried alone, on the same one-variable problem, until one is refused.
+    """
+    why = _last_line(exc)
+    text = str(exc)
+    named = [k for k in given if re.search(rf"\b{re.escape(str(k).split('.')[-1])}\b", why)]
+    if not named:
+        for key, value in given.items():
+            try:
+                with _silenced_stdout():
+                    alone({key: value})
+            except RuntimeError as refusal:
+                named, why, text = [key], _last_line(refusal), str(refusal)
+                break
+    expected = next((v for k, v in _EXPECTED.items() if f'"{k}"' in text), None)
+    if expected is not None and why == "type mismatch":
+        why = f"type mismatch, {expected} is expected"
+    if len(named) == 1:
+        key = named[0]
+        return f"refused option {key!r}={given[key]!r} ({where}): {why}"
+    return f"refused its options {given} ({where}): {why}"
 
 
 class ScenarioTranscription:
