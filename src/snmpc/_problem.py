@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import re
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -61,6 +62,7 @@ class Problem:
     path_constraints : callable, optional
         ``path_constraints(x, u, w)`` returns a vector expression ``c`` with the
         convention ``c <= 0``. Without it the problem is unconstrained but for bounds.
+        A comparison is not a constraint here: ``x[0] >= 70`` is written ``70 - x[0]``.
     constraint_names : sequence of str, optional
         One name per component of ``c``; ``c0, c1, ...`` when omitted.
     move_penalty : float or sequence of float, optional
@@ -103,8 +105,13 @@ class Problem:
         an expression has the wrong number of components; ``constraint_names`` does
         not name every component of ``c``; ``positive_parameters`` is true while a
         nominal value is not positive; an expression holds a constant NaN or infinity
-        (``math.exp`` or another non-CasADi function applied to a symbol); or a
-        ``move_penalty`` weight is negative or not finite.
+        (``math.exp`` or another non-CasADi function applied to a symbol); a component
+        of the dynamics, a cost or the constraints depends on ``x``, ``u``, ``w`` only
+        through comparisons or logical operations (a 0/1 value, whose derivative is zero:
+        ``x[0] >= 70`` as a constraint, ``ca.if_else(x[0] > 1, 1, 0)`` as a cost; a
+        comparison in ``ca.if_else(condition, a, b)`` choosing between expressions of
+        the arguments is accepted); or a ``move_penalty`` weight is negative or not
+        finite.
 
     Examples
     --------
@@ -192,7 +199,7 @@ class Problem:
             ell = _call("stage_cost", stage_cost, x, u, w, u_prev, sig="(x, u, w, u_prev)")
         else:
             ell = _call("stage_cost", stage_cost, x, u, w)
-        ell = _expression("stage_cost", ell, 1)
+        ell = ell_user = _expression("stage_cost", ell, 1)
         self.move_penalty = _as_weights("move_penalty", move_penalty, nu)
         if np.any(self.move_penalty > 0):
             ell = ell + ca.sum1(ca.DM(self.move_penalty) * (u - u_prev) ** 2)
@@ -207,6 +214,10 @@ class Problem:
             con = _call("path_constraints", path_constraints, x, u, w)
             con = _expression("path_constraints", con, None)
         nc = con.numel()
+        args = [x, u, w, u_prev]
+        _check_not_boolean("dynamics", rhs, args, [f" (the rate of {n})" for n in self.states])
+        _check_not_boolean("stage_cost", ell_user, args, [""])
+        _check_not_boolean("terminal_cost", phi, args, [""])
         if constraint_names is None:
             self.constraint_names = tuple(f"c{j}" for j in range(nc))
         else:
@@ -216,6 +227,9 @@ class Problem:
                     f"constraint_names has {len(self.constraint_names)} names but "
                     f"path_constraints returns {nc} components"
                 )
+        _check_not_boolean(
+            "path_constraints", con, args, [f" component {n!r}" for n in self.constraint_names]
+        )
         #: Whether the stage cost depends on the previous input (a move penalty).
         self.uses_previous_input = bool(ca.depends_on(ell, u_prev))
         self.f = ca.Function("f", [x, u, w], [rhs], ["x", "u", "w"], ["xdot"])
@@ -539,6 +553,78 @@ def _check_constants(name: str, fn: ca.Function) -> None:
                 "math or numpy was applied to a CasADi symbol; use the casadi one "
                 "(ca.exp, ca.sqrt, ...)"
             )
+
+
+#: CasADi operations whose value is 0 or 1: comparisons and logical operations.
+_BOOLEAN_OPS = frozenset((ca.OP_LT, ca.OP_LE, ca.OP_EQ, ca.OP_NE, ca.OP_NOT, ca.OP_AND, ca.OP_OR))
+
+
+def _check_not_boolean(name: str, expr: ca.SX, args: list[ca.SX], labels: list[str]) -> None:
+    """Raise if a component of ``expr`` depends on ``args`` only through comparisons.
+
+    Such a component is piecewise constant (a comparison is 0 or 1): its derivative is
+    zero wherever it exists, so the optimizer cannot act on it, and a constraint written
+    ``x[0] >= 70`` reads 1 where it holds, which ``c <= 0`` counts as violated. A
+    comparison that chooses between expressions, ``ca.if_else(x[0] > 1, a, b)`` with
+    ``a`` or ``b`` depending on the arguments, leaves a path around the comparison and is
+    accepted; ``ca.if_else(x[0] > 1, 1, 0)`` is a 0/1 value and is not.
+
+    The work is done on the function's algorithm, forwards: each slot of the work vector
+    records whether it depends on the arguments at all, and whether through a path that
+    avoids every comparison (the condition of an ``if_else`` counts as a comparison).
+    """
+    expr = ca.densify(expr)  # component j is then nonzero j of the output
+    fn = ca.Function("check", args, [expr])
+    depends: dict[int, tuple[bool, bool]] = {}  # work slot -> (at all, smoothly)
+    for k in range(fn.n_instructions()):
+        op, ins, outs = fn.instruction_id(k), fn.instruction_input(k), fn.instruction_output(k)
+        if op == ca.OP_INPUT:
+            depends[outs[0]] = (True, True)
+            continue
+        if op == ca.OP_CONST:
+            depends[outs[0]] = (False, False)
+            continue
+        seen = [depends.get(i, (False, False)) for i in ins]
+        at_all = any(a for a, _ in seen)
+        if op == ca.OP_OUTPUT:
+            j = outs[1]
+            if at_all and not seen[0][1]:
+                raise ValueError(_boolean_message(name, expr[j], labels[j]))
+            continue
+        if op in _BOOLEAN_OPS:
+            smooth = False
+        elif op == ca.OP_IF_ELSE_ZERO:  # cond ? value : 0, smooth through the value only
+            smooth = seen[1][1]
+        else:
+            smooth = any(b for _, b in seen)
+        for o in outs:
+            depends[o] = (at_all, smooth)
+
+
+def _boolean_message(name: str, e: ca.SX, label: str) -> str:
+    def text(v: ca.SX) -> str:  # x_0 as the user wrote it, x[0]
+        t = re.sub(r"\b(x|u|w|u_prev)_(\d+)\b", r"\1[\2]", str(v))
+        return t if len(t) <= 80 else t[:77] + "..."
+
+    compares = not e.is_symbolic() and e.op() in (ca.OP_LE, ca.OP_LT)
+    if compares:
+        what = f"the comparison {text(e)}, 0 or 1"
+    elif not e.is_symbolic() and e.op() in _BOOLEAN_OPS:
+        what = f"the logical expression {text(e)}, 0 or 1"
+    else:
+        what = f"{text(e)}, which depends on its arguments only through comparisons"
+    where = f"{name}{label} is {what}"
+    if name == "path_constraints":
+        if compares:  # a <= b holds where a - b <= 0
+            fix = f"write `{text(e.dep(0) - e.dep(1))}` for {text(e.dep(1))} >= {text(e.dep(0))}"
+        else:
+            fix = "write each condition as its own component (`70 - x[0]` for x[0] >= 70)"
+        return f"{where}, which inverts the constraint: {fix} (c <= 0)"
+    return (
+        f"{where}: its derivative is zero, so no solver can act on it; write a smooth "
+        "expression (ca.fmax, ca.fabs, a penalty) or ca.if_else(condition, a, b) between "
+        "expressions of the arguments"
+    )
 
 
 def _as_weights(name: str, value: Any, n: int) -> np.ndarray:
