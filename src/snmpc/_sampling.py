@@ -372,6 +372,8 @@ class FunctionSampler:
 
 
 def _checked_draw(what: str, value: Any, n: int, width: int) -> np.ndarray:
+    if value is None:
+        raise TypeError(f"{what} returned None, expected an array of shape ({n}, {width})")
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -383,13 +385,70 @@ def _checked_draw(what: str, value: Any, n: int, width: int) -> np.ndarray:
     return arr
 
 
-def as_sampler(obj: Any, width: int, name: str, *, what: str = "parameters") -> Sampler:
+class _Checked:
+    """A sampler whose every draw is checked, with errors that name its role.
+
+    A trial draw at construction cannot see a sampler that goes wrong later (a row
+    short, a sign changed, ``None`` for some seeds); a draw checked where it is made
+    names the sampler's role (``sampler``, ``plants``, ``x0``) instead of failing
+    later inside a solve. Everything else (``repr``, attributes) is the sampler's own,
+    so that descriptions and digests of a study do not change.
+    """
+
+    def __init__(
+        self, inner: Any, width: int, role: str, positive: bool, names: tuple[str, ...]
+    ) -> None:
+        self.inner, self.nw, self.role = inner, width, role
+        self.positive, self.names = positive, names
+
+    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        inner = self.inner
+        if isinstance(inner, FunctionSampler):
+            label = f"{getattr(inner.fn, '__name__', 'fn')}(rng, {n})"
+        else:
+            label = f"{type(inner).__name__}.sample(rng, {n})"
+        try:
+            W = _checked_draw(label, inner.sample(rng, n), n, self.nw)
+        except (TypeError, ValueError) as exc:
+            raise type(exc)(f"{self.role}: {exc}") from exc
+        if self.positive:
+            bad = np.argwhere(W <= 0)
+            if bad.size:
+                i, j = (int(v) for v in bad[0])
+                what = self.names[j] if j < len(self.names) else f"column {j}"
+                raise ValueError(
+                    f"{self.role}: {label} drew {what}={W[i, j]:g} <= 0 (row {i}), but the "
+                    "problem's parameters are positive (positive_parameters=True): narrow "
+                    "the distribution, or declare signed parameters"
+                )
+        return W
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("__") or name == "inner":  # unpickling asks before inner is set
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+    def __repr__(self) -> str:
+        return repr(self.inner)
+
+
+def as_sampler(
+    obj: Any,
+    width: int,
+    name: str,
+    *,
+    what: str = "parameters",
+    positive: bool = False,
+    names: tuple[str, ...] | list[str] = (),
+) -> Sampler:
     """Return ``obj`` as a sampler of ``width``-vectors, checked by one trial draw.
 
     ``obj`` is a :class:`Sampler` or a callable ``fn(rng, n)`` (wrapped in a
     :class:`FunctionSampler`). The trial draws two vectors from a generator of its own,
     so that a sampler of the wrong width fails here, with its name, and not at the
-    first control update.
+    first control update. The sampler returned checks every later draw too: its shape
+    ``(n, width)``, that its values are finite and, with ``positive``, above zero; an
+    error names ``name``, the shape expected and the one drawn.
 
     Parameters
     ----------
@@ -398,14 +457,21 @@ def as_sampler(obj: Any, width: int, name: str, *, what: str = "parameters") -> 
     width : int
         Entries each vector must have.
     name : str
-        Name of the argument, for error messages.
+        Name of the argument (its role: ``sampler``, ``plants``, ``x0``), for error
+        messages.
     what : str, default "parameters"
         What the vectors are, for error messages.
+    positive : bool, default False
+        Refuse draws with an entry that is not positive (a problem whose
+        ``positive_parameters`` is true).
+    names : sequence of str, optional
+        Names of the entries, for error messages.
 
     Returns
     -------
     Sampler
-        ``obj``, or ``obj`` wrapped.
+        ``obj``, wrapped so that each draw is checked; ``repr`` and attributes are
+        those of ``obj``.
 
     Raises
     ------
@@ -415,6 +481,10 @@ def as_sampler(obj: Any, width: int, name: str, *, what: str = "parameters") -> 
     ValueError
         If it draws vectors of another width, or values that are not finite.
     """
+    if isinstance(obj, _Checked):  # checked before (a study passes its sampler on)
+        positive = positive or obj.positive
+        names = tuple(names) or obj.names
+        obj = obj.inner
     if not isinstance(obj, Sampler):
         if not callable(obj) or hasattr(obj, "sample"):
             raise TypeError(
@@ -424,8 +494,6 @@ def as_sampler(obj: Any, width: int, name: str, *, what: str = "parameters") -> 
         obj = FunctionSampler(obj, width)
     if obj.nw != width:
         raise ValueError(f"{name} draws {obj.nw} {what}, the problem has {width}")
-    try:
-        _checked_draw(f"{name}.sample", obj.sample(np.random.default_rng(0), 2), 2, width)
-    except (TypeError, ValueError) as exc:
-        raise type(exc)(f"{name}: {exc}") from None
-    return obj
+    checked = _Checked(obj, width, name, bool(positive), tuple(names))
+    checked.sample(np.random.default_rng(0), 2)
+    return checked  # type: ignore[return-value]  # a Sampler by its attributes
