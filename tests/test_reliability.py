@@ -21,6 +21,7 @@ import threading
 import time
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import pandas as pd
 import pytest
@@ -879,3 +880,84 @@ def test_a_sampler_that_goes_wrong_at_run_time_is_named_with_the_shape(
                 failed.append(str(exc))
         assert 0 < len(failed) < 8
         assert all(re.fullmatch(message, text) for text in failed), failed
+
+
+# --------------------------------------------------------------------------- comparisons in a model
+
+
+def _variant(base: snmpc.Problem, **override) -> snmpc.Problem:
+    """``base`` with some of its functions replaced (base's own are CasADi functions)."""
+    kw = dict(
+        states=base.states, inputs=base.inputs, tau=base.tau, horizon=base.horizon,
+        parameters=dict(zip(base.parameters, base.w_nominal, strict=True)),
+        u_lb=base.u_lb, u_ub=base.u_ub, dynamics=base.f,
+        stage_cost=lambda x, u, w: base.stage(x, u, w, u),
+        terminal_cost=base.terminal, path_constraints=base.constraints,
+    )  # fmt: skip
+    kw.update(override)
+    return snmpc.Problem(**kw)
+
+
+_BOOLEAN_MODELS = {
+    "a constraint x[0] >= 70": (
+        {"path_constraints": lambda x, u, w: x[0] >= 70, "constraint_names": None},
+        r"path_constraints component 'c0' is the comparison \(70<=x\[0\]\), 0 or 1, which "
+        r"inverts the constraint: write `\(70-x\[0\]\)` for x\[0\] >= 70 \(c <= 0\)$",
+    ),
+    "a second component x[1] <= 3": (
+        {"path_constraints": lambda x, u, w: ca.vertcat(x[0] - 1, x[1] <= 3),
+         "constraint_names": ["low", "high"]},
+        r"path_constraints component 'high' is the comparison \(x\[1\]<=3\), 0 or 1, .*"
+        r"write `\(x\[1\]-3\)` for 3 >= x\[1\] \(c <= 0\)$",
+    ),
+    "a logical and": (
+        {"path_constraints": lambda x, u, w: ca.logic_and(x[0] > 1, x[1] < 3),
+         "constraint_names": None},
+        r"component 'c0' is the logical expression .*: write each condition as its own",
+    ),
+    "an if_else between constants": (
+        {"stage_cost": lambda x, u, w: ca.if_else(x[0] > 1, 1, 0)},
+        r"^stage_cost is .*, which depends on its arguments only through comparisons: its "
+        r"derivative is zero",
+    ),
+    "a scaled comparison": (
+        {"terminal_cost": lambda x, w: 5 * (x[0] > 1)},
+        r"^terminal_cost is \(5\*\(1<x\[0\]\)\), which depends on its arguments only",
+    ),
+    "a switched rate": (
+        {"dynamics": lambda x, u, w: ca.vertcat(u[0] > 0.01, *ca.vertsplit(x[1:]))},
+        r"^dynamics \(the rate of {state}\) is the comparison \(0.01<u(\[0\])?\), 0 or 1",
+    ),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("model", ["tanks", "cancer"])
+@pytest.mark.parametrize("case", list(_BOOLEAN_MODELS))
+def test_a_comparison_as_a_model_output_is_refused_naming_the_function_and_the_fix(
+    request, model, case
+):
+    base = request.getfixturevalue(model)
+    override, message = _BOOLEAN_MODELS[case]
+    with pytest.raises(ValueError, match=message.format(state=base.states[0])) as info:
+        _variant(base, **override)
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("model", ["tanks", "cancer"])
+def test_a_comparison_inside_a_piecewise_model_stays_accepted(request, model):
+    base = request.getfixturevalue(model)
+    x0 = {"tanks": snmpc.examples.tanks.X0, "cancer": snmpc.examples.cancer.X0}[model]
+    # a rate that switches between two expressions, a cost with a step penalty beside a
+    # smooth term, a constraint active in one region: each has a path around its comparison
+    piecewise = _variant(
+        base,
+        dynamics=lambda x, u, w: ca.if_else(x[0] > 1e3, 0.5 * base.f(x, u, w), base.f(x, u, w)),
+        stage_cost=lambda x, u, w: base.stage(x, u, w, u) + 10 * (x[0] > 1e3),
+        path_constraints=lambda x, u, w: ca.if_else(x[0] > -1, base.constraints(x, u, w), -1),
+        constraint_names=base.constraint_names,
+    )
+    # below the switch the piecewise model is the model
+    u = np.tile(base.u_lb, (3, 1))
+    np.testing.assert_allclose(
+        snmpc.Plant(piecewise).run(x0, u), snmpc.Plant(base).run(x0, u), rtol=1e-12
+    )
