@@ -41,7 +41,7 @@ LAYERS = {
     },
     "nlp": {"_nlp"},
     "solvers": {"_jit", "_solvers", "_transcription"},
-    "nmpc": {"_deterministic", "_stochastic", "_batch"},
+    "nmpc": {"_deterministic", "_stochastic", "_batch", "_calibration"},
     "controllers": {"_controllers"},
     "facades": {"nmpc", "clustering", "realtime"},
     "interop": {"interop", "interop._dompc", "interop._fmu"},

@@ -207,3 +207,29 @@ def test_a_controller_of_another_horizon_gets_a_certificate_of_its_own(study):
     ctrl = snmpc.NominalMPC(study.problem.with_horizon(short))
     run = study.run(ctrl, 0)
     assert run.sizes["update"] == int(np.sum(np.isfinite(run["cert_eps_upper"].values)))
+
+
+def test_the_peaks_count_what_check_counts(study):
+    p = study.problem
+    x0, U = _plan(study.name)
+    cert = Certificate(p, study.sampler, n_samples=50, eps=study.eps_g)
+    W = cert.sampler.sample(np.random.default_rng(8), 50)
+    peaks = cert.peaks(x0, U, W)
+    assert peaks.shape == (50, p.nc)
+    for i in range(5):
+        _, g = _reference_peaks(p, x0, U, W[i])
+        np.testing.assert_allclose(peaks[i], g, rtol=1e-9, atol=1e-12)
+    k = cert.count(peaks)
+    assert k == round(cert.check(x0, U, np.random.default_rng(8))["eps_hat"] * 50)
+    blown = peaks.copy()
+    blown[0] = np.nan  # a model that blew up violates
+    assert cert.count(blown) == k + (0 if k and not np.all(peaks[0] <= cert.tol) else 1)
+
+
+def _reference_peaks(problem, x0, U, w):
+    x, best = np.asarray(x0, dtype=float), None
+    for k in range(problem.horizon):
+        x = np.asarray(problem.step(x, U[k], w)).ravel()
+        g = np.asarray(problem.constraints(x, U[k], w)).ravel()
+        best = g if best is None else np.maximum(best, g)
+    return x, best

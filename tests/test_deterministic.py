@@ -305,3 +305,17 @@ def test_stage_cost_of_four_arguments_sees_the_previous_input():
     )  # fmt: skip
     assert p.uses_previous_input
     assert float(p.stage([21.0], [0.7], p.w_nominal, [0.2])) == pytest.approx(2.5)
+
+
+def test_a_per_solve_tightening_is_the_constant_one_of_that_solve(tanks):
+    x0 = tanks_mod.X0
+    delta = np.array([50.0])
+    constant = DeterministicNMPC(tanks, tightening=delta).solve(x0)
+    nmpc = DeterministicNMPC(tanks)
+    plain = nmpc.solve(x0)
+    once = nmpc.solve(x0, tightening=delta)
+    np.testing.assert_array_equal(once.u, constant.u)
+    assert once.g[0] <= -50.0 + 1e-3 and not np.allclose(once.u, plain.u)
+    np.testing.assert_array_equal(nmpc.solve(x0).u, plain.u)  # that solve only
+    with pytest.raises(ValueError, match=r"tightening must be >= 0, got \[-1.0\]"):
+        nmpc.solve(x0, tightening=[-1.0])

@@ -156,3 +156,39 @@ def test_margin_rules_tighten_by_their_factor_of_the_std(problem, rule, factor):
 def test_an_unknown_margin_rule_is_refused(problem):
     with pytest.raises(ValueError, match="unknown margin 'chebyshev'"):
         StochasticNMPC(problem, n_scenarios=1, margin="chebyshev")
+
+
+def test_explicit_margins_override_the_rule_for_one_solve(problem):
+    w = problem.w_nominal * np.array([[1.0], [1.15]])
+    scen = ScenarioSet(
+        w=w, weights=np.full(2, 0.5), var_cost=np.zeros(2), var_g=np.array([[1e-4], [4e-4]])
+    )
+    nmpc = StochasticNMPC(problem, n_scenarios=2)
+    rule = nmpc.solve(X_ACTIVE, scen)
+    # the rule's own margins, passed explicitly: the same solve to the bit
+    same = nmpc.solve(X_ACTIVE, scen, margins=nmpc.margins(scen))
+    np.testing.assert_array_equal(same.u, rule.u)
+    np.testing.assert_array_equal(same.margins, rule.margins)
+    assert same.objective == rule.objective
+    # other margins are those the rule would give other variances, for that solve only
+    M = np.array([[0.05], [0.2]])
+    other = nmpc.solve(X_ACTIVE, scen, margins=M)
+    np.testing.assert_array_equal(other.margins, M)
+    as_rule = ScenarioSet(w=w, weights=scen.weights, var_cost=scen.var_cost, var_g=(M / 9) ** 2)
+    np.testing.assert_allclose(other.u, nmpc.solve(X_ACTIVE, as_rule).u, atol=1e-8)
+    np.testing.assert_array_equal(nmpc.solve(X_ACTIVE, scen).u, rule.u)
+
+
+@pytest.mark.parametrize(
+    ("margins", "match"),
+    [(np.zeros((1, 1)), r"shape \(2, 1\)"), (np.array([[0.0], [-1.0]]), "-1.0"), ("x", "numeric")],
+)
+def test_bad_explicit_margins_are_refused(problem, margins, match):
+    scen = ScenarioSet(
+        w=np.repeat(problem.w_nominal[None, :], 2, axis=0),
+        weights=np.full(2, 0.5),
+        var_cost=np.zeros(2),
+        var_g=np.zeros((2, 1)),
+    )
+    with pytest.raises((TypeError, ValueError), match=match):
+        StochasticNMPC(problem, n_scenarios=2).solve(X_ACTIVE, scen, margins=margins)

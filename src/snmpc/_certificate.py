@@ -172,10 +172,7 @@ class Certificate:
         if not np.all(np.isfinite(u)):
             raise ValueError("the plan to certify is not finite")
         W = self.sampler.sample(rng, self.n_samples)
-        k = 0
-        if p.nc:
-            G = np.asarray(self._all(x, u.T, W.T)).reshape(p.nc, self.n_samples, p.horizon)
-            k = int(np.sum(~np.all(G <= self.tol, axis=(0, 2))))
+        k = self.count(self.peaks(x, u, W))
         upper = clopper_pearson_upper(k, self.n_samples, 1.0 - self.beta)
         return {
             "eps_hat": k / self.n_samples,
@@ -183,6 +180,34 @@ class Certificate:
             "certified": float(upper <= self.eps),
             "time": time.perf_counter() - t0,
         }
+
+    def peaks(self, x: np.ndarray, u: np.ndarray, W: np.ndarray) -> np.ndarray:
+        """The largest value along the horizon of each constraint component, per sample.
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            The state the plan starts from (checked by the caller).
+        u : ndarray, shape (N, nu)
+            The plan (checked by the caller).
+        W : ndarray, shape (n_samples, nw)
+            The parameter vectors to roll the plan out with.
+
+        Returns
+        -------
+        ndarray, shape (n_samples, nc)
+            NaN where the model blew up on a sample, so that :meth:`count` counts it.
+        """
+        p = self.problem
+        if not p.nc:
+            return np.zeros((self.n_samples, 0))
+        G = np.asarray(self._all(x, u.T, W.T)).reshape(p.nc, self.n_samples, p.horizon)
+        # np.max keeps a NaN (a running fmax would drop it)
+        return np.max(G, axis=2).T
+
+    def count(self, peaks: np.ndarray) -> int:
+        """The samples of :meth:`peaks` on which the plan violates (a NaN violates)."""
+        return int(np.sum(~np.all(peaks <= self.tol, axis=1)))
 
     def __repr__(self) -> str:
         return f"Certificate(n_samples={self.n_samples}, beta={self.beta}, eps={self.eps})"
@@ -194,7 +219,18 @@ def certificate_rng(seed: int | np.random.SeedSequence | None) -> np.random.Gene
     A child of the controller's seed on a key of its own, so that certifying changes
     none of the controller's draws.
     """
+    return child_rng(seed, 7)
+
+
+def child_rng(seed: int | np.random.SeedSequence | None, key: int) -> np.random.Generator:
+    """A generator of its own for a run seeded with ``seed``: its child on spawn key ``key``.
+
+    Fresh entropy when ``seed`` is ``None``. Each user of a run's randomness besides the
+    controller (the certificate: 7, the calibration: 8) has its key, so that none of
+    them changes the draws of another.
+    """
     if seed is None:
         return np.random.default_rng()
     seq = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
-    return np.random.default_rng(np.random.SeedSequence(seq.entropy, spawn_key=(*seq.spawn_key, 7)))
+    spawn_key = (*seq.spawn_key, key)
+    return np.random.default_rng(np.random.SeedSequence(seq.entropy, spawn_key=spawn_key))

@@ -54,6 +54,14 @@ class Solution:
         return self.stats.success
 
 
+def _check_tightening(tightening: Any, nc: int) -> np.ndarray:
+    """The back-off as the margins of the one-scenario NLP, shape ``(1, nc)``, or raise."""
+    delta = as_finite_vector("tightening", tightening, nc)
+    if np.any(delta < 0):
+        raise ValueError(f"tightening must be >= 0, got {delta.tolist()}")
+    return delta[None, :]
+
+
 class DeterministicNMPC:
     """``min_u J(u, w) + rho * ||mu||^2`` subject to ``c(x(i), u(i-1), w) <= mu, mu >= 0``.
 
@@ -107,10 +115,7 @@ class DeterministicNMPC:
         if tightening is None:
             self._margins = np.zeros((1, problem.nc))
         else:
-            delta = as_finite_vector("tightening", tightening, problem.nc)
-            if np.any(delta < 0):
-                raise ValueError(f"tightening must be >= 0, got {delta.tolist()}")
-            self._margins = delta[None, :]
+            self._margins = _check_tightening(tightening, problem.nc)
 
     def forget(self) -> None:
         """Make the next solve independent of the solves before it.
@@ -127,6 +132,7 @@ class DeterministicNMPC:
         guess: Guess | None = None,
         u_prev: Any = None,
         try_sqp: bool | None = None,
+        tightening: Any = None,
     ) -> Solution:
         """Solve at state ``x`` for parameters ``w`` (nominal when ``None``).
 
@@ -146,6 +152,11 @@ class DeterministicNMPC:
         try_sqp : bool, optional
             With ``solver="fast"``: whether this solve tries the condensed SQP before
             IPOPT; by default the transcription's :class:`FastGate` decides.
+        tightening : array_like, shape (nc,), optional
+            This solve's back-off, >= 0, in place of the constant one of the
+            constructor: the margins are parameters of the NLP, so a back-off
+            recalibrated at every update (:mod:`snmpc._calibration`) is a re-solve, not
+            a rebuild.
 
         Returns
         -------
@@ -157,7 +168,8 @@ class DeterministicNMPC:
         TypeError
             If ``x`` or ``w`` is not numeric.
         ValueError
-            If ``x`` or ``w`` has the wrong length or a value that is not finite.
+            If ``x`` or ``w`` has the wrong length or a value that is not finite, or
+            ``tightening`` has not ``nc`` finite entries >= 0.
         """
         p = self.problem
         x = p.check_state(x)
@@ -169,7 +181,7 @@ class DeterministicNMPC:
             x,
             w[None, :],
             weights=self._weights,
-            margins=self._margins,
+            margins=self._margins if tightening is None else _check_tightening(tightening, p.nc),
             guess=guess,
             u_prev=p.check_previous_input(u_prev),
             try_sqp=try_sqp,

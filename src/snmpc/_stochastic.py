@@ -110,6 +110,19 @@ class ScenarioSolution:
         return self.stats.success
 
 
+def _check_margins(margins: Any, n: int, nc: int) -> np.ndarray:
+    """``margins`` as a float array of shape ``(n, nc)``, finite and >= 0, or raise."""
+    try:
+        M = np.array(margins, dtype=float)
+    except (TypeError, ValueError):
+        raise TypeError(f"margins must be a numeric array, got {margins!r}") from None
+    if M.shape != (n, nc):
+        raise ValueError(f"margins must have shape {(n, nc)}, got {M.shape}")
+    if not np.all(np.isfinite(M)) or np.any(M < 0):
+        raise ValueError(f"margins must be finite and >= 0, got {M.tolist()}")
+    return M
+
+
 class StochasticNMPC:
     """Scenario NMPC over at most ``n_scenarios`` representatives, built once.
 
@@ -227,7 +240,13 @@ class StochasticNMPC:
         return self._k_g * np.sqrt(scenarios.var_g)
 
     def solve(
-        self, x: Any, scenarios: ScenarioSet, *, guess: Guess | None = None, u_prev: Any = None
+        self,
+        x: Any,
+        scenarios: ScenarioSet,
+        *,
+        guess: Guess | None = None,
+        u_prev: Any = None,
+        margins: Any = None,
     ) -> ScenarioSolution:
         """Solve at state ``x`` over the representatives ``scenarios``.
 
@@ -242,6 +261,11 @@ class StochasticNMPC:
         u_prev : array_like, shape (nu,), optional
             Input applied last on the plant, seen by a stage cost with a move penalty;
             :meth:`Problem.default_previous_input` when omitted.
+        margins : array_like, shape (n, nc), optional
+            This solve's constraint margins, >= 0, in place of the margin rule's
+            (:meth:`margins`): how a calibration (:mod:`snmpc._calibration`) tries one
+            tightening after another on the same NLP. The variance terms of the cost
+            still follow the margin rule.
 
         Returns
         -------
@@ -254,7 +278,8 @@ class StochasticNMPC:
             If ``scenarios`` is not a :class:`ScenarioSet` or ``x`` is not numeric.
         ValueError
             If ``x`` is not a finite state, or ``scenarios`` has another number of
-            parameters or constraint components than the problem.
+            parameters or constraint components than the problem, or ``margins`` is not
+            an ``(n, nc)`` array of finite values >= 0.
         """
         p = self.problem
         x = p.check_state(x)
@@ -266,7 +291,7 @@ class StochasticNMPC:
                 f"scenarios have nw={scenarios.w.shape[1]}, nc={scenarios.var_g.shape[1]}; "
                 f"the problem has nw={p.nw}, nc={p.nc}"
             )
-        margins = self.margins(scenarios)
+        margins = self.margins(scenarios) if margins is None else _check_margins(margins, n, p.nc)
         W, weights, M = scenarios.w, scenarios.weights, margins
         tr = self._transcription_for(n)
         if n < tr.n_scenarios:
