@@ -21,7 +21,8 @@ import pytest
 import xarray as xr
 
 import snmpc
-import snmpc.experiment._campaign as campaign
+import snmpc.experiment._backends as backends
+import snmpc.experiment._task as task
 from snmpc import Experiment, run_summary
 from snmpc._simulate import VIOLATION_TOL
 from snmpc.examples import cancer
@@ -337,9 +338,9 @@ def test_resume_after_crash_equals_uninterrupted(tmp_path, monkeypatch, study):
 def test_reused_controllers_give_the_runs_of_new_ones(tmp_path, solver, study):
     # jobs=1 runs in this process: runs 1 and 2 reuse the controllers run 0 built
     n, names, e = 3, ["nominal", "clustered"], study.replace(solver=solver)
-    campaign._BUILT.__dict__.pop("cache", None)
+    task._BUILT.__dict__.pop("cache", None)
     run_campaign(e, names, n, tmp_path, jobs=1, progress=False)
-    assert set(campaign._BUILT.cache) == {(e._token, c) for c in names}
+    assert set(task._BUILT.cache) == {(e._token, c) for c in names}
     for c in names:
         for i in reversed(range(n)):
             fresh = e.run(c, i)
@@ -350,7 +351,7 @@ def test_every_controller_of_a_campaign_is_built_once_per_worker(tmp_path, monke
     # Tasks cycle through the controllers run by run: a cache smaller than their
     # number rebuilt a controller at every task.
     names = ["nominal", "nominal_linear", "backoff", "clustered", "random", "unsupervised"]
-    campaign._BUILT.__dict__.pop("cache", None)
+    task._BUILT.__dict__.pop("cache", None)
     built: list[str] = []
     original = Experiment.controller
 
@@ -365,7 +366,7 @@ def test_every_controller_of_a_campaign_is_built_once_per_worker(tmp_path, monke
 
 
 def test_a_run_that_raises_drops_its_controller(tmp_path, monkeypatch, study):
-    campaign._BUILT.__dict__.pop("cache", None)
+    task._BUILT.__dict__.pop("cache", None)
 
     def boom(self, controller, index=None, **kw):
         raise RuntimeError("solver library crashed")
@@ -373,7 +374,7 @@ def test_a_run_that_raises_drops_its_controller(tmp_path, monkeypatch, study):
     monkeypatch.setattr(Experiment, "run", boom)
     summary = run_campaign(study, ["nominal"], 1, tmp_path, jobs=1, progress=False)
     assert summary["controllers"]["nominal"]["failed_runs"] == 1
-    assert (study._token, "nominal") not in campaign._BUILT.cache
+    assert (study._token, "nominal") not in task._BUILT.cache
 
 
 def test_backends_give_identical_runs_of_a_study_file(tmp_path):
@@ -592,13 +593,13 @@ def test_a_task_of_a_campaign_that_is_gone_writes_nothing(tmp_path, study):
     out = tmp_path / "c"
     (out / RUNS_DIR / "nominal").mkdir(parents=True)
     (out / LOCK_FILE).write_text('{"pid": 1, "since": 2}')
-    with pytest.raises(campaign.CampaignGone, match="no longer held"):
-        campaign.store_run(out, study, "nominal", 0, run, lease='{"pid": 1, "since": 1}')
+    with pytest.raises(task.CampaignGone, match="no longer held"):
+        task.store_run(out, study, "nominal", 0, run, lease='{"pid": 1, "since": 1}')
     assert list((out / RUNS_DIR / "nominal").iterdir()) == []
-    campaign.store_run(out, study, "nominal", 0, run, lease='{"pid": 1, "since": 2}')
+    task.store_run(out, study, "nominal", 0, run, lease='{"pid": 1, "since": 2}')
     assert record_path(out, "nominal", 0).is_file()
     # nor does its failure remove what the folder's campaign stored
-    campaign._record_failure(out, "nominal", 0, "boom", "", lease='{"pid": 1, "since": 1}')
+    task.record_failure(out, "nominal", 0, "boom", "", lease='{"pid": 1, "since": 1}')
     assert record_path(out, "nominal", 0).is_file()
     assert not error_path(out, "nominal", 0).exists()
 
@@ -669,7 +670,7 @@ def test_a_folder_of_a_newer_version_says_so(tmp_path, study):
 
 @pytest.mark.parametrize("backend", [{"dask_local": 2}, {"scheduler": "tcp://127.0.0.1:1"}])
 def test_dask_backends_without_dask_say_what_to_install(tmp_path, monkeypatch, backend, study):
-    monkeypatch.setattr(campaign, "_has_dask", lambda: False)
+    monkeypatch.setattr(backends, "has_dask", lambda: False)
     out = tmp_path / "study"
     with pytest.raises(ValueError, match=r"pip install 'snmpc\[dask\]'"):
         run_campaign(study, ["nominal"], 1, out, progress=False, **backend)

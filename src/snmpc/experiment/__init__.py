@@ -17,21 +17,21 @@
 This layer sits above the controllers and the closed loop, which know nothing of it.
 """
 
-from ._campaign import Campaign as Campaign
-from ._campaign import load_campaign as load_campaign
 from ._campaign import run_campaign as run_campaign
-from ._campaign import summarize as summarize
-from ._campaign import summarize_records as summarize_records
 from ._experiment import BUILTIN_CONTROLLERS as BUILTIN_CONTROLLERS
 from ._experiment import Experiment as Experiment
 from ._experiment import Metric as Metric
 from ._experiment import controller_seed as controller_seed
 from ._experiment import initial_state_seed as initial_state_seed
 from ._experiment import plant_seed as plant_seed
+from ._folder import Campaign as Campaign
+from ._folder import load_campaign as load_campaign
 from ._loader import load_experiment as load_experiment
 from ._loader import parse_assignment as parse_assignment
 from ._loader import registered_experiments as registered_experiments
 from ._report import write_report as write_report
+from ._summary import summarize as summarize
+from ._summary import summarize_records as summarize_records
 from ._sweep import Grid as Grid
 from ._sweep import load_sweep as load_sweep
 from ._sweep import plot_sweep as plot_sweep

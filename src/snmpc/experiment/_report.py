@@ -1,6 +1,6 @@
 """Figures and Markdown report of a stored campaign, for any experiment.
 
-:func:`write_report` reads a campaign folder (see :mod:`snmpc.experiment._campaign`),
+:func:`write_report` reads a campaign folder (see :mod:`snmpc.experiment._folder`),
 rebuilds its ``runs.csv`` and ``summary.json`` from the run records, and writes into
 ``DIR/report/``:
 
@@ -28,8 +28,9 @@ from typing import Any
 import numpy as np
 
 from .._plotting import draw_run
-from ._campaign import RUNS_CSV, SUMMARY_FILE, _Stored, _summarize_to_disk
-from ._storage import DamagedRun, _atomic, folder_lock
+from ._folder import load_campaign
+from ._storage import DamagedRun, atomic_write_via, folder_lock
+from ._summary import RUNS_CSV, SUMMARY_FILE, Stored, summarize_to_disk
 
 __all__ = ["write_report", "typical_run", "REPORT_DIR"]
 
@@ -107,17 +108,17 @@ def typical_run(values: Mapping[str, Mapping[int, float]]) -> int:
 # --------------------------------------------------------------------------- figures
 
 
-def _new_figure(**kw: Any):  # noqa: ANN202
+def new_figure(**kw: Any):  # noqa: ANN202
     from matplotlib.figure import Figure
 
     return Figure(layout="constrained", **kw)
 
 
-def _save(fig: Any, path: Path) -> Path:
-    return _atomic(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110))
+def save_figure(fig: Any, path: Path) -> Path:
+    return atomic_write_via(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110))
 
 
-def _values(st: _Stored, key: str) -> dict[str, np.ndarray]:
+def _values(st: Stored, key: str) -> dict[str, np.ndarray]:
     return {c: st.accumulators[c].column(key) for c in st.campaign.controllers}
 
 
@@ -155,11 +156,11 @@ def _axis_label(spec: Mapping[str, Any]) -> str:
     return f"{spec.get('label') or spec['name']}" + (f" ({unit})" if unit else "")
 
 
-def _metric_figure(st: _Stored, spec: Mapping[str, Any], n_label: str, path: Path) -> Path:
+def _metric_figure(st: Stored, spec: Mapping[str, Any], n_label: str, path: Path) -> Path:
     vals = _values(st, spec["name"])
     thresholds = [float(t) for t in spec.get("thresholds", [])]
     bins = _bins(vals, thresholds)
-    fig = _new_figure(figsize=(7.5, 4.2 + 0.25 * math.ceil(len(vals) / 2)))
+    fig = new_figure(figsize=(7.5, 4.2 + 0.25 * math.ceil(len(vals) / 2)))
     ax = fig.add_subplot()
     for k, (c, v) in enumerate(vals.items()):
         v = v[np.isfinite(v)]
@@ -172,10 +173,10 @@ def _metric_figure(st: _Stored, spec: Mapping[str, Any], n_label: str, path: Pat
     ax.set_ylabel("Share of runs")
     ax.grid(True, alpha=0.4)
     _legend_below(fig, ax)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
-def _margin_figure(st: _Stored, constraint: str, summary: dict[str, Any], path: Path) -> Path:
+def _margin_figure(st: Stored, constraint: str, summary: dict[str, Any], path: Path) -> Path:
     pres = st.campaign.presentation
     label = pres.get("labels", {}).get(constraint, constraint)
     unit = pres.get("units", {}).get(constraint, "")
@@ -185,7 +186,7 @@ def _margin_figure(st: _Stored, constraint: str, summary: dict[str, Any], path: 
     half = _ZOOM_SHARE * (bins[-1] - bins[0]) / 2
     zlo, zhi = -half, half
     zbins = np.linspace(zlo, zhi, 41)
-    fig = _new_figure(figsize=(7.5, 7.0 + 0.25 * math.ceil(len(vals) / 2)))
+    fig = new_figure(figsize=(7.5, 7.0 + 0.25 * math.ceil(len(vals) / 2)))
     top, bottom = fig.subplots(2, 1)
     outside = []
     for k, (c, v) in enumerate(vals.items()):
@@ -220,14 +221,14 @@ def _margin_figure(st: _Stored, constraint: str, summary: dict[str, Any], path: 
     top.set_title(f"Histogram of the smallest margin of {label}")
     bottom.set_title(f"Zoom around the bound (+- {half:.3g}{' ' + unit if unit else ''})")
     _legend_below(fig, top)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
-def _typical_figure(st: _Stored, controller: str, index: int, path: Path) -> Path:
+def _typical_figure(st: Stored, controller: str, index: int, path: Path) -> Path:
     pres = st.campaign.presentation
     run = st.read(controller, index)
     n = run.sizes["state"] + (1 if run.sizes.get("constraint", 0) else 0)
-    fig = _new_figure(figsize=(9.0, 2.6 * (1 + math.ceil(n / (2 if n > 1 else 1)))))
+    fig = new_figure(figsize=(9.0, 2.6 * (1 + math.ceil(n / (2 if n > 1 else 1)))))
     draw_run(
         fig,
         run,
@@ -240,7 +241,7 @@ def _typical_figure(st: _Stored, controller: str, index: int, path: Path) -> Pat
         f"Typical closed loop under {_label(controller)} "
         f"({pres.get('run_label', 'run')} {index}, duration {duration})"
     )
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 # --------------------------------------------------------------------------- report
@@ -264,7 +265,7 @@ def _shown_metrics(pres: Mapping[str, Any]) -> list[dict[str, Any]]:
 
 
 def _markdown(
-    st: _Stored,
+    st: Stored,
     summary: dict[str, Any],
     typical: int | None,
     figures: dict[str, str],
@@ -519,11 +520,9 @@ def write_report(out_dir: str | os.PathLike[str]) -> Path:
     FileNotFoundError
         When ``out_dir`` holds no campaign or no finished run at all.
     """
-    from ._campaign import load_campaign
-
     out = load_campaign(out_dir).out  # a folder that is no campaign fails here
     with folder_lock(out, "snmpc report"):
-        st, summary = _summarize_to_disk(out)
+        st, summary = summarize_to_disk(out)
         c = st.campaign
         if not any(len(st.accumulators[ctrl].index) for ctrl in c.controllers):
             raise FileNotFoundError(f"the campaign in {out_dir} has no finished run to report")
@@ -555,5 +554,5 @@ def write_report(out_dir: str | os.PathLike[str]) -> Path:
                     unreadable[ctrl] = str(exc)
         path = folder / "report.md"
         text = _markdown(st, summary, typical, figures, unreadable)
-        _atomic(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+        atomic_write_via(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
     return path

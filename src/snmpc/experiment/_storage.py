@@ -48,6 +48,7 @@ from .._interrupt import shielded
 __all__ = [
     "ENGINE",
     "atomic_write",
+    "atomic_write_via",
     "write_run",
     "read_run",
     "run_path",
@@ -133,10 +134,10 @@ def atomic_write(path: str | os.PathLike[str], data: bytes | str) -> Path:
         with open(tmp, "wb") as fh:
             fh.write(payload)
 
-    return _atomic(path, write)
+    return atomic_write_via(path, write)
 
 
-def _atomic(path: str | os.PathLike[str], write: Callable[[str], None]) -> Path:
+def atomic_write_via(path: str | os.PathLike[str], write: Callable[[str], None]) -> Path:
     """Let ``write`` fill a temporary file beside ``path``, fsync it, rename it onto ``path``.
 
     A signal during the write waits for its end (:func:`snmpc._interrupt.shielded`).
@@ -328,7 +329,7 @@ def write_run(path: str | os.PathLike[str], ds: xr.Dataset) -> Path:
         raise TypeError(f"ds must be an xarray.Dataset, got {type(ds).__name__}")
     # Written through a path, not to bytes: inside a Dask worker xarray takes a
     # distributed lock named after the target, which an in-memory buffer cannot have.
-    return _atomic(path, lambda tmp: ds.to_netcdf(tmp, mode="w", engine=ENGINE))
+    return atomic_write_via(path, lambda tmp: ds.to_netcdf(tmp, mode="w", engine=ENGINE))
 
 
 class DamagedRun(ValueError):

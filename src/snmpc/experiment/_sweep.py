@@ -489,8 +489,7 @@ def plot_sweep(ds: xr.Dataset, out_dir: str | os.PathLike[str]) -> list[Path]:
         against violations, the mean update time as colour, the points no other point
         beats in all three circled).
     """
-    from ._report import _new_figure as _figure
-    from ._report import _save
+    from ._report import new_figure, save_figure
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -500,7 +499,7 @@ def plot_sweep(ds: xr.Dataset, out_dir: str | os.PathLike[str]) -> list[Path]:
     files = []
     for figure in shown:
         for param in grid:
-            fig = _figure(figsize=(6, 4))
+            fig = new_figure(figsize=(6, 4))
             ax = fig.add_subplot()
             others = [g for g in grid if g != param]
             for name in ds["controller"].values:
@@ -516,8 +515,8 @@ def plot_sweep(ds: xr.Dataset, out_dir: str | os.PathLike[str]) -> list[Path]:
             ax.set_xlabel(param)
             ax.set_ylabel(figure)
             ax.legend(fontsize=6)
-            files.append(_save(fig, out / f"sweep_{figure}_vs_{param}.png"))
-    fig = _figure(figsize=(6, 4))
+            files.append(save_figure(fig, out / f"sweep_{figure}_vs_{param}.png"))
+    fig = new_figure(figsize=(6, 4))
     ax = fig.add_subplot()
     cost = ds["closed_loop_cost_median"].values.reshape(-1)
     viol = ds["violation_rate"].values.reshape(-1)
@@ -530,7 +529,7 @@ def plot_sweep(ds: xr.Dataset, out_dir: str | os.PathLike[str]) -> list[Path]:
     ax.set_xlabel("violation rate (runs)")
     ax.set_ylabel("closed-loop cost (median)")
     ax.legend(fontsize=7)
-    files.append(_save(fig, out / "sweep_tradeoff.png"))
+    files.append(save_figure(fig, out / "sweep_tradeoff.png"))
     return files
 
 

@@ -1,0 +1,195 @@
+"""Where a campaign's tasks run: joblib (loky processes), an existing Dask scheduler or a
+local Dask cluster started and closed here.
+
+Apart from the tasks and the folder because each backend has its own way to fail (a
+loky worker that dies, a Dask future that is cancelled, a scheduler that is gone) and
+its own way to stop on Ctrl-C; all of them hand every task's small result to one
+callback, in the order the tasks end.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import signal
+import threading
+import uuid
+import warnings
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any
+
+from ._storage import read_record, record_path
+from ._task import Task, lost, run_task, task_result
+
+OnResult = Callable[[dict[str, Any]], None]
+
+
+#: Tasks handed to a backend at a time: a campaign of a million runs never holds a
+#: million tasks (nor a million futures) in memory.
+CHUNK = 5000
+
+
+def _chunks(tasks: Iterable[Task]) -> Iterator[list[Task]]:
+    chunk: list[Task] = []
+    for t in tasks:
+        chunk.append(t)
+        if len(chunk) == CHUNK:
+            yield chunk
+            chunk = []
+    if chunk:
+        yield chunk
+
+
+def run_joblib(tasks: Iterable[Task], jobs: int, on_result: OnResult) -> None:
+    """Run the tasks in ``jobs`` loky processes (in this process for ``jobs=1``).
+
+    A task never raises; only a worker process that dies (a crash in native code) breaks
+    a round. Then the tasks whose record was written are done, and the others run again:
+    in parallel, once more even when the round finished none (a worker killed once, for
+    memory, say). A second round without progress means that a task kills its worker: it
+    is one of those in flight, the first ``2 * jobs`` not done (joblib's pre-dispatch),
+    which then run one at a time; the one that kills its worker is stored as failed,
+    and the rest goes on in parallel.
+    """
+    for chunk in _chunks(tasks):
+        _run_joblib_chunk(chunk, jobs, on_result)
+
+
+def _run_joblib_chunk(tasks: list[Task], jobs: int, on_result: OnResult) -> None:
+    from joblib import Parallel, delayed
+
+    remaining = {t.key: t for t in tasks}
+    suspects = 0  # tasks still to run alone
+    stalled = False  # the last round crashed without finishing a task
+    while remaining:
+        batch = list(remaining.values())[:1] if suspects else list(remaining.values())
+        before = len(remaining)
+        try:
+            with warnings.catch_warnings():
+                # an interrupt closes the generator with tasks in flight: joblib's warning
+                # that it cancelled them would add lines to the campaign's one-line message
+                warnings.filterwarnings("ignore", message=r".*tasks which were still being")
+                results = Parallel(n_jobs=jobs, return_as="generator_unordered")(
+                    delayed(run_task)(t) for t in batch
+                )
+                for res in results:
+                    remaining.pop((res["controller"], res["index"]))
+                    on_result(res)
+            suspects = max(0, suspects - 1)
+        except Exception as exc:  # a worker process died; the pool is gone
+            for key, task in list(remaining.items()):
+                # its record was written before the crash reached us: the run is done
+                record = read_record(record_path(task.out_dir, *key))
+                if record is not None:
+                    remaining.pop(key)
+                    failed = int(record.get("metrics", {}).get("failed_solves", 0))
+                    on_result(task_result(task, None, failed))
+            if suspects:
+                if batch[0].key in remaining:  # alone, it killed its worker
+                    remaining.pop(batch[0].key)
+                    on_result(lost(batch[0], exc))
+                suspects -= 1
+            elif len(remaining) == before and stalled:
+                # twice with no progress: a task kills its worker, not chance (a process
+                # killed for memory once): it is one of those that were in flight
+                suspects = min(len(remaining), 2 * _workers(jobs))
+            stalled = len(remaining) == before and not suspects
+            continue
+        stalled = False
+
+
+def _workers(jobs: int) -> int:
+    from joblib import effective_n_jobs
+
+    return max(1, int(effective_n_jobs(jobs)))
+
+
+def has_dask() -> bool:
+    """Whether dask.distributed, an optional dependency, can be imported."""
+    return importlib.util.find_spec("distributed") is not None
+
+
+#: How long a campaign waits for a Dask scheduler before it gives up, in seconds.
+SCHEDULER_TIMEOUT = 10
+
+
+def connect(address: str) -> Any:
+    """A client of the Dask scheduler at ``address``, connected before anything is written."""
+    from dask.distributed import Client
+
+    try:
+        return Client(address, timeout=SCHEDULER_TIMEOUT)
+    except (OSError, TimeoutError, MemoryError, ValueError, TypeError, RuntimeError) as exc:
+        if isinstance(exc, MemoryError):  # its first bytes read as an absurd message size
+            why = "it answered, but not in Dask's protocol"
+        else:
+            why = " ".join(str(exc).split())[:120] or type(exc).__name__
+        raise ValueError(
+            f"cannot reach a Dask scheduler at {address} within {SCHEDULER_TIMEOUT} s: {why}"
+        ) from None
+
+
+def run_dask(tasks: Iterable[Task], client: Any, on_result: OnResult) -> None:
+    from dask.distributed import as_completed
+
+    token = uuid.uuid4().hex[:8]
+    for chunk in _chunks(tasks):
+        keys = [f"snmpc-run-{t.controller}-{t.index}-{token}" for t in chunk]
+        by_key = dict(zip(keys, chunk, strict=True))
+        futures = client.map(run_task, chunk, key=keys, pure=False)
+        try:
+            for fut in as_completed(futures):
+                task = by_key[fut.key]
+                try:
+                    res = fut.result()
+                except Exception as exc:  # the worker died (KilledWorker, ...)
+                    res = lost(task, exc)
+                fut.release()
+                on_result(res)
+        except BaseException:
+            client.cancel(futures)  # an interrupt: nothing left running on the cluster
+            raise
+
+
+@contextlib.contextmanager
+def _ignoring_sigint() -> Iterator[None]:
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def run_dask_local(tasks: Iterable[Task], n_workers: int, on_result: OnResult) -> None:
+    import logging
+
+    import dask
+    from dask.distributed import Client, LocalCluster
+
+    # The workers leave Ctrl-C to this process, which closes them: started with SIGINT
+    # ignored (a disposition a child keeps), they do not print a traceback each. Not
+    # daemonic, so that a controller may start batch workers of its own (mode="async");
+    # a task's worker exits when this process is gone (watch_owner).
+    with _ignoring_sigint(), dask.config.set({"distributed.worker.daemon": False}):
+        cluster = LocalCluster(
+            n_workers=n_workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.CRITICAL,  # an interrupt cancels tasks and locks: not errors
+        )
+    try:
+        with Client(cluster) as client:
+            run_dask(tasks, client, on_result)
+    finally:
+        # an interrupted cluster complains, in tracebacks, of the workers it loses
+        logger = logging.getLogger("distributed")
+        level = logger.level
+        logger.setLevel(logging.CRITICAL)
+        try:
+            cluster.close()
+        finally:
+            logger.setLevel(level)

@@ -1,0 +1,358 @@
+"""A campaign folder's identity: its ``campaign.json`` read back, the check that a folder
+may hold a given campaign, the folders of older versions, and the state a resume starts
+from.
+
+Apart from the orchestration because the report and the summaries read folders too,
+without running anything, and because a folder outlives the version that wrote it: what
+older versions stored (format 1, settings renamed since, entries added since) is read
+here and nowhere else.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ._experiment import Experiment
+from ._storage import (
+    LOCK_FILE,
+    RUNS_DIR,
+    DamagedRun,
+    file_sha256,
+    read_run,
+    run_path,
+    verified_record,
+)
+from ._task import finite_or_none, timing_sums, violating_steps
+
+_log = logging.getLogger("snmpc")
+
+CAMPAIGN_FILE = "campaign.json"
+SOURCE_COPY = "experiment_source.py"
+#: Version of the campaign folder layout (snmpc 0.1 wrote folders without it: format 1).
+FORMAT = 2
+#: A memory address in a repr, as :class:`Experiment` leaves it out of its settings.
+ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
+
+
+@dataclass
+class Campaign:
+    """What a campaign folder says about itself (its ``campaign.json``, read back).
+
+    Parameters
+    ----------
+    out : pathlib.Path
+        The folder.
+    format : int
+        Layout version: 2 for this snmpc, 1 for folders of snmpc 0.1.
+    experiment : dict
+        The experiment's settings (:meth:`Experiment.to_dict`; for format 1, the old
+        settings).
+    presentation : dict
+        Names, labels, units and metrics for the report (:meth:`Experiment.presentation`).
+    source : dict or None
+        How to load the experiment again (spec and parameters), when known.
+    controllers : list of str
+        The controllers, in order.
+    n_runs : int
+        Runs per controller.
+    seed : int
+        Study seed.
+    label : str
+        Prefix of the run files (``run``; another for format 1).
+    """
+
+    out: Path
+    format: int
+    experiment: dict[str, Any]
+    presentation: dict[str, Any]
+    source: dict[str, Any] | None
+    controllers: list[str]
+    n_runs: int
+    seed: int
+    label: str = "run"
+
+
+def _read_json(path: Path, what: str) -> dict[str, Any]:
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"cannot read the {what} {path}: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} is not a {what}")
+    return data
+
+
+def load_campaign(out_dir: str | os.PathLike[str]) -> Campaign:
+    """Read a campaign folder's ``campaign.json`` (of this version or of snmpc 0.1).
+
+    Parameters
+    ----------
+    out_dir : path-like
+        The campaign folder.
+
+    Returns
+    -------
+    Campaign
+        Its description.
+
+    Raises
+    ------
+    FileNotFoundError
+        If the folder or its ``campaign.json`` does not exist.
+    ValueError
+        If ``campaign.json`` cannot be read or is not a campaign file.
+    """
+    out = Path(out_dir)
+    if not out.is_dir():
+        raise FileNotFoundError(f"no campaign folder {out}")
+    path = out / CAMPAIGN_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{out} holds no {CAMPAIGN_FILE}: it is not a campaign folder")
+    m = _read_json(path, "campaign file")
+    if isinstance(m.get("format"), int) and m["format"] > FORMAT:
+        raise ValueError(
+            f"{path} is a campaign of a newer snmpc (format {m['format']}; this one reads "
+            f"up to {FORMAT}): upgrade snmpc to read it"
+        )
+    try:
+        if m.get("format") == FORMAT:
+            return Campaign(
+                out=out,
+                format=FORMAT,
+                experiment=dict(m["experiment"]),
+                presentation=dict(m["presentation"]),
+                source=m.get("source"),
+                controllers=[str(c) for c in m["controllers"]],
+                n_runs=int(m["n_runs"]),
+                seed=int(m["seed"]),
+            )
+        if isinstance(m.get("settings"), dict):  # snmpc 0.1: settings, n_<label>s
+            counts = [k for k in m if k.startswith("n_") and isinstance(m[k], int)]
+            label = counts[0][2:-1] if counts else "run"
+            settings = dict(m["settings"])
+            return Campaign(
+                out=out,
+                format=1,
+                experiment=settings,
+                presentation={},
+                source=_legacy_source(settings),
+                controllers=[str(c) for c in m["controllers"]],
+                n_runs=int(m[counts[0]]) if counts else 0,
+                seed=int(settings.get("seed", 0)),
+                label=label,
+            )
+    except KeyError as exc:
+        raise ValueError(f"{path} is not a campaign file: it has no {exc}") from None
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path} is not a campaign file: {exc}") from None
+    raise ValueError(f"{path} is not a campaign file (no 'experiment' and no 'settings')")
+
+
+#: Settings of snmpc 0.1 that the experiments of this version call otherwise.
+_LEGACY_NAMES = {"days": "duration", "nominal_penalty": "deterministic_penalty"}
+
+
+def _legacy_source(settings: dict[str, Any]) -> dict[str, Any] | None:
+    """How to load the experiment of an snmpc 0.1 folder: its ``example``, registered."""
+    spec = settings.get("example")
+    if not isinstance(spec, str):
+        return None
+    params = {
+        _LEGACY_NAMES.get(k, k): (tuple(v) if isinstance(v, list) else v)
+        for k, v in settings.items()
+        if k not in ("example", "seed")
+    }
+    return {"spec": spec, "parameters": params}
+
+
+def _holds_files(out: Path) -> bool:
+    """Whether ``out`` holds anything but temporaries and a lock."""
+    return out.is_dir() and any(
+        not p.name.endswith(".tmp") and p.name != LOCK_FILE for p in out.iterdir()
+    )
+
+
+def _differences(stored: dict[str, Any], given: dict[str, Any]) -> list[str]:
+    """The entries of the stored experiment that the given one changes.
+
+    A folder written by an older snmpc lacks the entries of newer settings: such an
+    entry differs only when the given value is not that setting's default (which is
+    what the older version ran), and an identity entry it lacks (a digest) is not
+    compared. The certificate's settings are never compared: they change no run.
+    """
+    given = json.loads(json.dumps(given))
+    defaults = _setting_defaults()
+    out = []
+    for k in set(stored) | set(given):
+        if k in _NOT_COMPARED:
+            continue
+        if k not in stored:
+            if k in defaults and given.get(k) == defaults[k]:
+                continue
+            if k not in defaults and k.endswith(("_draws", "_code")):
+                continue
+        if _without_addresses(stored.get(k)) != _without_addresses(given.get(k)):
+            out.append(k)
+    return sorted(out)
+
+
+#: Settings that change no run: the certificate is drawn on its own stream, beside the
+#: runs (a resumed campaign may certify its new runs differently; ``certificate_checks``
+#: counts what was certified).
+_NOT_COMPARED = ("certify_samples", "certify_beta")
+
+
+def _without_addresses(value: Any) -> Any:
+    """A stored repr without memory addresses (folders written before they were left out)."""
+    return ADDRESS.sub("", value) if isinstance(value, str) else value
+
+
+def _setting_defaults() -> dict[str, Any]:
+    return json.loads(
+        json.dumps(
+            {
+                f.name: f.default
+                for f in dataclasses.fields(Experiment)
+                if f.default is not dataclasses.MISSING
+            },
+            default=repr,
+        )
+    )
+
+
+def check_out_dir(out: Path, experiment: Experiment, seed: int, resume: bool) -> None:
+    """Raise ``ValueError`` when ``out`` cannot hold this campaign (nothing is written)."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out_dir {out} exists and is not a folder")
+    if not _holds_files(out):
+        return
+    if not (out / CAMPAIGN_FILE).is_file():
+        raise ValueError(
+            f"out_dir {out} is not empty and holds no {CAMPAIGN_FILE}: "
+            "it is not a campaign folder; choose an empty or new folder"
+        )
+    stored = load_campaign(out)
+    if stored.format != FORMAT:
+        raise ValueError(
+            f"out_dir {out} holds a campaign of an older snmpc (format {stored.format}); "
+            "report it, or run the new campaign into another folder"
+        )
+    diff = _differences(stored.experiment, experiment.to_dict())
+    if stored.seed != seed:
+        diff.append("seed")
+    if diff:
+        what = "cannot resume the campaign in" if resume else "out_dir"
+        tail = "" if resume else "; choose another folder"
+        raise ValueError(
+            f"{what} {out}: its stored experiment differs from the given one in "
+            f"{', '.join(diff)}{tail}"
+        )
+
+
+def prepare_runs(out: Path, names: Sequence[str], n_runs: int, resume: bool) -> int:
+    """Clear the grid's stored files (but, with ``resume``, its finished runs); return how
+    many runs are finished.
+
+    One pass over each controller's folder, without holding its listing: the start of a
+    campaign of a million runs neither keeps a million names nor reads a folder twice. A
+    finished run whose record or file is damaged (its record's checksum, its file's
+    SHA-256) is removed and run again.
+    """
+    done = 0
+    damaged: list[str] = []
+    for c in names:
+        folder = out / RUNS_DIR / c
+        if not folder.is_dir():
+            continue
+        with os.scandir(folder) as entries:
+            for entry in entries:
+                m = _FILE.match(entry.name)
+                if m is None or int(m.group(2)) >= n_runs:
+                    continue
+                i, kind = int(m.group(2)), m.group(3)
+                if not resume:
+                    os.unlink(entry.path)
+                elif kind == ".json":  # a record: is the run whole?
+                    try:
+                        record = verified_record(entry.path)
+                        nc = run_path(out, c, i)
+                        if not nc.is_file() or file_sha256(nc) != record["sha256"]:
+                            raise DamagedRun("its run file is missing or not the one recorded")
+                        done += 1
+                    except DamagedRun:
+                        damaged.append(f"{c} {i}")
+                        run_path(out, c, i).unlink(missing_ok=True)
+                        os.unlink(entry.path)
+    if damaged:
+        _log.warning(
+            "%d damaged run(s) in %s are computed again: %s%s",
+            len(damaged),
+            out,
+            ", ".join(damaged[:10]),
+            " ..." if len(damaged) > 10 else "",
+        )
+    return done
+
+
+#: The files of a run in a controller's folder: ``run_<i>.nc``, ``.json``, ``.error.json``.
+_FILE = re.compile(r"^(run)_(\d+)(\.nc|\.json|\.error\.json)$")
+
+
+# ------------------------------------------------------------------ older folders
+
+
+def legacy_experiment(campaign: Campaign) -> Experiment | None:
+    """The experiment of a format-1 folder, loaded again from its registered example."""
+    from ._loader import load_experiment
+
+    if campaign.source is None:
+        return None
+    try:
+        return load_experiment(campaign.source["spec"], campaign.source["parameters"])
+    except (ValueError, TypeError):
+        return None
+
+
+def record_of_file(path: Path, experiment: Experiment | None) -> dict[str, Any]:
+    from .._simulate import run_summary
+
+    run = read_run(path)
+    metrics = experiment.metrics_of(run) if experiment is not None else run_summary(run)
+    return {
+        "metrics": {k: finite_or_none(v) for k, v in metrics.items()},
+        "timing_sums": timing_sums(run),
+        "violating_steps": violating_steps(run),
+    }
+
+
+def bare_presentation(stored: dict[tuple[str, int], dict[str, Any]]) -> dict[str, Any]:
+    """What can be shown of runs whose experiment is unknown: the built-in figures."""
+    from .._simulate import run_summary
+
+    first = next((f["run"] for f in stored.values() if f["run"] is not None), None)
+    constraints: list[str] = []
+    if first is not None:
+        try:
+            run = read_run(first)
+            constraints = [str(c) for c in run["constraint"].values]
+            keys = list(run_summary(run))
+        except (DamagedRun, KeyError, ValueError):
+            keys = []
+    metrics = [{"name": "closed_loop_cost", "label": "Closed-loop cost", "unit": ""}]
+    metrics += [
+        {"name": f"min_margin_{c}", "label": f"Smallest margin of {c}", "unit": ""}
+        for c in constraints
+    ]
+    out: dict[str, Any] = {"constraints": constraints, "metrics": metrics}
+    if first is not None and keys:
+        out["figures"] = keys
+    return out
