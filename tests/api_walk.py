@@ -8,10 +8,12 @@ import snmpc.experiment
 import snmpc.interop
 import snmpc.nmpc
 import snmpc.realtime
+import snmpc.settings
 
 #: The modules whose ``__all__`` users import from.
 MODULES_OF_THE_API = (
     snmpc, snmpc.nmpc, snmpc.clustering, snmpc.experiment, snmpc.realtime, snmpc.interop,
+    snmpc.settings,
 )  # fmt: skip
 
 

@@ -40,10 +40,10 @@ LAYERS = {
         "_certificate", "_realtime", "_adaptive",
     },
     "nlp": {"_nlp"},
-    "solvers": {"_jit", "_solvers", "_transcription"},
-    "nmpc": {"_deterministic", "_stochastic", "_batch", "_calibration"},
+    "solvers": {"_jit", "_compiled", "_hessian", "_solvers", "_transcription"},
+    "nmpc": {"_deterministic", "_stochastic", "_batch", "_settings", "_calibration"},
     "controllers": {"_controllers"},
-    "facades": {"nmpc", "clustering", "realtime"},
+    "facades": {"nmpc", "clustering", "realtime", "settings"},
     "interop": {"interop", "interop._dompc", "interop._fmu"},
     "experiment": {"experiment", "experiment._experiment", "experiment._loader",
                    "experiment._storage", "experiment._task", "experiment._backends",
@@ -167,7 +167,7 @@ def test_examples_are_written_with_the_public_api():
 
 INTERNALS = {
     "ScenarioTranscription", "Guess", "TIMING_PARTS", "VIOLATION_TOL", "SolverStats_",
-    "make_controller", "Settings", "PRESETS", "close_controller",
+    "make_controller", "PRESETS", "close_controller",
 }  # fmt: skip
 
 

@@ -340,7 +340,7 @@ def test_reused_controllers_give_the_runs_of_new_ones(tmp_path, solver, study):
     n, names, e = 3, ["nominal", "clustered"], study.replace(solver=solver)
     task._BUILT.__dict__.pop("cache", None)
     run_campaign(e, names, n, tmp_path, jobs=1, progress=False)
-    assert set(task._BUILT.cache) == {(e._token, c) for c in names}
+    assert set(task._BUILT.cache) == {(e.token, c) for c in names}
     for c in names:
         for i in reversed(range(n)):
             fresh = e.run(c, i)
@@ -374,7 +374,7 @@ def test_a_run_that_raises_drops_its_controller(tmp_path, monkeypatch, study):
     monkeypatch.setattr(Experiment, "run", boom)
     summary = run_campaign(study, ["nominal"], 1, tmp_path, jobs=1, progress=False)
     assert summary["controllers"]["nominal"]["failed_runs"] == 1
-    assert (study._token, "nominal") not in task._BUILT.cache
+    assert (study.token, "nominal") not in task._BUILT.cache
 
 
 def test_backends_give_identical_runs_of_a_study_file(tmp_path):

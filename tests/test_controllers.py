@@ -282,7 +282,7 @@ def test_the_backoff_calibration_is_the_quantile_of_the_excess(problem, gauss):
     from snmpc import BackoffMPC
     from snmpc.nmpc import DeterministicNMPC
 
-    delta = BackoffMPC.calibrate(problem, X0, gauss, eps_g=0.2, n_samples=50, seed=4, rho=1e7)
+    delta = BackoffMPC.calibrate(problem, X0, gauss, eps_g=0.2, n_draws=50, seed=4, rho=1e7)
     nmpc = DeterministicNMPC(problem, rho=1e7)
     plan = nmpc.solve(X0)
     W = gauss.sample(np.random.default_rng(4), 50)
@@ -290,7 +290,7 @@ def test_the_backoff_calibration_is_the_quantile_of_the_excess(problem, gauss):
     excess = [nmpc.transcription.evaluate(X0, plan.u, w)[1] - g0 for w in W]
     np.testing.assert_allclose(delta, np.maximum(0, np.quantile(excess, 0.8, axis=0)))
     assert delta[0] > 0  # on the cancer example the lymphocytes vary across patients
-    with pytest.raises(ValueError, match="tightening must be >= 0"):
+    with pytest.raises(ValueError, match=r"delta must be >= 0, got \[-0.1\]"):
         BackoffMPC(problem, delta=[-0.1])
 
 

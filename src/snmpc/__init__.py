@@ -5,6 +5,8 @@ The names a user meets, from a model to a study:
 * :class:`Problem` -- the optimal control problem with uncertain parameters ``w``;
 * samplers -- :class:`GaussianSampler`, :class:`UniformSampler`, :class:`DataSampler`
   (or any :class:`Sampler`, or a function ``fn(rng, n)``);
+* their settings -- :class:`Settings`, every setting declared once in the groups of
+  :mod:`snmpc.settings`;
 * controllers -- :class:`ClusteredMPC` (the paper's), the baselines :class:`NominalMPC`,
   :class:`BackoffMPC`, :class:`FullScenarioMPC`, :class:`RandomScenarioMPC`,
   :class:`UnsupervisedMPC`, and
@@ -38,6 +40,7 @@ from ._sampling import DataSampler as DataSampler
 from ._sampling import GaussianSampler as GaussianSampler
 from ._sampling import Sampler as Sampler
 from ._sampling import UniformSampler as UniformSampler
+from ._settings import Settings as Settings
 from ._simulate import run_summary as run_summary
 from ._simulate import simulate as simulate
 from .experiment import Experiment as Experiment
@@ -64,6 +67,7 @@ __all__ = [
     "RandomScenarioMPC",
     "Sampler",
     "ScenarioMPC",
+    "Settings",
     "UniformSampler",
     "UnsupervisedMPC",
     "plot_run",

@@ -15,6 +15,7 @@ same controller with another selector. A rule of your own needs no subclass:
 from __future__ import annotations
 
 import contextlib
+import inspect
 import math
 import threading
 import time
@@ -23,7 +24,6 @@ from typing import Any
 
 import numpy as np
 
-from ._adaptive import AdaptiveSampleSize, as_sample_size
 from ._batch import BatchSolver, Deadline, PendingBatch
 from ._buffer import FIFOBuffer
 from ._clustering import ScenarioSet
@@ -38,15 +38,10 @@ from ._selection import (
     SupervisedSelector,
     UnsupervisedSelector,
 )
+from ._settings import Settings, names, parameters_doc, resolve, signature
 from ._stochastic import StochasticNMPC
 from ._transcription import Guess, Refusal, SolverStats
-from ._validation import (
-    check_buffer_size,
-    check_choice,
-    check_open_unit,
-    check_positive_int,
-    check_timing,
-)
+from ._validation import as_finite_vector, check_buffer_size, check_open_unit, check_positive_int
 
 __all__ = [
     "NominalMPC",
@@ -319,76 +314,69 @@ class _Loop:
         self.close()
 
 
+#: The settings of the nominal MPC (and the back-off): its slack, its solver, its loop.
+NOMINAL_SETTINGS = (
+    *(n for n in names("soft") if n != "stochastic_penalty"),
+    *names("solving"),
+    "apply_steps",
+)
+#: The settings every scenario controller uses; the clustering's come on top.
+SCENARIO_SETTINGS = names("sampling", "margins", "soft", "solving", "timing")
+
+_SETTINGS_DOC = """\
+    settings : Settings, optional
+        The settings (:class:`~snmpc.Settings`); the keywords below change some of them."""
+
+
+def _document(cls: type, summary: str, own: str, uses: tuple[str, ...], raises: str) -> None:
+    """A controller's docstring and signature, generated from its settings' declarations."""
+    cls.__doc__ = (
+        f"{summary}\n\n    Parameters\n    ----------\n    problem : Problem\n"
+        f"        The optimal control problem.\n{own.rstrip()}\n{_SETTINGS_DOC}\n"
+        f"{parameters_doc(uses)}\n\n{raises}\n    "
+    )
+
+
+def _keywords(*spec: tuple[str, Any]) -> list[inspect.Parameter]:
+    return [inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY, default=d) for n, d in spec]
+
+
+def _check_name(name: Any) -> str:
+    if not isinstance(name, str) or not name:
+        raise TypeError(f"name must be a non-empty string, got {name!r}")
+    return name
+
+
 class NominalMPC(_Loop):
-    """Deterministic NMPC with the nominal parameters: the paper's baseline.
-
-    Parameters
-    ----------
-    problem : Problem
-        The optimal control problem.
-    rho : float, default 10
-        Slack penalty weight.
-    penalty : {"quadratic", "linear"}, default "quadratic"
-        ``rho * mu**2`` (the paper's eq. nominalPb) or ``rho * mu``.
-    slack : {"vector", "scalar", "stepwise"}, default "vector"
-        One slack per constraint component, one shared, or one per prediction step
-        (``"stepwise"``, shared by the components of that step).
-    solver : str, default "ipopt"
-        CasADi ``nlpsol`` plugin, or ``"fast"`` (see
-        :class:`~snmpc.nmpc.DeterministicNMPC`).
-    solver_options : dict, optional
-        Its options, passed to :class:`~snmpc.nmpc.DeterministicNMPC`.
-    w : array_like, optional
-        The parameter vector the controller believes in; nominal when omitted.
-    tightening : array_like, shape (nc,), optional
-        A constant back-off of the constraints (see :class:`BackoffMPC`).
-    name : str, optional
-        The controller's label in runs and reports; ``"nominal"`` by default.
-    apply_steps : int, default 1
-        Inputs :meth:`update` returns, one per sampling period until the next update.
-
-    Raises
-    ------
-    TypeError
-        If ``problem`` is not a :class:`Problem` or ``w`` is not numeric.
-    ValueError
-        If a setting is refused by :class:`~snmpc.nmpc.DeterministicNMPC`, or ``w``
-        does not have ``nw`` finite entries.
-    """
-
     name = "nominal"
+    _uses = NOMINAL_SETTINGS
 
     def __init__(
         self,
         problem: Problem,
         *,
-        rho: float = 10.0,
-        penalty: str = "quadratic",
-        slack: str = "vector",
-        solver: str = "ipopt",
-        solver_options: dict[str, Any] | None = None,
+        settings: Settings | None = None,
         w: Any = None,
         tightening: Any = None,
         name: str | None = None,
-        apply_steps: int = 1,
+        **shortcuts: Any,
     ) -> None:
         self.problem = _check_problem(problem)
-        self._init_loop(apply_steps)
+        self.settings = s = resolve(type(self).__name__, self._uses, settings, shortcuts)
+        self._init_loop(s.apply_steps)
         self.w = problem.w_nominal.copy() if w is None else problem.check_parameters(w)
         self.nmpc = DeterministicNMPC(
             problem,
-            rho=rho,
-            penalty=penalty,  # type: ignore[arg-type]
-            slack=slack,  # type: ignore[arg-type]
-            solver=solver,
-            solver_options=solver_options,
+            rho=s.soft.rho_deterministic,
+            penalty=s.deterministic_penalty,  # type: ignore[arg-type]
+            slack=s.slack,  # type: ignore[arg-type]
+            solver=s.solver,
+            solver_options=s.solver_options,
             tightening=tightening,
         )
         if name is not None:
-            if not isinstance(name, str) or not name:
-                raise TypeError(f"name must be a non-empty string, got {name!r}")
-            self.name = name
-        self.solver = solver
+            self.name = _check_name(name)
+        self.solver = s.solver
         self._memory = _Fallback(problem)
 
     def reset(self, seed: int | np.random.SeedSequence | None = None) -> None:
@@ -457,37 +445,6 @@ class NominalMPC(_Loop):
 
 
 class BackoffMPC(NominalMPC):
-    """Baseline: the nominal MPC with its constraints tightened by a constant back-off.
-
-    What a control engineer tries first: ``c(x, u, w_bar) + delta <= mu`` in every
-    prediction, ``delta`` fixed before the run. :meth:`calibrate` chooses it from samples.
-
-    Parameters
-    ----------
-    problem : Problem
-        The optimal control problem.
-    delta : array_like, shape (nc,)
-        The back-off of each constraint component, >= 0.
-    rho : float, default 10
-        Slack penalty weight.
-    penalty : {"quadratic", "linear"}, default "quadratic"
-        Slack penalty form.
-    slack : {"vector", "scalar", "stepwise"}, default "vector"
-        One slack per constraint component, one shared, or one per prediction step
-        (``"stepwise"``, shared by the components of that step).
-    solver : str, default "ipopt"
-        CasADi ``nlpsol`` plugin, or ``"fast"``.
-    solver_options : dict, optional
-        Its options.
-    apply_steps : int, default 1
-        Inputs :meth:`update` returns, one per sampling period until the next update.
-
-    Raises
-    ------
-    ValueError
-        If ``delta`` does not have ``nc`` finite entries >= 0, or a setting is refused.
-    """
-
     name = "backoff"
 
     def __init__(
@@ -495,24 +452,16 @@ class BackoffMPC(NominalMPC):
         problem: Problem,
         *,
         delta: Any,
-        rho: float = 10.0,
-        penalty: str = "quadratic",
-        slack: str = "vector",
-        solver: str = "ipopt",
-        solver_options: dict[str, Any] | None = None,
-        apply_steps: int = 1,
+        settings: Settings | None = None,
+        name: str | None = None,
+        **shortcuts: Any,
     ) -> None:
-        super().__init__(
-            problem,
-            rho=rho,
-            penalty=penalty,
-            slack=slack,
-            solver=solver,
-            solver_options=solver_options,
-            tightening=delta,
-            apply_steps=apply_steps,
-        )
-        self.delta = self.nmpc._margins[0].copy()
+        delta = as_finite_vector("delta", delta, _check_problem(problem).nc)
+        if np.any(delta < 0):
+            raise ValueError(f"delta must be >= 0, got {delta.tolist()}")
+        settings = resolve(type(self).__name__, self._uses, settings, shortcuts)
+        super().__init__(problem, settings=settings, tightening=delta, name=name)
+        self.delta = delta
 
     @staticmethod
     def calibrate(
@@ -521,13 +470,14 @@ class BackoffMPC(NominalMPC):
         sampler: Any,
         *,
         eps_g: float = 0.1,
-        n_samples: int = 200,
+        n_draws: int = 200,
         seed: int | np.random.SeedSequence = 0,
-        **nominal: Any,
+        settings: Settings | None = None,
+        **shortcuts: Any,
     ) -> np.ndarray:
         """A back-off under which the nominal plan at ``x0`` holds with probability 1 - eps_g.
 
-        The nominal MPC's plan ``U*`` at ``x0`` is rolled out with ``n_samples`` draws of
+        The nominal MPC's plan ``U*`` at ``x0`` is rolled out with ``n_draws`` draws of
         ``sampler``; ``delta_j`` is the ``1 - eps_g`` quantile, over the draws, of how
         much each constraint component's largest value along the horizon exceeds the
         nominal prediction's, ``g_j(U*, w) - g_j(U*, w_bar)`` (at least zero). With that
@@ -545,13 +495,15 @@ class BackoffMPC(NominalMPC):
             What the controller believes about ``w``.
         eps_g : float, default 0.1
             Probability of violation the back-off is calibrated for.
-        n_samples : int, default 200
+        n_draws : int, default 200
             Draws of ``sampler``.
         seed : int or SeedSequence, default 0
             Seed of the draws.
-        **nominal : Any
-            Settings of the nominal MPC whose plan is calibrated (``rho``, ``penalty``,
-            ``slack``, ``solver``, ``solver_options``).
+        settings : Settings, optional
+            Settings of the nominal MPC whose plan is calibrated.
+        **shortcuts : Any
+            Some of them by name (``rho``, ``deterministic_penalty``, ``slack``,
+            ``solver``, ``solver_options``).
 
         Returns
         -------
@@ -559,12 +511,13 @@ class BackoffMPC(NominalMPC):
             ``delta``.
         """
         eps_g = check_open_unit("eps_g", eps_g)
-        n_samples = check_positive_int("n_samples", n_samples)
+        n_draws = check_positive_int("n_draws", n_draws)
         x0 = problem.check_state(x0, "x0")
         sampler = as_sampler(sampler, problem.nw, "sampler")
-        nmpc = DeterministicNMPC(problem, **nominal)
+        nominal = NominalMPC(problem, settings=settings, **shortcuts)
+        nmpc = nominal.nmpc
         plan = nmpc.solve(x0)
-        W = sampler.sample(np.random.default_rng(seed), n_samples)
+        W = sampler.sample(np.random.default_rng(seed), n_draws)
         tr = nmpc.transcription
         g0 = tr.evaluate(x0, plan.u, problem.w_nominal)[1]
         excess = np.array([tr.evaluate(x0, plan.u, w)[1] - g0 for w in W])
@@ -573,152 +526,35 @@ class BackoffMPC(NominalMPC):
         return np.maximum(0.0, np.quantile(excess, 1.0 - eps_g, axis=0))
 
 
-_SCENARIO_PARAMETERS = """\
-    sampler : Sampler or callable
-        Draws the ``N_n`` new uncertainties of each update: what the controller
-        believes about ``w`` (a :class:`~snmpc.GaussianSampler`,
-        :class:`~snmpc.UniformSampler`, :class:`~snmpc.DataSampler`, any object with
-        ``nw`` and ``sample(rng, n)``, or a function ``fn(rng, n)``). Required: no
-        distribution suits every model.
-    n_samples : int, "auto" or AdaptiveSampleSize, default 25
-        ``N_n``, deterministic problems solved per update; ``"auto"`` (an
-        :class:`~snmpc.clustering.AdaptiveSampleSize` with its defaults, or one of
-        your own) grows it while the clustering of consecutive updates is unstable
-        and shrinks it when it is stable, recorded per update as
-        ``info["n_samples"]`` and ``info["cluster_stability"]``.
-    buffer_batches : int, default 4
-        ``q``; the buffer holds ``n_b = q * N_n`` samples.
-    eps_j, eps_g : float, default 0.1
-        Confidence parameters of the cost and constraint variance terms, in (0, 1).
-    margin : {"paper", "cantelli", "gaussian"}, default "paper"
-        Margin rule of those terms: ``(1 - eps)/eps``, ``sqrt((1 - eps)/eps)`` or
-        ``Phi^-1(1 - eps)`` times the within-cluster standard deviation (see
-        :mod:`snmpc.nmpc`).
-    rho : float, default 10
-        Slack penalty weight, in the batch problems and in the stochastic one unless
-        ``batch_rho`` is given.
-    batch_rho : float, optional
-        Separate slack weight for the batch problems.
-    batch_penalty, stochastic_penalty : {"quadratic", "linear"}
-        Penalty forms (paper: quadratic in the batch, linear in the stochastic problem).
-    slack : {"vector", "scalar", "stepwise"}, default "vector"
-        One slack per constraint component, one shared, or one per prediction step
-        (``"stepwise"``, shared by the components of that step).
-    buffer_reading : {"current", "previous"}, default "current"
-        Which samples an update selects from: the buffer with the batch just solved
-        (``"current"``), or the ``q`` batches before it (``"previous"``, the paper's
-        "available k-1 datasets"; the first update, with nothing before it, uses its
-        own batch).
-    n_jobs : int, default 1
-        Processes solving the batch (the results do not depend on it).
-    solver : str, default "ipopt"
-        CasADi ``nlpsol`` plugin for every problem, or ``"fast"``: a condensed SQP
-        kept only when it converges with the constraints satisfied, else IPOPT, and
-        tried only while it is accepted often enough (:class:`FastGate`); the plan's
-        ``info`` counts the solves IPOPT made: ``batch_fallbacks`` and
-        ``batch_sqp_skipped``, ``fallback`` and ``sqp_skipped`` for the stochastic
-        solve.
-    solver_options : dict, optional
-        Its options, for every problem.
-    apply_steps : int, default 1
-        ``m``, inputs applied per update: :meth:`update` returns them, and in
-        ``mode="async"`` the next update is expected ``m`` periods later.
-    mode : {"sync", "async"}, default "sync"
-        ``"sync"``: every update solves its batch after the measurement.
-        ``"async"``: the batch of the next update is solved by ``n_jobs`` background
-        worker processes while the plant runs the ``m`` inputs, at the state the
-        nominal model predicts for then; at the update only the clustering and the
-        stochastic solve (at the measured state) remain. The samples drawn are the
-        same as in ``"sync"``.
-    deadline_ms : float, optional
-        The batch's budget (from the update's start in ``"sync"``, from the previous
-        update in ``"async"``): the samples solved by then are used, the others are
-        missed and counted (``info["batch_missed"]``) -- an anytime controller.
-    iteration_ms : float, optional
-        The simulated clock of ``deadline_ms``: a sample is ready when the solver
-        iterations of the samples before it and its own, at ``iteration_ms`` each, fit
-        in the deadline, so that a run is deterministic (needed with ``deadline_ms``
-        unless ``clock="wall"``).
-    clock : {"simulated", "wall"}, default "simulated"
-        ``"wall"``: for a real plant, the deadline is measured in wall time (what is
-        ready then depends on the machine and its load).
-    async_refresh : bool, default False
-        In ``"async"``: once an update's inputs are out, solve its batch again at the
-        measured state, in the background, so that the buffer of the updates after it
-        holds batches solved where the plant was (twice the background work; the
-        update itself still clusters the batch solved at the prediction)."""
-
 _SCENARIO_RAISES = """\
     Raises
     ------
     TypeError
         If ``problem`` is not a :class:`~snmpc.Problem`, ``sampler`` is neither a
         sampler nor a function, the selector lacks a method, ``clusterer`` has no
-        ``fit_predict`` method, or a count is not an integer.
+        ``fit_predict`` method, a keyword is no setting of the controller, or a count
+        is not an integer.
     ValueError
         If a count is below one, the number of representatives exceeds the buffer
         size ``n_b``, the sampler draws another number of parameters than the problem
         has, ``eps_j`` or ``eps_g`` is outside (0, 1), ``apply_steps`` exceeds the
         horizon, or ``deadline_ms`` on the simulated clock lacks ``iteration_ms``."""
 
-
-#: The keyword arguments every scenario controller passes on to :class:`ScenarioMPC`.
-_SHARED = (
-    "sampler",
-    "n_samples",
-    "buffer_batches",
-    "eps_j",
-    "eps_g",
-    "margin",
-    "rho",
-    "batch_rho",
-    "batch_penalty",
-    "stochastic_penalty",
-    "slack",
-    "buffer_reading",
-    "n_jobs",
-    "solver",
-    "solver_options",
-    "apply_steps",
-    "mode",
-    "deadline_ms",
-    "iteration_ms",
-    "clock",
-    "async_refresh",
-)
-
-
-def _shared(arguments: dict[str, Any]) -> dict[str, Any]:
-    """The shared keyword arguments among a subclass's ``__init__`` arguments."""
-    return {k: arguments[k] for k in _SHARED}
-
-
-def _scenario_doc(summary: str, own: str = "") -> str:
-    """A scenario controller's docstring: its summary, its own parameters, the shared ones."""
-    own = own.rstrip() + "\n" if own.strip() else ""
-    return (
-        f"{summary}\n\n    Parameters\n    ----------\n    problem : Problem\n"
-        f"        The optimal control problem.\n{own}{_SCENARIO_PARAMETERS}\n\n"
-        f"{_SCENARIO_RAISES}\n    "
-    )
+_SCENARIO_OWN = """\
+    sampler : Sampler or callable
+        Draws the ``N_n`` new uncertainties of each update: what the controller
+        believes about ``w`` (a :class:`~snmpc.GaussianSampler`,
+        :class:`~snmpc.UniformSampler`, :class:`~snmpc.DataSampler`, any object with
+        ``nw`` and ``sample(rng, n)``, or a function ``fn(rng, n)``). Required: no
+        distribution suits every model.
+    n_jobs : int, default 1
+        Processes solving the batch (the results do not depend on it); with
+        ``solver="fast"`` the plan's ``info`` counts the solves IPOPT made."""
 
 
 class ScenarioMPC(_Loop):
-    __doc__ = _scenario_doc(
-        "Stochastic NMPC over representatives chosen from a buffer of solved samples.\n\n"
-        "    The update of the paper's Figure 1 with any selection rule: ``N_n`` samples\n"
-        "    drawn and their deterministic problems solved, the batch pushed into a\n"
-        "    buffer of the last ``q`` batches, ``selector.select`` choosing the\n"
-        "    representatives, one scenario NMPC solved over them.",
-        """\
-    selector : Selector
-        The selection rule: an object with ``max_scenarios(n_b)`` and
-        ``select(data, rng)`` (see :func:`~snmpc.clustering.check_selector`).
-    name : str, default "scenario"
-        The controller's label in runs and reports.""",
-    )
-
     name = "scenario"
+    _uses = SCENARIO_SETTINGS
 
     def __init__(
         self,
@@ -726,29 +562,13 @@ class ScenarioMPC(_Loop):
         selector: Selector,
         *,
         sampler: Sampler | Any,
-        n_samples: int | str | AdaptiveSampleSize = 25,
-        buffer_batches: int = 4,
-        eps_j: float = 0.1,
-        eps_g: float = 0.1,
-        margin: str = "paper",
-        rho: float = 10.0,
-        batch_rho: float | None = None,
-        batch_penalty: str = "quadratic",
-        stochastic_penalty: str = "linear",
-        slack: str = "vector",
-        buffer_reading: str = "current",
+        settings: Settings | None = None,
         n_jobs: int = 1,
-        solver: str = "ipopt",
-        solver_options: dict[str, Any] | None = None,
-        apply_steps: int = 1,
-        mode: str = "sync",
-        deadline_ms: float | None = None,
-        iteration_ms: float | None = None,
-        clock: str = "simulated",
-        async_refresh: bool = False,
         name: str | None = None,
+        **shortcuts: Any,
     ) -> None:
         self.problem = _check_problem(problem)
+        self.settings = s = resolve(type(self).__name__, self._uses, settings, shortcuts)
         if not isinstance(selector, Selector):
             raise TypeError(
                 "selector must have max_scenarios(n_b) and select(data, rng) methods, "
@@ -756,51 +576,44 @@ class ScenarioMPC(_Loop):
             )
         self.selector = selector
         if name is not None:
-            if not isinstance(name, str) or not name:
-                raise TypeError(f"name must be a non-empty string, got {name!r}")
-            self.name = name
-        self.sample_size, low, high = as_sample_size(n_samples)
+            self.name = _check_name(name)
+        self.sample_size, low, high = s.sampling.sample_size(s.timing)
         #: ``N_n`` of the next update (with ``n_samples="auto"``, the policy's choice).
         self.n_samples = low if self.sample_size is None else self.sample_size.start
-        self.buffer_batches = check_positive_int("buffer_batches", buffer_batches)
+        self.buffer_batches = s.buffer_batches
         check_buffer_size(1, high, self.buffer_batches)
         n_b = high * self.buffer_batches
         n_scenarios = selector.max_scenarios(n_b)
         check_positive_int(f"{type(selector).__name__}.max_scenarios({n_b})", n_scenarios)
         self.sampler = as_sampler(sampler, problem.nw, "sampler")
-        self._init_loop(apply_steps)
-        self.mode, self.deadline_ms, self.iteration_ms, self.clock = check_timing(
-            mode, deadline_ms, iteration_ms, clock
-        )
-        if not isinstance(async_refresh, bool | np.bool_):
-            raise TypeError(f"async_refresh must be a bool, got {async_refresh!r}")
-        self.async_refresh = bool(async_refresh)
-        self.solver = solver
-        common = {"slack": slack, "solver": solver, "solver_options": solver_options}
+        self._init_loop(s.apply_steps)
+        self.mode, self.deadline_ms = s.mode, s.deadline_ms
+        self.iteration_ms, self.clock = s.iteration_ms, s.clock
+        self.async_refresh = s.async_refresh
+        self.solver = s.solver
+        common = {"slack": s.slack, "solver": s.solver, "solver_options": s.solver_options}
         self.stochastic = StochasticNMPC(
             problem,
             n_scenarios=n_scenarios,
-            eps_j=eps_j,
-            eps_g=eps_g,
-            margin=margin,
-            rho=rho,
-            penalty=stochastic_penalty,
+            eps_j=s.eps_j,
+            eps_g=s.eps_g,
+            margin=s.margin,
+            rho=s.rho,
+            penalty=s.stochastic_penalty,
             **common,
         )
         self.batch = BatchSolver(
             problem,
             n_jobs=n_jobs,
             background=self.mode == "async",
-            rho=rho if batch_rho is None else batch_rho,
-            penalty=batch_penalty,
+            rho=s.soft.rho_deterministic,
+            penalty=s.deterministic_penalty,
             **common,
         )
         # The scenario problem calibrates on the batch's solves of the same model: by the
         # first scenario solve the batch has tried the fast path N_n times.
         self.stochastic.follow_gate(self.batch.gate)
-        self.buffer_reading = check_choice(
-            "buffer_reading", buffer_reading, ("current", "previous")
-        )
+        self.buffer_reading = s.buffer_reading
         self.buffer = FIFOBuffer(self.buffer_batches)
         self._memory = _Fallback(problem)
         self._rng = np.random.default_rng(0)
@@ -1018,161 +831,67 @@ class ScenarioMPC(_Loop):
         super().close()
 
 
-_CLUSTER_PARAMETERS = """\
-    n_clusters : int, default 3
-        ``n_cl``, the number of representatives (clusters).
+_CLUSTERER_DOC = """\
     clusterer : object with ``fit_predict``, optional
-        Replaces KMeans inside the clustering.
-    random_state : int, default 0
-        Seed of the default KMeans.
-    standardize : bool, default True
-        Z-score the features before clustering (see
-        :class:`~snmpc.clustering.SupervisedClustering`); ``False`` clusters them in
-        their own units.
-    n_init : int, default 10
-        Initializations of the default KMeans, the best of which is kept: most of the
-        clustering's time (benchmarks/README.md)."""
+        Replaces KMeans inside the clustering (``n_init`` and ``random_state`` then
+        do not apply)."""
 
 
 class ClusteredMPC(ScenarioMPC):
-    __doc__ = _scenario_doc(
-        "Stochastic NMPC by supervised clustering: the paper's controller.\n\n"
-        "    A :class:`ScenarioMPC` whose selector is\n"
-        "    :class:`~snmpc.clustering.SupervisedSelector`: the buffer is clustered on the\n"
-        "    labels ``(u*, J*, g*)`` and each cluster gives one representative (its\n"
-        "    center in ``w``-space, its weight, the variances of ``J*`` and ``g*``).",
-        _CLUSTER_PARAMETERS,
-    )
-
     name = "clustered"
     _selector = SupervisedSelector
+    _uses = (*SCENARIO_SETTINGS, *names("clustering"))
 
     def __init__(
         self,
         problem: Problem,
         *,
         sampler: Sampler | Any,
-        n_clusters: int = 3,
+        settings: Settings | None = None,
         clusterer: Any = None,
-        random_state: int = 0,
-        standardize: bool = True,
-        n_init: int = 10,
-        n_samples: int | str | AdaptiveSampleSize = 25,
-        buffer_batches: int = 4,
-        eps_j: float = 0.1,
-        eps_g: float = 0.1,
-        margin: str = "paper",
-        rho: float = 10.0,
-        batch_rho: float | None = None,
-        batch_penalty: str = "quadratic",
-        stochastic_penalty: str = "linear",
-        slack: str = "vector",
-        buffer_reading: str = "current",
         n_jobs: int = 1,
-        solver: str = "ipopt",
-        solver_options: dict[str, Any] | None = None,
-        apply_steps: int = 1,
-        mode: str = "sync",
-        deadline_ms: float | None = None,
-        iteration_ms: float | None = None,
-        clock: str = "simulated",
-        async_refresh: bool = False,
+        **shortcuts: Any,
     ) -> None:
-        self.n_clusters = check_positive_int("n_clusters", n_clusters)
-        if not isinstance(standardize, bool | np.bool_):
-            raise TypeError(f"standardize must be a bool, got {standardize!r}")
-        check_buffer_size(
-            self.n_clusters,
-            as_sample_size(n_samples)[1],
-            check_positive_int("buffer_batches", buffer_batches),
+        s = resolve(type(self).__name__, self._uses, settings, shortcuts)
+        s.check_buffer()
+        self.n_clusters = s.n_clusters
+        selector = self._selector(
+            s.n_clusters,
+            clusterer=clusterer,
+            random_state=s.random_state,
+            standardize=s.standardize,
+            n_init=s.n_init,
         )
-        super().__init__(
-            problem,
-            self._selector(
-                self.n_clusters,
-                clusterer=clusterer,
-                random_state=random_state,
-                standardize=standardize,
-                n_init=n_init,
-            ),
-            **_shared(locals()),
-        )
+        super().__init__(problem, selector, sampler=sampler, settings=s, n_jobs=n_jobs)
 
 
 class UnsupervisedMPC(ClusteredMPC):
-    __doc__ = _scenario_doc(
-        "Baseline: KMeans on the samples ``w`` themselves instead of on ``(u*, J*, g*)``.\n\n"
-        "    A :class:`ScenarioMPC` with :class:`~snmpc.clustering.UnsupervisedSelector`.",
-        _CLUSTER_PARAMETERS.replace(
-            "the number of representatives (clusters)", "the number of clusters of ``w``"
-        ),
-    )
-
     name = "unsupervised"
     _selector = UnsupervisedSelector
 
 
 class RandomScenarioMPC(ScenarioMPC):
-    __doc__ = _scenario_doc(
-        "Baseline: ``n_cl`` buffer samples drawn at random, equal weights, no variance terms.\n\n"
-        "    A :class:`ScenarioMPC` with :class:`~snmpc.clustering.RandomSelector`; the\n"
-        "    draw comes from the generator seeded by :meth:`reset`.",
-        """\
-    n_clusters : int, default 3
-        ``n_cl``, the number of buffer samples drawn at each update (every sample
-        while the buffer holds fewer); at most ``n_b``.""",
-    )
-
     name = "random"
+    _uses = (*SCENARIO_SETTINGS, "n_clusters")
 
     def __init__(
         self,
         problem: Problem,
         *,
         sampler: Sampler | Any,
-        n_clusters: int = 3,
-        n_samples: int | str | AdaptiveSampleSize = 25,
-        buffer_batches: int = 4,
-        eps_j: float = 0.1,
-        eps_g: float = 0.1,
-        margin: str = "paper",
-        rho: float = 10.0,
-        batch_rho: float | None = None,
-        batch_penalty: str = "quadratic",
-        stochastic_penalty: str = "linear",
-        slack: str = "vector",
-        buffer_reading: str = "current",
+        settings: Settings | None = None,
         n_jobs: int = 1,
-        solver: str = "ipopt",
-        solver_options: dict[str, Any] | None = None,
-        apply_steps: int = 1,
-        mode: str = "sync",
-        deadline_ms: float | None = None,
-        iteration_ms: float | None = None,
-        clock: str = "simulated",
-        async_refresh: bool = False,
+        **shortcuts: Any,
     ) -> None:
-        self.n_clusters = check_positive_int("n_clusters", n_clusters)
-        check_buffer_size(
-            self.n_clusters,
-            as_sample_size(n_samples)[1],
-            check_positive_int("buffer_batches", buffer_batches),
-        )
+        s = resolve(type(self).__name__, self._uses, settings, shortcuts)
+        s.check_buffer()
+        self.n_clusters = s.n_clusters
         super().__init__(
-            problem,
-            RandomSelector(self.n_clusters),
-            **_shared(locals()),
+            problem, RandomSelector(s.n_clusters), sampler=sampler, settings=s, n_jobs=n_jobs
         )
 
 
 class FullScenarioMPC(ScenarioMPC):
-    __doc__ = _scenario_doc(
-        "Baseline: every buffer sample is a scenario with weight ``1/n_b`` (no clustering).\n\n"
-        "    The costly method the paper avoids: the stochastic NLP has ``n_b``\n"
-        "    predictions. A :class:`ScenarioMPC` with\n"
-        "    :class:`~snmpc.clustering.AllSamplesSelector`."
-    )
-
     name = "full"
 
     def __init__(
@@ -1180,29 +899,146 @@ class FullScenarioMPC(ScenarioMPC):
         problem: Problem,
         *,
         sampler: Sampler | Any,
-        n_samples: int | str | AdaptiveSampleSize = 25,
-        buffer_batches: int = 4,
-        eps_j: float = 0.1,
-        eps_g: float = 0.1,
-        margin: str = "paper",
-        rho: float = 10.0,
-        batch_rho: float | None = None,
-        batch_penalty: str = "quadratic",
-        stochastic_penalty: str = "linear",
-        slack: str = "vector",
-        buffer_reading: str = "current",
+        settings: Settings | None = None,
         n_jobs: int = 1,
-        solver: str = "ipopt",
-        solver_options: dict[str, Any] | None = None,
-        apply_steps: int = 1,
-        mode: str = "sync",
-        deadline_ms: float | None = None,
-        iteration_ms: float | None = None,
-        clock: str = "simulated",
-        async_refresh: bool = False,
+        **shortcuts: Any,
     ) -> None:
+        settings = resolve(type(self).__name__, self._uses, settings, shortcuts)
         super().__init__(
-            problem,
-            AllSamplesSelector(),
-            **_shared(locals()),
+            problem, AllSamplesSelector(), sampler=sampler, settings=settings, n_jobs=n_jobs
         )
+
+
+# -- generated docstrings and signatures ---------------------------------------------------
+_P = inspect.Parameter
+_PROBLEM = _P("problem", _P.POSITIONAL_OR_KEYWORD)
+_NOMINAL_RAISES = """\
+    Raises
+    ------
+    TypeError
+        If ``problem`` is not a :class:`Problem`, ``w`` is not numeric, or a keyword is
+        no setting of the nominal MPC.
+    ValueError
+        If a setting is refused, or ``w`` does not have ``nw`` finite entries."""
+
+_document(
+    NominalMPC,
+    "Deterministic NMPC with the nominal parameters: the paper's baseline.",
+    """\
+    w : array_like, optional
+        The parameter vector the controller believes in; nominal when omitted.
+    tightening : array_like, shape (nc,), optional
+        A constant back-off of the constraints (see :class:`BackoffMPC`).
+    name : str, optional
+        The controller's label in runs and reports; ``"nominal"`` by default.""",
+    NOMINAL_SETTINGS,
+    _NOMINAL_RAISES,
+)
+NominalMPC.__init__.__signature__ = signature(  # type: ignore[attr-defined]
+    NominalMPC.__init__,
+    [_PROBLEM, *_keywords(("w", None), ("tightening", None), ("name", None), ("settings", None))],
+    NOMINAL_SETTINGS,
+)
+_document(
+    BackoffMPC,
+    """Baseline: the nominal MPC with its constraints tightened by a constant back-off.
+
+    What a control engineer tries first: ``c(x, u, w_bar) + delta <= mu`` in every
+    prediction, ``delta`` fixed before the run. :meth:`calibrate` chooses it from samples.""",
+    """\
+    delta : array_like, shape (nc,)
+        The back-off of each constraint component, >= 0.
+    name : str, optional
+        The controller's label in runs and reports; ``"backoff"`` by default.""",
+    NOMINAL_SETTINGS,
+    _NOMINAL_RAISES.replace("``w`` does not", "``delta`` does not").replace(
+        "finite entries.", "finite entries >= 0."
+    ),
+)
+BackoffMPC.__init__.__signature__ = signature(  # type: ignore[attr-defined]
+    BackoffMPC.__init__,
+    [_PROBLEM, _P("delta", _P.KEYWORD_ONLY), *_keywords(("name", None), ("settings", None))],
+    NOMINAL_SETTINGS,
+)
+_document(
+    ScenarioMPC,
+    """Stochastic NMPC over representatives chosen from a buffer of solved samples.
+
+    The update of the paper's Figure 1 with any selection rule: ``N_n`` samples
+    drawn and their deterministic problems solved, the batch pushed into a
+    buffer of the last ``q`` batches, ``selector.select`` choosing the
+    representatives, one scenario NMPC solved over them.""",
+    """\
+    selector : Selector
+        The selection rule: an object with ``max_scenarios(n_b)`` and
+        ``select(data, rng)`` (see :func:`~snmpc.clustering.check_selector`).
+"""
+    + _SCENARIO_OWN
+    + """
+    name : str, default "scenario"
+        The controller's label in runs and reports.""",
+    SCENARIO_SETTINGS,
+    _SCENARIO_RAISES,
+)
+_SAMPLER = _P("sampler", _P.KEYWORD_ONLY)
+ScenarioMPC.__init__.__signature__ = signature(  # type: ignore[attr-defined]
+    ScenarioMPC.__init__,
+    [
+        _PROBLEM,
+        _P("selector", _P.POSITIONAL_OR_KEYWORD),
+        _SAMPLER,
+        *_keywords(("n_jobs", 1), ("name", None), ("settings", None)),
+    ],
+    SCENARIO_SETTINGS,
+)
+for _cls, _summary in (
+    (
+        ClusteredMPC,
+        """Stochastic NMPC by supervised clustering: the paper's controller.
+
+    A :class:`ScenarioMPC` whose selector is
+    :class:`~snmpc.clustering.SupervisedSelector`: the buffer is clustered on the
+    labels ``(u*, J*, g*)`` and each cluster gives one representative (its
+    center in ``w``-space, its weight, the variances of ``J*`` and ``g*``).""",
+    ),
+    (
+        UnsupervisedMPC,
+        """Baseline: KMeans on the samples ``w`` themselves instead of on ``(u*, J*, g*)``.
+
+    A :class:`ScenarioMPC` with :class:`~snmpc.clustering.UnsupervisedSelector`.""",
+    ),
+):
+    _document(_cls, _summary, _SCENARIO_OWN + "\n" + _CLUSTERER_DOC, _cls._uses, _SCENARIO_RAISES)
+ClusteredMPC.__init__.__signature__ = signature(  # type: ignore[attr-defined]
+    ClusteredMPC.__init__,
+    [_PROBLEM, _SAMPLER, *_keywords(("n_jobs", 1), ("clusterer", None), ("settings", None))],
+    ClusteredMPC._uses,
+)
+_document(
+    RandomScenarioMPC,
+    """Baseline: ``n_cl`` buffer samples drawn at random, equal weights, no variance terms.
+
+    A :class:`ScenarioMPC` with :class:`~snmpc.clustering.RandomSelector`; the
+    draw comes from the generator seeded by :meth:`reset`; ``n_clusters`` samples are
+    drawn at each update (every sample while the buffer holds fewer).""",
+    _SCENARIO_OWN,
+    RandomScenarioMPC._uses,
+    _SCENARIO_RAISES,
+)
+_document(
+    FullScenarioMPC,
+    """Baseline: every buffer sample is a scenario with weight ``1/n_b`` (no clustering).
+
+    The costly method the paper avoids: the stochastic NLP has ``n_b``
+    predictions. A :class:`ScenarioMPC` with
+    :class:`~snmpc.clustering.AllSamplesSelector`.""",
+    _SCENARIO_OWN,
+    SCENARIO_SETTINGS,
+    _SCENARIO_RAISES,
+)
+for _cls in (RandomScenarioMPC, FullScenarioMPC):
+    _cls.__init__.__signature__ = signature(  # type: ignore[attr-defined]
+        _cls.__init__,
+        [_PROBLEM, _SAMPLER, *_keywords(("n_jobs", 1), ("settings", None))],
+        _cls._uses,
+    )

@@ -16,6 +16,7 @@ import importlib
 import json
 import logging
 import os
+import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -40,90 +41,37 @@ class _CountOrAuto(click.ParamType):
 
 _COUNT_OR_AUTO = _CountOrAuto()
 
-#: Experiment settings given as options, with their help; ``None`` keeps the experiment's.
-_SETTING_OPTIONS: list[tuple[str, Any, str]] = [
-    ("--duration", float, "Simulated time of a run, in the problem's time unit."),
-    ("--apply-steps", int, "m: inputs of each plan applied before the next update."),
-    ("--horizon", int, "N: prediction horizon in sampling periods."),
-    ("--n-clusters", int, "n_cl: representatives (clusters) in the stochastic problem."),
-    (
-        "--n-samples",
-        _COUNT_OR_AUTO,
-        "N_n: deterministic problems solved per update, or 'auto' (grown while the "
-        "clustering is unstable, within --set n_samples_bounds=(low,high)).",
-    ),
-    ("--buffer-batches", int, "q: batches kept in the FIFO buffer (n_b = q * N_n)."),
-    ("--eps-j", float, "epsilon_J in (0,1): weight (1-eps)/eps of the cost deviation terms."),
-    ("--eps-g", float, "epsilon_g in (0,1): constraint margin (1-eps)/eps * std(g*)."),
-    (
-        "--margin",
-        click.Choice(["paper", "cantelli", "gaussian"]),
-        "Margin rule of the variance terms: (1-eps)/eps (paper), sqrt((1-eps)/eps) "
-        "(Cantelli) or Phi^-1(1-eps) (Gaussian), times the within-cluster std.",
-    ),
-    ("--rho", float, "Slack penalty weight of every controller's problems."),
-    (
-        "--slack",
-        click.Choice(["vector", "scalar", "stepwise"]),
-        "One slack per constraint component, one shared, or one per prediction step.",
-    ),
-    (
-        "--buffer-reading",
-        click.Choice(["current", "previous"]),
-        "Select from the buffer with the batch just solved, or from the q batches "
-        "before it (the paper's 'available k-1 datasets').",
-    ),
-    (
-        "--standardize/--no-standardize",
-        None,
-        "Z-score the clustering features (default) or cluster them in their own units.",
-    ),
-    ("--n-init", int, "Initializations of the clustering's KMeans (the best is kept)."),
-    (
-        "--deterministic-penalty",
-        click.Choice(["quadratic", "linear"]),
-        "Slack penalty of the nominal and batch problems: rho*mu^2 or rho*mu.",
-    ),
-    (
-        "--stochastic-penalty",
-        click.Choice(["quadratic", "linear"]),
-        "Slack penalty of the stochastic problem: rho*mu^2 or rho*mu.",
-    ),
-    (
-        "--solver",
-        str,
-        "NLP solver: 'ipopt' (the paper's), 'fast' (condensed SQP kept only when it "
-        "converges with the constraints satisfied, else IPOPT; see benchmarks/README.md) "
-        "or another CasADi nlpsol plugin.",
-    ),
-    (
-        "--mode",
-        click.Choice(["sync", "async"]),
-        "sync: each batch solved after the measurement; async: the next batch solved in "
-        "background workers while the plant runs, at the predicted state.",
-    ),
-    (
-        "--deadline-ms",
-        float,
-        "Budget of each batch in ms: the samples solved by then are used, the rest missed.",
-    ),
-    (
-        "--iteration-ms",
-        float,
-        "Simulated clock of --deadline-ms: modelled ms per solver iteration of a batch.",
-    ),
-    (
-        "--clock",
-        click.Choice(["simulated", "wall"]),
-        "What measures --deadline-ms: the simulated clock (deterministic) or the wall clock.",
-    ),
-    (
-        "--async-refresh/--no-async-refresh",
-        None,
-        "With --mode async: solve each update's batch again at the measured state, in the "
-        "background, for the buffer of the later updates.",
-    ),
-]
+
+def _click_type(cli: Any) -> Any:
+    """The click type of a setting's constraint (``None``: an on/off flag)."""
+    if isinstance(cli, tuple):
+        return click.Choice(list(cli))
+    return {"int": int, "float": float, "str": str, "count_or_auto": _COUNT_OR_AUTO}.get(cli)
+
+
+def _setting_options() -> list[tuple[str, str, Any, str]]:
+    """Every declared setting that the command line can read, as ``(name, flag, type,
+    help)``, with ``--duration`` and ``--horizon`` before them; ``None`` keeps the
+    experiment's value."""
+    from ._settings import declarations
+
+    out: list[tuple[str, str, Any, str]] = [
+        ("duration", "--duration", float, "Simulated time of a run, in the problem's time unit."),
+        ("horizon", "--horizon", int, "N: prediction horizon in sampling periods."),
+    ]
+    for name, d in declarations().items():
+        cli = d.spec.constraint.cli
+        if cli is None:
+            continue
+        flag = "--" + name.replace("_", "-")
+        if cli == "bool":
+            flag = f"{flag}/--no-{name.replace('_', '-')}"
+        doc = re.sub(r":\w+:`~?(?:[\w]+\.)*([\w]+)`", r"\1", d.doc).replace("``", "")
+        out.append((name, flag, None if cli == "bool" else _click_type(cli), doc))
+    return out
+
+
+_SETTING_OPTIONS = _setting_options()
 
 
 def _out_path(ctx: Any, param: Any, value: Any) -> Path | None:
@@ -171,11 +119,11 @@ def _settings_options(f: Callable[..., Any]) -> Callable[..., Any]:
             "experiment setting; VALUE is read as a Python literal, else as text. Repeatable.",
         )
     ]
-    for flag, kind, help_text in _SETTING_OPTIONS:
+    for name, flag, kind, help_text in _SETTING_OPTIONS:
         extra = {} if kind is None else {"type": kind}  # None: an on/off flag
         options.append(
             click.option(
-                flag, default=None, help=help_text + " [default: the experiment's]", **extra
+                flag, name, default=None, help=help_text + " [default: the experiment's]", **extra
             )
         )
     for opt in reversed(options):
@@ -191,13 +139,14 @@ def _parameters(kwargs: dict[str, Any]) -> dict[str, Any]:
     for text in kwargs.pop("assignments", ()) or ():
         name, value = parse_assignment(text)
         params[name] = value
-    for flag, _, _ in _SETTING_OPTIONS:
-        key = flag.split("/")[0][2:].replace("-", "_")
+    for key, flag, _, _ in _SETTING_OPTIONS:
         value = kwargs.pop(key, None)
         if value is None:
             continue
         if key in params and params[key] != value:
-            raise ValueError(f"{key} is given twice: {flag} {value} and --set {key}={params[key]}")
+            raise ValueError(
+                f"{key} is given twice: {flag.split('/')[0]} {value} and --set {key}={params[key]}"
+            )
         params[key] = value
     return params
 

@@ -38,7 +38,6 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from .._adaptive import AdaptiveSampleSize, as_sample_size
 from .._certificate import Certificate
 from .._controller import Controller, close_controller
 from .._controllers import (
@@ -52,24 +51,17 @@ from .._controllers import (
 from .._plant import Plant
 from .._problem import Problem
 from .._sampling import Sampler, as_sampler
-from .._simulate import SUMMARY_KEYS, VIOLATION_TOL, run_summary, run_summary_keys, simulate
-from .._stochastic import MARGINS
-from .._transcription import check_solver_options
+from .._settings import Settings, declarations, parameters_doc, resolve
+from .._simulate import SUMMARY_KEYS, run_summary, run_summary_keys, simulate
 from .._validation import (
     MAX_SAMPLES,
     MAX_STEPS,
     as_finite_vector,
-    check_buffer_size,
     check_choice,
     check_limit,
-    check_nonnegative_int,
-    check_nonnegative_real,
-    check_open_unit,
     check_positive_int,
     check_positive_real,
     check_real,
-    check_solver,
-    check_timing,
 )
 
 __all__ = [
@@ -268,24 +260,14 @@ class Metric:
 ControllerFactory = Callable[["Experiment", int], Controller]
 
 
-def _nominal_options(e: Experiment) -> dict[str, Any]:
-    return {
-        "rho": e.rho,
-        "penalty": e.deterministic_penalty,
-        "slack": e.slack,
-        "solver": e.solver,
-        "solver_options": e.solver_options,
-    }
-
-
 def _nominal(e: Experiment, n_jobs: int) -> Controller:
-    return NominalMPC(e.problem, apply_steps=e.apply_steps, **_nominal_options(e))
+    return NominalMPC(e.problem, settings=e.settings)
 
 
 def _nominal_linear(e: Experiment, n_jobs: int) -> Controller:
     """The nominal MPC with the stochastic problem's exact (linear) slack penalty."""
-    options = {**_nominal_options(e), "penalty": e.stochastic_penalty}
-    return NominalMPC(e.problem, name="nominal_linear", apply_steps=e.apply_steps, **options)
+    settings = e.settings.replace(deterministic_penalty=e.settings.stochastic_penalty)
+    return NominalMPC(e.problem, name="nominal_linear", settings=settings)
 
 
 def _backoff(e: Experiment, n_jobs: int) -> Controller:
@@ -294,68 +276,29 @@ def _backoff(e: Experiment, n_jobs: int) -> Controller:
         e.problem,
         e.initial_state(None),
         e.sampler,
-        eps_g=e.eps_g,
-        n_samples=BACKOFF_SAMPLES,
+        eps_g=e.settings.eps_g,
+        n_draws=BACKOFF_SAMPLES,
         seed=np.random.SeedSequence(0, spawn_key=(CALIBRATION_STREAM,)),
-        **_nominal_options(e),
+        settings=e.settings,
     )
-    return BackoffMPC(e.problem, delta=delta, apply_steps=e.apply_steps, **_nominal_options(e))
+    return BackoffMPC(e.problem, delta=delta, settings=e.settings)
 
 
-def _sample_size(e: Experiment) -> int | AdaptiveSampleSize:
-    """``N_n``, or with ``n_samples="auto"`` a fresh policy (each controller has its own)."""
-    if e.n_samples != "auto":
-        return e.n_samples
-    low, high = e.n_samples_bounds
-    return AdaptiveSampleSize(
-        low, high, budget_ms=e.sample_budget_ms, iteration_ms=e.iteration_ms, clock=e.clock
-    )
+def _scenario(cls: type) -> ControllerFactory:
+    def factory(e: Experiment, n_jobs: int) -> Controller:
+        return cls(e.problem, sampler=e.sampler, settings=e.settings, n_jobs=n_jobs)
 
-
-def _cluster_options(e: Experiment) -> dict[str, Any]:
-    """The clustering settings of the clustered and unsupervised SNMPC."""
-    return {"n_clusters": e.n_clusters, "standardize": e.standardize, "n_init": e.n_init}
-
-
-def _scenario_options(e: Experiment, n_jobs: int) -> dict[str, Any]:
-    return {
-        "sampler": e.sampler,
-        "n_samples": _sample_size(e),
-        "buffer_batches": e.buffer_batches,
-        "eps_j": e.eps_j,
-        "eps_g": e.eps_g,
-        "margin": e.margin,
-        "rho": e.rho,
-        "batch_penalty": e.deterministic_penalty,
-        "stochastic_penalty": e.stochastic_penalty,
-        "slack": e.slack,
-        "buffer_reading": e.buffer_reading,
-        "n_jobs": n_jobs,
-        "solver": e.solver,
-        "solver_options": e.solver_options,
-        "apply_steps": e.apply_steps,
-        "mode": e.mode,
-        "deadline_ms": e.deadline_ms,
-        "iteration_ms": e.iteration_ms,
-        "clock": e.clock,
-        "async_refresh": e.async_refresh,
-    }
+    return factory
 
 
 BUILTIN_CONTROLLERS: dict[str, ControllerFactory] = {
     "nominal": _nominal,
     "nominal_linear": _nominal_linear,
     "backoff": _backoff,
-    "clustered": lambda e, n: ClusteredMPC(
-        e.problem, **_cluster_options(e), **_scenario_options(e, n)
-    ),
-    "full": lambda e, n: FullScenarioMPC(e.problem, **_scenario_options(e, n)),
-    "random": lambda e, n: RandomScenarioMPC(
-        e.problem, n_clusters=e.n_clusters, **_scenario_options(e, n)
-    ),
-    "unsupervised": lambda e, n: UnsupervisedMPC(
-        e.problem, **_cluster_options(e), **_scenario_options(e, n)
-    ),
+    "clustered": _scenario(ClusteredMPC),
+    "full": _scenario(FullScenarioMPC),
+    "random": _scenario(RandomScenarioMPC),
+    "unsupervised": _scenario(UnsupervisedMPC),
 }
 _BUILTIN_HELP = {
     "nominal": "MPC with the nominal parameters",
@@ -373,62 +316,16 @@ _CERTIFICATES = threading.local()
 
 # -- the experiment ------------------------------------------------------------------------
 
-#: The real-time settings of the scenario controllers.
-_TIMING = ("mode", "deadline_ms", "iteration_ms", "clock")
-_CONTROLLER_FIELDS = (
-    "n_clusters",
-    "n_samples",
-    "n_samples_bounds",
-    "sample_budget_ms",
-    "buffer_batches",
-    "eps_j",
-    "eps_g",
-    "margin",
-    "rho",
-    "deterministic_penalty",
-    "stochastic_penalty",
-    "slack",
-    "buffer_reading",
-    "standardize",
-    "n_init",
-    "solver",
-    "solver_options",
-    *_TIMING,
-    "async_refresh",
-)
-#: Settings added after campaigns were first stored, as they are when not given: a
-#: campaign stored before they existed ran with them, and keeps its identity.
-_LATER_DEFAULTS = {
-    "mode": "sync",
-    "deadline_ms": None,
-    "iteration_ms": None,
-    "clock": "simulated",
-    "n_samples_bounds": (10, 50),
-    "sample_budget_ms": None,
-    "async_refresh": False,
-    "n_init": 10,
-}
-#: The settings a parameter (``--set``) can change: the others are objects (the problem,
+#: The presentation of a study: how its report names things (no run depends on them).
+_PRESENTATION = ("name", "description", "time_unit", "run_label", "typical_by")
+_DECLARED = tuple(declarations())
+#: The settings a parameter (``--set``) can change: the declared settings, the run's
+#: length, start and horizon, and the presentation; the others are objects (the problem,
 #: samplers, metrics) or records, set in Python.
-SETTABLE = (
-    "x0",
-    "duration",
-    "apply_steps",
-    "horizon",
-    "u_prev",
-    *_CONTROLLER_FIELDS,
-    "violation_tol",
-    "certify_samples",
-    "certify_beta",
-    "name",
-    "description",
-    "time_unit",
-    "run_label",
-    "typical_by",
-)
+SETTABLE = ("x0", "duration", "horizon", "u_prev", *_DECLARED, *_PRESENTATION)
 
 
-@dataclass(frozen=True, kw_only=True, eq=False)
+@dataclass(frozen=True, init=False, eq=False)
 class Experiment:
     """Everything a closed-loop study of one model needs.
 
@@ -444,82 +341,17 @@ class Experiment:
     duration : float
         Simulated time of a run, in the problem's time unit; rounded up to whole
         sampling periods.
-    apply_steps : int
-        ``m``, inputs of each plan applied before the next update (the paper: 5;
-        process control usually 1); at most the horizon.
     plants : Sampler or callable
         The population of true plants: draws one true parameter vector per run, from
         its own seed stream.
     sampler : Sampler or callable
         What the controllers believe: draws the ``N_n`` samples of every update.
-    n_clusters : int, default 3
-        ``n_cl``, representatives of the clustered (and unsupervised, random) SNMPC.
-    n_samples : int or "auto", default 25
-        ``N_n``, deterministic problems solved per update; ``"auto"`` adapts it at
-        every update to how stable the clustering is (see
-        :class:`~snmpc.clustering.AdaptiveSampleSize`).
-    n_samples_bounds : (int, int), default (10, 50)
-        With ``n_samples="auto"``: the smallest and largest ``N_n``.
-    sample_budget_ms : float, optional
-        With ``n_samples="auto"``: the most a batch may cost, on the clock of
-        ``iteration_ms`` and ``clock``.
-    buffer_batches : int, default 4
-        ``q``; the buffer holds ``n_b = q * N_n`` samples (at least ``n_clusters``).
-    eps_j, eps_g : float, default 0.1
-        Confidence parameters of the cost and constraint variance terms, in (0, 1).
-    margin : {"paper", "cantelli", "gaussian"}, default "paper"
-        Margin rule of those terms (see :mod:`snmpc.nmpc`): the paper's ``(1 - eps)/eps``,
-        Cantelli's ``sqrt((1 - eps)/eps)`` or the Gaussian ``Phi^-1(1 - eps)`` times the
-        within-cluster standard deviation.
-    rho : float, default 10
-        Slack penalty weight of every controller's problems.
-    deterministic_penalty : {"quadratic", "linear"}, default "quadratic"
-        Slack penalty form of the nominal MPC and of the batch problems.
-    stochastic_penalty : {"quadratic", "linear"}, default "linear"
-        Slack penalty form of the stochastic problem.
-    slack : {"vector", "scalar", "stepwise"}, default "vector"
-        One slack per constraint component, one shared, or one per prediction step
-        (``"stepwise"``, shared by the components of that step).
-    buffer_reading : {"current", "previous"}, default "current"
-        Whether an update selects from the buffer with its own batch, or from the ``q``
-        batches before it (see :class:`~snmpc.ScenarioMPC`).
-    standardize : bool, default True
-        Z-score the clustering features of the clustered and unsupervised SNMPC.
-    n_init : int, default 10
-        Initializations of their KMeans, the best of which is kept.
-    solver : str, default "ipopt"
-        NLP solver of every problem: a CasADi ``nlpsol`` plugin (``"ipopt"``, the
-        paper's) or ``"fast"`` (condensed SQP kept only when it converges with the
-        constraints satisfied, else IPOPT; see benchmarks/README.md for where it pays).
-    solver_options : dict, optional
-        Options of the solver, for every problem.
-    mode : {"sync", "async"}, default "sync"
-        Whether the scenario controllers solve each batch after the measurement, or
-        the next one in the background while the plant runs (see
-        :class:`~snmpc.ScenarioMPC`).
-    deadline_ms : float, optional
-        The batch's budget of the scenario controllers: what is solved by then is
-        used, the rest missed and counted (``batch_missed``).
-    iteration_ms : float, optional
-        The simulated clock of ``deadline_ms``: modelled milliseconds per solver
-        iteration of a batch (needed with ``deadline_ms`` unless ``clock="wall"``).
-    clock : {"simulated", "wall"}, default "simulated"
-        What measures ``deadline_ms``: the simulated clock (deterministic) or the wall
-        clock (for a real plant; runs then depend on the machine).
-    async_refresh : bool, default False
-        In ``mode="async"``: solve each update's batch again at the measured state, in
-        the background, for the buffer of the updates after it.
+    settings : Settings, optional
+        The settings of every controller and of the evaluation (:class:`~snmpc.Settings`,
+        the paper's defaults); the keywords listed at the end change some of them.
     u_prev : array_like, optional
         The input applied before a run, from which a move penalty measures the first
         move; zero clipped to the input bounds when omitted.
-    violation_tol : float, default 1e-4
-        A plant constraint value above it counts as a violation (same units as ``c``).
-    certify_samples : int, default 100
-        ``N_v``: every plan of every controller is certified on that many fresh samples
-        of ``sampler`` (:class:`~snmpc.Certificate`, at the level ``eps_g``); 0 turns the
-        certificate off. 29 samples certify ``eps_g = 0.1`` when none violates.
-    certify_beta : float, default 0.05
-        One minus the confidence of the certificate's bound.
     metrics : sequence of Metric or callable, or mapping of str to callable, default ()
         Figures of a run added to the built-in ones (closed-loop cost, violations per
         constraint, times, counts; see :func:`snmpc.run_summary`). A callable's name
@@ -544,13 +376,14 @@ class Experiment:
     source : mapping, optional
         Where it was loaded from (set by :func:`~snmpc.experiment.load_experiment`;
         ``snmpc campaign --config`` loads it again from there).
+    {settings}
 
     Raises
     ------
     TypeError
         If a value has the wrong type: ``problem`` is not a :class:`~snmpc.Problem`, a
         sampler is neither a sampler nor a function, a count is not an integer, a
-        metric or a controller factory is not callable.
+        metric or a controller factory is not callable, or a keyword is no setting.
     ValueError
         If a value is out of its range, a sampler draws vectors of the wrong width,
         ``x0`` lies outside the state bounds, ``apply_steps`` exceeds the horizon,
@@ -573,48 +406,67 @@ class Experiment:
     problem: Problem
     x0: Any
     duration: float
-    apply_steps: int
     plants: Any
     sampler: Any
-    n_clusters: int = 3
-    n_samples: int | str = 25
-    n_samples_bounds: tuple[int, int] = (10, 50)
-    sample_budget_ms: float | None = None
-    buffer_batches: int = 4
-    eps_j: float = 0.1
-    eps_g: float = 0.1
-    margin: str = "paper"
-    rho: float = 10.0
-    deterministic_penalty: str = "quadratic"
-    stochastic_penalty: str = "linear"
-    slack: str = "vector"
-    buffer_reading: str = "current"
-    standardize: bool = True
-    n_init: int = 10
-    solver: str = "ipopt"
-    solver_options: Mapping[str, Any] | None = None
-    mode: str = "sync"
-    deadline_ms: float | None = None
-    iteration_ms: float | None = None
-    clock: str = "simulated"
-    async_refresh: bool = False
-    u_prev: Any = None
-    violation_tol: float = VIOLATION_TOL
-    certify_samples: int = 100
-    certify_beta: float = 0.05
-    metrics: Any = ()
-    controllers: Mapping[str, ControllerFactory] = field(default_factory=dict)
-    name: str | None = None
-    description: str = ""
-    labels: Mapping[str, str] = field(default_factory=dict)
-    units: Mapping[str, str] = field(default_factory=dict)
-    time_unit: str = ""
-    run_label: str = "run"
-    typical_by: str = "closed_loop_cost"
-    parameters: Mapping[str, Any] = field(default_factory=dict)
-    source: Mapping[str, Any] | None = None
+    settings: Settings
+    u_prev: Any
+    metrics: tuple[Metric, ...]
+    controllers: Mapping[str, ControllerFactory]
+    name: str
+    description: str
+    labels: Mapping[str, str]
+    units: Mapping[str, str]
+    time_unit: str
+    run_label: str
+    typical_by: str
+    parameters: Mapping[str, Any]
+    source: Mapping[str, Any] | None
+    #: Identifies this experiment in the per-worker cache of built controllers: a
+    #: :meth:`replace` makes a new experiment, hence a new token; pickling keeps it.
+    token: str = field(repr=False)
+    #: The digests of its samplers and functions, made where the study's source is at
+    #: hand (a worker that gets the experiment by value cannot read its functions).
+    identity: Mapping[str, Any] = field(repr=False)
 
-    def __post_init__(self) -> None:
+    def __init__(
+        self,
+        *,
+        problem: Problem,
+        x0: Any,
+        duration: float,
+        plants: Any,
+        sampler: Any,
+        settings: Settings | None = None,
+        u_prev: Any = None,
+        metrics: Any = (),
+        controllers: Mapping[str, ControllerFactory] | None = None,
+        name: str | None = None,
+        description: str = "",
+        labels: Mapping[str, str] | None = None,
+        units: Mapping[str, str] | None = None,
+        time_unit: str = "",
+        run_label: str = "run",
+        typical_by: str = "closed_loop_cost",
+        parameters: Mapping[str, Any] | None = None,
+        source: Mapping[str, Any] | None = None,
+        **shortcuts: Any,
+    ) -> None:
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 - frozen dataclass
+        set_("settings", resolve("Experiment", _DECLARED, settings, shortcuts))
+        given = {
+            "problem": problem, "x0": x0, "duration": duration, "plants": plants,
+            "sampler": sampler, "u_prev": u_prev, "metrics": metrics,
+            "controllers": {} if controllers is None else controllers, "name": name,
+            "description": description, "labels": {} if labels is None else labels,
+            "units": {} if units is None else units, "time_unit": time_unit,
+            "run_label": run_label, "typical_by": typical_by,
+            "parameters": {} if parameters is None else parameters, "source": source,
+        }  # fmt: skip
+        for k, v in given.items():
+            set_(k, v)
+        self._validate()
+
+    def _validate(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 - frozen dataclass
         p = self.problem
         if not isinstance(p, Problem):
@@ -637,59 +489,20 @@ class Experiment:
                 f"duration={self.duration} is {self.duration / p.tau:.3g} sampling periods "
                 f"of tau={p.tau}: too long to simulate (at most {MAX_STEPS})"
             )
-        set_("apply_steps", check_positive_int("apply_steps", self.apply_steps))
-        if self.apply_steps > p.horizon:
-            raise ValueError(f"apply_steps={self.apply_steps} exceeds the horizon {p.horizon}")
+        if self.settings.apply_steps > p.horizon:
+            raise ValueError(
+                f"apply_steps={self.settings.apply_steps} exceeds the horizon {p.horizon}"
+            )
         set_("plants", as_sampler(self.plants, p.nw, "plants"))
         set_("sampler", as_sampler(self.sampler, p.nw, "sampler"))
         if p.positive_parameters:
             for k in ("plants", "sampler"):
                 _check_positive(p, getattr(self, k).sample(np.random.default_rng(1), 64), k)
-        set_("violation_tol", check_positive_real("violation_tol", self.violation_tol))
-        set_("certify_samples", check_nonnegative_int("certify_samples", self.certify_samples))
-        check_limit("certify_samples", self.certify_samples, MAX_SAMPLES, "certificate samples")
-        set_("certify_beta", check_open_unit("certify_beta", self.certify_beta))
-        for k in ("n_clusters", "buffer_batches", "n_init"):
-            set_(k, check_positive_int(k, getattr(self, k)))
-        if self.n_samples != "auto":
-            set_("n_samples", check_positive_int("n_samples", self.n_samples))
-        bounds = self.n_samples_bounds
-        if not (isinstance(bounds, Sequence) and not isinstance(bounds, str) and len(bounds) == 2):
-            raise TypeError(f"n_samples_bounds must be a pair (low, high), got {bounds!r}")
-        set_("n_samples_bounds", tuple(check_positive_int("n_samples_bounds", b) for b in bounds))
-        if self.sample_budget_ms is not None:
-            set_("sample_budget_ms", check_positive_real("sample_budget_ms", self.sample_budget_ms))
-        set_("eps_j", check_open_unit("eps_j", self.eps_j))
-        set_("eps_g", check_open_unit("eps_g", self.eps_g))
-        check_choice("margin", self.margin, MARGINS)
-        set_("rho", check_nonnegative_real("rho", self.rho))
-        check_choice("deterministic_penalty", self.deterministic_penalty, ("quadratic", "linear"))
-        check_choice("stochastic_penalty", self.stochastic_penalty, ("quadratic", "linear"))
-        check_choice("slack", self.slack, ("vector", "scalar", "stepwise"))
-        check_choice("buffer_reading", self.buffer_reading, ("current", "previous"))
-        if not isinstance(self.standardize, bool | np.bool_):
-            raise TypeError(f"standardize must be a bool, got {self.standardize!r}")
-        set_("standardize", bool(self.standardize))
-        timing = check_timing(self.mode, self.deadline_ms, self.iteration_ms, self.clock)
-        for k, v in zip(_TIMING, timing, strict=True):
-            set_(k, v)
-        if not isinstance(self.async_refresh, bool | np.bool_):
-            raise TypeError(f"async_refresh must be a bool, got {self.async_refresh!r}")
-        set_("async_refresh", bool(self.async_refresh))
+        check_limit(
+            "certify_samples", self.settings.certify_samples, MAX_SAMPLES, "certificate samples"
+        )
         # the policy checks its own settings, and the buffer is checked at its smallest
-        low = as_sample_size(_sample_size(self))[1]
-        check_buffer_size(self.n_clusters, low, self.buffer_batches)
-        check_solver(self.solver)
-        if self.solver_options is not None:
-            if not isinstance(self.solver_options, Mapping):
-                raise TypeError(
-                    f"solver_options must be a dict, got {type(self.solver_options).__name__}"
-                )
-            set_("solver_options", dict(self.solver_options))
-            # tried on a one-variable problem, so that a bad option fails here, with its
-            # name, without building (or compiling) a solver of the model
-            for penalty in {self.deterministic_penalty, self.stochastic_penalty}:
-                check_solver_options(self.solver, self.solver_options, penalty)
+        self.settings.check_buffer()
         if self.u_prev is not None:
             u = as_finite_vector("u_prev", self.u_prev, p.nu)
             set_("u_prev", p.check_inputs(u[None, :], "u_prev")[0])
@@ -740,12 +553,8 @@ class Experiment:
         set_("parameters", dict(self.parameters))
         if self.source is not None and not isinstance(self.source, Mapping):
             raise TypeError(f"source must be a mapping, got {type(self.source).__name__}")
-        # Identifies this experiment in the per-worker cache of built controllers: a
-        # replace() makes a new experiment, hence a new token; pickling keeps it.
-        set_("_token", uuid.uuid4().hex)
-        # made here, where the study's source is at hand: a worker process that gets the
-        # experiment by value (cloudpickle) cannot read its functions' source
-        set_("_identity", {
+        set_("token", uuid.uuid4().hex)
+        set_("identity", {
             "plants_draws": _draws_digest(self.plants),
             "sampler_draws": _draws_digest(self.sampler),
             "x0_draws": _draws_digest(self.x0),
@@ -815,21 +624,25 @@ class Experiment:
         Raises
         ------
         TypeError
-            If a name is not a field, or a new value has the wrong type.
+            If a name is neither a field nor a setting, or a new value has the wrong type.
         ValueError
             If a new value is refused, as by :class:`Experiment`.
         """
         if "horizon" in changes:
             problem = changes.pop("problem", self.problem)
             changes["problem"] = problem.with_horizon(changes.pop("horizon"))
-        fields = {f.name for f in dataclasses.fields(self)}
-        unknown = sorted(set(changes) - fields)
+        own = {f.name for f in dataclasses.fields(self)} - {"token", "identity"}
+        unknown = sorted(set(changes) - own - set(_DECLARED))
         if unknown:
             raise TypeError(
                 f"unknown experiment setting {unknown[0]!r}; the settings are "
-                f"{', '.join(sorted(fields | {'horizon'}))}"
+                f"{', '.join(sorted(own | set(_DECLARED) | {'horizon'}))}"
             )
-        return dataclasses.replace(self, **changes)
+        values = {k: getattr(self, k) for k in own}
+        shortcuts = {k: changes.pop(k) for k in list(changes) if k in _DECLARED}
+        values.update(changes)
+        values["settings"] = values["settings"].replace(**shortcuts)
+        return Experiment(**values)
 
     # -- building and running --------------------------------------------------------------
     def controller(self, name: str, *, n_jobs: int = 1) -> Controller:
@@ -1004,7 +817,7 @@ class Experiment:
             return None
         n = self.problem.horizon if horizon is None else check_positive_int("horizon", horizon)
         cache = _CERTIFICATES.__dict__.setdefault("built", {})
-        key = (self._token, n)  # type: ignore[attr-defined]
+        key = (self.token, n)
         cert = cache.get(key)
         if cert is None:
             problem = self.problem if n == self.problem.horizon else self.problem.with_horizon(n)
@@ -1128,22 +941,14 @@ class Experiment:
                 "x0": x0,
                 "duration": self.duration,
                 "n_steps": self.n_steps,
-                "apply_steps": self.apply_steps,
                 "plants": _describe(self.plants),
                 "sampler": _describe(self.sampler),
                 "u_prev": None if self.u_prev is None else self.u_prev.tolist(),
-                "violation_tol": self.violation_tol,
-                "certify_samples": self.certify_samples,
-                "certify_beta": self.certify_beta,
-                **{
-                    k: getattr(self, k)
-                    for k in _CONTROLLER_FIELDS
-                    if k not in _LATER_DEFAULTS or getattr(self, k) != _LATER_DEFAULTS[k]
-                },
+                **self.settings.fingerprint(),
                 "metrics": [m.name for m in self.metrics],
                 "controllers": list(self.controllers),
                 "parameters": dict(self.parameters),
-                **self._identity,  # type: ignore[attr-defined]
+                **self.identity,
             }
         )
 
@@ -1152,6 +957,51 @@ class Experiment:
             f"Experiment(name={self.name!r}, problem={self.problem!r}, "
             f"duration={self.duration}, apply_steps={self.apply_steps})"
         )
+
+
+def _setting_attribute(name: str) -> property:
+    def get(self: Experiment) -> Any:
+        return getattr(self.settings, name)
+
+    get.__doc__ = declarations()[name].doc
+    return property(get)
+
+
+Experiment.__init__.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
+    [
+        *(
+            p
+            for p in inspect.signature(Experiment.__init__).parameters.values()
+            if p.kind is not p.VAR_KEYWORD
+        ),
+        *(
+            inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY, default=d.default)
+            for n, d in declarations().items()
+        ),
+    ]
+)
+# Every setting reads as an attribute of the experiment (``experiment.eps_g``), and its
+# doc joins the class's: both generated from the declarations.
+for _name in _DECLARED:
+    setattr(Experiment, _name, _setting_attribute(_name))
+Experiment.__doc__ = (Experiment.__doc__ or "").replace("    {settings}", parameters_doc(_DECLARED))
+
+
+def setting_defaults() -> dict[str, Any]:
+    """What a study stored before a setting existed ran with: every default, by name.
+
+    Returns
+    -------
+    dict
+        The defaults of the declared settings and of the experiment's own fields.
+    """
+    return {
+        k: p.default
+        for k, p in inspect.signature(Experiment.__init__).parameters.items()
+        if p.kind is p.KEYWORD_ONLY
+        and p.default is not inspect.Parameter.empty
+        and k not in ("settings", "controllers", "labels", "units", "parameters")
+    }
 
 
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
