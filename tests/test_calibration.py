@@ -294,3 +294,26 @@ def test_the_variance_shape_keeps_the_selectors_ratios_at_the_plans_spread():
     assert S[np.argmin(sd), 0] == np.sort(S[:, 0])[1] > 0
     flat = Calibration(p, sampler, eps=EPS).scale(np.array([2.0]), scenarios)
     np.testing.assert_array_equal(flat, np.full((scenarios.n, 1), 2.0))
+
+
+def test_the_search_stops_when_the_plan_takes_the_risk_up_to_its_noise():
+    search = TighteningSearch(eps=EPS, max_trials=20, tol=1e-3)
+    rate, noise = search.certifiable_rate(1000)
+    conf = search.confidence
+    assert rate == max(k for k in range(1000) if clopper_pearson_upper(k, 1000, conf) <= EPS) / 1000
+    assert noise == pytest.approx(np.sqrt(rate * (1 - rate) / 1000))
+    calls = []
+
+    def solve_at(kappa, warm):
+        calls.append(kappa)
+        return kappa
+
+    # a violation probability that falls smoothly with the tightening
+    def certify(kappa):
+        return round(1000 * max(0.0, 0.3 - 0.1 * kappa)), 1000
+
+    best, record = search.search(solve_at, certify, 0.0)
+    assert record.certified and rate - noise <= record.eps_hat <= rate
+    assert record.kappa == best == min(k for k in calls if certify(k)[0] <= rate * 1000)
+    # the line through the trials finds it long before the bracket is 1e-3 wide
+    assert record.trials <= 6 and not record.budget_exhausted

@@ -51,14 +51,29 @@ drawn from the controller's belief and the plan applied open loop from the measu
 state. Not guaranteed: the closed loop (the plan is re-planned at each update), a plant
 outside the belief (model mismatch), the risk beyond the horizon, and the updates whose
 search ran out of budget without a certified plan (counted in the record). Those are
-measured, by a campaign and by an independent certificate, not promised.
+measured, by a campaign and by an independent certificate, not promised. Nor is it
+promised that the least certified ``kappa`` is found: the search takes fewer violations
+for more tightening, which a margin the first prediction steps cannot meet can undo
+(the slack of a component is shared by the whole horizon, so it absorbs the margin
+everywhere); a narrow certified range can then be missed, and the fallback is counted.
 
-The search. It starts from the previous update's ``kappa`` (tightenings change slowly),
-steps away from it, doubling the step, until the verdict changes (a bracket), then
-bisects until the bracket is narrower than ``tol``; each solve is warm-started from the
-trial of nearest ``kappa``. When ``max_trials`` or ``time_budget`` runs out it returns
-the least certified plan so far or, with none, the most conservative one tried, and the
-record says so.
+The search. It starts from the previous update's ``kappa`` (tightenings change slowly;
+the first step from there is ``tol``), steps away from it, doubling the step, until the
+verdict changes (a bracket), then narrows the bracket; each solve is warm-started from
+the trial of nearest ``kappa``. The next ``kappa`` is where the line through two trials'
+``(kappa, eps_hat)`` meets a target share (the largest share a trial certifies, less
+half its binomial noise), when the line says anything (the shares differ by more than
+their noise) and the point lies where the step would go, kept a quarter of the bracket
+off its ends; otherwise the step doubles, or the bracket is halved. It stops when the
+bracket is narrower than ``tol``, or when a certified plan's share is within one noise
+of the largest certifiable share (no trial could tell a smaller tightening from it).
+When ``max_trials`` or ``time_budget`` runs out it returns the least certified plan so
+far or, with none, the most conservative one tried, and the record says so.
+
+The defaults. ``n_rollouts = 1000`` and ``max_trials = 8``: a trial certifies
+``eps = 0.1`` at ``beta = 0.05`` with up to 76 violating rollouts, so the chosen plan
+shows a share near 0.07 (100 rollouts with one trial would force 0.04); the rollouts
+are one vectorized call and no solve, so a trial costs little more than its solve.
 """
 
 from __future__ import annotations
@@ -198,11 +213,41 @@ class TighteningSearch:
         self.time_budget = (
             None if time_budget is None else check_positive_real("time_budget", time_budget)
         )
+        self._rates: dict[int, tuple[float, float]] = {}
 
     @property
     def confidence(self) -> float:
         """The confidence of each trial's bound, ``1 - beta / max_trials``."""
         return 1.0 - self.beta / self.max_trials
+
+    def certifiable_rate(self, n: int) -> tuple[float, float]:
+        """The largest share of ``n`` rollouts a trial accepts, and its binomial noise.
+
+        Parameters
+        ----------
+        n : int
+            Rollouts per trial.
+
+        Returns
+        -------
+        rate : float
+            ``k_max / n``, ``k_max`` the most violations certified at ``eps``
+            (``-1 / n`` when none is).
+        noise : float
+            ``sqrt(rate (1 - rate) / n)``: the standard deviation of the share a plan of
+            that true probability shows.
+        """
+        if n not in self._rates:
+            low, high = -1, n  # certified at low (none: -1), not at high
+            while high - low > 1:
+                mid = (low + high) // 2
+                if clopper_pearson_upper(mid, n, self.confidence) <= self.eps:
+                    low = mid
+                else:
+                    high = mid
+            rate = low / n
+            self._rates[n] = (rate, math.sqrt(max(rate, 0.0) * (1.0 - max(rate, 0.0)) / n))
+        return self._rates[n]
 
     def samples_needed(self) -> int:
         """The fewest rollouts with which a trial can certify at all (none violating)."""
@@ -265,8 +310,14 @@ class TighteningSearch:
                 hi = kappa if hi is None else min(hi, kappa)
             else:
                 lo = kappa if lo is None else max(lo, kappa)
-            if hi is not None and (hi == 0.0 or (lo is not None and hi - lo <= self.tol)):
-                break  # converged
+            rate, noise = self.certifiable_rate(trial.n)
+            best = None if hi is None else next(t for t in trials if t.kappa == hi)
+            if best is not None and (
+                hi == 0.0
+                or (lo is not None and hi - lo <= self.tol)
+                or best.violations / best.n >= rate - noise
+            ):
+                break  # converged, or the plan takes the risk up to the noise of its estimate
             if hi is None and lo is not None and lo >= self.kappa_max:
                 break  # the most conservative tightening allowed is not certified
             elapsed = time.perf_counter() - t0
@@ -275,15 +326,35 @@ class TighteningSearch:
             ):
                 exhausted = True
                 break
-            if hi is None:  # not certified yet: step up
-                assert lo is not None
-                kappa = min(lo + step, self.kappa_max)
+            target = rate - 0.5 * noise
+            if lo is not None and hi is not None:
+                # between the bracket's ends, where the line through them meets the target;
+                # kept off the ends, so that the bracket shrinks by a quarter at least
+                e_lo = next(t for t in trials if t.kappa == lo)
+                guess = _secant(e_lo, best, target) if best is not None else None
+                width = hi - lo
+                if guess is None:
+                    kappa = lo + 0.5 * width
+                else:
+                    kappa = min(max(guess, lo + 0.25 * width), hi - 0.25 * width)
+                continue
+            up = hi is None
+            edge = lo if up else hi
+            assert edge is not None
+            far = min(edge + step, self.kappa_max) if up else max(edge - step, 0.0)
+            # a line through the last two trials may say that the target is nearer, when
+            # their shares differ by more than their noise
+            guess = None
+            if len(trials) >= 2:
+                a, b = trials[-2], trials[-1]
+                if abs(a.violations / a.n - b.violations / b.n) > 2.0 * noise:
+                    guess = _secant(a, b, target)
+            if guess is not None and min(edge, far) < guess < max(edge, far):
+                near = edge + self.tol if up else edge - self.tol
+                far = max(guess, near) if up else min(guess, near)
+            else:  # no better guess: the next step goes twice as far
                 step *= 2.0
-            elif lo is None:  # certified: step down
-                kappa = max(hi - step, 0.0)
-                step *= 2.0
-            else:
-                kappa = 0.5 * (lo + hi)
+            kappa = far
         certified = [t for t in trials if t.certified]
         if certified:
             chosen = min(certified, key=lambda t: t.kappa)
@@ -308,6 +379,18 @@ class TighteningSearch:
             f"TighteningSearch(eps={self.eps}, beta={self.beta}, "
             f"max_trials={self.max_trials}, tol={self.tol})"
         )
+
+
+def _secant(a: _Trial, b: _Trial, target: float) -> float | None:
+    """Where the line through two trials' ``(kappa, eps_hat)`` reaches ``target``.
+
+    ``None`` when the line does not fall (more tightening, fewer violations) or the
+    two trials share their ``kappa``.
+    """
+    ea, eb = a.violations / a.n, b.violations / b.n
+    if a.kappa == b.kappa or (eb - ea) / (b.kappa - a.kappa) >= 0.0:
+        return None
+    return a.kappa + (target - ea) * (b.kappa - a.kappa) / (eb - ea)
 
 
 def plan_spread(peaks: np.ndarray) -> np.ndarray:
