@@ -190,7 +190,7 @@ class _Ahead:
         self._thread.join()
 
 
-class _Fallback:
+class _LastGoodPlan:
     """Keeps the last good plan and returns it shifted when a solve fails."""
 
     def __init__(self, problem: Problem) -> None:
@@ -377,7 +377,7 @@ class NominalMPC(_Loop):
         if name is not None:
             self.name = _check_name(name)
         self.solver = s.solver
-        self._memory = _Fallback(problem)
+        self._memory = _LastGoodPlan(problem)
 
     def reset(self, seed: int | np.random.SeedSequence | None = None) -> None:
         """Forget the warm start and the fallback plan.
@@ -615,7 +615,7 @@ class ScenarioMPC(_Loop):
         self.stochastic.follow_gate(self.batch.gate)
         self.buffer_reading = s.buffer_reading
         self.buffer = FIFOBuffer(self.buffer_batches)
-        self._memory = _Fallback(problem)
+        self._memory = _LastGoodPlan(problem)
         self._rng = np.random.default_rng(0)
         self._ahead: _Ahead | None = None
 

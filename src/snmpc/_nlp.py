@@ -1,9 +1,9 @@
 """The NLP forms of the scenario problem, built apart from any solver.
 
 One problem with ``n_s`` scenario predictions that share a single input sequence. The
-deterministic problem of the paper (eq. nominalPb) is the case ``n_s = 1`` with a
-quadratic slack penalty; the stochastic one (eqs. defdeEaJ-defdeEag) is ``n_s = n_cl``
-with a linear penalty and per-scenario constraint margins. The state, the scenarios'
+deterministic problem of the paper (its Section 3.1, solved for each sample) is the case
+``n_s = 1`` with a quadratic slack penalty; the stochastic one (its Section 3.4) is
+``n_s = n_cl`` with a linear penalty and per-scenario constraint margins. The state, the scenarios'
 parameters, weights and margins are NLP parameters, so a new problem instance is a
 re-solve, never a rebuild.
 

@@ -74,7 +74,7 @@ def _setting_options() -> list[tuple[str, str, Any, str]]:
 _SETTING_OPTIONS = _setting_options()
 
 
-def _out_path(ctx: Any, param: Any, value: Any) -> Path | None:
+def out_path(ctx: Any, param: Any, value: Any) -> Path | None:
     """``--out`` as a path; the empty one (a silent write into the current folder) refused."""
     if value is None:
         return None
@@ -175,7 +175,7 @@ def _quiet_stdout() -> None:
         pass
 
 
-def _errors_as_messages(f: Callable[..., Any]) -> Callable[..., Any]:
+def errors_as_messages(f: Callable[..., Any]) -> Callable[..., Any]:
     """Bad input ends the command with one line on stderr and exit status 1, no traceback.
 
     An interrupt ends it with exit status 130 (SIGINT) or 143 (SIGTERM); what was stored
@@ -252,7 +252,7 @@ class _Echo(logging.Handler):
 
 # -- examples ---------------------------------------------------------------------------
 @main.command()
-@_errors_as_messages
+@errors_as_messages
 def examples() -> None:
     """List the registered experiments, one line each."""
     from .experiment._loader import describe, registered_experiments
@@ -269,7 +269,7 @@ def examples() -> None:
 # -- cache ------------------------------------------------------------------------------
 @main.command()
 @click.option("--clear", is_flag=True, help="Remove the compiled solvers (compiled again if used).")
-@_errors_as_messages
+@errors_as_messages
 def cache(clear: bool) -> None:
     """Show (or clear) the cache of compiled fast solvers, one entry per problem."""
     from . import _jit
@@ -313,12 +313,12 @@ def cache(clear: bool) -> None:
 @click.option(
     "--out",
     type=click.Path(dir_okay=False),
-    callback=_out_path,
+    callback=out_path,
     required=True,
     help="Output CSV with columns t and the states: from t=0 to the end of the last period.",
 )
 @_settings_options
-@_errors_as_messages
+@errors_as_messages
 def replay(
     experiment: str, schedule: Path, index: int | None, seed: int, out: Path, **kwargs: Any
 ) -> None:
@@ -374,13 +374,13 @@ def replay(
 @click.option(
     "--out",
     type=click.Path(file_okay=False),
-    callback=_out_path,
+    callback=out_path,
     default="out",
     show_default=True,
     help="Output folder: trajectory.csv, summary.json, run.nc and trajectory.png.",
 )
 @_settings_options
-@_errors_as_messages
+@errors_as_messages
 def simulate(
     experiment: str,
     controller: str,
@@ -555,7 +555,7 @@ def echo_summary(summary: dict[str, Any], out: Path) -> None:
 @click.option(
     "--out",
     type=click.Path(file_okay=False),
-    callback=_out_path,
+    callback=out_path,
     default=None,
     help="Campaign folder: campaign.json, runs/<controller>/run_<k>.nc, runs.csv, "
     "summary.json (with --config: the config's folder by default).",
@@ -569,7 +569,7 @@ def echo_summary(summary: dict[str, Any], out: Path) -> None:
 )
 @backend_options
 @_settings_options
-@_errors_as_messages
+@errors_as_messages
 def campaign(
     experiment: str | None,
     controllers: str,
@@ -652,7 +652,7 @@ def _from_config(
 # -- report -----------------------------------------------------------------------------
 @main.command()
 @click.argument("directory", type=click.Path(file_okay=False, path_type=Path))
-@_errors_as_messages
+@errors_as_messages
 def report(directory: Path) -> None:
     """Write the figures and the Markdown report of a campaign folder (into DIRECTORY/report)."""
     from .experiment import write_report
@@ -701,7 +701,7 @@ def _grid(values: tuple[str, ...]) -> dict[str, Any]:
 @click.option(
     "--out",
     type=click.Path(file_okay=False),
-    callback=_out_path,
+    callback=out_path,
     required=True,
     help="Sweep folder: sweep.json, points/<point>/ (a campaign each), sweep.nc, figures/.",
 )
@@ -723,7 +723,7 @@ def _grid(values: tuple[str, ...]) -> dict[str, Any]:
 )
 @backend_options
 @_settings_options
-@_errors_as_messages
+@errors_as_messages
 def sweep(
     experiment: str,
     grid_values: tuple[str, ...],

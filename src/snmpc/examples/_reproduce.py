@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-from ..cli import _errors_as_messages, _out_path, backend_options, run_and_echo
+from ..cli import backend_options, errors_as_messages, out_path, run_and_echo
 from .cancer import PRESETS
 
 #: ``--quick``: a small version of the study for CI and demos (its wall time:
@@ -19,7 +19,7 @@ QUICK = {"patients": 4, "duration": 10.0}
 @click.option(
     "--out",
     type=click.Path(file_okay=False),
-    callback=_out_path,
+    callback=out_path,
     required=True,
     help="Campaign folder; the report goes to OUT/report/report.md.",
 )
@@ -54,7 +54,7 @@ QUICK = {"patients": 4, "duration": 10.0}
     help="NLP solver of every problem: 'fast' or 'ipopt' (the paper's; see benchmarks/README.md).",
 )
 @backend_options
-@_errors_as_messages
+@errors_as_messages
 def reproduce(
     out: Path, quick: bool, preset: str, patients: int, seed: int, solver: str, **backend: Any
 ) -> None:

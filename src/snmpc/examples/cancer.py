@@ -218,7 +218,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "literal": {},
     # A near-hard lymphocyte bound (rho = 1e7 instead of 10) and |u| weighing only the
     # chemotherapy (u1 free): the paper's nominal profile then has u1 = 5 throughout and
-    # x2 on its bound, as in its Figure TheUnominal.
+    # x2 on its bound, as in its figure "Typical drug delivery under nominal MPC".
     "paper": {"rho": 1e7, "u_weights": (0.0, 1.0)},
     # The same near-hard bound, with each input relative to its upper bound in |u|
     # (u1/5 + u2/1): the immunotherapy is cheap but not free.

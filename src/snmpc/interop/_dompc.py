@@ -1,4 +1,9 @@
-"""A do-mpc model (and its MPC's settings) turned into an :class:`snmpc.Problem`."""
+"""A do-mpc model (and its MPC's settings) turned into an :class:`snmpc.Problem`.
+
+The conversion reads the model's and the MPC's own attributes (do-mpc has no public
+accessor for the symbolic right-hand side or the bounds as given), so it runs only with
+the do-mpc versions it is tested with (:data:`TESTED`, the pin of ``snmpc[interop]``).
+"""
 
 from __future__ import annotations
 
@@ -16,6 +21,8 @@ from .._sampling import DataSampler, UniformSampler
 __all__ = ["DoMPCConversion", "from_do_mpc"]
 
 _INSTALL = 'pip install "snmpc[interop]"'
+#: The do-mpc versions the conversion is tested with (a version prefix).
+TESTED = "5.1."
 _SOFT = ("raise", "hard")
 
 
@@ -26,6 +33,12 @@ def _import_do_mpc() -> Any:
         raise ModuleNotFoundError(
             f"snmpc.interop.from_do_mpc needs do-mpc, which is not installed: {_INSTALL}"
         ) from exc
+    version = str(getattr(do_mpc, "__version__", "unknown"))
+    if not version.startswith(TESTED):
+        raise ImportError(
+            f"snmpc.interop.from_do_mpc is tested with do-mpc {TESTED}x, found {version}: "
+            f"{_INSTALL} installs a tested one"
+        )
     return do_mpc
 
 
