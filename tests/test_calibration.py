@@ -317,3 +317,21 @@ def test_the_search_stops_when_the_plan_takes_the_risk_up_to_its_noise():
     assert record.kappa == best == min(k for k in calls if certify(k)[0] <= rate * 1000)
     # the line through the trials finds it long before the bracket is 1e-3 wide
     assert record.trials <= 6 and not record.budget_exhausted
+
+
+def test_with_no_certified_plan_more_tightening_is_not_taken_for_safer():
+    """Where a margin the first steps cannot meet is absorbed by the slack, more
+    tightening can violate more: the fallback is the plan that violated least."""
+    calls = []
+
+    def solve_at(kappa, warm):
+        calls.append(kappa)
+        return kappa
+
+    def certify(kappa):  # least violating at 1.5, and never certified
+        return round(500 * (0.3 + 0.2 * abs(kappa - 1.5))), 500
+
+    best, record = TighteningSearch(eps=EPS, max_trials=4).search(solve_at, certify, 0.0)
+    assert record.fallback and not record.certified and len(calls) == 4
+    assert best == min(calls, key=lambda k: certify(k)[0]) < max(calls)
+    assert record.eps_hat == certify(best)[0] / 500

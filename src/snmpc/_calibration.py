@@ -58,17 +58,19 @@ for more tightening, which a margin the first prediction steps cannot meet can u
 everywhere); a narrow certified range can then be missed, and the fallback is counted.
 
 The search. It starts from the previous update's ``kappa`` (tightenings change slowly;
-the first step from there is ``tol``), steps away from it, doubling the step, until the
-verdict changes (a bracket), then narrows the bracket; each solve is warm-started from
-the trial of nearest ``kappa``. The next ``kappa`` is where the line through two trials'
-``(kappa, eps_hat)`` meets a target share (the largest share a trial certifies, less
-half its binomial noise), when the line says anything (the shares differ by more than
-their noise) and the point lies where the step would go, kept a quarter of the bracket
-off its ends; otherwise the step doubles, or the bracket is halved. It stops when the
-bracket is narrower than ``tol``, or when a certified plan's share is within one noise
-of the largest certifiable share (no trial could tell a smaller tightening from it).
-When ``max_trials`` or ``time_budget`` runs out it returns the least certified plan so
-far or, with none, the most conservative one tried, and the record says so.
+the first step from there is ``tol`` or a tenth of that ``kappa``), steps away from it,
+doubling the step, until the verdict changes (a bracket), then narrows the bracket; each
+solve is warm-started from the trial of nearest ``kappa``. The next ``kappa`` is where
+the line through two trials' ``(kappa, eps_hat)`` meets a target share (the largest
+share a trial certifies, less half its binomial noise), when the line says anything
+(the shares differ by more than their noise) and the point lies where the step would
+go, kept a quarter of the bracket off its ends; otherwise the step doubles, or the
+bracket is halved. It stops when the bracket is narrower than ``tol``, or when a
+certified plan's share is within one noise of the largest certifiable share (no trial
+could tell a smaller tightening from it). When ``max_trials`` or ``time_budget`` runs
+out it returns the least certified plan so far or, with none, the plan that violated
+least (of equals, the most conservative: more tightening is not always safer, see
+above), and the record says so.
 
 The defaults. ``n_rollouts = 1000`` and ``max_trials = 8``: a trial certifies
 ``eps = 0.1`` at ``beta = 0.05`` with up to 76 violating rollouts, so the chosen plan
@@ -136,7 +138,7 @@ class CalibrationRecord:
         Whether the trial or time budget stopped the search before its bracket was
         narrower than ``tol``.
     fallback : bool
-        Whether no trial was certified: the most conservative plan tried was returned.
+        Whether no trial was certified: the plan that violated least was returned.
     max_margin : float
         The largest entry of the chosen plan's margins ``kappa * S``.
     time : float
@@ -282,7 +284,8 @@ class TighteningSearch:
         Returns
         -------
         candidate
-            The least certified candidate; with none, the most conservative one tried.
+            The least certified candidate; with none, the one that violated least (of
+            equals, the most conservative).
         CalibrationRecord
             The choice and its cost (``extra_solves`` is ``trials - 1``;
             ``max_margin`` is NaN: the search does not know the scale).
@@ -358,8 +361,8 @@ class TighteningSearch:
         certified = [t for t in trials if t.certified]
         if certified:
             chosen = min(certified, key=lambda t: t.kappa)
-        else:
-            chosen = max(trials, key=lambda t: t.kappa)
+        else:  # the plan that violated least; of equals, the most conservative
+            chosen = min(trials, key=lambda t: (t.violations / t.n, -t.kappa))
         record = CalibrationRecord(
             kappa=chosen.kappa,
             trials=len(trials),
@@ -453,8 +456,8 @@ class Calibration:
     max_trials : int, default 8
         Trials per update.
     tol : float, default 0.1
-        Resolution of ``kappa`` (in spreads of the plan); also the first step from the
-        previous update's choice.
+        Resolution of ``kappa`` (in spreads of the plan); the first step from the
+        previous update's choice is the larger of it and a tenth of that choice.
     step : float, default 0.5
         The first step of the bracket at a run's first update.
     kappa_init : float, default 1.0
@@ -572,7 +575,8 @@ class Calibration:
         if self.kappa is None:
             start, first_step = self.kappa_init, None
         else:
-            start, first_step = self.kappa, self.search.tol
+            # tightenings change slowly, in proportion to their size
+            start, first_step = self.kappa, max(self.search.tol, 0.1 * self.kappa)
         best, record = self.search.search(
             solve_at, lambda c: self.violations(x, c.u, rng), start, first_step=first_step
         )
