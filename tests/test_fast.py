@@ -559,4 +559,4 @@ def test_the_hessian_choice_is_checked_and_left_to_a_user_who_sets_it():
         solver_options={"sqp": {"hessian_approximation": "exact"}},
     )  # fmt: skip
     assert own.transcription.sqp.hessian == "exact"  # no choosing: as the user set it
-    assert own.transcription.sqp._exact is None
+    assert own.transcription.sqp._current.calls.exact is None

@@ -31,6 +31,11 @@ def _sqp(nmpc):
     return nmpc.transcription.backend.primary
 
 
+def _job(nmpc):
+    """The compile under way for ``nmpc``'s condensed SQP (``None`` when none is)."""
+    return _sqp(nmpc)._current.copy.job
+
+
 def _solves(nmpc, p, x0=X0, states=STATES):
     W = GaussianSampler(p.w_nominal).sample(np.random.default_rng(3), 3)
     plan = DeterministicNMPC(p, rho=1e3).solve(x0).guess.shifted(5).u
@@ -73,17 +78,17 @@ def test_the_compile_runs_in_the_background_and_changes_no_result(cache, capfd, 
     p = s.problem
     nmpc = DeterministicNMPC(p, rho=s.rho, solver="fast")
     sqp = _sqp(nmpc)
-    assert sqp._compiling is None and not list(cache.glob("*"))  # asked at the first success
+    assert _job(nmpc) is None and not list(cache.glob("*"))  # asked at the first success
     assert nmpc.solve(x0).stats.method == "sqp"
     # the first solve did not wait for the compile: it runs, the solver is uncompiled
-    assert not sqp.compiled and sqp._compiling is not None
-    assert sqp._compiling.process is not None  # this process started the compile
+    assert not sqp.compiled and _job(nmpc) is not None
+    assert _job(nmpc).process is not None  # this process started the compile
     err = capfd.readouterr().err
     assert err.count("compiling the fast solver") == 1 and "in the background" in err
     # a second controller of the same problem waits for that compile, starts no other
     twin = DeterministicNMPC(p, rho=s.rho, solver="fast")
     twin.solve(x0)
-    assert _sqp(twin)._compiling is not None and _sqp(twin)._compiling.process is None
+    assert _job(twin) is not None and _job(twin).process is None
     assert "compiling" not in capfd.readouterr().err
     before = _solves(nmpc, p, x0, states)  # uncompiled, while the compiler runs
     assert sqp.wait_compiled(timeout=600) and _sqp(twin).wait_compiled(timeout=60)
@@ -97,8 +102,8 @@ def test_the_compile_runs_in_the_background_and_changes_no_result(cache, capfd, 
     other = DeterministicNMPC(p, rho=2 * s.rho, solver="fast")
     _sqp(other).wait_compiled(timeout=0)  # asks for it without a solve
     assert re.search(r"in the background \(about \d+ s;", capfd.readouterr().err)
-    _sqp(other)._compiling.process.kill()  # not needed further
-    _sqp(other)._compiling.process.wait()
+    _job(other).process.kill()  # not needed further
+    _job(other).process.wait()
 
 
 @needs_gcc
@@ -130,7 +135,7 @@ def test_a_failed_compile_is_recorded_once_and_the_solver_runs_uncompiled(cache,
     assert nmpc.solve(tanks.X0).stats.method == "sqp"
     with pytest.warns(RuntimeWarning, match="compiling the fast solver failed"):
         assert not _sqp(nmpc).wait_compiled(timeout=120)
-    assert _sqp(nmpc)._compiling is None
+    assert _job(nmpc) is None
     (failed,) = cache.glob("sqp-*.failed")
     assert failed.read_text().strip()  # the reason
     assert not list(cache.glob("sqp-*.lock")) and not list(cache.glob("sqp-*.casadi"))
@@ -139,7 +144,7 @@ def test_a_failed_compile_is_recorded_once_and_the_solver_runs_uncompiled(cache,
     again = DeterministicNMPC(s.problem, rho=s.rho, solver="fast")
     with pytest.warns(RuntimeWarning, match="failed before"):
         assert again.solve(tanks.X0).success
-    assert _sqp(again)._compiling is None and not _sqp(again).compiled
+    assert _job(again) is None and not _sqp(again).compiled
 
 
 @needs_gcc
@@ -155,7 +160,7 @@ def test_a_stale_lock_is_taken_over_and_a_vanished_compiler_is_noticed(cache, mo
     monkeypatch.delenv(_jit.JIT_ENV)
     waiter = DeterministicNMPC(s.problem, rho=s.rho, solver="fast")
     waiter.solve(tanks.X0)
-    job = _sqp(waiter)._compiling
+    job = _job(waiter)
     assert job is not None and job.process is None and job.wait(timeout=0.3) is None
     lock.unlink()  # that process ended without an entry (killed)
     with pytest.warns(RuntimeWarning, match="stopped without a result"):
@@ -180,7 +185,7 @@ def test_a_problem_on_which_the_sqp_is_refused_is_not_compiled(cache, model):
     for _ in range(3):
         sol = nmpc.solve(x0)
         assert sol.success and sol.stats.method == "ipopt-fallback"
-    assert _sqp(nmpc)._compiling is None and not list(cache.glob("*"))
+    assert _job(nmpc) is None and not list(cache.glob("*"))
 
 
 def test_only_deterministic_daqp_problems_are_compiled_and_the_switch_is_honoured(

@@ -32,16 +32,28 @@ import sys
 import time
 from collections import deque
 from collections.abc import Iterator
-from dataclasses import dataclass, replace
-from pathlib import Path
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from . import _jit
+from ._compiled import CompiledCopy
+from ._hessian import EXACT_HESSIAN as EXACT_HESSIAN
+from ._hessian import HESSIAN_CALIBRATION as HESSIAN_CALIBRATION
+from ._hessian import HESSIAN_MARGIN as HESSIAN_MARGIN
+from ._hessian import HessianChoice
 from ._interrupt import shielded
-from ._nlp import FAST_MAX_VIOLATION, Buffered, Guess, Instance, MultipleShootingForm, StagewiseForm
+from ._nlp import (
+    FAST_MAX_VIOLATION,
+    Buffered,
+    CondensedForm,
+    Guess,
+    Instance,
+    MultipleShootingForm,
+    StagewiseForm,
+)
+from ._problem import Problem
 from ._validation import check_positive_int
 
 __all__ = [
@@ -117,21 +129,6 @@ _STATELESS_QPSOL = frozenset({"daqp", "qrqp"})
 FAST_FLIP_ROUNDS = 3
 #: Memories kept checked out by :meth:`ScenarioTranscription.forget` before a rebuild.
 FAST_FORGET_REBUILD = 64
-#: The exact-Hessian variant of the condensed SQP (eigenvalues clipped to keep its QPs
-#: convex), tried beside the limited-memory one by ``hessian="auto"``.
-EXACT_HESSIAN: dict[str, Any] = {
-    "hessian_approximation": "exact",
-    "convexify_strategy": "eigen-clip",
-    "convexify_margin": 1e-6,
-    # where it pays it converges in a few iterations; a refusal then costs little
-    "max_iter": 20,
-}
-#: Attempts on which ``hessian="auto"`` solves both variants before it chooses.
-HESSIAN_CALIBRATION = 3
-#: How much cheaper the exact Hessian's work must be counted to be chosen: its
-#: iterations also pay an eigendecomposition and, where the counts were compared with
-#: times, more than their instructions (benchmarks/README.md).
-HESSIAN_MARGIN = 2.0
 
 
 class Refusal(enum.Enum):
@@ -300,10 +297,12 @@ class FastGate:
             self._interval = min(2 * self._interval, self.probe_max)
 
 
-def _last_line(exc: BaseException) -> str:
+def last_line(exc: BaseException) -> str:
     """What went wrong in a CasADi error, in one line, without source locations.
 
-    An unknown option gets its name and CasADi's closest suggestion.
+    CasADi's messages carry C++ file names and stack lines that mean nothing to a user;
+    every solver that reports a refused option (and the transcription) words it with
+    this. An unknown option gets its name and CasADi's closest suggestion.
     """
     lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
     for k, line in enumerate(lines):
@@ -318,8 +317,12 @@ def _last_line(exc: BaseException) -> str:
 
 
 @contextlib.contextmanager
-def _silenced_stdout() -> Iterator[None]:
-    """Send what C code prints to stdout to /dev/null (qpOASES prints a banner when built)."""
+def silenced_stdout() -> Iterator[None]:
+    """Send what C code prints to stdout to /dev/null, around building a solver.
+
+    qpOASES prints a banner for every new memory, past Python's ``sys.stdout``; the
+    solvers here and the transcription build theirs inside this.
+    """
     try:
         fd = sys.__stdout__.fileno() if sys.__stdout__ is not None else 1
         saved = os.dup(fd)
@@ -526,7 +529,7 @@ class IpoptSolver(Solver):
             self.function = ca.nlpsol("snmpc_nlp", self.plugin, form.nlp, self.options)
         except RuntimeError as exc:  # an unknown option, a bad value: name it
             raise ValueError(
-                f"solver {self.plugin!r} refused its options: {_last_line(exc)}"
+                f"solver {self.plugin!r} refused its options: {last_line(exc)}"
             ) from None
         self._form = form
         self._bounds = form.bounds
@@ -669,7 +672,7 @@ class StructuredSolver(Solver):
             self.function = ca.nlpsol("snmpc_structured", self.plugin, sf.nlp, self._options(sf))
         except RuntimeError as exc:
             raise ValueError(
-                f"solver {self.name!r} refused its options: {_last_line(exc)}"
+                f"solver {self.name!r} refused its options: {last_line(exc)}"
             ) from None
         self._stagewise = sf
         self._bounds = sf.bounds
@@ -720,6 +723,78 @@ class StructuredSolver(Solver):
         return Outcome(U, X, slack, {}, stats)
 
 
+_Bounds = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def _vertex_bounds(problem: Problem, bounds: _Bounds) -> _Bounds:
+    """What the vertex check compares a solution's inputs with, fixed per problem:
+    ``(lb, ub, tolerance, both bounds finite)`` of the scaled inputs."""
+    nU = problem.nu * problem.horizon
+    lb, ub = bounds[0][:nU], bounds[1][:nU]
+    return lb, ub, 1e-9 * np.maximum(1.0, ub - lb), np.isfinite(lb) & np.isfinite(ub)
+
+
+@dataclass(frozen=True)
+class _Calls:
+    """The SQP Functions in use, each with a memory of its own (bounds set).
+
+    A function and its memory change together: when the compiled copy is adopted, when
+    :meth:`CondensedSQP.forget` renews the memories and at a rebuild.
+    """
+
+    function: ca.Function
+    exact_function: ca.Function | None
+    #: the limited-memory SQP's (or, with the user's options, their own) buffered call
+    sqp: Buffered
+    #: the exact-Hessian SQP's, where ``hessian="auto"`` chooses
+    exact: Buffered | None
+
+    @classmethod
+    def of(
+        cls,
+        function: ca.Function,
+        exact_function: ca.Function | None,
+        bounds: _Bounds,
+    ) -> _Calls:
+        """``function`` and ``exact_function`` (if any), each with a new memory."""
+        with silenced_stdout():  # qpOASES prints a banner for every new memory
+            sqp = Buffered(function)
+            exact = None if exact_function is None else Buffered(exact_function)
+        # The bounds never change: set once (x0 and p are written at every call).
+        for call in (sqp, exact):
+            if call is not None:
+                call.set(None, None, *bounds)
+        return cls(function, exact_function, sqp, exact)
+
+    def renewed(self, bounds: _Bounds) -> _Calls:
+        """The same functions with new memories."""
+        return _Calls.of(self.function, self.exact_function, bounds)
+
+
+@dataclass(eq=False)
+class _FormState:
+    """One form set up for the condensed SQP: made by :meth:`CondensedSQP.setup`.
+
+    The form, options, bounds and compiled copy are fixed for the form; the calls, the
+    Hessian choice and the retired memories change as it solves.
+    """
+
+    form: MultipleShootingForm
+    condensed: CondensedForm
+    options: dict[str, Any]
+    #: whether ``hessian="auto"`` chooses on this form
+    auto: bool
+    copy: CompiledCopy
+    #: ``(lbz, ubz, lbg, ubg)`` of the condensed form
+    bounds: _Bounds
+    #: what the vertex check compares a solution's inputs with (:func:`_vertex_bounds`)
+    vertex: _Bounds
+    calls: _Calls
+    choice: HessianChoice
+    #: memories kept checked out by :meth:`CondensedSQP.forget`
+    retired: list[Buffered] = field(default_factory=list)
+
+
 class CondensedSQP(Solver):
     """``sqpmethod`` with dense QPs on the condensed form, refusing doubtful results.
 
@@ -729,6 +804,10 @@ class CondensedSQP(Solver):
     shifted plan can stop one switching period away from a better one). When one does,
     the SQP restarts from it, at most :data:`FAST_FLIP_ROUNDS` times. Otherwise the
     :class:`Outcome` carries the :class:`Refusal`.
+
+    The SQP itself is here; its compiled copy's life is a
+    :class:`~snmpc._compiled.CompiledCopy`, and which Hessian it solves with a
+    :class:`~snmpc._hessian.HessianChoice`.
 
     Parameters
     ----------
@@ -766,22 +845,7 @@ class CondensedSQP(Solver):
         self.user_options = dict(options or {})
         self._compile_choice = compile
         self._hessian = hessian
-        #: Which Hessian solves: ``"limited-memory"``, ``"exact"``, or ``None`` while
-        #: ``hessian="auto"`` calibrates (once set up).
-        self.hessian: str | None = "limited-memory"
-        self._exact: Buffered | None = None
-        self._exact_function: ca.Function | None = None
-        #: The ``sqpmethod`` options, defaults included (once set up).
-        self.options: dict[str, Any] | None = None
-        #: The ``sqpmethod`` Function, once set up.
-        self.function: ca.Function | None = None
-        #: Whether the function is compiled where possible (once set up).
-        self.compile = False
-        self._compiling: _jit.Compile | None = None
-        self._requested = False
-        self._entry: Path | None = None
-        self._compiled_path: Path | None = None
-        self._form: MultipleShootingForm | None = None
+        self._state: _FormState | None = None
 
     @staticmethod
     def settings(penalty: str, options: dict[str, Any] | None) -> dict[str, Any]:
@@ -808,6 +872,48 @@ class CondensedSQP(Solver):
             **(options or {}),
         }
 
+    @property
+    def options(self) -> dict[str, Any] | None:
+        """The ``sqpmethod`` options, defaults included (``None`` until set up)."""
+        return None if self._state is None else self._state.options
+
+    @property
+    def function(self) -> ca.Function | None:
+        """The ``sqpmethod`` Function in use (``None`` until set up)."""
+        return None if self._state is None else self._state.calls.function
+
+    @property
+    def compile(self) -> bool:
+        """Whether the function is compiled where possible (``False`` until set up)."""
+        return self._state is not None and self._state.copy.enabled
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the solver in use is the compiled one."""
+        return self._state is not None and self._state.copy.compiled
+
+    @property
+    def hessian(self) -> str | None:
+        """Which Hessian solves: ``"limited-memory"``, ``"exact"``, or ``None`` while
+        ``hessian="auto"`` calibrates."""
+        return "limited-memory" if self._state is None else self._state.choice.hessian
+
+    @property
+    def _current(self) -> _FormState:
+        """The form set up, with what solving it needs."""
+        if self._state is None:
+            raise RuntimeError("CondensedSQP.setup(form) must come before solving")
+        return self._state
+
+    @property
+    def _sqp(self) -> Buffered:
+        """The default SQP's buffered call (a benchmark swaps in a timed one)."""
+        return self._current.calls.sqp
+
+    @_sqp.setter
+    def _sqp(self, call: Buffered) -> None:
+        self._current.calls = replace(self._current.calls, sqp=call)
+
     def setup(self, form: MultipleShootingForm) -> None:
         """Condense ``form`` and create (or load compiled) its SQP, once.
 
@@ -821,107 +927,101 @@ class CondensedSQP(Solver):
         ValueError
             If ``sqpmethod`` refuses an option.
         """
-        if form is self._form:
+        if self._state is not None and form is self._state.form:
             return
-        self.options = self.settings(form.penalty, self.user_options)
-        # Compiled (snmpc._jit) where it pays and is safe: with DAQP, whose QPs are a
-        # small part of an iteration (with qpOASES they dominate, and the compiled
-        # scenario problems measured no faster: benchmarks/README.md) and which survives
-        # a save and load; never when the caller set "jit" itself. The compile is asked
-        # for at the first accepted result, so a problem on which the SQP is refused
-        # (and soon skipped) costs no compile.
-        if self._compile_choice is None:
-            self.compile = (
-                self.options["qpsol"] in _STATELESS_QPSOL and "jit" not in self.user_options
-            )
-        else:
-            self.compile = bool(self._compile_choice)
-        self._compiling = None
-        self._requested = False
-        self._entry = None
-        self._compiled_path = None
-        # Only the scenario problems: a controller solves them itself, in their order,
-        # where a batch's problems are spread over its workers.
-        self._auto = (
+        options = self.settings(form.penalty, self.user_options)
+        auto = self._chooses_hessian(form, options)
+        cf = form.condensed
+        bounds = (cf.lbz, cf.ubz, cf.lbg, cf.ubg)
+        label = f"problem {form.problem.name!r}"
+        copy = CompiledCopy(cf.nlp, options, label=label, enabled=self._compiles(options))
+        calls, choice = self._build(cf, options, auto, copy, bounds)
+        self._state = _FormState(
+            form=form,
+            condensed=cf,
+            options=options,
+            auto=auto,
+            copy=copy,
+            bounds=bounds,
+            vertex=_vertex_bounds(form.problem, bounds),
+            calls=calls,
+            choice=choice,
+        )
+        if copy.prepare(calls.function):
+            self._request()
+
+    def _compiles(self, options: dict[str, Any]) -> bool:
+        """Whether to ask for a compiled copy (unless the caller said).
+
+        Where it pays and is safe: with DAQP, whose QPs are a small part of an iteration
+        (with qpOASES they dominate, and the compiled scenario problems measured no
+        faster: benchmarks/README.md) and which survives a save and load; never when the
+        caller set ``"jit"`` itself.
+        """
+        if self._compile_choice is not None:
+            return bool(self._compile_choice)
+        return options["qpsol"] in _STATELESS_QPSOL and "jit" not in self.user_options
+
+    def _chooses_hessian(self, form: MultipleShootingForm, options: dict[str, Any]) -> bool:
+        """Whether ``hessian="auto"`` chooses on ``form``.
+
+        Only on the scenario problems (a controller solves them itself, in their order,
+        where a batch's problems are spread over its workers), with qpOASES QPs, and
+        where the caller left the Hessian to it.
+        """
+        return (
             self._hessian == "auto"
             and form.n_scenarios > 1
-            and self.options["qpsol"] == "qpoases"
+            and options["qpsol"] == "qpoases"
             and "hessian_approximation" not in self.user_options
         )
-        cf = form.condensed
-        self._condensed = cf
-        self._problem = form.problem
-        self._lbz, self._ubz, self._lbg, self._ubg = cf.lbz, cf.ubz, cf.lbg, cf.ubg
-        nU = form.problem.nu * form.problem.horizon
-        lb, ub = self._lbz[:nU], self._ubz[:nU]
-        # what the vertex check compares a solution's inputs with, fixed per problem
-        self._vertex_bounds = (
-            lb,
-            ub,
-            1e-9 * np.maximum(1.0, ub - lb),
-            np.isfinite(lb) & np.isfinite(ub),
-        )
-        self._build()
-        self._form = form
 
-    def _build(self) -> None:
-        """Create the condensed SQP solver, with a fresh memory for its QP solver."""
-        assert self.options is not None
-        with _silenced_stdout():  # qpOASES prints a banner for every new memory
-            if self._compiled_path is not None:  # a rebuild: a new copy of the compiled one
-                self.function = ca.Function.load(str(self._compiled_path))
-            else:
+    @staticmethod
+    def _build(
+        cf: CondensedForm,
+        options: dict[str, Any],
+        auto: bool,
+        copy: CompiledCopy,
+        bounds: _Bounds,
+    ) -> tuple[_Calls, HessianChoice]:
+        """The SQP (a new instance of the compiled copy once there is one), its
+        exact-Hessian twin where ``auto`` chooses (built with it, so that no solve waits
+        for it), fresh memories, and an undecided choice of Hessian."""
+        with silenced_stdout():  # qpOASES prints a banner for every new memory
+            function = copy.reload()
+            if function is None:
                 try:
-                    self.function = ca.nlpsol(
-                        "snmpc_fast", "sqpmethod", self._condensed.nlp, self.options
-                    )
+                    function = ca.nlpsol("snmpc_fast", "sqpmethod", cf.nlp, options)
                 except RuntimeError as exc:
                     raise ValueError(
                         f"the fast solver refused its options (solver_options['sqp']): "
-                        f"{_last_line(exc)}"
+                        f"{last_line(exc)}"
                     ) from None
-        self._exact_function = None
-        if self._auto:  # built with the solver, so that no solve waits for it
-            self._build_exact()
-        self._retired: list[Buffered] = []
-        self._new_memory()
-        self._calibrate()
-        if self.compile and not self._requested and _jit.enabled():
-            self._entry = _jit.entry(self.function)
-            # from the cache at once; compiled before the first solve when asked to wait
-            # (benchmarks time the compiled solver only); otherwise at the first success
-            if _jit.waits() or self._entry.is_file():
-                self._request()
+            exact = None
+            if auto:
+                exact = ca.nlpsol(
+                    "snmpc_fast_exact", "sqpmethod", cf.nlp, {**options, **EXACT_HESSIAN}
+                )
+        if exact is not None:
+            choice = HessianChoice.counted(function, exact, options["max_iter"])
+        else:
+            own = "exact" if options["hessian_approximation"] == "exact" else "limited-memory"
+            choice = HessianChoice(own)
+        return _Calls.of(function, exact, bounds), choice
 
     def _request(self) -> None:
         """Ask for the compiled solver (once): from the cache, or compiled meanwhile."""
-        if self._requested or not self.compile:
-            return
-        self._requested = True
-        assert self.function is not None
-        path = self._entry if self._entry is not None else _jit.entry(self.function)
-        with _silenced_stdout():
-            job = _jit.request(
-                path, self._condensed.nlp, self.options, label=f"problem {self._problem.name!r}"
-            )
-        if isinstance(job, _jit.Compile):
-            self._compiling = job
-        elif job is not None:
-            self._adopt(job, path)
+        state = self._state
+        if state is not None and state.copy.unasked:
+            with silenced_stdout():
+                self._adopt(state.copy.request(state.calls.function))
 
-    def _adopt(self, compiled: ca.Function, path: Path) -> None:
+    def _adopt(self, compiled: ca.Function | None) -> None:
         """Solve with the compiled solver from now on (it gives the same bits)."""
-        self.function = compiled
-        self._compiled_path = path
-        self._compiling = None
-        self._retired = []
-        with _silenced_stdout():
-            self._new_memory()
-
-    @property
-    def compiled(self) -> bool:
-        """Whether the solver in use is the compiled one."""
-        return self._compiled_path is not None
+        if compiled is not None:
+            state = self._current
+            state.calls = _Calls.of(compiled, state.calls.exact_function, state.bounds)
+            state.retired = []
 
     def wait_compiled(self, timeout: float | None = None) -> bool:
         """Ask for the compiled solver, wait for it and use it; whether it is in use.
@@ -937,78 +1037,10 @@ class CondensedSQP(Solver):
             :attr:`compiled`.
         """
         self._request()
-        if self._compiling is not None:
-            with _silenced_stdout():
-                self._take(self._compiling.wait(timeout))
+        if self._state is not None and self._state.copy.job is not None:
+            with silenced_stdout():
+                self._adopt(self._state.copy.wait(timeout))
         return self.compiled
-
-    def _take(self, fast: ca.Function | None) -> None:
-        job = self._compiling
-        assert job is not None
-        if fast is not None:
-            self._adopt(fast, job.path)
-        elif job.done:  # failed: uncompiled for good
-            self._compiling = None
-
-    def _new_memory(self) -> None:
-        assert self.function is not None
-        with _silenced_stdout():
-            self._sqp = Buffered(self.function)
-            self._exact = None if self._exact_function is None else Buffered(self._exact_function)
-        # The bounds never change: set once (x0 and p are written at every call).
-        for sqp in (self._sqp, self._exact):
-            if sqp is not None:
-                sqp.set(None, None, self._lbz, self._ubz, self._lbg, self._ubg)
-
-    def _calibrate(self) -> None:
-        """Start choosing the Hessian afresh (``hessian="auto"``)."""
-        assert self.options is not None
-        own = "exact" if self.options["hessian_approximation"] == "exact" else "limited-memory"
-        self.hessian = None if self._auto else own
-        self._trials: list[tuple[float, float]] = []
-
-    def _build_exact(self) -> None:
-        """Create the exact-Hessian SQP and count what an iteration of each evaluates."""
-        assert self.options is not None and self.function is not None
-        with _silenced_stdout():
-            self._exact_function = ca.nlpsol(
-                "snmpc_fast_exact",
-                "sqpmethod",
-                self._condensed.nlp,
-                {**self.options, **EXACT_HESSIAN},
-            )
-        lbfgs = sum(
-            self.function.get_function(k).n_instructions()
-            for k in ("nlp_fg", "nlp_grad", "nlp_jac_fg")
-        )
-        hess = self._exact_function.get_function("nlp_hess_l").n_instructions()
-        #: instructions an iteration evaluates: limited-memory, exact
-        self._work = (lbfgs, lbfgs + hess)
-
-    def _trial(self, lbfgs: tuple[np.ndarray, str, int] | Refusal, zf0: Any, par: Any) -> None:
-        """Count one calibration attempt; after the last, choose the Hessian.
-
-        The exact Hessian is solved only when it can win: when the limited-memory SQP's
-        work on this problem buys at least one of its iterations. A trial it cannot win
-        (or where it is refused) decides for the limited-memory SQP at once.
-        """
-        assert self.options is not None
-        lbfgs_work = self._work[0] * float(
-            self.options["max_iter"] if isinstance(lbfgs, Refusal) else lbfgs[2]
-        )
-        exact_work = np.inf
-        if lbfgs_work >= HESSIAN_MARGIN * self._work[1]:
-            exact = self.attempt(zf0, par, self._exact)
-            if not isinstance(exact, Refusal):
-                exact_work = self._work[1] * float(exact[2])
-        self._trials.append((lbfgs_work, exact_work))
-        if not np.isfinite(exact_work):  # the exact Hessian must pay on every trial
-            self.hessian = "limited-memory"
-        elif len(self._trials) >= HESSIAN_CALIBRATION:
-            lbfgs_total, exact_total = np.sum(self._trials, axis=0)
-            cheaper = HESSIAN_MARGIN * exact_total <= lbfgs_total
-            self.hessian = "exact" if cheaper else "limited-memory"
-            self.rechosen = cheaper  # switched to the exact Hessian
 
     def solve(self, form: MultipleShootingForm, instance: Instance, guess: Guess) -> Outcome:
         """Solve the condensed NLP from the guess's inputs and slack.
@@ -1030,17 +1062,12 @@ class CondensedSQP(Solver):
         """
         t0 = time.perf_counter()
         self.setup(form)
-        job = self._compiling
-        if job is not None and job.due():  # compiled in the background: swap it in when ready
-            with _silenced_stdout():  # a new qpOASES prints a banner
-                self._take(job.poll())
-        zf0 = self._condensed.start(guess)
-        if self._exact is not None and self.hessian == "exact":
-            result = self.attempt(zf0, instance.par, self._exact)
-        else:
-            result = self.attempt(zf0, instance.par)
-            if self.hessian is None:  # calibrating: the exact Hessian's work is counted
-                self._trial(result, zf0, instance.par)
+        state = self._current
+        if state.copy.due:  # compiled in the background: swap it in when ready
+            with silenced_stdout():  # a new qpOASES prints a banner
+                self._adopt(state.copy.poll())
+        zf0 = state.condensed.start(guess)
+        result = self._chosen(state, zf0, instance.par)
         elapsed = time.perf_counter() - t0
         if isinstance(result, Refusal):
             stats = SolverStats(
@@ -1062,6 +1089,26 @@ class CondensedSQP(Solver):
         )
         return Outcome(U, None, zf[nU:].copy(), {}, stats)
 
+    def _chosen(
+        self, state: _FormState, zf0: np.ndarray, par: np.ndarray
+    ) -> tuple[np.ndarray, str, int] | Refusal:
+        """:meth:`attempt` with the chosen Hessian; while it is being chosen, a trial."""
+        choice, exact = state.choice, state.calls.exact
+        if exact is not None and choice.hessian == "exact":
+            return self.attempt(zf0, par, exact)
+        result = self.attempt(zf0, par)
+        if choice.hessian is None:  # calibrating: the exact Hessian's work is counted
+
+            def exact_iterations() -> int | None:
+                r = self.attempt(zf0, par, state.calls.exact)
+                return None if isinstance(r, Refusal) else r[2]
+
+            iterations = None if isinstance(result, Refusal) else result[2]
+            verdict = choice.trial(iterations, exact_iterations)
+            if verdict is not None:
+                self.rechosen = verdict  # switched to the exact Hessian, or not
+        return result
+
     def attempt(
         self, zf0: np.ndarray, par: np.ndarray, sqp: Buffered | None = None
     ) -> tuple[np.ndarray, str, int] | Refusal:
@@ -1082,7 +1129,6 @@ class CondensedSQP(Solver):
             The accepted point, the return status and the iterations of every restart;
             or the :class:`Refusal`.
         """
-        assert self.function is not None
         iters = 0
         for _ in range(FAST_FLIP_ROUNDS + 1):
             z = self.once(zf0, par, sqp)
@@ -1114,7 +1160,8 @@ class CondensedSQP(Solver):
         tuple or Refusal
             ``(z, f, status, iterations)``, or why the result is refused.
         """
-        sqp = self._sqp if sqp is None else sqp
+        state = self._current
+        sqp = state.calls.sqp if sqp is None else sqp
         try:
             with shielded():
                 z, f, g = sqp(zf0, par)[:3]
@@ -1129,11 +1176,12 @@ class CondensedSQP(Solver):
         z = z.copy()
         if not np.all(np.isfinite(z)):
             return Refusal.NON_FINITE
-        if self._lbg.size:
-            viol = np.max(np.maximum(g - self._ubg, self._lbg - g))
+        lbz, ubz, lbg, ubg = state.bounds
+        if lbg.size:
+            viol = np.max(np.maximum(g - ubg, lbg - g))
             if not viol <= FAST_MAX_VIOLATION:
                 return Refusal.INFEASIBLE
-        bound_viol = np.max(np.maximum(z - self._ubz, self._lbz - z))
+        bound_viol = np.max(np.maximum(z - ubz, lbz - z))
         if not bound_viol <= FAST_MAX_VIOLATION:
             return Refusal.OUT_OF_BOUNDS
         status = str(stats.get("return_status", "Solve_Succeeded"))
@@ -1151,8 +1199,9 @@ class CondensedSQP(Solver):
         the best that lowers the SQP's objective ``f`` by more than ``1e-8``
         (relative) is returned.
         """
-        lb, ub, tol, finite = self._vertex_bounds
-        N, nu = self._problem.horizon, self._problem.nu
+        state = self._current
+        lb, ub, tol, finite = state.vertex
+        N, nu = state.form.problem.horizon, state.form.problem.nu
         u = z[: lb.size]
         at_lb = finite & (u - lb <= tol)
         at_ub = finite & (ub - u <= tol)
@@ -1166,21 +1215,22 @@ class CondensedSQP(Solver):
         idx = np.flatnonzero((at_lb | at_ub) & ~(same[:-1] & same[1:]).reshape(-1))
         if idx.size == 0:
             return None
+        cf = state.condensed
         best, best_phi = None, f - 1e-8 * max(1.0, abs(f))
-        k = self._condensed.vertex_batch
+        k = cf.vertex_batch
         for start in range(0, idx.size, k):
             chunk = idx[start : start + k]
             cand = np.repeat(u[:, None], k, axis=1)
             cols = np.arange(chunk.size)
             cand[chunk, cols] = np.where(at_lb[chunk], ub[chunk], lb[chunk])
             # cand is (nU, k): its column-major nonzeros are cand.T row by row.
-            phi, viol, mu = self._condensed.vertex_objectives(cand.T, par)
+            phi, viol, mu = cf.vertex_objectives(cand.T, par)
             phi, viol = phi[: chunk.size], viol[: chunk.size]
             phi = np.where(viol <= FAST_MAX_VIOLATION, phi, np.inf)
             j = int(np.argmin(phi))
             if phi[j] < best_phi:
                 best_phi = phi[j]
-                best = np.concatenate([cand[:, j], mu.reshape(k, self._condensed.n_slack)[j]])
+                best = np.concatenate([cand[:, j], mu.reshape(k, cf.n_slack)[j]])
         return best
 
     @property
@@ -1204,16 +1254,23 @@ class CondensedSQP(Solver):
         them all (a rebuild costs far more than a fresh memory, hence not at every call:
         benchmarks/README.md, "The fast path").
         """
-        if self._form is None:
+        state = self._state
+        if state is None:
             return
-        self._calibrate()  # the Hessian is chosen again from this run's problems
+        state.choice.reset()  # the Hessian is chosen again from this run's problems
         if not self.remembers:
             return
-        if len(self._retired) >= FAST_FORGET_REBUILD:
-            self._build()
+        if len(state.retired) >= FAST_FORGET_REBUILD:
+            state.calls, state.choice = self._build(
+                state.condensed, state.options, state.auto, state.copy, state.bounds
+            )
+            state.retired = []
+            if state.copy.prepare(state.calls.function):
+                self._request()
         else:
-            self._retired += [self._sqp] + ([self._exact] if self._exact is not None else [])
-            self._new_memory()
+            calls = state.calls
+            state.retired += [calls.sqp] + ([calls.exact] if calls.exact is not None else [])
+            state.calls = calls.renewed(state.bounds)
 
 
 class Fallback(Solver):

@@ -44,12 +44,12 @@ from ._solvers import (
     IpoptSolver,
     Solver,
     StructuredSolver,
-    _last_line,
-    _silenced_stdout,
 )
 from ._solvers import FastGate as FastGate
 from ._solvers import Refusal as Refusal
 from ._solvers import SolverStats as SolverStats
+from ._solvers import last_line as _last_line
+from ._solvers import silenced_stdout as _silenced_stdout
 
 #: The ``solver`` name of the condensed SQP with IPOPT fallback.
 FAST = "fast"
