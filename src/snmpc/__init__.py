@@ -9,7 +9,8 @@ The names a user meets, from a model to a study:
   :mod:`snmpc.settings`;
 * controllers -- :class:`ClusteredMPC` (the paper's), the baselines :class:`NominalMPC`,
   :class:`BackoffMPC`, :class:`FullScenarioMPC`, :class:`RandomScenarioMPC`,
-  :class:`UnsupervisedMPC`, and
+  :class:`UnsupervisedMPC`, the references :class:`OracleMPC` (told the true plant)
+  and :class:`ConstantInputs`, and
   :class:`ScenarioMPC` for a selection rule of your own; the :class:`Controller`
   protocol and its :class:`Plan`;
 * the closed loop -- :class:`Plant`, :func:`simulate`, :func:`run_summary`,
@@ -28,8 +29,10 @@ from ._controller import Controller as Controller
 from ._controller import Plan as Plan
 from ._controllers import BackoffMPC as BackoffMPC
 from ._controllers import ClusteredMPC as ClusteredMPC
+from ._controllers import ConstantInputs as ConstantInputs
 from ._controllers import FullScenarioMPC as FullScenarioMPC
 from ._controllers import NominalMPC as NominalMPC
+from ._controllers import OracleMPC as OracleMPC
 from ._controllers import RandomScenarioMPC as RandomScenarioMPC
 from ._controllers import ScenarioMPC as ScenarioMPC
 from ._controllers import UnsupervisedMPC as UnsupervisedMPC
@@ -54,6 +57,7 @@ __all__ = [
     "BackoffMPC",
     "Certificate",
     "ClusteredMPC",
+    "ConstantInputs",
     "Controller",
     "DataSampler",
     "Experiment",
@@ -61,6 +65,7 @@ __all__ = [
     "GaussianSampler",
     "Metric",
     "NominalMPC",
+    "OracleMPC",
     "Plan",
     "Plant",
     "Problem",

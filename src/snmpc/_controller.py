@@ -9,7 +9,14 @@ import numpy as np
 
 from ._problem import Problem
 
-__all__ = ["Controller", "Plan", "TIMING_PARTS", "close_controller", "start_controller"]
+__all__ = [
+    "Controller",
+    "Clairvoyant",
+    "Plan",
+    "TIMING_PARTS",
+    "close_controller",
+    "start_controller",
+]
 
 #: Per-update timing parts every controller reports, in seconds; ``latency`` (from the
 #: measurement to the inputs) is ``update`` where a controller does not give it.
@@ -102,6 +109,21 @@ class Controller(Protocol):  # numpydoc ignore=PR01
         -------
         Plan
             The input sequence over the horizon and how it was obtained.
+        """
+        ...
+
+
+@runtime_checkable
+class Clairvoyant(Protocol):  # numpydoc ignore=PR01
+    """A reference controller that a study tells each plant's true parameters."""
+
+    def reveal(self, w: np.ndarray) -> None:
+        """Be told the true parameters of the plant of the next run.
+
+        Parameters
+        ----------
+        w : ndarray, shape (nw,)
+            The plant's parameters.
         """
         ...
 

@@ -46,6 +46,8 @@ from ._validation import as_finite_vector, check_buffer_size, check_open_unit, c
 __all__ = [
     "NominalMPC",
     "BackoffMPC",
+    "OracleMPC",
+    "ConstantInputs",
     "ScenarioMPC",
     "ClusteredMPC",
     "FullScenarioMPC",
@@ -526,6 +528,97 @@ class BackoffMPC(NominalMPC):
         return np.maximum(0.0, np.quantile(excess, 1.0 - eps_g, axis=0))
 
 
+class OracleMPC(NominalMPC):
+    name = "oracle"
+
+    def reveal(self, w: Any) -> None:
+        """Be told the true parameters of the plant of the next run.
+
+        Parameters
+        ----------
+        w : array_like, shape (nw,)
+            The plant's true parameter vector.
+
+        Raises
+        ------
+        ValueError
+            If ``w`` does not have ``nw`` finite entries.
+        """
+        self.w = self.problem.check_parameters(w)
+
+
+class ConstantInputs(_Loop):
+    """Reference: the same inputs at every period, whatever the state.
+
+    What a policy without feedback achieves (a fixed dose, a constant valve opening): a
+    controller that cannot beat it shows no skill on the study.
+
+    Parameters
+    ----------
+    problem : Problem
+        The optimal control problem (its input bounds and horizon).
+    u : array_like, shape (nu,)
+        The inputs, inside their bounds.
+    name : str, default "constant"
+        The controller's label in runs and reports.
+    apply_steps : int, default 1
+        Inputs :meth:`update` returns, one per period until the next update.
+
+    Raises
+    ------
+    ValueError
+        If ``u`` does not have ``nu`` finite entries inside the input bounds.
+    """
+
+    name = "constant"
+
+    def __init__(
+        self, problem: Problem, *, u: Any, name: str | None = None, apply_steps: int = 1
+    ) -> None:
+        self.problem = _check_problem(problem)
+        self._init_loop(apply_steps)
+        self.u = problem.check_inputs(as_finite_vector("u", u, problem.nu)[None, :], "u")[0]
+        if name is not None:
+            self.name = _check_name(name)
+
+    def reset(self, seed: int | np.random.SeedSequence | None = None) -> None:
+        """Nothing to forget.
+
+        Parameters
+        ----------
+        seed : int, SeedSequence or None, optional
+            Accepted for the :class:`~snmpc.Controller` interface and not used.
+        """
+        self._forget_loop()
+
+    def plan(self, x: np.ndarray, t: float, *, u_prev: np.ndarray | None = None) -> Plan:
+        """Return the constant inputs over the horizon.
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            State measured on the plant (not used).
+        t : float
+            Time of the update (not used).
+        u_prev : ndarray, shape (nu,), optional
+            Input applied last (not used).
+
+        Returns
+        -------
+        Plan
+            The inputs, always a success, with zero timings.
+        """
+        zero = dict.fromkeys(("batch", "clustering", "solve", "update", "latency"), 0.0)
+        return Plan(
+            u=np.repeat(self.u[None, :], self.problem.horizon, axis=0),
+            success=True,
+            status="constant",
+            iterations=0,
+            slack=np.zeros(0),
+            timings=zero,
+        )
+
+
 _SCENARIO_RAISES = """\
     Raises
     ------
@@ -959,6 +1052,23 @@ BackoffMPC.__init__.__signature__ = signature(  # type: ignore[attr-defined]
     BackoffMPC.__init__,
     [_PROBLEM, _P("delta", _P.KEYWORD_ONLY), *_keywords(("name", None), ("settings", None))],
     NOMINAL_SETTINGS,
+)
+_document(
+    OracleMPC,
+    """Reference: the nominal MPC told each plant's true parameters (clairvoyant).
+
+    The limit no controller under uncertainty can beat on a plant: before a run, the
+    study calls :meth:`reveal` with the plant's parameters, and the controller plans with
+    them. A study's summaries give every controller's closed-loop cost gap to it.""",
+    """\
+    w : array_like, optional
+        The parameters until :meth:`reveal` is called; nominal when omitted.
+    tightening : array_like, shape (nc,), optional
+        A constant back-off of the constraints.
+    name : str, optional
+        The controller's label in runs and reports; ``"oracle"`` by default.""",
+    NOMINAL_SETTINGS,
+    _NOMINAL_RAISES,
 )
 _document(
     ScenarioMPC,

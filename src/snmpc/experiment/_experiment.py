@@ -39,12 +39,13 @@ import numpy as np
 import xarray as xr
 
 from .._certificate import Certificate
-from .._controller import Controller, close_controller
+from .._controller import Clairvoyant, Controller, close_controller
 from .._controllers import (
     BackoffMPC,
     ClusteredMPC,
     FullScenarioMPC,
     NominalMPC,
+    OracleMPC,
     RandomScenarioMPC,
     UnsupervisedMPC,
 )
@@ -295,6 +296,7 @@ BUILTIN_CONTROLLERS: dict[str, ControllerFactory] = {
     "nominal": _nominal,
     "nominal_linear": _nominal_linear,
     "backoff": _backoff,
+    "oracle": lambda e, n: OracleMPC(e.problem, settings=e.settings),
     "clustered": _scenario(ClusteredMPC),
     "full": _scenario(FullScenarioMPC),
     "random": _scenario(RandomScenarioMPC),
@@ -304,6 +306,7 @@ _BUILTIN_HELP = {
     "nominal": "MPC with the nominal parameters",
     "nominal_linear": "the nominal MPC with the stochastic problem's linear slack penalty",
     "backoff": "the nominal MPC with a constant back-off calibrated for eps_g",
+    "oracle": "the nominal MPC told each plant's true parameters (no controller can beat it)",
     "clustered": "the paper's SNMPC: supervised clustering on (u*, J*, g*)",
     "full": "every buffer sample as a scenario",
     "random": "n_cl random buffer samples",
@@ -775,6 +778,8 @@ class Experiment:
             if isinstance(controller, str)
             else controller
         )
+        if isinstance(ctrl, Clairvoyant):  # a reference told the plant it controls
+            ctrl.reveal(w)
         try:
             run = simulate(
                 ctrl,

@@ -1,0 +1,57 @@
+"""The reference controllers: the oracle told each plant's parameters, constant inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import snmpc
+from snmpc.examples.cancer import experiment as cancer_experiment
+from snmpc.examples.tanks import experiment as tanks_experiment
+
+
+@pytest.fixture(scope="module", params=["tanks", "cancer"])
+def study(request):
+    if request.param == "tanks":
+        return tanks_experiment().replace(duration=20.0, certify_samples=0)
+    return cancer_experiment().replace(duration=2.0, certify_samples=0)
+
+
+def test_the_oracle_plans_with_the_true_plant_of_each_run(study):
+    oracle = study.controller("oracle")
+    assert isinstance(oracle, snmpc.OracleMPC) and oracle.name == "oracle"
+    for index in (0, 1):
+        run = study.run(oracle, index, seed=3)
+        w = study.plant_parameters(index, seed=3)
+        np.testing.assert_array_equal(oracle.w, w)
+        # its first plan is the deterministic problem solved at the true parameters
+        nmpc = snmpc.nmpc.DeterministicNMPC(
+            study.problem,
+            rho=study.rho,
+            penalty=study.deterministic_penalty,
+            solver=study.solver,
+        )
+        first = nmpc.solve(study.initial_state(index, seed=3), w)
+        np.testing.assert_allclose(run["u"].values[0], first.u[0], rtol=1e-6, atol=1e-8)
+    assert not np.allclose(oracle.w, study.problem.w_nominal)
+
+
+def test_a_controller_that_is_not_clairvoyant_is_told_nothing(study):
+    assert not isinstance(study.controller("nominal"), snmpc._controller.Clairvoyant)
+    assert isinstance(study.controller("oracle"), snmpc._controller.Clairvoyant)
+
+
+def test_constant_inputs_apply_the_same_inputs_whatever_the_state(study):
+    p = study.problem
+    u = (np.asarray(p.u_lb) + np.asarray(p.u_ub)) / 2
+    study2 = study.replace(
+        controllers={
+            "constant": lambda e, n: snmpc.ConstantInputs(e.problem, u=u, apply_steps=e.apply_steps)
+        }
+    )
+    run = study2.run("constant", 0)
+    np.testing.assert_array_equal(run["u"].values, np.repeat(u[None, :], run.sizes["step"], 0))
+    with pytest.raises(ValueError, match="u"):
+        snmpc.ConstantInputs(p, u=np.asarray(p.u_ub) + 1.0)
+    with pytest.raises(ValueError, match="u"):
+        snmpc.ConstantInputs(p, u=[np.nan] * p.nu)
