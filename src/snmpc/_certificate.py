@@ -206,7 +206,18 @@ class Certificate:
         return np.max(G, axis=2).T
 
     def count(self, peaks: np.ndarray) -> int:
-        """The samples of :meth:`peaks` on which the plan violates (a NaN violates)."""
+        """The samples on which the plan violates: some peak above ``tol``, or a NaN.
+
+        Parameters
+        ----------
+        peaks : ndarray, shape (n, nc)
+            What :meth:`peaks` returns.
+
+        Returns
+        -------
+        int
+            The rows with an entry that is not ``<= tol``.
+        """
         return int(np.sum(~np.all(peaks <= self.tol, axis=1)))
 
     def __repr__(self) -> str:
