@@ -29,6 +29,7 @@ import xarray as xr
 from click.testing import CliRunner
 
 import snmpc
+from snmpc import _jit
 from snmpc._controller import Plan
 from snmpc._interrupt import Terminated, check, interruptible, shielded
 from snmpc.cli import main
@@ -961,3 +962,48 @@ def test_a_comparison_inside_a_piecewise_model_stays_accepted(request, model):
     np.testing.assert_allclose(
         snmpc.Plant(piecewise).run(x0, u), snmpc.Plant(base).run(x0, u), rtol=1e-12
     )
+
+
+# --------------------------------------------------------------------------- compiled solvers
+
+_JIT_RACER = """
+import os, sys
+from snmpc.examples import tanks
+from snmpc.nmpc import DeterministicNMPC
+s = tanks.experiment()
+nmpc = DeterministicNMPC(s.problem, rho=s.rho, solver="fast")
+nmpc.solve(tanks.X0)
+sqp = nmpc.transcription.backend.primary
+print("compiled", sqp.wait_compiled(timeout=240) and sqp.compiled, flush=True)
+os._exit(0)  # as a killed worker does: nothing is cleaned up at exit
+"""
+
+
+def _jit_racers(n: int, env: dict[str, str]) -> list[subprocess.CompletedProcess[str]]:
+    procs = [
+        subprocess.Popen([sys.executable, "-c", _JIT_RACER], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, env=env)
+        for _ in range(n)
+    ]  # fmt: skip
+    return [subprocess.CompletedProcess(p.args, p.wait(300), *p.communicate()) for p in procs]
+
+
+@pytest.mark.skipif(not _jit.enabled(), reason="no C compiler here")
+def test_processes_sharing_a_fresh_cache_compile_once_without_alarm_or_temporary_files(tmp_path):
+    cache, tmp = tmp_path / "cache", tmp_path / "tmp"
+    tmp.mkdir()
+    env = {**os.environ, "SNMPC_CACHE_DIR": str(cache), "TMPDIR": str(tmp)}
+    env.pop("SNMPC_JIT", None)
+    for round_ in ("fresh cache", "half-written library"):
+        runs = _jit_racers(2, env)
+        err = "".join(r.stderr for r in runs)
+        assert [r.stdout.strip() for r in runs] == ["compiled True"] * 2, err
+        assert err.count("compiling the fast solver") == (round_ == "fresh cache"), err
+        assert "unusable" not in err and "without a result" not in err, err
+        assert len(list(cache.glob("sqp-*.casadi"))) == 1 and not list(cache.glob("*.lock"))
+        assert len(list(cache.glob("sqp-*.seconds"))) == 1  # compiled once
+        # processes that loaded the solver and exited without cleaning up left nothing
+        assert list(tmp.iterdir()) == []
+        (library,) = cache.glob("lib/sqp-*/*.so")
+        # a loader killed while it wrote the library out of the entry
+        library.write_bytes(library.read_bytes()[: library.stat().st_size // 2])

@@ -21,6 +21,12 @@ Compiling can take longer than a whole closed loop, more so on larger problems
   the batch workers and campaign workers of the same study, wait for its result while
   they solve uncompiled. A compile that fails leaves a ``.failed`` file with the reason,
   and that problem is then solved uncompiled (delete the file to try again).
+* The compiler's files (generated C source, object, library) are written only while
+  compiling, in ``lib/<entry>/`` of the cache folder; the library stays there, and
+  processes that load the entry use it. A process that finds it missing writes it from
+  the entry, one process at a time (a second one would load a library half-written).
+  Loading writes nothing else, so a killed process leaves nothing behind; a compile
+  that was killed leaves its folder, which its next compile (or ``clear``) removes.
 
 Without a C compiler (``gcc`` on the path), or with ``SNMPC_JIT=0`` in the environment,
 nothing is compiled: slower, the same results. ``SNMPC_JIT=wait`` compiles before the
@@ -30,6 +36,7 @@ the cache folder (default ``$XDG_CACHE_HOME/snmpc`` or ``~/.cache/snmpc``).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import pickle
@@ -103,19 +110,28 @@ def cache_dir() -> Path:
     return Path(base) / "snmpc"
 
 
-def jit_options() -> dict[str, object]:
-    """The CasADi options that compile an NLP solver's functions with :data:`FLAGS`."""
+def jit_options(directory: Path | None = None) -> dict[str, object]:
+    """The CasADi options that compile an NLP solver's functions with :data:`FLAGS`.
+
+    ``directory`` receives the compiler's files (the library's path is stored in the
+    entry). Without a temporary suffix of the generated source's name, a loaded solver
+    creates no file of its own (CasADi would make an empty ``snmpc_jit*.c`` in the
+    system's temporary folder for every load, left there when the process is killed);
+    nothing is removed at exit, since a loaded solver's files are not its own.
+    """
+    folder = str(directory) if directory is not None else tempfile.gettempdir()
     return {
         "jit": True,
         "compiler": "shell",
         "jit_serialize": "embed",
         "jit_name": _JIT_NAME,
-        # where a loaded solver keeps its binary's files while it lives, not the
-        # user's working folder
+        "jit_temp_suffix": False,
+        "jit_cleanup": False,
         "jit_options": {
             "flags": list(FLAGS),
             "verbose": False,
-            "directory": tempfile.gettempdir() + os.sep,
+            "directory": folder + os.sep,
+            "cleanup": False,  # the library stays, for the processes that load the entry
         },
     }
 
@@ -134,7 +150,8 @@ def entry(plain: ca.Function) -> Path:
         ``<cache>/sqp-<hash>.casadi``.
     """
     # A shared home folder may serve machines of another kind: they get their own entry.
-    where = [ca.__version__, sys.platform, platform.machine(), " ".join(FLAGS)]
+    # "lib": entries whose library lives in the cache folder (see the module docstring)
+    where = [ca.__version__, sys.platform, platform.machine(), " ".join(FLAGS), "lib"]
     key = hashlib.sha256("\n".join([*where, plain.serialize()]).encode()).hexdigest()[:32]
     return cache_dir() / f"sqp-{key}.casadi"
 
@@ -208,9 +225,9 @@ class Compile:
             self.done = True
             self._reap()
             try:
-                return ca.Function.load(str(self.path))
+                return _load(self.path)
             except Exception as exc:  # damaged: the next process compiles it again
-                self.path.unlink(missing_ok=True)
+                _discard(self.path)
                 _warn_once(f"the compiled solver in {self.path} was unusable ({_brief(exc)})")
                 return None
         failed = _failed(self.path)
@@ -254,6 +271,10 @@ class Compile:
         except OSError as exc:  # an unwritable cache
             self.done = True
             _warn_once(f"cannot compile into {self.path.parent} ({_brief(exc)})")
+            return
+        if self.path.is_file():  # another process's compile ended since the look above
+            os.close(fd)
+            lock.unlink(missing_ok=True)
             return
         with os.fdopen(fd, "wb") as f:  # the lock carries the job to the compiler
             pickle.dump(self.payload, f)
@@ -313,9 +334,9 @@ def request(
     label = label or path.name
     if path.is_file():
         try:
-            return ca.Function.load(str(path))
+            return _load(path)
         except Exception:  # a damaged entry: compile again
-            path.unlink(missing_ok=True)
+            _discard(path)
     if _failed(path).is_file():
         _warn_once(f"compiling the fast solver of {label} failed before ({_failed(path)})")
         return None
@@ -332,7 +353,7 @@ def _start(path: Path, nlp: dict[str, ca.SX], options: dict[str, Any], label: st
     job = Compile(path, None, label)
     job.payload = {
         "problem": problem.serialize(),
-        "options": {**options, **jit_options()},
+        "options": {**options, **jit_options(_library(path))},
         "path": str(path),
         "size": problem.n_instructions(),
     }
@@ -364,6 +385,77 @@ def _lock(path: Path) -> Path:
     return path.with_name(path.name + ".lock")
 
 
+def _library(path: Path) -> Path:
+    """The folder of entry ``path``'s compiler files: ``<cache>/lib/<entry name>``."""
+    return path.parent / "lib" / path.stem
+
+
+def _load(path: Path) -> ca.Function:
+    """The compiled solver of entry ``path``, its library written if it is missing.
+
+    CasADi writes the library embedded in the entry where the compile put it, unless a
+    file is there already, which it loads: a process that loaded while another was
+    writing it would fail ("handle!=nullptr") or crash (a library cut short). So loads
+    take turns (a lock that the system releases when a process dies), and a library
+    not recorded whole (written by a process killed meanwhile) is written again.
+    """
+    folder = _library(path)
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / "load.lock", "a") as turn:
+        with contextlib.suppress(ImportError, OSError):  # no fcntl: loads do not take turns
+            import fcntl
+
+            fcntl.flock(turn, fcntl.LOCK_EX)
+        whole = _whole(folder)
+        for f in folder.glob("*.so"):
+            if f"{f.name} {f.stat().st_size}" not in whole:
+                f.unlink(missing_ok=True)
+        try:
+            solver = ca.Function.load(str(path))
+        except Exception:
+            for f in folder.glob("*.so"):
+                f.unlink(missing_ok=True)
+            solver = ca.Function.load(str(path))
+        _mark_whole(folder)
+        return solver
+
+
+def _whole(folder: Path) -> set[str]:
+    """The libraries of ``folder`` known to be whole, as ``"<name> <size>"``."""
+    try:
+        return set((folder / "whole").read_text().splitlines())
+    except OSError:
+        return set()
+
+
+def _mark_whole(folder: Path) -> None:
+    """Record the libraries of ``folder`` as whole (just compiled, or just loaded)."""
+    lines = sorted(f"{f.name} {f.stat().st_size}" for f in folder.glob("*.so"))
+    if set(lines) != _whole(folder):
+        _store(folder / "whole", lambda tmp: Path(tmp).write_text("\n".join(lines) + "\n"))
+
+
+def _discard(path: Path) -> None:
+    """Remove an unusable entry and its library (a running process keeps its copy)."""
+    path.unlink(missing_ok=True)
+    shutil.rmtree(_library(path), ignore_errors=True)
+
+
+def _clean_leftovers(folder: Path) -> None:
+    """Remove the compiler folders of compiles killed long ago (no entry, no lock)."""
+    lib = folder / "lib"
+    if not lib.is_dir():
+        return
+    for d in lib.iterdir():
+        entry = folder / f"{d.name}.casadi"
+        try:
+            old = time.time() - d.stat().st_mtime > STALE_LOCK_S
+        except OSError:
+            continue
+        if old and not entry.is_file() and not _locked(entry):
+            shutil.rmtree(d, ignore_errors=True)
+
+
 def _failed(path: Path) -> Path:
     return path.with_name(path.name + ".failed")
 
@@ -387,20 +479,28 @@ def _compile_job(lock: Path) -> int:
     """Build the compiled solver of the job in ``lock`` and store it; 0 on success."""
     payload = pickle.loads(lock.read_bytes())
     path = Path(payload["path"])
-    work = tempfile.mkdtemp(prefix="snmpc-jit-")
+    work = _library(path)
     try:
-        os.chdir(work)  # CasADi writes the generated C source to the working folder
+        _clean_leftovers(path.parent)
+        # a killed compile's files (this process holds the lock)
+        shutil.rmtree(work, ignore_errors=True)
+        work.mkdir(parents=True)
+        os.chdir(work)  # and whatever CasADi writes to the working folder goes there too
         problem = ca.Function.deserialize(payload["problem"])
         t0 = time.perf_counter()
         solver = ca.nlpsol("snmpc_fast", "sqpmethod", problem, payload["options"])
         _seconds(path).write_text(f"{time.perf_counter() - t0:.2f} {payload['size']}\n")
+        for f in work.iterdir():  # the library is all that loading needs
+            if f.suffix != ".so":
+                f.unlink(missing_ok=True)
+        _mark_whole(work)
         _store(path, solver.save)
         return 0
     except Exception as exc:
+        shutil.rmtree(work, ignore_errors=True)
         _failed(path).write_text(_brief(exc) + "\n")
         return 1
     finally:
-        shutil.rmtree(work, ignore_errors=True)
         lock.unlink(missing_ok=True)
 
 
@@ -450,11 +550,18 @@ def clear() -> int:
     if not folder.is_dir():
         return 0
     removed = 0
+    compiling = set()
     for f in folder.glob("sqp-*"):
         young = f.suffix == ".lock" and time.time() - f.stat().st_mtime < STALE_LOCK_S
+        if young:
+            compiling.add(f.name.split(".", 1)[0])
         if f.is_file() and not young:
             f.unlink(missing_ok=True)
             removed += 1
+    if (folder / "lib").is_dir():  # the compiler folders, but those of compiles under way
+        for d in (folder / "lib").iterdir():
+            if d.name not in compiling:
+                shutil.rmtree(d, ignore_errors=True)
     return removed
 
 
