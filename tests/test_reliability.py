@@ -19,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import casadi as ca
@@ -1007,3 +1008,75 @@ def test_processes_sharing_a_fresh_cache_compile_once_without_alarm_or_temporary
         (library,) = cache.glob("lib/sqp-*/*.so")
         # a loader killed while it wrote the library out of the entry
         library.write_bytes(library.read_bytes()[: library.stat().st_size // 2])
+
+
+# --------------------------------------------------------------------------- batch workers
+
+
+def _batch_workers(pid: int) -> list[int]:
+    """The worker processes a pool of ``pid`` started (not its resource tracker)."""
+    out = []
+    for child in _children(pid):
+        try:
+            if "spawn_main" in Path(f"/proc/{child}/cmdline").read_text():
+                out.append(child)
+        except OSError:
+            continue
+    return out
+
+
+@pytest.mark.parametrize(("n_jobs", "max_batch", "workers"), [(64, 4, 3), (2, 4, 1)])
+def test_no_more_batch_workers_start_than_a_batch_has_chunks(tanks, monkeypatch, n_jobs,
+                                                             max_batch, workers):  # fmt: skip
+    import snmpc._batch as batch_module
+    from snmpc.nmpc import BatchSolver
+
+    monkeypatch.setattr(batch_module, "_warned_cores", False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        batch = BatchSolver(tanks, n_jobs=n_jobs, max_batch=max_batch)
+        BatchSolver(tanks, n_jobs=n_jobs, max_batch=max_batch).close()  # warned once
+    alarms = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+    if n_jobs > (os.cpu_count() or 1):
+        assert len(alarms) == 1 and alarms[0].startswith(f"n_jobs={n_jobs} exceeds the")
+        assert "\n" not in alarms[0]
+    with batch:
+        batch.start()
+        assert len(_batch_workers(os.getpid())) == workers
+        W = snmpc.GaussianSampler(tanks.w_nominal, sigma=0.05).sample(
+            np.random.default_rng(0), max_batch
+        )
+        solved, _ = batch.solve(snmpc.examples.tanks.X0, W)
+        assert len(_batch_workers(os.getpid())) == workers and solved.w.shape[0] == max_batch
+    _wait_for(lambda: not _batch_workers(os.getpid()), timeout=30)
+
+
+def _running(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie, ended but not reaped yet by its new parent, does not)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+_OWNER = """
+from snmpc.examples.tanks import tanks_problem
+from snmpc.nmpc import BatchSolver
+BatchSolver(tanks_problem(), n_jobs=4).start()
+"""
+
+
+def test_batch_workers_of_a_killed_owner_exit_while_still_importing():
+    owner = subprocess.Popen([sys.executable, "-c", _OWNER], stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)  # fmt: skip
+    try:
+        _wait_for(lambda: len(_batch_workers(owner.pid)) == 3, timeout=120, period=0.01)
+        workers = _batch_workers(owner.pid)  # just started: importing snmpc and CasADi
+        owner.kill()
+        owner.wait()
+        t0 = time.monotonic()
+        _wait_for(lambda: not any(_running(p) for p in workers), timeout=3.0)
+        assert time.monotonic() - t0 < 3.0
+    finally:
+        owner.kill()
+        owner.wait()

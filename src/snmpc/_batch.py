@@ -14,8 +14,10 @@ from __future__ import annotations
 import multiprocessing
 import multiprocessing.util
 import os
+import pickle
 import signal
 import time
+import warnings
 from collections import Counter
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -43,6 +45,42 @@ def _init_worker(problem: Problem, options: dict[str, Any]) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     watch_owner()
     _WORKER = DeterministicNMPC(problem, **options)
+
+
+#: The first code a batch worker runs, before it imports anything of its own (snmpc,
+#: CasADi, NumPy: seconds, minutes with many workers on few cores): a thread that ends
+#: the worker once its owner is gone, so that a killed owner leaves no worker importing
+#: for minutes. Only then are the initializer and its arguments unpickled, and run.
+_EARLY_START = """
+import os, threading, time
+
+def _watch(owner):
+    while os.getppid() == owner:  # reparented: the owner died
+        time.sleep(0.2)
+    os._exit(1)
+
+threading.Thread(target=_watch, args=(owner,), name="snmpc-owner-watch", daemon=True).start()
+import pickle
+init, args = pickle.loads(blob)
+init(*args)
+"""
+
+_warned_cores = False
+
+
+def _check_cores(n_jobs: int) -> None:
+    """Warn, once per process, when ``n_jobs`` exceeds the machine's cores."""
+    global _warned_cores
+    cores = os.cpu_count() or 1
+    if n_jobs > cores and not _warned_cores:
+        _warned_cores = True
+        warnings.warn(
+            f"n_jobs={n_jobs} exceeds the {cores} cores of this machine: the extra batch "
+            "workers share the cores (each takes memory and start-up time) and solve "
+            "no faster",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
 #: The start methods a child of ``multiprocessing`` knows.
@@ -198,13 +236,19 @@ class BatchSolver:
     n_jobs : int, default 1
         Processes solving the batch: the calling one and ``n_jobs - 1`` worker
         processes; ``1`` solves in the calling process only. With ``background``,
-        ``n_jobs`` worker processes and none of it in the calling process.
+        ``n_jobs`` worker processes and none of it in the calling process. No more
+        workers start than ``max_batch`` gives a chunk to; more than the machine's
+        cores are started, with a warning.
     background : bool, default False
         Solve every batch in worker processes, so that :meth:`submit` returns at once
         and the caller is free until :meth:`collect` (the ``mode="async"`` of the
         scenario controllers).
     rho, penalty, slack, solver, solver_options
         Passed to :class:`DeterministicNMPC` (the paper: ``rho * mu**2``).
+    max_batch : int, optional
+        The largest batch it will be given (the controller's ``N_n``): a batch of
+        ``n`` samples is split into at most ``n`` chunks, one per process, so workers
+        beyond that would never get one.
 
     Notes
     -----
@@ -222,6 +266,7 @@ class BatchSolver:
         slack: str = "vector",
         solver: str = "ipopt",
         solver_options: dict[str, Any] | None = None,
+        max_batch: int | None = None,
     ) -> None:
         self.problem = problem
         self.n_jobs = check_positive_int("n_jobs", n_jobs)
@@ -229,6 +274,10 @@ class BatchSolver:
             raise TypeError(f"background must be a bool, got {background!r}")
         self.background = bool(background)
         self._workers = self.n_jobs if self.background else self.n_jobs - 1
+        if max_batch is not None:  # the calling process solves a chunk unless background
+            useful = check_positive_int("max_batch", max_batch) - (not self.background)
+            self._workers = min(self._workers, useful)
+        _check_cores(self.n_jobs)
         self._options = {
             "rho": rho,
             "penalty": penalty,
@@ -258,11 +307,12 @@ class BatchSolver:
                 multiprocessing.set_start_method("spawn", force=True)
             # "spawn": forking a process that already runs threads (dask, joblib, BLAS)
             # can deadlock; the one-off start cost is paid once per controller.
+            init = pickle.dumps((_init_worker, (self.problem, self._options)))
             self._pool = ProcessPoolExecutor(
                 max_workers=self._workers,
                 mp_context=multiprocessing.get_context("spawn"),
-                initializer=_init_worker,
-                initargs=(self.problem, self._options),
+                initializer=exec,
+                initargs=(_EARLY_START, {"blob": init, "owner": os.getpid()}),
             )
             # A process that multiprocessing (or joblib) started joins its children at
             # exit before Python shuts executors down: without this a campaign worker
