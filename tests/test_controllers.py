@@ -426,3 +426,36 @@ def test_a_stepwise_slack_relaxes_each_step_on_its_own(model, problem, gauss):
     assert worst[0] > 1e-3 and np.ptp(worst) > 1e-3  # violated, by different amounts
     # each step's slack covers that step's violation, and no more (it costs)
     np.testing.assert_allclose(sol.slack, worst, atol=1e-3 * worst.max())
+
+
+def test_the_clustering_thread_limit_leaves_the_other_threads_and_blas_alone():
+    """The background thread of mode="async" clusters on one OpenMP thread; the main
+    thread's solves keep every thread, of OpenMP and of BLAS."""
+    import threading
+
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    from snmpc._controllers import _one_thread
+
+    def counts():
+        return sorted((i["user_api"], i["num_threads"]) for i in threadpoolctl.threadpool_info())
+
+    before = counts()
+    with _one_thread():
+        inside = counts()
+    assert all(n == 1 for api, n in inside if api == "openmp")
+    assert [c for c in inside if c[0] == "blas"] == [c for c in before if c[0] == "blas"]
+    held, release = threading.Event(), threading.Event()
+
+    def background():
+        with _one_thread():
+            held.set()
+            release.wait(10)
+
+    thread = threading.Thread(target=background)
+    thread.start()
+    held.wait(10)
+    try:
+        assert counts() == before  # seen from the main thread while the other holds it
+    finally:
+        release.set()
+        thread.join()

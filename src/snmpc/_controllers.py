@@ -60,11 +60,15 @@ _THREADPOOLS: Any = None
 
 
 def _one_thread() -> contextlib.AbstractContextManager[Any]:
-    """Run native code (KMeans' OpenMP loops, BLAS) on one thread inside the block.
+    """Run KMeans' OpenMP loops on one thread inside the block.
 
     KMeans on a buffer of a few hundred samples gains nothing from threads, and its
     OpenMP threads compete with the batch workers and with other runs on the same cores
     (benchmarks/README.md); joblib's workers of a campaign already run it on one thread.
+    Only OpenMP is limited: its thread count is the calling thread's own, while a BLAS
+    limit holds for the whole process, and would throttle the solves of the main thread
+    while the background thread of ``mode="async"`` clusters (KMeans limits its BLAS
+    calls itself).
     """
     global _THREADPOOLS
     if _THREADPOOLS is None:
@@ -76,7 +80,7 @@ def _one_thread() -> contextlib.AbstractContextManager[Any]:
             _THREADPOOLS = ThreadpoolController()
     if _THREADPOOLS is False:  # pragma: no cover
         return contextlib.nullcontext()
-    return _THREADPOOLS.limit(limits=1)
+    return _THREADPOOLS.limit(limits=1, user_api="openmp")
 
 
 def _state_scale(p: Problem) -> np.ndarray:
