@@ -335,3 +335,56 @@ def test_with_no_certified_plan_more_tightening_is_not_taken_for_safer():
     assert record.fallback and not record.certified and len(calls) == 4
     assert best == min(calls, key=lambda k: certify(k)[0]) < max(calls)
     assert record.eps_hat == certify(best)[0] / 500
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_search_stays_in_range_on_noisy_verdicts(seed):
+    """Binomial verdicts of a smoothly falling probability, from many starts: every
+    kappa tried lies in [0, kappa_max], none twice, and the choice is the least
+    certified of the trials."""
+    rng = np.random.default_rng(seed)
+    slope, offset = rng.uniform(0.05, 2.0), rng.uniform(0.0, 0.6)
+    search = TighteningSearch(eps=EPS, max_trials=8, kappa_max=10.0)
+    calls = []
+
+    def solve_at(kappa, warm):
+        calls.append(kappa)
+        return kappa
+
+    def certify(kappa):
+        p = float(np.clip(offset - slope * kappa + 0.07, 0.0, 1.0))
+        return int(rng.binomial(1000, p)), 1000
+
+    verdicts = {}
+
+    def recorded(kappa):
+        verdicts[kappa] = certify(kappa)
+        return verdicts[kappa]
+
+    start = rng.uniform(0.0, 3.0)
+    best, record = search.search(solve_at, recorded, start, first_step=rng.uniform(0.01, 1.0))
+    assert all(0.0 <= k <= search.kappa_max for k in calls)
+    assert len(set(calls)) == len(calls) == record.trials
+    conf = search.confidence
+    ok = [k for k, (v, n) in verdicts.items() if clopper_pearson_upper(v, n, conf) <= EPS]
+    if ok:
+        assert record.certified and best == min(ok)
+    else:
+        assert record.fallback and not record.certified
+
+
+def test_a_step_down_guided_by_the_line_stops_at_zero():
+    calls = []
+
+    def solve_at(kappa, warm):
+        calls.append(kappa)
+        return kappa
+
+    def certify(kappa):  # the line through 0.15 and 0.05 meets the target at 0.025
+        return round(1000 * max(0.0, 0.084 - 0.48 * kappa)), 1000
+
+    search = TighteningSearch(eps=EPS, tol=0.1)
+    best, record = search.search(solve_at, certify, 0.15, first_step=0.1)
+    assert calls[:2] == [0.15, pytest.approx(0.05)]
+    assert min(calls) >= 0.0 and calls[2] == 0.0
+    assert best == pytest.approx(0.05) and record.certified

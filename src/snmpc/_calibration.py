@@ -353,7 +353,8 @@ class TighteningSearch:
                 if abs(a.violations / a.n - b.violations / b.n) > 2.0 * noise:
                     guess = _secant(a, b, target)
             if guess is not None and min(edge, far) < guess < max(edge, far):
-                near = edge + self.tol if up else edge - self.tol
+                # at least one resolution from the edge, never past the doubling step
+                near = min(edge + self.tol, far) if up else max(edge - self.tol, far)
                 far = max(guess, near) if up else min(guess, near)
             else:  # no better guess: the next step goes twice as far
                 step *= 2.0
