@@ -85,6 +85,10 @@ def out_path(ctx: Any, param: Any, value: Any) -> Path | None:
     return Path(value)
 
 
+#: A seed or a run index is stored as a 64-bit integer (in run files and summaries).
+SEED = click.IntRange(min=0, max=2**63 - 1)
+
+
 class _RunType(click.ParamType):
     name = "nominal|K"
 
@@ -95,8 +99,12 @@ class _RunType(click.ParamType):
             index = int(value)
         except (TypeError, ValueError):
             index = -1
-        if index < 0:
-            self.fail(f"run must be 'nominal' or a non-negative integer, got {value!r}", param, ctx)
+        if not 0 <= index < 2**63:
+            self.fail(
+                f"run must be 'nominal' or an integer from 0 to 2**63 - 1, got {value!r}",
+                param,
+                ctx,
+            )
         return index
 
 
@@ -138,6 +146,10 @@ def _parameters(kwargs: dict[str, Any]) -> dict[str, Any]:
     params: dict[str, Any] = {}
     for text in kwargs.pop("assignments", ()) or ():
         name, value = parse_assignment(text)
+        if name in params and params[name] != value:
+            raise ValueError(
+                f"--set {name} is given twice: {name}={params[name]!r} and {name}={value!r}"
+            )
         params[name] = value
     for key, flag, _, _ in _SETTING_OPTIONS:
         value = kwargs.pop(key, None)
@@ -308,7 +320,7 @@ def cache(clear: bool) -> None:
     "of study --seed (as in campaigns).",
 )
 @click.option(
-    "--seed", type=int, default=0, show_default=True, help="Study seed the run index refers to."
+    "--seed", type=SEED, default=0, show_default=True, help="Study seed the run index refers to."
 )
 @click.option(
     "--out",
@@ -362,7 +374,7 @@ def replay(
     help="'nominal' or a run index K (run K of study --seed, as in campaigns).",
 )
 @click.option(
-    "--seed", type=int, default=0, show_default=True, help="Study seed the run index refers to."
+    "--seed", type=SEED, default=0, show_default=True, help="Study seed the run index refers to."
 )
 @click.option(
     "--jobs",
@@ -391,19 +403,39 @@ def simulate(
     **kwargs: Any,
 ) -> None:
     """Run one closed loop and write its trajectory, figures and summary."""
-    from ._plotting import plot_run
-    from ._schedule import run_csv
-    from .experiment._campaign import _finite_or_none
-    from .experiment._storage import ENGINE, atomic_write_set, check_writable
+    from .experiment._storage import check_writable
 
     study = _load(experiment, kwargs)
     if controller not in study.controller_names:
         raise ValueError(
             f"unknown controller {controller!r}; choose one of {', '.join(study.controller_names)}"
         )
+    for kept in ("campaign.json", "sweep.json"):
+        if (out / kept).exists():
+            raise ValueError(
+                f"--out {out} holds a {kept.split('.')[0]} ({kept}): a simulation would "
+                "overwrite its summary; choose another folder"
+            )
+    created = not out.exists()
     check_writable(out)  # before the work: a closed loop may take long
+    try:
+        _simulate_into(out, study, controller, index, seed, jobs)
+    except BaseException:
+        if created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()  # nothing of this run is left behind, not even its folder
+        raise
+
+
+def _simulate_into(
+    out: Path, study: Any, controller: str, index: int | None, seed: int, jobs: int
+) -> None:
+    from ._plotting import plot_run
+    from ._schedule import run_csv
+    from .experiment._storage import ENGINE, atomic_write_set
+    from .experiment._task import finite_or_none
+
     run = study.run(controller, index, seed=seed, n_jobs=jobs)
-    metrics = {k: _finite_or_none(v) for k, v in study.metrics_of(run).items()}
+    metrics = {k: finite_or_none(v) for k, v in study.metrics_of(run).items()}
     summary = {
         "experiment": study.to_dict(),
         "source": study.source,
@@ -414,15 +446,20 @@ def simulate(
     }
     fig = plot_run(run, labels=study.labels, units=study.units, time_unit=study.time_unit)
     summary_text = json.dumps(summary, indent=2, default=repr) + "\n"
-    atomic_write_set(  # all four files, or none
-        out,
-        {
-            "trajectory.csv": lambda tmp: Path(tmp).write_text(run_csv(run)),
-            "run.nc": lambda tmp: run.to_netcdf(tmp, mode="w", engine=ENGINE),
-            "trajectory.png": lambda tmp: fig.savefig(tmp, format="png", dpi=110),
-            "summary.json": lambda tmp: Path(tmp).write_text(summary_text),
-        },
-    )
+    try:
+        atomic_write_set(  # all four files, or none
+            out,
+            {
+                "trajectory.csv": lambda tmp: Path(tmp).write_text(run_csv(run)),
+                "run.nc": lambda tmp: run.to_netcdf(tmp, mode="w", engine=ENGINE),
+                "trajectory.png": lambda tmp: fig.savefig(tmp, format="png", dpi=110),
+                "summary.json": lambda tmp: Path(tmp).write_text(summary_text),
+            },
+        )
+    except OSError as exc:
+        if exc.filename is None:  # the library writing a temporary file does not say where
+            exc.filename = str(out)
+        raise
     if run.attrs.get("stopped"):
         click.echo(f"the run ended early: {run.attrs['stopped']}", err=True)
     click.echo(json.dumps({k: v for k, v in summary.items() if k not in ("experiment", "source")}))
@@ -548,7 +585,7 @@ def echo_summary(summary: dict[str, Any], out: Path) -> None:
 )
 @click.option(
     "--seed",
-    type=click.IntRange(min=0),
+    type=SEED,
     default=None,
     help="Study seed: fixes the true plants, initial states and controllers' samples [default: 0].",
 )
@@ -696,7 +733,7 @@ def _grid(values: tuple[str, ...]) -> dict[str, Any]:
 )
 @click.option("--runs", type=click.IntRange(min=1), default=20, show_default=True,
               help="Runs per controller and point, the same plants at every point.")  # fmt: skip
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+@click.option("--seed", type=SEED, default=0, show_default=True,
               help="Study seed.")  # fmt: skip
 @click.option(
     "--out",

@@ -138,17 +138,31 @@ def initial_state_seed(seed: int, index: int) -> np.random.SeedSequence:
     return np.random.SeedSequence(seed, spawn_key=(INITIAL_STATE_STREAM, index))
 
 
+#: Seeds and run indices are stored as 64-bit integers (run files, summaries).
+MAX_SEED = 2**63 - 1
+
+
 def _check_seed(seed: Any) -> int:
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    if (
+        isinstance(seed, bool)
+        or not isinstance(seed, int | np.integer)
+        or not 0 <= seed <= MAX_SEED
+    ):
+        raise ValueError(f"seed must be an integer from 0 to 2**63 - 1, got {seed!r}")
     return int(seed)
 
 
 def _check_index(index: Any) -> int | None:
     if index is None:
         return None
-    if isinstance(index, bool) or not isinstance(index, int | np.integer) or index < 0:
-        raise ValueError(f"run index must be None (nominal) or an integer >= 0, got {index!r}")
+    if (
+        isinstance(index, bool)
+        or not isinstance(index, int | np.integer)
+        or not 0 <= index <= MAX_SEED
+    ):
+        raise ValueError(
+            f"run index must be None (nominal) or an integer from 0 to 2**63 - 1, got {index!r}"
+        )
     return int(index)
 
 

@@ -284,7 +284,17 @@ def parse_assignment(text: str) -> tuple[str, Any]:
         raise ValueError(f"--set takes NAME=VALUE, got {text!r}")
     raw = raw.strip()
     try:
-        value = ast.literal_eval(raw)
-    except (ValueError, SyntaxError):
+        value = ast.literal_eval(_NonFinite().visit(ast.parse(raw, mode="eval")))
+    except (ValueError, SyntaxError, TypeError):
         value = raw
     return name, value
+
+
+class _NonFinite(ast.NodeTransformer):
+    """``nan`` and ``inf`` as numbers (a Python literal has no such names), so that
+    ``--set rho=nan`` is refused as a number by the setting it names, not read as text."""
+
+    def visit_Name(self, node: ast.Name) -> ast.AST:  # noqa: N802 - ast's naming
+        if node.id.lower() in ("nan", "inf"):
+            return ast.copy_location(ast.Constant(float(node.id)), node)
+        return node

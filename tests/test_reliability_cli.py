@@ -1,0 +1,80 @@
+"""Bad input on the command line: one line, a non-zero exit, no traceback, nothing written.
+
+Each row is a command a user or a fault harness typed, the words the one line must hold,
+and what must not exist afterwards.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from snmpc import cli
+from snmpc.cli import main
+
+CASES = [
+    # (id, arguments after "simulate tanks", words of the error)
+    ("seed below zero", ["--seed", "-1"], "--seed"),
+    ("seed beyond 64 bits", ["--seed", str(2**70)], "--seed"),
+    ("run beyond 64 bits", ["--run", str(10**24)], "2**63 - 1"),
+    ("a setting set twice", ["--set", "rho=1", "--set", "rho=2"], "rho is given twice"),
+    ("a setting given twice", ["--rho", "3", "--set", "rho=2"], "rho is given twice"),
+    ("a setting as nan", ["--set", "rho=nan"], "rho"),
+    ("a pair with nan", ["--set", "n_samples_bounds=(nan,3)"], "n_samples_bounds"),
+    ("an old name", ["--set", "batch_penalty=linear"], "batch_penalty"),
+]
+
+
+@pytest.mark.parametrize(("args", "words"), [c[1:] for c in CASES], ids=[c[0] for c in CASES])
+def test_bad_input_fails_in_one_line_and_writes_nothing(tmp_path, args, words):
+    out = tmp_path / "sim"
+    result = CliRunner().invoke(
+        main, ["simulate", "tanks", "--duration", "4", *args, "--out", str(out)]
+    )
+    assert result.exit_code != 0
+    assert "Traceback" not in result.output
+    lines = [line for line in result.output.strip().splitlines() if line.strip()]
+    assert any(words in line for line in lines), result.output
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("kept", ["campaign.json", "sweep.json"])
+def test_a_simulation_does_not_write_into_a_campaign_or_a_sweep(tmp_path, kept):
+    folder = tmp_path / "study"
+    folder.mkdir()
+    (folder / kept).write_text("{}")
+    (folder / "summary.json").write_text('{"stored": true}')
+    result = CliRunner().invoke(
+        main, ["simulate", "tanks", "--duration", "4", "--out", str(folder)]
+    )
+    assert result.exit_code == 1
+    assert f"holds a {kept.split('.')[0]}" in result.output
+    assert json.loads((folder / "summary.json").read_text()) == {"stored": True}
+    assert sorted(p.name for p in folder.iterdir()) == sorted([kept, "summary.json"])
+
+
+def test_a_full_disk_names_the_folder_and_leaves_no_empty_one(tmp_path, monkeypatch):
+    from snmpc.experiment import _storage
+
+    def full(folder, writers):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(_storage, "atomic_write_set", full)
+    out = tmp_path / "sim"
+    result = CliRunner().invoke(main, ["simulate", "tanks", "--duration", "4", "--out", str(out)])
+    assert result.exit_code == 1
+    assert f"cannot use {out}: No space left on device" in result.output
+    assert not out.exists()
+
+
+def test_the_seed_type_bounds_every_command():
+    """Every command's --seed is the same bounded type."""
+    for name in ("replay", "simulate", "campaign", "sweep"):
+        command = main.get_command(None, name)
+        seeds = [p for p in command.params if "--seed" in p.opts]
+        assert seeds and all(p.type is cli.SEED for p in seeds), name
+    assert Path(cli.__file__).read_text().count("type=SEED") >= 4
