@@ -10,7 +10,9 @@ callback, in the order the tasks end.
 from __future__ import annotations
 
 import contextlib
+import errno
 import importlib.util
+import logging
 import signal
 import threading
 import uuid
@@ -19,7 +21,7 @@ from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 from ._storage import read_record, record_path
-from ._task import Task, lost, run_task, task_result
+from ._task import Task, error_text, lost, run_task, task_result
 
 OnResult = Callable[[dict[str, Any]], None]
 
@@ -129,8 +131,22 @@ def connect(address: str) -> Any:
         ) from None
 
 
+class ClusterLost(ConnectionError):
+    """The Dask scheduler, or the cluster, went away: the runs in flight are not stored."""
+
+
 def run_dask(tasks: Iterable[Task], client: Any, on_result: OnResult) -> None:
-    from dask.distributed import as_completed
+    """Run the tasks on a Dask cluster.
+
+    A task never raises (:func:`run_task` stores a run's failure), so a future that does
+    tells of the cluster, not of the run. A worker that dies is replaced and its task
+    given to another (Dask's own retries); only ``KilledWorker``, a task that took down
+    every worker it was given to, is the run's doing and stored as its failure. Any
+    other (the scheduler lost, the futures cancelled with it) ends the campaign with
+    :class:`ClusterLost` and stores nothing for the runs in flight: an infrastructure
+    fault is no result of the study, and a resume on a new cluster computes them.
+    """
+    from dask.distributed import KilledWorker, as_completed
 
     token = uuid.uuid4().hex[:8]
     for chunk in _chunks(tasks):
@@ -138,14 +154,26 @@ def run_dask(tasks: Iterable[Task], client: Any, on_result: OnResult) -> None:
         by_key = dict(zip(keys, chunk, strict=True))
         futures = client.map(run_task, chunk, key=keys, pure=False)
         try:
-            for fut in as_completed(futures):
-                task = by_key[fut.key]
-                try:
-                    res = fut.result()
-                except Exception as exc:  # the worker died (KilledWorker, ...)
-                    res = lost(task, exc)
-                fut.release()
-                on_result(res)
+            with quiet_dask():
+                for fut in as_completed(futures):
+                    task = by_key[fut.key]
+                    try:
+                        res = fut.result()
+                    except KilledWorker as exc:
+                        res = lost(task, exc)
+                    except Exception as exc:
+                        why = error_text(exc)
+                        why = why if len(why) <= 120 else why[:117] + "..."
+                        raise ClusterLost(
+                            errno.ENOTCONN,
+                            f"lost the Dask cluster ({why}); the runs in "
+                            "flight are not stored: resume the campaign (--resume) on a "
+                            "working cluster",
+                        ) from None
+                    fut.release()
+                    on_result(res)
+        except ClusterLost:
+            raise  # nothing to cancel on a scheduler that is gone
         except BaseException:
             client.cancel(futures)  # an interrupt: nothing left running on the cluster
             raise
@@ -163,9 +191,30 @@ def _ignoring_sigint() -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
 
 
-def run_dask_local(tasks: Iterable[Task], n_workers: int, on_result: OnResult) -> None:
-    import logging
+@contextlib.contextmanager
+def quiet_dask() -> Iterator[None]:
+    """Dask's own log records held back: what the campaign says of a lost scheduler or an
+    interrupt is its one line, not the tracebacks of the reconnections Dask tries."""
+    # Dask gives some of its loggers (distributed.client, ...) levels of their own
+    names = [n for n in logging.root.manager.loggerDict if n.split(".")[0] == "distributed"]
+    loggers = [logging.getLogger(n) for n in {"distributed", *names}]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        for lg, level in zip(loggers, levels, strict=True):
+            lg.setLevel(level)
 
+
+def close_client(client: Any) -> None:
+    """Close a client of a remote scheduler, quietly: the scheduler may be gone."""
+    with quiet_dask(), contextlib.suppress(Exception):
+        client.close()
+
+
+def run_dask_local(tasks: Iterable[Task], n_workers: int, on_result: OnResult) -> None:
     import dask
     from dask.distributed import Client, LocalCluster
 
@@ -181,15 +230,30 @@ def run_dask_local(tasks: Iterable[Task], n_workers: int, on_result: OnResult) -
             dashboard_address=None,
             silence_logs=logging.CRITICAL,  # an interrupt cancels tasks and locks: not errors
         )
+    client = None
     try:
-        with Client(cluster) as client:
-            run_dask(tasks, client, on_result)
+        client = Client(cluster)
+        run_dask(tasks, client, on_result)
     finally:
         # an interrupted cluster complains, in tracebacks, of the workers it loses
-        logger = logging.getLogger("distributed")
-        level = logger.level
-        logger.setLevel(logging.CRITICAL)
+        with quiet_dask():
+            _close_quietly(client, cluster)
+
+
+def _close_quietly(client: Any, cluster: Any) -> None:
+    """Close the client, then the cluster, leaving nothing to close later.
+
+    A client whose close an interrupt cut short stays "closing"; collected after the
+    cluster has closed the event loop, it would close again and print "RuntimeError:
+    IOLoop is closed" before the campaign's own message. It is marked closed instead.
+    """
+    try:
+        if client is not None:
+            with contextlib.suppress(Exception):  # the interrupt's own message is the one
+                client.close()
+    finally:
         try:
             cluster.close()
         finally:
-            logger.setLevel(level)
+            if client is not None and client.status != "closed":
+                client.status = "closed"

@@ -36,6 +36,7 @@ from ._experiment import Experiment
 from ._folder import (
     CAMPAIGN_FILE,
     FORMAT,
+    MAX_RUNS,
     SOURCE_COPY,
     Campaign,
     check_out_dir,
@@ -45,7 +46,7 @@ from ._folder import (
 from ._storage import atomic_write, folder_lock, record_path, remove_temporaries, snmpc_version
 from ._summary import RUNS_CSV, SUMMARY_FILE, summarize, summarize_records
 from ._summary import scan as _scan  # noqa: F401  (the name older callers import)
-from ._task import Task, folder_lease
+from ._task import Task, check_picklable, folder_lease
 from ._task import finite_or_none as _finite_or_none  # noqa: F401  (likewise, for cli.py)
 
 _log = logging.getLogger("snmpc")
@@ -206,6 +207,10 @@ def run_campaign(
     _check_scale(experiment, len(names) * int(n_runs), out)
     check_out_dir(out, experiment, seed, resume)
     manifest = _manifest(experiment, names, n_runs, seed)
+    if scheduler is not None or dask_local is not None:
+        check_picklable(experiment, "Dask")
+    elif jobs != 1:
+        check_picklable(experiment, f"joblib (jobs={jobs})")
     client = backends.connect(scheduler) if scheduler is not None else None
     try:
         # --- from here on, files are written
@@ -233,7 +238,7 @@ def run_campaign(
             return summarize(out)
     finally:
         if client is not None:
-            client.close()
+            backends.close_client(client)
 
 
 def _copy_source(experiment: Experiment, out: Path, resume: bool) -> None:
@@ -291,8 +296,6 @@ def _run_all(
             backends.run_joblib(tasks, jobs, on_result)
 
 
-#: The largest campaign (runs of all controllers) one call runs.
-MAX_RUNS = 10_000_000
 #: Campaigns of at least this many runs print their estimate first.
 LARGE = 10_000
 

@@ -10,7 +10,6 @@ here and nowhere else.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import os
@@ -20,7 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ._experiment import Experiment
+from .._settings import settings_not_changing_runs
+from ._experiment import Experiment, setting_defaults
 from ._storage import (
     LOCK_FILE,
     RUNS_DIR,
@@ -38,6 +38,9 @@ CAMPAIGN_FILE = "campaign.json"
 SOURCE_COPY = "experiment_source.py"
 #: Version of the campaign folder layout (snmpc 0.1 wrote folders without it: format 1).
 FORMAT = 2
+#: The largest campaign (runs of all controllers) one call runs, and the most runs per
+#: controller a folder may describe.
+MAX_RUNS = 10_000_000
 #: A memory address in a repr, as :class:`Experiment` leaves it out of its settings.
 ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
 
@@ -128,12 +131,12 @@ def load_campaign(out_dir: str | os.PathLike[str]) -> Campaign:
             return Campaign(
                 out=out,
                 format=FORMAT,
-                experiment=dict(m["experiment"]),
-                presentation=dict(m["presentation"]),
-                source=m.get("source"),
-                controllers=[str(c) for c in m["controllers"]],
-                n_runs=int(m["n_runs"]),
-                seed=int(m["seed"]),
+                experiment=_mapping(path, "experiment", m["experiment"]),
+                presentation=_presentation(path, m["presentation"]),
+                source=_mapping(path, "source", m.get("source"), optional=True),
+                controllers=_controllers(path, m["controllers"]),
+                n_runs=_count(path, "n_runs", m["n_runs"]),
+                seed=_seed(path, "seed", m["seed"]),
             )
         if isinstance(m.get("settings"), dict):  # snmpc 0.1: settings, n_<label>s
             counts = [k for k in m if k.startswith("n_") and isinstance(m[k], int)]
@@ -145,16 +148,69 @@ def load_campaign(out_dir: str | os.PathLike[str]) -> Campaign:
                 experiment=settings,
                 presentation={},
                 source=_legacy_source(settings),
-                controllers=[str(c) for c in m["controllers"]],
-                n_runs=int(m[counts[0]]) if counts else 0,
-                seed=int(settings.get("seed", 0)),
+                controllers=_controllers(path, m["controllers"]),
+                n_runs=_count(path, counts[0], m[counts[0]]) if counts else 0,
+                seed=_seed(path, "settings.seed", settings.get("seed", 0)),
                 label=label,
             )
     except KeyError as exc:
         raise ValueError(f"{path} is not a campaign file: it has no {exc}") from None
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{path} is not a campaign file: {exc}") from None
     raise ValueError(f"{path} is not a campaign file (no 'experiment' and no 'settings')")
+
+
+# A campaign.json is read by the report and the summaries, which trust it for what to
+# look for: a value edited by hand must fail here, in one line naming the field, not as
+# a loop of ten million runs or a string read as a list of one-letter controllers.
+
+
+def _bad(path: Path, field: str, must: str, value: Any) -> ValueError:
+    shown = repr(value)
+    shown = shown if len(shown) <= 60 else shown[:57] + "..."
+    return ValueError(f"{path} is not a campaign file: its {field!r} must be {must}, got {shown}")
+
+
+def _count(path: Path, field: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_RUNS:
+        raise _bad(path, field, f"a whole number from 1 to {MAX_RUNS}", value)
+    return value
+
+
+def _seed(path: Path, field: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise _bad(path, field, "a whole number >= 0", value)
+    return value
+
+
+def _mapping(path: Path, field: str, value: Any, optional: bool = False) -> Any:
+    if value is None and optional:
+        return None
+    if not isinstance(value, dict):
+        raise _bad(path, field, "an object" + (" or null" if optional else ""), value)
+    return dict(value)
+
+
+def _controllers(path: Path, value: Any) -> list[str]:
+    names = value if isinstance(value, list) else None
+    if (
+        not names
+        or not all(isinstance(c, str) and c and not set(c) & set("/\\") for c in names)
+        or len(set(names)) != len(names)
+    ):
+        raise _bad(path, "controllers", "a list of distinct controller names", value)
+    return list(names)
+
+
+def _presentation(path: Path, value: Any) -> dict[str, Any]:
+    pres = _mapping(path, "presentation", value)
+    metrics = pres.get("metrics", [])
+    if not isinstance(metrics, list) or not all(
+        isinstance(s, dict) and isinstance(s.get("name"), str) for s in metrics
+    ):
+        raise _bad(path, "presentation.metrics", "a list of metrics with a name", metrics)
+    constraints = pres.get("constraints", [])
+    if not isinstance(constraints, list) or not all(isinstance(c, str) for c in constraints):
+        raise _bad(path, "presentation.constraints", "a list of names", constraints)
+    return pres
 
 
 #: Settings of snmpc 0.1 that the experiments of this version call otherwise.
@@ -208,7 +264,7 @@ def _differences(stored: dict[str, Any], given: dict[str, Any]) -> list[str]:
 #: Settings that change no run: the certificate is drawn on its own stream, beside the
 #: runs (a resumed campaign may certify its new runs differently; ``certificate_checks``
 #: counts what was certified).
-_NOT_COMPARED = ("certify_samples", "certify_beta")
+_NOT_COMPARED = settings_not_changing_runs()
 
 
 def _without_addresses(value: Any) -> Any:
@@ -217,16 +273,7 @@ def _without_addresses(value: Any) -> Any:
 
 
 def _setting_defaults() -> dict[str, Any]:
-    return json.loads(
-        json.dumps(
-            {
-                f.name: f.default
-                for f in dataclasses.fields(Experiment)
-                if f.default is not dataclasses.MISSING
-            },
-            default=repr,
-        )
-    )
+    return json.loads(json.dumps(setting_defaults(), default=repr))
 
 
 def check_out_dir(out: Path, experiment: Experiment, seed: int, resume: bool) -> None:
@@ -303,8 +350,13 @@ def prepare_runs(out: Path, names: Sequence[str], n_runs: int, resume: bool) -> 
     return done
 
 
-#: The files of a run in a controller's folder: ``run_<i>.nc``, ``.json``, ``.error.json``.
-_FILE = re.compile(r"^(run)_(\d+)(\.nc|\.json|\.error\.json)$")
+def run_file_name(label: str = "run") -> re.Pattern[str]:
+    """The names of a run's files in a controller's folder: ``<label>_<i>.nc``, ``.json``,
+    ``.error.json``; the groups are the label, the index and the kind."""
+    return re.compile(rf"^({re.escape(label)})_(\d+)(\.nc|\.json|\.error\.json)$")
+
+
+_FILE = run_file_name()
 
 
 # ------------------------------------------------------------------ older folders

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from .._plotting import draw_run
-from ._folder import load_campaign
+from ._folder import FORMAT, load_campaign
 from ._storage import DamagedRun, atomic_write_via, folder_lock
 from ._summary import RUNS_CSV, SUMMARY_FILE, Stored, summarize_to_disk
 
@@ -445,9 +445,37 @@ def _markdown(
                 lines += [f"- {_label(ctrl)}: {unreadable[ctrl]}.", ""]
             else:
                 lines += [f"- {_label(ctrl)}: no stored run of {run_label} {typical}.", ""]
+    lines += _checked_lines(st, typical, figures, unreadable)
     links = [f"[`{n}`](../{n})" for n in (SUMMARY_FILE, RUNS_CSV)]
     lines += ["## Data", "", "Per-run table and summary: " + ", ".join(links) + ".", ""]
     return "\n".join(lines).rstrip() + "\n"
+
+
+def _checked_lines(
+    st: Stored, typical: int | None, figures: dict[str, str], unreadable: dict[str, str]
+) -> list[str]:
+    """What the report checked of the run files: those it draws by their SHA-256 (a
+    folder of snmpc 0.1 has none to check against), every other by its size only."""
+    c = st.campaign
+    label = c.presentation.get("run_label", "run")
+    drawn = [ctrl for ctrl in c.controllers if ctrl in figures or ctrl in unreadable]
+    lines = ["## Checks", ""]
+    names = ", ".join(f"`{st.run_file(ctrl, typical).name}` of {ctrl}" for ctrl in drawn)
+    others = st.finished() - len(drawn)
+    if c.format == FORMAT:
+        if drawn:
+            lines.append(f"Run files drawn here and verified by their SHA-256: {names}.")
+        if others > 0:
+            lines.append(
+                f"Not verified: the other {others} run files ({label}s whose figures come "
+                "from their records, which are checked), looked at by their size only; "
+                "`snmpc campaign ... --resume` verifies them all."
+            )
+    else:
+        lines.append(
+            "Not verified: any run file (this folder of an older snmpc holds no checksums)."
+        )
+    return [*lines, ""]
 
 
 def _with_interval(value: Any, ci: Any, percent: bool = False) -> str:
@@ -522,10 +550,8 @@ def write_report(out_dir: str | os.PathLike[str]) -> Path:
     """
     out = load_campaign(out_dir).out  # a folder that is no campaign fails here
     with folder_lock(out, "snmpc report"):
-        st, summary = summarize_to_disk(out)
+        st, summary = summarize_to_disk(out, need_finished=True)
         c = st.campaign
-        if not any(len(st.accumulators[ctrl].index) for ctrl in c.controllers):
-            raise FileNotFoundError(f"the campaign in {out_dir} has no finished run to report")
         pres = c.presentation
         folder = c.out / REPORT_DIR
         folder.mkdir(parents=True, exist_ok=True)

@@ -31,9 +31,11 @@ from ._folder import (
     legacy_experiment,
     load_campaign,
     record_of_file,
+    run_file_name,
 )
 from ._stats import mcnemar, median_interval, rate_interval, ratio_interval, wilcoxon
 from ._storage import (
+    RUNS_DIR,
     DamagedRun,
     atomic_write,
     atomic_write_via,
@@ -286,6 +288,10 @@ class Stored:
         have = len(self.accumulators[controller].index) + len(self.errors[controller])
         return self.campaign.n_runs - have - len(self.damaged[controller])
 
+    def finished(self) -> int:
+        """How many finished runs the folder holds, all controllers together."""
+        return sum(len(acc.index) for acc in self.accumulators.values())
+
     def run_file(self, controller: str, index: int) -> Path:
         c = self.campaign
         return run_path(c.out, controller, index, c.label)
@@ -300,8 +306,27 @@ class Stored:
         return read_run(self.run_file(controller, index), sha256=sha)
 
 
+def _stored_indices(campaign: Campaign, controller: str) -> np.ndarray:
+    """The run indices below ``n_runs`` that a controller's folder holds a file of, sorted.
+
+    One pass over the folder that keeps 8 bytes per file, not its name: a scan's work
+    grows with the runs stored, whatever ``n_runs`` its ``campaign.json`` says.
+    """
+    folder = campaign.out / RUNS_DIR / controller
+    if not folder.is_dir():
+        return np.empty(0, dtype=np.int64)
+    name = run_file_name(campaign.label)
+    found = array("q")
+    with os.scandir(folder) as entries:
+        for entry in entries:
+            m = name.match(entry.name)
+            if m is not None and int(m.group(2)) < campaign.n_runs:
+                found.append(int(m.group(2)))
+    return np.unique(np.frombuffer(found, dtype=np.int64))
+
+
 def _files(campaign: Campaign, controller: str, index: int) -> dict[str, Path | None] | None:
-    """The files of one run, looked up one by one (a listing of a million would not fit)."""
+    """The files of one run, by the names snmpc gives them."""
     out, label = campaign.out, campaign.label
     candidates = {
         "run": run_path(out, controller, index, label),
@@ -370,7 +395,7 @@ def scan(out_dir: str | os.PathLike[str], table: Any = None) -> Stored:
     errors: dict[str, dict[int, str]] = {c: {} for c in campaign.controllers}
     damaged: dict[str, dict[int, str]] = {c: {} for c in campaign.controllers}
     for c in campaign.controllers:
-        for i in range(campaign.n_runs):
+        for i in _stored_indices(campaign, c).tolist():
             files = _files(campaign, c, i)
             if files is None:
                 continue
@@ -447,14 +472,22 @@ def _summary(st: Stored) -> dict[str, Any]:
     }
 
 
-def summarize_to_disk(out_dir: str | os.PathLike[str]) -> tuple[Stored, dict[str, Any]]:
-    """Scan the folder once, writing ``runs.csv`` as it goes, then ``summary.json``."""
+def summarize_to_disk(
+    out_dir: str | os.PathLike[str], *, need_finished: bool = False
+) -> tuple[Stored, dict[str, Any]]:
+    """Scan the folder once, writing ``runs.csv`` as it goes, then ``summary.json``.
+
+    With ``need_finished``, a folder without a finished run raises ``FileNotFoundError``
+    before either file is replaced: a report that has nothing to show changes nothing.
+    """
     out = Path(out_dir)
     holder: list[Stored] = []
 
     def write(tmp: str) -> None:
         with open(tmp, "w", newline="", encoding="utf-8") as fh:
             holder.append(scan(out, csv.writer(fh)))
+        if need_finished and not holder[0].finished():
+            raise FileNotFoundError(f"the campaign in {out_dir} has no finished run to report")
 
     load_campaign(out)  # a folder that is no campaign fails here, before anything is written
     atomic_write_via(out / RUNS_CSV, write)

@@ -32,7 +32,7 @@ import xarray as xr
 from .._validation import check_positive_int
 from ._campaign import run_campaign
 from ._experiment import SETTABLE, Experiment
-from ._storage import atomic_write
+from ._storage import atomic_write, folder_lock
 
 __all__ = [
     "SWEEP_FILE", "Grid", "run_sweep", "load_sweep", "recommend", "plot_sweep", "runs_to_show",
@@ -193,20 +193,25 @@ def run_sweep(
         "seed": int(seed),
     }
     _check_folder(out, description, resume)
-    atomic_write(out / SWEEP_JSON, json.dumps(description, indent=2, default=repr) + "\n")
-    # until this sweep ends, no dataset: an older one would pass for its result
-    (out / SWEEP_FILE).unlink(missing_ok=True)
-    summaries: dict[str, dict[str, Any]] = {}
-    for point, study in studies:
-        folder = out / "points" / Grid.folder(point)
-        summary = run_campaign(
-            study, names, n_runs, folder, seed=seed, jobs=jobs, scheduler=scheduler,
-            dask_local=dask_local, resume=resume and (folder / "campaign.json").is_file(),
-            progress=progress,
-        )  # fmt: skip
-        summaries[Grid.folder(point)] = summary["controllers"]
-    ds = _dataset(grid, names, summaries, description)
-    atomic_write(out / SWEEP_FILE, ds.to_netcdf())
+    out.mkdir(parents=True, exist_ok=True)
+    # The sweep holds its own folder, not only the point it runs: a second sweep into
+    # a folder in use is refused here, before it rewrites the description of the first.
+    with folder_lock(out, "snmpc sweep"):
+        _check_folder(out, description, resume)  # again: the folder is ours now
+        atomic_write(out / SWEEP_JSON, json.dumps(description, indent=2, default=repr) + "\n")
+        # until this sweep ends, no dataset: an older one would pass for its result
+        (out / SWEEP_FILE).unlink(missing_ok=True)
+        summaries: dict[str, dict[str, Any]] = {}
+        for point, study in studies:
+            folder = out / "points" / Grid.folder(point)
+            summary = run_campaign(
+                study, names, n_runs, folder, seed=seed, jobs=jobs, scheduler=scheduler,
+                dask_local=dask_local, resume=resume and (folder / "campaign.json").is_file(),
+                progress=progress,
+            )  # fmt: skip
+            summaries[Grid.folder(point)] = summary["controllers"]
+        ds = _dataset(grid, names, summaries, description)
+        atomic_write(out / SWEEP_FILE, ds.to_netcdf())
     return ds
 
 

@@ -79,11 +79,45 @@ def _pickled(experiment: Experiment) -> bytes:
     """The experiment as cloudpickle bytes, made once per experiment."""
     import cloudpickle
 
-    token = experiment._token  # type: ignore[attr-defined]
+    token = experiment.token
     if token not in _PICKLED:
         _PICKLED.clear()  # one campaign at a time: keep only the current experiment
         _PICKLED[token] = cloudpickle.dumps(experiment)
     return _PICKLED[token]
+
+
+def check_picklable(experiment: Experiment, backend: str) -> None:
+    """Raise ``ValueError`` naming what of ``experiment`` cannot travel to ``backend``'s
+    workers, before any work starts.
+
+    Every backend but ``jobs=1`` sends the experiment with cloudpickle (see
+    :meth:`Task.__reduce__`): pickled here once, a failure is one line that names its
+    part, where each task sent would otherwise fail on its own (a "worker lost" apiece,
+    or Dask's whole task graph in the message).
+    """
+    try:
+        _pickled(experiment)
+    except Exception as exc:
+        raise ValueError(
+            f"{_unpicklable_part(experiment)} cannot be pickled for {backend}'s workers "
+            f"({error_text(exc)[:200]}); give it as a function of a study file or a "
+            "module, or run with jobs=1"
+        ) from None
+
+
+def _unpicklable_part(experiment: Experiment) -> str:
+    """The first metric, controller or setting of ``experiment`` that cloudpickle refuses."""
+    import cloudpickle
+
+    parts = [(f"metric {m.name!r}", m) for m in experiment.metrics]
+    parts += [(f"controller {k!r}", f) for k, f in experiment.controllers.items()]
+    parts += [(f"setting {k!r}", v) for k, v in vars(experiment).items()]
+    for what, value in parts:
+        try:
+            cloudpickle.dumps(value)
+        except Exception:
+            return what
+    return "the experiment"
 
 
 _UNPICKLED: dict[bytes, Experiment] = {}
@@ -121,7 +155,7 @@ class CampaignGone(RuntimeError):
     """The campaign that handed out a task no longer holds its folder."""
 
 
-def _error_text(exc: BaseException) -> str:
+def error_text(exc: BaseException) -> str:
     msg = " ".join(str(exc).split())
     return f"{type(exc).__name__}: {msg}" if msg else type(exc).__name__
 
@@ -176,7 +210,7 @@ def _built_controller(experiment: Experiment, name: str) -> Controller:
     The few most recently used are kept (a campaign has one entry per controller).
     """
     cache = _thread_cache()
-    key = (experiment._token, name)  # type: ignore[attr-defined]
+    key = (experiment.token, name)
     ctrl = cache.pop(key, None)
     if ctrl is None:
         ctrl = experiment.controller(name)
@@ -188,7 +222,7 @@ def _built_controller(experiment: Experiment, name: str) -> Controller:
 
 def _forget_controller(experiment: Experiment, name: str) -> None:
     """Drop a controller whose run raised: the next run builds a new one."""
-    ctrl = _thread_cache().pop((experiment._token, name), None)  # type: ignore[attr-defined]
+    ctrl = _thread_cache().pop((experiment.token, name), None)
     if ctrl is not None:
         close_controller(ctrl)
 
@@ -298,9 +332,9 @@ def run_task(task: Task) -> dict[str, Any]:
                 )
             return task_result(task, None, metrics["failed_solves"])
         except CampaignGone as exc:
-            return task_result(task, _error_text(exc))
+            return task_result(task, error_text(exc))
         except Exception as exc:
-            err = _error_text(exc)
+            err = error_text(exc)
             tb = traceback.format_exc()
             record_failure(task.out_dir, task.controller, task.index, err, tb, task.lease)
             return task_result(task, err)
@@ -308,6 +342,6 @@ def run_task(task: Task) -> dict[str, Any]:
 
 def lost(task: Task, exc: BaseException) -> dict[str, Any]:
     """The result of a task whose worker died: stored as a failed run."""
-    err = f"worker lost: {_error_text(exc)}"
+    err = f"worker lost: {error_text(exc)}"
     record_failure(task.out_dir, task.controller, task.index, err, "", task.lease)
     return task_result(task, err)
