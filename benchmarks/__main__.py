@@ -187,10 +187,11 @@ def _update_times(
             plan = ctrl.plan(x, float(j * m * P.tau))
             if j >= skip:
                 rows.append(plan.timings)
-                fallbacks += plan.info.get("fallback", 0.0)
-                batch_fallbacks += plan.info.get("batch_fallbacks", 0.0)
-                skipped += plan.info.get("sqp_skipped", 0.0)
-                batch_skipped += plan.info.get("batch_sqp_skipped", 0.0)
+                r = plan.report
+                fallbacks += r.fallback or 0.0
+                batch_fallbacks += r.batch_fallbacks or 0.0
+                skipped += r.sqp_skipped or 0.0
+                batch_skipped += r.batch_sqp_skipped or 0.0
             x = plant.run(x, np.clip(plan.u[:m], P.u_lb, P.u_ub))[-1]
     finally:
         close_controller(ctrl)

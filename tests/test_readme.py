@@ -26,9 +26,12 @@ def _bash_blocks() -> list[str]:
 
 def test_readme_example_runs_the_clustered_controller_in_closed_loop(capsys):
     blocks = [b for b in _python_blocks() if not b.startswith("# my_study.py")]
-    assert len(blocks) == 1
+    assert len(blocks) == 2
     namespace: dict = {}
     exec(compile(blocks[0], "README.md", "exec"), namespace)
+    exec(compile(blocks[1], "README.md", "exec"), namespace)  # its settings, declared once
+    assert namespace["clustered"].settings == namespace["settings"]
+    assert namespace["nominal"].settings.eps_g == 0.2
     run = namespace["run"]
     assert run.attrs["controller"] == "clustered"
     assert int(run.sizes["update"]) == 12  # 6 h / (2 x 0.25 h)

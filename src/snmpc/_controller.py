@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -13,6 +13,7 @@ __all__ = [
     "Controller",
     "Clairvoyant",
     "Plan",
+    "UpdateReport",
     "TIMING_PARTS",
     "close_controller",
     "start_controller",
@@ -21,6 +22,100 @@ __all__ = [
 #: Per-update timing parts every controller reports, in seconds; ``latency`` (from the
 #: measurement to the inputs) is ``update`` where a controller does not give it.
 TIMING_PARTS = ("batch", "clustering", "solve", "update", "latency")
+
+
+@dataclass(frozen=True, kw_only=True)
+class UpdateReport:
+    """What snmpc's controllers report at one update besides the plan, one field a figure.
+
+    A field left ``None`` does not apply to the controller (a nominal MPC has no
+    buffer); the closed loop records every other one as the run variable
+    ``info_<field>`` (:meth:`variable`), with the scalar entries of :attr:`Plan.info`.
+
+    Parameters
+    ----------
+    predicted_cost : float, optional
+        ``J*`` of the nominal problem's plan.
+    failed_samples : float, optional
+        Batch solves that failed.
+    buffer_size : float, optional
+        Samples in the buffer after the update.
+    n_scenarios : float, optional
+        Representatives of the scenario problem.
+    objective : float, optional
+        The scenario problem's objective, variance terms and penalty included.
+    max_margin : float, optional
+        The largest constraint tightening of the scenario problem.
+    batch_fallbacks, batch_sqp_skipped : float, optional
+        With ``solver="fast"``: batch solves IPOPT made after a refused SQP, and without
+        trying it.
+    fallback, sqp_skipped : float, optional
+        The same for the final solve (1 or 0).
+    batch_missed : float, optional
+        Batch samples not solved by the deadline.
+    n_samples, cluster_stability : float, optional
+        With an adaptive ``N_n``: the batch size, and how stable the clustering was.
+    batch_wait_ms, prefetched, prediction_error : float, optional
+        In ``mode="async"``: the wait for the background batch, whether it was ready,
+        and how far the predicted state was from the measured one (scaled).
+    """
+
+    predicted_cost: float | None = None
+    failed_samples: float | None = None
+    buffer_size: float | None = None
+    n_scenarios: float | None = None
+    objective: float | None = None
+    max_margin: float | None = None
+    batch_fallbacks: float | None = None
+    batch_sqp_skipped: float | None = None
+    fallback: float | None = None
+    sqp_skipped: float | None = None
+    batch_missed: float | None = None
+    n_samples: float | None = None
+    cluster_stability: float | None = None
+    batch_wait_ms: float | None = None
+    prefetched: float | None = None
+    prediction_error: float | None = None
+
+    def figures(self) -> dict[str, float]:
+        """Return the fields that apply, by name.
+
+        Returns
+        -------
+        dict of str to float
+            Every field that is not ``None``, as a float.
+        """
+        return {
+            f.name: float(getattr(self, f.name))
+            for f in fields(self)
+            if getattr(self, f.name) is not None
+        }
+
+    @staticmethod
+    def variable(name: str) -> str:
+        """Return the run variable a field is recorded as.
+
+        Parameters
+        ----------
+        name : str
+            A field of :class:`UpdateReport`.
+
+        Returns
+        -------
+        str
+            ``info_<name>``.
+
+        Raises
+        ------
+        ValueError
+            If ``name`` is no field.
+        """
+        if name not in _REPORT_FIELDS:
+            raise ValueError(f"{name!r} is no field of UpdateReport")
+        return f"info_{name}"
+
+
+_REPORT_FIELDS = frozenset(f.name for f in fields(UpdateReport))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -47,9 +142,11 @@ class Plan:
         ``latency`` the part of it before the inputs were known (work the controller
         does after that for its next update, such as starting the next batch in the
         background, is not latency).
+    report : UpdateReport, optional
+        The figures of the update of snmpc's controllers, typed.
     info : dict, optional
-        Controller-specific figures (failed batch samples, buffer size, ...); the
-        closed loop records the scalar ones as ``info_<key>``.
+        Figures of a controller of one's own; the closed loop records the scalar ones as
+        ``info_<key>``, beside the report's.
     """
 
     u: np.ndarray
@@ -58,6 +155,7 @@ class Plan:
     iterations: int
     slack: np.ndarray
     timings: dict[str, float]
+    report: UpdateReport = field(default_factory=lambda: UpdateReport())
     info: dict[str, Any] = field(default_factory=dict)
 
 

@@ -27,7 +27,7 @@ import numpy as np
 from ._batch import BatchSolver, Deadline, PendingBatch
 from ._buffer import FIFOBuffer
 from ._clustering import ScenarioSet
-from ._controller import Plan
+from ._controller import Plan, UpdateReport
 from ._deterministic import DeterministicNMPC, Solution
 from ._problem import Problem
 from ._sampling import Sampler, as_sampler
@@ -96,7 +96,7 @@ def _check_problem(problem: Any) -> Problem:
     return problem
 
 
-def _path_info(stats: SolverStats) -> dict[str, float]:
+def _path_figures(stats: SolverStats) -> dict[str, float]:
     """Whether IPOPT solved after a refused condensed SQP, or without trying it."""
     skipped = stats.refusal is Refusal.SKIPPED
     return {
@@ -413,8 +413,8 @@ class NominalMPC(_Loop):
         Returns
         -------
         Plan
-            The plan, with the predicted cost ``J*`` as ``info["predicted_cost"]``
-            (and, with ``solver="fast"``, ``info["fallback"]``: 1 when IPOPT solved);
+            The plan, with the predicted cost ``J*`` as ``report.predicted_cost``
+            (and, with ``solver="fast"``, ``report.fallback``: 1 when IPOPT solved);
             the ``batch`` and ``clustering`` timings are zero.
 
         Raises
@@ -430,9 +430,9 @@ class NominalMPC(_Loop):
         )
         u = self._memory.settle(t, sol.success, sol.u, sol.guess)
         elapsed = time.perf_counter() - t0
-        info: dict[str, Any] = {"predicted_cost": sol.cost}
+        figures: dict[str, float] = {"predicted_cost": sol.cost}
         if self.solver == "fast":
-            info.update(_path_info(sol.stats))
+            figures.update(_path_figures(sol.stats))
         return Plan(
             u=u,
             success=sol.success,
@@ -446,7 +446,7 @@ class NominalMPC(_Loop):
                 "update": elapsed,
                 "latency": elapsed,
             },
-            info=info,
+            report=UpdateReport(**figures),
         )
 
 
@@ -646,7 +646,7 @@ _SCENARIO_OWN = """\
         distribution suits every model.
     n_jobs : int, default 1
         Processes solving the batch (the results do not depend on it); with
-        ``solver="fast"`` the plan's ``info`` counts the solves IPOPT made."""
+        ``solver="fast"`` the plan's ``report`` counts the solves IPOPT made."""
 
 
 class ScenarioMPC(_Loop):
@@ -756,7 +756,7 @@ class ScenarioMPC(_Loop):
         Returns
         -------
         Plan
-            The plan; its ``info`` holds ``failed_samples`` (batch solves that failed),
+            The plan; its ``report`` holds ``failed_samples`` (batch solves that failed),
             ``buffer_size``, ``n_scenarios``, ``objective`` (of the stochastic problem)
             and ``max_margin`` (largest constraint tightening).
 
@@ -797,23 +797,23 @@ class ScenarioMPC(_Loop):
             self._ahead = _Ahead(self, x, t, u, refresh)
         t3 = time.perf_counter()
         stats = ready.stats
-        info = {
+        figures: dict[str, float] = {
             "failed_samples": stats["n_failed"],
             "buffer_size": float(len(self.buffer)),
             "n_scenarios": float(ready.scenarios.n),
             "objective": sol.objective,
             "max_margin": float(sol.margins.max()) if sol.margins.size else 0.0,
-            **self._fast_info(stats, sol.stats),
+            **self._fast_figures(stats, sol.stats),
         }
         if self.deadline_ms is not None:
-            info["batch_missed"] = stats["n_missed"]
+            figures["batch_missed"] = stats["n_missed"]
         if self.sample_size is not None:
-            info["n_samples"] = float(ready.n_samples)
-            info["cluster_stability"] = ready.stability
+            figures["n_samples"] = float(ready.n_samples)
+            figures["cluster_stability"] = ready.stability
         if self.mode == "async":
-            info["batch_wait_ms"] = 1e3 * (t1 - t0) if prefetched else 0.0
-            info["prefetched"] = float(prefetched)
-            info["prediction_error"] = (
+            figures["batch_wait_ms"] = 1e3 * (t1 - t0) if prefetched else 0.0
+            figures["prefetched"] = float(prefetched)
+            figures["prediction_error"] = (
                 float(np.linalg.norm((ready.x - x) / _state_scale(p))) if prefetched else 0.0
             )
         return Plan(
@@ -829,7 +829,7 @@ class ScenarioMPC(_Loop):
                 "update": t3 - t0,
                 "latency": (t2 if self.mode == "async" else t3) - t0,
             },
-            info=info,
+            report=UpdateReport(**figures),
         )
 
     def _gather(self, pending: PendingBatch, buffer: FIFOBuffer) -> _Ready:
@@ -905,14 +905,14 @@ class ScenarioMPC(_Loop):
         if ahead is not None:
             ahead.abandon()
 
-    def _fast_info(self, batch_stats: dict[str, Any], stats: SolverStats) -> dict[str, float]:
+    def _fast_figures(self, batch_stats: dict[str, Any], stats: SolverStats) -> dict[str, float]:
         """With ``solver="fast"``: how many solves IPOPT made, and why (else nothing)."""
         if self.solver != "fast":
             return {}
         return {
             "batch_fallbacks": batch_stats["n_fallback"],
             "batch_sqp_skipped": batch_stats["n_sqp_skipped"],
-            **_path_info(stats),
+            **_path_figures(stats),
         }
 
     def _start(self) -> float:
