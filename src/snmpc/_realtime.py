@@ -12,6 +12,7 @@ with the delay of every input.
 from __future__ import annotations
 
 import bisect
+import logging
 import threading
 import time
 from typing import Any
@@ -22,10 +23,12 @@ import xarray as xr
 from ._controller import Controller, Plan, close_controller, start_controller
 from ._interrupt import check, interruptible
 from ._plant import Plant
-from ._simulate import _to_dataset, loop_length
+from ._simulate import _to_dataset, late_inputs, loop_length
 from ._validation import check_positive_real
 
 __all__ = ["WallClockPlant", "run_realtime"]
+
+_log = logging.getLogger("snmpc")
 
 
 class WallClockPlant:
@@ -297,7 +300,10 @@ def run_realtime(
         of each period), plus per update ``input_delay`` (periods from the start of
         the update's period to the arrival of its first input), ``measurement_delay``
         (the part of it before the state was known: the plant's own integration, see
-        :meth:`WallClockPlant.measurement_delay`) and the attr ``period_s``.
+        :meth:`WallClockPlant.measurement_delay`) and the attr ``period_s``. When
+        inputs arrived after their period had ended, a warning on the ``snmpc``
+        logger says how many and the worst delay (the figures ``late_inputs`` and
+        ``input_delay_max`` of :func:`snmpc.run_summary`).
 
     Raises
     ------
@@ -356,4 +362,16 @@ def run_realtime(
     run.attrs["stopped"] = stopped
     run.attrs["startup_time"] = startup
     run.attrs["period_s"] = period_s
+    late = late_inputs(run)
+    if late["late_inputs"] > 0:  # the figures of the run are those of inputs that came late
+        worst = late["input_delay_max"]
+        _log.warning(
+            "real-time run: %.0f %% of the inputs arrived after their sampling period had "
+            "ended (the worst %.3g periods, %.3g s, late; period_s=%g): the plant ran on "
+            "earlier inputs; lengthen period_s or speed up the controller",
+            100 * late["late_inputs"],
+            worst,
+            worst * period_s,
+            period_s,
+        )
     return run

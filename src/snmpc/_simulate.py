@@ -344,7 +344,11 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         some constraint violated); ``certificate_checks`` (updates certified, 0 for a
         run without a certificate), ``certified_updates`` (those whose bound met the
         certificate's ``eps``), ``cert_eps_hat_mean`` and ``cert_eps_upper_mean``
-        (NaN without a certificate); and per
+        (NaN without a certificate); for a real-time run (:func:`snmpc.realtime.run_realtime`,
+        which records ``input_delay``), ``late_inputs`` (the share of its inputs that
+        arrived after their sampling period had ended, so that the plant ran that
+        period on an earlier input) and ``input_delay_max`` (the largest delay of an
+        update's first input, in sampling periods); and per
         constraint ``<name>``: ``violation_steps_<name>`` (sampling periods that end
         in a violation), ``violation_time_<name>`` (their duration, in the time unit
         of the problem), ``violation_max_<name>`` (largest value above zero, 0 if
@@ -386,6 +390,8 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         "violation_steps": int(np.sum(np.any(c > tol, axis=1))) if c.size else 0,
         **_certificate_figures(run),
     }
+    if "input_delay" in run:  # real time: the cost above is that of inputs that came late
+        out.update(late_inputs(run))
     tau = float(run.attrs.get("tau", np.nan))
     for j, name in enumerate(str(v) for v in run["constraint"].values):
         cj = c[:, j]
@@ -395,6 +401,25 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         out[f"violation_max_{name}"] = max(0.0, float(cj.max())) if cj.size else 0.0
         out[f"min_margin_{name}"] = -float(cj.max()) if cj.size else math.inf
     return out
+
+
+def late_inputs(run: xr.Dataset) -> dict[str, float]:
+    """``late_inputs`` and ``input_delay_max`` of a real-time run (see :func:`run_summary`).
+
+    An update at period ``k`` hands the plant the inputs of periods ``k, k+1, ...``; its
+    first input arrives ``d = input_delay`` periods after period ``k`` started, so the
+    inputs of the periods that ended by then, ``min(floor(d), inputs of the update)``,
+    never took effect.
+    """
+    delay = np.asarray(run["input_delay"].values, dtype=float)
+    if delay.size == 0:
+        return {"late_inputs": 0.0, "input_delay_max": 0.0}
+    tau, m = float(run.attrs["tau"]), int(run.attrs.get("apply_steps", 1))
+    first = np.rint(np.asarray(run["t_update"].values, dtype=float) / tau).astype(int)
+    given = np.clip(run.sizes["step"] - first, 0, m)  # the last update may be cut short
+    missed = np.minimum(np.floor(delay), given)
+    share = float(missed.sum() / given.sum()) if given.sum() else 0.0
+    return {"late_inputs": share, "input_delay_max": float(delay.max())}
 
 
 def _quantile(values: np.ndarray, q: float) -> float:
