@@ -13,7 +13,10 @@ primary that keeps being refused.
 * :class:`CondensedSQP` -- ``sqpmethod`` with dense QPs (DAQP, or qpOASES with a linear
   slack penalty) on the condensed form; its result is accepted only when the solver
   reports success *and* every constraint holds within ``1e-8`` *and* no neighbouring
-  vertex is better (after at most :data:`FAST_FLIP_ROUNDS` restarts from one);
+  vertex is better (after at most :data:`FAST_FLIP_ROUNDS` restarts from one). The
+  life of its compiled copy (``snmpc._compiled``) and its choice of Hessian
+  (``snmpc._hessian``) are objects of their own, so that this class is the SQP and its
+  acceptance test alone;
 * :class:`StructuredSolver` -- fatrop, or ``sqpmethod`` with HPIPM QPs, on the
   stage-wise form (the multiple-shooting NLP ordered stage by stage);
 * :class:`Fallback` -- ``solver="fast"`` is ``Fallback(CondensedSQP(), IpoptSolver())``.
