@@ -94,3 +94,17 @@ def test_as_sampler_wraps_functions_and_checks_a_trial_draw():
         as_sampler([1.0, 2.0], 2, "sampler")
     with pytest.raises(TypeError, match="rng must be a numpy.random.Generator"):
         GaussianSampler(NOMINAL).sample(0, 2)
+
+
+def test_a_checked_sampler_keeps_the_samplers_repr_attributes_and_draws():
+    import pickle
+
+    inner = GaussianSampler(NOMINAL, sigma=0.1)
+    s = as_sampler(inner, 3, "sampler", positive=True)
+    assert repr(s) == repr(inner) and s.sigma == 0.1  # a study's description is unchanged
+    np.testing.assert_array_equal(s.sample(_rng(4), 5), inner.sample(_rng(4), 5))
+    again = pickle.loads(pickle.dumps(s))  # to worker processes
+    np.testing.assert_array_equal(again.sample(_rng(4), 5), inner.sample(_rng(4), 5))
+    assert as_sampler(s, 3, "sampler").inner is inner  # not wrapped twice, still positive
+    with pytest.raises(ValueError, match=r"sampler: GaussianSampler.sample\(rng, 2\) drew"):
+        as_sampler(GaussianSampler(-NOMINAL, sigma=0.1), 3, "sampler", positive=True)
