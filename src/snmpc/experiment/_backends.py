@@ -222,16 +222,16 @@ def run_dask_local(tasks: Iterable[Task], n_workers: int, on_result: OnResult) -
     # ignored (a disposition a child keeps), they do not print a traceback each. Not
     # daemonic, so that a controller may start batch workers of its own (mode="async");
     # a task's worker exits when this process is gone (watch_owner).
-    with _ignoring_sigint(), dask.config.set({"distributed.worker.daemon": False}):
-        cluster = LocalCluster(
-            n_workers=n_workers,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=None,
-            silence_logs=logging.CRITICAL,  # an interrupt cancels tasks and locks: not errors
-        )
-    client = None
+    cluster = client = None
     try:
+        with _ignoring_sigint(), dask.config.set({"distributed.worker.daemon": False}):
+            cluster = LocalCluster(
+                n_workers=n_workers,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+                silence_logs=logging.CRITICAL,  # an interrupt cancels tasks and locks
+            )
         client = Client(cluster)
         run_dask(tasks, client, on_result)
     finally:
@@ -253,7 +253,8 @@ def _close_quietly(client: Any, cluster: Any) -> None:
                 client.close()
     finally:
         try:
-            cluster.close()
+            if cluster is not None:
+                cluster.close()
         finally:
             if client is not None and client.status != "closed":
                 client.status = "closed"
