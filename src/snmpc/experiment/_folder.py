@@ -112,7 +112,9 @@ def load_campaign(out_dir: str | os.PathLike[str]) -> Campaign:
     FileNotFoundError
         If the folder or its ``campaign.json`` does not exist.
     ValueError
-        If ``campaign.json`` cannot be read or is not a campaign file.
+        If ``campaign.json`` cannot be read or is not a campaign file: a field missing,
+        or one no campaign writes (``n_runs`` not from 1 to :data:`MAX_RUNS`,
+        ``controllers`` not a list of distinct names, ...), named in the message.
     """
     out = Path(out_dir)
     if not out.is_dir():
