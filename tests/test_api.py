@@ -173,7 +173,7 @@ INTERNALS = {
 
 def test_the_top_level_api_is_curated():
     names = set(snmpc.__all__)
-    assert 18 <= len(names) <= 25, sorted(names)
+    assert 18 <= len(names) <= 28, sorted(names)
     assert {"Problem", "ClusteredMPC", "Experiment", "simulate", "run_campaign"} <= names
     for module in MODULES_OF_THE_API:
         assert not INTERNALS & set(module.__all__), module.__name__
@@ -231,3 +231,65 @@ def test_experiment_replace_refuses_unknown_names():
 
     with pytest.raises(TypeError, match="unknown experiment setting 'n_clustres'"):
         experiment().replace(n_clustres=3)
+
+
+def _private_members(tree: ast.AST) -> set[str]:
+    """The private names a module defines inside its classes: methods and attributes."""
+    found: set[str] = set()
+    for cls in (n for n in ast.walk(tree) if isinstance(n, ast.ClassDef)):
+        for node in ast.walk(cls):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                found.add(node.name)
+            elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store):
+                found.add(node.attr)
+            elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+                found.add(node.target.id)
+    return {n for n in found if n.startswith("_") and not n.startswith("__")}
+
+
+def _private_reads(name: str) -> list[str]:
+    """Where module ``name`` reads a private name of another snmpc module."""
+    path = MODULES[name]
+    tree = ast.parse(path.read_text())
+    own = _private_members(tree)
+    others = set().union(
+        *(_private_members(ast.parse(p.read_text())) for m, p in MODULES.items() if m != name)
+    )
+    modules: set[str] = set()  # names bound to snmpc modules
+    bad = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and (
+            node.level or (node.module or "").startswith("snmpc")
+        ):
+            for a in node.names:
+                if not a.name.startswith("_") or a.name.startswith("__"):
+                    continue
+                if any(a.name == m.rsplit(".", 1)[-1] for m in MODULES):
+                    modules.add(a.asname or a.name)
+                else:
+                    bad.append(f"line {node.lineno}: imports {a.name}")
+    for node in ast.walk(tree):
+        if not (isinstance(node, ast.Attribute) and node.attr.startswith("_")):
+            continue
+        if node.attr.startswith("__") or (
+            isinstance(node.value, ast.Name) and node.value.id in ("self", "cls")
+        ):
+            continue
+        if isinstance(node.value, ast.Name) and node.value.id in modules:
+            bad.append(f"line {node.lineno}: {ast.unparse(node)}")
+        elif node.attr in others and node.attr not in own:
+            bad.append(f"line {node.lineno}: {ast.unparse(node)}")
+    return bad
+
+
+#: Objects of other packages whose attributes a module reads, pinned in pyproject.toml:
+#: the do-mpc model and MPC the conversion reads (do-mpc has no accessor for them).
+FOREIGN = {"interop._dompc": {"model", "mpc"}}
+
+
+@pytest.mark.parametrize("name", sorted(MODULES))
+def test_no_module_reads_another_modules_private_names(name):
+    """What modules share has a public name; a leading underscore stays in its module."""
+    foreign = FOREIGN.get(name, set())
+    bad = [b for b in _private_reads(name) if b.split(": ", 1)[1].split(".")[0] not in foreign]
+    assert bad == []

@@ -8,7 +8,8 @@ The names a user meets, from a model to a study:
 * their settings -- :class:`Settings`, every setting declared once in the groups of
   :mod:`snmpc.settings`;
 * controllers -- :class:`ClusteredMPC` (the paper's), the baselines :class:`NominalMPC`,
-  :class:`BackoffMPC`, :class:`FullScenarioMPC`, :class:`RandomScenarioMPC`,
+  :class:`BackoffMPC`, :class:`CalibratedBackoffMPC`, :class:`FullScenarioMPC`,
+  :class:`RandomScenarioMPC`,
   :class:`UnsupervisedMPC`, the references :class:`OracleMPC` (told the true plant)
   and :class:`ConstantInputs`, and
   :class:`ScenarioMPC` for a selection rule of your own; the :class:`Controller`
@@ -28,6 +29,7 @@ from ._certificate import Certificate as Certificate
 from ._controller import Controller as Controller
 from ._controller import Plan as Plan
 from ._controllers import BackoffMPC as BackoffMPC
+from ._controllers import CalibratedBackoffMPC as CalibratedBackoffMPC
 from ._controllers import ClusteredMPC as ClusteredMPC
 from ._controllers import ConstantInputs as ConstantInputs
 from ._controllers import FullScenarioMPC as FullScenarioMPC
@@ -55,6 +57,7 @@ __version__ = "0.2.0"
 
 __all__ = [
     "BackoffMPC",
+    "CalibratedBackoffMPC",
     "Certificate",
     "ClusteredMPC",
     "ConstantInputs",

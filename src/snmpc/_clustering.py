@@ -27,7 +27,7 @@ from sklearn.base import clone
 from sklearn.cluster import KMeans
 
 from ._buffer import BufferData
-from ._sampling import _check_rng
+from ._sampling import check_rng
 from ._validation import check_positive_int
 
 __all__ = [
@@ -490,7 +490,7 @@ def random_scenarios(data: BufferData, n: int, rng: np.random.Generator) -> Scen
     """
     data = _check_data(data)
     n = check_positive_int("n", n)
-    rng = _check_rng(rng)
+    rng = check_rng(rng)
     n_b = len(data)
     if n >= n_b:
         idx = np.arange(n_b)

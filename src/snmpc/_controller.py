@@ -58,6 +58,15 @@ class UpdateReport:
     batch_wait_ms, prefetched, prediction_error : float, optional
         In ``mode="async"``: the wait for the background batch, whether it was ready,
         and how far the predicted state was from the measured one (scaled).
+    calibration_kappa, calibration_trials, calibration_extra_solves : float, optional
+        With calibrated margins: the tightening chosen (in units of its scale), the
+        trials of the update and the solves beyond an uncalibrated update's.
+    calibration_eps_hat, calibration_eps_upper, calibration_certified : float, optional
+        The chosen plan's share of violating rollouts, its bound, and whether it was
+        certified at ``eps_g`` (1 or 0).
+    calibration_budget_exhausted, calibration_fallback, calibration_time : float, optional
+        Whether the trial or time budget stopped the search, whether no trial was
+        certified (the least violating plan was used), and its seconds.
     """
 
     predicted_cost: float | None = None
@@ -76,6 +85,15 @@ class UpdateReport:
     batch_wait_ms: float | None = None
     prefetched: float | None = None
     prediction_error: float | None = None
+    calibration_kappa: float | None = None
+    calibration_trials: float | None = None
+    calibration_extra_solves: float | None = None
+    calibration_eps_hat: float | None = None
+    calibration_eps_upper: float | None = None
+    calibration_certified: float | None = None
+    calibration_budget_exhausted: float | None = None
+    calibration_fallback: float | None = None
+    calibration_time: float | None = None
 
     def figures(self) -> dict[str, float]:
         """Return the fields that apply, by name.

@@ -26,6 +26,7 @@ import numpy as np
 
 from ._batch import BatchSolver, Deadline, PendingBatch
 from ._buffer import FIFOBuffer
+from ._calibration import Calibration, CalibrationRecord, calibration_rng
 from ._clustering import ScenarioSet
 from ._controller import Plan, UpdateReport
 from ._deterministic import DeterministicNMPC, Solution
@@ -46,6 +47,7 @@ from ._validation import as_finite_vector, check_buffer_size, check_open_unit, c
 __all__ = [
     "NominalMPC",
     "BackoffMPC",
+    "CalibratedBackoffMPC",
     "OracleMPC",
     "ConstantInputs",
     "ScenarioMPC",
@@ -102,6 +104,36 @@ def _path_figures(stats: SolverStats) -> dict[str, float]:
     return {
         "fallback": float(stats.method == "ipopt-fallback" and not skipped),
         "sqp_skipped": float(skipped),
+    }
+
+
+def _calibration(problem: Problem, sampler: Any, s: Settings) -> Calibration | None:
+    """The per-update calibration of the margins, with ``margin="calibrated"``."""
+    if s.margin != "calibrated":
+        return None
+    return Calibration(
+        problem,
+        sampler,
+        eps=s.eps_g,
+        beta=s.calibration_beta,
+        n_rollouts=s.calibration_rollouts,
+        max_trials=s.calibration_trials,
+        time_budget=None if s.calibration_time_ms is None else s.calibration_time_ms / 1e3,
+        violation_tol=s.violation_tol,
+    )
+
+
+def _calibration_figures(record: CalibrationRecord) -> dict[str, float]:
+    return {
+        "calibration_kappa": record.kappa,
+        "calibration_trials": float(record.trials),
+        "calibration_extra_solves": float(record.extra_solves),
+        "calibration_eps_hat": record.eps_hat,
+        "calibration_eps_upper": record.eps_upper,
+        "calibration_certified": float(record.certified),
+        "calibration_budget_exhausted": float(record.budget_exhausted),
+        "calibration_fallback": float(record.fallback),
+        "calibration_time": record.time,
     }
 
 
@@ -425,12 +457,10 @@ class NominalMPC(_Loop):
             If ``x`` does not have ``nx`` finite entries.
         """
         t0 = time.perf_counter()
-        sol: Solution = self.nmpc.solve(
-            x, self.w, guess=self._memory.shifted_guess(t), u_prev=u_prev
-        )
+        sol, figures = self._solve(x, t, u_prev)
         u = self._memory.settle(t, sol.success, sol.u, sol.guess)
         elapsed = time.perf_counter() - t0
-        figures: dict[str, float] = {"predicted_cost": sol.cost}
+        figures["predicted_cost"] = sol.cost
         if self.solver == "fast":
             figures.update(_path_figures(sol.stats))
         return Plan(
@@ -448,6 +478,13 @@ class NominalMPC(_Loop):
             },
             report=UpdateReport(**figures),
         )
+
+    def _solve(
+        self, x: np.ndarray, t: float, u_prev: np.ndarray | None
+    ) -> tuple[Solution, dict[str, float]]:
+        """The solve of an update, and the figures it adds to the report."""
+        guess = self._memory.shifted_guess(t)
+        return self.nmpc.solve(x, self.w, guess=guess, u_prev=u_prev), {}
 
 
 class BackoffMPC(NominalMPC):
@@ -530,6 +567,61 @@ class BackoffMPC(NominalMPC):
         if excess.size == 0:
             return np.zeros(problem.nc)
         return np.maximum(0.0, np.quantile(excess, 1.0 - eps_g, axis=0))
+
+
+#: The settings of the back-off recalibrated at every update.
+CALIBRATED_BACKOFF_SETTINGS = (
+    *NOMINAL_SETTINGS,
+    "eps_g",
+    *(n for n in names("margins") if n.startswith("calibration_")),
+)
+
+
+class CalibratedBackoffMPC(NominalMPC):
+    name = "backoff_calibrated"
+    _uses = CALIBRATED_BACKOFF_SETTINGS
+
+    def __init__(
+        self,
+        problem: Problem,
+        *,
+        sampler: Sampler | Any,
+        name: str | None = None,
+        settings: Settings | None = None,
+        **shortcuts: Any,
+    ) -> None:
+        settings = resolve(type(self).__name__, self._uses, settings, shortcuts)
+        super().__init__(problem, settings=settings, name=name)
+        self.sampler = as_sampler(sampler, problem.nw, "sampler")
+        calibration = _calibration(problem, self.sampler, settings.replace(margin="calibrated"))
+        assert calibration is not None
+        self.calibration = calibration
+        self._calibration_rng = calibration_rng(0)
+
+    def reset(self, seed: int | np.random.SeedSequence | None = None) -> None:
+        """Forget the warm start, the fallback plan and the calibration's last back-off.
+
+        Parameters
+        ----------
+        seed : int, SeedSequence or None, optional
+            Seed of the calibration's draws (a child of it); fresh entropy when ``None``.
+        """
+        super().reset(seed)
+        self._calibration_rng = calibration_rng(seed)
+        self.calibration.reset()
+
+    def _solve(
+        self, x: np.ndarray, t: float, u_prev: np.ndarray | None
+    ) -> tuple[Solution, dict[str, float]]:
+        sol, record = self.calibration.solve_nominal(
+            self.nmpc,
+            x,
+            self._calibration_rng,
+            w=self.w,
+            guess=self._memory.shifted_guess(t),
+            u_prev=u_prev,
+        )
+        return sol, _calibration_figures(record)
 
 
 class OracleMPC(NominalMPC):
@@ -689,12 +781,15 @@ class ScenarioMPC(_Loop):
         self.async_refresh = s.async_refresh
         self.solver = s.solver
         common = {"slack": s.slack, "solver": s.solver, "solver_options": s.solver_options}
+        self.calibration = _calibration(problem, self.sampler, s)
         self.stochastic = StochasticNMPC(
             problem,
             n_scenarios=n_scenarios,
             eps_j=s.eps_j,
             eps_g=s.eps_g,
-            margin=s.margin,
+            # calibrated: the rule sets the cost's variance terms alone (they move the
+            # objective, not the optimizer); the calibration sets the constraint margins
+            margin="paper" if self.calibration is not None else s.margin,
             rho=s.rho,
             penalty=s.stochastic_penalty,
             **common,
@@ -714,6 +809,7 @@ class ScenarioMPC(_Loop):
         self.buffer = FIFOBuffer(self.buffer_batches)
         self._memory = _LastGoodPlan(problem)
         self._rng = np.random.default_rng(0)
+        self._calibration_rng = calibration_rng(0)
         self._ahead: _Ahead | None = None
 
     # -- controller interface ------------------------------------------------------------
@@ -734,6 +830,9 @@ class ScenarioMPC(_Loop):
             self.n_samples = self.sample_size.n
         self._memory.reset()
         self._rng = np.random.default_rng(seed)
+        self._calibration_rng = calibration_rng(seed)
+        if self.calibration is not None:
+            self.calibration.reset()
         self.batch.forget()
         self.stochastic.forget()
         self._forget_loop()
@@ -789,7 +888,14 @@ class ScenarioMPC(_Loop):
             )  # fmt: skip
         self.n_samples = ready.next_n_samples
         t1 = time.perf_counter()
-        sol = self.stochastic.solve(x, ready.scenarios, guess=prev, u_prev=u_prev)
+        calibrated = None
+        if self.calibration is None:
+            sol = self.stochastic.solve(x, ready.scenarios, guess=prev, u_prev=u_prev)
+        else:
+            sol, calibrated = self.calibration.solve_scenarios(
+                self.stochastic, x, ready.scenarios, self._calibration_rng,
+                guess=prev, u_prev=u_prev,
+            )  # fmt: skip
         u = self._memory.settle(t, sol.success, sol.u, sol.guess)
         t2 = time.perf_counter()
         if self.mode == "async":
@@ -810,6 +916,8 @@ class ScenarioMPC(_Loop):
         if self.sample_size is not None:
             figures["n_samples"] = float(ready.n_samples)
             figures["cluster_stability"] = ready.stability
+        if calibrated is not None:
+            figures.update(_calibration_figures(calibrated))
         if self.mode == "async":
             figures["batch_wait_ms"] = 1e3 * (t1 - t0) if prefetched else 0.0
             figures["prefetched"] = float(prefetched)
@@ -825,7 +933,7 @@ class ScenarioMPC(_Loop):
             timings={
                 "batch": ready.batch_time,
                 "clustering": ready.clustering_time,
-                "solve": sol.stats.solve_time,
+                "solve": sol.stats.solve_time if calibrated is None else calibrated.time,
                 "update": t3 - t0,
                 "latency": (t2 if self.mode == "async" else t3) - t0,
             },
@@ -1056,6 +1164,27 @@ BackoffMPC.__init__.__signature__ = signature(  # type: ignore[attr-defined]
     BackoffMPC.__init__,
     [_PROBLEM, _P("delta", _P.KEYWORD_ONLY), *_keywords(("name", None), ("settings", None))],
     NOMINAL_SETTINGS,
+)
+_document(
+    CalibratedBackoffMPC,
+    """Baseline: the nominal MPC with a back-off recalibrated at every update.
+
+    At each update, the least back-off ``kappa * s`` of the constraints whose nominal
+    plan is certified at ``eps_g`` on the belief (``sampler``): the per-update
+    calibration of the scenario controllers with ``margin="calibrated"``, on the nominal
+    problem (see :mod:`snmpc.nmpc`); recorded per update as ``calibration_*``.""",
+    """\
+    sampler : Sampler or callable
+        What the controller believes about ``w``: the calibration's rollouts draw it.
+    name : str, optional
+        The controller's label in runs and reports; ``"backoff_calibrated"`` by default.""",
+    CALIBRATED_BACKOFF_SETTINGS,
+    _NOMINAL_RAISES,
+)
+CalibratedBackoffMPC.__init__.__signature__ = signature(  # type: ignore[attr-defined]
+    CalibratedBackoffMPC.__init__,
+    [_PROBLEM, _P("sampler", _P.KEYWORD_ONLY), *_keywords(("name", None), ("settings", None))],
+    CALIBRATED_BACKOFF_SETTINGS,
 )
 _document(
     OracleMPC,

@@ -1,4 +1,4 @@
-"""Deterministic NMPC: the paper's problem (nominalPb) for one known parameter vector."""
+"""Deterministic NMPC: the problem of the paper's Section 3.1 for one known parameter vector."""
 
 from __future__ import annotations
 
@@ -177,7 +177,7 @@ class DeterministicNMPC:
         tr = self.transcription
         if guess is None:
             guess = tr.initial_guess(x, w)
-        r = tr._solve(
+        r = tr.solve_predicted(
             x,
             w[None, :],
             weights=self._weights,

@@ -79,7 +79,7 @@ def _show(value: float | np.ndarray) -> str:
     return "[" + ", ".join(f"{v:.10g}" for v in np.asarray(value, dtype=float)) + "]"
 
 
-def _check_rng(rng: object) -> np.random.Generator:
+def check_rng(rng: object) -> np.random.Generator:
     if not isinstance(rng, np.random.Generator):
         raise TypeError(
             f"rng must be a numpy.random.Generator (np.random.default_rng(seed)), got {rng!r}"
@@ -149,7 +149,7 @@ class GaussianSampler:
         ValueError
             If ``n < 1``.
         """
-        rng = _check_rng(rng)
+        rng = check_rng(rng)
         n = check_positive_int("n", n)
         factor = 1.0 + self.sigma * rng.standard_normal((n, self.nw))
         if self.positive:
@@ -253,7 +253,7 @@ class UniformSampler:
         ValueError
             If ``n < 1``.
         """
-        rng = _check_rng(rng)
+        rng = check_rng(rng)
         n = check_positive_int("n", n)
         return rng.uniform(self.lower, self.upper, size=(n, self.nw))
 
@@ -308,7 +308,7 @@ class DataSampler:
         ValueError
             If ``n < 1``.
         """
-        rng = _check_rng(rng)
+        rng = check_rng(rng)
         n = check_positive_int("n", n)
         return self.data[rng.integers(0, self.data.shape[0], size=n)].copy()
 
@@ -361,7 +361,7 @@ class FunctionSampler:
         ValueError
             If ``fn`` returns another shape or a value that is not finite.
         """
-        rng = _check_rng(rng)
+        rng = check_rng(rng)
         n = check_positive_int("n", n)
         what = f"{getattr(self.fn, '__name__', 'fn')}(rng, {n})"
         return _checked_draw(what, self.fn(rng, n), n, self.nw)

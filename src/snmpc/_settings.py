@@ -329,9 +329,39 @@ class Margins(Group):
     )
     margin: str = setting(
         "paper",
-        Options(*MARGINS),
+        Options(*MARGINS, "calibrated"),
         """Margin rule: ``(1 - eps)/eps`` (paper), ``sqrt((1 - eps)/eps)`` (Cantelli) or
-        ``Phi^-1(1 - eps)`` (Gaussian), times the within-cluster standard deviation.""",
+        ``Phi^-1(1 - eps)`` (Gaussian) times the within-cluster standard deviation, or
+        ``"calibrated"``: at every update the least tightening whose plan is certified at
+        ``eps_g`` on the belief (see :mod:`snmpc.nmpc`).""",
+    )
+    calibration_beta: float = setting(
+        0.05,
+        Real("unit"),
+        """With ``margin="calibrated"``: one minus the confidence of an update's
+        certificate, shared by its trials.""",
+        since="0.3",
+    )
+    calibration_rollouts: int = setting(
+        1000,
+        Integer(),
+        """With ``margin="calibrated"``: fresh draws of the belief each trial's plan is
+        rolled out on.""",
+        since="0.3",
+    )
+    calibration_trials: int = setting(
+        8,
+        Integer(),
+        """With ``margin="calibrated"``: the most trials (a solve and its rollouts) of an
+        update.""",
+        since="0.3",
+    )
+    calibration_time_ms: float | None = setting(
+        None,
+        Optional(Real("positive")),
+        """With ``margin="calibrated"``: the wall time an update's trials may take; the best
+        plan so far is used when it runs out (the runs then depend on the machine).""",
+        since="0.3",
     )
 
 

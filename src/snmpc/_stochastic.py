@@ -1,4 +1,4 @@
-"""The scenario-based stochastic NMPC of the paper's Section 3.4 (eqs. defdeEaJ-defdeEag).
+"""The scenario-based stochastic NMPC of the paper's Section 3.4.
 
 ::
 
@@ -87,7 +87,7 @@ class ScenarioSolution:
     slack : ndarray
         Optimal slack ``mu`` (one entry, or one per constraint component).
     objective : float
-        The value of the paper's cost (defdeEaJ), variance terms and penalty included.
+        The value of the paper's cost (Section 3.4), variance terms and penalty included.
     stats : SolverStats
         Solver outcome.
     guess : Guess
@@ -304,7 +304,7 @@ class StochasticNMPC:
             guess = tr.initial_guess(x, W)
         elif guess.x.shape[0] != tr.n_scenarios:
             guess = tr.guess_from_inputs(x, W, guess.u)
-        r = tr._solve(
+        r = tr.solve_predicted(
             x, W, weights=weights, margins=M, guess=guess, u_prev=p.check_previous_input(u_prev)
         )
         U, X, slack = r.u, r.x, r.slack

@@ -56,7 +56,7 @@ FAST = "fast"
 
 
 @dataclass(frozen=True)
-class _Result:
+class SolveResult:
     """Everything one solve gives, with ``J(u*, w_i)`` and ``g(u*, w_i)`` of every scenario."""
 
     u: np.ndarray  # (N, nu)
@@ -362,7 +362,7 @@ class ScenarioTranscription:
             ``lam_x0`` and ``lam_g0``: the multipliers of the multiple-shooting NLP
             (empty when the condensed SQP solved).
         """
-        r = self._solve(
+        r = self.solve_predicted(
             x, w, weights=weights, margins=margins, guess=guess, u_prev=u_prev, predict=False
         )
         return r.u, r.x, r.slack, r.stats, r.raw
@@ -380,7 +380,7 @@ class ScenarioTranscription:
         """The objective at ``u``, slack at its best (:meth:`MultipleShootingForm.objective`)."""
         return self.form.objective(x, w, weights=weights, margins=margins, u=u, u_prev=u_prev)
 
-    def _solve(
+    def solve_predicted(
         self,
         x: np.ndarray,
         w: np.ndarray,
@@ -391,7 +391,7 @@ class ScenarioTranscription:
         u_prev: np.ndarray | None = None,
         predict: bool = True,
         try_sqp: bool | None = None,
-    ) -> _Result:
+    ) -> SolveResult:
         """:meth:`solve`, plus ``J(u*, w_i)`` and ``g(u*, w_i)`` when ``predict``.
 
         ``try_sqp`` (``solver="fast"``): whether to try the condensed SQP; ``None``
@@ -412,7 +412,7 @@ class ScenarioTranscription:
                 _, J, g = self.form.predict(x, out.u, inst.W, inst.u_prev)
             else:
                 J, g = np.zeros(0), np.zeros((0, p.nc))
-        return _Result(out.u, X, out.slack, out.stats, out.raw, J, g)
+        return SolveResult(out.u, X, out.slack, out.stats, out.raw, J, g)
 
     @property
     def remembers(self) -> bool:

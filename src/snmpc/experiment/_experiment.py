@@ -42,6 +42,7 @@ from .._certificate import Certificate
 from .._controller import Clairvoyant, Controller, close_controller
 from .._controllers import (
     BackoffMPC,
+    CalibratedBackoffMPC,
     ClusteredMPC,
     FullScenarioMPC,
     NominalMPC,
@@ -310,6 +311,9 @@ BUILTIN_CONTROLLERS: dict[str, ControllerFactory] = {
     "nominal": _nominal,
     "nominal_linear": _nominal_linear,
     "backoff": _backoff,
+    "backoff_calibrated": lambda e, n: CalibratedBackoffMPC(
+        e.problem, sampler=e.sampler, settings=e.settings
+    ),
     "oracle": lambda e, n: OracleMPC(e.problem, settings=e.settings),
     "clustered": _scenario(ClusteredMPC),
     "full": _scenario(FullScenarioMPC),
@@ -320,6 +324,7 @@ _BUILTIN_HELP = {
     "nominal": "MPC with the nominal parameters",
     "nominal_linear": "the nominal MPC with the stochastic problem's linear slack penalty",
     "backoff": "the nominal MPC with a constant back-off calibrated for eps_g",
+    "backoff_calibrated": "the nominal MPC with a back-off recalibrated at every update for eps_g",
     "oracle": "the nominal MPC told each plant's true parameters (no controller can beat it)",
     "clustered": "the paper's SNMPC: supervised clustering on (u*, J*, g*)",
     "full": "every buffer sample as a scenario",
