@@ -90,7 +90,7 @@ def test_clustered_update_runs_every_box_and_times_each(problem, gauss):
     for part in ("batch", "clustering", "solve", "update"):
         assert plan.timings[part] > 0.0
     assert plan.timings["update"] >= plan.timings["batch"] + plan.timings["clustering"]
-    assert plan.info["buffer_size"] == 6 and plan.info["n_scenarios"] <= 2
+    assert plan.report.buffer_size == 6 and plan.report.n_scenarios <= 2
     ctrl.plan(X0, 1.0)
     ctrl.plan(X0, 2.0)
     assert ctrl.buffer.n_batches == 2  # q = 2: the first batch was evicted
@@ -122,8 +122,8 @@ def test_all_samples_failing_falls_back_on_the_nominal_scenario(problem, gauss):
     ctrl.batch = BatchSolver(problem, solver_options={"ipopt.max_iter": 1})
     ctrl.reset(0)
     plan = ctrl.plan(X0, 0.0)
-    assert plan.info["failed_samples"] == 3
-    assert plan.info["n_scenarios"] == 1
+    assert plan.report.failed_samples == 3
+    assert plan.report.n_scenarios == 1
     assert plan.success  # the stochastic problem itself still converges
 
 
@@ -152,7 +152,7 @@ def test_baselines_select_as_documented(problem, gauss, cls, n_scen):
     ctrl.plan(X0, 0.0)
     plan = ctrl.plan(X0, 1.0)
     assert plan.success
-    assert plan.info["n_scenarios"] == n_scen
+    assert plan.report.n_scenarios == n_scen
     assert ctrl.stochastic.n_scenarios == n_scen
 
 

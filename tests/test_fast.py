@@ -448,10 +448,10 @@ def test_the_scenario_problem_follows_the_batch_that_was_refused(model, request)
                         buffer_batches=1, n_clusters=2, **_always_refused(p))  # fmt: skip
     ctrl.reset(0)
     plan = ctrl.plan(_x0(model), 0.0)
-    assert plan.info["batch_fallbacks"] == 4 and plan.info["batch_sqp_skipped"] == 0
-    assert plan.info["sqp_skipped"] == 1 and plan.info["fallback"] == 0
+    assert plan.report.batch_fallbacks == 4 and plan.report.batch_sqp_skipped == 0
+    assert plan.report.sqp_skipped == 1 and plan.report.fallback == 0
     ctrl.reset(0)  # a new run calibrates afresh, batch first
-    assert ctrl.plan(_x0(model), 0.0).info["batch_fallbacks"] == 4
+    assert ctrl.plan(_x0(model), 0.0).report.batch_fallbacks == 4
 
 
 def test_a_closed_gate_keeps_probing_batches_longer_than_its_interval():
