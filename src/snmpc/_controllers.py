@@ -1190,9 +1190,11 @@ _document(
     OracleMPC,
     """Reference: the nominal MPC told each plant's true parameters (clairvoyant).
 
-    The limit no controller under uncertainty can beat on a plant: before a run, the
-    study calls :meth:`reveal` with the plant's parameters, and the controller plans with
-    them. A study's summaries give every controller's closed-loop cost gap to it.""",
+    The same MPC without the uncertainty: before a run, the study calls :meth:`reveal`
+    with the plant's parameters, and the controller plans with them, so that a
+    controller's closed-loop cost gap to it is what the uncertainty costs that
+    controller. It is not an optimum: a receding-horizon plan can still lose to a policy
+    that looks further ahead.""",
     """\
     w : array_like, optional
         The parameters until :meth:`reveal` is called; nominal when omitted.

@@ -11,7 +11,7 @@ import numpy as np
 import xarray as xr
 
 from ._certificate import Certificate, certificate_rng
-from ._controller import TIMING_PARTS, Controller, Plan, start_controller
+from ._controller import TIMING_PARTS, Controller, Plan, UpdateReport, start_controller
 from ._interrupt import check, interruptible, shielded
 from ._plant import Plant
 from ._validation import MAX_STEPS, check_limit, check_positive_int, check_positive_real
@@ -280,11 +280,12 @@ def _to_dataset(
     }
     for part in TIMING_PARTS:
         data[f"{part}_time"] = (("update",), np.array([_timing(pl, part) for _, pl in plans]))
-    extra_keys = sorted({k for _, pl in plans for k, v in pl.info.items() if np.isscalar(v)})
+    figures = [_figures(pl) for _, pl in plans]
+    extra_keys = sorted({k for f in figures for k in f})
     for key in extra_keys:
         data[f"info_{key}"] = (
             ("update",),
-            np.array([float(pl.info.get(key, np.nan)) for _, pl in plans]),
+            np.array([f.get(key, np.nan) for f in figures], dtype=float),
         )
     coords = {
         "time": np.arange(n + 1) * p.tau,
@@ -378,11 +379,10 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         "clustering_ms_mean": float(np.mean(run["clustering_time"].values * 1e3)),
         "failed_solves": int(np.sum(~run["success"].values.astype(bool))),
         "n_updates": int(run.sizes["update"]),
-        "failed_samples": _info_sum(run, "info_failed_samples"),
-        "batch_missed": _info_sum(run, "info_batch_missed"),
-        "fallbacks": _info_sum(run, "info_batch_fallbacks") + _info_sum(run, "info_fallback"),
-        "sqp_skipped": _info_sum(run, "info_batch_sqp_skipped")
-        + _info_sum(run, "info_sqp_skipped"),
+        "failed_samples": _report_sum(run, "failed_samples"),
+        "batch_missed": _report_sum(run, "batch_missed"),
+        "fallbacks": _report_sum(run, "batch_fallbacks") + _report_sum(run, "fallback"),
+        "sqp_skipped": _report_sum(run, "batch_sqp_skipped") + _report_sum(run, "sqp_skipped"),
         "slack_updates": int(np.sum(run["slack_max"].values > tol)),
         "slack_max": float(np.max(run["slack_max"].values)) if run.sizes["update"] else 0.0,
         "closed_loop_cost": closed_loop_cost(run),
@@ -484,11 +484,19 @@ def _certificate_figures(run: xr.Dataset) -> dict[str, float]:
     }
 
 
-def _info_sum(run: xr.Dataset, var: str) -> int:
+def _report_sum(run: xr.Dataset, field: str) -> int:
+    """The sum over a run's updates of a field of :class:`UpdateReport` (0 when absent)."""
+    var = UpdateReport.variable(field)
     if var not in run:
         return 0
     values = np.asarray(run[var].values, dtype=float)
     return int(np.nansum(values))
+
+
+def _figures(plan: Plan) -> dict[str, float]:
+    """The figures of an update: the typed report's, and the scalar ones of ``info``."""
+    own = {k: float(v) for k, v in plan.info.items() if np.isscalar(v)}
+    return {**own, **plan.report.figures()}
 
 
 def closed_loop_cost(run: xr.Dataset) -> float:

@@ -111,6 +111,17 @@ class _RunType(click.ParamType):
 RUN = _RunType()
 
 
+def _controllers_help(lead: str) -> str:
+    """The built-in controllers, one clause each, from the experiment's own descriptions."""
+    from .experiment._experiment import CONTROLLER_HELP
+
+    return (
+        lead
+        + "; ".join(f"{k}: {v}" for k, v in CONTROLLER_HELP.items())
+        + "; or a controller of the experiment's own."
+    )
+
+
 def _experiment_argument(required: bool = True) -> Callable[..., Any]:
     return click.argument("experiment", required=required, metavar="EXPERIMENT")
 
@@ -358,12 +369,7 @@ def replay(
     "--controller",
     default="nominal",
     show_default=True,
-    help="nominal: MPC with nominal parameters; nominal_linear: the same with the "
-    "stochastic problem's linear slack penalty; backoff: the nominal MPC with a constant "
-    "back-off calibrated for eps_g; clustered: the paper's supervised-clustering SNMPC; "
-    "full: every buffer sample as a scenario; random: n_cl random buffer samples; "
-    "unsupervised: KMeans on w instead of on (u*, J*, g*); or a controller of the "
-    "experiment's own.",
+    help=_controllers_help("One controller: "),
 )
 @click.option(
     "--run",
@@ -572,9 +578,7 @@ def echo_summary(summary: dict[str, Any], out: Path) -> None:
     "--controllers",
     default="nominal,clustered",
     show_default=True,
-    help="Comma-separated controllers, run on the same (paired) runs: nominal, "
-    "nominal_linear, backoff, clustered, full, random, unsupervised, or the experiment's "
-    "own.",
+    help=_controllers_help("Comma-separated controllers, run on the same (paired) runs: "),
 )
 @click.option(
     "--runs",

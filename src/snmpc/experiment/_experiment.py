@@ -320,12 +320,13 @@ BUILTIN_CONTROLLERS: dict[str, ControllerFactory] = {
     "random": _scenario(RandomScenarioMPC),
     "unsupervised": _scenario(UnsupervisedMPC),
 }
-_BUILTIN_HELP = {
+#: What each built-in controller is, in one line (the command line's help).
+CONTROLLER_HELP = {
     "nominal": "MPC with the nominal parameters",
     "nominal_linear": "the nominal MPC with the stochastic problem's linear slack penalty",
     "backoff": "the nominal MPC with a constant back-off calibrated for eps_g",
     "backoff_calibrated": "the nominal MPC with a back-off recalibrated at every update for eps_g",
-    "oracle": "the nominal MPC told each plant's true parameters (no controller can beat it)",
+    "oracle": "the nominal MPC told each plant's true parameters (no uncertainty)",
     "clustered": "the paper's SNMPC: supervised clustering on (u*, J*, g*)",
     "full": "every buffer sample as a scenario",
     "random": "n_cl random buffer samples",
