@@ -55,3 +55,22 @@ def test_constant_inputs_apply_the_same_inputs_whatever_the_state(study):
         snmpc.ConstantInputs(p, u=np.asarray(p.u_ub) + 1.0)
     with pytest.raises(ValueError, match="u"):
         snmpc.ConstantInputs(p, u=[np.nan] * p.nu)
+
+
+def test_every_summary_gives_the_cost_gap_to_the_oracle(tmp_path):
+    from snmpc.experiment import run_campaign, summarize
+
+    e = tanks_experiment().replace(duration=10.0, certify_samples=0)
+    out = tmp_path / "c"
+    run_campaign(e, ["oracle", "nominal"], 3, out, progress=False)
+    summary = summarize(out, write=False)["controllers"]
+    costs = {
+        c: np.array([snmpc.run_summary(e.run(c, i))["closed_loop_cost"] for i in range(3)])
+        for c in ("oracle", "nominal")
+    }
+    gap = costs["nominal"] - costs["oracle"]
+    assert summary["nominal"]["oracle_gap_n"] == 3
+    assert summary["nominal"]["oracle_gap_median"] == pytest.approx(np.median(gap), rel=1e-9)
+    low, high = summary["nominal"]["oracle_gap_median_ci95"]
+    assert low <= np.median(gap) <= high
+    assert summary["oracle"]["oracle_gap_median"] == 0.0

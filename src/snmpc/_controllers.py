@@ -366,12 +366,24 @@ _SETTINGS_DOC = """\
         The settings (:class:`~snmpc.Settings`); the keywords below change some of them."""
 
 
-def _document(cls: type, summary: str, own: str, uses: tuple[str, ...], raises: str) -> None:
-    """A controller's docstring and signature, generated from its settings' declarations."""
+def _document(
+    cls: type,
+    summary: str,
+    own: str,
+    uses: tuple[str, ...],
+    raises: str,
+    leading: list[inspect.Parameter],
+) -> None:
+    """A controller's docstring and signature (its own parameters ``leading``, after the
+    problem, then its settings): both generated from its settings' declarations."""
     cls.__doc__ = (
         f"{summary}\n\n    Parameters\n    ----------\n    problem : Problem\n"
         f"        The optimal control problem.\n{own.rstrip()}\n{_SETTINGS_DOC}\n"
         f"{parameters_doc(uses)}\n\n{raises}\n    "
+    )
+    problem = inspect.Parameter("problem", inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    cls.__init__.__signature__ = signature(  # type: ignore[misc]
+        cls.__init__, [problem, *leading], uses
     )
 
 
@@ -1116,7 +1128,8 @@ class FullScenarioMPC(ScenarioMPC):
 
 # -- generated docstrings and signatures ---------------------------------------------------
 _P = inspect.Parameter
-_PROBLEM = _P("problem", _P.POSITIONAL_OR_KEYWORD)
+_SAMPLER = _P("sampler", _P.KEYWORD_ONLY)
+_NOMINAL_OWN = _keywords(("w", None), ("tightening", None), ("name", None), ("settings", None))
 _NOMINAL_RAISES = """\
     Raises
     ------
@@ -1138,11 +1151,7 @@ _document(
         The controller's label in runs and reports; ``"nominal"`` by default.""",
     NOMINAL_SETTINGS,
     _NOMINAL_RAISES,
-)
-NominalMPC.__init__.__signature__ = signature(  # type: ignore[attr-defined]
-    NominalMPC.__init__,
-    [_PROBLEM, *_keywords(("w", None), ("tightening", None), ("name", None), ("settings", None))],
-    NOMINAL_SETTINGS,
+    _NOMINAL_OWN,
 )
 _document(
     BackoffMPC,
@@ -1159,11 +1168,7 @@ _document(
     _NOMINAL_RAISES.replace("``w`` does not", "``delta`` does not").replace(
         "finite entries.", "finite entries >= 0."
     ),
-)
-BackoffMPC.__init__.__signature__ = signature(  # type: ignore[attr-defined]
-    BackoffMPC.__init__,
-    [_PROBLEM, _P("delta", _P.KEYWORD_ONLY), *_keywords(("name", None), ("settings", None))],
-    NOMINAL_SETTINGS,
+    [_P("delta", _P.KEYWORD_ONLY), *_keywords(("name", None), ("settings", None))],
 )
 _document(
     CalibratedBackoffMPC,
@@ -1180,11 +1185,7 @@ _document(
         The controller's label in runs and reports; ``"backoff_calibrated"`` by default.""",
     CALIBRATED_BACKOFF_SETTINGS,
     _NOMINAL_RAISES,
-)
-CalibratedBackoffMPC.__init__.__signature__ = signature(  # type: ignore[attr-defined]
-    CalibratedBackoffMPC.__init__,
-    [_PROBLEM, _P("sampler", _P.KEYWORD_ONLY), *_keywords(("name", None), ("settings", None))],
-    CALIBRATED_BACKOFF_SETTINGS,
+    [_P("sampler", _P.KEYWORD_ONLY), *_keywords(("name", None), ("settings", None))],
 )
 _document(
     OracleMPC,
@@ -1204,6 +1205,7 @@ _document(
         The controller's label in runs and reports; ``"oracle"`` by default.""",
     NOMINAL_SETTINGS,
     _NOMINAL_RAISES,
+    _NOMINAL_OWN,
 )
 _document(
     ScenarioMPC,
@@ -1224,17 +1226,11 @@ _document(
         The controller's label in runs and reports.""",
     SCENARIO_SETTINGS,
     _SCENARIO_RAISES,
-)
-_SAMPLER = _P("sampler", _P.KEYWORD_ONLY)
-ScenarioMPC.__init__.__signature__ = signature(  # type: ignore[attr-defined]
-    ScenarioMPC.__init__,
     [
-        _PROBLEM,
         _P("selector", _P.POSITIONAL_OR_KEYWORD),
         _SAMPLER,
         *_keywords(("n_jobs", 1), ("name", None), ("settings", None)),
     ],
-    SCENARIO_SETTINGS,
 )
 for _cls, _summary in (
     (
@@ -1253,12 +1249,14 @@ for _cls, _summary in (
     A :class:`ScenarioMPC` with :class:`~snmpc.clustering.UnsupervisedSelector`.""",
     ),
 ):
-    _document(_cls, _summary, _SCENARIO_OWN + "\n" + _CLUSTERER_DOC, _cls._uses, _SCENARIO_RAISES)
-ClusteredMPC.__init__.__signature__ = signature(  # type: ignore[attr-defined]
-    ClusteredMPC.__init__,
-    [_PROBLEM, _SAMPLER, *_keywords(("n_jobs", 1), ("clusterer", None), ("settings", None))],
-    ClusteredMPC._uses,
-)
+    _document(
+        _cls,
+        _summary,
+        _SCENARIO_OWN + "\n" + _CLUSTERER_DOC,
+        _cls._uses,
+        _SCENARIO_RAISES,
+        [_SAMPLER, *_keywords(("n_jobs", 1), ("clusterer", None), ("settings", None))],
+    )
 _document(
     RandomScenarioMPC,
     """Baseline: ``n_cl`` buffer samples drawn at random, equal weights, no variance terms.
@@ -1269,6 +1267,7 @@ _document(
     _SCENARIO_OWN,
     RandomScenarioMPC._uses,
     _SCENARIO_RAISES,
+    [_SAMPLER, *_keywords(("n_jobs", 1), ("settings", None))],
 )
 _document(
     FullScenarioMPC,
@@ -1280,10 +1279,5 @@ _document(
     _SCENARIO_OWN,
     SCENARIO_SETTINGS,
     _SCENARIO_RAISES,
+    [_SAMPLER, *_keywords(("n_jobs", 1), ("settings", None))],
 )
-for _cls in (RandomScenarioMPC, FullScenarioMPC):
-    _cls.__init__.__signature__ = signature(  # type: ignore[attr-defined]
-        _cls.__init__,
-        [_PROBLEM, _SAMPLER, *_keywords(("n_jobs", 1), ("settings", None))],
-        _cls._uses,
-    )

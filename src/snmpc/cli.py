@@ -542,13 +542,12 @@ def run_and_echo(
 
 def echo_summary(summary: dict[str, Any], out: Path) -> None:
     """One line of the main figures per controller, then where the files are."""
-    from .experiment._campaign import load_campaign
-    from .experiment._report import _shown_metrics
+    from .experiment import load_campaign
+    from .experiment._report import shown_metrics
 
-    shown_metrics = _shown_metrics(load_campaign(out).presentation)
     keys = ["n_runs", "failed_runs", "violation_rate", "solve_ms_mean", "update_ms_mean"]
     keys += ["failed_solves"]
-    for m in shown_metrics:
+    for m in shown_metrics(load_campaign(out).presentation):
         keys.append(f"{m['name']}_median")
         keys += [f"{m['name']}_frac_below_{t:g}" for t in m.get("thresholds", [])]
     for name, figures in summary["controllers"].items():
@@ -655,7 +654,7 @@ def _from_config(
 ) -> tuple[Any, list[str], int, int, Path]:
     """The campaign a stored campaign.json describes, loaded again from its source."""
     from .experiment import load_experiment
-    from .experiment._campaign import SOURCE_COPY, load_campaign
+    from .experiment._folder import SOURCE_COPY, load_campaign
     from .experiment._storage import file_sha256
 
     if not config.is_file():

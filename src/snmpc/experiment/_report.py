@@ -253,7 +253,7 @@ def _fmt(v: Any, spec: str = ".1f", percent: bool = False) -> str:
     return f"{100 * v:{spec}} %" if percent else f"{v:{spec}}"
 
 
-def _shown_metrics(pres: Mapping[str, Any]) -> list[dict[str, Any]]:
+def shown_metrics(pres: Mapping[str, Any]) -> list[dict[str, Any]]:
     """The closed-loop cost and the experiment's own metrics (not the per-constraint ones)."""
     constraints = set(pres.get("constraints", []))
     per_constraint = {
@@ -296,7 +296,7 @@ def _markdown(
     if settings:  # every setting: a reader must be able to rerun the study
         shown = ", ".join(f"`{k}={_setting(v)}`" for k, v in settings.items())
         lines += [f"Settings: {shown}.", ""]
-    shown = _shown_metrics(pres)
+    shown = shown_metrics(pres)
     head = [
         "Controller",
         "Runs",
@@ -558,7 +558,7 @@ def write_report(out_dir: str | os.PathLike[str]) -> Path:
         n_label = f"{pres.get('run_label', 'run')}s"
 
         figures: dict[str, str] = {}
-        for m in _shown_metrics(pres):
+        for m in shown_metrics(pres):
             name = f"metric_{m['name']}"
             figures[name] = _metric_figure(st, m, n_label, folder / f"{name}.png").name
         for con in pres.get("constraints", []):

@@ -451,11 +451,32 @@ def _paired(st: Stored) -> dict[str, Any]:
     return out
 
 
+def _oracle_gap(st: Stored, name: str) -> dict[str, Any]:
+    """The closed-loop cost minus the oracle's on the same plants: its median and
+    interval over the runs both finished (nothing without an ``oracle`` row)."""
+    if "oracle" not in st.accumulators:
+        return {}
+    acc, ref = st.accumulators[name], st.accumulators["oracle"]
+    _, ia, ib = np.intersect1d(
+        np.frombuffer(acc.index, dtype=np.int64),
+        np.frombuffer(ref.index, dtype=np.int64),
+        return_indices=True,
+    )
+    gap = acc.column("closed_loop_cost")[ia] - ref.column("closed_loop_cost")[ib]
+    gap = gap[np.isfinite(gap)]
+    return {
+        "oracle_gap_n": int(gap.size),
+        "oracle_gap_median": _finite(np.median(gap)) if gap.size else None,
+        "oracle_gap_median_ci95": median_interval(gap) if gap.size else None,
+    }
+
+
 def _summary(st: Stored) -> dict[str, Any]:
     c = st.campaign
     per_controller: dict[str, Any] = {}
     for name in c.controllers:
         summary = st.accumulators[name].summary(len(st.errors[name]))
+        summary.update(_oracle_gap(st, name))
         summary["n_missing"] = st.missing(name)
         summary["n_damaged"] = len(st.damaged[name])
         if st.errors[name]:
