@@ -341,7 +341,7 @@ def test_the_clustered_controller_forgets_on_reset():
 
 def test_gate_calibrates_then_probes_ever_less_often_then_reopens():
     gate = FastGate(window=4, min_acceptance=0.5, probe_every=3, calibrate=2, probe_max=6)
-    assert gate.plan(5).all()  # calibrating: every solve tries
+    assert gate.attempts(5).all()  # calibrating: every solve tries
     gate.record(np.ones(2, bool), np.array([True, False]))
     assert gate.open  # one of two accepted: at the threshold
     gate.record(np.ones(1, bool), np.zeros(1, bool))
@@ -350,7 +350,7 @@ def test_gate_calibrates_then_probes_ever_less_often_then_reopens():
     # across calls of any size, one probe per call at most.
     tried = []
     for n in (2, 1, 4, 3, 5, 2):
-        mask = gate.plan(n)
+        mask = gate.attempts(n)
         assert mask.sum() <= 1
         gate.record(mask, np.zeros(n, bool))
         tried += mask.tolist()
@@ -358,9 +358,9 @@ def test_gate_calibrates_then_probes_ever_less_often_then_reopens():
     assert gate.probe_interval == 6
     # An accepted probe reopens it, and it calibrates again.
     while not gate.open:
-        mask = gate.plan(1)
+        mask = gate.attempts(1)
         gate.record(mask, mask)
-    assert gate.acceptance == 1.0 and gate.plan(3).all() and gate.probe_interval == 3
+    assert gate.acceptance == 1.0 and gate.attempts(3).all() and gate.probe_interval == 3
     gate.reset()
     assert np.isnan(gate.acceptance) and gate.open
 
@@ -460,13 +460,13 @@ def test_a_closed_gate_keeps_probing_batches_longer_than_its_interval():
     gate = FastGate()
     probes = []
     for _ in range(12):
-        mask = gate.plan(60)
+        mask = gate.attempts(60)
         probes.append(int(mask.sum()))
         gate.record(mask, np.zeros(60, bool))
     # intervals 20, 40, 80, 160, 320 solves: probes in batches 2, 3, 4, 7 and 12
     assert probes == [60, 1, 1, 1, 0, 0, 1, 0, 0, 0, 0, 1]
     for _ in range(6):  # the next probe, within 320 solves, is accepted: it reopens
-        mask = gate.plan(60)
+        mask = gate.attempts(60)
         gate.record(mask, mask)
     assert gate.open
 

@@ -414,7 +414,7 @@ class BatchSolver:
         wall = deadline is not None and not deadline.simulated
         stop_at = time.time() + deadline.ms / 1e3 if wall else None  # type: ignore[union-attr]
         fast = self._local.transcription.fast
-        tried = self.gate.plan(W.shape[0]) if fast else None
+        tried = self.gate.attempts(W.shape[0]) if fast else None
         mask = (lambda idx: None) if tried is None else (lambda idx: tried[idx])
         n = W.shape[0]
         pending = PendingBatch(

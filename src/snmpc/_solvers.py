@@ -244,13 +244,13 @@ class FastGate:
         """Solves between two probes of a closed gate, now."""
         return self._interval
 
-    def plan(self, n: int) -> np.ndarray:
+    def attempts(self, n: int) -> np.ndarray:
         """Which of the next solves try the SQP (then :meth:`record` them).
 
         Parameters
         ----------
         n : int
-            Solves to plan, in the order they are recorded.
+            The next solves, in the order they are recorded.
 
         Returns
         -------
@@ -268,7 +268,7 @@ class FastGate:
         return mask
 
     def record(self, tried: np.ndarray, accepted: np.ndarray) -> None:
-        """Count the outcomes of solves planned by :meth:`plan`, in their order.
+        """Count the outcomes of the solves of :meth:`attempts`, in their order.
 
         Parameters
         ----------
@@ -1345,7 +1345,7 @@ class Fallback(Solver):
         t0 = time.perf_counter()
         gated = attempt is None
         if gated:
-            attempt = bool(self.gate.plan(1)[0])
+            attempt = bool(self.gate.attempts(1)[0])
         refusal = Refusal.SKIPPED
         if attempt:
             first = self.primary.solve(form, instance, guess)
