@@ -11,6 +11,7 @@ command line in a subprocess, as a user does, with the study file of
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import signal
@@ -1085,30 +1086,47 @@ def test_batch_workers_of_a_killed_owner_exit_while_still_importing():
 # --------------------------------------------------------------------------- real time
 
 
+class _Said(logging.Handler):
+    """What the ``snmpc`` logger says (the command line's handler stops it at that logger)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(record.getMessage())
+
+    def __enter__(self) -> _Said:
+        logging.getLogger("snmpc").addHandler(self)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        logging.getLogger("snmpc").removeHandler(self)
+
+
 @pytest.mark.parametrize("model", ["tanks", "cancer"])
-def test_a_real_time_run_whose_inputs_come_late_says_so(request, model, caplog):
+def test_a_real_time_run_whose_inputs_come_late_says_so(request, model):
     from snmpc.realtime import run_realtime
 
     p = request.getfixturevalue(model)
     x0 = {"tanks": snmpc.examples.tanks.X0, "cancer": snmpc.examples.cancer.X0}[model]
     ctrl = snmpc.NominalMPC(p, apply_steps=2)
     # a plant period far shorter than an update (a solve takes milliseconds)
-    with caplog.at_level("WARNING", logger="snmpc"):
+    with _Said() as said:
         run = run_realtime(ctrl, snmpc.Plant(p), x0, period_s=2e-4, n_steps=8)
     s = snmpc.run_summary(run)
     delay = run["input_delay"].values
     assert s["input_delay_max"] == delay.max() > 2  # the update's two inputs both missed
     assert 0 < s["late_inputs"] <= 1
     assert s["late_inputs"] == np.minimum(np.floor(delay), 2).sum() / 8
-    (line,) = [r.getMessage() for r in caplog.records if "real-time run" in r.getMessage()]
+    (line,) = [text for text in said.lines if "real-time run" in text]
     assert f"{100 * s['late_inputs']:.0f} % of the inputs arrived after" in line
     assert f"the worst {delay.max():.3g} periods" in line and "\n" not in line
     # a period the update keeps up with (even on a loaded machine): no input late
-    caplog.clear()
-    with caplog.at_level("WARNING", logger="snmpc"):
+    with _Said() as said:
         run = run_realtime(snmpc.NominalMPC(p), snmpc.Plant(p), x0, period_s=3.0, n_steps=1)
     s = snmpc.run_summary(run)
-    assert s["late_inputs"] == 0 and s["input_delay_max"] < 1 and not caplog.records
+    assert s["late_inputs"] == 0 and s["input_delay_max"] < 1 and not said.lines
     assert "late_inputs" not in snmpc.run_summary(snmpc.simulate(ctrl, snmpc.Plant(p), x0,
                                                                  n_steps=2))  # fmt: skip
 
