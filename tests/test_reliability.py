@@ -352,15 +352,15 @@ def test_a_damaged_run_is_found_named_and_computed_again(finished, tmp_path, dam
 
 
 def test_reading_a_patched_run_file_is_refused(finished, tmp_path):
-    from snmpc.experiment._campaign import _scan
     from snmpc.experiment._storage import DamagedRun
+    from snmpc.experiment._summary import scan
 
     out = _copy(finished, tmp_path / "c")
     nc = run_path(out, "nominal", 1)
     data = bytearray(nc.read_bytes())
     data[-100] ^= 0x01
     nc.write_bytes(bytes(data))
-    st = _scan(out)
+    st = scan(out)
     st.read("nominal", 0)  # an intact run reads
     with pytest.raises(DamagedRun, match="not the file its record describes"):
         st.read("nominal", 1)

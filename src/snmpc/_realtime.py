@@ -23,7 +23,7 @@ import xarray as xr
 from ._controller import Controller, Plan, close_controller, start_controller
 from ._interrupt import check, interruptible
 from ._plant import Plant
-from ._simulate import _to_dataset, late_inputs, loop_length
+from ._simulate import late_inputs, loop_length, run_dataset
 from ._validation import check_positive_real
 
 __all__ = ["WallClockPlant", "run_realtime"]
@@ -355,7 +355,7 @@ def run_realtime(
     X, U_held = X[: n + 1], U_held[:n]
     C = plant.constraint_values(X, U_held)
     stage, terminal = plant.costs(X, U_held, u_init)
-    run = _to_dataset(controller, plant, X, U_held, C, (stage, terminal, u_init), plans, m)
+    run = run_dataset(controller, plant, X, U_held, C, (stage, terminal, u_init), plans, m)
     delays_arr = np.array(delays, dtype=float).reshape(-1, 2)
     run["input_delay"] = (("update",), delays_arr[:, 0])
     run["measurement_delay"] = (("update",), delays_arr[:, 1])

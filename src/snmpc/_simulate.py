@@ -159,7 +159,7 @@ def simulate(
         X, U = X[: k + 1], U[:k]
     C = plant.constraint_values(X, U)
     stage, terminal = plant.costs(X, U, u_init)
-    run = _to_dataset(controller, plant, X, U, C, (stage, terminal, u_init), plans, m)
+    run = run_dataset(controller, plant, X, U, C, (stage, terminal, u_init), plans, m)
     run.attrs["stopped"] = stopped
     run.attrs["violation_tol"] = tol
     run.attrs["startup_time"] = startup
@@ -248,7 +248,7 @@ def _timing(plan: Plan, part: str) -> float:
     return float(plan.timings.get(part, default))
 
 
-def _to_dataset(
+def run_dataset(
     controller: Controller,
     plant: Plant,
     X: np.ndarray,

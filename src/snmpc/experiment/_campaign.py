@@ -45,9 +45,7 @@ from ._folder import (
 )
 from ._storage import atomic_write, folder_lock, record_path, remove_temporaries, snmpc_version
 from ._summary import RUNS_CSV, SUMMARY_FILE, summarize, summarize_records
-from ._summary import scan as _scan  # noqa: F401  (the name older callers import)
 from ._task import Task, check_picklable, folder_lease
-from ._task import finite_or_none as _finite_or_none  # noqa: F401  (likewise, for cli.py)
 
 _log = logging.getLogger("snmpc")
 
