@@ -60,6 +60,8 @@ __all__ = [
     "H_CELLS",
     "PRESETS",
     "TUMOR_SMALL",
+    "CONSTANT_U",
+    "constant_policy",
     "cancer_problem",
     "experiment",
     "unnormalized_rhs",
@@ -223,6 +225,16 @@ PRESETS: dict[str, dict[str, Any]] = {
     # The same near-hard bound, with each input relative to its upper bound in |u|
     # (u1/5 + u2/1): the immunotherapy is cheap but not free.
     "relative": {"rho": 1e7, "u_weights": (0.2, 1.0)},
+    # The same near-hard bound with |u| = u1 + u2 as written, and a 10-day horizon
+    # (N = 50) instead of 2 days. With N = 10 the MPCs are myopic: the terminal weight on
+    # x1(N) makes chemotherapy look worth its cost within 2 days, and even the MPC told
+    # the patient's parameters loses to the constant policy CONSTANT_U. The paper remarks
+    # that a longer horizon would have kept its nominal controller out of that trap. Under
+    # this reading the decision is not trivial: whom to treat, with how much immunotherapy,
+    # and whether to give chemotherapy; the MPC told the parameters gives chemotherapy
+    # to some patients, late, and beats both the constant policy and the nominal MPC
+    # (REPRODUCTION.md, scripts/cancer_presets.py).
+    "long_horizon": {"rho": 1e7, "horizon": 50},
 }
 
 #: Section 4.2 of the paper: the values of the ``literal`` preset.
@@ -234,6 +246,28 @@ _PAPER_MODEL = {
     "constraint_unit": "normalized",
     "horizon": 10,
 }
+
+
+#: The constant reference policy: full immunotherapy, no chemotherapy, at every period.
+CONSTANT_U = (5.0, 0.0)
+
+
+def constant_policy(e: snmpc.Experiment, n_jobs: int) -> snmpc.ConstantInputs:
+    """The ``constant`` controller of the study: :data:`CONSTANT_U` at every period.
+
+    Parameters
+    ----------
+    e : snmpc.Experiment
+        The study (its problem and ``apply_steps``).
+    n_jobs : int
+        Not used (no batch).
+
+    Returns
+    -------
+    snmpc.ConstantInputs
+        The policy, named ``"constant"``.
+    """
+    return snmpc.ConstantInputs(e.problem, u=list(CONSTANT_U), apply_steps=e.apply_steps)
 
 
 def terminal_tumor(run: xr.Dataset) -> float:
@@ -268,11 +302,13 @@ def experiment(
 
     Parameters
     ----------
-    preset : {"literal", "paper", "relative"}, default "literal"
+    preset : {"literal", "paper", "relative", "long_horizon"}, default "literal"
         ``literal`` is Section 4.2 as written; ``paper`` sets ``rho = 1e7`` and
         ``u_weights = (0, 1)``, the reading under which the paper's figures appear
         (REPRODUCTION.md); ``relative`` keeps ``rho = 1e7`` and weighs each input by
-        its upper bound, ``u_weights = (0.2, 1)``.
+        its upper bound, ``u_weights = (0.2, 1)``; ``long_horizon`` keeps ``rho = 1e7``
+        and ``|u| = u1 + u2`` and predicts 10 days (``horizon = 50``), the reading under
+        which a controller has something to decide (see :data:`PRESETS`).
     sigma : float, optional
         Standard deviation of ``nu``, for the patients and for the controllers' samples.
     rho_f : float, optional
@@ -290,7 +326,8 @@ def experiment(
     -------
     snmpc.Experiment
         The study, with the metrics ``terminal_tumor`` (threshold 0.01) and
-        ``min_lymphocytes``.
+        ``min_lymphocytes``, and the controller ``constant`` (:func:`constant_policy`)
+        beside the built-in ones.
 
     Raises
     ------
@@ -356,6 +393,7 @@ def experiment(
         time_unit="day",
         run_label="patient",
         typical_by="terminal_tumor",
+        controllers={"constant": constant_policy},
         parameters={"preset": preset, **model, "u_weights": list(u_weights_)},
     )
     return study.replace(**settings) if settings else study
