@@ -20,7 +20,8 @@ chemotherapy (u2 > 0.1) and the median day it starts; and per candidate the pair
 median cost gaps constant - oracle and nominal - oracle with 95 % distribution-free
 intervals (order statistics of the paired differences, a gap within 1e-6 of the
 oracle's cost counted as 0) and how many patients cost more, the same or less than under
-the oracle. ``--out`` writes the per-run figures as CSV.
+the oracle; then the same gaps in two groups of patients: those whose tumor grows
+without therapy and the others. ``--out`` writes the per-run figures as CSV.
 """
 
 from __future__ import annotations
@@ -159,6 +160,37 @@ def table(df: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
+def groups(df: pd.DataFrame) -> str:
+    """Paired gaps to the oracle, split by whether the tumor grows without therapy.
+
+    A patient's tumor "grows" when, under ``no_therapy``, it ends larger than it
+    started (``x1(T) > x1(0)``).
+    """
+    x1_0 = float(cm.X0[0])
+    lines = [
+        "| candidate | patients | tumor grows without therapy | controller "
+        "| cost gap to oracle: median (min, max) |",
+        "|---|---:|---|---|---|",
+    ]
+    for label, part in df.groupby("candidate", sort=False):
+        by = part.set_index("run")
+        if "no_therapy" not in set(part.controller):
+            continue
+        grows = by[by.controller == "no_therapy"]["tumor"] > x1_0
+        oracle = by[by.controller == "oracle"]["cost"]
+        for flag in (True, False):
+            runs = grows.index[grows == flag]
+            if runs.size == 0:
+                continue
+            for name in ("nominal", "constant"):
+                gap = (by[by.controller == name]["cost"] - oracle).reindex(runs).to_numpy()
+                lines.append(
+                    f"| {label} | {runs.size} | {'yes' if flag else 'no'} | {name} "
+                    f"| {_g(float(np.median(gap)))} ({_g(gap.min())}, {_g(gap.max())}) |"
+                )
+    return "\n".join(lines)
+
+
 def main(argv: list[str]) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--candidates", nargs="+", default=list(CANDIDATES), choices=CANDIDATES)
@@ -182,6 +214,8 @@ def main(argv: list[str]) -> None:
             args.out.parent.mkdir(parents=True, exist_ok=True)
             df.to_csv(args.out, index=False)
     print(table(df))
+    print()
+    print(groups(df))
 
 
 if __name__ == "__main__":
