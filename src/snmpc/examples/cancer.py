@@ -231,9 +231,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     # the patient's parameters loses to the constant policy CONSTANT_U. The paper remarks
     # that a longer horizon would have kept its nominal controller out of that trap. Under
     # this reading the decision is not trivial: whom to treat, with how much immunotherapy,
-    # and whether to give chemotherapy; the MPC told the parameters gives chemotherapy
-    # to some patients, late, and beats both the constant policy and the nominal MPC
-    # (REPRODUCTION.md, scripts/cancer_presets.py).
+    # and whether to give chemotherapy. The MPC told the parameters gives chemotherapy to
+    # some patients, late, and beats the constant policy; the nominal MPC loses to it on
+    # the patients whose tumor grows without therapy (REPRODUCTION.md,
+    # scripts/cancer_presets.py).
     "long_horizon": {"rho": 1e7, "horizon": 50},
 }
 
