@@ -542,7 +542,7 @@ def test_a_full_disk_leaves_no_half_written_simulation(tmp_path, monkeypatch):
     res = CliRunner().invoke(main, ["simulate", "tanks", "--duration", "4", "--out", str(out)])
     assert res.exit_code == 1 and "No space left on device" in res.output
     assert "Traceback" not in res.output
-    assert list(out.iterdir()) == []  # neither trajectory.csv nor run.nc without the rest
+    assert not out.exists()  # no file without the rest, and no folder of its own left behind
 
 
 @pytest.mark.parametrize("command", ["replay", "campaign", "report"])
@@ -732,7 +732,7 @@ def test_set_takes_the_settings_only(tmp_path, spec, name):
     res = CliRunner().invoke(main, ["simulate", spec, "--set", f"{name}=None",
                                     "--out", str(tmp_path / "o")])  # fmt: skip
     _one_line(res, f"unknown parameter {name!r}")
-    assert "the experiment settings are x0, duration, apply_steps, horizon" in res.output
+    assert "the experiment settings are x0, duration, horizon, u_prev, n_samples" in res.output
     assert not (tmp_path / "o").exists()
     with pytest.raises(TypeError, match=f"unknown parameter {name!r}"):
         load_experiment(spec, {name: None})

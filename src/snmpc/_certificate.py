@@ -118,7 +118,13 @@ class Certificate:
         eps: float = 0.1,
     ) -> None:
         self.problem = problem
-        self.sampler = as_sampler(sampler, problem.nw, "sampler")
+        self.sampler = as_sampler(
+            sampler,
+            problem.nw,
+            "sampler",
+            positive=problem.positive_parameters,
+            names=problem.parameters,
+        )
         self.n_samples = check_positive_int("n_samples", n_samples)
         self.beta = check_open_unit("beta", beta)
         self.tol = check_positive_real("tol", tol)

@@ -568,7 +568,13 @@ class BackoffMPC(NominalMPC):
         eps_g = check_open_unit("eps_g", eps_g)
         n_draws = check_positive_int("n_draws", n_draws)
         x0 = problem.check_state(x0, "x0")
-        sampler = as_sampler(sampler, problem.nw, "sampler")
+        sampler = as_sampler(
+            sampler,
+            problem.nw,
+            "sampler",
+            positive=problem.positive_parameters,
+            names=problem.parameters,
+        )
         nominal = NominalMPC(problem, settings=settings, **shortcuts)
         nmpc = nominal.nmpc
         plan = nmpc.solve(x0)
@@ -604,7 +610,13 @@ class CalibratedBackoffMPC(NominalMPC):
     ) -> None:
         settings = resolve(type(self).__name__, self._uses, settings, shortcuts)
         super().__init__(problem, settings=settings, name=name)
-        self.sampler = as_sampler(sampler, problem.nw, "sampler")
+        self.sampler = as_sampler(
+            sampler,
+            problem.nw,
+            "sampler",
+            positive=problem.positive_parameters,
+            names=problem.parameters,
+        )
         calibration = _calibration(problem, self.sampler, settings.replace(margin="calibrated"))
         assert calibration is not None
         self.calibration = calibration
@@ -786,7 +798,13 @@ class ScenarioMPC(_Loop):
         n_b = high * self.buffer_batches
         n_scenarios = selector.max_scenarios(n_b)
         check_positive_int(f"{type(selector).__name__}.max_scenarios({n_b})", n_scenarios)
-        self.sampler = as_sampler(sampler, problem.nw, "sampler")
+        self.sampler = as_sampler(
+            sampler,
+            problem.nw,
+            "sampler",
+            positive=problem.positive_parameters,
+            names=problem.parameters,
+        )
         self._init_loop(s.apply_steps)
         self.mode, self.deadline_ms = s.mode, s.deadline_ms
         self.iteration_ms, self.clock = s.iteration_ms, s.clock
@@ -809,6 +827,7 @@ class ScenarioMPC(_Loop):
         self.batch = BatchSolver(
             problem,
             n_jobs=n_jobs,
+            max_batch=high,
             background=self.mode == "async",
             rho=s.soft.rho_deterministic,
             penalty=s.deterministic_penalty,

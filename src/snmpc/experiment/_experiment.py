@@ -516,8 +516,12 @@ class Experiment:
             raise ValueError(
                 f"apply_steps={self.settings.apply_steps} exceeds the horizon {p.horizon}"
             )
-        set_("plants", as_sampler(self.plants, p.nw, "plants"))
-        set_("sampler", as_sampler(self.sampler, p.nw, "sampler"))
+        for role in ("plants", "sampler"):
+            checked = as_sampler(
+                getattr(self, role), p.nw, role, positive=p.positive_parameters,
+                names=p.parameters,
+            )  # fmt: skip
+            set_(role, checked)
         if p.positive_parameters:
             for k in ("plants", "sampler"):
                 _check_positive(p, getattr(self, k).sample(np.random.default_rng(1), 64), k)
