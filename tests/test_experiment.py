@@ -235,9 +235,7 @@ def test_load_experiment_applies_parameters_to_factories_and_objects():
 def test_plants_that_change_a_parameters_sign_are_refused(study):
     p = study.problem
     signed = snmpc.UniformSampler(-p.w_nominal, 2 * p.w_nominal)
-    with pytest.raises(
-        ValueError, match=r"plants: .* drew \w+=-?[\d.e-]+ <= 0.*positive_parameters"
-    ):
+    with pytest.raises(ValueError, match=r"plants: .* drew \w+=-?[\d.e-]+ <= 0.*positive_par"):
         study.replace(plants=signed)
     with pytest.raises(ValueError, match=r"sampler: .* drew"):
         study.replace(sampler=signed)
