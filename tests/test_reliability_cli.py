@@ -29,6 +29,27 @@ CASES = [
 ]
 
 
+#: The cancer example's own parameters, refused by the example (before any run).
+CANCER = [
+    ("a negative terminal weight", ["--set", "rho_f=-1"], "rho_f must be a finite number >= 0"),
+    ("a negative dose weight", ["--set", "rho_u=-1"], "rho_u must be a finite number >= 0"),
+    ("a dose weight as nan", ["--set", "rho_u=nan"], "rho_u must be a finite number >= 0"),
+    ("a weight pair with nan", ["--set", "u_weights=nan,1"], "u_weights must be two finite"),
+    ("a weight as text", ["--set", "rho_f=abc"], "rho_f must be a number"),
+]
+
+
+@pytest.mark.parametrize(("args", "words"), [c[1:] for c in CANCER], ids=[c[0] for c in CANCER])
+def test_the_examples_own_bad_parameters_fail_in_one_line(tmp_path, args, words):
+    out = tmp_path / "sim"
+    result = CliRunner().invoke(
+        main, ["simulate", "cancer", "--duration", "0.4", *args, "--out", str(out)]
+    )
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert words in result.output
+    assert not out.exists()
+
+
 @pytest.mark.parametrize(("args", "words"), [c[1:] for c in CASES], ids=[c[0] for c in CASES])
 def test_bad_input_fails_in_one_line_and_writes_nothing(tmp_path, args, words):
     out = tmp_path / "sim"

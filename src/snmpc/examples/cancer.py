@@ -41,6 +41,7 @@ on the feasible set); ``u_weights`` lets a study weigh the two inputs differentl
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -171,6 +172,12 @@ def cancer_problem(
     snmpc.Problem
         The problem, named ``"cancer"``.
     """
+    for name, value in (("rho_f", rho_f), ("rho_u", rho_u)):
+        # a negative weight rewards the tumor's growth or the doses: a study of nothing
+        if isinstance(value, bool) or not isinstance(value, int | float | np.number):
+            raise TypeError(f"{name} must be a number, got {value!r}")
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
     uw = np.asarray(u_weights, dtype=float).reshape(-1)
     if uw.shape != (2,) or not np.all(np.isfinite(uw)) or np.any(uw < 0):
         raise ValueError(f"u_weights must be two finite non-negative numbers, got {u_weights!r}")
