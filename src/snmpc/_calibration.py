@@ -533,12 +533,41 @@ class Calibration:
 
     # -- the pieces ---------------------------------------------------------------------
     def spread(self, x: np.ndarray, u: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """``s``: the spread of plan ``u``'s constraints on ``n_rollouts`` fresh draws."""
+        """Return ``s``, the spread of plan ``u``'s constraints on ``n_rollouts`` fresh draws.
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            The measured state.
+        u : ndarray, shape (N, nu)
+            The plan.
+        rng : numpy.random.Generator
+            The calibration's generator.
+
+        Returns
+        -------
+        ndarray, shape (nc,)
+            Per constraint component, the standard deviation of its largest value along
+            the horizon.
+        """
         W = self.rollouts.sampler.sample(rng, self.n_rollouts)
         return plan_spread(self.rollouts.peaks(x, np.asarray(u, dtype=float), W))
 
     def scale(self, spread: np.ndarray, scenarios: ScenarioSet | None = None) -> np.ndarray:
-        """``S``, shape ``(n, nc)`` (``(1, nc)`` for the nominal problem), from the spread."""
+        """Return ``S``, the scale of the tightenings, from the spread.
+
+        Parameters
+        ----------
+        spread : ndarray, shape (nc,)
+            ``s``, see :meth:`spread`.
+        scenarios : ScenarioSet, optional
+            The representatives (``None`` for the nominal problem).
+
+        Returns
+        -------
+        ndarray
+            Shape ``(n, nc)``, or ``(1, nc)`` for the nominal problem.
+        """
         spread = np.asarray(spread, dtype=float)[None, :]
         if scenarios is None:
             return spread
@@ -547,7 +576,22 @@ class Calibration:
         return spread * _variance_shape(scenarios)
 
     def violations(self, x: np.ndarray, u: np.ndarray, rng: np.random.Generator) -> tuple[int, int]:
-        """``(k, n_rollouts)``: the draws on which plan ``u`` violates, fresh from ``rng``."""
+        """Count the fresh draws on which plan ``u`` violates a constraint.
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            The measured state.
+        u : ndarray, shape (N, nu)
+            The plan.
+        rng : numpy.random.Generator
+            The calibration's generator.
+
+        Returns
+        -------
+        tuple of int
+            ``(k, n_rollouts)``: the violating draws, and the draws.
+        """
         W = self.rollouts.sampler.sample(rng, self.n_rollouts)
         peaks = self.rollouts.peaks(x, np.asarray(u, dtype=float), W)
         return self.rollouts.count(peaks), self.n_rollouts

@@ -6,6 +6,15 @@
   variance terms of the cost and the constraint margins; :data:`MARGINS` and
   :func:`margin_factor` -- the margin rules (the paper's ``(1 - eps)/eps``, Cantelli's
   ``sqrt((1 - eps)/eps)``, the Gaussian ``Phi^-1(1 - eps)``);
+* :class:`Calibration` -- ``margin="calibrated"``: at every update the least tightening
+  whose plan is certified at ``eps_g`` on the belief, and :class:`CalibrationRecord`,
+  what it chose and cost. Guaranteed, at each update with confidence ``1 - beta`` over
+  the calibration's own draws: a certified plan violates a constraint within the horizon
+  with probability at most ``eps_g`` when the parameters follow the controller's belief
+  and the plan is applied open loop from the measured state (the repeated trials of one
+  update accounted for by a union bound). Not guaranteed, and measured by a study
+  instead: the closed loop, a plant outside the belief, the risk beyond the horizon, and
+  the updates whose search ends without a certified plan (counted);
 * :class:`Solution`, :class:`ScenarioSolution`, :class:`SolverStats` -- what they return;
   :class:`Refusal` -- why ``solver="fast"`` refused its condensed SQP's result;
   :class:`FastGate` -- when it tries that SQP at all;
@@ -21,6 +30,8 @@
 """
 
 from ._batch import BatchSolver as BatchSolver
+from ._calibration import Calibration as Calibration
+from ._calibration import CalibrationRecord as CalibrationRecord
 from ._deterministic import DeterministicNMPC as DeterministicNMPC
 from ._deterministic import Solution as Solution
 from ._nlp import CondensedForm as CondensedForm
@@ -44,6 +55,8 @@ from ._stochastic import margin_factor as margin_factor
 __all__ = [
     "MARGINS",
     "BatchSolver",
+    "Calibration",
+    "CalibrationRecord",
     "CondensedForm",
     "CondensedSQP",
     "DeterministicNMPC",
