@@ -32,7 +32,7 @@ import casadi as ca
 import numpy as np
 
 from ._problem import Problem
-from ._sampling import as_sampler
+from ._sampling import parameter_sampler
 from ._validation import check_open_unit, check_positive_int, check_positive_real
 
 __all__ = ["Certificate", "certificate_rng", "clopper_pearson_upper", "samples_to_certify"]
@@ -118,13 +118,7 @@ class Certificate:
         eps: float = 0.1,
     ) -> None:
         self.problem = problem
-        self.sampler = as_sampler(
-            sampler,
-            problem.nw,
-            "sampler",
-            positive=problem.positive_parameters,
-            names=problem.parameters,
-        )
+        self.sampler = parameter_sampler(sampler, problem, "sampler")
         self.n_samples = check_positive_int("n_samples", n_samples)
         self.beta = check_open_unit("beta", beta)
         self.tol = check_positive_real("tol", tol)

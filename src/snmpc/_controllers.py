@@ -31,7 +31,7 @@ from ._clustering import ScenarioSet
 from ._controller import Plan, UpdateReport
 from ._deterministic import DeterministicNMPC, Solution
 from ._problem import Problem
-from ._sampling import Sampler, as_sampler
+from ._sampling import Sampler, parameter_sampler
 from ._selection import (
     AllSamplesSelector,
     RandomSelector,
@@ -568,13 +568,7 @@ class BackoffMPC(NominalMPC):
         eps_g = check_open_unit("eps_g", eps_g)
         n_draws = check_positive_int("n_draws", n_draws)
         x0 = problem.check_state(x0, "x0")
-        sampler = as_sampler(
-            sampler,
-            problem.nw,
-            "sampler",
-            positive=problem.positive_parameters,
-            names=problem.parameters,
-        )
+        sampler = parameter_sampler(sampler, problem, "sampler")
         nominal = NominalMPC(problem, settings=settings, **shortcuts)
         nmpc = nominal.nmpc
         plan = nmpc.solve(x0)
@@ -610,13 +604,7 @@ class CalibratedBackoffMPC(NominalMPC):
     ) -> None:
         settings = resolve(type(self).__name__, self._uses, settings, shortcuts)
         super().__init__(problem, settings=settings, name=name)
-        self.sampler = as_sampler(
-            sampler,
-            problem.nw,
-            "sampler",
-            positive=problem.positive_parameters,
-            names=problem.parameters,
-        )
+        self.sampler = parameter_sampler(sampler, problem, "sampler")
         calibration = _calibration(problem, self.sampler, settings.replace(margin="calibrated"))
         assert calibration is not None
         self.calibration = calibration
@@ -798,13 +786,7 @@ class ScenarioMPC(_Loop):
         n_b = high * self.buffer_batches
         n_scenarios = selector.max_scenarios(n_b)
         check_positive_int(f"{type(selector).__name__}.max_scenarios({n_b})", n_scenarios)
-        self.sampler = as_sampler(
-            sampler,
-            problem.nw,
-            "sampler",
-            positive=problem.positive_parameters,
-            names=problem.parameters,
-        )
+        self.sampler = parameter_sampler(sampler, problem, "sampler")
         self._init_loop(s.apply_steps)
         self.mode, self.deadline_ms = s.mode, s.deadline_ms
         self.iteration_ms, self.clock = s.iteration_ms, s.clock

@@ -432,6 +432,14 @@ class _Checked:
         return repr(self.inner)
 
 
+def parameter_sampler(obj: Any, problem: Any, role: str) -> Sampler:
+    """``obj`` as a sampler of ``problem``'s parameters: their number, signs and names
+    checked at every draw, errors naming ``role`` (``"sampler"``, ``"plants"``)."""
+    return as_sampler(
+        obj, problem.nw, role, positive=problem.positive_parameters, names=problem.parameters
+    )
+
+
 def as_sampler(
     obj: Any,
     width: int,

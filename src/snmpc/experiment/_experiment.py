@@ -52,7 +52,7 @@ from .._controllers import (
 )
 from .._plant import Plant
 from .._problem import Problem
-from .._sampling import Sampler, as_sampler
+from .._sampling import Sampler, as_sampler, parameter_sampler
 from .._settings import Settings, declarations, parameters_doc, resolve
 from .._simulate import SUMMARY_KEYS, run_summary, run_summary_keys, simulate
 from .._validation import (
@@ -517,11 +517,7 @@ class Experiment:
                 f"apply_steps={self.settings.apply_steps} exceeds the horizon {p.horizon}"
             )
         for role in ("plants", "sampler"):
-            checked = as_sampler(
-                getattr(self, role), p.nw, role, positive=p.positive_parameters,
-                names=p.parameters,
-            )  # fmt: skip
-            set_(role, checked)
+            set_(role, parameter_sampler(getattr(self, role), p, role))
         if p.positive_parameters:
             for k in ("plants", "sampler"):
                 _check_positive(p, getattr(self, k).sample(np.random.default_rng(1), 64), k)
