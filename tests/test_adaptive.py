@@ -11,7 +11,7 @@ import pytest
 
 import snmpc
 from snmpc import ClusteredMPC, simulate
-from snmpc.clustering import AdaptiveSampleSize, BufferData, ScenarioSet
+from snmpc.clustering import AdaptiveSampleSize, BatchStats, BufferData, ScenarioSet
 from snmpc.examples import cancer, tanks
 
 
@@ -33,7 +33,7 @@ def _labelled(labels):
     )  # fmt: skip
 
 
-STATS = {"iterations_mean": 10.0, "solve_time_sum": 0.01, "n_missed": 0.0}
+STATS = BatchStats(iterations_mean=10.0, solve_time_sum=0.01, n_missed=0.0)
 
 
 def test_stable_clusterings_shrink_the_batch_and_unstable_ones_grow_it():

@@ -65,7 +65,7 @@ def test_batch_results_do_not_depend_on_the_number_of_workers(problem, samples):
 def test_batch_keeps_failed_samples_out_and_counts_them(problem, samples):
     solver = BatchSolver(problem, solver_options={"ipopt.max_iter": 1})
     batch, stats = solver.solve(X0, samples)
-    assert batch.n_failed == len(samples) == stats["n_failed"]
+    assert batch.n_failed == len(samples) == stats.n_failed
     assert batch.w.shape == (0, problem.nw)
 
 

@@ -136,9 +136,9 @@ def test_forced_sqp_failure_falls_back_to_ipopt_and_says_so():
     batch, stats = BatchSolver(p, solver="fast", solver_options={"sqp": {"max_iter": 1}}).solve(
         X0, W
     )
-    assert stats["n_fallback"] == len(W) and batch.n_failed == 0
+    assert stats.n_fallback == len(W) and batch.n_failed == 0
     _, stats = BatchSolver(p, solver="fast").solve(X0, W)
-    assert stats["n_fallback"] < len(W)
+    assert stats.n_fallback < len(W)
 
 
 def test_sqp_that_raises_is_caught_and_falls_back(monkeypatch):

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from sklearn.metrics import adjusted_rand_score
 
-from ._buffer import BufferData
+from ._buffer import BatchStats, BufferData
 from ._clustering import ScenarioSet
 from ._validation import check_clock, check_positive_int, check_positive_real
 
@@ -106,7 +106,7 @@ class AdaptiveSampleSize:
         self.stability = math.nan
         self._previous: tuple[np.ndarray, np.ndarray] | None = None
 
-    def update(self, data: BufferData | None, scenarios: ScenarioSet, stats: dict[str, Any]) -> int:
+    def update(self, data: BufferData | None, scenarios: ScenarioSet, stats: BatchStats) -> int:
         """Return ``N_n`` of the next update, from this update's buffer and selection.
 
         Parameters
@@ -115,7 +115,7 @@ class AdaptiveSampleSize:
             The buffer the selection saw (``None`` when it was empty).
         scenarios : ScenarioSet
             The selection; its ``labels`` give the stability.
-        stats : dict
+        stats : BatchStats
             The batch's figures (:meth:`~snmpc.nmpc.BatchSolver.solve`): its
             ``iterations_mean`` or ``solve_time_sum`` give a sample's cost.
 
@@ -141,11 +141,11 @@ class AdaptiveSampleSize:
         self.n = n
         return n
 
-    def _sample_ms(self, stats: dict[str, Any]) -> float:
+    def _sample_ms(self, stats: BatchStats) -> float:
         if self.clock == "simulated":
-            return float(self.iteration_ms or 0.0) * max(1.0, stats.get("iterations_mean", 1.0))
-        solved = max(1.0, self.n - stats.get("n_missed", 0.0))
-        return 1e3 * stats.get("solve_time_sum", 0.0) / solved
+            return float(self.iteration_ms or 0.0) * max(1.0, stats.iterations_mean)
+        solved = max(1.0, self.n - stats.n_missed)
+        return 1e3 * stats.solve_time_sum / solved
 
     @staticmethod
     def _stability(

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from ._buffer import Batch
+from ._buffer import Batch, BatchStats
 from ._deterministic import DeterministicNMPC
 from ._interrupt import watch_owner
 from ._problem import Problem
@@ -331,7 +331,7 @@ class BatchSolver:
         u_guess: np.ndarray | None = None,
         u_prev: np.ndarray | None = None,
         deadline: Deadline | None = None,
-    ) -> tuple[Batch, dict[str, Any]]:
+    ) -> tuple[Batch, BatchStats]:
         """Solve one deterministic problem per row of ``W`` at state ``x``.
 
         Parameters
@@ -354,14 +354,10 @@ class BatchSolver:
         batch : Batch
             The samples whose solve succeeded (by the deadline), with their ``u*``,
             ``J*`` and ``g*``.
-        stats : dict
-            ``n_failed``, ``n_missed`` (samples not solved by the deadline, 0 without
-            one), ``solve_time_sum`` (s), ``iterations_mean``, ``n_fallback`` (solves
-            where the condensed SQP of ``solver="fast"`` was refused and IPOPT
-            solved), ``n_sqp_skipped`` (solves where :attr:`gate` left the SQP out and
-            IPOPT solved), both 0 with another solver, ``wait_time`` (s the caller
-            waited in :meth:`collect`) and ``refusals``: per :class:`Refusal` name, its
-            number of solves.
+        stats : BatchStats
+            Failed and missed samples, solve time and iterations, the solves IPOPT
+            made with ``solver="fast"`` (0 with another solver), the wait in
+            :meth:`collect` and the refusals by :class:`Refusal` name.
         """
         return self.collect(
             self.submit(x, W, t=t, u_guess=u_guess, u_prev=u_prev, deadline=deadline)
@@ -444,7 +440,7 @@ class BatchSolver:
             )
         return pending
 
-    def collect(self, pending: PendingBatch) -> tuple[Batch, dict[str, Any]]:
+    def collect(self, pending: PendingBatch) -> tuple[Batch, BatchStats]:
         """Wait for a batch started by :meth:`submit` and return it.
 
         Parameters
@@ -490,16 +486,16 @@ class BatchSolver:
             g=res["g"][ok],
             n_failed=int(np.sum(ready & ~res["success"])),
         )
-        stats = {
-            "n_failed": float(np.sum(ready & ~res["success"])),
-            "n_missed": float(np.sum(~ready)),
-            "solve_time_sum": float(np.sum(res["time"])),
-            "iterations_mean": float(np.mean(res["iterations"][solved])) if solved.any() else 0.0,
-            "n_fallback": float(np.sum(res["fallback"] & ~skipped & ready)),
-            "n_sqp_skipped": float(np.sum(skipped & ready)),
-            "wait_time": wait,
-            "refusals": dict(Counter(res["refusal"][solved].tolist())),
-        }
+        stats = BatchStats(
+            n_failed=float(np.sum(ready & ~res["success"])),
+            n_missed=float(np.sum(~ready)),
+            solve_time_sum=float(np.sum(res["time"])),
+            iterations_mean=float(np.mean(res["iterations"][solved])) if solved.any() else 0.0,
+            n_fallback=float(np.sum(res["fallback"] & ~skipped & ready)),
+            n_sqp_skipped=float(np.sum(skipped & ready)),
+            wait_time=wait,
+            refusals=dict(Counter(res["refusal"][solved].tolist())),
+        )
         return batch, stats
 
     def discard(self, pending: PendingBatch | None) -> None:

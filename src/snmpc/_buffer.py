@@ -15,14 +15,14 @@ from __future__ import annotations
 
 import numbers
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from ._validation import check_positive_int, check_real
 
-__all__ = ["Batch", "BufferData", "FIFOBuffer"]
+__all__ = ["Batch", "BatchStats", "BufferData", "FIFOBuffer"]
 
 
 def _as_array(owner: str, name: str, value: Any, ndim: int, layout: str) -> np.ndarray:
@@ -53,6 +53,41 @@ def _check_sizes(owner: str, name: str, arr: np.ndarray, axes: dict[int, str]) -
     for axis, label in axes.items():
         if arr.shape[axis] < 1:
             raise ValueError(f"{owner}.{name} must have {label} >= 1, got shape {arr.shape}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class BatchStats:
+    """What the solve of one batch reports besides its :class:`Batch`.
+
+    Parameters
+    ----------
+    n_failed : float, default 0
+        Samples whose solve failed.
+    n_missed : float, default 0
+        Samples not solved by the deadline (0 without one).
+    solve_time_sum : float, default 0
+        Seconds of all the solves.
+    iterations_mean : float, default 0
+        Solver iterations per solved sample.
+    n_fallback : float, default 0
+        With ``solver="fast"``: solves where the condensed SQP was refused and IPOPT
+        solved.
+    n_sqp_skipped : float, default 0
+        With ``solver="fast"``: solves where the gate left the SQP out and IPOPT solved.
+    wait_time : float, default 0
+        Seconds the caller waited for the batch.
+    refusals : dict of str to int, optional
+        Per reason of a refused SQP result, its number of solves.
+    """
+
+    n_failed: float = 0.0
+    n_missed: float = 0.0
+    solve_time_sum: float = 0.0
+    iterations_mean: float = 0.0
+    n_fallback: float = 0.0
+    n_sqp_skipped: float = 0.0
+    wait_time: float = 0.0
+    refusals: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from ._batch import BatchSolver, Deadline, PendingBatch
-from ._buffer import FIFOBuffer
+from ._buffer import BatchStats, FIFOBuffer
 from ._calibration import Calibration, CalibrationRecord, calibration_rng
 from ._clustering import ScenarioSet
 from ._controller import Plan, UpdateReport
@@ -144,7 +144,7 @@ class _Ready:
     x: np.ndarray
     pending: PendingBatch
     scenarios: ScenarioSet
-    stats: dict[str, Any]
+    stats: BatchStats
     buffer: FIFOBuffer
     n_samples: int
     next_n_samples: int
@@ -917,7 +917,7 @@ class ScenarioMPC(_Loop):
         t3 = time.perf_counter()
         stats = ready.stats
         figures: dict[str, float] = {
-            "failed_samples": stats["n_failed"],
+            "failed_samples": stats.n_failed,
             "buffer_size": float(len(self.buffer)),
             "n_scenarios": float(ready.scenarios.n),
             "objective": sol.objective,
@@ -925,7 +925,7 @@ class ScenarioMPC(_Loop):
             **self._fast_figures(stats, sol.stats),
         }
         if self.deadline_ms is not None:
-            figures["batch_missed"] = stats["n_missed"]
+            figures["batch_missed"] = stats.n_missed
         if self.sample_size is not None:
             figures["n_samples"] = float(ready.n_samples)
             figures["cluster_stability"] = ready.stability
@@ -1026,13 +1026,13 @@ class ScenarioMPC(_Loop):
         if ahead is not None:
             ahead.abandon()
 
-    def _fast_figures(self, batch_stats: dict[str, Any], stats: SolverStats) -> dict[str, float]:
+    def _fast_figures(self, batch_stats: BatchStats, stats: SolverStats) -> dict[str, float]:
         """With ``solver="fast"``: how many solves IPOPT made, and why (else nothing)."""
         if self.solver != "fast":
             return {}
         return {
-            "batch_fallbacks": batch_stats["n_fallback"],
-            "batch_sqp_skipped": batch_stats["n_sqp_skipped"],
+            "batch_fallbacks": batch_stats.n_fallback,
+            "batch_sqp_skipped": batch_stats.n_sqp_skipped,
             **_path_figures(stats),
         }
 

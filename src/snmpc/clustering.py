@@ -1,7 +1,7 @@
 """The buffer and the selection of representatives (Figure 1's FIFO-Buffer and Clustering).
 
-* :class:`Batch`, :class:`BufferData`, :class:`FIFOBuffer` -- the solved samples of the
-  last ``q`` updates;
+* :class:`Batch` (with its :class:`BatchStats`), :class:`BufferData`, :class:`FIFOBuffer` --
+  the solved samples of the last ``q`` updates;
 * :class:`SupervisedClustering` (the paper's, on ``(u*, J*, g*)``) and
   :class:`UnsupervisedClustering` (on ``w``), scikit-learn-style estimators giving a
   :class:`ScenarioSet`; :func:`all_scenarios`, :func:`random_scenarios`;
@@ -15,6 +15,7 @@
 
 from ._adaptive import AdaptiveSampleSize as AdaptiveSampleSize
 from ._buffer import Batch as Batch
+from ._buffer import BatchStats as BatchStats
 from ._buffer import BufferData as BufferData
 from ._buffer import FIFOBuffer as FIFOBuffer
 from ._clustering import ScenarioSet as ScenarioSet
@@ -33,6 +34,7 @@ __all__ = [
     "AdaptiveSampleSize",
     "AllSamplesSelector",
     "Batch",
+    "BatchStats",
     "BufferData",
     "FIFOBuffer",
     "RandomSelector",
