@@ -74,3 +74,22 @@ def test_every_summary_gives_the_cost_gap_to_the_oracle(tmp_path):
     low, high = summary["nominal"]["oracle_gap_median_ci95"]
     assert low <= np.median(gap) <= high
     assert summary["oracle"]["oracle_gap_median"] == 0.0
+
+
+def test_a_controller_of_ones_own_added_since_keeps_a_stored_study_resumable(tmp_path):
+    """The runs stored do not depend on a controller added to the experiment later; a
+    stored one whose code changed still makes the folder another study."""
+    from snmpc.experiment import run_campaign
+
+    e = tanks_experiment().replace(duration=4.0, certify_samples=0)
+    out = tmp_path / "c"
+    run_campaign(e, ["nominal"], 1, out, progress=False)
+    more = e.replace(
+        controllers={"constant": lambda e, n: snmpc.ConstantInputs(e.problem, u=[0.5])}
+    )
+    run_campaign(more, ["nominal", "constant"], 1, out, resume=True, progress=False)
+    other = e.replace(
+        controllers={"constant": lambda e, n: snmpc.ConstantInputs(e.problem, u=[0.2])}
+    )
+    with pytest.raises(ValueError, match="controllers_code"):
+        run_campaign(other, ["nominal", "constant"], 1, out, resume=True, progress=False)

@@ -239,13 +239,19 @@ def _holds_files(out: Path) -> bool:
     )
 
 
+#: The entries naming the experiment's own controllers (names, digests of their code).
+_OWN_CONTROLLERS = ("controllers", "controllers_code")
+
+
 def _differences(stored: dict[str, Any], given: dict[str, Any]) -> list[str]:
     """The entries of the stored experiment that the given one changes.
 
     A folder written by an older snmpc lacks the entries of newer settings: such an
     entry differs only when the given value is not that setting's default (which is
     what the older version ran), and an identity entry it lacks (a digest) is not
-    compared. The certificate's settings are never compared: they change no run.
+    compared. The certificate's settings are never compared: they change no run. A
+    controller of the experiment's own added since is no change either (the stored runs
+    do not depend on it): only the stored ones must be there, with the same code.
     """
     given = json.loads(json.dumps(given))
     defaults = _setting_defaults()
@@ -253,6 +259,12 @@ def _differences(stored: dict[str, Any], given: dict[str, Any]) -> list[str]:
     for k in set(stored) | set(given):
         if k in _NOT_COMPARED:
             continue
+        if k in _OWN_CONTROLLERS and k in stored and isinstance(given.get(k), list | dict):
+            kept = stored[k]
+            if isinstance(kept, list) and set(kept) <= set(given[k]):
+                continue
+            if isinstance(kept, dict) and all(given[k].get(n) == v for n, v in kept.items()):
+                continue
         if k not in stored:
             if k in defaults and given.get(k) == defaults[k]:
                 continue
