@@ -37,7 +37,7 @@ def _submit(self, *args, **kwargs):
 
 def _collect(self, pending):
     out = _COLLECT(self, pending)
-    _RECORDS.append((pending.own_chunk_s, out[1]["wait_time"], out[1]["solve_time_sum"]))
+    _RECORDS.append((pending.own_chunk_s, out[1].wait_time, out[1].solve_time_sum))
     return out
 
 

@@ -425,18 +425,18 @@ def test_the_batch_gate_decides_in_sample_order_whatever_the_workers(model, requ
             runs[jobs] = [b.solve(_x0(model), W) for _ in range(4)]
     for (b1, s1), (b2, s2) in zip(runs[1], runs[2], strict=True):
         np.testing.assert_array_equal(b1.u, b2.u)
-        assert s1["refusals"] == s2["refusals"]
-        assert s1["n_fallback"] + s1["n_sqp_skipped"] == len(W)
+        assert s1.refusals == s2.refusals
+        assert s1.n_fallback + s1.n_sqp_skipped == len(W)
     stats = [s for _, s in runs[1]]
     # A batch is planned as a whole: the first calibrates (13 refusals close the gate),
     # the 20th solve after it probes (in the third batch), the next probe is 40 later.
-    assert [s["refusals"] for s in stats] == [
+    assert [s.refusals for s in stats] == [
         {"ITERATION_LIMIT": 13},
         {"SKIPPED": 13},
         {"ITERATION_LIMIT": 1, "SKIPPED": 12},
         {"SKIPPED": 13},
     ]
-    assert stats[2]["n_fallback"] == 1 and stats[2]["n_sqp_skipped"] == 12
+    assert stats[2].n_fallback == 1 and stats[2].n_sqp_skipped == 12
 
 
 @pytest.mark.parametrize("model", ["cancer", "tanks"])
