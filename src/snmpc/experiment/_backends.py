@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 from ._storage import read_record, record_path
-from ._task import Task, error_text, lost, run_task, task_result
+from ._task import Task, error_text, lost, quiet_closed_loop, run_task, task_result
 
 OnResult = Callable[[dict[str, Any]], None]
 
@@ -236,6 +236,8 @@ _PREVIOUS_HOOK = sys.unraisablehook
 def run_dask_local(tasks: Iterable[Task], n_workers: int, on_result: OnResult) -> None:
     import dask
     from dask.distributed import Client, LocalCluster
+
+    sys.unraisablehook = quiet_closed_loop  # a client may be collected after this call
 
     sys.unraisablehook = _quiet_closed_loop  # for the process: a client may outlive this call
 

@@ -20,6 +20,7 @@ import json
 import logging
 import math
 import os
+import sys
 import threading
 import traceback
 from collections import OrderedDict
@@ -306,6 +307,23 @@ class RunStopped(RuntimeError):
     """A run that ended before its duration: the plant's integration failed."""
 
 
+def quiet_closed_loop(unraisable: Any) -> None:
+    """``sys.unraisablehook`` that drops a Dask client's "IOLoop is closed" at collection.
+
+    Interrupted, a Dask worker process collects a client whose event loop is already
+    closed, and its ``__del__`` prints that error as a traceback beside the campaign's
+    one-line message. Every other unraisable exception goes to the hook before.
+    """
+    exc = unraisable.exc_value
+    owner = getattr(unraisable.object, "__qualname__", "")
+    if isinstance(exc, RuntimeError) and "IOLoop is closed" in str(exc) and "Client" in owner:
+        return
+    _PREVIOUS_HOOK(unraisable)
+
+
+_PREVIOUS_HOOK = sys.unraisablehook
+
+
 def run_task(task: Task) -> dict[str, Any]:
     """Run one closed loop and store it; return small figures (never raises ``Exception``).
 
@@ -314,6 +332,7 @@ def run_task(task: Task) -> dict[str, Any]:
     """
     if task.owner is not None and task.owner != os.getpid():
         watch_owner(task.owner)  # a worker: exit if the campaign's process is killed
+        sys.unraisablehook = quiet_closed_loop
     e = task.experiment
     with interruptible():
         try:
