@@ -215,31 +215,11 @@ def close_client(client: Any) -> None:
         client.close()
 
 
-def _quiet_closed_loop(unraisable: Any) -> None:
-    """``sys.unraisablehook`` that drops a Dask client's "IOLoop is closed" at collection.
-
-    A client whose construction an interrupt cut short is never bound to a name this
-    module could close; collected after the cluster closed the event loop, its
-    ``__del__`` closes again and prints that error, a traceback after the campaign's own
-    one-line message. Every other unraisable exception goes to the hook before.
-    """
-    exc = unraisable.exc_value
-    owner = getattr(unraisable.object, "__qualname__", "")
-    if isinstance(exc, RuntimeError) and "IOLoop is closed" in str(exc) and "Client" in owner:
-        return
-    _PREVIOUS_HOOK(unraisable)
-
-
-_PREVIOUS_HOOK = sys.unraisablehook
-
-
 def run_dask_local(tasks: Iterable[Task], n_workers: int, on_result: OnResult) -> None:
     import dask
     from dask.distributed import Client, LocalCluster
 
     sys.unraisablehook = quiet_closed_loop  # a client may be collected after this call
-
-    sys.unraisablehook = _quiet_closed_loop  # for the process: a client may outlive this call
 
     # The workers leave Ctrl-C to this process, which closes them: started with SIGINT
     # ignored (a disposition a child keeps), they do not print a traceback each. Not
