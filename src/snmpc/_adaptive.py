@@ -13,7 +13,6 @@ the bounds and, with a budget, inside the modelled cost of the batch.
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 from sklearn.metrics import adjusted_rand_score
@@ -168,17 +167,3 @@ class AdaptiveSampleSize:
             f"grow={self.grow}, unstable={self.unstable}, stable={self.stable}, "
             f"budget_ms={self.budget_ms}, iteration_ms={self.iteration_ms}, clock={self.clock!r})"
         )
-
-
-def as_sample_size(n_samples: Any) -> tuple[AdaptiveSampleSize | None, int, int]:
-    """``n_samples`` as given to a scenario controller: the policy (``None`` for a fixed
-    count) and the smallest and largest batch."""
-    if isinstance(n_samples, AdaptiveSampleSize):
-        return n_samples, n_samples.low, n_samples.high
-    if isinstance(n_samples, str):
-        if n_samples != "auto":
-            raise ValueError(f"n_samples must be an integer or 'auto', got {n_samples!r}")
-        policy = AdaptiveSampleSize()
-        return policy, policy.low, policy.high
-    n = check_positive_int("n_samples", n_samples)
-    return None, n, n

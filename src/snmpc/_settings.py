@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
+import textwrap
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -547,24 +548,15 @@ class Declaration:
         default = "" if self.default is None else f", default {_show(self.default)}"
         if self.default is None and not kind.endswith("optional"):
             default = ", optional"
-        text = _wrap(self.spec.doc, 88 - len(indent) - 4)
+        text = textwrap.wrap(
+            self.spec.doc, 88 - len(indent) - 4, break_long_words=False, break_on_hyphens=False
+        )
         body = "\n".join(f"{indent}    {line}" for line in text)
         return f"{indent}{self.name} : {kind}{default}\n{body}"
 
 
 def _show(value: Any) -> str:
     return f'"{value}"' if isinstance(value, str) else repr(value)
-
-
-def _wrap(text: str, width: int) -> list[str]:
-    lines, line = [], ""
-    for word in text.split():
-        if line and len(line) + 1 + len(word) > width:
-            lines.append(line)
-            line = word
-        else:
-            line = f"{line} {word}" if line else word
-    return [*lines, line] if line else lines
 
 
 def declarations() -> dict[str, Declaration]:
@@ -744,31 +736,38 @@ def _same(a: Any, b: Any) -> bool:
         return a is b
 
 
-def _attribute(name: str, group: str) -> property:
+def setting_property(name: str, holder: str) -> property:
+    """A read-only attribute that reads setting ``name`` from attribute ``holder`` (a group
+    of :class:`Settings`, or the settings of an object that has them), with its doc."""
+
     def get(self: Any) -> Any:
-        return getattr(getattr(self, group), name)
+        return getattr(getattr(self, holder), name)
 
     get.__doc__ = _DECLARATIONS[name].doc
     return property(get)
 
 
+def signature(leading: Sequence[inspect.Parameter], uses: Iterable[str]) -> inspect.Signature:
+    """A constructor's signature: ``self``, its own parameters, then its settings as
+    keywords with their defaults."""
+    params = [inspect.Parameter("self", inspect.Parameter.POSITIONAL_OR_KEYWORD), *leading]
+    params += [
+        inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY, default=_DECLARATIONS[n].default)
+        for n in uses
+    ]
+    return inspect.Signature(params)
+
+
 for _name, _d in _DECLARATIONS.items():
-    setattr(Settings, _name, _attribute(_name, _d.group))
+    setattr(Settings, _name, setting_property(_name, _d.group))
 # The signatures name every group and setting they take (any other name is refused).
-_KEYWORDS = [
-    *(inspect.Parameter(g, inspect.Parameter.KEYWORD_ONLY, default=None) for g in GROUPS),
-    *(
-        inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY, default=d.default)
-        for n, d in _DECLARATIONS.items()
-    ),
+_GROUP_KEYWORDS = [
+    inspect.Parameter(g, inspect.Parameter.KEYWORD_ONLY, default=None) for g in GROUPS
 ]
-Settings.__init__.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
-    [inspect.Parameter("self", inspect.Parameter.POSITIONAL_OR_KEYWORD), *_KEYWORDS]
-)
-Settings.replace.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
-    [inspect.Parameter("self", inspect.Parameter.POSITIONAL_OR_KEYWORD), *_KEYWORDS],
-    return_annotation="Settings",
-)
+Settings.__init__.__signature__ = signature(_GROUP_KEYWORDS, _DECLARATIONS)  # type: ignore[attr-defined]
+Settings.replace.__signature__ = signature(  # type: ignore[attr-defined]
+    _GROUP_KEYWORDS, _DECLARATIONS
+).replace(return_annotation="Settings")
 
 
 def _declared(name: str, owner: str) -> Declaration:
@@ -822,18 +821,6 @@ def names(*groups: str) -> tuple[str, ...]:
 def parameters_doc(uses: Iterable[str], indent: str = "    ") -> str:
     """The numpydoc entries of some settings, for a constructor's docstring."""
     return "\n".join(_DECLARATIONS[n].numpydoc(indent) for n in uses)
-
-
-def signature(
-    function: Any, leading: Sequence[inspect.Parameter], uses: Iterable[str]
-) -> inspect.Signature:
-    """A constructor's signature: its own parameters, then its settings as keywords."""
-    params = [inspect.Parameter("self", inspect.Parameter.POSITIONAL_OR_KEYWORD), *leading]
-    params += [
-        inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY, default=_DECLARATIONS[n].default)
-        for n in uses
-    ]
-    return inspect.Signature(params)
 
 
 # The docstrings of the groups and of Settings, generated from the declarations.

@@ -53,7 +53,14 @@ from .._controllers import (
 from .._plant import Plant
 from .._problem import Problem
 from .._sampling import Sampler, as_sampler, parameter_sampler
-from .._settings import Settings, declarations, parameters_doc, resolve
+from .._settings import (
+    Settings,
+    declarations,
+    parameters_doc,
+    resolve,
+    setting_property,
+    signature,
+)
 from .._simulate import SUMMARY_KEYS, run_summary, run_summary_keys, simulate
 from .._validation import (
     MAX_SAMPLES,
@@ -984,31 +991,18 @@ class Experiment:
         )
 
 
-def _setting_attribute(name: str) -> property:
-    def get(self: Experiment) -> Any:
-        return getattr(self.settings, name)
-
-    get.__doc__ = declarations()[name].doc
-    return property(get)
-
-
-Experiment.__init__.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
+Experiment.__init__.__signature__ = signature(  # type: ignore[attr-defined]
     [
-        *(
-            p
-            for p in inspect.signature(Experiment.__init__).parameters.values()
-            if p.kind is not p.VAR_KEYWORD
-        ),
-        *(
-            inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY, default=d.default)
-            for n, d in declarations().items()
-        ),
-    ]
+        p
+        for name, p in inspect.signature(Experiment.__init__).parameters.items()
+        if name != "self" and p.kind is not p.VAR_KEYWORD
+    ],
+    _DECLARED,
 )
 # Every setting reads as an attribute of the experiment (``experiment.eps_g``), and its
 # doc joins the class's: both generated from the declarations.
 for _name in _DECLARED:
-    setattr(Experiment, _name, _setting_attribute(_name))
+    setattr(Experiment, _name, setting_property(_name, "settings"))
 Experiment.__doc__ = (Experiment.__doc__ or "").replace("    {settings}", parameters_doc(_DECLARED))
 
 
