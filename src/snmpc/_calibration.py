@@ -550,8 +550,7 @@ class Calibration:
             Per constraint component, the standard deviation of its largest value along
             the horizon.
         """
-        W = self.rollouts.sampler.sample(rng, self.n_rollouts)
-        return plan_spread(self.rollouts.peaks(x, np.asarray(u, dtype=float), W))
+        return plan_spread(self.rollouts.draw_peaks(x, np.asarray(u, dtype=float), rng))
 
     def scale(self, spread: np.ndarray, scenarios: ScenarioSet | None = None) -> np.ndarray:
         """Return ``S``, the scale of the tightenings, from the spread.
@@ -592,8 +591,7 @@ class Calibration:
         tuple of int
             ``(k, n_rollouts)``: the violating draws, and the draws.
         """
-        W = self.rollouts.sampler.sample(rng, self.n_rollouts)
-        peaks = self.rollouts.peaks(x, np.asarray(u, dtype=float), W)
+        peaks = self.rollouts.draw_peaks(x, np.asarray(u, dtype=float), rng)
         return self.rollouts.count(peaks), self.n_rollouts
 
     def _run(

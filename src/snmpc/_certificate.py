@@ -171,8 +171,7 @@ class Certificate:
             )
         if not np.all(np.isfinite(u)):
             raise ValueError("the plan to certify is not finite")
-        W = self.sampler.sample(rng, self.n_samples)
-        k = self.count(self.peaks(x, u, W))
+        k = self.count(self.draw_peaks(x, u, rng))
         upper = clopper_pearson_upper(k, self.n_samples, 1.0 - self.beta)
         return {
             "eps_hat": k / self.n_samples,
@@ -180,6 +179,25 @@ class Certificate:
             "certified": float(upper <= self.eps),
             "time": time.perf_counter() - t0,
         }
+
+    def draw_peaks(self, x: np.ndarray, u: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Roll the plan out on ``n_samples`` fresh draws: :meth:`peaks` on them.
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            The state the plan starts from (checked by the caller).
+        u : ndarray, shape (N, nu)
+            The plan (checked by the caller).
+        rng : numpy.random.Generator
+            The generator the draws come from.
+
+        Returns
+        -------
+        ndarray, shape (n_samples, nc)
+            What :meth:`peaks` returns.
+        """
+        return self.peaks(x, u, self.sampler.sample(rng, self.n_samples))
 
     def peaks(self, x: np.ndarray, u: np.ndarray, W: np.ndarray) -> np.ndarray:
         """The largest value along the horizon of each constraint component, per sample.

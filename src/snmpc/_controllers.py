@@ -107,10 +107,8 @@ def _path_figures(stats: SolverStats) -> dict[str, float]:
     }
 
 
-def _calibration(problem: Problem, sampler: Any, s: Settings) -> Calibration | None:
-    """The per-update calibration of the margins, with ``margin="calibrated"``."""
-    if s.margin != "calibrated":
-        return None
+def _calibration(problem: Problem, sampler: Any, s: Settings) -> Calibration:
+    """The per-update calibration of the margins, with the calibration's settings."""
     return Calibration(
         problem,
         sampler,
@@ -382,9 +380,7 @@ def _document(
         f"{parameters_doc(uses)}\n\n{raises}\n    "
     )
     problem = inspect.Parameter("problem", inspect.Parameter.POSITIONAL_OR_KEYWORD)
-    cls.__init__.__signature__ = signature(  # type: ignore[misc]
-        cls.__init__, [problem, *leading], uses
-    )
+    cls.__init__.__signature__ = signature([problem, *leading], uses)  # type: ignore[misc]
 
 
 def _keywords(*spec: tuple[str, Any]) -> list[inspect.Parameter]:
@@ -605,9 +601,7 @@ class CalibratedBackoffMPC(NominalMPC):
         settings = resolve(type(self).__name__, self._uses, settings, shortcuts)
         super().__init__(problem, settings=settings, name=name)
         self.sampler = parameter_sampler(sampler, problem, "sampler")
-        calibration = _calibration(problem, self.sampler, settings.replace(margin="calibrated"))
-        assert calibration is not None
-        self.calibration = calibration
+        self.calibration = _calibration(problem, self.sampler, settings)
         self._calibration_rng = calibration_rng(0)
 
     def reset(self, seed: int | np.random.SeedSequence | None = None) -> None:
@@ -793,7 +787,9 @@ class ScenarioMPC(_Loop):
         self.async_refresh = s.async_refresh
         self.solver = s.solver
         common = {"slack": s.slack, "solver": s.solver, "solver_options": s.solver_options}
-        self.calibration = _calibration(problem, self.sampler, s)
+        self.calibration = (
+            _calibration(problem, self.sampler, s) if s.margin == "calibrated" else None
+        )
         self.stochastic = StochasticNMPC(
             problem,
             n_scenarios=n_scenarios,
