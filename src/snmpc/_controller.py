@@ -17,6 +17,7 @@ __all__ = [
     "TIMING_PARTS",
     "close_controller",
     "start_controller",
+    "derived_settings",
 ]
 
 #: Per-update timing parts every controller reports, in seconds; ``latency`` (from the
@@ -255,3 +256,18 @@ def close_controller(ctrl: object) -> None:
     close = getattr(ctrl, "close", None)
     if callable(close):
         close()
+
+
+def derived_settings(ctrl: object) -> dict[str, list[float]]:
+    """What a controller derived from its problem (its ``derived()``), or nothing.
+
+    A controller of one's own need not have ``derived``; the values are made plain lists
+    of floats so that they can be stored beside a run's results.
+    """
+    derived = getattr(ctrl, "derived", None)
+    if not callable(derived):
+        return {}
+    return {
+        str(k): np.atleast_1d(np.asarray(v, dtype=float)).tolist()
+        for k, v in dict(derived()).items()
+    }

@@ -335,6 +335,17 @@ class _Loop:
         self.last_plan = plan
         return U
 
+    def derived(self) -> dict[str, list[float]]:
+        """The settings this controller derived from its problem, by name (none here).
+
+        Returns
+        -------
+        dict of str to list of float
+            For instance the back-off's ``delta``; empty for a controller that derives
+            nothing. A study stores them beside each run's results.
+        """
+        return {}
+
     def _forget_loop(self) -> None:
         self._applied = None
         self.last_plan = None
@@ -513,6 +524,16 @@ class BackoffMPC(NominalMPC):
         settings = resolve(type(self).__name__, self._uses, settings, shortcuts)
         super().__init__(problem, settings=settings, tightening=delta, name=name)
         self.delta = delta
+
+    def derived(self) -> dict[str, list[float]]:
+        """The back-off ``delta`` (one entry per constraint component).
+
+        Returns
+        -------
+        dict of str to list of float
+            ``{"delta": [...]}``.
+        """
+        return {"delta": self.delta.tolist()}
 
     @staticmethod
     def calibrate(
