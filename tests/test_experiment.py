@@ -273,3 +273,29 @@ def test_metric_errors_name_the_metric():
 
     with pytest.raises(RuntimeError, match="metric 'bad' raised KeyError: 'x'"):
         Metric("bad", bad)(xr.Dataset())
+
+
+def test_the_presentation_is_one_record_and_its_fields_are_shortcuts(study):
+    from snmpc.experiment import Presentation
+
+    state = study.problem.states[0]
+    shown = Presentation(description="d", labels={state: "S"}, time_unit="h", run_label="unit")
+    a = Experiment(**_kw(study), presentation=shown)
+    b = Experiment(**_kw(study), description="d", labels={state: "S"}, time_unit="h",
+                   run_label="unit")  # fmt: skip
+    assert a.presentation == b.presentation
+    assert (a.labels, a.time_unit, a.run_label) == ({state: "S"}, "h", "unit")
+    assert a.name == study.problem.name  # the problem's name when none is given
+    # a shortcut changes the record it is given with, and replace() routes it there
+    c = Experiment(**_kw(study), presentation=shown, run_label="plant")
+    assert (c.run_label, c.description) == ("plant", "d")
+    assert a.replace(time_unit="s").presentation.time_unit == "s"
+    assert a.to_dict() == Experiment(**_kw(study)).replace(
+        description="d", labels={state: "S"}, time_unit="h", run_label="unit"
+    ).to_dict()
+    with pytest.raises(TypeError, match="presentation must be"):
+        Experiment(**_kw(study), presentation={"name": "x"})
+    with pytest.raises(TypeError, match="run_label must be a non-empty string"):
+        Presentation(run_label="")
+    with pytest.raises(ValueError, match="labels names 'nope'"):
+        Experiment(**_kw(study), labels={"nope": "N"})

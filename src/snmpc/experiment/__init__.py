@@ -1,7 +1,8 @@
 """Studies of any model: experiments, Monte Carlo campaigns, their storage and reports.
 
 * :class:`Experiment` -- everything a study of one model needs (problem, initial state,
-  true plants, duration, controllers' settings and sampler, metrics, labels);
+  true plants, duration, settings and sampler, metrics; its :class:`Presentation`, how
+  the report names things);
   :class:`Metric` -- a figure of a run added to the built-in ones;
 * :func:`load_experiment` -- an experiment by registered name, ``file.py:NAME`` or
   ``package.module:NAME``; :func:`registered_experiments` lists the names;
@@ -20,6 +21,7 @@ This layer sits above the controllers and the closed loop, which know nothing of
 from ._campaign import run_campaign as run_campaign
 from ._experiment import BUILTIN_CONTROLLERS as BUILTIN_CONTROLLERS
 from ._experiment import Experiment as Experiment
+from ._experiment import Presentation as Presentation
 from ._experiment import Metric as Metric
 from ._experiment import controller_seed as controller_seed
 from ._experiment import initial_state_seed as initial_state_seed
@@ -42,6 +44,7 @@ __all__ = [
     "BUILTIN_CONTROLLERS",
     "Campaign",
     "Experiment",
+    "Presentation",
     "Grid",
     "Metric",
     "controller_seed",

@@ -113,7 +113,7 @@ def _manifest(experiment: Experiment, names: Sequence[str], n_runs: int, seed: i
         {
             "format": FORMAT,
             "experiment": experiment.to_dict(),
-            "presentation": experiment.presentation(),
+            "presentation": experiment.shown(),
             "source": None if experiment.source is None else dict(experiment.source),
             "controllers": list(names),
             "n_runs": int(n_runs),

@@ -75,6 +75,7 @@ from .._validation import (
 
 __all__ = [
     "Experiment",
+    "Presentation",
     "Metric",
     "BUILTIN_CONTROLLERS",
     "plant_seed",
@@ -346,7 +347,62 @@ _CERTIFICATES = threading.local()
 
 # -- the experiment ------------------------------------------------------------------------
 
-#: The presentation of a study: how its report names things (no run depends on them).
+@dataclass(frozen=True, kw_only=True)
+class Presentation:
+    """How a study's report names and labels things; no run depends on it.
+
+    Parameters
+    ----------
+    name : str, optional
+        The study's name; the problem's when omitted.
+    description : str, default ""
+        One line shown by ``snmpc examples`` and in the report.
+    labels, units : mapping of str to str, optional
+        Display names and units of states, inputs, constraints and metrics, by name.
+    time_unit : str, default ""
+        The problem's time unit (report axes; ``duration`` is in it).
+    run_label : str, default "run"
+        What one run is called in the report (e.g. "plant" or "vehicle").
+    typical_by : str, default "closed_loop_cost"
+        The metric whose median run the report shows as typical.
+
+    Raises
+    ------
+    TypeError
+        If a text is not a string (``name`` and ``run_label`` non-empty), or ``labels``
+        or ``units`` does not map strings to strings.
+    """
+
+    name: str | None = None
+    description: str = ""
+    labels: Mapping[str, str] = field(default_factory=dict)
+    units: Mapping[str, str] = field(default_factory=dict)
+    time_unit: str = ""
+    run_label: str = "run"
+    typical_by: str = "closed_loop_cost"
+
+    def __post_init__(self) -> None:
+        for k in ("name", "run_label", "typical_by"):
+            value = getattr(self, k)
+            if value is None and k == "name":
+                continue
+            if not isinstance(value, str) or not value.strip():
+                raise TypeError(f"{k} must be a non-empty string, got {value!r}")
+        for k in ("description", "time_unit"):
+            if not isinstance(getattr(self, k), str):
+                raise TypeError(f"{k} must be a string, got {getattr(self, k)!r}")
+        for k in ("labels", "units"):
+            value = {} if getattr(self, k) is None else getattr(self, k)
+            if not isinstance(value, Mapping) or not all(
+                isinstance(a, str) and isinstance(b, str) for a, b in value.items()
+            ):
+                raise TypeError(f"{k} must map names to strings, got {value!r}")
+            object.__setattr__(self, k, dict(value))
+
+
+#: The fields of the presentation, also keywords of :class:`Experiment`.
+PRESENTATION = tuple(f.name for f in dataclasses.fields(Presentation))
+#: The presentation's settings a parameter (``--set``) can change: its texts.
 _PRESENTATION = ("name", "description", "time_unit", "run_label", "typical_by")
 _DECLARED = tuple(declarations())
 #: The settings a parameter (``--set``) can change: the declared settings, the run's
@@ -389,18 +445,10 @@ class Experiment:
     controllers : mapping of str to callable, optional
         Controllers of your own beside the built-in ones: ``factory(experiment,
         n_jobs)`` returns a :class:`~snmpc.Controller`.
-    name : str, optional
-        The study's name; the problem's when omitted.
-    description : str, default ""
-        One line shown by ``snmpc examples`` and in the report.
-    labels, units : mapping of str to str, optional
-        Display names and units of states, inputs, constraints and metrics, by name.
-    time_unit : str, default ""
-        The problem's time unit (report axes; ``duration`` is in it).
-    run_label : str, default "run"
-        What one run is called in the report (e.g. "plant" or "vehicle").
-    typical_by : str, default "closed_loop_cost"
-        The metric whose median run the report shows as typical.
+    presentation : Presentation, optional
+        How the report names things (:class:`Presentation`); its fields are keywords
+        too (``name``, ``description``, ``labels``, ``units``, ``time_unit``,
+        ``run_label``, ``typical_by``) and read as attributes of the experiment.
     parameters : mapping, optional
         The parameters the experiment was built with (recorded, not used).
     source : mapping, optional
@@ -442,13 +490,7 @@ class Experiment:
     u_prev: Any
     metrics: tuple[Metric, ...]
     controllers: Mapping[str, ControllerFactory]
-    name: str
-    description: str
-    labels: Mapping[str, str]
-    units: Mapping[str, str]
-    time_unit: str
-    run_label: str
-    typical_by: str
+    presentation: Presentation
     parameters: Mapping[str, Any]
     source: Mapping[str, Any] | None
     #: Identifies this experiment in the per-worker cache of built controllers: a
@@ -470,26 +512,26 @@ class Experiment:
         u_prev: Any = None,
         metrics: Any = (),
         controllers: Mapping[str, ControllerFactory] | None = None,
-        name: str | None = None,
-        description: str = "",
-        labels: Mapping[str, str] | None = None,
-        units: Mapping[str, str] | None = None,
-        time_unit: str = "",
-        run_label: str = "run",
-        typical_by: str = "closed_loop_cost",
+        presentation: Presentation | None = None,
         parameters: Mapping[str, Any] | None = None,
         source: Mapping[str, Any] | None = None,
         **shortcuts: Any,
     ) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 - frozen dataclass
+        shown = {k: shortcuts.pop(k) for k in PRESENTATION if k in shortcuts}
+        if presentation is None:
+            presentation = Presentation()
+        elif not isinstance(presentation, Presentation):
+            raise TypeError(
+                f"presentation must be a snmpc.experiment.Presentation, got "
+                f"{type(presentation).__name__}"
+            )
+        set_("presentation", dataclasses.replace(presentation, **shown) if shown else presentation)
         set_("settings", resolve("Experiment", _DECLARED, settings, shortcuts))
         given = {
             "problem": problem, "x0": x0, "duration": duration, "plants": plants,
             "sampler": sampler, "u_prev": u_prev, "metrics": metrics,
-            "controllers": {} if controllers is None else controllers, "name": name,
-            "description": description, "labels": {} if labels is None else labels,
-            "units": {} if units is None else units, "time_unit": time_unit,
-            "run_label": run_label, "typical_by": typical_by,
+            "controllers": {} if controllers is None else controllers,
             "parameters": {} if parameters is None else parameters, "source": source,
         }  # fmt: skip
         for k, v in given.items():
@@ -550,29 +592,17 @@ class Experiment:
             if not callable(factory):
                 raise TypeError(f"controller {cname!r}: factory must be callable, got {factory!r}")
         set_("controllers", dict(self.controllers))
-        set_("name", p.name if self.name is None else self.name)
-        for k in ("name", "run_label"):
-            value = getattr(self, k)
-            if not isinstance(value, str) or not value.strip():
-                raise TypeError(f"{k} must be a non-empty string, got {value!r}")
-        for k in ("description", "time_unit"):
-            if not isinstance(getattr(self, k), str):
-                raise TypeError(f"{k} must be a string, got {getattr(self, k)!r}")
+        if self.presentation.name is None:
+            set_("presentation", dataclasses.replace(self.presentation, name=p.name))
         metric_names = list(self.metric_names())
         known = {*p.states, *p.inputs, *p.constraint_names, *metric_names}
         for k in ("labels", "units"):
-            value = getattr(self, k)
-            if not isinstance(value, Mapping) or not all(
-                isinstance(a, str) and isinstance(b, str) for a, b in value.items()
-            ):
-                raise TypeError(f"{k} must map names to strings, got {value!r}")
-            unknown = sorted(set(value) - known)
+            unknown = sorted(set(getattr(self.presentation, k)) - known)
             if unknown:
                 raise ValueError(
                     f"{k} names {unknown[0]!r}, which is no state, input, constraint or "
                     f"metric of the experiment; the names are {', '.join(sorted(known))}"
                 )
-            set_(k, dict(value))
         if self.typical_by not in metric_names:
             raise ValueError(
                 f"typical_by {self.typical_by!r} is not a metric; choose one of "
@@ -662,16 +692,18 @@ class Experiment:
             problem = changes.pop("problem", self.problem)
             changes["problem"] = problem.with_horizon(changes.pop("horizon"))
         own = {f.name for f in dataclasses.fields(self)} - {"token", "identity"}
-        unknown = sorted(set(changes) - own - set(_DECLARED))
+        unknown = sorted(set(changes) - own - set(_DECLARED) - set(PRESENTATION))
         if unknown:
             raise TypeError(
                 f"unknown experiment setting {unknown[0]!r}; the settings are "
-                f"{', '.join(sorted(own | set(_DECLARED) | {'horizon'}))}"
+                f"{', '.join(sorted(own | set(_DECLARED) | set(PRESENTATION) | {'horizon'}))}"
             )
         values = {k: getattr(self, k) for k in own}
         shortcuts = {k: changes.pop(k) for k in list(changes) if k in _DECLARED}
+        shown = {k: changes.pop(k) for k in list(changes) if k in PRESENTATION}
         values.update(changes)
         values["settings"] = values["settings"].replace(**shortcuts)
+        values["presentation"] = dataclasses.replace(values["presentation"], **shown)
         return Experiment(**values)
 
     # -- building and running --------------------------------------------------------------
@@ -885,7 +917,7 @@ class Experiment:
         return out
 
     # -- description -----------------------------------------------------------------------
-    def presentation(self) -> dict[str, Any]:
+    def shown(self) -> dict[str, Any]:
         """Return what a report shows of the experiment, in plain JSON.
 
         Returns
@@ -996,9 +1028,26 @@ Experiment.__init__.__signature__ = signature(  # type: ignore[attr-defined]
         p
         for name, p in inspect.signature(Experiment.__init__).parameters.items()
         if name != "self" and p.kind is not p.VAR_KEYWORD
+    ]
+    + [
+        inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=(
+            f.default if f.default is not dataclasses.MISSING else None
+        ))
+        for f in dataclasses.fields(Presentation)
     ],
     _DECLARED,
 )
+# The presentation's fields read as attributes of the experiment (``experiment.labels``).
+def _shown_property(name: str) -> property:
+    def get(self: Experiment) -> Any:
+        return getattr(self.presentation, name)
+
+    get.__doc__ = f"The presentation's ``{name}`` (:class:`Presentation`)."
+    return property(get)
+
+
+for _name in PRESENTATION:
+    setattr(Experiment, _name, _shown_property(_name))
 # Every setting reads as an attribute of the experiment (``experiment.eps_g``), and its
 # doc joins the class's: both generated from the declarations.
 for _name in _DECLARED:
@@ -1019,7 +1068,7 @@ def setting_defaults() -> dict[str, Any]:
         for k, p in inspect.signature(Experiment.__init__).parameters.items()
         if p.kind is p.KEYWORD_ONLY
         and p.default is not inspect.Parameter.empty
-        and k not in ("settings", "controllers", "labels", "units", "parameters")
+        and k not in ("settings", "controllers", "presentation", "labels", "units", "parameters")
     }
 
 

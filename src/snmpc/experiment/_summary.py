@@ -364,7 +364,7 @@ def scan(out_dir: str | os.PathLike[str], table: Any = None) -> Stored:
     if campaign.format != FORMAT:
         experiment = legacy_experiment(campaign)
         if experiment is not None:
-            campaign.presentation = experiment.presentation()
+            campaign.presentation = experiment.shown()
             campaign.experiment = {**campaign.experiment, **experiment.to_dict()}
     if not campaign.presentation.get("metrics"):
         stored = stored_runs(campaign.out)  # a folder of snmpc 0.1 without its experiment
