@@ -49,12 +49,15 @@ def test_a_sweep_is_one_paired_campaign_per_point(tmp_path, study):
     assert ds["n_clusters"].values.tolist() == [1, 2]
     assert ds["controller"].values.tolist() == ["clustered", "nominal"]
     assert xr.testing.assert_identical(load_sweep(tmp_path), ds) is None
+    shared = json.loads(ds.attrs["sweep"])["shared"]
     for point in Grid(GRID).points():
         folder = tmp_path / "points" / Grid.folder(point)
-        summary = json.loads((folder / "summary.json").read_text())["controllers"]
         for name in ("clustered", "nominal"):
+            # a controller the grid does not touch ran once: its figures stand everywhere
+            source = shared.get(Grid.folder(point), {}).get(name, Grid.folder(point))
+            at = tmp_path / "points" / source
+            s = json.loads((at / "summary.json").read_text())["controllers"][name]
             here = ds.sel(point).sel(controller=name)
-            s = summary[name]
             assert float(here["closed_loop_cost_median"]) == pytest.approx(
                 s["closed_loop_cost_median"]
             )
@@ -259,3 +262,200 @@ def test_bad_rule_arguments_stop_the_command_before_the_sweep(tmp_path):
                                     str(out), "--recommend", "--eps", "2"])  # fmt: skip
     assert res.exit_code == 1 and "eps must be in (0, 1), got 2.0" in res.output
     assert not out.exists()
+
+
+# --------------------------------------------------------------------- shared runs
+
+
+@pytest.mark.parametrize("name", sorted(STUDIES))
+def test_a_controller_runs_once_where_the_grid_does_not_touch_its_settings(name):
+    from snmpc.experiment._sweep import _plan, settings_apart
+
+    study = STUDIES[name]
+    # full has no clusters; random draws n_clusters samples; nominal samples nothing
+    assert "n_clusters" in settings_apart(study, "full")
+    assert "n_clusters" not in settings_apart(study, "random")
+    assert {"n_clusters", "n_samples"} <= settings_apart(study, "nominal")
+    for setting in ("duration", "horizon", "eps_g", "violation_tol", "certify_samples"):
+        assert setting not in settings_apart(study, "nominal"), setting
+    # a variant of a class, or a controller of one's own, may read any setting
+    assert settings_apart(study, "nominal_linear") == frozenset()
+    runs_at, shared = _plan(study, Grid(GRID), ["full", "clustered", "nominal"])
+    assert runs_at == {
+        "n_clusters=1,n_samples=3": ["full", "clustered", "nominal"],
+        "n_clusters=1,n_samples=4": ["full", "clustered"],
+        "n_clusters=2,n_samples=3": ["clustered"],
+        "n_clusters=2,n_samples=4": ["clustered"],
+    }
+    assert shared["n_clusters=2,n_samples=4"] == {
+        "full": "n_clusters=1,n_samples=4",
+        "nominal": "n_clusters=1,n_samples=3",
+    }
+
+
+def test_a_controller_of_ones_own_runs_at_every_point():
+    from snmpc.experiment._sweep import _plan, settings_apart
+
+    study = cancer.experiment()  # its 'constant' policy is the experiment's own
+    assert "constant" in study.controllers and settings_apart(study, "constant") == frozenset()
+    runs_at, shared = _plan(study, Grid({"n_clusters": (1, 2)}), ["constant"])
+    assert runs_at == {"n_clusters=1": ["constant"], "n_clusters=2": ["constant"]}
+    assert shared == {}
+
+
+def test_a_shared_controller_has_the_runs_it_would_have_had(tmp_path, study, monkeypatch):
+    import pandas as pd
+
+    from snmpc.experiment import run_campaign
+
+    ran = []
+    real = Experiment.run
+
+    def counted(self, controller, index=None, **kw):
+        ran.append((getattr(controller, "name", controller), self.n_samples))
+        return real(self, controller, index, **kw)
+
+    monkeypatch.setattr(Experiment, "run", counted)
+    grid = {"n_samples": (3, 4)}
+    ds = run_sweep(study, grid, ["nominal"], 2, tmp_path / "s", progress=False)
+    assert ran == [("nominal", 3), ("nominal", 3)]  # once, at the first point
+    assert not (tmp_path / "s" / "points" / "n_samples=4").exists()
+    assert json.loads(ds.attrs["sweep"])["shared"] == {"n_samples=4": {"nominal": "n_samples=3"}}
+    # run at the second point on its own, it gives the runs the sweep shared
+    run_campaign(study.replace(n_samples=4), ["nominal"], 2, tmp_path / "alone", progress=False)
+    timing = lambda t: t.drop(columns=[c for c in t.columns if "_ms_" in c or "startup" in c])  # noqa: E731
+    pd.testing.assert_frame_equal(
+        timing(pd.read_csv(tmp_path / "alone" / "runs.csv")),
+        timing(pd.read_csv(tmp_path / "s" / "points" / "n_samples=3" / "runs.csv")),
+    )
+    figures = ds.sel(controller="nominal")
+    assert float(figures["closed_loop_cost_median"].sel(n_samples=4)) == float(
+        figures["closed_loop_cost_median"].sel(n_samples=3)
+    )
+
+
+# --------------------------------------------------------------------- the rule in words
+
+
+def test_a_point_without_a_yardstick_says_so_in_words():
+    # full failed at every point, and no point meets the violation bound
+    ds = _synthetic(upper=[0.3, 0.4, 0.5], cost=[794.4, 800, 810], ms=[1, 2, 3],
+                    ref_cost=[np.nan] * 3)  # fmt: skip
+    ev = recommend(ds, eps=0.1)["evidence"]["n_clusters=1"]
+    assert "no full-scenario reference at this point" in ev["text"]
+    assert "nan" not in ev["text"].lower() and "794.4" in ev["text"]
+    # no full in the sweep at all
+    alone = _synthetic(upper=[0.3, 0.4, 0.5], cost=[794.4, 800, 810], ms=[1, 2, 3])
+    text = recommend(alone, eps=0.1)["evidence"]["n_clusters=1"]["text"]
+    assert "no full-scenario reference in the sweep" in text and "nan" not in text.lower()
+    # with a reference the comparison is given, with whose cost it is
+    ds = _synthetic(upper=[0.05] * 3, cost=[1.0, 1.2, 1.04], ms=[1, 2, 3], ref_cost=[1.0] * 3)
+    text = recommend(ds, eps=0.1)["evidence"]["n_clusters=2"]["text"]
+    assert "cost 1.2 vs 1 (full's: too high)" in text
+    # a reference missing at one point only: the best passing point is the yardstick there
+    ds = _synthetic(upper=[0.05] * 3, cost=[1.0, 1.2, 1.04], ms=[1, 2, 3],
+                    ref_cost=[1.0, np.nan, 1.0])  # fmt: skip
+    text = recommend(ds, eps=0.1)["evidence"]["n_clusters=2"]["text"]
+    assert "the best passing point's; no full-scenario reference at this point" in text
+
+
+def test_the_tradeoff_labels_every_point_with_its_swept_values(tmp_path, monkeypatch):
+    import matplotlib.axes
+
+    ds = _synthetic([0.1, 0.2, 0.3], [1, 2, 3], [1, 2, 3], ref_cost=[5, 5, 5])
+    ds["violation_rate"] = ds["violation_rate_ci95_high"] / 2
+    texts = []
+    annotate = matplotlib.axes.Axes.annotate
+
+    def record(self, text, *args, **kwargs):
+        texts.append(text)
+        return annotate(self, text, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.axes.Axes, "annotate", record)
+    plot_sweep(ds, tmp_path)
+    assert "clustered, n_clusters=2" in texts
+    # the full controller at the same place for every point: one label for them all
+    assert "full, n_clusters=1\nfull, n_clusters=2\nfull, n_clusters=3" in texts
+
+
+# --------------------------------------------------------------------- a folder in use
+
+#: The small tanks study of the sweeps above, on the command line.
+TANKS = ["tanks", "--duration", "8", "--buffer-batches", "1", "--set", "certify_samples=10"]
+
+
+def _snapshot(folder):
+    return {
+        str(p.relative_to(folder)): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name != ".snmpc.lock"
+    }
+
+
+def _campaign_in_point(out):
+    """A campaign holds the folder of a point, as one run into it directly would."""
+    from contextlib import ExitStack
+
+    from snmpc.experiment._storage import folder_lock
+
+    stack = ExitStack()
+    stack.enter_context(folder_lock(out / "points" / "n_clusters=1", "snmpc campaign"))
+    return stack, "grid point n_clusters=1: ", "is in use by snmpc campaign"
+
+
+def _other_study_in_new_point(out):
+    """The grid's new point already holds a campaign of another study."""
+    from contextlib import ExitStack
+
+    res = CliRunner().invoke(main, [
+        "campaign", *TANKS, "--duration", "4", "--controllers", "clustered", "--runs", "1",
+        "--no-progress", "--set", "n_clusters=3", "--out", str(out / "points" / "n_clusters=3"),
+    ])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    return ExitStack(), "grid point n_clusters=3: ", "differs from the given one in duration"
+
+
+@pytest.mark.parametrize(
+    "fault",
+    [_campaign_in_point, _other_study_in_new_point],
+    ids=["point in use", "point of another study"],
+)
+def test_a_larger_sweep_refused_at_a_point_leaves_the_sweep_as_it_was(tmp_path, fault):
+    out = tmp_path / "s"
+
+    def sweep(values: str, *more: str):
+        return CliRunner().invoke(main, [
+            "sweep", *TANKS, "--grid", f"n_clusters={values}", "--controllers", "clustered",
+            "--runs", "1", "--no-progress", "--out", str(out), *more,
+        ])  # fmt: skip
+
+    assert sweep("1,2").exit_code == 0
+    held, where, message = fault(out)
+    before = _snapshot(out)
+    with held:
+        res = sweep("1,2,3", "--resume")
+    assert res.exit_code != 0 and where in res.output and message in res.output, res.output
+    assert "Traceback" not in res.output and len(res.output.strip().splitlines()) == 1
+    assert _snapshot(out) == before
+    # the description and the dataset still agree: the sweep of before
+    assert json.loads((out / "sweep.json").read_text())["grid"] == {"n_clusters": [1, 2]}
+    assert load_sweep(out)["n_clusters"].values.tolist() == [1, 2]
+
+
+@pytest.mark.parametrize(
+    "backend, match",
+    [
+        ({"jobs": 0}, "jobs must be >= 1"),
+        ({"scheduler": "tcp://127.0.0.1:1", "dask_local": 2}, "at most one"),
+        ({"dask_local": 2, "jobs": 2}, "jobs applies to the joblib backend only"),
+    ],
+    ids=["jobs 0", "two backends", "jobs with dask"],
+)
+def test_a_bad_backend_is_refused_before_the_sweep_is_described(tmp_path, backend, match):
+    out = tmp_path / "s"
+    run_sweep(STUDIES["tanks"], {"n_clusters": [1]}, ["nominal"], 1, out, progress=False)
+    before = _snapshot(out)
+    with pytest.raises(ValueError, match=match):
+        run_sweep(STUDIES["tanks"], {"n_clusters": [1, 2]}, ["nominal"], 1, out, resume=True,
+                  progress=False, **backend)  # fmt: skip
+    assert _snapshot(out) == before

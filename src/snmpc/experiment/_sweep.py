@@ -17,6 +17,7 @@ closed-loop cost, violations and update time.
 
 from __future__ import annotations
 
+import inspect
 import itertools
 import json
 import math
@@ -29,14 +30,19 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
+from .. import _controllers as controllers_module
+from .._settings import declarations
+from .._settings import names as names_of
 from .._validation import check_positive_int
 from ._campaign import run_campaign
-from ._experiment import SETTABLE, Experiment
+from ._experiment import BUILTIN_CONTROLLERS, SETTABLE, Experiment
+from ._folder import check_out_dir
 from ._storage import atomic_write, folder_lock
+from ._task import check_picklable
 
 __all__ = [
     "SWEEP_FILE", "Grid", "run_sweep", "load_sweep", "recommend", "plot_sweep", "runs_to_show",
-    "check_rule",
+    "check_rule", "settings_apart",
 ]  # fmt: skip
 
 #: The dataset of a sweep, in its folder.
@@ -134,6 +140,12 @@ def run_sweep(
 ) -> xr.Dataset:
     """Run a campaign at every point of ``grid`` and gather their summaries.
 
+    A controller runs once for all the points that differ only in settings it does not
+    use (:func:`settings_apart`): ``full`` over a grid of ``n_clusters`` runs at the
+    first point only, and its figures stand at every point. The dataset's attribute
+    ``sweep`` (and ``sweep.json``) names, under ``shared``, the point each such
+    controller's runs come from.
+
     Parameters
     ----------
     experiment : Experiment
@@ -164,8 +176,9 @@ def run_sweep(
     Raises
     ------
     ValueError, TypeError
-        For a bad grid, setting value or argument; raised before anything is written,
-        since every point's experiment is built first.
+        For a bad grid, setting value or argument, or a point folder that cannot hold
+        its campaign (another study, or in use); raised before anything is written,
+        since every point's experiment and folder is checked first.
     """
     grid = grid if isinstance(grid, Grid) else Grid(grid)
     if not isinstance(experiment, Experiment):
@@ -177,6 +190,7 @@ def run_sweep(
             raise ValueError(
                 f"unknown controller {name!r}: choose from {', '.join(experiment.controller_names)}"
             )
+    _check_backend(experiment, jobs, scheduler, dask_local, resume, progress)
     # Every point is validated (Experiment checks its settings) before any work starts.
     studies = []
     for point in grid.points():
@@ -184,6 +198,7 @@ def run_sweep(
             studies.append((point, experiment.replace(**point)))
         except (ValueError, TypeError) as exc:
             raise type(exc)(f"grid point {Grid.folder(point)}: {exc}") from None
+    runs_at, shared = _plan(experiment, grid, names)
     out = Path(out_dir)
     description = {
         "experiment": experiment.name,
@@ -191,6 +206,7 @@ def run_sweep(
         "controllers": names,
         "n_runs": n_runs,
         "seed": int(seed),
+        "shared": shared,
     }
     _check_folder(out, description, resume)
     out.mkdir(parents=True, exist_ok=True)
@@ -198,21 +214,151 @@ def run_sweep(
     # a folder in use is refused here, before it rewrites the description of the first.
     with folder_lock(out, "snmpc sweep"):
         _check_folder(out, description, resume)  # again: the folder is ours now
+        # and every point: sweep.json says what the folder holds only once each point's
+        # campaign has passed the checks that would refuse it
+        _check_points(out, studies, runs_at, int(seed), resume)
         atomic_write(out / SWEEP_JSON, json.dumps(description, indent=2, default=repr) + "\n")
         # until this sweep ends, no dataset: an older one would pass for its result
         (out / SWEEP_FILE).unlink(missing_ok=True)
         summaries: dict[str, dict[str, Any]] = {}
         for point, study in studies:
-            folder = out / "points" / Grid.folder(point)
-            summary = run_campaign(
-                study, names, n_runs, folder, seed=seed, jobs=jobs, scheduler=scheduler,
-                dask_local=dask_local, resume=resume and (folder / "campaign.json").is_file(),
-                progress=progress,
-            )  # fmt: skip
-            summaries[Grid.folder(point)] = summary["controllers"]
+            here = Grid.folder(point)
+            folder = out / "points" / here
+            summaries[here] = {}
+            if runs_at[here]:
+                summary = run_campaign(
+                    study, runs_at[here], n_runs, folder, seed=seed, jobs=jobs,
+                    scheduler=scheduler, dask_local=dask_local,
+                    resume=resume and (folder / "campaign.json").is_file(), progress=progress,
+                )  # fmt: skip
+                summaries[here] = summary["controllers"]
+        for here in summaries:
+            for name, source in shared.get(here, {}).items():
+                summaries[here][name] = summaries[source][name]
         ds = _dataset(grid, names, summaries, description)
         atomic_write(out / SWEEP_FILE, ds.to_netcdf())
     return ds
+
+
+def _check_backend(
+    experiment: Experiment,
+    jobs: Any,
+    scheduler: Any,
+    dask_local: Any,
+    resume: Any,
+    progress: Any,
+) -> None:
+    """The refusals :func:`run_campaign` would make of the backend, made before any point."""
+    check_positive_int("jobs", jobs)
+    if scheduler is not None and dask_local is not None:
+        raise ValueError("give at most one of scheduler and dask_local")
+    if dask_local is not None:
+        check_positive_int("dask_local", dask_local)
+    if (scheduler is not None or dask_local is not None) and jobs != 1:
+        raise ValueError("jobs applies to the joblib backend only; with Dask leave jobs=1")
+    for name, flag in (("resume", resume), ("progress", progress)):
+        if not isinstance(flag, bool):
+            raise TypeError(f"{name} must be True or False, got {flag!r}")
+    if scheduler is not None or dask_local is not None:
+        check_picklable(experiment, "Dask")
+    elif jobs != 1:
+        check_picklable(experiment, f"joblib (jobs={jobs})")
+
+
+def _check_points(
+    out: Path,
+    studies: list[tuple[dict[str, Any], Experiment]],
+    runs_at: Mapping[str, Sequence[str]],
+    seed: int,
+    resume: bool,
+) -> None:
+    """Refuse the sweep when a point's folder cannot hold its campaign: it holds another
+    study, or another process is using it (a campaign run into it directly)."""
+    for point, study in studies:
+        here = Grid.folder(point)
+        folder = out / "points" / here
+        if not runs_at[here] or not folder.exists():
+            continue
+        try:
+            check_out_dir(folder, study, seed, resume and (folder / "campaign.json").is_file())
+            with folder_lock(folder, "snmpc sweep"):  # in use by a campaign: refused
+                pass
+        except ValueError as exc:
+            raise ValueError(f"grid point {here}: {exc}") from None
+
+
+#: The settings every run depends on whatever its controller: what the study itself
+#: reads (the sampling periods a plan is applied, the evaluation and its certificate,
+#: whose level ``eps_g`` the back-off is also calibrated for).
+_STUDY_WIDE = ("apply_steps", "eps_g", *names_of("evaluation"))
+
+
+def settings_apart(experiment: Experiment, controller: str) -> frozenset[str]:
+    """The settings that change nothing of a controller's runs in ``experiment``.
+
+    A built-in controller's runs depend on the settings its class takes (its
+    signature's keywords) and on those the study reads for every controller (the
+    application of a plan, the evaluation, the risk level ``eps_g``); every other
+    declared setting leaves its runs as they are. A controller of the experiment's own,
+    or a built-in one built otherwise than as its class, may read any setting: none is
+    apart.
+
+    Parameters
+    ----------
+    experiment : Experiment
+        The study.
+    controller : str
+        One of ``experiment.controller_names``.
+
+    Returns
+    -------
+    frozenset of str
+        Declared settings a grid may vary without changing that controller's runs.
+    """
+    cls = _builtin_class(controller) if controller in BUILTIN_CONTROLLERS else None
+    if cls is None:
+        return frozenset()
+    takes = set(inspect.signature(cls).parameters)
+    return frozenset(s for s in declarations() if s not in takes and s not in _STUDY_WIDE)
+
+
+def _builtin_class(name: str) -> type | None:
+    """The controller class that builds the built-in controller ``name`` from the
+    experiment's settings as they are (none for a variant, e.g. ``nominal_linear``)."""
+    found = {
+        cls
+        for cls in vars(controllers_module).values()
+        if inspect.isclass(cls)
+        and cls.__module__ == controllers_module.__name__
+        and vars(cls).get("name") == name  # its own name, not one it inherits
+    }
+    return found.pop() if len(found) == 1 else None
+
+
+def _plan(
+    experiment: Experiment, grid: Grid, names: Sequence[str]
+) -> tuple[dict[str, list[str]], dict[str, dict[str, str]]]:
+    """Which controllers run at each point, and for the others the point they share.
+
+    A controller runs at the first point (in the grid's order) of each combination of
+    the grid settings it depends on; at the other points of that combination its runs
+    would be the same plants under the same controller, bit for bit.
+    """
+    runs_at: dict[str, list[str]] = {}
+    shared: dict[str, dict[str, str]] = {}
+    first: dict[tuple[str, tuple[Any, ...]], str] = {}
+    apart = {name: settings_apart(experiment, name) for name in names}
+    for point in grid.points():
+        here = Grid.folder(point)
+        runs_at[here] = []
+        for name in names:
+            key = (name, tuple((k, repr(v)) for k, v in point.items() if k not in apart[name]))
+            if key in first:
+                shared.setdefault(here, {})[name] = first[key]
+            else:
+                first[key] = here
+                runs_at[here].append(name)
+    return runs_at, shared
 
 
 def _check_folder(out: Path, description: dict[str, Any], resume: bool) -> None:
@@ -226,7 +372,9 @@ def _check_folder(out: Path, description: dict[str, Any], resume: bool) -> None:
     if not all(same.values()):
         what = ", ".join(k for k, ok in same.items() if not ok)
         raise ValueError(f"{str(out)!r} holds a sweep of another {what}: give another out_dir")
-    if not resume and old != description:
+    # what the user asked for; which points share a controller's runs follows from it
+    asked = ("grid", "controllers", "n_runs")
+    if not resume and any(old.get(k) != description[k] for k in asked):
         raise ValueError(
             f"{str(out)!r} holds another sweep (grid, controllers or runs differ): give "
             "resume=True to extend it, or another out_dir"
@@ -348,8 +496,10 @@ def recommend(
     -------
     dict
         ``point`` (the recommended settings, ``None`` when no point passes), ``rule``
-        (the rule in words), ``evidence``: per point (its folder name) the figures
-        and which rules it passes, and ``runs_needed`` (:func:`runs_to_show`).
+        (the rule in words), ``evidence``: per point (its folder name) the figures,
+        which rules it passes and ``text``, the verdict in words (a point without a
+        cost to compare with says so instead of showing a NaN), and ``runs_needed``
+        (:func:`runs_to_show`).
 
     Raises
     ------
@@ -388,6 +538,7 @@ def recommend(
         )
         r["time_ok"] = bool(budget_ms is None or r["update_ms"] <= budget_ms)
         r["passes"] = r["violations_ok"] and r["cost_ok"] and r["time_ok"]
+        r["text"] = _evidence_text(r, reference, ref is not None, budget_ms is not None)
     chosen = next((r["point"] for r in _smallest_first(rows, grid) if r["passes"]), None)
     rule = (
         f"{controller}: upper 95 % bound of {figure[:-10]} <= {eps:g}; median "
@@ -402,6 +553,33 @@ def recommend(
         "evidence": {Grid.folder(r["point"]): r for r in rows},
         "runs_needed": runs_to_show(eps),
     }
+
+
+def _evidence_text(r: Mapping[str, Any], reference: str, has_reference: bool, budget: bool) -> str:
+    """One point's verdict in words: what it measured and which rule stops it.
+
+    A point without a yardstick says why in words rather than comparing with NaN.
+    """
+    verdict = "ok" if r["violations_ok"] else "too high"
+    parts = [f"violation upper {r['violation_upper']:.3f} ({verdict})"]
+    cost, yardstick = r["cost"], r["yardstick"]
+    what = "full-scenario" if reference == "full" else repr(reference)
+    no_reference = "" if math.isfinite(r["reference_cost"]) else (
+        f"no {what} reference at this point" if has_reference else
+        f"no {what} reference in the sweep"
+    )  # fmt: skip
+    if not math.isfinite(cost):
+        parts.append("no closed-loop cost (no finished run)")
+    elif math.isfinite(yardstick):
+        whose = f"the best passing point's; {no_reference}" if no_reference else f"{reference}'s"
+        parts.append(f"cost {cost:.4g} vs {yardstick:.4g} ({whose}: "
+                     f"{'ok' if r['cost_ok'] else 'too high'})")  # fmt: skip
+    else:
+        parts.append(f"cost {cost:.4g}: {no_reference}, and no point meets the violation "
+                     "bound to compare it with")  # fmt: skip
+    time_verdict = "" if not budget else f" ({'ok' if r['time_ok'] else 'over budget'})"
+    parts.append(f"update {r['update_ms']:.1f} ms{time_verdict}")
+    return ", ".join(parts)
 
 
 _RULE_FIGURES = {"step": "step_violation_rate_max_ci95_high", "run": "violation_rate_ci95_high"}
@@ -492,7 +670,7 @@ def plot_sweep(ds: xr.Dataset, out_dir: str | os.PathLike[str]) -> list[Path]:
         controller and combination of the other parameters, with the 95 % interval
         where the figure has one) and ``sweep_tradeoff.png`` (median closed-loop cost
         against violations, the mean update time as colour, the points no other point
-        beats in all three circled).
+        beats in all three circled, each labelled with its controller and swept values).
     """
     from ._report import new_figure, save_figure
 
@@ -521,21 +699,54 @@ def plot_sweep(ds: xr.Dataset, out_dir: str | os.PathLike[str]) -> list[Path]:
             ax.set_ylabel(figure)
             ax.legend(fontsize=6)
             files.append(save_figure(fig, out / f"sweep_{figure}_vs_{param}.png"))
-    fig = new_figure(figsize=(6, 4))
+    files.append(_tradeoff_figure(ds, grid, out / "sweep_tradeoff.png"))
+    return files
+
+
+def _point_labels(ds: xr.Dataset, grid: list[str]) -> list[str]:
+    """Per entry of a flattened figure (grid dimensions, then the controller), its label:
+    the controller and the swept values."""
+    labels = []
+    for index in itertools.product(*(range(ds.sizes[g]) for g in grid)):
+        point = ", ".join(f"{g}={ds[g].values[i].item()}" for g, i in zip(grid, index, strict=True))
+        labels += [f"{name}, {point}" for name in ds["controller"].values]
+    return labels
+
+
+def _tradeoff_figure(ds: xr.Dataset, grid: list[str], path: Path) -> Path:
+    """Median cost against violations, coloured by update time, every point labelled."""
+    from ._report import new_figure, save_figure
+
+    order = [*grid, "controller"]
+    cost = ds["closed_loop_cost_median"].transpose(*order).values.reshape(-1)
+    viol = ds["violation_rate"].transpose(*order).values.reshape(-1)
+    ms = ds["update_ms_mean"].transpose(*order).values.reshape(-1)
+    labels = _point_labels(ds, grid)
+    fig = new_figure(figsize=(7.5, 5))
     ax = fig.add_subplot()
-    cost = ds["closed_loop_cost_median"].values.reshape(-1)
-    viol = ds["violation_rate"].values.reshape(-1)
-    ms = ds["update_ms_mean"].values.reshape(-1)
     art = ax.scatter(viol, cost, c=ms, cmap="viridis")
     front = _pareto(np.stack([viol, cost, ms], axis=1))
     ax.scatter(viol[front], cost[front], s=120, facecolors="none", edgecolors="red",
                label="not beaten in cost, violations and time")  # fmt: skip
+    # points at one place (a controller the grid does not touch) get one label
+    spots: dict[tuple[float, float], list[str]] = {}
+    for x, y, text in zip(viol, cost, labels, strict=True):
+        if math.isfinite(x) and math.isfinite(y):
+            spots.setdefault((float(x), float(y)), []).append(text)
+    for (x, y), texts in spots.items():
+        shown = "\n".join(texts[:4] + ([f"... {len(texts) - 4} more"] if len(texts) > 4 else []))
+        ax.annotate(shown, (x, y), xytext=(5, 3), textcoords="offset points", fontsize=6)
     fig.colorbar(art, ax=ax, label="update ms (mean)")
-    ax.set_xlabel("violation rate (runs)")
+    finite = viol[np.isfinite(viol)]
+    top = float(finite.max()) if finite.size else 0.0
+    ax.set_xlim(-0.02, max(0.1, 1.25 * top))  # room for the labels; 0 not at an edge
+    if finite.size and top == 0.0:
+        ax.set_title("No point violates: the points differ in cost and time only",
+                     fontsize="small")  # fmt: skip
+    ax.set_xlabel("violation rate (share of runs)")
     ax.set_ylabel("closed-loop cost (median)")
     ax.legend(fontsize=7)
-    files.append(save_figure(fig, out / "sweep_tradeoff.png"))
-    return files
+    return save_figure(fig, path)
 
 
 def _pareto(values: np.ndarray) -> np.ndarray:
