@@ -290,9 +290,12 @@ def test_the_presentation_is_one_record_and_its_fields_are_shortcuts(study):
     c = Experiment(**_kw(study), presentation=shown, run_label="plant")
     assert (c.run_label, c.description) == ("plant", "d")
     assert a.replace(time_unit="s").presentation.time_unit == "s"
-    assert a.to_dict() == Experiment(**_kw(study)).replace(
-        description="d", labels={state: "S"}, time_unit="h", run_label="unit"
-    ).to_dict()
+    assert (
+        a.to_dict()
+        == Experiment(**_kw(study))
+        .replace(description="d", labels={state: "S"}, time_unit="h", run_label="unit")
+        .to_dict()
+    )
     with pytest.raises(TypeError, match="presentation must be"):
         Experiment(**_kw(study), presentation={"name": "x"})
     with pytest.raises(TypeError, match="run_label must be a non-empty string"):

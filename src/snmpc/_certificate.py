@@ -118,6 +118,11 @@ class Certificate:
         eps: float = 0.1,
     ) -> None:
         self.problem = problem
+        if problem.n_signals:
+            raise ValueError(
+                f"the certificate does not take known signals yet (the problem has "
+                f"{list(problem.signal_names)}); certify_samples=0 turns it off"
+            )
         self.sampler = parameter_sampler(sampler, problem, "sampler")
         self.n_samples = check_positive_int("n_samples", n_samples)
         self.beta = check_open_unit("beta", beta)

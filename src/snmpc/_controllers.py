@@ -109,6 +109,11 @@ def _path_figures(stats: SolverStats) -> dict[str, float]:
 
 def _calibration(problem: Problem, sampler: Any, s: Settings) -> Calibration:
     """The per-update calibration of the margins, with the calibration's settings."""
+    if problem.n_signals:
+        raise ValueError(
+            f"margin='calibrated' does not take known signals yet (the problem has "
+            f"{list(problem.signal_names)}); use margin='paper', 'cantelli' or 'gaussian'"
+        )
     return Calibration(
         problem,
         sampler,
@@ -194,8 +199,9 @@ class _Ahead:
             again = None
             if refresh is not None:  # the same samples, warm start and input, at x
                 again = ctrl.batch.submit(
-                    x, refresh.W, t=refresh.t, u_guess=refresh.u_guess, u_prev=refresh.u_prev
-                )
+                    x, refresh.W, t=refresh.t, u_guess=refresh.u_guess, u_prev=refresh.u_prev,
+                    **ctrl._signals(refresh.t),
+                )  # fmt: skip
                 if not self._started(again):
                     return
             pending = ctrl._submit_next(x, t, u)
@@ -281,6 +287,26 @@ class _Loop:
 
     def _start(self) -> float:
         return 0.0
+
+    def signals_at(self, t: float) -> np.ndarray | None:
+        """The known signals over the horizon of an update at ``t`` (``None`` without).
+
+        Parameters
+        ----------
+        t : float
+            Time of the update since the start of the run (units of ``problem.tau``).
+
+        Returns
+        -------
+        ndarray, shape (N+1, n_signals), or None
+            :meth:`Problem.signal_values` at ``t .. t + N tau``.
+        """
+        p = self.problem
+        return p.signal_values(t, p.horizon + 1) if p.n_signals else None
+
+    def _signals(self, t: float) -> dict[str, np.ndarray]:
+        """``signals=`` for the solves of an update at ``t``; nothing without signals."""
+        return {"signals": self.signals_at(t)} if self.problem.n_signals else {}
 
     def start(self) -> float:
         """Get ready for the first update: start the workers and build their solvers.
@@ -503,7 +529,8 @@ class NominalMPC(_Loop):
     ) -> tuple[Solution, dict[str, float]]:
         """The solve of an update, and the figures it adds to the report."""
         guess = self._memory.shifted_guess(t)
-        return self.nmpc.solve(x, self.w, guess=guess, u_prev=u_prev), {}
+        sol = self.nmpc.solve(x, self.w, guess=guess, u_prev=u_prev, **self._signals(t))
+        return sol, {}
 
 
 class BackoffMPC(NominalMPC):
@@ -588,11 +615,12 @@ class BackoffMPC(NominalMPC):
         sampler = parameter_sampler(sampler, problem, "sampler")
         nominal = NominalMPC(problem, settings=settings, **shortcuts)
         nmpc = nominal.nmpc
-        plan = nmpc.solve(x0)
+        signals = nominal.signals_at(0.0)
+        plan = nmpc.solve(x0, signals=signals)
         W = sampler.sample(np.random.default_rng(seed), n_draws)
         tr = nmpc.transcription
-        g0 = tr.evaluate(x0, plan.u, problem.w_nominal)[1]
-        excess = np.array([tr.evaluate(x0, plan.u, w)[1] - g0 for w in W])
+        g0 = tr.evaluate(x0, plan.u, problem.w_nominal, signals=signals)[1]
+        excess = np.array([tr.evaluate(x0, plan.u, w, signals=signals)[1] - g0 for w in W])
         if excess.size == 0:
             return np.zeros(problem.nc)
         return np.maximum(0.0, np.quantile(excess, 1.0 - eps_g, axis=0))
@@ -912,7 +940,7 @@ class ScenarioMPC(_Loop):
             ready = self._gather(
                 self.batch.submit(
                     x, W, t=t, u_guess=None if prev is None else prev.u, u_prev=u_prev,
-                    deadline=self._deadline(),
+                    deadline=self._deadline(), **self._signals(t),
                 ),
                 self.buffer,
             )  # fmt: skip
@@ -920,7 +948,9 @@ class ScenarioMPC(_Loop):
         t1 = time.perf_counter()
         calibrated = None
         if self.calibration is None:
-            sol = self.stochastic.solve(x, ready.scenarios, guess=prev, u_prev=u_prev)
+            sol = self.stochastic.solve(
+                x, ready.scenarios, guess=prev, u_prev=u_prev, **self._signals(t)
+            )
         else:
             sol, calibrated = self.calibration.solve_scenarios(
                 self.stochastic, x, ready.scenarios, self._calibration_rng,
@@ -1027,7 +1057,7 @@ class ScenarioMPC(_Loop):
         """
         p, m = self.problem, self.apply_steps
         U = np.clip(u, p.u_lb, p.u_ub)
-        x_next = self.batch.predict_state(x, U, m)
+        x_next = self.batch.predict_state(x, U, m, **self._signals(t))
         if not np.all(np.isfinite(x_next)):
             return None
         t_next = t + m * p.tau
@@ -1035,7 +1065,7 @@ class ScenarioMPC(_Loop):
         W = self.sampler.sample(self._rng, self.n_samples)
         return self.batch.submit(
             x_next, W, t=t_next, u_guess=None if prev is None else prev.u, u_prev=U[m - 1],
-            deadline=self._deadline(),
+            deadline=self._deadline(), **self._signals(t_next),
         )  # fmt: skip
 
     def _drop_pending(self) -> None:

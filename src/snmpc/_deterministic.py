@@ -133,6 +133,7 @@ class DeterministicNMPC:
         u_prev: Any = None,
         try_sqp: bool | None = None,
         tightening: Any = None,
+        signals: Any = None,
     ) -> Solution:
         """Solve at state ``x`` for parameters ``w`` (nominal when ``None``).
 
@@ -157,6 +158,9 @@ class DeterministicNMPC:
             constructor: the margins are parameters of the NLP, so a back-off
             recalibrated at every update (:mod:`snmpc._calibration`) is a re-solve, not
             a rebuild.
+        signals : array_like, shape (N+1, n_signals), optional
+            The known signals at the update's time and the horizon's
+            (:meth:`Problem.signal_values`); needed where the problem has signals.
 
         Returns
         -------
@@ -176,7 +180,7 @@ class DeterministicNMPC:
         w = p.w_nominal if w is None else p.check_parameters(w)
         tr = self.transcription
         if guess is None:
-            guess = tr.initial_guess(x, w)
+            guess = tr.initial_guess(x, w, signals)
         r = tr.solve_predicted(
             x,
             w[None, :],
@@ -185,6 +189,7 @@ class DeterministicNMPC:
             guess=guess,
             u_prev=p.check_previous_input(u_prev),
             try_sqp=try_sqp,
+            signals=signals,
         )
         U, X, slack = r.u, r.x, r.slack
         cost, g = float(r.cost[0]), r.g[0]

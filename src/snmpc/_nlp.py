@@ -274,6 +274,7 @@ class MultipleShootingForm(_Bounded):
         lbg: list[np.ndarray] = []
         ubg: list[np.ndarray] = []
         cost = ca.SX(0)
+        at = self.stage_parameters
         for s in range(ns):
             w = W[:, s]
             xk = x0
@@ -282,31 +283,92 @@ class MultipleShootingForm(_Bounded):
                 uk = U[:, k] * us
                 uk_prev = u_prev if k == 0 else U[:, k - 1] * us
                 if X is None:
-                    xn = p.step(xk, uk, w)
+                    xn = p.step(xk, uk, at(w, k))
                     if x_bounded.size:
                         g_parts.append(xn[x_bounded.tolist()] / xs[x_bounded])
                         lbg.append(p.x_lb[x_bounded] / xs[x_bounded])
                         ubg.append(p.x_ub[x_bounded] / xs[x_bounded])
                 else:
                     xn = X[s][:, k] * xs
-                    g_parts.append((p.step(xk, uk, w) - xn) / xs)
+                    g_parts.append((p.step(xk, uk, at(w, k)) - xn) / xs)
                     lbg.append(np.zeros(nx))
                     ubg.append(np.zeros(nx))
-                J += p.stage(xn, uk, w, uk_prev)
+                J += p.stage(xn, uk, at(w, k + 1), uk_prev)
                 if nc:
-                    g_parts.append(p.constraints(xn, uk, w) + margin[:, s] - mu_step[k])
+                    g_parts.append(p.constraints(xn, uk, at(w, k + 1)) + margin[:, s] - mu_step[k])
                     lbg.append(np.full(nc, -np.inf))
                     ubg.append(np.zeros(nc))
                 xk = xn
-            J += p.terminal(xk, w)
+            J += p.terminal(xk, at(w, N))
             cost += prob[s] * J
         if self.n_slack:
             cost += self.rho * (ca.sumsqr(mu) if self.penalty == "quadratic" else ca.sum1(mu))
         return cost, g_parts, lbg, ubg
 
+    def stage_parameters(self, w: ca.SX, k: int) -> ca.SX:
+        """What the model functions take at time index ``k`` (0 .. N) of scenario ``w``.
+
+        A scenario's column is ``(w, p(t_0), ..., p(t_N))`` with the known signals, so
+        that every NLP form and solver sees one parameter column per scenario; this
+        picks ``(w, p(t_k))``. Without signals it is ``w``.
+
+        Parameters
+        ----------
+        w : casadi.SX, shape (nw_ext,)
+            A scenario's parameter column.
+        k : int
+            Time index, 0 .. N.
+
+        Returns
+        -------
+        casadi.SX, shape (nw + n_signals,)
+            The parameters, then the signals at ``t_k``.
+        """
+        p = self.problem
+        if not p.n_signals:
+            return w
+        nw, n = p.nw, p.n_signals
+        return ca.vertcat(w[:nw], w[nw + k * n : nw + (k + 1) * n])
+
+    def scenarios(self, W: Any, signals: Any = None) -> np.ndarray:
+        """The scenarios' parameter columns: each row of ``W``, then the signals.
+
+        Parameters
+        ----------
+        W : array_like, shape (n, nw)
+            Parameters of each scenario.
+        signals : array_like, shape (N+1, n_signals), optional
+            The known signals at ``t_0 .. t_N`` (:meth:`Problem.signal_values`); a
+            problem with signals needs them.
+
+        Returns
+        -------
+        ndarray, shape (n, nw_ext)
+            ``W`` itself without signals.
+        """
+        p = self.problem
+        W = np.atleast_2d(np.asarray(W, float))
+        if not p.n_signals:
+            return W
+        if W.shape[1] == self.nw_ext:  # already extended
+            return W
+        if signals is None:
+            raise ValueError(
+                f"the problem has signals {list(p.signal_names)}: give their values "
+                "over the horizon (signals=problem.signal_values(t, N + 1))"
+            )
+        P = np.asarray(signals, float)
+        if P.shape != (p.horizon + 1, p.n_signals):
+            raise ValueError(
+                f"signals must have shape ({p.horizon + 1}, {p.n_signals}), got {P.shape}"
+            )
+        return np.hstack([W.reshape(-1, p.nw), np.tile(P.reshape(1, -1), (W.shape[0], 1))])
+
     def _build(self) -> None:
         p = self.problem
-        N, ns, nx, nu, nw, nc = p.horizon, self.n_scenarios, p.nx, p.nu, p.nw, p.nc
+        #: Width of a scenario's parameter column: ``nw``, and the signals over the horizon.
+        self.nw_ext = p.nw + p.n_signals * (p.horizon + 1)
+        N, ns, nx, nu, nw, nc = p.horizon, self.n_scenarios, p.nx, p.nu, self.nw_ext, p.nc
         self.n_slack = 0 if nc == 0 else {"scalar": 1, "vector": nc, "stepwise": N}[self.slack_mode]
         xs, us = p.x_scale, p.u_scale
 
@@ -356,12 +418,13 @@ class MultipleShootingForm(_Bounded):
         Jr = ca.SX(0)
         traj = [x0r]
         cons = []
+        at = self.stage_parameters
         for k in range(N):
-            xk = p.step(xk, Ur[:, k], wr)
+            xk = p.step(xk, Ur[:, k], at(wr, k))
             traj.append(xk)
-            Jr += p.stage(xk, Ur[:, k], wr, upr if k == 0 else Ur[:, k - 1])
-            cons.append(p.constraints(xk, Ur[:, k], wr))
-        Jr += p.terminal(xk, wr)
+            Jr += p.stage(xk, Ur[:, k], at(wr, k + 1), upr if k == 0 else Ur[:, k - 1])
+            cons.append(p.constraints(xk, Ur[:, k], at(wr, k + 1)))
+        Jr += p.terminal(xk, at(wr, N))
         C = ca.horzcat(*cons) if nc else ca.SX(0, N)
         self.rollout = ca.Function(
             "rollout",
@@ -458,6 +521,7 @@ class MultipleShootingForm(_Bounded):
         weights: np.ndarray,
         margins: np.ndarray,
         u_prev: np.ndarray | None = None,
+        signals: np.ndarray | None = None,
     ) -> Instance:
         """An :class:`Instance` to hand to a solver.
 
@@ -474,6 +538,8 @@ class MultipleShootingForm(_Bounded):
         u_prev : ndarray, shape (nu,), optional
             Input applied before the first period;
             :meth:`Problem.default_previous_input` when omitted.
+        signals : ndarray, shape (N+1, n_signals), optional
+            The known signals over the horizon (needed where the problem has them).
 
         Returns
         -------
@@ -481,7 +547,7 @@ class MultipleShootingForm(_Bounded):
             The state, the scenarios, the parameter vector and ``u_prev``.
         """
         p = self.problem
-        W = np.asarray(w, float).reshape(self.n_scenarios, p.nw)
+        W = self.scenarios(np.asarray(w, float).reshape(self.n_scenarios, -1), signals)
         u_prev = p.check_previous_input(u_prev)
         return Instance(x, W, self.parameters(x, W, weights, margins, u_prev), u_prev)
 
@@ -560,7 +626,7 @@ class MultipleShootingForm(_Bounded):
         X = np.concatenate([np.broadcast_to(x, (ns, 1, nx)), Xs], axis=1)
         return U, X, z[nu * N + nx * N * ns :].copy()
 
-    def initial_guess(self, x: np.ndarray, w: np.ndarray) -> Guess:
+    def initial_guess(self, x: np.ndarray, w: np.ndarray, signals: Any = None) -> Guess:
         """Inputs at mid-range, states from the rollout of that input at each scenario.
 
         Parameters
@@ -569,6 +635,8 @@ class MultipleShootingForm(_Bounded):
             Initial state.
         w : ndarray, shape (nw,) or (n, nw)
             Parameters of each scenario.
+        signals : array_like, shape (N+1, n_signals), optional
+            The known signals over the horizon (needed where the problem has them).
 
         Returns
         -------
@@ -579,9 +647,11 @@ class MultipleShootingForm(_Bounded):
         p = self.problem
         u_mid = np.clip(0.5 * (p.u_lb + p.u_ub), p.u_lb, p.u_ub)
         U = np.tile(u_mid, (p.horizon, 1))
-        return self.guess_from_inputs(x, w, U)
+        return self.guess_from_inputs(x, w, U, signals)
 
-    def guess_from_inputs(self, x: np.ndarray, w: np.ndarray, U: np.ndarray) -> Guess:
+    def guess_from_inputs(
+        self, x: np.ndarray, w: np.ndarray, U: np.ndarray, signals: Any = None
+    ) -> Guess:
         """A guess that follows the predictor's rollout of ``U`` in every scenario.
 
         Parameters
@@ -592,13 +662,15 @@ class MultipleShootingForm(_Bounded):
             Parameters of each scenario.
         U : ndarray, shape (N, nu)
             Input sequence.
+        signals : array_like, shape (N+1, n_signals), optional
+            The known signals over the horizon (needed where the problem has them).
 
         Returns
         -------
         Guess
             ``U`` and its predicted states ``(n, N+1, nx)``, without slack.
         """
-        w2 = np.atleast_2d(w)
+        w2 = self.scenarios(w, signals)
         if w2.shape[0] == self.n_scenarios:
             return Guess(u=U, x=self.predict(x, U, w2)[0])
         up = self.problem.check_previous_input(None)  # the states do not depend on it
@@ -606,7 +678,12 @@ class MultipleShootingForm(_Bounded):
         return Guess(u=U, x=xs)
 
     def predict(
-        self, x: np.ndarray, U: np.ndarray, W: np.ndarray, u_prev: np.ndarray | None = None
+        self,
+        x: np.ndarray,
+        U: np.ndarray,
+        W: np.ndarray,
+        u_prev: np.ndarray | None = None,
+        signals: Any = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The rollout of ``U`` at every scenario.
 
@@ -620,6 +697,8 @@ class MultipleShootingForm(_Bounded):
             Parameters of each scenario.
         u_prev : ndarray, shape (nu,), optional
             Input applied before the first period.
+        signals : array_like, shape (N+1, n_signals), optional
+            The known signals over the horizon (needed where the problem has them).
 
         Returns
         -------
@@ -633,6 +712,7 @@ class MultipleShootingForm(_Bounded):
         p = self.problem
         N, ns, nx, nc = p.horizon, self.n_scenarios, p.nx, p.nc
         up = p.check_previous_input(None) if u_prev is None else u_prev
+        W = self.scenarios(W, signals)
         # Column-major nonzeros: U.T (nu, N) is U row by row, W.T (nw, n_s) W row by row;
         # X (nx, (N+1) n_s) comes back time step by time step, C (nc, N n_s) likewise.
         Xo, Jo, Co = self._rollout_buf(x, U, W, up)
@@ -650,6 +730,7 @@ class MultipleShootingForm(_Bounded):
         margins: np.ndarray,
         u: np.ndarray,
         u_prev: np.ndarray | None = None,
+        signals: Any = None,
     ) -> float:
         """The NLP's objective at inputs ``u``, with the slack at its best value for them.
 
@@ -673,6 +754,8 @@ class MultipleShootingForm(_Bounded):
             Input sequence.
         u_prev : ndarray, shape (nu,), optional
             Input applied before the first period (see :meth:`instance`).
+        signals : array_like, shape (N+1, n_signals), optional
+            The known signals over the horizon (needed where the problem has them).
 
         Returns
         -------
@@ -680,13 +763,18 @@ class MultipleShootingForm(_Bounded):
             The objective; ``inf`` if ``u`` violates a state bound on a rollout.
         """
         p = self.problem
-        W = np.asarray(w, float).reshape(self.n_scenarios, p.nw)
+        W = self.scenarios(np.asarray(w, float).reshape(self.n_scenarios, -1), signals)
         par = self.parameters(x, W, weights, margins, u_prev)
         phi, viol = self.condensed.objective((np.asarray(u) / p.u_scale).reshape(-1), par)
         return phi if viol <= FAST_MAX_VIOLATION else float("inf")
 
     def evaluate(
-        self, x: np.ndarray, U: np.ndarray, w: np.ndarray, u_prev: np.ndarray | None = None
+        self,
+        x: np.ndarray,
+        U: np.ndarray,
+        w: np.ndarray,
+        u_prev: np.ndarray | None = None,
+        signals: Any = None,
     ) -> tuple[float, np.ndarray]:
         """``J(u, w)`` and ``g(u, w)`` (one entry per constraint component) from state ``x``.
 
@@ -700,6 +788,8 @@ class MultipleShootingForm(_Bounded):
             Parameters.
         u_prev : ndarray, shape (nu,), optional
             Input applied before the first period (see :meth:`instance`).
+        signals : array_like, shape (N+1, n_signals), optional
+            The known signals over the horizon (needed where the problem has them).
 
         Returns
         -------
@@ -708,6 +798,7 @@ class MultipleShootingForm(_Bounded):
         g : ndarray, shape (nc,)
             Each constraint component's maximum over the horizon.
         """
+        w = self.scenarios(w, signals)[0]
         _, J, C = self.rollout(x, U.T, w, self.problem.check_previous_input(u_prev))
         C = np.asarray(C)
         g = C.max(axis=1) if C.size else np.zeros(0)
@@ -921,7 +1012,8 @@ class StagewiseForm:
             lbz += [p.u_lb / us, np.zeros(nsc)]
             ubz += [p.u_ub / us, np.full(nsc, np.inf)]
             uk = U[k] * us
-            nxt = [p.step(X[k][s] * xs, uk, W[:, s]) for s in range(ns)]
+            at = form.stage_parameters
+            nxt = [p.step(X[k][s] * xs, uk, at(W[:, s], k)) for s in range(ns)]
             g.append(
                 ca.vertcat(*X[k + 1], V[k + 1], M[k + 1])
                 - ca.vertcat(*[xn / xs for xn in nxt], *([U[k]] if nv else []), M[k])
@@ -942,14 +1034,14 @@ class StagewiseForm:
             # Without a move penalty the stage cost ignores its last argument.
             uk_prev = V[k] * us if nv else uk
             for s in range(ns):
-                J[s] += p.stage(nxt[s], uk, W[:, s], uk_prev)
+                J[s] += p.stage(nxt[s], uk, at(W[:, s], k + 1), uk_prev)
                 if nc:
-                    g.append(p.constraints(nxt[s], uk, W[:, s]) + margin[:, s] - mu_c)
+                    g.append(p.constraints(nxt[s], uk, at(W[:, s], k + 1)) + margin[:, s] - mu_c)
                     lbg.append(np.full(nc, -np.inf))
                     ubg.append(np.zeros(nc))
         cost = ca.SX(0)
         for s in range(ns):
-            cost += prob[s] * (J[s] + p.terminal(X[N][s] * xs, W[:, s]))
+            cost += prob[s] * (J[s] + p.terminal(X[N][s] * xs, form.stage_parameters(W[:, s], N)))
         if form.n_slack:
             mu = ca.vertcat(*S) if stepwise else M[N]
             cost += form.rho * (ca.sumsqr(mu) if form.penalty == "quadratic" else ca.sum1(mu))

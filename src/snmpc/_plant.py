@@ -59,14 +59,30 @@ class Plant:
         more (benchmarks/README.md, "The plant").
         """
         p = self.problem
-        x, u = ca.SX.sym("x", p.nx), ca.SX.sym("u", p.nu + p.nw + int(scaled))
-        rhs = p.f(x, u[: p.nu], u[p.nu : p.nu + p.nw])
+        nv = p.nw + p.n_signals  # the parameters, then the signals held over the period
+        x, u = ca.SX.sym("x", p.nx), ca.SX.sym("u", p.nu + nv + int(scaled))
+        rhs = p.f(x, u[: p.nu], u[p.nu : p.nu + nv])
         return ca.integrator(
             name, "cvodes", {"x": x, "u": u, "ode": rhs * u[-1] if scaled else rhs}, 0.0, t_end,
             {"abstol": self.atol, "reltol": self.rtol, "max_num_steps": 100000},
         )  # fmt: skip
 
-    def step(self, x: Any, u: Any) -> np.ndarray:
+    def _held(self, t: float) -> np.ndarray:
+        """The parameters, then the signals at ``t`` (held over the period from it)."""
+        p = self.problem
+        if not p.n_signals:
+            return self.w
+        return np.concatenate([self.w, p.signal_values(t, 1)[0]])
+
+    def _stage_w(self, t0: float, n: int) -> np.ndarray:
+        """``(nw + n_signals, n)``: the model's parameter column at ``x(i)``, ``i = 1..n``."""
+        p = self.problem
+        W = np.tile(self.w[:, None], n)
+        if not p.n_signals:
+            return W
+        return np.vstack([W, p.signal_values(t0 + p.tau, n).T])
+
+    def step(self, x: Any, u: Any, t: float = 0.0) -> np.ndarray:
         """Return the state after one sampling period from ``x`` with ``u`` held.
 
         Parameters
@@ -75,6 +91,8 @@ class Plant:
             State at the start of the period.
         u : array_like, shape (nu,)
             Input held over the period; it must lie inside the input bounds.
+        t : float, default 0.0
+            Time of the period's start: the known signals are held at their value then.
 
         Returns
         -------
@@ -92,10 +110,10 @@ class Plant:
         p = self.problem
         x = p.check_state(x)
         u = p.check_inputs(np.atleast_2d(u))[0]
-        out = self._integrator(x0=x, u=np.concatenate([u, self.w]))
+        out = self._integrator(x0=x, u=np.concatenate([u, self._held(t)]))
         return np.asarray(out["xf"]).reshape(-1)
 
-    def advance(self, x: Any, u: Any, dt: float) -> np.ndarray:
+    def advance(self, x: Any, u: Any, dt: float, t: float = 0.0) -> np.ndarray:
         """Return the state after ``dt`` (at most one sampling period) with ``u`` held.
 
         What a plant on its own clock needs when an input arrives inside a period.
@@ -108,6 +126,8 @@ class Plant:
             Input held, inside the input bounds.
         dt : float
             Duration, in ``[0, tau]``.
+        t : float, default 0.0
+            Time of the start (the signals are held at their value then).
 
         Returns
         -------
@@ -129,7 +149,7 @@ class Plant:
         if self._scaled is None:
             # the same CVODES over [0, 1], its right-hand side scaled by the duration
             self._scaled = self._cvodes("plant_dt", 1.0, scaled=True)
-        out = self._scaled(x0=x, u=np.concatenate([u, self.w, [dt]]))
+        out = self._scaled(x0=x, u=np.concatenate([u, self._held(t), [dt]]))
         return np.asarray(out["xf"]).reshape(-1)
 
     def _check_duration(self, dt: Any) -> float:
@@ -140,7 +160,7 @@ class Plant:
             raise ValueError(f"dt={dt} is outside [0, tau={tau}]")
         return dt
 
-    def run(self, x0: Any, u: Any) -> np.ndarray:
+    def run(self, x0: Any, u: Any, t0: float = 0.0) -> np.ndarray:
         """Return the states under a piecewise-constant input schedule.
 
         Parameters
@@ -150,6 +170,8 @@ class Plant:
         u : array_like, shape (n, nu)
             Input of each sampling period, inside the input bounds; a 1-D array is
             read as one column when ``nu == 1``.
+        t0 : float, default 0.0
+            Time of ``x0`` (where the known signals start).
 
         Returns
         -------
@@ -172,10 +194,10 @@ class Plant:
         X = np.empty((U.shape[0] + 1, p.nx))
         X[0] = x
         for k, uk in enumerate(U):  # step(): a subclass's own integration runs the schedule
-            X[k + 1] = self.step(X[k], uk)
+            X[k + 1] = self.step(X[k], uk, t0 + k * p.tau)
         return X
 
-    def constraint_values(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+    def constraint_values(self, X: np.ndarray, U: np.ndarray, t0: float = 0.0) -> np.ndarray:
         """Return the path constraints ``c(x(i), u(i-1), w_true)`` for ``i = 1..n``.
 
         As in the controller's problem, each state is paired with the input held over
@@ -187,6 +209,8 @@ class Plant:
             States, ``X[0]`` being the initial one (e.g. from :meth:`run`).
         U : ndarray, shape (n, nu)
             Inputs, ``U[i-1]`` held from ``X[i-1]`` to ``X[i]``.
+        t0 : float, default 0.0
+            Time of ``X[0]`` (the signals are taken at each state's time).
 
         Returns
         -------
@@ -197,11 +221,11 @@ class Plant:
         p = self.problem
         if p.nc == 0 or U.shape[0] == 0:  # CasADi maps nothing over zero periods
             return np.zeros((U.shape[0], p.nc))
-        C = p.constraints.map(U.shape[0])(X[1:].T, U.T, np.tile(self.w[:, None], U.shape[0]))
+        C = p.constraints.map(U.shape[0])(X[1:].T, U.T, self._stage_w(t0, U.shape[0]))
         return np.asarray(C).T.reshape(U.shape[0], p.nc)
 
     def costs(
-        self, X: np.ndarray, U: np.ndarray, u_init: np.ndarray | None = None
+        self, X: np.ndarray, U: np.ndarray, u_init: np.ndarray | None = None, t0: float = 0.0
     ) -> tuple[np.ndarray, float]:
         """Return the stage costs along a trajectory and the terminal cost of its end.
 
@@ -217,6 +241,8 @@ class Plant:
         u_init : ndarray, shape (nu,), optional
             Input applied before ``U[0]``; :meth:`Problem.default_previous_input`
             when omitted.
+        t0 : float, default 0.0
+            Time of ``X[0]`` (the signals are taken at each state's time).
 
         Returns
         -------
@@ -229,9 +255,9 @@ class Plant:
         n = U.shape[0]
         u0 = p.check_previous_input(u_init)
         U_prev = np.vstack([u0[None, :], U[:-1]]) if n else np.zeros((0, p.nu))
-        W = np.tile(self.w[:, None], n)
+        W = self._stage_w(t0, n)
         stage = (
             np.asarray(p.stage.map(n)(X[1:].T, U.T, W, U_prev.T)).reshape(-1) if n else np.zeros(0)
         )
-        terminal = float(p.terminal(X[-1], self.w))
+        terminal = float(p.terminal(X[-1], self._held(t0 + n * p.tau)))
         return stage, terminal

@@ -88,6 +88,23 @@ class Problem:
     name : str, default "problem"
         Label of the problem, shown by ``repr`` and recorded as the ``problem``
         attribute of every closed-loop run.
+    signals : mapping of str to float, callable or table, optional
+        Signals known in advance (a setpoint, a price, a weather forecast), by name: a
+        constant, a function ``fn(t)`` of time (units of ``tau``) returning a number,
+        or a table of rows ``(t, value)`` held from each ``t`` to the next (the first
+        value before it). A model function that takes a keyword ``p`` receives their
+        column vector: ``dynamics(x, u, w, p)`` sees the values at the start of each
+        period, held over it; the stage cost and the constraints at the time of the
+        state they are given (``x(i)`` at ``t + i * tau``); the terminal cost at the
+        end of the horizon. Every controller predicts with them and the plant moves
+        with them (:meth:`signal_values`).
+    outputs : sequence of str, optional
+        Names of the measured outputs ``y``; without them the closed loop measures the
+        exact state. With outputs and no ``output_map``, each output must be a state
+        (its name), measured directly.
+    output_map : callable, optional
+        ``output_map(x, u, w)`` (with a keyword ``p`` for the signals) returns ``y``,
+        one component per output.
 
     Raises
     ------
@@ -149,6 +166,9 @@ class Problem:
         substeps: int = 2,
         positive_parameters: bool = True,
         name: str = "problem",
+        signals: Mapping[str, Any] | None = None,
+        outputs: Sequence[str] | None = None,
+        output_map: Callable[..., _Expr] | None = None,
     ) -> None:
         self.states = check_names("states", states)
         self.inputs = check_names("inputs", inputs)
@@ -190,15 +210,35 @@ class Problem:
         ):
             if (fn is not None or required) and not callable(fn):
                 raise TypeError(f"{arg} must be a callable, got {type(fn).__name__} {fn!r}")
+        self._signals = _signal_sources(signals)
+        self.signal_names = tuple(self._signals)
+        nw, ns = len(self.parameters), len(self.signal_names)
         x = ca.SX.sym("x", nx)
         u = ca.SX.sym("u", nu)
-        w = ca.SX.sym("w", len(self.parameters))
+        # The model functions take one vector w = (parameters, signals): a problem
+        # without signals keeps exactly its functions (and its fingerprint).
+        wv = ca.SX.sym("w", nw + ns)
+        w = wv if ns == 0 else wv[:nw]
+        sig = wv[nw:] if ns else ca.SX(0, 1)
         u_prev = ca.SX.sym("u_prev", nu)
-        rhs = _expression("dynamics", _call("dynamics", dynamics, x, u, w), nx)
+
+        def kw(name: str, fn: Callable[..., Any] | None) -> dict[str, Any]:
+            if fn is None or not _takes_keyword(fn, "p"):
+                return {}
+            if ns == 0:
+                raise TypeError(f"{name} takes the signals p, but the problem has no signals")
+            return {"p": sig}
+
+        rhs = _expression(
+            "dynamics", _call("dynamics", dynamics, x, u, w, **kw("dynamics", dynamics)), nx
+        )
         if _takes_previous_input(stage_cost):
-            ell = _call("stage_cost", stage_cost, x, u, w, u_prev, sig="(x, u, w, u_prev)")
+            ell = _call(
+                "stage_cost", stage_cost, x, u, w, u_prev, sig="(x, u, w, u_prev)",
+                **kw("stage_cost", stage_cost),
+            )  # fmt: skip
         else:
-            ell = _call("stage_cost", stage_cost, x, u, w)
+            ell = _call("stage_cost", stage_cost, x, u, w, **kw("stage_cost", stage_cost))
         ell = ell_user = _expression("stage_cost", ell, 1)
         self.move_penalty = _as_weights("move_penalty", move_penalty, nu)
         if np.any(self.move_penalty > 0):
@@ -206,15 +246,21 @@ class Problem:
         if terminal_cost is None:
             phi = ca.SX(0)
         else:
-            phi = _call("terminal_cost", terminal_cost, x, w, sig="(x, w)")
+            phi = _call(
+                "terminal_cost", terminal_cost, x, w, sig="(x, w)",
+                **kw("terminal_cost", terminal_cost),
+            )  # fmt: skip
             phi = _expression("terminal_cost", phi, 1)
         if path_constraints is None:
             con = ca.SX(0, 1)
         else:
-            con = _call("path_constraints", path_constraints, x, u, w)
+            con = _call(
+                "path_constraints", path_constraints, x, u, w,
+                **kw("path_constraints", path_constraints),
+            )  # fmt: skip
             con = _expression("path_constraints", con, None)
         nc = con.numel()
-        args = [x, u, w, u_prev]
+        args = [x, u, wv, u_prev]
         _check_not_boolean("dynamics", rhs, args, [f" (the rate of {n})" for n in self.states])
         _check_not_boolean("stage_cost", ell_user, args, [""])
         _check_not_boolean("terminal_cost", phi, args, [""])
@@ -232,15 +278,19 @@ class Problem:
         )
         #: Whether the stage cost depends on the previous input (a move penalty).
         self.uses_previous_input = bool(ca.depends_on(ell, u_prev))
-        self.f = ca.Function("f", [x, u, w], [rhs], ["x", "u", "w"], ["xdot"])
-        self.stage = ca.Function("l", [x, u, w, u_prev], [ell], ["x", "u", "w", "u_prev"], ["l"])
-        self.terminal = ca.Function("lf", [x, w], [phi], ["x", "w"], ["lf"])
-        self.constraints = ca.Function("c", [x, u, w], [con], ["x", "u", "w"], ["c"])
+        self.f = ca.Function("f", [x, u, wv], [rhs], ["x", "u", "w"], ["xdot"])
+        self.stage = ca.Function("l", [x, u, wv, u_prev], [ell], ["x", "u", "w", "u_prev"], ["l"])
+        self.terminal = ca.Function("lf", [x, wv], [phi], ["x", "w"], ["lf"])
+        self.constraints = ca.Function("c", [x, u, wv], [con], ["x", "u", "w"], ["c"])
+        self.output_names, self.output = _outputs(
+            self.states, outputs, output_map, x, u, w, wv, kw("output_map", output_map)
+        )
         for arg, fn in (
             ("dynamics", self.f),
             ("stage_cost", self.stage),
             ("terminal_cost", self.terminal),
             ("path_constraints", self.constraints),
+            ("output_map", self.output),
         ):
             _check_constants(arg, fn)
         self.step = _rk4(self.f, self.tau, self.substeps)
@@ -260,6 +310,108 @@ class Problem:
     def nw(self) -> int:
         """Number of uncertain parameters."""
         return len(self.parameters)
+
+    @property
+    def n_signals(self) -> int:
+        """Number of known signals."""
+        return len(self.signal_names)
+
+    @property
+    def ny(self) -> int:
+        """Number of measured outputs (0: the exact state is measured)."""
+        return len(self.output_names)
+
+    @property
+    def has_outputs(self) -> bool:
+        """Whether the problem measures outputs rather than the exact state."""
+        return bool(self.output_names)
+
+    def signal_values(self, t0: float, n: int) -> np.ndarray:
+        """The known signals over ``n`` periods from ``t0``.
+
+        Parameters
+        ----------
+        t0 : float
+            Time of the first period's start (units of ``tau``).
+        n : int
+            Number of values: at ``t0 + k * tau``, ``k = 0 .. n - 1``.
+
+        Returns
+        -------
+        ndarray, shape (n, n_signals)
+            One row per time; no column without signals.
+
+        Raises
+        ------
+        ValueError
+            If a signal's value is not a finite number.
+        """
+        t = float(t0) + self.tau * np.arange(int(n))
+        out = np.zeros((t.size, self.n_signals))
+        for j, (name, source) in enumerate(self._signals.items()):
+            out[:, j] = source(t, name)
+        return out
+
+    def stage_parameters(self, w: Any, p: Any) -> Any:
+        """The vector the model functions take: the parameters ``w``, then the signals ``p``.
+
+        Parameters
+        ----------
+        w : array_like or CasADi expression, shape (nw,)
+            Parameters.
+        p : array_like or CasADi expression, shape (n_signals,)
+            The signals' values at the stage.
+
+        Returns
+        -------
+        ndarray or CasADi expression, shape (nw + n_signals,)
+            ``w`` itself without signals.
+        """
+        if self.n_signals == 0:
+            return w
+        if isinstance(w, ca.SX | ca.MX) or isinstance(p, ca.SX | ca.MX):
+            return ca.vertcat(w, p)
+        return np.concatenate([np.ravel(w), np.ravel(p)])
+
+    def with_signals(self, signals: Mapping[str, Any]) -> Problem:
+        """Return a copy whose signals come from other sources (the same names).
+
+        The copy shares every CasADi function of this problem; a study uses it to give
+        each run signals of its own (a random schedule, another forecast).
+
+        Parameters
+        ----------
+        signals : mapping of str to float, callable or table
+            New sources, by name; a signal not named keeps its source.
+
+        Returns
+        -------
+        Problem
+            The copy; this problem is unchanged.
+
+        Raises
+        ------
+        ValueError
+            If a name is not a signal of the problem.
+        """
+        new = _signal_sources(signals)
+        unknown = sorted(set(new) - set(self.signal_names))
+        if unknown:
+            raise ValueError(
+                f"{unknown[0]!r} is not a signal of the problem; its signals are "
+                f"{list(self.signal_names)}"
+            )
+        clone = object.__new__(Problem)
+        clone.__dict__.update(self.__dict__)
+        clone._signals = {**self._signals, **new}
+        return clone
+
+    def __getstate__(self) -> dict[str, Any]:
+        # A signal given as a function that pickle cannot carry (a lambda) stays with
+        # the process that built the problem: workers are given the values, not it.
+        state = dict(self.__dict__)
+        state["_signals"] = {k: v.portable() for k, v in self._signals.items()}
+        return state
 
     @property
     def nc(self) -> int:
@@ -328,6 +480,11 @@ class Problem:
             h.update(np.ascontiguousarray(arr, dtype=float).tobytes())
         names = (self.states, self.inputs, self.parameters, self.constraint_names)
         h.update(repr((names, self.tau, self.horizon, self.substeps)).encode())
+        if self.n_signals:  # values over the first horizon tell two forecasts apart
+            h.update(repr(self.signal_names).encode())
+            h.update(np.ascontiguousarray(self.signal_values(0.0, self.horizon + 1)).tobytes())
+        if self.has_outputs:
+            h.update(repr(self.output_names).encode() + self.output.serialize().encode())
         return h.hexdigest()
 
     def with_horizon(self, horizon: int) -> Problem:
@@ -476,19 +633,139 @@ def _rk4(f: ca.Function, tau: float, substeps: int) -> ca.Function:
 
 
 def _takes_previous_input(fn: Callable[..., Any]) -> bool:
-    """Whether ``fn`` accepts a fourth positional argument (``u_prev``)."""
+    """Whether ``fn`` accepts a fourth positional argument (``u_prev``), not named ``p``."""
     try:
         params = inspect.signature(fn).parameters.values()
     except (TypeError, ValueError):  # a builtin without a signature: the 3-argument form
         return False
-    positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    positional = [
+        p for p in params
+        if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) and p.name != "p"
+    ]  # fmt: skip
     return len(positional) >= 4 or any(p.kind == p.VAR_POSITIONAL for p in params)
 
 
-def _call(name: str, fn: Callable[..., Any], *args: Any, sig: str = "(x, u, w)") -> Any:
+def _takes_keyword(fn: Callable[..., Any], name: str) -> bool:
+    """Whether ``fn`` has a parameter called ``name`` (the signals: ``p``)."""
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+    return name in params and params[name].kind is not inspect.Parameter.POSITIONAL_ONLY
+
+
+class _Source:
+    """One known signal: a constant, a function of time, or a held table."""
+
+    def __init__(self, name: str, value: Any) -> None:
+        self.name = name
+        self.fn: Callable[[float], Any] | None = None
+        self.table: np.ndarray | None = None
+        if callable(value):
+            self.fn = value
+            return
+        arr = np.asarray(value, dtype=float) if not isinstance(value, str) else None
+        if arr is None or arr.dtype.kind not in "fiu":
+            raise TypeError(
+                f"signal {name!r} must be a number, a function of time or a table of "
+                f"(t, value) rows, got {type(value).__name__} {_short(value)}"
+            )
+        if arr.ndim == 0:
+            arr = np.array([[0.0, float(arr)]])
+        if arr.ndim != 2 or arr.shape[1] != 2 or arr.shape[0] == 0:
+            raise ValueError(
+                f"signal {name!r}: a table must have rows (t, value), got shape {arr.shape}"
+            )
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"signal {name!r}: the table holds a value that is not finite")
+        if np.any(np.diff(arr[:, 0]) <= 0):
+            raise ValueError(f"signal {name!r}: the table's times must increase")
+        self.table = arr
+
+    def __call__(self, t: np.ndarray, name: str) -> np.ndarray:
+        if self.table is not None:
+            i = np.searchsorted(self.table[:, 0], t, side="right") - 1
+            return self.table[np.clip(i, 0, None), 1]
+        if self.fn is None:
+            raise RuntimeError(
+                f"signal {name!r} is a function that could not be sent to this process; "
+                "give it as a table, or a function defined at module level"
+            )
+        out = np.empty(t.size)
+        for k, tk in enumerate(t):
+            try:
+                out[k] = float(self.fn(float(tk)))
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"signal {name!r} at t={tk:g} must be a number: {exc}") from None
+        if not np.all(np.isfinite(out)):
+            k = int(np.flatnonzero(~np.isfinite(out))[0])
+            raise ValueError(f"signal {name!r} at t={t[k]:g} is {out[k]}, not a finite number")
+        return out
+
+    def portable(self) -> _Source:
+        import pickle
+
+        if self.fn is None:
+            return self
+        try:
+            pickle.dumps(self.fn)
+        except Exception:  # a lambda or a closure: pickle cannot carry it
+            clone = object.__new__(_Source)
+            clone.__dict__.update(self.__dict__)
+            clone.fn = None
+            return clone
+        return self
+
+
+def _signal_sources(signals: Mapping[str, Any] | None) -> dict[str, _Source]:
+    if signals is None:
+        return {}
+    if not isinstance(signals, Mapping):
+        raise TypeError(f"signals must map names to sources, got {type(signals).__name__}")
+    names = check_names("signals", list(signals), allow_empty=True)
+    return {
+        n: v if isinstance(v, _Source) else _Source(n, v)
+        for n, v in zip(names, signals.values(), strict=True)
+    }
+
+
+def _outputs(
+    states: tuple[str, ...],
+    outputs: Sequence[str] | None,
+    output_map: Callable[..., Any] | None,
+    x: ca.SX,
+    u: ca.SX,
+    w: ca.SX,
+    wv: ca.SX,
+    kw: dict[str, Any],
+) -> tuple[tuple[str, ...], ca.Function]:
+    """The outputs' names and ``y = output(x, u, w)``; none and ``y = x`` without outputs."""
+    if outputs is None:
+        if output_map is not None:
+            raise ValueError("output_map needs outputs=[...], the names of its components")
+        return (), ca.Function("h", [x, u, wv], [x], ["x", "u", "w"], ["y"])
+    names = check_names("outputs", outputs)
+    if output_map is None:
+        missing = [n for n in names if n not in states]
+        if missing:
+            raise ValueError(
+                f"output {missing[0]!r} is no state; measure states by name or give "
+                "output_map(x, u, w)"
+            )
+        y = ca.vertcat(*[x[states.index(n)] for n in names])
+    else:
+        if not callable(output_map):
+            raise TypeError(f"output_map must be a callable, got {type(output_map).__name__}")
+        y = _expression("output_map", _call("output_map", output_map, x, u, w, **kw), len(names))
+    return names, ca.Function("h", [x, u, wv], [y], ["x", "u", "w"], ["y"])
+
+
+def _call(
+    name: str, fn: Callable[..., Any], *args: Any, sig: str = "(x, u, w)", **kwargs: Any
+) -> Any:
     """``fn(*args)`` on CasADi symbols, with a failure that names ``name`` and the fix."""
     try:
-        return fn(*args)
+        return fn(*args, **kwargs)
     except Exception as exc:
         text = " ".join(str(exc).split())
         if isinstance(exc, TypeError) and ("argument" in text or "positional" in text):

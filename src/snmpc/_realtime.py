@@ -66,6 +66,11 @@ class WallClockPlant:
             raise TypeError(f"plant must be a snmpc.Plant, got {type(plant).__name__}")
         self.plant = plant
         p = plant.problem
+        if p.n_signals:
+            raise ValueError(
+                f"a wall-clock plant does not take known signals yet (the problem has "
+                f"{list(p.signal_names)}); simulate() runs such a problem"
+            )
         self.period_s = check_positive_real("period_s", period_s)
         self._X = [p.check_state(x0, "x0")]
         self._published = [0.0]  # wall seconds from the start at which each state was known

@@ -233,7 +233,10 @@ def _plant_step(plant: Plant, X: np.ndarray, U: np.ndarray, k: int) -> str:
         # as a solve is: a signal raised inside CVODES' right-hand side would end the
         # step as failed (and CVODES print why); it is raised once the step is done
         with shielded():
-            X[k + 1] = plant.step(X[k], U[k])
+            if plant.problem.n_signals:  # the signals held from the period's start
+                X[k + 1] = plant.step(X[k], U[k], k * tau)
+            else:
+                X[k + 1] = plant.step(X[k], U[k])
     except RuntimeError as exc:  # CVODES gave up (a state underflowed, a stiff blow-up)
         reason = " ".join(str(exc).split())[-200:]
         return f"the plant's integration failed over [{k * tau:g}, {(k + 1) * tau:g}]: {reason}"

@@ -247,6 +247,7 @@ class StochasticNMPC:
         guess: Guess | None = None,
         u_prev: Any = None,
         margins: Any = None,
+        signals: Any = None,
     ) -> ScenarioSolution:
         """Solve at state ``x`` over the representatives ``scenarios``.
 
@@ -266,6 +267,9 @@ class StochasticNMPC:
             (:meth:`margins`): how a calibration (:mod:`snmpc._calibration`) tries one
             tightening after another on the same NLP. The variance terms of the cost
             still follow the margin rule.
+        signals : array_like, shape (N+1, n_signals), optional
+            The known signals at the update's time and the horizon's
+            (:meth:`Problem.signal_values`); needed where the problem has signals.
 
         Returns
         -------
@@ -301,12 +305,13 @@ class StochasticNMPC:
             weights = np.concatenate([weights, np.zeros(pad)])
             M = np.concatenate([M, np.repeat(M[k : k + 1], pad, axis=0)])
         if guess is None:
-            guess = tr.initial_guess(x, W)
+            guess = tr.initial_guess(x, W, signals)
         elif guess.x.shape[0] != tr.n_scenarios:
-            guess = tr.guess_from_inputs(x, W, guess.u)
+            guess = tr.guess_from_inputs(x, W, guess.u, signals)
         r = tr.solve_predicted(
-            x, W, weights=weights, margins=M, guess=guess, u_prev=p.check_previous_input(u_prev)
-        )
+            x, W, weights=weights, margins=M, guess=guess,
+            u_prev=p.check_previous_input(u_prev), signals=signals,
+        )  # fmt: skip
         U, X, slack = r.u, r.x, r.slack
         # The first n rows of the padded W are the scenarios' own parameters.
         costs, gs = r.cost[:n].copy(), r.g[:n].copy()

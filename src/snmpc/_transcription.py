@@ -295,19 +295,26 @@ class ScenarioTranscription:
         return None if self.sqp is None else self.sqp.function
 
     # -- helpers -----------------------------------------------------------------------
-    def initial_guess(self, x: np.ndarray, w: np.ndarray) -> Guess:
+    def initial_guess(self, x: np.ndarray, w: np.ndarray, signals: Any = None) -> Guess:
         """Mid-range inputs and their prediction: :meth:`MultipleShootingForm.initial_guess`."""
-        return self.form.initial_guess(x, w)
+        return self.form.initial_guess(x, w, signals)
 
-    def guess_from_inputs(self, x: np.ndarray, w: np.ndarray, U: np.ndarray) -> Guess:
+    def guess_from_inputs(
+        self, x: np.ndarray, w: np.ndarray, U: np.ndarray, signals: Any = None
+    ) -> Guess:
         """``U`` and its rollout at ``w``: :meth:`MultipleShootingForm.guess_from_inputs`."""
-        return self.form.guess_from_inputs(x, w, U)
+        return self.form.guess_from_inputs(x, w, U, signals)
 
     def _predict(
-        self, x: np.ndarray, U: np.ndarray, W: np.ndarray, u_prev: np.ndarray | None = None
+        self,
+        x: np.ndarray,
+        U: np.ndarray,
+        W: np.ndarray,
+        u_prev: np.ndarray | None = None,
+        signals: Any = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """States ``(n_s, N+1, nx)``, ``J (n_s,)`` and ``g (n_s, nc)`` of ``U`` at the rows of W."""
-        return self.form.predict(x, U, W, u_prev)
+        return self.form.predict(x, U, W, u_prev, signals)
 
     def _parameters(
         self,
@@ -316,8 +323,9 @@ class ScenarioTranscription:
         weights: np.ndarray,
         margins: np.ndarray,
         u_prev: np.ndarray | None = None,
+        signals: Any = None,
     ) -> np.ndarray:
-        return self.form.parameters(x, W, weights, margins, u_prev)
+        return self.form.parameters(x, self.form.scenarios(W, signals), weights, margins, u_prev)
 
     def solve(
         self,
@@ -328,6 +336,7 @@ class ScenarioTranscription:
         margins: np.ndarray,
         guess: Guess,
         u_prev: np.ndarray | None = None,
+        signals: Any = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, SolverStats, dict[str, np.ndarray]]:
         """Solve at state ``x`` for scenarios ``w`` of shape ``(n_s, nw)``.
 
@@ -346,6 +355,8 @@ class ScenarioTranscription:
         u_prev : ndarray, shape (nu,), optional
             Input applied before the first period, seen by a move penalty;
             :meth:`Problem.default_previous_input` when omitted.
+        signals : ndarray, shape (N+1, n_signals), optional
+            The known signals over the horizon (needed where the problem has them).
 
         Returns
         -------
@@ -363,8 +374,9 @@ class ScenarioTranscription:
             (empty when the condensed SQP solved).
         """
         r = self.solve_predicted(
-            x, w, weights=weights, margins=margins, guess=guess, u_prev=u_prev, predict=False
-        )
+            x, w, weights=weights, margins=margins, guess=guess, u_prev=u_prev, predict=False,
+            signals=signals,
+        )  # fmt: skip
         return r.u, r.x, r.slack, r.stats, r.raw
 
     def objective(
@@ -376,9 +388,12 @@ class ScenarioTranscription:
         margins: np.ndarray,
         u: np.ndarray,
         u_prev: np.ndarray | None = None,
+        signals: Any = None,
     ) -> float:
         """The objective at ``u``, slack at its best (:meth:`MultipleShootingForm.objective`)."""
-        return self.form.objective(x, w, weights=weights, margins=margins, u=u, u_prev=u_prev)
+        return self.form.objective(
+            x, w, weights=weights, margins=margins, u=u, u_prev=u_prev, signals=signals
+        )
 
     def solve_predicted(
         self,
@@ -391,6 +406,7 @@ class ScenarioTranscription:
         u_prev: np.ndarray | None = None,
         predict: bool = True,
         try_sqp: bool | None = None,
+        signals: Any = None,
     ) -> SolveResult:
         """:meth:`solve`, plus ``J(u*, w_i)`` and ``g(u*, w_i)`` when ``predict``.
 
@@ -398,7 +414,9 @@ class ScenarioTranscription:
         asks :attr:`gate` and records the outcome there.
         """
         p = self.problem
-        inst = self.form.instance(x, w, weights=weights, margins=margins, u_prev=u_prev)
+        inst = self.form.instance(
+            x, w, weights=weights, margins=margins, u_prev=u_prev, signals=signals
+        )
         if isinstance(self.backend, Fallback):
             out = self.backend.solve(self.form, inst, guess, attempt=try_sqp)
         else:
@@ -436,7 +454,12 @@ class ScenarioTranscription:
         self.backend.forget()
 
     def evaluate(
-        self, x: np.ndarray, U: np.ndarray, w: np.ndarray, u_prev: np.ndarray | None = None
+        self,
+        x: np.ndarray,
+        U: np.ndarray,
+        w: np.ndarray,
+        u_prev: np.ndarray | None = None,
+        signals: Any = None,
     ) -> tuple[float, np.ndarray]:
         """``J(u, w)`` and ``g(u, w)`` from state ``x``: :meth:`MultipleShootingForm.evaluate`."""
-        return self.form.evaluate(x, U, w, u_prev)
+        return self.form.evaluate(x, U, w, u_prev, signals)

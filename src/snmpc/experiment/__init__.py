@@ -21,8 +21,8 @@ This layer sits above the controllers and the closed loop, which know nothing of
 from ._campaign import run_campaign as run_campaign
 from ._experiment import BUILTIN_CONTROLLERS as BUILTIN_CONTROLLERS
 from ._experiment import Experiment as Experiment
-from ._experiment import Presentation as Presentation
 from ._experiment import Metric as Metric
+from ._experiment import Presentation as Presentation
 from ._experiment import controller_seed as controller_seed
 from ._experiment import initial_state_seed as initial_state_seed
 from ._experiment import plant_seed as plant_seed

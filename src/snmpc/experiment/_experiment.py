@@ -347,6 +347,7 @@ _CERTIFICATES = threading.local()
 
 # -- the experiment ------------------------------------------------------------------------
 
+
 @dataclass(frozen=True, kw_only=True)
 class Presentation:
     """How a study's report names and labels things; no run depends on it.
@@ -449,6 +450,9 @@ class Experiment:
         How the report names things (:class:`Presentation`); its fields are keywords
         too (``name``, ``description``, ``labels``, ``units``, ``time_unit``,
         ``run_label``, ``typical_by``) and read as attributes of the experiment.
+    name, description, labels, units, time_unit, run_label, typical_by : optional
+        The presentation's fields one by one (:class:`Presentation`): each changes the
+        one of ``presentation``.
     parameters : mapping, optional
         The parameters the experiment was built with (recorded, not used).
     source : mapping, optional
@@ -1030,13 +1034,17 @@ Experiment.__init__.__signature__ = signature(  # type: ignore[attr-defined]
         if name != "self" and p.kind is not p.VAR_KEYWORD
     ]
     + [
-        inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=(
-            f.default if f.default is not dataclasses.MISSING else None
-        ))
+        inspect.Parameter(
+            f.name,
+            inspect.Parameter.KEYWORD_ONLY,
+            default=(f.default if f.default is not dataclasses.MISSING else None),
+        )
         for f in dataclasses.fields(Presentation)
     ],
     _DECLARED,
 )
+
+
 # The presentation's fields read as attributes of the experiment (``experiment.labels``).
 def _shown_property(name: str) -> property:
     def get(self: Experiment) -> Any:
