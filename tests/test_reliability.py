@@ -1066,21 +1066,80 @@ from snmpc.nmpc import BatchSolver
 BatchSolver(tanks_problem(), n_jobs=4).start()
 """
 
+#: A user's study: its model takes seconds to build outside the main guard, which a
+#: spawned child runs again (multiprocessing's spawn does) before any code of its own.
+_STUDY_SCRIPT = """
+import time
+from snmpc.examples.tanks import tanks_problem
+from snmpc.nmpc import BatchSolver
 
-def test_batch_workers_of_a_killed_owner_exit_while_still_importing():
-    owner = subprocess.Popen([sys.executable, "-c", _OWNER], stdout=subprocess.DEVNULL,
-                             stderr=subprocess.DEVNULL)  # fmt: skip
+problem = tanks_problem()
+time.sleep(5)  # a larger model, built for seconds
+
+if __name__ == "__main__":
+    BatchSolver(problem, n_jobs=4).start()
+"""
+
+#: How the owner of the batch workers was started: its main module, then its arguments.
+_OWNERS = {
+    "a command": ["-c", _OWNER],
+    "a script": ["study.py"],
+    "a module": ["-m", "study"],
+}
+
+
+@pytest.mark.parametrize("started_as", list(_OWNERS))
+def test_batch_workers_of_a_killed_owner_exit_while_still_importing(tmp_path, started_as):
+    (tmp_path / "study.py").write_text(_STUDY_SCRIPT)
+    owner = subprocess.Popen([sys.executable, *_OWNERS[started_as]], cwd=tmp_path,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
     try:
         _wait_for(lambda: len(_batch_workers(owner.pid)) == 3, timeout=120, period=0.01)
         workers = _batch_workers(owner.pid)  # just started: importing snmpc and CasADi
         owner.kill()
         owner.wait()
         t0 = time.monotonic()
-        _wait_for(lambda: not any(_running(p) for p in workers), timeout=3.0)
-        assert time.monotonic() - t0 < 3.0
+        _wait_for(lambda: not any(_running(p) for p in workers), timeout=2.0)
+        assert time.monotonic() - t0 < 2.0
     finally:
         owner.kill()
         owner.wait()
+
+
+_OWN_PROBLEM = """
+import numpy as np
+import snmpc
+from snmpc.examples import tanks
+from snmpc.nmpc import BatchSolver
+
+
+class Tanks(snmpc.Problem):
+    \"\"\"A problem class of the user's script: its workers need the script to unpickle it.\"\"\"
+
+
+base = tanks.tanks_problem()
+problem = Tanks(states=base.states, inputs=base.inputs, tau=base.tau, horizon=base.horizon,
+                parameters=dict(zip(base.parameters, base.w_nominal)), u_lb=base.u_lb,
+                u_ub=base.u_ub, dynamics=base.f,
+                stage_cost=lambda x, u, w: base.stage(x, u, w, u))
+
+if __name__ == "__main__":
+    W = snmpc.GaussianSampler(problem.w_nominal, sigma=0.05).sample(np.random.default_rng(0), 4)
+    solved = []
+    for n_jobs in (1, 3):
+        with BatchSolver(problem, n_jobs=n_jobs) as batch:
+            solved.append(batch.solve(tanks.X0, W)[0].u)
+    print(solved[1].shape == (4, base.horizon, 1), np.array_equal(*solved))
+"""
+
+
+def test_batch_workers_load_the_owners_script_when_the_problem_is_its_own(tmp_path):
+    # the script is not run in a worker unless the worker needs it: here, for its class
+    (tmp_path / "study.py").write_text(_OWN_PROBLEM)
+    res = subprocess.run([sys.executable, "study.py"], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=300)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == ["True", "True"], res.stderr
 
 
 # --------------------------------------------------------------------------- real time

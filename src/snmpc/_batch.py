@@ -11,7 +11,9 @@ any number of workers.
 
 from __future__ import annotations
 
+import io
 import multiprocessing
+import multiprocessing.context
 import multiprocessing.util
 import os
 import pickle
@@ -50,9 +52,13 @@ def _init_worker(problem: Problem, options: dict[str, Any]) -> None:
 #: The first code a batch worker runs, before it imports anything of its own (snmpc,
 #: CasADi, NumPy: seconds, minutes with many workers on few cores): a thread that ends
 #: the worker once its owner is gone, so that a killed owner leaves no worker importing
-#: for minutes. Only then are the initializer and its arguments unpickled, and run.
+#: for minutes. Only then are the initializer and its arguments unpickled, and run. The
+#: parent's main module (a user's script, or the ``snmpc`` command) is not run in the
+#: worker (see :class:`_SpawnWithoutMain`), unless the arguments hold one of its objects.
 _EARLY_START = """
-import os, threading, time
+import os, signal, threading, time
+
+signal.signal(signal.SIGINT, signal.SIG_IGN)  # the owner's to handle, also while importing
 
 def _watch(owner):
     while os.getppid() == owner:  # reparented: the owner died
@@ -61,9 +67,98 @@ def _watch(owner):
 
 threading.Thread(target=_watch, args=(owner,), name="snmpc-owner-watch", daemon=True).start()
 import pickle
-init, args = pickle.loads(blob)
+try:
+    init, args = pickle.loads(blob)
+except AttributeError:  # an object of the parent's main module, a Problem of its own
+    if not main:
+        raise
+    from multiprocessing import spawn
+    spawn.prepare(main)  # run that module now, as spawn would have before the watcher
+    init, args = pickle.loads(blob)
 init(*args)
 """
+
+#: The entries of spawn's preparation data that run the parent's main module in a child.
+_MAIN_KEYS = ("init_main_from_name", "init_main_from_path")
+
+
+def _parent_main() -> dict[str, str]:
+    """How a spawned child would run this process's main module (empty for ``python -c``)."""
+    from multiprocessing import spawn
+
+    data = spawn.get_preparation_data("snmpc-batch")
+    return {k: data[k] for k in _MAIN_KEYS if k in data}
+
+
+if os.name == "posix":
+    from multiprocessing import popen_spawn_posix
+
+    class _SpawnWithoutMain(popen_spawn_posix.Popen):
+        """CPython's POSIX spawn, without the parent's main module in the child's
+        preparation.
+
+        ``multiprocessing.spawn.prepare`` runs the parent's main module in the child
+        (``_fixup_main_from_path``) before the child unpickles its process object, so
+        before any initializer: a user's script that imports snmpc and builds a model
+        takes seconds there, during which a killed owner left the worker alive. The
+        batch's workers need nothing of it. ``_launch`` is CPython's (the same from 3.8
+        to 3.13) but for the two entries dropped.
+        """
+
+        def _launch(self, process_obj: Any) -> None:
+            from multiprocessing import resource_tracker, spawn, util
+            from multiprocessing.context import reduction, set_spawning_popen
+
+            tracker_fd = resource_tracker.getfd()
+            self._fds.append(tracker_fd)
+            prep_data = spawn.get_preparation_data(process_obj._name)
+            for key in _MAIN_KEYS:
+                prep_data.pop(key, None)
+            fp = io.BytesIO()
+            set_spawning_popen(self)
+            try:
+                reduction.dump(prep_data, fp)
+                reduction.dump(process_obj, fp)
+            finally:
+                set_spawning_popen(None)
+            parent_r = child_w = child_r = parent_w = None
+            try:
+                parent_r, child_w = os.pipe()
+                child_r, parent_w = os.pipe()
+                cmd = spawn.get_command_line(tracker_fd=tracker_fd, pipe_handle=child_r)
+                self._fds.extend([child_r, child_w])
+                self.pid = util.spawnv_passfds(spawn.get_executable(), cmd, self._fds)
+                self.sentinel = parent_r
+                with open(parent_w, "wb", closefd=False) as f:
+                    f.write(fp.getbuffer())
+            finally:
+                fds_to_close = [fd for fd in (parent_r, parent_w) if fd is not None]
+                self.finalizer = util.Finalize(self, util.close_fds, fds_to_close)
+                for fd in (child_r, child_w):
+                    if fd is not None:
+                        os.close(fd)
+
+    class _WorkerProcess(multiprocessing.context.SpawnProcess):
+        @staticmethod
+        def _Popen(process_obj: Any) -> _SpawnWithoutMain:  # noqa: N802 - multiprocessing's
+            return _SpawnWithoutMain(process_obj)
+
+        def __reduce_ex__(self, protocol: Any) -> tuple[Any, ...]:
+            # sent as the standard library's process: the child unpickles it before the
+            # watcher starts, and this class would import snmpc there
+            return object.__new__, (multiprocessing.context.SpawnProcess,), self.__dict__
+
+    class _WorkerContext(multiprocessing.context.SpawnContext):
+        Process = _WorkerProcess
+
+    def _worker_context() -> multiprocessing.context.BaseContext:
+        return _WorkerContext()
+
+else:  # pragma: no cover - Windows spawns its own way
+
+    def _worker_context() -> multiprocessing.context.BaseContext:
+        return multiprocessing.get_context("spawn")
+
 
 _warned_cores = False
 
@@ -308,11 +403,12 @@ class BatchSolver:
             # "spawn": forking a process that already runs threads (dask, joblib, BLAS)
             # can deadlock; the one-off start cost is paid once per controller.
             init = pickle.dumps((_init_worker, (self.problem, self._options)))
+            early = {"blob": init, "owner": os.getpid(), "main": _parent_main()}
             self._pool = ProcessPoolExecutor(
                 max_workers=self._workers,
-                mp_context=multiprocessing.get_context("spawn"),
+                mp_context=_worker_context(),
                 initializer=exec,
-                initargs=(_EARLY_START, {"blob": init, "owner": os.getpid()}),
+                initargs=(_EARLY_START, early),
             )
             # A process that multiprocessing (or joblib) started joins its children at
             # exit before Python shuts executors down: without this a campaign worker
