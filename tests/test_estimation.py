@@ -10,7 +10,9 @@ jacket temperature reconstructed). Each is started from a wrong prior.
 from __future__ import annotations
 
 import pickle
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 
 import casadi as ca
 import numpy as np
@@ -28,31 +30,63 @@ from snmpc.examples.bioreactor import X0 as BIO_X0
 from snmpc.examples.bioreactor import bioreactor_problem
 from snmpc.examples.cstr import X0 as CSTR_X0
 from snmpc.examples.cstr import cstr_problem
-from snmpc.examples.tanks import tanks_problem
+from snmpc.examples.tanks import AREA, tanks_problem
 
 N_STEPS = 400
-NO_SIGNAL = np.zeros(0)
 
 
-def _no_signals(t0: float, n: int) -> np.ndarray:
-    return np.zeros((n, 0))
+def _measured(  # noqa: ANN202
+    problem: Problem,
+    outputs=None,
+    output_map=None,
+    *,
+    signals=None,
+    load=None,  # noqa: ANN001
+):
+    """A copy of a problem without signals, with sensors: ``outputs`` and ``output_map``.
+
+    With ``signals``, ``load(x, u, w, p)`` is added to its dynamics (a known load).
+    """
+    if signals is None:
+        dynamics = lambda x, u, w: problem.f(x, u, w)  # noqa: E731
+    else:
+        dynamics = lambda x, u, w, p: problem.f(x, u, w) + load(x, u, w, p)  # noqa: E731
+    return Problem(
+        name=problem.name,
+        states=problem.states,
+        inputs=problem.inputs,
+        parameters=dict(zip(problem.parameters, problem.w_nominal, strict=True)),
+        dynamics=dynamics,
+        signals=signals,
+        stage_cost=lambda x, u, w, u_prev: problem.stage(x, u, w, u_prev),
+        terminal_cost=lambda x, w: problem.terminal(x, w),
+        path_constraints=lambda x, u, w: problem.constraints(x, u, w),
+        constraint_names=problem.constraint_names,
+        tau=problem.tau,
+        horizon=problem.horizon,
+        u_lb=problem.u_lb,
+        u_ub=problem.u_ub,
+        x_lb=problem.x_lb,
+        x_ub=problem.x_ub,
+        x_scale=problem.x_scale,
+        u_scale=problem.u_scale,
+        substeps=problem.substeps,
+        positive_parameters=problem.positive_parameters,
+        outputs=outputs,
+        output_map=output_map,
+    )
 
 
-def _with_outputs(problem: Problem, outputs=None, output_map=None) -> Problem:  # noqa: ANN001
-    """A copy of ``problem`` with outputs and the one-period step of the signals' API."""
-    q = object.__new__(Problem)
-    q.__dict__.update(problem.__dict__)
-    x, u = ca.SX.sym("x", q.nx), ca.SX.sym("u", q.nu)
-    w, p = ca.SX.sym("w", q.nw), ca.SX.sym("p", 0)
-    if problem.step.n_in() == 3:
-        q.step = ca.Function("F", [x, u, w, p], [problem.step(x, u, w)])
-    q.signal_names, q.n_signals = (), 0
-    q.signal_values = _no_signals
-    y = ca.SX(0, 1) if outputs is None else ca.vertcat(*output_map(x, u, w))
-    q.output_names = () if outputs is None else tuple(outputs)
-    q.ny, q.has_outputs = len(q.output_names), outputs is not None
-    q.output = ca.Function("h", [x, u, w, p], [y])
-    return q
+def _step(problem: Problem, x: np.ndarray, u: np.ndarray, t: float) -> np.ndarray:
+    """The model's step over the period from ``t``, at the nominal parameters."""
+    wp = problem.stage_parameters(problem.w_nominal, problem.signal_values(t, 1)[0])
+    return np.asarray(problem.step(x, u, wp)).reshape(-1)
+
+
+def _output(problem: Problem, x: np.ndarray, u: np.ndarray, t: float) -> np.ndarray:
+    """The model's output at ``t``, at the nominal parameters."""
+    wp = problem.stage_parameters(problem.w_nominal, problem.signal_values(t, 1)[0])
+    return np.asarray(problem.output(x, u, wp)).reshape(-1)
 
 
 @dataclass(frozen=True)
@@ -60,6 +94,7 @@ class Case:
     """A model with sensors, an input schedule, a true start, a wrong prior, the noises."""
 
     problem: Problem
+    sensors: Callable[..., Problem]  # (outputs, output_map): the same model, other sensors
     x0: np.ndarray  # true state at the first measurement
     prior: np.ndarray  # the filter's prior mean
     U: np.ndarray  # (N_STEPS, nu)
@@ -81,10 +116,21 @@ class Case:
         )
 
 
+#: A known draw from the lower tank, m^3/s, from each time on (s): a consumer's schedule.
+DEMAND = [(0.0, 0.0), (100.0, 0.02), (300.0, 0.0), (501.0, 0.03), (650.0, 0.01)]
+
+
 def _tanks() -> Case:
     k = np.arange(N_STEPS)
+    sensors = partial(
+        _measured,
+        tanks_problem(),
+        signals={"demand": DEMAND},
+        load=lambda x, u, w, p: ca.vertcat(0, -p[0] / AREA),
+    )
     return Case(
-        problem=_with_outputs(tanks_problem(), ["h2"], lambda x, u, w: [x[1]]),
+        problem=sensors(["h2"], lambda x, u, w: [x[1]]),
+        sensors=sensors,
         x0=np.array([0.5, 0.4]),
         prior=np.array([0.9, 0.2]),
         U=(0.08 + 0.05 * np.sin(2 * np.pi * k / 40))[:, None],
@@ -100,8 +146,10 @@ def _cstr() -> Case:
     U = np.column_stack(
         [50 + 30 * np.sin(2 * np.pi * k / 50), -3000 + 1500 * np.sin(2 * np.pi * k / 70)]
     )
+    sensors = partial(_measured, cstr_problem())
     return Case(
-        problem=_with_outputs(cstr_problem(), ["cB", "TR"], lambda x, u, w: [x[1], x[2]]),
+        problem=sensors(["cB", "TR"], lambda x, u, w: [x[1], x[2]]),
+        sensors=sensors,
         x0=CSTR_X0.copy(),
         prior=CSTR_X0 + np.array([0.3, 0.0, 0.0, -8.0]),
         U=U,
@@ -137,11 +185,10 @@ def _simulate(case: Case, seed: int) -> tuple[np.ndarray, np.ndarray]:
     X[0] = case.x0
     for k in range(N_STEPS + 1):
         u = p.default_previous_input() if k == 0 else case.U[k - 1]
-        y = np.asarray(p.output(X[k], u, p.w_nominal, NO_SIGNAL)).reshape(-1)
-        Y[k] = y + case.measurement_std * rng.standard_normal(p.ny)
+        Y[k] = _output(p, X[k], u, k * p.tau) + case.measurement_std * rng.standard_normal(p.ny)
         if k < N_STEPS:
             noise = case.process_std * rng.standard_normal(p.nx)
-            X[k + 1] = plant.step(X[k], case.U[k]) + noise
+            X[k + 1] = plant.step(X[k], case.U[k], k * p.tau) + noise
     return X, Y
 
 
@@ -167,8 +214,7 @@ def _run(case: Case, seed: int) -> Run:
     open_loop = np.empty_like(X)
     open_loop[0] = case.prior
     for k in range(N_STEPS):
-        step = p.step(open_loop[k], case.U[k], p.w_nominal, NO_SIGNAL)
-        open_loop[k + 1] = np.asarray(step).reshape(-1)
+        open_loop[k + 1] = _step(p, open_loop[k], case.U[k], k * p.tau)
     return Run(X, Y, E, P, nis, open_loop)
 
 
@@ -242,12 +288,12 @@ def test_the_innovation_is_the_measurement_minus_the_predicted_output(case: Case
     x_hat = ekf.estimate(run.Y[1], case.U[0], p.tau)
     before = ekf.covariance
     ekf.estimate(run.Y[2], case.U[1], 2 * p.tau)
-    x_pred = np.asarray(p.step(x_hat, case.U[1], p.w_nominal, NO_SIGNAL)).reshape(-1)
-    y_pred = np.asarray(p.output(x_pred, case.U[1], p.w_nominal, NO_SIGNAL)).reshape(-1)
+    x_pred = _step(p, x_hat, case.U[1], p.tau)
+    y_pred = _output(p, x_pred, case.U[1], 2 * p.tau)
     np.testing.assert_allclose(ekf.innovation, run.Y[2] - y_pred, rtol=1e-12, atol=1e-12)
     # its covariance as modelled: C (A P A' + Q) C' + R, the Jacobians by differences
-    A = _jacobian(lambda x: p.step(x, case.U[1], p.w_nominal, NO_SIGNAL), x_hat)
-    C = _jacobian(lambda x: p.output(x, case.U[1], p.w_nominal, NO_SIGNAL), x_pred)
+    A = _jacobian(lambda x: _step(p, x, case.U[1], p.tau), x_hat)
+    C = _jacobian(lambda x: _output(p, x, case.U[1], 2 * p.tau), x_pred)
     S = C @ (A @ before @ A.T + np.diag(case.process_std**2)) @ C.T
     S += np.diag(case.measurement_std**2)
     np.testing.assert_allclose(ekf.innovation_covariance, S, rtol=1e-5)
@@ -267,29 +313,46 @@ def _jacobian(fn, x: np.ndarray) -> np.ndarray:  # noqa: ANN001
 # ------------------------------------------------------------- a linear reference
 
 
+LOAD = [(0.0, 0.0), (0.5, 0.8), (1.2, -0.4)]  # (t, value): a force held from each t
+
+
+def _load(t: float) -> float:
+    return [v for t0, v in LOAD if t0 <= t + 1e-12][-1]
+
+
+def _offset(t: float) -> float:
+    return 0.1 * t  # a sensor's known drift
+
+
 def test_on_a_linear_model_the_filter_is_the_kalman_filter():
-    """On linear dynamics and output, the EKF is the Kalman filter of textbooks."""
-    problem = _with_outputs(
-        Problem(
-            states=["position", "velocity"],
-            inputs=["force"],
-            parameters={"stiffness": 2.0, "damping": 0.3},
-            dynamics=lambda x, u, w: ca.vertcat(x[1], -w[0] * x[0] - w[1] * x[1] + u[0]),
-            stage_cost=lambda x, u, w: x[0] ** 2,
-            tau=0.1,
-            horizon=5,
-            u_lb=[-1.0],
-            u_ub=[1.0],
-        ),
-        ["position"],
-        lambda x, u, w: [x[0]],
+    """On linear dynamics and output, the EKF is the Kalman filter of textbooks.
+
+    With known signals: a load on the mass (a table), held over each period from its
+    start, and a drift of the sensor (a function of time), read at the measurement.
+    """
+    problem = Problem(
+        states=["position", "velocity"],
+        inputs=["force"],
+        parameters={"stiffness": 2.0, "damping": 0.3},
+        signals={"load": LOAD, "offset": _offset},
+        dynamics=lambda x, u, w, p: ca.vertcat(x[1], -w[0] * x[0] - w[1] * x[1] + u[0] + p[0]),
+        stage_cost=lambda x, u, w: x[0] ** 2,
+        tau=0.1,
+        horizon=5,
+        u_lb=[-1.0],
+        u_ub=[1.0],
+        outputs=["position_sensor"],
+        output_map=lambda x, u, w, p: x[0] + p[1],
     )
-    w = problem.w_nominal
-    zero = np.asarray(problem.step(np.zeros(2), [0.0], w, NO_SIGNAL)).reshape(-1)
-    A = np.column_stack(
-        [np.asarray(problem.step(e, [0.0], w, NO_SIGNAL)).reshape(-1) - zero for e in np.eye(2)]
-    )
-    B = np.asarray(problem.step(np.zeros(2), [1.0], w, NO_SIGNAL)).reshape(-1) - zero
+    w, tau = problem.w_nominal, problem.tau
+
+    def step(x, u, load):  # noqa: ANN001, ANN202
+        wp = problem.stage_parameters(w, [load, 0.0])
+        return np.asarray(problem.step(x, [u], wp)).reshape(-1)
+
+    zero = step(np.zeros(2), 0.0, 0.0)
+    A = np.column_stack([step(e, 0.0, 0.0) - zero for e in np.eye(2)])
+    B, G = step(np.zeros(2), 1.0, 0.0) - zero, step(np.zeros(2), 0.0, 1.0) - zero
     C = np.array([[1.0, 0.0]])
     Q, R, P = np.diag([1e-4, 4e-4]), np.array([[0.01]]), np.diag([1.0, 0.25])
     rng = np.random.default_rng(3)
@@ -301,13 +364,16 @@ def test_on_a_linear_model_the_filter_is_the_kalman_filter():
     x = np.array([0.3, -0.2])
     ekf.reset(x)
     for k in range(30):
+        t = k * tau
         if k:
-            x, P = A @ x + B * U[k - 1, 0], A @ P @ A.T + Q
+            x = A @ x + B * U[k - 1, 0] + G * _load(t - tau)
+            P = A @ P @ A.T + Q
         K = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
-        x, P = x + K @ (Y[k] - C @ x), (np.eye(2) - K @ C) @ P
-        got = ekf.estimate(Y[k], None if k == 0 else U[k - 1], k * problem.tau)
+        x, P = x + K @ (Y[k] - C @ x - _offset(t)), (np.eye(2) - K @ C) @ P
+        got = ekf.estimate(Y[k], None if k == 0 else U[k - 1], t)
         np.testing.assert_allclose(got, x, rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(ekf.covariance, P, rtol=1e-9, atol=1e-14)
+    assert np.all(np.abs(G) > 0)  # the load acts, so its timing was tested
 
 
 # ------------------------------------------------------------- reproducible, portable
@@ -349,7 +415,7 @@ def test_a_pickled_filter_goes_on_as_the_original(case: Case, run: Run):
 
 def test_the_estimators_follow_the_protocol(case: Case):
     assert isinstance(case.filter(), Estimator)
-    assert isinstance(StateFeedback(_with_outputs(case.problem)), Estimator)
+    assert isinstance(StateFeedback(case.sensors()), Estimator)
     assert check_estimator(case.filter()) is not None
 
     class NoEstimate:
@@ -363,8 +429,9 @@ def test_the_estimators_follow_the_protocol(case: Case):
 def test_state_feedback_returns_the_measured_state(case: Case):
     p = case.problem
     for problem in (
-        _with_outputs(p),  # no outputs: the loop passes the state
-        _with_outputs(p, p.states, lambda x, u, w: [x[j] for j in range(p.nx)]),
+        case.sensors(),  # no outputs: the loop passes the state
+        case.sensors(p.states),  # the states by name
+        case.sensors(p.states, lambda x, u, w: [x[j] for j in range(p.nx)]),
     ):
         sf = StateFeedback(problem)
         sf.reset(case.prior, 0)
@@ -376,8 +443,8 @@ def test_state_feedback_returns_the_measured_state(case: Case):
 
 def test_state_feedback_refuses_outputs_that_are_not_the_states(case: Case):
     p = case.problem
-    scaled = _with_outputs(p, p.states, lambda x, u, w: [2 * x[j] for j in range(p.nx)])
-    swapped = _with_outputs(p, p.states, lambda x, u, w: [x[j] for j in reversed(range(p.nx))])
+    scaled = case.sensors(p.states, lambda x, u, w: [2 * x[j] for j in range(p.nx)])
+    swapped = case.sensors(p.states, lambda x, u, w: [x[j] for j in reversed(range(p.nx))])
     for problem in (p, scaled, swapped):
         with pytest.raises(ValueError, match="are not its states") as err:
             StateFeedback(problem)
@@ -399,7 +466,7 @@ def _refusals(case: Case) -> list[tuple]:
     bad_std[-1] = -0.1
     return [
         (lambda: ExtendedKalmanFilter("tanks", **ok), TypeError, "problem must be a snmpc"),
-        (lambda: ExtendedKalmanFilter(_with_outputs(p), **ok), ValueError, "has no outputs"),
+        (lambda: ExtendedKalmanFilter(case.sensors(), **ok), ValueError, "has no outputs"),
         (make(measurement_std=bad_std), ValueError, rf"measurement_std\[{ny - 1}\]=-0.1 \(of"),
         (make(measurement_std=0.0), ValueError, r"measurement_std\[0\]=0.0 .* must be > 0"),
         (make(measurement_std=[0.1] * (ny + 1)), ValueError, f"must have length {ny}"),
@@ -463,16 +530,14 @@ def test_a_model_that_cannot_be_evaluated_at_the_estimate_is_refused(model: str)
     # an estimate outside the model's domain: the reactor at absolute zero, the
     # fermenter empty (its dilution F / V infinite)
     if model == "cstr":
-        problem = _with_outputs(cstr_problem(), ["TR"], lambda x, u, w: [x[2]])
+        problem = _measured(cstr_problem(), ["TR"], lambda x, u, w: [x[2]])
         x0, u = CSTR_X0 * [1, 1, 0, 1] + [0, 0, -273.15, 0], [50.0, -3000.0]
     else:
-        problem = _with_outputs(bioreactor_problem(), ["V"], lambda x, u, w: [x[3]])
+        problem = _measured(bioreactor_problem(), ["V"], lambda x, u, w: [x[3]])
         x0, u = BIO_X0 * [1, 1, 1, 0], [0.1]
     ekf = ExtendedKalmanFilter(problem, measurement_std=1.0, process_std=0.0, initial_std=1e-9)
     ekf.reset(x0)
-    y0 = np.asarray(
-        problem.output(x0, problem.default_previous_input(), problem.w_nominal, NO_SIGNAL)
-    ).reshape(-1)
+    y0 = _output(problem, x0, problem.default_previous_input(), 0.0)
     ekf.estimate(y0, None, 0.0)
     P = ekf.covariance.copy()
     with pytest.raises(FloatingPointError, match="the model's step from the estimate") as err:

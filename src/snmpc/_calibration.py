@@ -438,9 +438,9 @@ class Calibration:
 
     Holds the search's settings, the rollouts that certify, and the ``kappa`` of the
     previous update (where the next search starts). Its draws come from the generator
-    the caller passes: :func:`calibration_rng` of the run's seed, so that calibrating
-    changes none of the controller's draws and an independent certificate never sees
-    the calibration's samples.
+    the caller passes, a child of the run's controller seed on a key of its own (as the
+    controllers build it), so that calibrating changes none of the controller's draws
+    and an independent certificate never sees the calibration's samples.
 
     Parameters
     ----------
@@ -661,7 +661,7 @@ class Calibration:
         scenarios : ScenarioSet
             The update's representatives.
         rng : numpy.random.Generator
-            The calibration's own generator (:func:`calibration_rng`).
+            The calibration's own generator (a child of the controller's seed).
         guess : Guess, optional
             The warm start (the previous plan, shifted) of the first trial.
         u_prev : array_like, shape (nu,), optional
@@ -704,7 +704,7 @@ class Calibration:
         x : array_like, shape (nx,)
             The measured state.
         rng : numpy.random.Generator
-            The calibration's own generator (:func:`calibration_rng`).
+            The calibration's own generator (a child of the controller's seed).
         w : array_like, shape (nw,), optional
             The parameters the controller believes in; nominal when omitted.
         guess : Guess, optional

@@ -34,7 +34,9 @@ _PERIOD_RTOL = 1e-6
 
 
 @runtime_checkable
-class Estimator(Protocol):
+# The (*args, **kwargs) signature numpydoc reads here is typing.Protocol's placeholder
+# __init__: a protocol is never instantiated, so there is no parameter to document.
+class Estimator(Protocol):  # numpydoc ignore=PR01
     """What a closed loop asks of a state estimator (implement it to replace the EKF).
 
     An estimator may also expose ``covariance``, an ``(nx, nx)`` array, the covariance
@@ -52,6 +54,7 @@ class Estimator(Protocol):
         seed : int, SeedSequence or None
             Seed of any random draw the estimator makes in the run.
         """
+        ...
 
     def estimate(self, y: np.ndarray, u: np.ndarray | None, t: float) -> np.ndarray:
         """Return the state estimate at ``t``, after the measurement taken at ``t``.
@@ -72,6 +75,7 @@ class Estimator(Protocol):
         ndarray, shape (nx,)
             The estimate of the state at ``t``.
         """
+        ...
 
 
 def check_estimator(estimator: Any) -> Estimator:
@@ -126,8 +130,7 @@ class ExtendedKalmanFilter:
     Parameters
     ----------
     problem : Problem
-        A problem with outputs; its step, output map and signals are the
-        filter's model.
+        A problem with outputs; its step, output map and signals are the filter's model.
     measurement_std : float or array_like, shape (ny,)
         Standard deviation of the noise of each output (one value for all), each > 0.
     process_std : float or array_like, shape (nx,)
@@ -232,8 +235,8 @@ class ExtendedKalmanFilter:
         u : array_like, shape (nu,), or None
             The input held over the period that ended at ``t``, inside the input bounds;
             ``None`` at the first call after :meth:`reset` (the prior is then corrected
-            without a prediction). The output map sees it, and at the first call the
-            problem's default previous input.
+            without a prediction). The output map is evaluated with it (at the first
+            call, with the problem's default previous input).
         t : float
             Time of the measurement: one sampling period after the previous call's.
             The signals of the period that ended are those of the period starting at
@@ -399,20 +402,27 @@ class StateFeedback:
 def _linearizations(problem: Problem) -> tuple[ca.Function, ca.Function]:
     """The step and the output with their Jacobians in the state, as CasADi Functions.
 
-    On SX symbols when the problem's functions are SX (the step and the output are then
-    expanded into one expression graph each, the cheapest to evaluate), else on MX.
+    Of ``(x, u, w, p)``, the signals ``p`` apart from the parameters ``w``. On SX symbols
+    when the problem's functions are SX (the step and the output are then expanded into
+    one expression graph each, the cheapest to evaluate), else on MX.
     """
     step, output = problem.step, problem.output
     sym = ca.SX if step.is_a("SXFunction") and output.is_a("SXFunction") else ca.MX
-    x, u = sym.sym("x", problem.nx), sym.sym("u", problem.nu)
-    w, s = sym.sym("w", problem.nw), sym.sym("p", problem.n_signals)
-    x_next, y = step(x, u, w, s), output(x, u, w, s)
+    x, u, w, s = _symbols(problem, sym)
+    wp = problem.stage_parameters(w, s)
+    x_next, y = step(x, u, wp), output(x, u, wp)
     names = ["x", "u", "w", "p"]
     predict = ca.Function(
         "ekf_predict", [x, u, w, s], [x_next, ca.jacobian(x_next, x)], names, ["x_next", "A"]
     )
     measure = ca.Function("ekf_output", [x, u, w, s], [y, ca.jacobian(y, x)], names, ["y", "C"])
     return predict, measure
+
+
+def _symbols(problem: Problem, sym: type) -> list[Any]:
+    """Symbols of the state, the input, the parameters and the signals."""
+    sizes = (problem.nx, problem.nu, problem.nw, problem.n_signals)
+    return [sym.sym(n, k) for n, k in zip(("x", "u", "w", "p"), sizes, strict=True)]
 
 
 def _outputs_are_states(problem: Problem) -> bool:
@@ -424,13 +434,9 @@ def _outputs_are_states(problem: Problem) -> bool:
     if problem.ny != problem.nx:
         return False
     sym = ca.SX if problem.output.is_a("SXFunction") else ca.MX
-    args = [
-        sym.sym(n, k)
-        for n, k in zip(
-            "xuwp", (problem.nx, problem.nu, problem.nw, problem.n_signals), strict=True
-        )
-    ]
-    y = problem.output(*args)
+    args = _symbols(problem, sym)
+    x, u, w, s = args
+    y = problem.output(x, u, problem.stage_parameters(w, s))
     z = ca.vertcat(*args)
     jac = ca.jacobian(y, z)
     if ca.depends_on(jac, z):

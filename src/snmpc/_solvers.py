@@ -3,7 +3,7 @@
 A solver takes a form (``snmpc._nlp``), an :class:`~snmpc._nlp.Instance` of it and a
 :class:`~snmpc._nlp.Guess`, and returns an :class:`Outcome`: the inputs, the states
 where it solved them, the slack, its multipliers and a :class:`SolverStats`, whose
-:attr:`SolverStats.refusal` says why a result was refused. Solvers wrap solvers, as in
+``refusal`` says why a result was refused. Solvers wrap solvers, as in
 diffrax (an ``AbstractWrappedSolver``): :class:`Fallback` tries its primary and, when it
 refuses its result, solves with its secondary; its :class:`FastGate` stops trying a
 primary that keeps being refused.
@@ -13,7 +13,7 @@ primary that keeps being refused.
 * :class:`CondensedSQP` -- ``sqpmethod`` with dense QPs (DAQP, or qpOASES with a linear
   slack penalty) on the condensed form; its result is accepted only when the solver
   reports success *and* every constraint holds within ``1e-8`` *and* no neighbouring
-  vertex is better (after at most :data:`FAST_FLIP_ROUNDS` restarts from one). The
+  vertex is better (after at most ``FAST_FLIP_ROUNDS`` restarts from one). The
   life of its compiled copy (``snmpc._compiled``) and its choice of Hessian
   (``snmpc._hessian``) are objects of their own, so that this class is the SQP and its
   acceptance test alone;
@@ -111,7 +111,7 @@ _FAST_SQP_OPTIONS: dict[str, Any] = {
 #: converges on all (benchmarks/README.md, "The fast path"). qpOASES, however, hot-starts
 #: each QP from the working set of the previous one, across calls too: its results
 #: depend, in the last digits, on what was solved before (see
-#: :meth:`ScenarioTranscription.forget`).
+#: ``ScenarioTranscription.forget``).
 _FAST_QPSOL: dict[str, tuple[str, dict[str, Any]]] = {
     # DAQP's default tolerances (1e-6 primal, 1e-12 zero) are loose for these SQPs: once
     # a state of the cancer example is below 1e-8 the QP gradients are that small, and
@@ -130,15 +130,15 @@ _FAST_QPSOL: dict[str, tuple[str, dict[str, Any]]] = {
 _STATELESS_QPSOL = frozenset({"daqp", "qrqp"})
 #: Restarts of the SQP from a better neighbouring vertex before giving up on it.
 FAST_FLIP_ROUNDS = 3
-#: Memories kept checked out by :meth:`ScenarioTranscription.forget` before a rebuild.
+#: Memories kept checked out by ``ScenarioTranscription.forget`` before a rebuild.
 FAST_FORGET_REBUILD = 64
 
 
 class Refusal(enum.Enum):
     """Why ``solver="fast"`` did not keep the condensed SQP's result.
 
-    Recorded per solve in :attr:`SolverStats.refusal`; each member's value is its
-    message. :attr:`NONE` when the SQP was accepted or is not used (another solver).
+    Recorded per solve as the ``refusal`` of :class:`SolverStats`; each member's value
+    is its message. :attr:`NONE` when the SQP was accepted or is not used (another solver).
     """
 
     NONE = "accepted, or the condensed SQP is not used"
@@ -388,7 +388,7 @@ class Outcome:
     ----------
     u : ndarray, shape (N, nu), or None
         Optimal inputs in physical units, inside their bounds; ``None`` when the solver
-        refused its result (then :attr:`SolverStats.refusal` says why).
+        refused its result (then the ``refusal`` of :class:`SolverStats` says why).
     x : ndarray, shape (n_s, N+1, nx), or None
         The predicted states the solver computed (the multiple-shooting states), or
         ``None`` where they are the predictor's rollout of ``u`` (a condensed solver).
@@ -413,7 +413,7 @@ class Outcome:
 
 
 class Solver:
-    """The interface of the solvers: :meth:`setup` for a form, then :meth:`solve` it.
+    """The solvers' interface: :meth:`~Solver.setup` for a form, :meth:`~Solver.solve` it.
 
     A solver is made from its options alone; :meth:`setup` builds (or compiles) what it
     needs for one :class:`~snmpc._nlp.MultipleShootingForm`, once, and :meth:`solve`
@@ -421,7 +421,7 @@ class Solver:
     :meth:`solve` with another form sets it up again).
     """
 
-    #: The name recorded in :attr:`SolverStats.method`.
+    #: The name recorded as the ``method`` of :class:`SolverStats`.
     name = "solver"
     #: Whether the solver has just changed how it solves (a :class:`Fallback` wrapping
     #: it then forgets its gate's outcomes and clears this).
@@ -802,15 +802,14 @@ class CondensedSQP(Solver):
     """``sqpmethod`` with dense QPs on the condensed form, refusing doubtful results.
 
     Accepted means: ``sqpmethod`` reports success, the constraints and bounds hold within
-    :data:`FAST_MAX_VIOLATION`, and no single input at a bound does better at its other
+    ``FAST_MAX_VIOLATION``, and no single input at a bound does better at its other
     bound (the problems often have bang-bang optima, and an active-set SQP started from a
     shifted plan can stop one switching period away from a better one). When one does,
-    the SQP restarts from it, at most :data:`FAST_FLIP_ROUNDS` times. Otherwise the
+    the SQP restarts from it, at most ``FAST_FLIP_ROUNDS`` times. Otherwise the
     :class:`Outcome` carries the :class:`Refusal`.
 
-    The SQP itself is here; its compiled copy's life is a
-    :class:`~snmpc._compiled.CompiledCopy`, and which Hessian it solves with a
-    :class:`~snmpc._hessian.HessianChoice`.
+    The SQP itself is here; the life of its compiled copy and the choice of the Hessian
+    it solves with are objects of their own, private to the package.
 
     Parameters
     ----------
@@ -823,11 +822,11 @@ class CondensedSQP(Solver):
     hessian : {"auto", "limited-memory"}, default "auto"
         ``"auto"``, for problems of several scenarios whose QPs qpOASES solves (the
         scenario problems) and unless ``options`` set ``"hessian_approximation"``: the first
-        :data:`HESSIAN_CALIBRATION` attempts also solve with the exact Hessian
-        (:data:`EXACT_HESSIAN`), their results being the limited-memory SQP's; from then
+        ``HESSIAN_CALIBRATION`` attempts also solve with the exact Hessian
+        (the options ``EXACT_HESSIAN``), their results being the limited-memory SQP's; from then
         on the exact Hessian is used if it was accepted on all of them and its work,
         iterations times the instructions of the functions an iteration evaluates, was
-        at most 1 / :data:`HESSIAN_MARGIN` of the limited-memory SQP's (a refusal
+        at most 1 / ``HESSIAN_MARGIN`` of the limited-memory SQP's (a refusal
         counting ``max_iter`` iterations). Counts, not times: the choice depends on the
         problems alone. :meth:`forget` makes it again.
     """
@@ -1253,7 +1252,7 @@ class CondensedSQP(Solver):
 
         A CasADi function hands a released memory to its next user as it is, so the
         current one is kept checked out and a new one, initialized afresh, takes its
-        place; every :data:`FAST_FORGET_REBUILD` calls the SQP is rebuilt, which frees
+        place; every ``FAST_FORGET_REBUILD`` calls the SQP is rebuilt, which frees
         them all (a rebuild costs far more than a fresh memory, hence not at every call:
         benchmarks/README.md, "The fast path").
         """
@@ -1333,8 +1332,8 @@ class Fallback(Solver):
         guess : Guess
             Warm start, the same for both.
         attempt : bool, optional
-            Whether to try the primary; by default :attr:`gate` decides and records the
-            outcome.
+            Whether to try the primary; by default the ``gate`` (:class:`FastGate`)
+            decides and records the outcome.
 
         Returns
         -------

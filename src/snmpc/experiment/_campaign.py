@@ -149,7 +149,7 @@ def run_campaign(
     n_runs : int
         Number of (paired) runs, >= 1.
     out_dir : path-like
-        Campaign folder (see :mod:`snmpc.experiment._storage` for its layout). A folder
+        Campaign folder (its layout: the README's "Your own study"). A folder
         that already holds files must hold a campaign of the same experiment and seed;
         with ``resume=False`` its runs are computed again and replaced.
     seed : int, default 0

@@ -59,7 +59,8 @@ class Campaign:
         The experiment's settings (:meth:`Experiment.to_dict`; for format 1, the old
         settings).
     presentation : dict
-        Names, labels, units and metrics for the report (:meth:`Experiment.presentation`).
+        Names, labels, units and metrics for the report (the experiment's
+        :class:`~snmpc.experiment.Presentation`).
     source : dict or None
         How to load the experiment again (spec and parameters), when known.
     controllers : list of str
@@ -113,7 +114,7 @@ def load_campaign(out_dir: str | os.PathLike[str]) -> Campaign:
         If the folder or its ``campaign.json`` does not exist.
     ValueError
         If ``campaign.json`` cannot be read or is not a campaign file: a field missing,
-        or one no campaign writes (``n_runs`` not from 1 to :data:`MAX_RUNS`,
+        or one no campaign writes (``n_runs`` not from 1 to ``MAX_RUNS``,
         ``controllers`` not a list of distinct names, ...), named in the message.
     """
     out = Path(out_dir)
