@@ -59,14 +59,19 @@ def test_report_files_and_tables(campaign_dir):
     md_path = write_report(out)
     folder = out / "report"
     assert md_path == folder / "report.md"
-    names = [f"metric_{m}.png" for m in ("closed_loop_cost", *(m.name for m in study.metrics))]
-    names += [f"margin_{c}.png" for c in study.problem.constraint_names]
-    names += [f"typical_{c}.png" for c in CONTROLLERS]
+    md = md_path.read_text()
+    # a metric is drawn, or told in words when it takes one value (nearly) everywhere
+    names = [f"margin_{c}.png" for c in study.problem.constraint_names] + ["run_typical.png"]
+    for m in ("closed_loop_cost", *(m.name for m in study.metrics)):
+        section = md.split(f"### {_metric_label(study, m)}\n")[1].split("###")[0]
+        assert f"metric_{m}.png" in section or "no figure" in section, m
+        names += [f"metric_{m}.png"] if f"metric_{m}.png" in section else []
+    if (folder / "run_worst.png").exists():  # a run violates, and it is not the typical one
+        names.append("run_worst.png")
     assert sorted(p.name for p in folder.glob("*.png")) == sorted(names)
     for name in names:
         _decodes(folder / name)
 
-    md = md_path.read_text()
     summary = json.loads((out / "summary.json").read_text())
     header = next(line for line in md.splitlines() if line.startswith("| Controller | Runs"))
     head = [x.strip() for x in header.strip("|").split("|")]
@@ -121,6 +126,13 @@ def test_report_files_and_tables(campaign_dir):
     for i in range(N):
         w = [read_run(run_path(out, c, i))["w_true"].values for c in CONTROLLERS]
         np.testing.assert_array_equal(w[0], w[1])
+
+
+def _metric_label(study, name: str) -> str:
+    if name == "closed_loop_cost":
+        return "Closed-loop cost"
+    m = next(m for m in study.metrics if m.name == name)
+    return m.label or m.name
 
 
 def test_typical_run():

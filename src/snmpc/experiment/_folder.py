@@ -14,10 +14,12 @@ import json
 import logging
 import os
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from .._settings import settings_not_changing_runs
 from ._experiment import Experiment, setting_defaults
@@ -390,15 +392,68 @@ def legacy_experiment(campaign: Campaign) -> Experiment | None:
 
 
 def record_of_file(path: Path, experiment: Experiment | None) -> dict[str, Any]:
+    """The record of a run file that has none (a folder of snmpc 0.1): its figures, its
+    timing sums, its violating steps and its plant's parameters."""
     from .._simulate import run_summary
 
     run = read_run(path)
     metrics = experiment.metrics_of(run) if experiment is not None else run_summary(run)
-    return {
+    record = {
         "metrics": {k: finite_or_none(v) for k, v in metrics.items()},
         "timing_sums": timing_sums(run),
         "violating_steps": violating_steps(run),
     }
+    if "w_true" in run:
+        record["w_true"] = np.asarray(run["w_true"].values, dtype=float).tolist()
+    return record
+
+
+def plant_names(campaign: Campaign) -> list[str]:
+    """The names of the uncertain parameters of the campaign's plants, in their order.
+
+    From the stored experiment (its problem), else from the first run file of a folder
+    of snmpc 0.1 whose experiment is unknown; empty when neither says.
+    """
+    problem = campaign.experiment.get("problem")
+    if isinstance(problem, dict) and isinstance(problem.get("parameters"), dict):
+        return [str(k) for k in problem["parameters"]]
+    if campaign.format == FORMAT:
+        return []
+    for c in campaign.controllers:
+        folder = campaign.out / RUNS_DIR / c
+        files = folder.glob(f"{campaign.label}_*.nc") if folder.is_dir() else iter(())
+        first = min(files, default=None)
+        if first is not None:
+            try:
+                return [str(p) for p in read_run(first)["parameter"].values]
+            except (DamagedRun, KeyError, ValueError):
+                return []
+    return []
+
+
+def stored_plants(campaign: Campaign) -> Callable[[int], np.ndarray] | None:
+    """The true parameters of run ``i`` of a folder whose records do not hold them.
+
+    Records written before they carried the plant's parameters are completed from the
+    study, loaded again by its registered name when it still draws the plants the folder
+    recorded (the digest of its plants' draws, ``plants_draws``): those draws fix every
+    run's plant. A study file is not executed for this, and a study whose plants changed
+    gives nothing: the parameters stay unknown rather than wrong.
+    """
+    from ._loader import load_experiment, registered_experiments
+
+    source = campaign.source or {}
+    spec, digest = source.get("spec"), campaign.experiment.get("plants_draws")
+    if campaign.format != FORMAT or digest is None or spec not in registered_experiments():
+        return None
+    try:
+        experiment = load_experiment(spec, source.get("parameters", {}))
+    except (ValueError, TypeError, ImportError, OSError):
+        return None
+    same = experiment.to_dict().get("plants_draws") == digest
+    if not same or list(experiment.problem.parameters) != plant_names(campaign):
+        return None
+    return lambda index: experiment.plant_parameters(index, campaign.seed)
 
 
 def bare_presentation(stored: dict[tuple[str, int], dict[str, Any]]) -> dict[str, Any]:

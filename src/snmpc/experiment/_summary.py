@@ -30,8 +30,10 @@ from ._folder import (
     bare_presentation,
     legacy_experiment,
     load_campaign,
+    plant_names,
     record_of_file,
     run_file_name,
+    stored_plants,
 )
 from ._stats import mcnemar, median_interval, rate_interval, ratio_interval, wilcoxon
 from ._storage import (
@@ -99,9 +101,18 @@ class _Accumulator:
     and the timing sums of all updates are added up.
     """
 
-    def __init__(self, metrics: Sequence[dict[str, Any]], constraints: Sequence[str]) -> None:
+    def __init__(
+        self,
+        metrics: Sequence[dict[str, Any]],
+        constraints: Sequence[str],
+        parameters: Sequence[str] = (),
+    ) -> None:
         self.metrics = list(metrics)
         self.constraints = list(constraints)
+        # per run, its plant's parameters (NaN where unknown): which plants violated
+        self.plants: dict[str, array] = {p: array("d") for p in parameters}
+        # per setting the controller derived, its smallest and largest value over the runs
+        self.derived: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         keys = ["violated", *(f"violation_steps_{c}" for c in constraints)]
         keys += ["n_steps", "violation_steps", "certificate_checks", "certified_updates"]
         keys += [m["name"] for m in self.metrics if m["name"] not in keys]
@@ -113,9 +124,22 @@ class _Accumulator:
         self.lengths: dict[int, int] = {}
         self.violating: array = array("q")
 
-    def add(self, index: int, record: dict[str, Any]) -> None:
+    def add(
+        self,
+        index: int,
+        record: dict[str, Any],
+        plant: Sequence[float] | None = None,
+        derived: dict[str, list[float]] | None = None,
+    ) -> None:
         figures = record["metrics"]
         self.index.append(int(index))
+        for k, column in enumerate(self.plants.values()):
+            column.append(math.nan if plant is None else float(plant[k]))
+        for name, values in (derived or {}).items():
+            v = np.asarray(values, dtype=float)
+            low, high = self.derived.get(name, (v, v))
+            if low.shape == v.shape:
+                self.derived[name] = (np.fmin(low, v), np.fmax(high, v))
         for k, column in self.values.items():
             v = figures.get(k)
             column.append(math.nan if v is None else float(v))
@@ -135,6 +159,10 @@ class _Accumulator:
 
     def column(self, key: str) -> np.ndarray:
         return np.frombuffer(self.values[key], dtype=float) if key in self.values else np.empty(0)
+
+    def plant(self, parameter: str) -> np.ndarray:
+        """Per run (in the order of :attr:`index`), its plant's value of ``parameter``."""
+        return np.frombuffer(self.plants[parameter], dtype=float)
 
     def summary(self, failed_runs: int) -> dict[str, Any]:
         n_runs, n = len(self.index), self.timing["n"]
@@ -166,6 +194,11 @@ class _Accumulator:
             var = max(0.0, self.timing["solve_sumsq"] / n - m * m)
             out["solve_ms_std"] = _finite(math.sqrt(var))
         out.update(self._step_rates())
+        if self.derived:  # e.g. the back-off's delta: what a reader needs to rerun it
+            out["derived"] = {
+                name: {"min": low.tolist(), "max": high.tolist()}
+                for name, (low, high) in self.derived.items()
+            }
         checks = int(self.totals["certificate_checks"])
         passed = int(self.totals["certified_updates"])
         out["certificate_checks"] = checks
@@ -358,6 +391,12 @@ def scan(out_dir: str | os.PathLike[str], table: Any = None) -> Stored:
     not match its checksum is damaged: counted, named, and not summarized. A format-1
     folder has no records: each run file is read once and its figures computed with the
     experiment loaded again (:func:`snmpc.run_summary`'s only, if it cannot be).
+
+    Beside the figures, each row carries the run's true parameters (``w_true_<name>``)
+    and what its controller derived from its problem (``derived_<setting>[_<component>]``,
+    e.g. the back-off's ``delta`` per constraint), from the record; a record written
+    before it held the plant's parameters has them from the study, when that can be
+    loaded again and still draws the same plants (:func:`stored_plants`).
     """
     campaign = load_campaign(out_dir)
     experiment = None
@@ -370,32 +409,60 @@ def scan(out_dir: str | os.PathLike[str], table: Any = None) -> Stored:
         stored = stored_runs(campaign.out)  # a folder of snmpc 0.1 without its experiment
         campaign.presentation = {**bare_presentation(stored), **campaign.presentation}
     columns = list(campaign.presentation.get("figures", []))
+    metrics = list(campaign.presentation.get("metrics", []))
+    constraints = list(campaign.presentation.get("constraints", []))
+    parameters = plant_names(campaign)
+    indices = {c: _stored_indices(campaign, c).tolist() for c in campaign.controllers}
+    derived_columns = _derived_columns(campaign, indices, constraints)
+    extra = [f"w_true_{p}" for p in parameters] + [name for name, _, _ in derived_columns]
     pending_rows: list[list[Any]] = []  # rows written once the columns are known
+    reloaded: list[Any] = []  # the study loaded again for its plants, once, when needed
 
-    def row(controller: str, index: int, figures: dict[str, Any] | None, error: str) -> None:
+    def plant_of(index: int, record: dict[str, Any] | None) -> list[float] | None:
+        w = None if record is None else record.get("w_true")
+        if w is None and parameters:
+            if not reloaded:
+                reloaded.append(stored_plants(campaign))
+            w = None if reloaded[0] is None else reloaded[0](index)
+        if w is None or len(w) != len(parameters):
+            return None
+        return [float(v) for v in w]
+
+    def extras(plant: list[float] | None, derived: dict[str, Any]) -> list[Any]:
+        cells: list[Any] = [""] * len(parameters) if plant is None else list(plant)
+        for _, name, k in derived_columns:
+            values = derived.get(name)
+            cells.append(values[k] if isinstance(values, list) and k < len(values) else "")
+        return cells
+
+    def row(
+        controller: str,
+        index: int,
+        figures: dict[str, Any] | None,
+        error: str,
+        more: list[Any],
+    ) -> None:
         if table is None:
             return
         if not columns and figures is not None:
             columns.extend(figures)
-            table.writerow(["controller", "run", *columns, "error"])
+            table.writerow(["controller", "run", *columns, *extra, "error"])
             for r in pending_rows:
                 table.writerow(r[:2] + [""] * len(columns) + r[2:])
             pending_rows.clear()
         if not columns:
-            pending_rows.append([controller, index, error])
+            pending_rows.append([controller, index, *more, error])
             return
         values = ["" if figures is None or figures.get(k) is None else figures[k] for k in columns]
-        table.writerow([controller, index, *values, error])
+        table.writerow([controller, index, *values, *more, error])
 
     if table is not None and columns:
-        table.writerow(["controller", "run", *columns, "error"])
-    metrics = list(campaign.presentation.get("metrics", []))
-    constraints = list(campaign.presentation.get("constraints", []))
-    accumulators = {c: _Accumulator(metrics, constraints) for c in campaign.controllers}
+        table.writerow(["controller", "run", *columns, *extra, "error"])
+    accumulators = {c: _Accumulator(metrics, constraints, parameters) for c in campaign.controllers}
     errors: dict[str, dict[int, str]] = {c: {} for c in campaign.controllers}
     damaged: dict[str, dict[int, str]] = {c: {} for c in campaign.controllers}
     for c in campaign.controllers:
-        for i in _stored_indices(campaign, c).tolist():
+        for i in indices[c]:
             files = _files(campaign, c, i)
             if files is None:
                 continue
@@ -408,20 +475,65 @@ def scan(out_dir: str | os.PathLike[str], table: Any = None) -> Stored:
                     record = record_of_file(files["run"], experiment)
             except DamagedRun as exc:
                 damaged[c][i] = str(exc)
-                row(c, i, None, f"damaged: {exc}")
+                row(c, i, None, f"damaged: {exc}", extras(None, {}))
                 continue
             if record is not None:
-                accumulators[c].add(i, record)
-                row(c, i, record["metrics"], "")
+                plant, derived = plant_of(i, record), _derived(record)
+                accumulators[c].add(i, record, plant, derived)
+                row(c, i, record["metrics"], "", extras(plant, derived))
             elif files["error"] is not None:
                 rec = read_record(files["error"]) or {}
                 errors[c][i] = str(rec.get("error", "unknown error"))
-                row(c, i, None, errors[c][i])
+                row(c, i, None, errors[c][i], extras(plant_of(i, None), {}))
     if table is not None and not columns:  # no finished run at all: the header alone
-        table.writerow(["controller", "run", "error"])
+        table.writerow(["controller", "run", *extra, "error"])
         for r in pending_rows:
             table.writerow(r)
     return Stored(campaign, accumulators, errors, damaged)
+
+
+def _derived(record: dict[str, Any]) -> dict[str, list[float]]:
+    """What the run's controller derived (its record's ``derived``), as lists of floats."""
+    derived = record.get("derived")
+    if not isinstance(derived, dict):
+        return {}
+    out = {}
+    for name, values in derived.items():
+        v = values if isinstance(values, list) else [values]
+        if all(isinstance(x, int | float) and not isinstance(x, bool) for x in v):
+            out[str(name)] = [float(x) for x in v]
+    return out
+
+
+def _derived_columns(
+    campaign: Campaign, indices: dict[str, list[int]], constraints: Sequence[str]
+) -> list[tuple[str, str, int]]:
+    """The ``runs.csv`` columns of the settings the controllers derived: (column, setting,
+    component), from each controller's first record (a controller derives the same
+    settings at every run). A component is named by its constraint when there is one
+    per constraint, else by its position."""
+    found: dict[str, int] = {}
+    if campaign.format != FORMAT:
+        return []
+    for c, runs in indices.items():
+        for i in runs[:1]:
+            try:
+                record = verified_record(record_path(campaign.out, c, i)) or {}
+            except DamagedRun:
+                continue
+            for name, values in _derived(record).items():
+                found[name] = max(found.get(name, 0), len(values))
+    columns = []
+    for name, n in found.items():
+        for k in range(n):
+            if n == 1:
+                column = f"derived_{name}"
+            elif n == len(constraints):
+                column = f"derived_{name}_{constraints[k]}"
+            else:
+                column = f"derived_{name}_{k}"
+            columns.append((column, name, k))
+    return columns
 
 
 def _paired(st: Stored) -> dict[str, Any]:
