@@ -43,7 +43,7 @@ LAYERS = {
     "solvers": {"_jit", "_compiled", "_hessian", "_solvers", "_transcription"},
     "nmpc": {"_deterministic", "_stochastic", "_batch", "_settings", "_calibration"},
     "controllers": {"_controllers"},
-    "facades": {"nmpc", "clustering", "realtime", "settings"},
+    "facades": {"nmpc", "clustering", "realtime", "settings", "estimation"},
     "interop": {"interop", "interop._dompc", "interop._fmu"},
     "experiment": {"experiment", "experiment._experiment", "experiment._loader",
                    "experiment._storage", "experiment._task", "experiment._backends",

@@ -14,7 +14,8 @@ The names a user meets, from a model to a study:
   and :class:`ConstantInputs`, and
   :class:`ScenarioMPC` for a selection rule of your own; the :class:`Controller`
   protocol and its :class:`Plan`;
-* the closed loop -- :class:`Plant`, :func:`simulate`, :func:`run_summary`,
+* the closed loop -- :class:`Plant`, :func:`simulate`, :func:`run_summary`, the
+  estimators of :mod:`snmpc.estimation`,
   :func:`plot_run`, and the :class:`Certificate` of every plan's chance constraint;
 * studies -- :class:`Experiment`, :class:`Metric`, :func:`run_campaign`,
   :func:`write_report`.

@@ -201,6 +201,7 @@ def _solve_chunk(
     u_prev: np.ndarray | None = None,
     try_sqp: np.ndarray | None = None,
     stop_at: float | None = None,
+    signals: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Solve the rows of ``W`` in order; with ``stop_at`` (``time.time()`` seconds, one
     clock for every process of the machine), none is started after it."""
@@ -230,10 +231,11 @@ def _solve_chunk(
         if U0 is None or tr.fast:
             guess = lazy
         else:
-            guess = tr.guess_from_inputs(x, w, U0)
+            guess = tr.guess_from_inputs(x, w, U0, signals)
         sol = nmpc.solve(
-            x, w, guess=guess, u_prev=u_prev, try_sqp=None if try_sqp is None else try_sqp[j]
-        )
+            x, w, guess=guess, u_prev=u_prev, try_sqp=None if try_sqp is None else try_sqp[j],
+            signals=signals,
+        )  # fmt: skip
         out["u"][j] = sol.u
         out["cost"][j] = sol.cost
         out["g"][j] = sol.g
@@ -427,6 +429,7 @@ class BatchSolver:
         u_guess: np.ndarray | None = None,
         u_prev: np.ndarray | None = None,
         deadline: Deadline | None = None,
+        signals: np.ndarray | None = None,
     ) -> tuple[Batch, BatchStats]:
         """Solve one deterministic problem per row of ``W`` at state ``x``.
 
@@ -444,6 +447,8 @@ class BatchSolver:
             Input applied last on the plant, seen by a stage cost with a move penalty.
         deadline : Deadline, optional
             Use what is solved by then (see :class:`Deadline`).
+        signals : ndarray, shape (N+1, n_signals), optional
+            The known signals over the horizon (where the problem has them).
 
         Returns
         -------
@@ -456,7 +461,9 @@ class BatchSolver:
             :meth:`collect` and the refusals by :class:`Refusal` name.
         """
         return self.collect(
-            self.submit(x, W, t=t, u_guess=u_guess, u_prev=u_prev, deadline=deadline)
+            self.submit(
+                x, W, t=t, u_guess=u_guess, u_prev=u_prev, deadline=deadline, signals=signals
+            )
         )
 
     def submit(
@@ -468,6 +475,7 @@ class BatchSolver:
         u_guess: np.ndarray | None = None,
         u_prev: np.ndarray | None = None,
         deadline: Deadline | None = None,
+        signals: np.ndarray | None = None,
     ) -> PendingBatch:
         """Start a batch; :meth:`collect` gives its result.
 
@@ -488,6 +496,8 @@ class BatchSolver:
             Input applied last on the plant.
         deadline : Deadline, optional
             The batch's budget from now.
+        signals : ndarray, shape (N+1, n_signals), optional
+            The known signals over the horizon (where the problem has them).
 
         Returns
         -------
@@ -502,6 +512,11 @@ class BatchSolver:
             raise ValueError(f"W must have shape (n >= 1, {p.nw}), got {W.shape}")
         if deadline is not None and not isinstance(deadline, Deadline):
             raise TypeError(f"deadline must be a Deadline, got {deadline!r}")
+        if p.n_signals:  # checked here, once, rather than in every worker
+            self._local.transcription.form.scenarios(W[:1], signals)
+            signals = np.asarray(signals, dtype=float)
+        else:
+            signals = None
         submitted = time.perf_counter()
         wall = deadline is not None and not deadline.simulated
         stop_at = time.time() + deadline.ms / 1e3 if wall else None  # type: ignore[union-attr]
@@ -515,7 +530,7 @@ class BatchSolver:
         if self._workers == 0 or (n == 1 and not self.background):
             pending.chunks = [np.arange(n)]
             pending.local = _solve_chunk(
-                self._local, x, W, u_guess, u_prev, mask(np.arange(n)), stop_at
+                self._local, x, W, u_guess, u_prev, mask(np.arange(n)), stop_at, signals
             )
             return pending
         # Without background workers the calling process solves the first chunk itself
@@ -526,14 +541,15 @@ class BatchSolver:
         pending.chunks = chunks
         pending.futures = [
             self._executor().submit(
-                _solve_chunk, None, x, W[idx], u_guess, u_prev, mask(idx), stop_at
+                _solve_chunk, None, x, W[idx], u_guess, u_prev, mask(idx), stop_at, signals
             )
             for idx in remote
         ]
         if not self.background:
             pending.local = _solve_chunk(
-                self._local, x, W[chunks[0]], u_guess, u_prev, mask(chunks[0]), stop_at
-            )
+                self._local, x, W[chunks[0]], u_guess, u_prev, mask(chunks[0]), stop_at,
+                signals,
+            )  # fmt: skip
         return pending
 
     def collect(self, pending: PendingBatch) -> tuple[Batch, BatchStats]:
@@ -608,7 +624,9 @@ class BatchSolver:
             f.cancel()
         pending.futures = []
 
-    def predict_state(self, x: np.ndarray, U: np.ndarray, steps: int) -> np.ndarray:
+    def predict_state(
+        self, x: np.ndarray, U: np.ndarray, steps: int, signals: np.ndarray | None = None
+    ) -> np.ndarray:
         """The state the nominal model predicts after the first ``steps`` rows of ``U``.
 
         Parameters
@@ -619,6 +637,8 @@ class BatchSolver:
             Input sequence over the horizon.
         steps : int
             Sampling periods to predict, at most ``N``.
+        signals : ndarray, shape (N+1, n_signals), optional
+            The known signals over the horizon (where the problem has them).
 
         Returns
         -------
@@ -626,7 +646,7 @@ class BatchSolver:
             The predicted state, with the controller's own predictor.
         """
         p = self.problem
-        guess = self._local.transcription.guess_from_inputs(x, p.w_nominal, U)
+        guess = self._local.transcription.guess_from_inputs(x, p.w_nominal, U, signals)
         return np.asarray(guess.x[0, steps], dtype=float)
 
     def start(self) -> float:

@@ -8,7 +8,7 @@ import casadi as ca
 import numpy as np
 
 from ._problem import Problem
-from ._validation import check_positive_real
+from ._validation import as_finite_vector, check_positive_real
 
 __all__ = ["Plant"]
 
@@ -28,6 +28,9 @@ class Plant:
         True parameters; the nominal ones when omitted.
     rtol, atol : float
         CVODES tolerances.
+    measurement_std : array_like, shape (ny,), optional
+        Standard deviation of the Gaussian noise on each output of the problem
+        (:meth:`measure`); no noise when omitted. Only for a problem with outputs.
 
     Raises
     ------
@@ -35,17 +38,33 @@ class Plant:
         If ``problem`` is not a :class:`Problem`, or ``w``, ``rtol`` or ``atol`` is
         not numeric.
     ValueError
-        If ``w`` does not have ``nw`` finite entries, or ``rtol`` or ``atol`` is not
-        positive and finite.
+        If ``w`` does not have ``nw`` finite entries, ``rtol`` or ``atol`` is not
+        positive and finite, or ``measurement_std`` is given without outputs, has
+        another length than the outputs or a negative entry.
     """
 
     def __init__(
-        self, problem: Problem, w: Any = None, *, rtol: float = 1e-10, atol: float = 1e-12
+        self,
+        problem: Problem,
+        w: Any = None,
+        *,
+        rtol: float = 1e-10,
+        atol: float = 1e-12,
+        measurement_std: Any = None,
     ) -> None:
         if not isinstance(problem, Problem):
             raise TypeError(f"problem must be a snmpc.Problem, got {type(problem).__name__}")
         self.problem = problem
         self.w = problem.w_nominal.copy() if w is None else problem.check_parameters(w, "w")
+        if measurement_std is not None and not problem.has_outputs:
+            raise ValueError(
+                f"measurement_std needs outputs: problem {problem.name!r} measures its "
+                "exact state (give it outputs=[...])"
+            )
+        std = np.zeros(problem.ny) if measurement_std is None else measurement_std
+        self.measurement_std = as_finite_vector("measurement_std", std, problem.ny)
+        if np.any(self.measurement_std < 0):
+            raise ValueError(f"measurement_std must be >= 0, got {self.measurement_std.tolist()}")
         self.rtol = check_positive_real("rtol", rtol)
         self.atol = check_positive_real("atol", atol)
         self._integrator = self._cvodes("plant", problem.tau, scaled=False)
@@ -81,6 +100,33 @@ class Plant:
         if not p.n_signals:
             return W
         return np.vstack([W, p.signal_values(t0 + p.tau, n).T])
+
+    def measure(self, x: Any, u: Any, t: float, rng: np.random.Generator) -> np.ndarray:
+        """What the sensors read at state ``x``: the problem's outputs, plus their noise.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            The plant's true state.
+        u : array_like, shape (nu,)
+            The input held at that time.
+        t : float
+            Time of the measurement (the signals' values then).
+        rng : numpy.random.Generator
+            Draws the noise, Gaussian with :attr:`measurement_std`.
+
+        Returns
+        -------
+        ndarray, shape (ny,)
+            The measurement ``y``; the exact state for a problem without outputs.
+        """
+        p = self.problem
+        x = p.check_state(x)
+        if not p.has_outputs:
+            return x
+        w = p.stage_parameters(self.w, p.signal_values(t, 1)[0])
+        y = np.asarray(p.output(x, np.asarray(u, dtype=float), w), dtype=float).reshape(-1)
+        return y + self.measurement_std * rng.standard_normal(p.ny)
 
     def step(self, x: Any, u: Any, t: float = 0.0) -> np.ndarray:
         """Return the state after one sampling period from ``x`` with ``u`` held.

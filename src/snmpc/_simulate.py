@@ -10,8 +10,9 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from ._certificate import Certificate, certificate_rng
+from ._certificate import Certificate, certificate_rng, child_rng
 from ._controller import TIMING_PARTS, Controller, Plan, UpdateReport, start_controller
+from ._estimation import ExtendedKalmanFilter, check_estimator
 from ._interrupt import check, interruptible, shielded
 from ._plant import Plant
 from ._validation import MAX_STEPS, check_limit, check_positive_int, check_positive_real
@@ -34,6 +35,8 @@ def simulate(
     u_prev: Any = None,
     violation_tol: float = VIOLATION_TOL,
     certificate: Certificate | None = None,
+    estimator: Any = None,
+    x0_estimate: Any = None,
 ) -> xr.Dataset:
     """Run one closed loop.
 
@@ -71,6 +74,19 @@ def simulate(
         Certifies every plan on fresh samples of the model (see :class:`Certificate`),
         drawn from a generator of its own, a child of ``seed``: the controller's draws
         and the run's inputs are the same with or without it.
+    estimator : Estimator, optional
+        For a problem with outputs: turns the plant's measurements
+        (:meth:`Plant.measure`, one per sampling period, their noise from a generator
+        of its own, a child of ``seed``) into the state the controller and the
+        certificate act on (:class:`~snmpc.estimation.ExtendedKalmanFilter`,
+        :class:`~snmpc.estimation.StateFeedback`, or one of one's own). By default an extended
+        Kalman filter on the problem's own model, told the plant's measurement noise
+        (at least ``1e-6`` times each output's scale), a process noise of ``1e-3``
+        times each state's scale per period, and a prior spread of ``0.1`` times it.
+        Without outputs the controller measures the exact state and an estimator is
+        refused.
+    x0_estimate : array_like, shape (nx,), optional
+        The estimator's prior mean of the initial state; ``x0`` when omitted.
 
     Returns
     -------
@@ -124,6 +140,8 @@ def simulate(
         )
     n_steps, m = loop_length(controller, duration, n_steps, apply_steps)
     tol = check_positive_real("violation_tol", violation_tol)
+    estimator = _estimator(problem, plant, estimator)
+    x_prior = x if x0_estimate is None else problem.check_state(x0_estimate, "x0_estimate")
     if certificate is not None:
         _check_certificate(certificate, problem)
 
@@ -132,6 +150,8 @@ def simulate(
     X = np.empty((n_steps + 1, problem.nx))
     U = np.empty((n_steps, problem.nu))
     X[0] = x
+    Y = np.full((n_steps + 1, problem.ny), np.nan)
+    XH = np.full((n_steps + 1, problem.nx), np.nan)
     plans: list[tuple[float, Plan]] = []
     certified: list[tuple[float, float, float]] = []
     k = 0
@@ -140,13 +160,27 @@ def simulate(
         controller.reset(seed)
         startup = start_controller(controller)
         cert_rng = None if certificate is None else certificate_rng(seed)
+        if estimator is not None:
+            noise_rng = child_rng(seed, 9)
+            estimator.reset(x_prior, None if seed is None else child_rng(seed, 10))
+
+        def observe(k: int) -> np.ndarray:
+            """The state the controller acts on at period ``k``: measured, or estimated."""
+            if estimator is None:
+                return X[k]
+            u_held = U[k - 1] if k else u_init
+            Y[k] = plant.measure(X[k], u_held, k * problem.tau, noise_rng)
+            XH[k] = estimator.estimate(Y[k], U[k - 1] if k else None, k * problem.tau)
+            return XH[k]
+
+        x_seen = observe(0)
         while k < n_steps and not stopped:
             t = k * problem.tau
-            plan = controller.plan(X[k], t, u_prev=U[k - 1] if k else u_init)
+            plan = controller.plan(x_seen, t, u_prev=U[k - 1] if k else u_init)
             check()  # a Ctrl-C that a solve swallowed stops the run here
             plans.append((t, plan))
             if certificate is not None:
-                verdict = certificate.check(X[k], plan.u, cert_rng)
+                verdict = certificate.check(x_seen, plan.u, cert_rng)
                 certified.append((verdict["eps_hat"], verdict["eps_upper"], verdict["time"]))
             for j in range(min(m, n_steps - k)):
                 U[k] = np.clip(plan.u[j], problem.u_lb, problem.u_ub)
@@ -155,14 +189,22 @@ def simulate(
                 if stopped:
                     break
                 k += 1
+                x_seen = observe(k)
     if stopped:  # the run ends, cleanly, with what was computed
-        X, U = X[: k + 1], U[:k]
+        X, U, Y, XH = X[: k + 1], U[:k], Y[: k + 1], XH[: k + 1]
     C = plant.constraint_values(X, U)
     stage, terminal = plant.costs(X, U, u_init)
     run = run_dataset(controller, plant, X, U, C, (stage, terminal, u_init), plans, m)
     run.attrs["stopped"] = stopped
     run.attrs["violation_tol"] = tol
     run.attrs["startup_time"] = startup
+    # which state the controller (and the certificate) acted on; the metrics use the true
+    run.attrs["controlled_state"] = "true" if estimator is None else "estimated"
+    if estimator is not None:
+        run["y"] = (("time", "output"), Y)
+        run["x_estimate"] = (("time", "state"), XH)
+        run = run.assign_coords(output=list(problem.output_names))
+        run.attrs["estimator"] = repr(estimator)
     if certificate is not None:
         cert = np.array(certified, dtype=float).reshape(-1, 3)
         for j, key in enumerate(("cert_eps_hat", "cert_eps_upper", "cert_time")):
@@ -171,6 +213,38 @@ def simulate(
         run.attrs["cert_beta"] = certificate.beta
         run.attrs["cert_eps"] = certificate.eps
     return run
+
+
+def _estimator(problem: Any, plant: Plant, estimator: Any) -> Any:
+    """The closed loop's estimator: the given one, the default filter, or none."""
+    if not problem.has_outputs:
+        if estimator is not None:
+            raise ValueError(
+                f"estimator given, but problem {problem.name!r} has no outputs: the "
+                "controller measures the exact state (give the problem outputs=[...])"
+            )
+        return None
+    if estimator is None:
+        y_scale = np.abs(
+            np.asarray(
+                problem.output(
+                    problem.x_scale,
+                    problem.u_scale,
+                    problem.stage_parameters(problem.w_nominal, np.zeros(problem.n_signals)),
+                )
+            )
+        ).reshape(-1)
+        std = np.maximum(
+            getattr(plant, "measurement_std", np.zeros(problem.ny)),
+            1e-6 * np.maximum(y_scale, 1e-12),
+        )
+        return ExtendedKalmanFilter(
+            problem,
+            measurement_std=std,
+            process_std=1e-3 * problem.x_scale,
+            initial_std=1e-1 * problem.x_scale,
+        )
+    return check_estimator(estimator)
 
 
 def loop_length(
