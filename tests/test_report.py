@@ -14,6 +14,7 @@ from pathlib import Path
 import matplotlib
 import matplotlib.image as mpimg
 import numpy as np
+import pandas as pd
 import pytest
 
 from snmpc import plot_run, write_report
@@ -167,3 +168,274 @@ def test_plot_run_leaves_the_users_backend_alone(campaign_dir, tmp_path):
     _decodes(tmp_path / "run.png")
     # one panel for the inputs, one per state, one for the constraints
     assert len(fig.axes) == 1 + study.problem.nx + 1
+
+
+# --------------------------------------------------------------------- what violated
+
+
+def _violating_study(name: str):
+    """A short study of a model whose nominal runs violate: the tanks overflow, the cart
+    swings its pendulum too far (two constraints)."""
+    if name == "tanks":
+        return load_experiment("tanks", {"duration": 60.0})
+    return load_experiment("cartpole").replace(duration=1.0)
+
+
+@pytest.fixture(scope="module", params=["tanks", "cartpole"])
+def violating(request, tmp_path_factory):
+    study = _violating_study(request.param)
+    out = tmp_path_factory.mktemp(f"violating_{request.param}") / "campaign"
+    run_campaign(study, ["nominal", "backoff"], 4, out, progress=False)
+    write_report(out)
+    return study, out
+
+
+def _table(md: str, heading: str) -> list[dict[str, str]]:
+    """The rows of the first Markdown table after ``heading``, by column."""
+    part = md.split(heading)[1]
+    lines = [x for x in part.splitlines() if x.startswith("|")]
+    head = [x.strip() for x in lines[0].strip("|").split("|")]
+    end = next((k for k, x in enumerate(part.splitlines()) if x.startswith("#")), None)
+    body = part.splitlines()[:end]
+    rows = [x for x in body if x.startswith("|")][2:]
+    return [
+        dict(zip(head, [c.strip() for c in r.strip("|").split("|")], strict=True)) for r in rows
+    ]
+
+
+def test_runs_csv_carries_each_runs_true_parameters(violating):
+    study, out = violating
+    table = pd.read_csv(out / "runs.csv")
+    columns = [f"w_true_{p}" for p in study.problem.parameters]
+    assert columns == [c for c in table.columns if c.startswith("w_true_")]
+    assert table.columns[-1] == "error"
+    for _, row in table.iterrows():
+        w = read_run(run_path(out, row["controller"], int(row["run"])))["w_true"].values
+        np.testing.assert_array_equal(row[columns].to_numpy(float), w)
+
+
+def test_the_report_lists_the_violating_runs_by_how_much_with_their_plants(violating):
+    study, out = violating
+    md = (out / "report" / "report.md").read_text()
+    table = pd.read_csv(out / "runs.csv")
+    cons = list(study.problem.constraint_names)
+    bad = table[table["violated"] > 0].copy()
+    assert len(bad) > 0, "the study was chosen for its violations"
+    bad["largest"] = bad[[f"violation_max_{c}" for c in cons]].max(axis=1)
+    rows = _table(md, "### Runs that violate a constraint")
+    assert len(rows) == len(bad)
+    largest = []
+    for r in rows:
+        index = int(r[study.run_label.capitalize()])
+        line = bad[(bad.controller == r["Controller"]) & (bad.run == index)].iloc[0]
+        for c in cons:
+            label = study.labels.get(c, c)
+            unit = study.units.get(c, "")
+            cell = r[f"Largest violation of {label}" + (f" ({unit})" if unit else "")]
+            assert cell == f"{line[f'violation_max_{c}']:.4g}"
+        for p in study.problem.parameters:
+            assert r[f"`{p}`"] == f"{line[f'w_true_{p}']:.4g}"
+        largest.append(line["largest"])
+    assert largest == sorted(largest, reverse=True)
+
+
+def test_the_worst_run_is_drawn_beside_the_typical_one(violating):
+    study, out = violating
+    md = (out / "report" / "report.md").read_text()
+    table = pd.read_csv(out / "runs.csv")
+    cons = list(study.problem.constraint_names)
+    table["largest"] = table[[f"violation_max_{c}" for c in cons]].max(axis=1)
+    worst = int(table.sort_values(["largest", "run"], ascending=[False, True]).iloc[0]["run"])
+    label = study.run_label
+    typical = int(md.split(f"### Typical closed loops ({label} ")[1].split(")")[0])
+    if worst == typical:
+        assert "It is also the worst" in md and not (out / "report" / "run_worst.png").exists()
+    else:
+        assert f"### Worst closed loops ({label} {worst})" in md
+        _decodes(out / "report" / "run_worst.png")
+    # the plants drawn: run files verified, named in the checks
+    for c in ("nominal", "backoff"):
+        assert f"`{run_path(out, c, worst).name}` of {c}" in md
+
+
+def test_a_report_of_runs_without_violation_draws_no_worst_one(unusual):
+    study, out, md = unusual
+    table = pd.read_csv(out / "runs.csv")
+    assert not (table["violated"] > 0).any()  # the short runs stay far from the bounds
+    assert "No finished run violates a constraint" in md
+    assert "### Worst closed loops" not in md
+    assert not (out / "report" / "run_worst.png").exists()
+
+
+def test_the_controllers_are_overlaid_on_one_plant(violating):
+    from matplotlib.figure import Figure
+
+    from snmpc._plotting import draw_runs
+
+    study, out = violating
+    p = study.problem
+    runs = {c: read_run(run_path(out, c, 0)) for c in ("nominal", "backoff")}
+    fig = Figure()
+    axes = draw_runs(fig, runs, labels=study.labels, units=study.units)
+    assert len(axes) == p.nu + p.nx + p.nc  # one axis per input, state and constraint
+    for ax in axes:
+        assert len([ln for ln in ax.get_lines() if ln.get_label() in ("nominal", "backoff")]) == 2
+    for ax, name in zip(axes[p.nu : p.nu + p.nx], p.states, strict=True):
+        unit = study.units.get(name, "")
+        assert ax.get_ylabel() == study.labels.get(name, name) + (f" ({unit})" if unit else "")
+    # a run equal to another says so: both lines stay, the second one narrower
+    fig = Figure()
+    axes = draw_runs(fig, {"a": runs["nominal"], "b": runs["nominal"]})
+    a, b = axes[0].get_lines()[:2]
+    assert b.get_label() == "b (the same as a)" and b.get_linewidth() < a.get_linewidth()
+
+
+def test_margins_are_zoomed_around_the_bound_only_when_some_runs_come_near(
+    violating, campaign_dir, monkeypatch
+):
+    import snmpc.experiment._report as report
+
+    axes = {}
+    real = report.save_figure
+
+    def counted(fig, path):
+        axes[Path(path).name] = len(fig.axes)
+        return real(fig, path)
+
+    monkeypatch.setattr(report, "save_figure", counted)
+    for study, out in (violating, campaign_dir):
+        md = write_report(out).read_text()
+        table = pd.read_csv(out / "runs.csv")
+        for c in study.problem.constraint_names:
+            margin = table[f"min_margin_{c}"].to_numpy(float)
+            half = 0.1 * np.ptp(np.append(margin, 0.0)) / 2
+            near = int(np.sum(np.abs(margin) <= half))
+            zoomed = 0 < near < margin.size
+            assert axes[f"margin_{c}.png"] == (2 if zoomed else 1), c
+            label = study.labels.get(c, c)
+            section = md.split(f"### Smallest margin of {label}\n")[1].split("###")[0]
+            assert ("No run comes within" in section) == (near == 0)
+
+
+@pytest.mark.parametrize(
+    "values, scale",
+    [
+        (np.logspace(-12, -2, 30), "log"),  # tumor sizes: a linear axis shows one bar
+        (np.linspace(0.3, 0.45, 30), "linear"),
+        (np.append(np.logspace(-12, -2, 30), 0.0), "linear"),  # zero has no log
+        (np.array([-1.0, 2.0, 300.0]), "linear"),
+        (np.array([5.0]), "linear"),
+    ],
+)
+def test_an_axis_is_logarithmic_where_its_values_span_decades(values, scale):
+    from snmpc._plotting import axis_scale
+
+    assert axis_scale(values) == scale
+
+
+# --------------------------------------------------------------------- told in words
+
+
+def _rare(run) -> float:
+    return 1.0 if int(run.attrs["run"]) == 1 else 0.0
+
+
+def _flat(run) -> float:
+    return 2.5
+
+
+@pytest.fixture(scope="module", params=["cancer", "tanks"])
+def unusual(request, tmp_path_factory):
+    """Studies with a metric that is 0 but in one run, one that is constant, and two
+    controllers whose runs may coincide."""
+    from snmpc import Metric
+    from snmpc.examples import tanks
+
+    if request.param == "cancer":
+        study = cancer.experiment().replace(duration=2.0, n_samples=4, buffer_batches=2)
+    else:
+        study = tanks.experiment().replace(duration=8.0)
+    study = study.replace(
+        metrics=(*study.metrics, Metric("rare", _rare, label="Rare event"),
+                 Metric("flat", _flat, label="Flat figure", unit="kg"))
+    )  # fmt: skip
+    out = tmp_path_factory.mktemp(f"unusual_{request.param}") / "campaign"
+    run_campaign(study, ["nominal", "backoff"], 3, out, progress=False)
+    return study, out, write_report(out).read_text()
+
+
+def test_a_metric_of_one_value_nearly_everywhere_is_told_in_words(unusual):
+    study, out, md = unusual
+    label = study.run_label
+    rare = md.split("### Rare event\n")[1].split("###")[0]
+    assert "metric_rare.png" not in rare and not (out / "report" / "metric_rare.png").exists()
+    assert f"is 0 in every {label} but nominal {label} 1 (1), backoff {label} 1 (1)" in rare
+    flat = md.split("### Flat figure\n")[1].split("###")[0]
+    assert f"is 2.5 kg in every {label} of every controller: no figure." in flat
+    assert (out / "report" / "metric_closed_loop_cost.png").is_file()
+
+
+def test_controllers_with_the_same_values_are_named_in_words(unusual):
+    study, out, md = unusual
+    table = pd.read_csv(out / "runs.csv")
+    cost = {
+        c: table[table.controller == c]["closed_loop_cost"].to_numpy()
+        for c in ("nominal", "backoff")
+    }
+    same = np.array_equal(cost["nominal"], cost["backoff"])
+    section = md.split("### Closed-loop cost\n")[1].split("###")[0]
+    assert ("nominal and backoff have the same Closed-loop cost" in section) == same
+
+
+# --------------------------------------------------------------------- derived settings
+
+
+def test_the_settings_the_controllers_derived_are_in_runs_csv_and_the_report(
+    violating, tmp_path, monkeypatch
+):
+    """Records that carry the plant and the controller's derived settings (the back-off's
+    delta): runs.csv and the report take them from there, and no study is loaded."""
+    import snmpc.experiment._summary as summary_module
+    from snmpc._controller import derived_settings
+    from snmpc.experiment import summarize
+    from snmpc.experiment._storage import atomic_write, record_path, seal
+
+    study, finished = violating
+    out = tmp_path / "c"
+    shutil.copytree(finished, out)
+    delta = {}
+    for c in ("nominal", "backoff"):
+        ctrl = study.controller(c)
+        delta[c] = derived_settings(ctrl)
+        for i in range(4):
+            path = record_path(out, c, i)
+            record = json.loads(path.read_text())
+            record.pop("checksum")
+            record["w_true"] = read_run(run_path(out, c, i))["w_true"].values.tolist()
+            record["derived"] = delta[c]
+            atomic_write(path, json.dumps(seal(record)))
+
+    def never(campaign):
+        raise AssertionError("the records hold the plants: no study to load")
+
+    monkeypatch.setattr(summary_module, "stored_plants", never)
+    summary = summarize(out)
+    assert delta["nominal"] == {} and len(delta["backoff"]["delta"]) == study.problem.nc
+    got = summary["controllers"]["backoff"]["derived"]["delta"]
+    assert got["min"] == got["max"] == delta["backoff"]["delta"]
+    assert "derived" not in summary["controllers"]["nominal"]
+    table = pd.read_csv(out / "runs.csv")
+    cons = list(study.problem.constraint_names)
+    columns = ["derived_delta"] if len(cons) == 1 else [f"derived_delta_{c}" for c in cons]
+    assert [c for c in table.columns if c.startswith("derived_")] == columns
+    back = table[table.controller == "backoff"]
+    np.testing.assert_array_equal(back[columns].to_numpy(float)[0], delta["backoff"]["delta"])
+    assert table[table.controller == "nominal"][columns].isna().all().all()
+    for p, k in zip(study.problem.parameters, range(study.problem.nw), strict=True):
+        w = [read_run(run_path(out, "backoff", i))["w_true"].values[k] for i in range(4)]
+        np.testing.assert_array_equal(back[f"w_true_{p}"].to_numpy(float), w)
+    md = write_report(out).read_text()
+    row = _table(md, "### Settings the controllers derived")
+    assert [r["Controller"] for r in row] == ["backoff"] and row[0]["Setting"] == "`delta`"
+    for v in delta["backoff"]["delta"]:
+        assert f"{v:.4g}" in row[0]["Value"]

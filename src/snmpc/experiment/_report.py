@@ -340,11 +340,12 @@ def _in_words(st: Stored, spec: Mapping[str, Any], run_label: str) -> str | None
         return None
     unit = f" {spec['unit']}" if spec.get("unit") else ""
     if not any(others.values()):
-        return f"{label} is {usual:.4g}{unit} in every run of every controller: no figure."
+        return f"{label} is {usual:.4g}{unit} in every {run_label} of every controller: no figure."
     shown = [f"{c} {run_label} {i} ({v:.4g})" for c, o in others.items() for i, v in o.items()]
     more = f" and {len(shown) - 10} more" if len(shown) > 10 else ""
     return (
-        f"{label} is {usual:.4g}{unit} in every run but {', '.join(shown[:10])}{more}: no figure."
+        f"{label} is {usual:.4g}{unit} in every {run_label} but {', '.join(shown[:10])}{more}: "
+        "no figure."
     )
 
 
