@@ -675,3 +675,68 @@ def test_dask_backends_without_dask_say_what_to_install(tmp_path, monkeypatch, b
     with pytest.raises(ValueError, match=r"pip install 'snmpc\[dask\]'"):
         run_campaign(study, ["nominal"], 1, out, progress=False, **backend)
     assert not out.exists()  # refused before anything was written
+
+
+# --------------------------------------------------------------------------- true plants
+
+
+def _plants_equal_run_files(out: Path, label: str = "run") -> int:
+    """Check every finished row's w_true_<p> against its run file; return the rows."""
+    table = pd.read_csv(out / RUNS_CSV)
+    rows = table[table["error"].isna()] if "error" in table else table
+    checked = 0
+    for _, row in rows.iterrows():
+        run = read_run(run_path(out, row["controller"], int(row["run"]), label))
+        columns = [f"w_true_{p}" for p in run["parameter"].values]
+        np.testing.assert_array_equal(row[columns].to_numpy(float), run["w_true"].values)
+        checked += 1
+    return checked
+
+
+def test_stored_folders_of_earlier_versions_get_their_plants_in_runs_csv(tmp_path):
+    # snmpc 0.1 (cancer): from the run files it reads anyway
+    legacy = tmp_path / "legacy"
+    shutil.copytree(DATA / "legacy_campaign", legacy)
+    summarize(legacy)
+    assert _plants_equal_run_files(legacy, label="patient") == 4
+    # a folder of this format (tanks) whose records predate the plants: from the study
+    # loaded again by name, which still draws the same plants
+    stored = tmp_path / "stored"
+    shutil.copytree(ROOT / "docs" / "reproduction" / "risk_matched_tanks" / "paper", stored)
+    summarize(stored)
+    assert _plants_equal_run_files(stored) == 12
+    snmpc.write_report(stored)
+    assert "### Runs that violate a constraint" in (stored / "report" / "report.md").read_text()
+
+
+def _strip_plants(out: Path) -> None:
+    """Records as a version that did not store the plant's parameters wrote them."""
+    from snmpc.experiment._storage import seal
+
+    for path in out.glob("runs/*/run_*.json"):
+        if path.name.endswith(".error.json"):
+            continue
+        record = json.loads(path.read_text())
+        record.pop("checksum")
+        record.pop("w_true", None)
+        atomic_write(path, json.dumps(seal(record)))
+
+
+@pytest.mark.parametrize("spec", ["cancer", "tanks"])
+def test_plants_from_a_study_loaded_again_only_when_it_draws_the_same_plants(tmp_path, spec):
+    parameters = {"duration": 2.0} if spec == "cancer" else {"duration": 6.0}
+    study = load_experiment(spec, parameters).replace(n_samples=3, buffer_batches=1)
+    out = tmp_path / "c"
+    run_campaign(study, ["nominal"], 2, out, progress=False)
+    _strip_plants(out)
+    summarize(out)
+    assert _plants_equal_run_files(out) == 2
+    # the study's plants changed since (its draws' digest differs): left unknown, not wrong
+    manifest = json.loads((out / "campaign.json").read_text())
+    manifest["experiment"]["plants_draws"] = "0" * 16
+    atomic_write(out / "campaign.json", json.dumps(manifest))
+    summarize(out)
+    table = pd.read_csv(out / RUNS_CSV)
+    columns = [f"w_true_{p}" for p in study.problem.parameters]
+    assert list(table.columns[-len(columns) - 1 : -1]) == columns
+    assert table[columns].isna().all().all()
