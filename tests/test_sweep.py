@@ -357,6 +357,10 @@ def test_a_point_without_a_yardstick_says_so_in_words():
                     ref_cost=[1.0, np.nan, 1.0])  # fmt: skip
     text = recommend(ds, eps=0.1)["evidence"]["n_clusters=2"]["text"]
     assert "the best passing point's; no full-scenario reference at this point" in text
+    # without full in the sweep the rule says whose cost it is; each point does too
+    alone = _synthetic(upper=[0.05] * 3, cost=[1.0, 1.2, 1.04], ms=[1, 2, 3])
+    text = recommend(alone, eps=0.1)["evidence"]["n_clusters=2"]["text"]
+    assert "cost 1.2 vs 1 (the best passing point's: too high)" in text
 
 
 def test_the_tradeoff_labels_every_point_with_its_swept_values(tmp_path, monkeypatch):

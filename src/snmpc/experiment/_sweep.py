@@ -571,7 +571,12 @@ def _evidence_text(r: Mapping[str, Any], reference: str, has_reference: bool, bu
     if not math.isfinite(cost):
         parts.append("no closed-loop cost (no finished run)")
     elif math.isfinite(yardstick):
-        whose = f"the best passing point's; {no_reference}" if no_reference else f"{reference}'s"
+        if not no_reference:
+            whose = f"{reference}'s"
+        elif has_reference:  # missing here only: the reader should know why
+            whose = f"the best passing point's; {no_reference}"
+        else:  # the rule says so once
+            whose = "the best passing point's"
         parts.append(f"cost {cost:.4g} vs {yardstick:.4g} ({whose}: "
                      f"{'ok' if r['cost_ok'] else 'too high'})")  # fmt: skip
     else:
@@ -705,12 +710,17 @@ def plot_sweep(ds: xr.Dataset, out_dir: str | os.PathLike[str]) -> list[Path]:
 
 def _point_labels(ds: xr.Dataset, grid: list[str]) -> list[str]:
     """Per entry of a flattened figure (grid dimensions, then the controller), its label:
-    the controller and the swept values."""
+    the swept values, and the controller when the sweep has several."""
+    names = [str(n) for n in ds["controller"].values]
     labels = []
     for index in itertools.product(*(range(ds.sizes[g]) for g in grid)):
         point = ", ".join(f"{g}={ds[g].values[i].item()}" for g, i in zip(grid, index, strict=True))
-        labels += [f"{name}, {point}" for name in ds["controller"].values]
+        labels += [f"{name}, {point}" if len(names) > 1 else point for name in names]
     return labels
+
+
+#: Height of a point's label in the trade-off figure, in points (font size 6, and air).
+_LABEL_PT = 8.0
 
 
 def _tradeoff_figure(ds: xr.Dataset, grid: list[str], path: Path) -> Path:
@@ -722,20 +732,12 @@ def _tradeoff_figure(ds: xr.Dataset, grid: list[str], path: Path) -> Path:
     viol = ds["violation_rate"].transpose(*order).values.reshape(-1)
     ms = ds["update_ms_mean"].transpose(*order).values.reshape(-1)
     labels = _point_labels(ds, grid)
-    fig = new_figure(figsize=(7.5, 5))
+    fig = new_figure(figsize=(8.5, 5.5))
     ax = fig.add_subplot()
     art = ax.scatter(viol, cost, c=ms, cmap="viridis")
     front = _pareto(np.stack([viol, cost, ms], axis=1))
     ax.scatter(viol[front], cost[front], s=120, facecolors="none", edgecolors="red",
                label="not beaten in cost, violations and time")  # fmt: skip
-    # points at one place (a controller the grid does not touch) get one label
-    spots: dict[tuple[float, float], list[str]] = {}
-    for x, y, text in zip(viol, cost, labels, strict=True):
-        if math.isfinite(x) and math.isfinite(y):
-            spots.setdefault((float(x), float(y)), []).append(text)
-    for (x, y), texts in spots.items():
-        shown = "\n".join(texts[:4] + ([f"... {len(texts) - 4} more"] if len(texts) > 4 else []))
-        ax.annotate(shown, (x, y), xytext=(5, 3), textcoords="offset points", fontsize=6)
     fig.colorbar(art, ax=ax, label="update ms (mean)")
     finite = viol[np.isfinite(viol)]
     top = float(finite.max()) if finite.size else 0.0
@@ -746,7 +748,38 @@ def _tradeoff_figure(ds: xr.Dataset, grid: list[str], path: Path) -> Path:
     ax.set_xlabel("violation rate (share of runs)")
     ax.set_ylabel("closed-loop cost (median)")
     ax.legend(fontsize=7)
+    _label_points(fig, ax, viol, cost, labels)
     return save_figure(fig, path)
+
+
+def _label_points(fig: Any, ax: Any, x: np.ndarray, y: np.ndarray, labels: list[str]) -> None:
+    """Label every point, the labels of nearby points stacked so that none hides another.
+
+    Points at one place (a controller the grid does not touch) share one label; a label
+    moved away from its point is joined to it by a thin line.
+    """
+    spots: dict[tuple[float, float], list[str]] = {}
+    for a, b, text in zip(x, y, labels, strict=True):
+        if math.isfinite(a) and math.isfinite(b):
+            spots.setdefault((float(a), float(b)), []).append(text)
+    ax.autoscale_view()
+    to_points = 72.0 / fig.dpi
+    placed: list[tuple[float, float, float]] = []  # x, bottom, top of each label, in points
+    for (a, b), texts in sorted(spots.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+        shown = texts[:4] + ([f"... {len(texts) - 4} more"] if len(texts) > 4 else [])
+        px, py = (v * to_points for v in ax.transData.transform((a, b)))
+        height = _LABEL_PT * len(shown)
+        bottom = py
+        for lx, lo, hi in placed:  # lift it above the labels it would overlap
+            if abs(lx - px) < 120 and bottom < hi and bottom + height > lo:
+                bottom = hi
+        placed.append((px, bottom, bottom + height))
+        ax.annotate(
+            "\n".join(shown), (a, b), xytext=(5, bottom - py + 2), textcoords="offset points",
+            fontsize=6, va="bottom",
+            arrowprops={"arrowstyle": "-", "color": "0.6", "linewidth": 0.5}
+            if bottom > py + 1 else None,
+        )  # fmt: skip
 
 
 def _pareto(values: np.ndarray) -> np.ndarray:
