@@ -15,7 +15,7 @@ The names a user meets, from a model to a study:
   :class:`ScenarioMPC` for a selection rule of your own; the :class:`Controller`
   protocol and its :class:`Plan`;
 * the closed loop -- :class:`Plant`, :func:`simulate`, :func:`run_summary`, the
-  estimators of :mod:`snmpc.estimation`,
+  estimators of ``snmpc.estimation``,
   :func:`plot_run`, and the :class:`Certificate` of every plan's chance constraint;
 * studies -- :class:`Experiment`, :class:`Metric`, :func:`run_campaign`,
   :func:`write_report`.

@@ -54,7 +54,7 @@ def _init_worker(problem: Problem, options: dict[str, Any]) -> None:
 #: the worker once its owner is gone, so that a killed owner leaves no worker importing
 #: for minutes. Only then are the initializer and its arguments unpickled, and run. The
 #: parent's main module (a user's script, or the ``snmpc`` command) is not run in the
-#: worker (see :class:`_SpawnWithoutMain`), unless the arguments hold one of its objects.
+#: worker (see ``_SpawnWithoutMain``), unless the arguments hold one of its objects.
 _EARLY_START = """
 import os, signal, threading, time
 

@@ -299,7 +299,7 @@ class _Loop:
         Returns
         -------
         ndarray, shape (N+1, n_signals), or None
-            :meth:`Problem.signal_values` at ``t .. t + N tau``.
+            ``Problem.signal_values`` at ``t .. t + N tau``.
         """
         p = self.problem
         return p.signal_values(t, p.horizon + 1) if p.n_signals else None

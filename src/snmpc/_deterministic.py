@@ -160,7 +160,7 @@ class DeterministicNMPC:
             a rebuild.
         signals : array_like, shape (N+1, n_signals), optional
             The known signals at the update's time and the horizon's
-            (:meth:`Problem.signal_values`); needed where the problem has signals.
+            (``Problem.signal_values``); needed where the problem has signals.
 
         Returns
         -------

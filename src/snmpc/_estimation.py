@@ -11,8 +11,8 @@ a simulator's history:
 * ``estimate(y, u, t)`` once per sampling period, ``y`` measured at ``t`` and ``u`` the
   input held over the period before (``None`` at the first call, which has none).
 
-:class:`ExtendedKalmanFilter` is the filter on the problem's own discrete model, its
-derivatives from CasADi; :class:`StateFeedback` returns the measurement as the state,
+``ExtendedKalmanFilter`` is the filter on the problem's own discrete model, its
+derivatives from CasADi; ``StateFeedback`` returns the measurement as the state,
 the loop of a problem without outputs (or whose outputs are its states).
 """
 
@@ -79,7 +79,7 @@ class Estimator(Protocol):  # numpydoc ignore=PR01
 
 
 def check_estimator(estimator: Any) -> Estimator:
-    """Return ``estimator`` if it has the methods of :class:`Estimator`, or raise.
+    """Return ``estimator`` if it has the methods of ``Estimator``, or raise.
 
     Parameters
     ----------

@@ -338,7 +338,7 @@ class MultipleShootingForm(_Bounded):
         W : array_like, shape (n, nw)
             Parameters of each scenario.
         signals : array_like, shape (N+1, n_signals), optional
-            The known signals at ``t_0 .. t_N`` (:meth:`Problem.signal_values`); a
+            The known signals at ``t_0 .. t_N`` (``Problem.signal_values``); a
             problem with signals needs them.
 
         Returns

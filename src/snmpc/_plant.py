@@ -30,7 +30,7 @@ class Plant:
         CVODES tolerances.
     measurement_std : array_like, shape (ny,), optional
         Standard deviation of the Gaussian noise on each output of the problem
-        (:meth:`measure`); no noise when omitted. Only for a problem with outputs.
+        (``measure``); no noise when omitted. Only for a problem with outputs.
 
     Raises
     ------
@@ -113,7 +113,7 @@ class Plant:
         t : float
             Time of the measurement (the signals' values then).
         rng : numpy.random.Generator
-            Draws the noise, Gaussian with :attr:`measurement_std`.
+            Draws the noise, Gaussian with ``measurement_std``.
 
         Returns
         -------

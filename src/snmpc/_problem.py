@@ -97,7 +97,7 @@ class Problem:
         period, held over it; the stage cost and the constraints at the time of the
         state they are given (``x(i)`` at ``t + i * tau``); the terminal cost at the
         end of the horizon. Every controller predicts with them and the plant moves
-        with them (:meth:`signal_values`).
+        with them (``signal_values``).
     outputs : sequence of str, optional
         Names of the measured outputs ``y``; without them the closed loop measures the
         exact state. With outputs and no ``output_map``, each output must be a state

@@ -76,10 +76,10 @@ def simulate(
         and the run's inputs are the same with or without it.
     estimator : Estimator, optional
         For a problem with outputs: turns the plant's measurements
-        (:meth:`Plant.measure`, one per sampling period, their noise from a generator
+        (``Plant.measure``, one per sampling period, their noise from a generator
         of its own, a child of ``seed``) into the state the controller and the
-        certificate act on (:class:`~snmpc.estimation.ExtendedKalmanFilter`,
-        :class:`~snmpc.estimation.StateFeedback`, or one of one's own). By default an extended
+        certificate act on (``ExtendedKalmanFilter``,
+        ``StateFeedback``, or one of one's own). By default an extended
         Kalman filter on the problem's own model, told the plant's measurement noise
         (at least ``1e-6`` times each output's scale), a process noise of ``1e-3``
         times each state's scale per period, and a prior spread of ``0.1`` times it.

@@ -269,7 +269,7 @@ class StochasticNMPC:
             still follow the margin rule.
         signals : array_like, shape (N+1, n_signals), optional
             The known signals at the update's time and the horizon's
-            (:meth:`Problem.signal_values`); needed where the problem has signals.
+            (``Problem.signal_values``); needed where the problem has signals.
 
         Returns
         -------

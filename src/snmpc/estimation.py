@@ -1,9 +1,9 @@
 """State estimation: what stands between a plant's sensors and its controller.
 
-A problem with ``outputs`` is measured through them (:meth:`snmpc.Plant.measure`);
-:func:`snmpc.simulate` hands each measurement to an :class:`Estimator` and the
-controller acts on its estimate. :class:`ExtendedKalmanFilter` runs on the problem's own
-model (the default); :class:`StateFeedback` passes the exact state through; any object
+A problem with ``outputs`` is measured through them (``snmpc.Plant.measure``);
+:func:`snmpc.simulate` hands each measurement to an ``Estimator`` and the
+controller acts on its estimate. ``ExtendedKalmanFilter`` runs on the problem's own
+model (the default); ``StateFeedback`` passes the exact state through; any object
 with ``reset(x0, seed)`` and ``estimate(y, u, t)`` is an estimator of one's own.
 """
 

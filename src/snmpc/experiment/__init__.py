@@ -1,7 +1,7 @@
 """Studies of any model: experiments, Monte Carlo campaigns, their storage and reports.
 
 * :class:`Experiment` -- everything a study of one model needs (problem, initial state,
-  true plants, duration, settings and sampler, metrics; its :class:`Presentation`, how
+  true plants, duration, settings and sampler, metrics; its ``Presentation``, how
   the report names things);
   :class:`Metric` -- a figure of a run added to the built-in ones;
 * :func:`load_experiment` -- an experiment by registered name, ``file.py:NAME`` or

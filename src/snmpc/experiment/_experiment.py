@@ -447,11 +447,11 @@ class Experiment:
         Controllers of your own beside the built-in ones: ``factory(experiment,
         n_jobs)`` returns a :class:`~snmpc.Controller`.
     presentation : Presentation, optional
-        How the report names things (:class:`Presentation`); its fields are keywords
+        How the report names things (``Presentation``); its fields are keywords
         too (``name``, ``description``, ``labels``, ``units``, ``time_unit``,
         ``run_label``, ``typical_by``) and read as attributes of the experiment.
     name, description, labels, units, time_unit, run_label, typical_by : optional
-        The presentation's fields one by one (:class:`Presentation`): each changes the
+        The presentation's fields one by one (``Presentation``): each changes the
         one of ``presentation``.
     parameters : mapping, optional
         The parameters the experiment was built with (recorded, not used).
@@ -1050,7 +1050,7 @@ def _shown_property(name: str) -> property:
     def get(self: Experiment) -> Any:
         return getattr(self.presentation, name)
 
-    get.__doc__ = f"The presentation's ``{name}`` (:class:`Presentation`)."
+    get.__doc__ = f"The presentation's ``{name}`` (``Presentation``)."
     return property(get)
 
 
