@@ -816,7 +816,8 @@ def write_report(out_dir: str | os.PathLike[str]) -> Path:
     """Write the figures and the Markdown report of a stored campaign.
 
     ``runs.csv`` and ``summary.json`` are rebuilt from the run records first, so that
-    they agree with the report.
+    they agree with the report; the figures of an earlier report in ``out_dir/report``
+    are replaced (one that is left out now, an empty panel say, goes).
 
     Parameters
     ----------

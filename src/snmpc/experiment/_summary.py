@@ -644,8 +644,9 @@ def summarize(out_dir: str | os.PathLike[str], *, write: bool = True) -> dict[st
         runs.
     write : bool, default True
         Write ``out_dir/runs.csv`` (one row per stored run: controller, run, every figure
-        of :meth:`Experiment.metrics_of`, error -- empty for a finished run) and
-        ``out_dir/summary.json``, both atomically.
+        of :meth:`Experiment.metrics_of`, the plant's true parameters ``w_true_<name>``,
+        the settings its controller derived ``derived_<setting>[_<component>]``, error
+        -- empty for a finished run) and ``out_dir/summary.json``, both atomically.
 
     Returns
     -------
@@ -653,8 +654,10 @@ def summarize(out_dir: str | os.PathLike[str], *, write: bool = True) -> dict[st
         ``{"experiment", "source", "seed", "n_runs", "controllers": {name: summary}}``,
         each summary from :func:`summarize_records` plus ``n_missing`` (runs neither
         finished nor failed, e.g. of an interrupted campaign), ``n_damaged`` (runs whose
-        record or file is not what was written: ``--resume`` computes them again) and,
-        when runs failed, ``first_error`` (the error of the first of them).
+        record or file is not what was written: ``--resume`` computes them again),
+        ``derived`` when the controller derived settings from its problem (per setting
+        its ``min`` and ``max`` over the runs: the back-off's ``delta``) and, when runs
+        failed, ``first_error`` (the error of the first of them).
 
     Raises
     ------
