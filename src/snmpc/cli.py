@@ -821,12 +821,7 @@ def sweep(
         click.echo(f"rule: {choice['rule']}")
         for folder, r in choice["evidence"].items():
             verdict = "PASS" if r["passes"] else "fail"
-            click.echo(
-                f"  {verdict} {folder}: violation upper {r['violation_upper']:.3f} "
-                f"({'ok' if r['violations_ok'] else 'too high'}), cost {r['cost']:.4g} vs "
-                f"{r['yardstick']:.4g} ({'ok' if r['cost_ok'] else 'too high'}), update "
-                f"{r['update_ms']:.1f} ms ({'ok' if r['time_ok'] else 'over budget'})"
-            )
+            click.echo(f"  {verdict} {folder}: {r['text']}")
         if choice["point"] is None:
             click.echo(
                 "recommended: none of the points meets the rule (without any violation, "
