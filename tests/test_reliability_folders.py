@@ -290,7 +290,83 @@ def test_a_lost_scheduler_ends_the_campaign_and_stores_no_run_in_flight(tmp_path
 
 @pytest.mark.skipif(DASK is None, reason="dask is not installed")
 @pytest.mark.xdist_group("dask-cluster")
-def test_ctrl_c_on_a_local_dask_cluster_is_one_line_and_resumes(tmp_path):
+def test_a_local_dask_worker_that_cannot_start_is_one_line_and_stores_nothing(tmp_path):
+    bad = tmp_path / "bad_preload.py"
+    bad.write_text("raise RuntimeError('this worker cannot start')\n")
+    out = tmp_path / "c"
+    code = (
+        "import sys, dask; from snmpc.cli import main; "
+        f"dask.config.set({{'distributed.worker.preload': [{str(bad)!r}]}}); sys.exit(main())"
+    )
+    args = ["campaign", *TANKS, "--runs", "2", "--no-progress", "--dask-local", "2"]
+    t0 = time.monotonic()
+    res = subprocess.run([sys.executable, "-c", code, *args, "--out", str(out)],
+                         capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert time.monotonic() - t0 < 120
+    _one_line(res.returncode, res.stderr, "one of the 2 local Dask workers failed to start")
+    assert not list(out.glob("runs/*/run_*.json")) and not (out / "summary.json").exists()
+
+
+@pytest.mark.skipif(DASK is None, reason="dask is not installed")
+@pytest.mark.xdist_group("dask-cluster")
+def test_a_local_dask_campaign_beside_another_cluster_says_nothing_of_ports(tmp_path):
+    import socket
+
+    taken = socket.socket()  # the port of another cluster's dashboard, 8787, in use
+    try:
+        taken.bind(("", 8787))
+        taken.listen(1)
+    except OSError:
+        pass  # in use already
+    try:
+        res = _cli("campaign", *TANKS, "--runs", "1", "--no-progress", "--dask-local", "1",
+                   "--out", str(tmp_path / "c"))  # fmt: skip
+    finally:
+        taken.close()
+    assert res.returncode == 0, res.stderr
+    assert "already in use" not in res.stderr and "Traceback" not in res.stderr, res.stderr
+
+
+def _spawned(pid: int) -> list[int]:
+    """The processes that ``pid`` spawned with multiprocessing (Dask's workers among them)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            if (
+                int(stat.read_text().rsplit(")", 1)[1].split()[1]) == pid
+                and "spawn_main" in (stat.parent / "cmdline").read_text()
+            ):
+                out.append(int(stat.parent.name))
+        except (OSError, ValueError):
+            continue
+    return out
+
+
+def _running(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+#: When the signal comes: what is waited for before it is sent.
+_WHEN = {
+    "with runs stored": lambda proc, out: len(list(out.glob("runs/*/run_*.json"))) >= 1,
+    "while its cluster starts": lambda proc, out: bool(_spawned(proc.pid)),  # importing
+}
+
+
+@pytest.mark.skipif(DASK is None, reason="dask is not installed")
+@pytest.mark.xdist_group("dask-cluster")
+@pytest.mark.parametrize(
+    ("when", "sig", "code"),
+    [
+        ("with runs stored", signal.SIGINT, 130),
+        ("while its cluster starts", signal.SIGINT, 130),
+        ("while its cluster starts", signal.SIGTERM, 143),
+    ],
+)
+def test_ctrl_c_on_a_local_dask_cluster_is_one_line_and_resumes(tmp_path, when, sig, code):
     out, ref = tmp_path / "c", tmp_path / "ref"
     args = ["campaign", *TANKS, "--controllers", "nominal,clustered", "--runs", "8",
             "--no-progress"]  # fmt: skip
@@ -300,14 +376,22 @@ def test_ctrl_c_on_a_local_dask_cluster_is_one_line_and_resumes(tmp_path):
         start_new_session=True,  # a terminal's Ctrl-C reaches the whole process group
     )  # fmt: skip
     try:
-        _wait_for(lambda: len(list(out.glob("runs/*/run_*.json"))) >= 1)
-        os.killpg(proc.pid, signal.SIGINT)
+        _wait_for(lambda: _WHEN[when](proc, out))
+        workers = _spawned(proc.pid)
+        stored = {p.name for p in out.glob("runs/*/run_*.json")}
+        t0 = time.monotonic()
+        os.killpg(proc.pid, sig)
         _, err = proc.communicate(timeout=60)
+        took = time.monotonic() - t0
     finally:
         proc.kill()
-    assert proc.returncode == 130, err
-    _one_line(proc.returncode, err, "interrupted (SIGINT)")
-    assert "IOLoop" not in err
+    assert proc.returncode == code, err
+    _one_line(proc.returncode, err, f"interrupted ({sig.name})")
+    assert "IOLoop" not in err and took < 10.0
+    assert not (out / "summary.json").exists() and not (out / LOCK_FILE).exists()
+    if when == "while its cluster starts":  # no run began, none is stored as finished
+        assert not stored and not list(out.glob("runs/*/run_*.json"))
+    _wait_for(lambda: not any(_running(p) for p in workers), timeout=5.0)
     assert _cli(*args, "--jobs", "1", "--resume", "--out", str(out)).returncode == 0
     assert _cli(*args, "--jobs", "1", "--out", str(ref)).returncode == 0
     pd.testing.assert_frame_equal(_no_timing(out), _no_timing(ref))

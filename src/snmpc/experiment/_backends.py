@@ -16,11 +16,13 @@ import logging
 import signal
 import sys
 import threading
+import time
 import uuid
 import warnings
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
+from .._interrupt import shielded
 from ._storage import read_record, record_path
 from ._task import Task, error_text, lost, quiet_closed_loop, run_task, task_result
 
@@ -133,7 +135,8 @@ def connect(address: str) -> Any:
 
 
 class ClusterLost(ConnectionError):
-    """The Dask scheduler, or the cluster, went away: the runs in flight are not stored."""
+    """The Dask scheduler, or the cluster, went away (or did not start): the runs in flight
+    are not stored."""
 
 
 def run_dask(tasks: Iterable[Task], client: Any, on_result: OnResult) -> None:
@@ -181,15 +184,30 @@ def run_dask(tasks: Iterable[Task], client: Any, on_result: OnResult) -> None:
 
 
 @contextlib.contextmanager
-def _ignoring_sigint() -> Iterator[None]:
+def _children_without_sigint() -> Iterator[None]:
+    """Start processes that never receive Ctrl-C, and keep this process's own.
+
+    SIGINT is blocked in this thread meanwhile: the threads started in the block (the
+    cluster's event loop, which starts the workers) and the processes they start keep
+    that mask, so a terminal's Ctrl-C, sent to every process of its group, reaches none
+    of the workers (which would each print a traceback). Ignored instead (a disposition
+    children keep too), a Ctrl-C pressed meanwhile would be lost; blocked, it waits, and
+    the shield raises it once the block is done.
+    """
+    from multiprocessing import resource_tracker
+
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
+    # Started here first: the thread that starts multiprocessing's resource tracker
+    # unblocks SIGINT when done, and the workers would inherit that thread's mask.
+    resource_tracker.ensure_running()
+    with shielded():
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            yield
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # delivered here
 
 
 @contextlib.contextmanager
@@ -221,26 +239,66 @@ def run_dask_local(tasks: Iterable[Task], n_workers: int, on_result: OnResult) -
 
     sys.unraisablehook = quiet_closed_loop  # a client may be collected after this call
 
-    # The workers leave Ctrl-C to this process, which closes them: started with SIGINT
-    # ignored (a disposition a child keeps), they do not print a traceback each. Not
-    # daemonic, so that a controller may start batch workers of its own (mode="async");
-    # a task's worker exits when this process is gone (watch_owner).
+    # The workers leave Ctrl-C to this process, which closes them. Not daemonic, so
+    # that a controller may start batch workers of its own (mode="async"); a task's
+    # worker exits when this process is gone (watch_owner).
     cluster = client = None
     try:
-        with _ignoring_sigint(), dask.config.set({"distributed.worker.daemon": False}):
-            cluster = LocalCluster(
-                n_workers=n_workers,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=None,
-                silence_logs=logging.CRITICAL,  # an interrupt cancels tasks and locks
-            )
+        with dask.config.set({"distributed.worker.daemon": False}):
+            with _children_without_sigint():  # the scheduler alone: a fraction of a second
+                cluster = LocalCluster(
+                    n_workers=0,
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address=None,
+                    # its HTTP server (health, metrics) on any free port: a busy 8787,
+                    # another cluster's, would add a warning to the campaign's output
+                    scheduler_kwargs={"dashboard_address": ":0"},
+                    silence_logs=logging.CRITICAL,  # an interrupt cancels tasks and locks
+                )
+            _start_workers(cluster, n_workers)
         client = Client(cluster)
         run_dask(tasks, client, on_result)
     finally:
         # an interrupted cluster complains, in tracebacks, of the workers it loses
         with quiet_dask():
             _close_quietly(client, cluster)
+
+
+def _start_workers(cluster: Any, n_workers: int) -> None:
+    """Start the local cluster's workers and wait for them here, where Ctrl-C stops at once.
+
+    ``LocalCluster(n_workers=n)`` waits inside Dask's event loop for as long as the
+    workers take to start (seconds: each imports the campaign's modules); a Ctrl-C
+    meanwhile could only wait for the end, or land in Dask's code. Closing the cluster
+    also waits for every start to end: the worker processes still starting are ended
+    first.
+    """
+    import multiprocessing
+
+    from distributed.core import Status
+
+    before = {p.pid for p in multiprocessing.active_children()}
+    cluster.scale(n_workers)
+    try:
+        while True:
+            nannies = list(cluster.workers.values())
+            if any(w.status in (Status.failed, Status.closed) for w in nannies):
+                raise ClusterLost(
+                    errno.ECHILD, f"one of the {n_workers} local Dask workers failed to start"
+                )
+            if len(nannies) == n_workers and all(w.status == Status.running for w in nannies):
+                return
+            time.sleep(0.05)
+    except BaseException:
+        for p in multiprocessing.active_children():
+            if p.pid not in before and p.name.startswith(_DASK_WORKER):
+                p.terminate()
+        raise
+
+
+#: How Dask's nanny names the worker processes it starts.
+_DASK_WORKER = "Dask Worker process"
 
 
 def _close_quietly(client: Any, cluster: Any) -> None:
