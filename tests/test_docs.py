@@ -9,9 +9,11 @@ public name, and the included READMEs bring their figures and tables.
 
 from __future__ import annotations
 
+import builtins
 import re
 import subprocess
 import sys
+import typing
 from pathlib import Path
 
 import pytest
@@ -70,10 +72,15 @@ def test_the_readme_gives_the_build_command():
                                  r"final_T_median", r"<table"]),
         ("tutorials/reproduce", [r"rho = 1e\+07, n_cl = 3", r"terminal_tumor_median",
                                  r"<table"]),
-        ("tutorials/choose-n-cl", [r"recommended: None",
+        ("tutorials/choose-n-cl", [r"no point shows eps_g = 0\.1 with 3 plants a point",
                                    r"runs without a violation needed to show eps_g: 36",
-                                   r"sweep_tradeoff\.png"]),
+                                   r"sweep_tradeoff\.png", r"<img"]),
         ("tutorials/dask", [r"with 2 workers", r"closed_loop_cost \(dask\)", r"<table"]),
+        ("tutorials/interop", [r"Problem\(name=&#39;room&#39;, nx=1, nu=1, nw=2, nc=1",
+                               r"\(9, 2\) scenarios", r"<table", r"<img"]),
+        ("guide", [r"recommended: n_clusters=\d+,n_samples=\d+", r"<table"]),
+        ("realtime", [r"t = 10\.0 s  q = "]),
+        ("index", [r"<img"]),
         ("tutorials/certificate", [r"N_v needed", r"<td>459</td>",
                                    r"updates certified at eps = 0\.05",
                                    r"step_violation_rate_max_ci95"]),
@@ -86,6 +93,29 @@ def test_every_tutorial_holds_the_output_of_its_code(site, page, produced):
     assert "Traceback" not in joined
     for pattern in produced:
         assert re.search(pattern, joined), f"{page}: no output matches {pattern!r}"
+
+
+#: The gallery's pages, one per shipped model (src/snmpc/examples).
+MODELS = sorted(
+    m.stem for m in (ROOT / "src" / "snmpc" / "examples").glob("*.py") if not m.stem.startswith("_")
+)
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_the_gallery_shows_every_model_in_closed_loop(site, model):
+    page = site / "gallery" / f"{model}.html"
+    assert page.is_file(), f"no gallery page for {model}"
+    html = page.read_text(encoding="utf-8")
+    assert re.search(rf"def {model}_problem \(", _text(page)), model  # its source
+    outputs = "\n".join(_outputs(page))
+    assert "Traceback" not in outputs
+    assert outputs.count("<table") >= 2, model  # its plants, its campaign
+    for controller in ("nominal", "backoff", "clustered"):  # the campaign's rows
+        assert re.search(rf"<th>{controller}</th>", outputs), (model, controller)
+    images = re.findall(r'<img[^>]+src="([^"]+\.png)"', outputs)
+    assert images, f"{model}: no closed-loop figure"
+    assert all((page.parent / src).is_file() for src in images)
+    assert f"snmpc.examples.{model}" in html  # its API page linked
 
 
 def test_the_tutorials_draw_their_figures(site):
@@ -135,3 +165,102 @@ def test_the_included_readmes_bring_their_figures_and_tables(site):
     assert "Claim by claim" in _text(site / "reproduction.html")
     bench = (site / "benchmarks.html").read_text()
     assert "<table" in bench and "per solve (ms)" in bench
+
+
+def _xrefs(html: str) -> tuple[list[str], list[str]]:
+    """The Python cross-references of a page: those that link, and those left as text."""
+    linked, dead = [], []
+    for m in re.finditer(
+        r'(<a class="reference internal"[^>]*>)?<code class="xref py[^"]*">(.*?)</code>', html
+    ):
+        text = re.sub(r"<[^>]+>", "", m.group(2))
+        (linked if m.group(1) else dead).append(text)
+    return linked, dead
+
+
+def _conf():
+    """docs/site/conf.py's settings, read without running it (it rebuilds the API pages)."""
+    import ast
+
+    tree = ast.parse((ROOT / "docs" / "site" / "conf.py").read_text())
+    out = {}
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and len(node.targets) == 1:
+            name = getattr(node.targets[0], "id", None)
+            if name in ("nitpicky", "nitpick_ignore", "PENDING"):
+                out[name] = ast.literal_eval(node.value)
+    return out
+
+
+def test_every_cross_reference_of_the_site_resolves(site):
+    conf = _conf()
+    assert conf["nitpicky"] is True  # with -W, an unresolved reference fails the build
+    # what may stay plain text: the other projects' types and the references still pending
+    targets = [t.lstrip("~") for _, t in conf["nitpick_ignore"]]
+    targets += [t.lstrip("~") for _, t, _ in conf["PENDING"]]
+    allowed = {*targets, *(t.rsplit(".", 1)[-1] for t in targets), *dir(builtins), *dir(typing)}
+    n_linked = 0
+    for page in site.rglob("*.html"):
+        linked, dead = _xrefs(page.read_text(encoding="utf-8"))
+        n_linked += len(linked)
+        unexpected = sorted({d for d in dead if d.rstrip("()") not in allowed})
+        assert not unexpected, f"{page.relative_to(site)}: not linked: {unexpected}"
+    assert n_linked > 500
+
+
+def test_the_ignored_references_are_other_projects_or_pending_fixes():
+    conf = _conf()
+    for _, target in conf["nitpick_ignore"]:
+        assert not target.startswith("snmpc"), target  # snmpc's own names must resolve
+    for role, target, path in conf["PENDING"]:
+        text = (ROOT / path).read_text(encoding="utf-8")
+        ref = f":{role.split(':')[1]}:`{target}`"
+        assert ref in text, f"{ref} is gone from {path}: remove it from PENDING"
+
+
+def test_the_loop_api_is_on_every_controller_page(site):
+    for name in ("ClusteredMPC", "NominalMPC", "ScenarioMPC", "BackoffMPC", "ConstantInputs"):
+        html = (site / "generated" / f"snmpc.{name}.html").read_text(encoding="utf-8")
+        for method in ("start", "update", "close", "plan", "reset"):
+            assert f'id="snmpc.{name}.{method}"' in html, (name, method)
+        assert "_Loop" not in _text(site / "generated" / f"snmpc.{name}.html"), name
+    for page in ("snmpc.nmpc.FastGate", "snmpc.examples", "snmpc.examples.tanks"):
+        assert (site / "generated" / f"{page}.html").is_file(), page
+
+
+def test_the_maths_renders_without_a_network(site):
+    html = (site / "method.html").read_text(encoding="utf-8")
+    scripts = re.findall(r'<script[^>]+src="([^"]+)"', html)
+    mathjax = [s for s in scripts if "mathjax" in s.lower()]
+    assert mathjax and all(not s.startswith(("http:", "https:", "//")) for s in mathjax)
+    assert (site / mathjax[0].split("?")[0]).is_file()
+    assert r"\min_{u" in html  # the scenario problem, typeset by it
+    for page in site.rglob("*.html"):
+        remote = [
+            s
+            for s in re.findall(r'<script[^>]+src="([^"]+)"', page.read_text("utf-8"))
+            if s.startswith(("http:", "https:", "//"))
+        ]
+        assert not remote, (page, remote)
+
+
+def test_wide_content_wraps_and_the_docs_carry_no_private_import_or_history(site):
+    assert 'href="_static/snmpc.css' in (site / "index.html").read_text(encoding="utf-8")
+    css = (site / "_static" / "snmpc.css").read_text(encoding="utf-8")
+    assert "pre-wrap" in css and "overflow-x: auto" in css
+    for source in (ROOT / "docs" / "site").rglob("*.md"):
+        text = source.read_text(encoding="utf-8")
+        assert not re.search(r"\bsnmpc\._[a-z]|from \._", text), source  # private modules
+        history = (
+            r"\(issue \d+\)|the issue's|\bcommit [0-9a-f]{7,40}\b|\b[0-9a-f]{7} to [0-9a-f]{7}\b"
+        )
+        assert not re.search(history, text), source
+
+
+def test_the_command_line_page_is_generated_from_the_commands(site):
+    from snmpc.cli import main
+
+    text = _text(site / "cli.html")
+    for name in main.list_commands(None):
+        assert f"snmpc {name}" in text, name
+    assert "--runs" in text and "--controllers" in text

@@ -21,8 +21,10 @@ ROOT = Path(__file__).resolve().parents[2]
 # notebooks' kernels are separate processes and take the path from the environment.
 SRC = str(ROOT / "src")
 sys.path.insert(0, SRC)
+# The gallery's pages import their helper, gallery/gallery_tools.py, the same way.
+GALLERY = str(Path(__file__).parent / "gallery")
 os.environ["PYTHONPATH"] = os.pathsep.join(
-    [SRC, *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
+    [SRC, GALLERY, *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
 )
 
 import snmpc  # noqa: E402
