@@ -264,26 +264,40 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return True
+def _loky(pid: int) -> list[int]:
+    """The loky processes of ``pid``: its joblib workers and their resource tracker."""
+    out = []
+    for child in _children(pid):
+        try:
+            if "loky" in Path(f"/proc/{child}/cmdline").read_text():
+                out.append(child)
+        except OSError:
+            continue
+    return out
 
 
-def test_workers_do_not_outlive_a_killed_campaign(tmp_path):
+#: When the campaign is killed: what is waited for first, and how long its workers may
+#: take to notice.
+_KILLED = {
+    "with runs stored": (lambda out, pid: len(list(out.glob("runs/*/*.json"))) >= 2, 10.0),
+    "as its workers start": (lambda out, pid: len(_loky(pid)) >= 3, 3.0),  # none has a task
+}
+
+
+@pytest.mark.parametrize("when", list(_KILLED))
+def test_workers_do_not_outlive_a_killed_campaign(tmp_path, when):
     proc = subprocess.Popen(
         [*CLI, "campaign", STUDY, "--controllers", "nominal,clustered", "--runs", "40",
          "--jobs", "2", "--no-progress", "--out", str(tmp_path / "c")],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
-    _wait_for(lambda: len(list((tmp_path / "c").glob("runs/*/*.json"))) >= 2)
-    workers = [p for p in _children(proc.pid) if "loky" in Path(f"/proc/{p}/cmdline").read_text()]
+    ready, grace = _KILLED[when]
+    _wait_for(lambda: ready(tmp_path / "c", proc.pid), period=0.01)
+    workers = _loky(proc.pid)
     assert workers, "no worker process found"
     proc.kill()  # kill -9: the campaign cannot tell its workers
     proc.wait()
-    _wait_for(lambda: not any(_alive(p) for p in workers), timeout=10.0)
+    _wait_for(lambda: not any(_running(p) for p in workers), timeout=grace)
 
 
 # --------------------------------------------------------------------------- damaged files

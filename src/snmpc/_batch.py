@@ -30,7 +30,7 @@ import numpy as np
 
 from ._buffer import Batch, BatchStats
 from ._deterministic import DeterministicNMPC
-from ._interrupt import watch_owner
+from ._interrupt import OWNER_WATCH, watch_owner
 from ._problem import Problem
 from ._transcription import FastGate, Guess, Refusal
 from ._validation import check_positive_int
@@ -55,17 +55,13 @@ def _init_worker(problem: Problem, options: dict[str, Any]) -> None:
 #: for minutes. Only then are the initializer and its arguments unpickled, and run. The
 #: parent's main module (a user's script, or the ``snmpc`` command) is not run in the
 #: worker (see ``_SpawnWithoutMain``), unless the arguments hold one of its objects.
-_EARLY_START = """
-import os, signal, threading, time
-
+_EARLY_START = (
+    """
+import signal
 signal.signal(signal.SIGINT, signal.SIG_IGN)  # the owner's to handle, also while importing
-
-def _watch(owner):
-    while os.getppid() == owner:  # reparented: the owner died
-        time.sleep(0.2)
-    os._exit(1)
-
-threading.Thread(target=_watch, args=(owner,), name="snmpc-owner-watch", daemon=True).start()
+"""
+    + OWNER_WATCH
+    + """
 import pickle
 try:
     init, args = pickle.loads(blob)
@@ -77,6 +73,7 @@ except AttributeError:  # an object of the parent's main module, a Problem of it
     init, args = pickle.loads(blob)
 init(*args)
 """
+)
 
 #: The entries of spawn's preparation data that run the parent's main module in a child.
 _MAIN_KEYS = ("init_main_from_name", "init_main_from_path")

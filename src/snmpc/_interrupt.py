@@ -30,7 +30,7 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
-__all__ = ["Terminated", "interruptible", "shielded", "check", "watch_owner"]
+__all__ = ["OWNER_WATCH", "Terminated", "interruptible", "shielded", "check", "watch_owner"]
 
 
 class Terminated(BaseException):
@@ -124,6 +124,21 @@ def interruptible() -> Iterator[None]:
                 signal.signal(s, h)
             _PENDING.clear()
 
+
+#: Python source a worker process runs first, with ``exec`` and ``owner`` (its parent's
+#: process id) in its namespace, before anything of its own is imported (snmpc, CasADi,
+#: NumPy: seconds): a thread that ends the process once it is reparented, its owner
+#: gone. The standard library is all it needs.
+OWNER_WATCH = """
+import os, threading, time
+
+def _watch(owner):
+    while os.getppid() == owner:  # reparented: the owner died
+        time.sleep(0.2)
+    os._exit(1)
+
+threading.Thread(target=_watch, args=(owner,), name="snmpc-owner-watch", daemon=True).start()
+"""
 
 _WATCHED: set[int] = set()
 

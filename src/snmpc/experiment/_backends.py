@@ -12,7 +12,9 @@ from __future__ import annotations
 import contextlib
 import errno
 import importlib.util
+import inspect
 import logging
+import os
 import signal
 import sys
 import threading
@@ -22,7 +24,7 @@ import warnings
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
-from .._interrupt import shielded
+from .._interrupt import OWNER_WATCH, shielded
 from ._storage import read_record, record_path
 from ._task import Task, error_text, lost, quiet_closed_loop, run_task, task_result
 
@@ -74,7 +76,7 @@ def _run_joblib_chunk(tasks: list[Task], jobs: int, on_result: OnResult) -> None
                 # an interrupt closes the generator with tasks in flight: joblib's warning
                 # that it cancelled them would add lines to the campaign's one-line message
                 warnings.filterwarnings("ignore", message=r".*tasks which were still being")
-                results = Parallel(n_jobs=jobs, return_as="generator_unordered")(
+                results = Parallel(n_jobs=jobs, return_as="generator_unordered", **_watched())(
                     delayed(run_task)(t) for t in batch
                 )
                 for res in results:
@@ -101,6 +103,19 @@ def _run_joblib_chunk(tasks: list[Task], jobs: int, on_result: OnResult) -> None
             stalled = len(remaining) == before and not suspects
             continue
         stalled = False
+
+
+def _watched() -> dict[str, Any]:
+    """Parallel's initializer that has each loky worker watch this process from its start.
+
+    A task starts the watch too (:func:`run_task`), but only once it is unpickled, which
+    imports snmpc (seconds); a worker given no task would outlive a killed campaign by
+    loky's idle timeout (minutes). Older joblib takes no initializer: the task's watch.
+    """
+    from joblib import Parallel
+
+    takes = any(p.kind is p.VAR_KEYWORD for p in inspect.signature(Parallel).parameters.values())
+    return {"initializer": exec, "initargs": (OWNER_WATCH, {"owner": os.getpid()})} if takes else {}
 
 
 def _workers(jobs: int) -> int:
