@@ -29,24 +29,49 @@ CASES = [
 ]
 
 
-#: The cancer example's own parameters, refused by the example (before any run).
-CANCER = [
-    ("a negative terminal weight", ["--set", "rho_f=-1"], "rho_f must be a finite number >= 0"),
-    ("a negative dose weight", ["--set", "rho_u=-1"], "rho_u must be a finite number >= 0"),
-    ("a dose weight as nan", ["--set", "rho_u=nan"], "rho_u must be a finite number >= 0"),
-    ("a weight pair with nan", ["--set", "u_weights=nan,1"], "u_weights must be two finite"),
-    ("a weight as text", ["--set", "rho_f=abc"], "rho_f must be a number"),
-]
+#: The examples' own parameters, refused by the example (before any run): (id, model,
+#: arguments after "simulate MODEL", words of the error).
+EXAMPLES = [
+    ("a negative terminal weight", "cancer", ["--set", "rho_f=-1"],
+     "rho_f must be a finite number >= 0"),
+    ("a negative dose weight", "cancer", ["--set", "rho_u=-1"],
+     "rho_u must be a finite number >= 0"),
+    ("a dose weight as nan", "cancer", ["--set", "rho_u=nan"],
+     "rho_u must be a finite number >= 0"),
+    ("a weight pair with nan", "cancer", ["--set", "u_weights=nan,1"],
+     "u_weights must be two finite"),
+    ("a weight as text", "cancer", ["--set", "rho_f=abc"], "rho_f must be a number"),
+    # weights at the edge of float64: the cost overflows, or is that one term alone
+    ("a dose weight of 1e308", "cancer", ["--set", "rho_u=1e308"],
+     "rho_u=1e+308 is more than 1/eps = 4.5e+15 times the tumor's weight"),
+    ("an input weight near the largest float", "cancer", ["--set", "u_weights=1.7e308,1"],
+     "u_weights[0]=1.7e+308 is more than 1/eps"),
+    ("weights whose product is too large", "cancer",
+     ["--set", "rho_u=1e10", "--set", "u_weights=1e10,1"],
+     "rho_u * u_weights[0]=1e+20 is more than 1/eps"),
+    ("a terminal weight beyond 1/eps", "cancer", ["--set", "rho_f=1e16"],
+     "rho_f=1e+16 is more than 1/eps"),
+    ("a reward weight of 1e308", "cstr", ["--set", "r_f=1e308"],
+     "r_f=1e+308 is more than 1/eps = 4.5e+15 times the tracking error's weight"),
+    ("a reward weight below -1/eps", "cstr", ["--set", "r_f=-1e20"],
+     "r_f=-1e+20 is more than 1/eps"),
+    ("a reward weight as nan", "cstr", ["--set", "r_f=nan"], "r_f must be a finite number"),
+    ("a reward weight as text", "cstr", ["--set", "r_f=abc"], "r_f must be a number"),
+]  # fmt: skip
+
+#: A simulation of each model short enough that a case run by mistake fails quickly.
+_SHORT = {"cancer": "0.4", "cstr": "0.01"}
 
 
-@pytest.mark.parametrize(("args", "words"), [c[1:] for c in CANCER], ids=[c[0] for c in CANCER])
-def test_the_examples_own_bad_parameters_fail_in_one_line(tmp_path, args, words):
+@pytest.mark.parametrize(("model", "args", "words"), [c[1:] for c in EXAMPLES],
+                         ids=[c[0] for c in EXAMPLES])  # fmt: skip
+def test_the_examples_own_bad_parameters_fail_in_one_line(tmp_path, model, args, words):
     out = tmp_path / "sim"
     result = CliRunner().invoke(
-        main, ["simulate", "cancer", "--duration", "0.4", *args, "--out", str(out)]
+        main, ["simulate", model, "--duration", _SHORT[model], *args, "--out", str(out)]
     )
     assert result.exit_code == 1 and "Traceback" not in result.output
-    assert words in result.output
+    assert words in result.output and len(result.output.strip().splitlines()) == 1
     assert not out.exists()
 
 

@@ -57,6 +57,11 @@ K_M, K_I, V_PAR, Y_P = 0.05, 5.0, 0.004, 1.2  # do-mpc's certain kinetic paramet
 F_MAX = 0.2  # largest feed flow
 
 
+#: The largest weight of a cost term relative to the product's (1): beyond 1/eps the
+#: product falls below float64's rounding of that term, which is then the whole cost.
+WEIGHT_MAX = 1.0 / np.finfo(float).eps
+
+
 def bioreactor_problem(
     *,
     x_max: float = 3.7,
@@ -74,7 +79,8 @@ def bioreactor_problem(
     x_max : float, default 3.7
         Largest biomass concentration (path constraint ``1000 (X - x_max) <= 0``).
     r_u : float, default 1.0
-        Weight of the move penalty ``(F - F_prev)^2`` (do-mpc's ``rterm``).
+        Weight of the move penalty ``(F - F_prev)^2`` (do-mpc's ``rterm``), in
+        ``[0, WEIGHT_MAX]``.
     tau : float, default 1.0
         Sampling period, h (do-mpc's).
     horizon : int, default 20
@@ -94,6 +100,15 @@ def bioreactor_problem(
     >>> bioreactor_problem().constraint_names
     ('biomass_max',)
     """
+    if isinstance(r_u, bool) or not isinstance(r_u, int | float | np.number):
+        raise TypeError(f"r_u must be a number, got {r_u!r}")
+    if not (np.isfinite(r_u) and r_u >= 0):
+        raise ValueError(f"r_u must be a finite number >= 0, got {r_u!r}")
+    if r_u > WEIGHT_MAX:
+        raise ValueError(
+            f"r_u={r_u:.3g} is more than 1/eps = {WEIGHT_MAX:.2g} times the product's weight "
+            "in the cost (1): beside it the product is lost to float64 rounding"
+        )
 
     def dynamics(x, u, w):  # noqa: ANN001, ANN202
         mu_m, y_x, s_in = w[0], w[1], w[2]

@@ -131,6 +131,12 @@ def unnormalized_rhs(X: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
     )
 
 
+#: The largest weight of a cost term, relative to the tumor's (1): beyond 1/eps the
+#: tumor's term falls below float64's rounding of that one, which is then the whole cost
+#: (the solves fail, or the doses decide alone).
+WEIGHT_MAX = 1.0 / np.finfo(float).eps
+
+
 def cancer_problem(
     *,
     rho_f: float = 1000.0,
@@ -147,9 +153,10 @@ def cancer_problem(
     Parameters
     ----------
     rho_f : float, default 1000
-        Weight of the terminal tumor size.
+        Weight of the terminal tumor size, at most ``WEIGHT_MAX``.
     rho_u : float, default 1
-        Weight of the input effort ``|u|``.
+        Weight of the input effort ``|u|``; ``rho_u`` times each of ``u_weights`` at
+        most ``WEIGHT_MAX``.
     horizon : int, default 10
         Prediction horizon ``N``.
     tau : float, default 0.2
@@ -181,6 +188,18 @@ def cancer_problem(
     uw = np.asarray(u_weights, dtype=float).reshape(-1)
     if uw.shape != (2,) or not np.all(np.isfinite(uw)) or np.any(uw < 0):
         raise ValueError(f"u_weights must be two finite non-negative numbers, got {u_weights!r}")
+    with np.errstate(over="ignore"):  # an overflowing product is refused below
+        weights = {
+            "rho_f": rho_f, "rho_u": rho_u, "u_weights[0]": uw[0], "u_weights[1]": uw[1],
+            "rho_u * u_weights[0]": rho_u * uw[0], "rho_u * u_weights[1]": rho_u * uw[1],
+        }  # fmt: skip
+    for name, value in weights.items():
+        if value > WEIGHT_MAX:
+            raise ValueError(
+                f"{name}={value:.3g} is more than 1/eps = {WEIGHT_MAX:.2g} times the "
+                "tumor's weight in the stage cost (1): beside it the cost's other terms "
+                "are lost to float64 rounding"
+            )
     if constraint_unit not in CONSTRAINT_UNITS:
         raise ValueError(
             f"unknown constraint_unit {constraint_unit!r}; "

@@ -76,6 +76,11 @@ F_MIN, F_MAX, Q_MIN, Q_MAX = 5.0, 100.0, -8500.0, 0.0
 F_SCALE, Q_SCALE = 100.0, 2000.0  # do-mpc's input scaling (its move penalty acts on scaled inputs)
 
 
+#: The largest weight of a cost term relative to the tracking error's (1): beyond 1/eps the
+#: tracking error falls below float64's rounding of that term, which is then the whole cost.
+WEIGHT_MAX = 1.0 / np.finfo(float).eps
+
+
 def cstr_problem(
     *,
     cb_ref: float = 0.6,
@@ -97,7 +102,8 @@ def cstr_problem(
         Largest reactor temperature, degC (path constraint ``TR - tr_max <= 0``, in K).
     r_f : float, default 0.01
         Weight of the throughput reward ``- r_f F / 100`` in the stage cost; 0 gives
-        do-mpc's cost, under which the constraint is active during the transient only.
+        do-mpc's cost, under which the constraint is active during the transient only;
+        ``|r_f|`` at most ``WEIGHT_MAX``.
     tau : float, default 0.005
         Sampling period, h (18 s, do-mpc's).
     horizon : int, default 20
@@ -121,6 +127,15 @@ def cstr_problem(
     >>> cstr_problem().constraint_names
     ('TR_max',)
     """
+    if isinstance(r_f, bool) or not isinstance(r_f, int | float | np.number):
+        raise TypeError(f"r_f must be a number, got {r_f!r}")
+    if not np.isfinite(r_f):
+        raise ValueError(f"r_f must be a finite number, got {r_f!r}")
+    if abs(r_f) > WEIGHT_MAX:
+        raise ValueError(
+            f"r_f={r_f:.3g} is more than 1/eps = {WEIGHT_MAX:.2g} times the tracking error's "
+            "weight in the cost (1): beside it the tracking error is lost to float64 rounding"
+        )
 
     def dynamics(x, u, w):  # noqa: ANN001, ANN202
         alpha, beta = w[0], w[1]

@@ -41,6 +41,11 @@ def smooth_sqrt(h, eps: float = EPS):  # noqa: ANN001, ANN201  (CasADi or numpy 
     return h / (h * h + eps) ** 0.25
 
 
+#: The largest weight of a cost term relative to the tracking error's (1): beyond 1/eps the
+#: tracking error falls below float64's rounding of that term, which is then the whole cost.
+WEIGHT_MAX = 1.0 / np.finfo(float).eps
+
+
 def tanks_problem(
     *,
     h2_ref: float = 1.0,
@@ -67,9 +72,10 @@ def tanks_problem(
     q_max : float, default 0.15
         Largest pump command, m^3/s.
     r_u : float, default 0.01
-        Weight of the normalized input ``(q / q_max)^2`` in the stage cost.
+        Weight of the normalized input ``(q / q_max)^2`` in the stage cost, in
+        ``[0, WEIGHT_MAX]``.
     rho_f : float, default 5.0
-        Weight of the terminal tracking error.
+        Weight of the terminal tracking error, in ``[0, WEIGHT_MAX]``.
     tau : float, default 2.0
         Sampling period, s.
     horizon : int, default 15
@@ -93,6 +99,17 @@ def tanks_problem(
     >>> tanks_problem().constraint_names
     ('overflow',)
     """
+    for name, value in (("r_u", r_u), ("rho_f", rho_f)):
+        if isinstance(value, bool) or not isinstance(value, int | float | np.number):
+            raise TypeError(f"{name} must be a number, got {value!r}")
+        if not (np.isfinite(value) and value >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if value > WEIGHT_MAX:
+            raise ValueError(
+                f"{name}={value:.3g} is more than 1/eps = {WEIGHT_MAX:.2g} times the tracking "
+                "error's weight in the cost (1): beside it the tracking error is lost to "
+                "float64 rounding"
+            )
     c = np.sqrt(2.0 * GRAVITY)
 
     def dynamics(x, u, w):  # noqa: ANN001, ANN202
