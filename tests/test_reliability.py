@@ -641,6 +641,55 @@ def test_what_cannot_run_is_refused_quickly_in_one_line(tmp_path, args, message)
     assert not (tmp_path / "o").exists()
 
 
+#: Each example's cost weights: the factory, the weight, the term it is measured against.
+_WEIGHTS = [
+    ("cancer", "cancer_problem", "rho_f", "the tumor's weight"),
+    ("cancer", "cancer_problem", "rho_u", "the tumor's weight"),
+    ("tanks", "tanks_problem", "r_u", "the tracking error's weight"),
+    ("tanks", "tanks_problem", "rho_f", "the tracking error's weight"),
+    ("cstr", "cstr_problem", "r_f", "the tracking error's weight"),
+    ("bioreactor", "bioreactor_problem", "r_u", "the product's weight"),
+]
+
+
+@pytest.mark.parametrize(("model", "factory", "name", "term"), _WEIGHTS)
+def test_a_weight_beyond_one_over_eps_is_refused_naming_it(model, factory, name, term):
+    import importlib
+
+    build = getattr(importlib.import_module(f"snmpc.examples.{model}"), factory)
+    eps = np.finfo(float).eps
+    build(**{name: 0.5 / eps})  # large, and still a cost of all its terms
+    refused = rf"^{re.escape(name)}=\S+ is more than 1/eps = 4.5e\+15 times {re.escape(term)}"
+    for value in (2 / eps, 1e308):
+        with pytest.raises(ValueError, match=refused) as info:
+            build(**{name: value})
+        assert "\n" not in str(info.value)
+    for value in (np.inf, np.nan):
+        with pytest.raises(ValueError, match=rf"^{re.escape(name)} must be a finite number"):
+            build(**{name: value})
+
+
+def test_a_cost_that_overflows_at_the_initial_state_is_named(cancer):
+    from snmpc._validation import check_cost_finite
+    from snmpc.examples import cstr
+
+    for module in (snmpc.examples.tanks, snmpc.examples.cancer, cstr):
+        e = module.experiment()
+        check_cost_finite(e.problem, e.x0)  # the shipped models' costs are finite there
+    x0 = snmpc.examples.tanks.X0
+    with pytest.raises(ValueError, match=r"^stage_cost is inf at x0=\[0.1, 0.1\] \(inputs at "
+                                         r"the middle of their bounds"):  # fmt: skip
+        check_cost_finite(snmpc.examples.tanks.tanks_problem(h2_ref=1e200), x0)  # (h2 - ref)^2
+    heavy = _variant(cancer, move_penalty=1e308)  # 2e308 (u - u_prev) at u = u_prev: inf * 0
+    with pytest.raises(ValueError, match=r"^the gradient of stage_cost is nan at x0="):
+        check_cost_finite(heavy, snmpc.examples.cancer.X0)
+    # zero at the nominal parameters times an overflow: NaN (a literal 0 * ... is folded away)
+    zero = lambda w: w[0] - cancer.w_nominal[0]  # noqa: E731
+    nan = _variant(cancer, terminal_cost=lambda x, w: zero(w) * (1.7e308 * (x[0] + 2)))
+    with pytest.raises(ValueError, match=r"^terminal_cost is nan at x0="):
+        check_cost_finite(nan, snmpc.examples.cancer.X0)
+
+
 def test_a_campaign_too_large_for_the_disk_is_refused_and_a_large_one_says_its_size(
     tmp_path, monkeypatch, caplog
 ):

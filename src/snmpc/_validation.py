@@ -100,6 +100,45 @@ def as_finite_vector(name: str, value: Any, n: int) -> np.ndarray:
     return arr.copy()
 
 
+def check_cost_finite(problem: Any, x: Any, what: str = "x0") -> None:
+    """Raise if the cost, its gradient or its Hessian is not finite at state ``x``.
+
+    Evaluated with the inputs (and the previous input) at the middle of their bounds and
+    the nominal parameters: a weight or a constant whose products overflow float64 gives
+    an infinite or NaN cost there, which the solver and the closed loop's cost meet from
+    the first update on. ``problem`` is a ``snmpc.Problem``.
+    """
+    import casadi as ca
+
+    x = as_finite_vector(what, x, len(problem.states))
+    u_mid = (np.asarray(problem.u_lb, dtype=float) + np.asarray(problem.u_ub, dtype=float)) / 2
+    w = np.asarray(problem.w_nominal, dtype=float)
+    # all symbolic, evaluated at the point: numbers put into the expressions would be
+    # folded first (a parameter's 0 times an overflow, NaN, simplified to 0)
+    xs, us = ca.SX.sym("x", x.size), ca.SX.sym("u", u_mid.size)
+    ws, ups = ca.SX.sym("w", w.size), ca.SX.sym("u_prev", u_mid.size)
+    z = ca.vertcat(xs, us)
+    for name, value in (
+        ("stage_cost", problem.stage(xs, us, ws, ups)),
+        ("terminal_cost", problem.terminal(xs, ws)),
+    ):
+        parts = {
+            "": value,
+            "the gradient of ": ca.gradient(value, z),
+            "the Hessian of ": ca.hessian(value, z)[0],
+        }
+        fn = ca.Function("check", [xs, us, ws, ups], list(parts.values()))
+        for prefix, out in zip(parts, fn(x, u_mid, w, u_mid), strict=True):
+            arr = np.asarray(ca.DM(out), dtype=float)
+            if not np.all(np.isfinite(arr)):
+                bad = arr[~np.isfinite(arr)].flat[0]
+                raise ValueError(
+                    f"{prefix}{name} is {bad} at {what}={x.tolist()} (inputs at the middle "
+                    "of their bounds, nominal parameters): a weight or a constant of it "
+                    "overflows float64"
+                )
+
+
 #: Limits past which a setting could not run on any machine: refused with the reason.
 MAX_HORIZON = 10_000  # stages of an NLP built symbolically
 MAX_STEPS = 10_000_000  # sampling periods of one closed loop (its arrays)
