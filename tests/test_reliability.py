@@ -691,7 +691,7 @@ def test_a_cost_that_overflows_at_the_initial_state_is_named(cancer):
 
 
 def test_a_campaign_too_large_for_the_disk_is_refused_and_a_large_one_says_its_size(
-    tmp_path, monkeypatch, caplog
+    tmp_path, monkeypatch
 ):
     import shutil
 
@@ -705,12 +705,12 @@ def test_a_campaign_too_large_for_the_disk_is_refused_and_a_large_one_says_its_s
     from snmpc.experiment import _campaign
 
     monkeypatch.setattr(_campaign, "LARGE", 2)
-    with caplog.at_level("WARNING", logger="snmpc"):
+    with _Said() as said:  # not caplog: a command line run before stops records at "snmpc"
         run_campaign(e, ["nominal"], 1, tmp_path / "d", progress=False)
-    assert "a campaign of 1 runs" not in caplog.text
-    with caplog.at_level("WARNING", logger="snmpc"):
+    assert not [line for line in said.lines if "a campaign of" in line]
+    with _Said() as said:
         run_campaign(e, ["nominal", "clustered"], 1, tmp_path / "e", progress=False)
-    assert "a campaign of 2 runs: about" in caplog.text and "GB on disk" in caplog.text
+    assert any("a campaign of 2 runs: about" in s and "GB on disk" in s for s in said.lines)
 
 
 # --------------------------------------------------------------------------- the plant
