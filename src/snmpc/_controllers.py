@@ -929,6 +929,7 @@ class ScenarioMPC(_Loop):
         x = p.check_state(x)
         u_prev = p.check_previous_input(u_prev)
         prev = self._memory.shifted_guess(t)
+        signals = self._signals(t)  # the batch and the scenario problem share them
         ahead, self._ahead = self._ahead, None
         # the batch and the clustering ran while the plant did
         ready = None if ahead is None else ahead.result()
@@ -940,7 +941,7 @@ class ScenarioMPC(_Loop):
             ready = self._gather(
                 self.batch.submit(
                     x, W, t=t, u_guess=None if prev is None else prev.u, u_prev=u_prev,
-                    deadline=self._deadline(), **self._signals(t),
+                    deadline=self._deadline(), **signals,
                 ),
                 self.buffer,
             )  # fmt: skip
@@ -948,9 +949,7 @@ class ScenarioMPC(_Loop):
         t1 = time.perf_counter()
         calibrated = None
         if self.calibration is None:
-            sol = self.stochastic.solve(
-                x, ready.scenarios, guess=prev, u_prev=u_prev, **self._signals(t)
-            )
+            sol = self.stochastic.solve(x, ready.scenarios, guess=prev, u_prev=u_prev, **signals)
         else:
             sol, calibrated = self.calibration.solve_scenarios(
                 self.stochastic, x, ready.scenarios, self._calibration_rng,

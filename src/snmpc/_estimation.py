@@ -25,7 +25,7 @@ import numpy as np
 from scipy import linalg
 
 from ._problem import Problem
-from ._validation import as_finite_vector, check_real
+from ._validation import as_finite_vector, check_real, short_repr
 
 __all__ = ["Estimator", "ExtendedKalmanFilter", "StateFeedback", "check_estimator"]
 
@@ -100,7 +100,7 @@ def check_estimator(estimator: Any) -> Estimator:
     if missing:
         raise TypeError(
             "estimator must have the methods reset(x0, seed) and estimate(y, u, t); "
-            f"{type(estimator).__name__} {_short(estimator)} lacks {', '.join(missing)}"
+            f"{type(estimator).__name__} {short_repr(estimator)} lacks {', '.join(missing)}"
         )
     return estimator
 
@@ -271,7 +271,7 @@ class ExtendedKalmanFilter:
             if u is not None:
                 raise ValueError(
                     f"u must be None at the first estimate after reset (no input was held "
-                    f"before it), got {_short(u)}"
+                    f"before it), got {short_repr(u)}"
                 )
             x_pred, P_pred = self._x, self.covariance
             u_out = p.default_previous_input()
@@ -487,8 +487,3 @@ def _check_finite(what: str, value: np.ndarray, x: np.ndarray, u: np.ndarray, ja
             f"{what} from the estimate x={x.tolist()} with u={u.tolist()} is not finite: "
             f"{value.tolist()}"
         )
-
-
-def _short(value: Any) -> str:
-    text = " ".join(repr(value).split())
-    return text if len(text) <= 60 else text[:57] + "..."

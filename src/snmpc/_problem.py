@@ -18,6 +18,7 @@ from ._validation import (
     check_names,
     check_positive_int,
     check_positive_real,
+    short_repr,
 )
 
 __all__ = ["Problem"]
@@ -668,7 +669,7 @@ class _Source:
         if arr is None or arr.dtype.kind not in "fiu":
             raise TypeError(
                 f"signal {name!r} must be a number, a function of time or a table of "
-                f"(t, value) rows, got {type(value).__name__} {_short(value)}"
+                f"(t, value) rows, got {type(value).__name__} {short_repr(value)}"
             )
         if arr.ndim == 0:
             arr = np.array([[0.0, float(arr)]])
@@ -797,7 +798,7 @@ def _expression(name: str, value: Any, size: int | None) -> ca.SX:
         raise TypeError(
             f"{name} must return a CasADi expression of its arguments (use casadi "
             f"functions such as ca.exp, not math or numpy on numbers), got "
-            f"{type(value).__name__} {_short(value)}"
+            f"{type(value).__name__} {short_repr(value)}"
         )
     try:
         expr = ca.vec(ca.SX(ca.vertcat(*parts)) if len(parts) > 1 else ca.SX(parts[0]))
@@ -810,11 +811,6 @@ def _expression(name: str, value: Any, size: int | None) -> ca.SX:
     if size is not None and expr.numel() != size:
         raise ValueError(f"{name} must return {size} component(s), got {expr.numel()}")
     return expr
-
-
-def _short(value: Any) -> str:
-    text = " ".join(repr(value).split())
-    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _check_constants(name: str, fn: ca.Function) -> None:

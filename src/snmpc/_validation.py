@@ -10,6 +10,12 @@ from typing import Any
 import numpy as np
 
 
+def short_repr(value: Any, width: int = 60) -> str:
+    """``repr(value)`` on one line, cut to ``width`` characters: a bad value in a message."""
+    text = " ".join(repr(value).split())
+    return text if len(text) <= width else text[: width - 3] + "..."
+
+
 def check_positive_int(name: str, value: Any) -> int:
     """Return ``value`` as an int >= 1 or raise."""
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):

@@ -404,7 +404,7 @@ class Presentation:
 #: The fields of the presentation, also keywords of :class:`Experiment`.
 PRESENTATION = tuple(f.name for f in dataclasses.fields(Presentation))
 #: The presentation's settings a parameter (``--set``) can change: its texts.
-_PRESENTATION = ("name", "description", "time_unit", "run_label", "typical_by")
+_PRESENTATION = tuple(n for n in PRESENTATION if n not in ("labels", "units"))
 _DECLARED = tuple(declarations())
 #: The settings a parameter (``--set``) can change: the declared settings, the run's
 #: length, start and horizon, and the presentation; the others are objects (the problem,
