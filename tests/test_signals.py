@@ -20,8 +20,12 @@ from snmpc.examples import bioreactor, tanks
 MODELS = {"tanks": tanks.tanks_problem, "bioreactor": bioreactor.bioreactor_problem}
 
 
-def _promote(pr: snmpc.Problem, j: int, source) -> snmpc.Problem:
-    """``pr`` with its parameter ``j`` turned into a known signal fed by ``source``."""
+def _promote(pr: snmpc.Problem, j: int, source, weight: float = 0.0) -> snmpc.Problem:
+    """``pr`` with its parameter ``j`` turned into a known signal fed by ``source``.
+
+    With ``weight``, the stage and terminal costs also add ``weight * p * x[0]``, so that
+    they depend on the signal whatever the model's own costs do.
+    """
     keep = [i for i in range(pr.nw) if i != j]
 
     def full(w, p):
@@ -31,8 +35,10 @@ def _promote(pr: snmpc.Problem, j: int, source) -> snmpc.Problem:
         states=pr.states, inputs=pr.inputs,
         parameters={pr.parameters[i]: float(pr.w_nominal[i]) for i in keep},
         dynamics=lambda x, u, w, p: pr.f(x, u, full(w, p)),
-        stage_cost=lambda x, u, w, u_prev, p: pr.stage(x, u, full(w, p), u_prev),
-        terminal_cost=lambda x, w, p: pr.terminal(x, full(w, p)),
+        stage_cost=lambda x, u, w, u_prev, p: (
+            pr.stage(x, u, full(w, p), u_prev) + weight * p[0] * x[0]
+        ),
+        terminal_cost=lambda x, w, p: pr.terminal(x, full(w, p)) + weight * p[0] * x[0],
         path_constraints=(lambda x, u, w, p: pr.constraints(x, u, full(w, p))) if pr.nc else None,
         constraint_names=pr.constraint_names if pr.nc else None,
         tau=pr.tau, horizon=pr.horizon, u_lb=pr.u_lb, u_ub=pr.u_ub, x_lb=pr.x_lb.tolist(),
@@ -155,3 +161,47 @@ def test_a_lambda_signal_stays_with_its_process_and_says_so(model):
     # a signal changes the fingerprint, another source of the same signal too
     assert sig.fingerprint() != pr.fingerprint()
     assert sig.with_signals({pr.parameters[j]: 2 * v}).fingerprint() != sig.fingerprint()
+
+
+def test_the_prediction_reads_each_signal_at_the_documented_time(model):
+    # the dynamics of period k at t_k, the stage terms of x(i) at t_i, the terminal at t_N
+    pr, j = model
+    N = pr.horizon
+    values = float(pr.w_nominal[j]) * (1.0 + 0.1 * np.arange(N + 1))
+    table = np.column_stack([pr.tau * np.arange(N + 1), values])
+    sig = _promote(pr, j, table, weight=1.0)
+    P = sig.signal_values(0.0, N + 1)
+    np.testing.assert_allclose(P[:, 0], values)
+    form = snmpc.nmpc.MultipleShootingForm(sig, n_scenarios=1, rho=1.0, penalty="quadratic")
+    x0 = _x0(pr)
+    rng = np.random.default_rng(0)
+    U = pr.u_lb + (pr.u_ub - pr.u_lb) * rng.uniform(size=(N, pr.nu))
+    X, J, g = form.predict(x0, U, sig.w_nominal[None, :], signals=P)
+
+    def full(v):
+        w = pr.w_nominal.copy()
+        w[j] = v
+        return w
+
+    u_prev = pr.check_previous_input(None)
+    Xm, Jm, C = [x0], 0.0, []
+    for i in range(1, N + 1):
+        Xm.append(np.asarray(pr.step(Xm[-1], U[i - 1], full(values[i - 1]))).ravel())
+        before = u_prev if i == 1 else U[i - 2]
+        Jm += float(pr.stage(Xm[-1], U[i - 1], full(values[i]), before))
+        Jm += values[i] * Xm[-1][0]
+        C.append(np.asarray(pr.constraints(Xm[-1], U[i - 1], full(values[i]))).ravel())
+    Jm += float(pr.terminal(Xm[-1], full(values[N]))) + values[N] * Xm[-1][0]
+    np.testing.assert_allclose(X[0], np.array(Xm), rtol=1e-12, atol=1e-12)
+    assert J[0] == pytest.approx(Jm, rel=1e-12)
+    if pr.nc:
+        np.testing.assert_allclose(g[0], np.max(np.array(C), axis=0), rtol=1e-12, atol=1e-12)
+    # the NLP's own cost and constraints (which every solver minimizes) read them alike:
+    # its objective at U, the slack at its best, is J plus the penalty of the excess of g
+    phi = form.objective(
+        x0, sig.w_nominal[None, :], weights=np.ones(1), margins=np.zeros((1, pr.nc)), u=U,
+        signals=P,
+    )  # fmt: skip
+    if np.isfinite(phi):  # inf only where U leaves a state bound on the rollout
+        excess = np.maximum(0.0, g[0]) if pr.nc else np.zeros(0)
+        assert phi == pytest.approx(Jm + float(np.sum(excess**2)), rel=1e-10)
