@@ -10,6 +10,7 @@ public name, and the included READMEs bring their figures and tables.
 from __future__ import annotations
 
 import builtins
+import html
 import re
 import subprocess
 import sys
@@ -76,7 +77,7 @@ def test_the_readme_gives_the_build_command():
                                    r"runs without a violation needed to show eps_g: 36",
                                    r"sweep_tradeoff\.png", r"<img"]),
         ("tutorials/dask", [r"with 2 workers", r"closed_loop_cost \(dask\)", r"<table"]),
-        ("tutorials/interop", [r"Problem\(name=&#39;room&#39;, nx=1, nu=1, nw=2, nc=1",
+        ("tutorials/interop", [r"Problem\(name='room', nx=1, nu=1, nw=2, nc=1",
                                r"\(9, 2\) scenarios", r"<table", r"<img"]),
         ("guide", [r"recommended: n_clusters=\d+,n_samples=\d+", r"<table"]),
         ("realtime", [r"t = 10\.0 s  q = "]),
@@ -91,8 +92,12 @@ def test_every_tutorial_holds_the_output_of_its_code(site, page, produced):
     assert outputs, f"{page}: no executed output"
     joined = "\n".join(outputs)
     assert "Traceback" not in joined
+    # the printed text as a reader sees it: Pygments escapes quotes in some versions only
+    text = html.unescape(joined)
     for pattern in produced:
-        assert re.search(pattern, joined), f"{page}: no output matches {pattern!r}"
+        assert re.search(pattern, joined) or re.search(pattern, text), (
+            f"{page}: no output matches {pattern!r}"
+        )
 
 
 #: The gallery's pages, one per shipped model (src/snmpc/examples).

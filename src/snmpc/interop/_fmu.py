@@ -104,6 +104,11 @@ class FMUPlant(Plant):
         fmpy = _import_fmpy()
         if not isinstance(problem, Problem):
             raise TypeError(f"problem must be a snmpc.Problem, got {type(problem).__name__}")
+        if problem.n_signals:
+            raise ValueError(
+                f"an FMU plant does not take the problem's known signals (it has "
+                f"{list(problem.signal_names)}): the FMU computes its own inputs over time"
+            )
         if names is not None and not isinstance(names, Mapping):
             raise TypeError(f"names must be a mapping problem name -> FMU name, got {names!r}")
         if method not in _METHODS:
@@ -247,7 +252,7 @@ class FMUPlant(Plant):
         self.close()
 
     # -- the plant ---------------------------------------------------------------------
-    def step(self, x: Any, u: Any) -> np.ndarray:
+    def step(self, x: Any, u: Any, t: float = 0.0) -> np.ndarray:
         """Return the state after one sampling period from ``x`` with ``u`` held.
 
         Parameters
@@ -256,6 +261,9 @@ class FMUPlant(Plant):
             State at the start of the period, written into the FMU's states.
         u : array_like, shape (nu,)
             Input held over the period; it must lie inside the input bounds.
+        t : float, default 0.0
+            Time of the period's start, as :meth:`snmpc.Plant.step` takes it; unused,
+            since the problem of an FMU plant has no known signals.
 
         Returns
         -------
@@ -274,7 +282,7 @@ class FMUPlant(Plant):
         """
         return self.advance(x, u, self.problem.tau)
 
-    def advance(self, x: Any, u: Any, dt: float) -> np.ndarray:
+    def advance(self, x: Any, u: Any, dt: float, t: float = 0.0) -> np.ndarray:
         """Return the state after ``dt`` (at most one sampling period) with ``u`` held.
 
         What :class:`~snmpc.realtime.WallClockPlant` calls when an input arrives inside
@@ -288,6 +296,8 @@ class FMUPlant(Plant):
             Input held, inside the input bounds.
         dt : float
             Duration, in ``[0, tau]``.
+        t : float, default 0.0
+            Time of the start, as :meth:`snmpc.Plant.advance` takes it; unused.
 
         Returns
         -------
