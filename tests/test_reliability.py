@@ -690,6 +690,34 @@ def test_a_cost_that_overflows_at_the_initial_state_is_named(cancer):
         check_cost_finite(nan, snmpc.examples.cancer.X0)
 
 
+@pytest.mark.parametrize("model", ["tanks", "bioreactor"])
+def test_a_study_or_a_loop_whose_cost_overflows_is_refused_before_any_solve(model):
+    from snmpc.examples import bioreactor, tanks
+
+    e = {"tanks": tanks, "bioreactor": bioreactor}[model].experiment()
+    # the tanks' tracking error squared at a reference of 1e200; the product's weight
+    overflowing = {
+        "tanks": lambda: tanks.tanks_problem(h2_ref=1e200),
+        "bioreactor": lambda: _variant(
+            e.problem, stage_cost=lambda x, u, w: 1.7e308 * (x[2] - 2.0)
+        ),
+    }[model]()
+    words = r"stage_cost is -?inf at x0=\["
+    with pytest.raises(ValueError, match="^" + words) as info:
+        e.replace(problem=overflowing)
+    assert "\n" not in str(info.value)
+    drawn = snmpc.UniformSampler(e.x0 * 0.9, e.x0 * 1.1 + 1e-3)  # a drawn x0 is checked too
+    with pytest.raises(ValueError, match=r"at x0 \(drawn\)="):
+        e.replace(problem=overflowing, x0=drawn)
+    # the closed loop of a controller built on it, before its first update
+    ctrl = snmpc.NominalMPC(overflowing)
+    calls = []
+    ctrl.plan = lambda *a, **k: calls.append(a)  # noqa: ARG005
+    with pytest.raises(ValueError, match="^" + words):
+        snmpc.simulate(ctrl, snmpc.Plant(overflowing), e.x0, n_steps=2)
+    assert calls == []
+
+
 def test_a_campaign_too_large_for_the_disk_is_refused_and_a_large_one_says_its_size(
     tmp_path, monkeypatch
 ):

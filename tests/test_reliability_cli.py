@@ -88,6 +88,39 @@ def test_bad_input_fails_in_one_line_and_writes_nothing(tmp_path, args, words):
     assert not out.exists()
 
 
+#: A slack weight whose Hessian overflows float64: every solve would fail (setting, words).
+_OVERFLOWS = [
+    (["--set", "rho=1e308"], "rho=1e+308 overflows float64 in the Hessian 2*rho"),
+    (["--set", "deterministic_rho=1e308"], "deterministic_rho=1e+308 overflows float64"),
+    (["--set", "stochastic_penalty=quadratic", "--set", "deterministic_penalty=linear",
+      "--set", "rho=1e308"], "rho=1e+308 overflows float64"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("command", ["simulate", "campaign"])
+@pytest.mark.parametrize(("model", "duration"), [("tanks", "4"), ("bioreactor", "2")])
+@pytest.mark.parametrize(("args", "words"), _OVERFLOWS, ids=["rho", "deterministic", "stochastic"])
+def test_a_slack_weight_that_overflows_is_refused_before_any_run(
+    tmp_path, command, model, duration, args, words
+):
+    out = tmp_path / "o"
+    more = ["--runs", "1", "--no-progress"] if command == "campaign" else []
+    result = CliRunner().invoke(
+        main, [command, model, "--duration", duration, *more, *args, "--out", str(out)]
+    )
+    assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+    assert words in result.output and len(result.output.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_a_linear_slack_weight_near_the_largest_float_is_kept():
+    # rho mu has the derivative rho: finite, so the study is built (and its solves may fail)
+    from snmpc.examples import tanks
+
+    e = tanks.experiment().replace(rho=1e308, deterministic_penalty="linear")
+    assert e.settings.rho == 1e308
+
+
 @pytest.mark.parametrize("kept", ["campaign.json", "sweep.json"])
 def test_a_simulation_does_not_write_into_a_campaign_or_a_sweep(tmp_path, kept):
     folder = tmp_path / "study"

@@ -15,7 +15,13 @@ from ._controller import TIMING_PARTS, Controller, Plan, UpdateReport, start_con
 from ._estimation import ExtendedKalmanFilter, check_estimator
 from ._interrupt import check, interruptible, shielded
 from ._plant import Plant
-from ._validation import MAX_STEPS, check_limit, check_positive_int, check_positive_real
+from ._validation import (
+    MAX_STEPS,
+    check_cost_finite,
+    check_limit,
+    check_positive_int,
+    check_positive_real,
+)
 
 __all__ = ["simulate", "run_summary", "closed_loop_cost", "VIOLATION_TOL"]
 
@@ -120,9 +126,10 @@ def simulate(
         not an integer.
     ValueError
         If plant and controller are built on problems of different sizes, ``x0`` is
-        not a finite state, ``duration``, ``n_steps`` or ``apply_steps`` is not
-        positive, ``apply_steps`` exceeds the horizon, or differs from an
-        asynchronous controller's.
+        not a finite state, the controller's cost or its derivatives are not finite at
+        ``x0`` (a weight that overflows float64), ``duration``, ``n_steps`` or
+        ``apply_steps`` is not positive, ``apply_steps`` exceeds the horizon, or differs
+        from an asynchronous controller's.
     """
     problem = controller.problem
     if plant.problem is not problem and (
@@ -138,6 +145,7 @@ def simulate(
             f"[{problem.x_lb[j]}, {problem.x_ub[j]}]: the first predictions are infeasible",
             stacklevel=2,
         )
+    check_cost_finite(problem, x, "x0")  # else every solve of the run fails
     n_steps, m = loop_length(controller, duration, n_steps, apply_steps)
     tol = check_positive_real("violation_tol", violation_tol)
     estimator = _estimator(problem, plant, estimator)

@@ -145,6 +145,20 @@ def check_cost_finite(problem: Any, x: Any, what: str = "x0") -> None:
                 )
 
 
+def check_penalty_finite(name: str, rho: float, penalty: str) -> None:
+    """Raise if the slack penalty ``rho mu^2`` (``penalty="quadratic"``) has a Hessian,
+    ``2 rho``, that overflows float64: every solve with that penalty would fail.
+
+    A linear penalty ``rho mu`` has the derivative ``rho`` itself, finite for any finite
+    ``rho``. ``name`` is the setting's name in the message.
+    """
+    if penalty == "quadratic" and not math.isfinite(2.0 * float(rho)):
+        raise ValueError(
+            f"{name}={float(rho):g} overflows float64 in the Hessian 2*{name} of the slack "
+            f"penalty {name}*mu^2 (at most {np.finfo(float).max / 2:.3g})"
+        )
+
+
 #: Limits past which a setting could not run on any machine: refused with the reason.
 MAX_HORIZON = 10_000  # stages of an NLP built symbolically
 MAX_STEPS = 10_000_000  # sampling periods of one closed loop (its arrays)

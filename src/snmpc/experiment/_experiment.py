@@ -67,7 +67,9 @@ from .._validation import (
     MAX_STEPS,
     as_finite_vector,
     check_choice,
+    check_cost_finite,
     check_limit,
+    check_penalty_finite,
     check_positive_int,
     check_positive_real,
     check_real,
@@ -574,6 +576,19 @@ class Experiment:
         if p.positive_parameters:
             for k in ("plants", "sampler"):
                 _check_positive(p, getattr(self, k).sample(np.random.default_rng(1), 64), k)
+        # a cost or a slack penalty that overflows float64 fails every solve of every run
+        if isinstance(self.x0, Sampler):
+            drawn = p.check_state(self.x0.sample(np.random.default_rng(1), 1)[0], "x0 (drawn)")
+            check_cost_finite(p, drawn, "x0 (drawn)")
+        else:
+            check_cost_finite(p, self.x0, "x0")
+        s = self.settings
+        check_penalty_finite(
+            "rho" if s.deterministic_rho is None else "deterministic_rho",
+            s.rho if s.deterministic_rho is None else s.deterministic_rho,
+            s.deterministic_penalty,
+        )
+        check_penalty_finite("rho", s.rho, s.stochastic_penalty)
         check_limit(
             "certify_samples", self.settings.certify_samples, MAX_SAMPLES, "certificate samples"
         )
