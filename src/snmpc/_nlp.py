@@ -308,9 +308,12 @@ class MultipleShootingForm(_Bounded):
     def stage_parameters(self, w: ca.SX, k: int) -> ca.SX:
         """What the model functions take at time index ``k`` (0 .. N) of scenario ``w``.
 
-        A scenario's column is ``(w, p(t_0), ..., p(t_N))`` with the known signals, so
-        that every NLP form and solver sees one parameter column per scenario; this
-        picks ``(w, p(t_k))``. Without signals it is ``w``.
+        A scenario's column is ``(w, p(t_0), ..., p(t_N), d(t_0), ..., d(t_{N-1}))``
+        with the known signals ``p`` and the disturbances ``d``, so that every NLP form
+        and solver sees one parameter column per scenario; this picks
+        ``(w, p(t_k), d(t_k))`` (the last period's ``d`` at ``k = N``, where only a
+        terminal cost reads the column, and not the disturbances). Without signals
+        and disturbances it is ``w``.
 
         Parameters
         ----------
@@ -321,22 +324,31 @@ class MultipleShootingForm(_Bounded):
 
         Returns
         -------
-        casadi.SX, shape (nw + n_signals,)
-            The parameters, then the signals at ``t_k``.
+        casadi.SX, shape (nw + n_signals + n_disturbances,)
+            The parameters, the signals at ``t_k``, then the disturbances over period
+            ``k``.
         """
         p = self.problem
-        if not p.n_signals:
+        if self.nw_ext == p.nw:
             return w
-        nw, n = p.nw, p.n_signals
-        return ca.vertcat(w[:nw], w[nw + k * n : nw + (k + 1) * n])
+        nw, n, nd, N = p.nw, p.n_signals, p.n_disturbances, p.horizon
+        parts = [w[:nw]]
+        if n:
+            parts.append(w[nw + k * n : nw + (k + 1) * n])
+        if nd:
+            j = nw + n * (N + 1) + min(k, N - 1) * nd
+            parts.append(w[j : j + nd])
+        return ca.vertcat(*parts)
 
     def scenarios(self, W: Any, signals: Any = None) -> np.ndarray:
-        """The scenarios' parameter columns: each row of ``W``, then the signals.
+        """The scenarios' parameter columns: each row of ``W``, the signals, the disturbances.
 
         Parameters
         ----------
-        W : array_like, shape (n, nw)
-            Parameters of each scenario.
+        W : array_like, shape (n, nw) or (n, nw + N * n_disturbances)
+            Parameters of each scenario, each followed by its disturbance sequence over
+            the horizon where it has one (a controller told their distribution); the
+            problem's nominal disturbances where not.
         signals : array_like, shape (N+1, n_signals), optional
             The known signals at ``t_0 .. t_N`` (``Problem.signal_values``); a
             problem with signals needs them.
@@ -344,30 +356,49 @@ class MultipleShootingForm(_Bounded):
         Returns
         -------
         ndarray, shape (n, nw_ext)
-            ``W`` itself without signals.
+            ``W`` itself without signals and disturbances.
+
+        Raises
+        ------
+        ValueError
+            If ``W`` has another width, or the signals are missing or of another shape.
         """
         p = self.problem
         W = np.atleast_2d(np.asarray(W, float))
-        if not p.n_signals:
+        if self.nw_ext == p.nw or W.shape[1] == self.nw_ext:  # nothing to add, or added
             return W
-        if W.shape[1] == self.nw_ext:  # already extended
-            return W
-        if signals is None:
+        N, nd = p.horizon, p.n_disturbances
+        widths = (p.nw, p.nw + nd * N) if nd else (p.nw,)
+        if W.shape[1] not in widths:
             raise ValueError(
-                f"the problem has signals {list(p.signal_names)}: give their values "
-                "over the horizon (signals=problem.signal_values(t, N + 1))"
+                f"scenarios must have {' or '.join(map(str, widths))} columns (parameters"
+                f"{', then disturbances over the horizon' if nd else ''}), got {W.shape[1]}"
             )
-        P = np.asarray(signals, float)
-        if P.shape != (p.horizon + 1, p.n_signals):
-            raise ValueError(
-                f"signals must have shape ({p.horizon + 1}, {p.n_signals}), got {P.shape}"
-            )
-        return np.hstack([W.reshape(-1, p.nw), np.tile(P.reshape(1, -1), (W.shape[0], 1))])
+        parts = [W[:, : p.nw]]
+        if p.n_signals:
+            if signals is None:
+                raise ValueError(
+                    f"the problem has signals {list(p.signal_names)}: give their values "
+                    "over the horizon (signals=problem.signal_values(t, N + 1))"
+                )
+            P = np.asarray(signals, float)
+            if P.shape != (N + 1, p.n_signals):
+                raise ValueError(
+                    f"signals must have shape ({N + 1}, {p.n_signals}), got {P.shape}"
+                )
+            parts.append(np.tile(P.reshape(1, -1), (W.shape[0], 1)))
+        if nd:
+            parts.append(
+                W[:, p.nw :] if W.shape[1] > p.nw
+                else np.tile(p.d_nominal, (W.shape[0], N))
+            )  # fmt: skip
+        return np.hstack(parts)
 
     def _build(self) -> None:
         p = self.problem
-        #: Width of a scenario's parameter column: ``nw``, and the signals over the horizon.
-        self.nw_ext = p.nw + p.n_signals * (p.horizon + 1)
+        #: Width of a scenario's parameter column: ``nw``, the signals over the horizon,
+        #: and the disturbances of its periods.
+        self.nw_ext = p.nw + p.n_signals * (p.horizon + 1) + p.n_disturbances * p.horizon
         N, ns, nx, nu, nw, nc = p.horizon, self.n_scenarios, p.nx, p.nu, self.nw_ext, p.nc
         self.n_slack = 0 if nc == 0 else {"scalar": 1, "vector": nc, "stepwise": N}[self.slack_mode]
         xs, us = p.x_scale, p.u_scale

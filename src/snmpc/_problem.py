@@ -15,6 +15,7 @@ from ._validation import (
     MAX_HORIZON,
     as_finite_vector,
     check_limit,
+    check_choice,
     check_names,
     check_positive_int,
     check_positive_real,
@@ -99,6 +100,21 @@ class Problem:
         state they are given (``x(i)`` at ``t + i * tau``); the terminal cost at the
         end of the horizon. Every controller predicts with them and the plant moves
         with them (``signal_values``).
+    disturbances : mapping of str to float, optional
+        Process disturbances ``d`` that the controller does not know, by name, with
+        the value a controller assumes when it is not told their distribution (zero
+        for an additive load, for instance). Dynamics that take a keyword ``d``
+        receive their column vector, ``dynamics(x, u, w, d=...)`` (an additive
+        disturbance is ``+ d[0]`` in one rate), held over each sampling period; only
+        the dynamics take them. The plant draws them (:class:`Plant`); a scenario
+        controller given ``disturbance_sampler`` draws them too, one value per
+        period over its horizon and per scenario.
+    disturbance_sampler : Sampler or callable, optional
+        Their distribution: a :class:`Sampler` of ``len(disturbances)``-vectors or a
+        function ``fn(rng, n)``; required with ``disturbances``.
+    disturbance_every : {"period", "run"}, default "period"
+        Whether a new value is drawn at every sampling period, or once per run (and
+        held over it).
     outputs : sequence of str, optional
         Names of the measured outputs ``y``; without them the closed loop measures the
         exact state. With outputs and no ``output_map``, each output must be a state
@@ -128,8 +144,10 @@ class Problem:
         through comparisons or logical operations (a 0/1 value, whose derivative is zero:
         ``x[0] >= 70`` as a constraint, ``ca.if_else(x[0] > 1, 1, 0)`` as a cost; a
         comparison in ``ca.if_else(condition, a, b)`` choosing between expressions of
-        the arguments is accepted); or a ``move_penalty`` weight is negative or not
-        finite.
+        the arguments is accepted); a ``move_penalty`` weight is negative or not
+        finite; or ``disturbances`` come without ``disturbance_sampler`` (or the
+        sampler without them), their nominal values are not finite, the sampler draws
+        vectors of another width, or ``disturbance_every`` is neither choice.
 
     Examples
     --------
@@ -170,6 +188,9 @@ class Problem:
         signals: Mapping[str, Any] | None = None,
         outputs: Sequence[str] | None = None,
         output_map: Callable[..., _Expr] | None = None,
+        disturbances: Mapping[str, float] | None = None,
+        disturbance_sampler: Any = None,
+        disturbance_every: str = "period",
     ) -> None:
         self.states = check_names("states", states)
         self.inputs = check_names("inputs", inputs)
@@ -213,14 +234,17 @@ class Problem:
                 raise TypeError(f"{arg} must be a callable, got {type(fn).__name__} {fn!r}")
         self._signals = _signal_sources(signals)
         self.signal_names = tuple(self._signals)
-        nw, ns = len(self.parameters), len(self.signal_names)
+        self._set_disturbances(disturbances, disturbance_sampler, disturbance_every)
+        nw, ns, nd = len(self.parameters), len(self.signal_names), self.n_disturbances
         x = ca.SX.sym("x", nx)
         u = ca.SX.sym("u", nu)
-        # The model functions take one vector w = (parameters, signals): a problem
-        # without signals keeps exactly its functions (and its fingerprint).
-        wv = ca.SX.sym("w", nw + ns)
-        w = wv if ns == 0 else wv[:nw]
-        sig = wv[nw:] if ns else ca.SX(0, 1)
+        # The model functions take one vector w = (parameters, signals, disturbances): a
+        # problem without signals and disturbances keeps exactly its functions (and its
+        # fingerprint).
+        wv = ca.SX.sym("w", nw + ns + nd)
+        w = wv if ns + nd == 0 else wv[:nw]
+        sig = wv[nw : nw + ns] if ns else ca.SX(0, 1)
+        dist = wv[nw + ns :] if nd else ca.SX(0, 1)
         u_prev = ca.SX.sym("u_prev", nu)
 
         def kw(name: str, fn: Callable[..., Any] | None) -> dict[str, Any]:
@@ -230,9 +254,19 @@ class Problem:
                 raise TypeError(f"{name} takes the signals p, but the problem has no signals")
             return {"p": sig}
 
-        rhs = _expression(
-            "dynamics", _call("dynamics", dynamics, x, u, w, **kw("dynamics", dynamics)), nx
-        )
+        dyn_kw = kw("dynamics", dynamics)
+        if _takes_keyword(dynamics, "d"):
+            if nd == 0:
+                raise TypeError(
+                    "dynamics takes the disturbances d, but the problem has no disturbances"
+                )
+            dyn_kw["d"] = dist
+        elif nd:
+            raise TypeError(
+                f"the problem has disturbances {list(self.disturbance_names)}, but dynamics "
+                "takes no keyword d: write dynamics(x, u, w, d) and use d in it"
+            )
+        rhs = _expression("dynamics", _call("dynamics", dynamics, x, u, w, **dyn_kw), nx)
         if _takes_previous_input(stage_cost):
             ell = _call(
                 "stage_cost", stage_cost, x, u, w, u_prev, sig="(x, u, w, u_prev)",
@@ -318,6 +352,11 @@ class Problem:
         return len(self.signal_names)
 
     @property
+    def n_disturbances(self) -> int:
+        """Number of process disturbances the controller does not know."""
+        return len(self.disturbance_names)
+
+    @property
     def ny(self) -> int:
         """Number of measured outputs (0: the exact state is measured)."""
         return len(self.output_names)
@@ -353,8 +392,9 @@ class Problem:
             out[:, j] = source(t, name)
         return out
 
-    def stage_parameters(self, w: Any, p: Any) -> Any:
-        """The vector the model functions take: the parameters ``w``, then the signals ``p``.
+    def stage_parameters(self, w: Any, p: Any, d: Any = None) -> Any:
+        """The vector the model functions take: the parameters ``w``, the signals ``p``,
+        then the disturbances ``d``.
 
         Parameters
         ----------
@@ -362,17 +402,107 @@ class Problem:
             Parameters.
         p : array_like or CasADi expression, shape (n_signals,)
             The signals' values at the stage.
+        d : array_like or CasADi expression, shape (n_disturbances,), optional
+            The disturbances held over the period; their nominal values when omitted.
 
         Returns
         -------
-        ndarray or CasADi expression, shape (nw + n_signals,)
-            ``w`` itself without signals.
+        ndarray or CasADi expression, shape (nw + n_signals + n_disturbances,)
+            ``w`` itself without signals and disturbances.
         """
-        if self.n_signals == 0:
+        if self.n_signals == 0 and self.n_disturbances == 0:
             return w
-        if isinstance(w, ca.SX | ca.MX) or isinstance(p, ca.SX | ca.MX):
-            return ca.vertcat(w, p)
-        return np.concatenate([np.ravel(w), np.ravel(p)])
+        parts = [w, p] if self.n_signals else [w]
+        if self.n_disturbances:
+            parts.append(self.d_nominal if d is None else d)
+        if any(isinstance(v, ca.SX | ca.MX) for v in parts):
+            return ca.vertcat(*parts)
+        return np.concatenate([np.ravel(v) for v in parts])
+
+    def disturbance_sequences(self, rng: np.random.Generator, n: int, sampler: Any = None) -> Any:
+        """Draw ``n`` disturbance sequences over the horizon, one per scenario.
+
+        A scenario controller told the disturbances' distribution appends one of them to
+        each sampled parameter vector: its uncertainty is then
+        ``(w, d(t_0), ..., d(t_{N-1}))``.
+
+        Parameters
+        ----------
+        rng : numpy.random.Generator
+            Source of the draws.
+        n : int
+            Number of sequences.
+        sampler : Sampler, optional
+            Their distribution; the problem's ``disturbance_sampler`` when omitted.
+
+        Returns
+        -------
+        ndarray, shape (n, N * n_disturbances)
+            Period by period; with ``disturbance_every="run"`` one draw held over the
+            horizon.
+        """
+        sampler = self.disturbance_sampler if sampler is None else sampler
+        N, nd = self.horizon, self.n_disturbances
+        if self.disturbance_every == "run":
+            return np.tile(sampler.sample(rng, n), (1, N))
+        return sampler.sample(rng, n * N).reshape(n, N * nd)
+
+    def check_uncertainty(self, w: Any, name: str = "w") -> np.ndarray:
+        """Return ``w`` as a parameter vector, or one followed by disturbances.
+
+        Parameters
+        ----------
+        w : array_like
+            ``nw`` parameters, or (a problem with disturbances) ``nw`` parameters then
+            a disturbance sequence over the horizon (:meth:`disturbance_sequences`).
+        name : str, default "w"
+            Name of the argument in error messages.
+
+        Returns
+        -------
+        ndarray
+            A float copy of ``w``.
+
+        Raises
+        ------
+        ValueError
+            If ``w`` has another number of entries or one is not finite.
+        """
+        n = np.size(w)
+        wide = self.nw + self.n_disturbances * self.horizon
+        return as_finite_vector(name, w, wide if self.n_disturbances and n == wide else self.nw)
+
+    def _set_disturbances(self, disturbances: Any, sampler: Any, every: Any) -> None:
+        from ._sampling import as_sampler
+
+        self.disturbance_every = check_choice("disturbance_every", every, ("period", "run"))
+        if disturbances is None:
+            if sampler is not None:
+                raise ValueError("disturbance_sampler given without disturbances={name: nominal}")
+            self.disturbance_names: tuple[str, ...] = ()
+            self.d_nominal = np.zeros(0)
+            self.disturbance_sampler = None
+            return
+        if not isinstance(disturbances, Mapping):
+            raise TypeError(
+                "disturbances must map names to nominal values, got "
+                f"{type(disturbances).__name__} {short_repr(disturbances)}"
+            )
+        self.disturbance_names = check_names("disturbances", list(disturbances))
+        clash = sorted(set(self.disturbance_names) & {*self.parameters, *self.signal_names})
+        if clash:
+            raise ValueError(f"disturbance {clash[0]!r} is also a parameter or signal name")
+        nd = len(self.disturbance_names)
+        self.d_nominal = as_finite_vector("disturbances", list(disturbances.values()), nd)
+        if sampler is None:
+            raise ValueError(
+                f"disturbances {list(self.disturbance_names)} need disturbance_sampler, "
+                "their distribution (a sampler or fn(rng, n))"
+            )
+        self.disturbance_sampler = as_sampler(
+            sampler, nd, "disturbance_sampler", what="disturbances",
+            names=self.disturbance_names,
+        )  # fmt: skip
 
     def with_signals(self, signals: Mapping[str, Any]) -> Problem:
         """Return a copy whose signals come from other sources (the same names).
@@ -412,6 +542,8 @@ class Problem:
         # the process that built the problem: workers are given the values, not it.
         state = dict(self.__dict__)
         state["_signals"] = {k: v.portable() for k, v in self._signals.items()}
+        if state.get("disturbance_sampler") is not None:
+            state["disturbance_sampler"] = _portable_sampler(state["disturbance_sampler"])
         return state
 
     @property
@@ -486,6 +618,9 @@ class Problem:
             h.update(np.ascontiguousarray(self.signal_values(0.0, self.horizon + 1)).tobytes())
         if self.has_outputs:
             h.update(repr(self.output_names).encode() + self.output.serialize().encode())
+        if self.n_disturbances:
+            h.update(repr((self.disturbance_names, self.disturbance_every)).encode())
+            h.update(repr(self.disturbance_sampler).encode() + self.d_nominal.tobytes())
         return h.hexdigest()
 
     def with_horizon(self, horizon: int) -> Problem:
@@ -716,6 +851,32 @@ class _Source:
             clone.fn = None
             return clone
         return self
+
+
+class _Unsent:
+    """Stands for a sampler that pickle could not carry to this process."""
+
+    def __init__(self, text: str, nw: int) -> None:
+        self.text, self.nw = text, nw
+
+    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        raise RuntimeError(
+            f"disturbance_sampler {self.text} could not be sent to this process; give a "
+            "sampler of snmpc or a function defined at module level"
+        )
+
+    def __repr__(self) -> str:
+        return self.text
+
+
+def _portable_sampler(sampler: Any) -> Any:
+    import pickle
+
+    try:
+        pickle.dumps(sampler)
+    except Exception:  # a lambda or a closure: the process that built it keeps it
+        return _Unsent(repr(sampler), sampler.nw)
+    return sampler
 
 
 def _signal_sources(signals: Mapping[str, Any] | None) -> dict[str, _Source]:
