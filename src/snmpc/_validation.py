@@ -118,7 +118,11 @@ def check_cost_finite(problem: Any, x: Any, what: str = "x0") -> None:
 
     x = as_finite_vector(what, x, len(problem.states))
     u_mid = (np.asarray(problem.u_lb, dtype=float) + np.asarray(problem.u_ub, dtype=float)) / 2
-    w = np.asarray(problem.w_nominal, dtype=float)
+    # the model's vector: the nominal parameters, the signals at 0, the disturbances
+    w = np.asarray(
+        problem.stage_parameters(problem.w_nominal, problem.signal_values(0.0, 1)[0]),
+        dtype=float,
+    ).reshape(-1)
     # all symbolic, evaluated at the point: numbers put into the expressions would be
     # folded first (a parameter's 0 times an overflow, NaN, simplified to 0)
     xs, us = ca.SX.sym("x", x.size), ca.SX.sym("u", u_mid.size)
