@@ -475,6 +475,19 @@ class NominalMPC(_Loop):
         self.nmpc.forget()
         self._forget_loop()
 
+    def set_initial_guess(self, guess: Any) -> None:
+        """Begin the first solve of each run (and any without a plan to shift) from ``guess``.
+
+        Parameters
+        ----------
+        guess : array_like, mapping, callable or None
+            An input ``(nu,)``, inputs ``(N, nu)``, a trajectory ``{"u", "x"}`` or a
+            function of the state returning one
+            (:meth:`~snmpc.nmpc.DeterministicNMPC.set_initial_guess`); ``None`` for
+            mid-range inputs. Later updates start from the shifted last plan.
+        """
+        self.nmpc.set_initial_guess(guess)
+
     def plan(self, x: np.ndarray, t: float, *, u_prev: np.ndarray | None = None) -> Plan:
         """Solve the nominal problem at ``x``, warm-started from the shifted last plan.
 
@@ -895,6 +908,22 @@ class ScenarioMPC(_Loop):
         self.stochastic.forget()
         self._forget_loop()
 
+    def set_initial_guess(self, guess: Any) -> None:
+        """Begin the first solves of each run (and any without a plan to shift) from ``guess``.
+
+        The scenario problem starts from it, and the batch's deterministic solves from
+        its inputs.
+
+        Parameters
+        ----------
+        guess : array_like, mapping, callable or None
+            An input ``(nu,)``, inputs ``(N, nu)``, a trajectory ``{"u", "x"}`` or a
+            function of the state returning one
+            (:meth:`~snmpc.nmpc.StochasticNMPC.set_initial_guess`); ``None`` for
+            mid-range inputs. Later updates start from the shifted last plan.
+        """
+        self.stochastic.set_initial_guess(guess)
+
     def plan(self, x: np.ndarray, t: float, *, u_prev: np.ndarray | None = None) -> Plan:
         """Run one update of Figure 1 at state ``x`` and time ``t``.
 
@@ -938,10 +967,11 @@ class ScenarioMPC(_Loop):
             self.buffer = ready.buffer
         else:
             W = self.sampler.sample(self._rng, self.n_samples)
+            u_guess = self.stochastic.initial_inputs(x) if prev is None else prev.u
             ready = self._gather(
                 self.batch.submit(
-                    x, W, t=t, u_guess=None if prev is None else prev.u, u_prev=u_prev,
-                    deadline=self._deadline(), **signals,
+                    x, W, t=t, u_guess=u_guess, u_prev=u_prev, deadline=self._deadline(),
+                    **signals,
                 ),
                 self.buffer,
             )  # fmt: skip
@@ -1063,7 +1093,8 @@ class ScenarioMPC(_Loop):
         prev = self._memory.shifted_guess(t_next)
         W = self.sampler.sample(self._rng, self.n_samples)
         return self.batch.submit(
-            x_next, W, t=t_next, u_guess=None if prev is None else prev.u, u_prev=U[m - 1],
+            x_next, W, t=t_next, u_prev=U[m - 1],
+            u_guess=self.stochastic.initial_inputs(x_next) if prev is None else prev.u,
             deadline=self._deadline(), **self._signals(t_next),
         )  # fmt: skip
 

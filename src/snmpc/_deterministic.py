@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -9,7 +10,7 @@ import numpy as np
 
 from ._problem import Problem
 from ._transcription import Guess, PenaltyForm, ScenarioTranscription, SlackMode, SolverStats
-from ._validation import as_finite_vector
+from ._validation import as_finite_vector, short_repr
 
 __all__ = ["DeterministicNMPC", "Solution"]
 
@@ -54,6 +55,134 @@ class Solution:
         return self.stats.success
 
 
+class InitialGuess:
+    """A guess of one's own for the solves that have no earlier solution to start from.
+
+    The forms follow the peers': do-mpc's constant ``u0`` (``MPC.set_initial_guess``),
+    acados's inputs and states per stage (``AcadosOcpSolver.set(k, "u" | "x", ...)``),
+    or a function of the measured state that returns either. It is checked for shape
+    and finiteness when given (a function: each time it returns), so that a bad guess
+    fails with its value before a solver sees it.
+
+    Parameters
+    ----------
+    problem : Problem
+        The problem the guess is for (its horizon ``N``, ``nu`` and ``nx``).
+    value : array_like, mapping, Guess or callable
+        One of
+
+        * shape ``(nu,)``: one input held over the horizon, states its rollout;
+        * shape ``(N, nu)``: an input sequence, states its rollout;
+        * a mapping with ``"u"`` (either of the above) and optionally ``"x"``, shape
+          ``(N+1, nx)``: the inputs and the states of a whole trajectory;
+        * a ``Guess`` (an earlier solution's ``guess``): its inputs and states (those
+          of its first scenario);
+        * a callable ``fn(x)`` of the measured state, shape ``(nx,)``, returning one of
+          the above.
+
+    Raises
+    ------
+    TypeError
+        If ``value`` is none of these forms or is not numeric.
+    ValueError
+        If its inputs or states have another shape than the problem's, or a value that
+        is not finite.
+    """
+
+    def __init__(self, problem: Problem, value: Any) -> None:
+        self.problem = problem
+        self.fn: Callable[[np.ndarray], Any] | None = None
+        self.fixed: tuple[np.ndarray, np.ndarray | None] | None = None
+        if callable(value) and not isinstance(value, Guess):
+            self.fn = value
+        else:
+            self.fixed = self._check(value, "initial_guess")
+
+    def at(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The guess at the measured state ``x``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            The state of the solve (a checked one).
+
+        Returns
+        -------
+        u : ndarray, shape (N, nu)
+            The inputs.
+        x : ndarray, shape (N+1, nx) or None
+            The states, their first replaced by ``x``; ``None`` when the guess gives
+            inputs only (the solver then starts from their rollout).
+        """
+        if self.fn is None:
+            assert self.fixed is not None
+            U, X = self.fixed
+        else:
+            label = f"initial_guess(x) at x={short_repr(x.tolist())}"
+            U, X = self._check(self.fn(np.array(x, dtype=float)), label)
+        U = U.copy()
+        if X is not None:
+            X = X.copy()
+            X[0] = x
+        return U, X
+
+    def _check(self, value: Any, label: str) -> tuple[np.ndarray, np.ndarray | None]:
+        p = self.problem
+        states: Any = None
+        if isinstance(value, Guess):
+            inputs = value.u
+            gx = np.asarray(value.x, dtype=float)
+            states = gx[0] if gx.ndim == 3 and gx.shape[0] else None
+        elif isinstance(value, Mapping):
+            unknown = sorted(str(k) for k in value if k not in ("u", "x"))
+            if unknown or "u" not in value:
+                raise ValueError(
+                    f'{label}: a trajectory is a mapping with "u" and optionally "x", got '
+                    f"keys {sorted(map(str, value))}"
+                )
+            inputs, states = value["u"], value.get("x")
+        else:
+            inputs = value
+        U = self._array(label, "inputs", inputs)
+        N = p.horizon
+        if U.ndim == 1 and U.shape == (p.nu,):
+            U = np.tile(U, (N, 1))
+        if U.shape != (N, p.nu):
+            raise ValueError(
+                f"{label}: the inputs must have shape (N, nu) = {(N, p.nu)} or (nu,) = "
+                f"({p.nu},), got shape {U.shape}"
+            )
+        _check_finite(label, "u", U, p.inputs)
+        if states is None:
+            return U, None
+        X = self._array(label, "states", states)
+        if X.shape != (N + 1, p.nx):
+            raise ValueError(
+                f"{label}: the states must have shape (N+1, nx) = {(N + 1, p.nx)}, got "
+                f"shape {X.shape}"
+            )
+        _check_finite(label, "x", X, p.states)
+        return U, X
+
+    @staticmethod
+    def _array(label: str, what: str, value: Any) -> np.ndarray:
+        if isinstance(value, str | bytes) or value is None:
+            raise TypeError(f"{label}: the {what} must be numeric, got {short_repr(value)}")
+        try:
+            return np.array(value, dtype=float)
+        except (TypeError, ValueError):
+            raise TypeError(
+                f"{label}: the {what} must be a numeric array, got {short_repr(value)}"
+            ) from None
+
+
+def _check_finite(label: str, key: str, arr: np.ndarray, names: tuple[str, ...]) -> None:
+    bad = np.argwhere(~np.isfinite(arr))
+    if bad.size:
+        k, j = (int(i) for i in bad[0])
+        raise ValueError(f"{label}: {key}[{k}, {j}] ({names[j]}) is {arr[k, j]}, not finite")
+
+
 def _check_tightening(tightening: Any, nc: int) -> np.ndarray:
     """The back-off as the margins of the one-scenario NLP, shape ``(1, nc)``, or raise."""
     delta = as_finite_vector("tightening", tightening, nc)
@@ -88,6 +217,12 @@ class DeterministicNMPC:
     tightening : array_like, shape (nc,), optional
         A constant back-off ``delta``: the constraints become ``c + delta <= mu``
         (``g*`` is still reported untightened). Zero when omitted.
+    initial_guess : array_like, mapping, Guess or callable, optional
+        Where a solve without a warm start begins: an input held over the horizon
+        (shape ``(nu,)``), an input sequence ``(N, nu)``, a trajectory
+        ``{"u": (N, nu), "x": (N+1, nx)}``, an earlier solution's ``guess``, or a
+        function ``fn(x)`` of the measured state returning one of them. Mid-range
+        inputs and their predicted states when omitted; see :meth:`set_initial_guess`.
     """
 
     def __init__(
@@ -100,6 +235,7 @@ class DeterministicNMPC:
         solver: str = "ipopt",
         solver_options: dict[str, Any] | None = None,
         tightening: Any = None,
+        initial_guess: Any = None,
     ) -> None:
         self.problem = problem
         self.transcription = ScenarioTranscription(
@@ -116,13 +252,50 @@ class DeterministicNMPC:
             self._margins = np.zeros((1, problem.nc))
         else:
             self._margins = _check_tightening(tightening, problem.nc)
+        self.initial_guess: InitialGuess | None = None
+        self.set_initial_guess(initial_guess)
+
+    def set_initial_guess(self, guess: Any) -> None:
+        """Begin every solve without a warm start from ``guess``.
+
+        A solve given an earlier solution's guess (the shifted plan of a closed loop)
+        still starts from it: this replaces only the mid-range inputs of a cold start.
+
+        Parameters
+        ----------
+        guess : array_like, mapping, Guess, callable or None
+            The forms of the constructor's ``initial_guess``; ``None`` goes back to
+            mid-range inputs and their predicted states.
+
+        Raises
+        ------
+        TypeError
+            If ``guess`` is not one of the forms, or not numeric.
+        ValueError
+            If its inputs or states do not have the horizon's shape, or hold a value
+            that is not finite.
+        """
+        self.initial_guess = None if guess is None else InitialGuess(self.problem, guess)
 
     def forget(self) -> None:
         """Make the next solve independent of the solves before it.
 
-        See :meth:`ScenarioTranscription.forget`.
+        The solver's memory between calls (the working set of the fast path's QPs) and
+        the calibration of its gate start afresh; the controllers call this in
+        ``reset``, so that a run does not depend on the runs solved before it.
         """
         self.transcription.forget()
+
+    def _cold_start(
+        self, x: np.ndarray, w: np.ndarray, signals: Any, given: InitialGuess | None
+    ) -> Guess:
+        tr = self.transcription
+        if given is None:
+            return tr.initial_guess(x, w, signals)
+        U, X = given.at(x)
+        if X is None:
+            return tr.guess_from_inputs(x, w[None, :], U, signals)
+        return Guess(u=U, x=X[None])
 
     def solve(
         self,
@@ -143,10 +316,11 @@ class DeterministicNMPC:
             Current state.
         w : array_like, shape (nw,), optional
             Parameter vector; the problem's nominal values when omitted.
-        guess : Guess, optional
+        guess : Guess, array_like, mapping or callable, optional
             Warm start: the ``guess`` of an earlier :class:`Solution`, typically
-            ``previous.guess.shifted(m)``; without it the solver starts from mid-range
-            inputs and their predicted states.
+            ``previous.guess.shifted(m)``, or a guess in any form of
+            ``initial_guess``; without it the solver starts from the constructor's
+            ``initial_guess``, or from mid-range inputs and their predicted states.
         u_prev : array_like, shape (nu,), optional
             Input applied last on the plant, seen by a stage cost with a move penalty;
             :meth:`Problem.default_previous_input` when omitted.
@@ -156,8 +330,8 @@ class DeterministicNMPC:
         tightening : array_like, shape (nc,), optional
             This solve's back-off, >= 0, in place of the constant one of the
             constructor: the margins are parameters of the NLP, so a back-off
-            recalibrated at every update (:mod:`snmpc._calibration`) is a re-solve, not
-            a rebuild.
+            recalibrated at every update (:class:`~snmpc.nmpc.Calibration`) is a
+            re-solve, not a rebuild.
         signals : array_like, shape (N+1, n_signals), optional
             The known signals at the update's time and the horizon's
             (``Problem.signal_values``); needed where the problem has signals.
@@ -172,15 +346,18 @@ class DeterministicNMPC:
         TypeError
             If ``x`` or ``w`` is not numeric.
         ValueError
-            If ``x`` or ``w`` has the wrong length or a value that is not finite, or
-            ``tightening`` has not ``nc`` finite entries >= 0.
+            If ``x`` or ``w`` has the wrong length or a value that is not finite,
+            ``tightening`` has not ``nc`` finite entries >= 0, or a guess not of the
+            horizon's shape or not finite.
         """
         p = self.problem
         x = p.check_state(x)
         w = p.w_nominal if w is None else p.check_parameters(w)
         tr = self.transcription
         if guess is None:
-            guess = tr.initial_guess(x, w, signals)
+            guess = self._cold_start(x, w, signals, self.initial_guess)
+        elif not isinstance(guess, Guess):
+            guess = self._cold_start(x, w, signals, InitialGuess(p, guess))
         r = tr.solve_predicted(
             x,
             w[None, :],

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from ._clustering import ScenarioSet
+from ._deterministic import InitialGuess
 from ._problem import Problem
 from ._solvers import FastGate
 from ._transcription import Guess, ScenarioTranscription, SolverStats
@@ -149,10 +150,18 @@ class StochasticNMPC:
         One slack per constraint component, one shared, or one per prediction step
         (``"stepwise"``, shared by the components of that step).
     solver : str, default "ipopt"
-        Any CasADi ``nlpsol`` plugin, or ``"fast"`` (condensed SQP with IPOPT
-        fallback, see :class:`~snmpc.ScenarioTranscription`).
+        Any CasADi ``nlpsol`` plugin, or ``"fast"`` (the condensed SQP, its result
+        refused where doubtful and IPOPT solving from the same guess, see
+        :class:`~snmpc.nmpc.Fallback`).
     solver_options : dict, optional
         Its options.
+    initial_guess : array_like, mapping, Guess or callable, optional
+        Where a solve without a warm start begins, for every scenario: an input held
+        over the horizon (shape ``(nu,)``), an input sequence ``(N, nu)`` (the states
+        its rollout at each scenario), a trajectory ``{"u": (N, nu), "x": (N+1, nx)}``
+        (the same states for every scenario), an earlier solution's ``guess``, or a
+        function ``fn(x)`` of the measured state returning one of them. Mid-range
+        inputs when omitted; see :meth:`set_initial_guess`.
     """
 
     def __init__(
@@ -168,6 +177,7 @@ class StochasticNMPC:
         slack: str = "vector",
         solver: str = "ipopt",
         solver_options: dict[str, Any] | None = None,
+        initial_guess: Any = None,
     ) -> None:
         self.problem = problem
         self.n_scenarios = check_positive_int("n_scenarios", n_scenarios)
@@ -189,6 +199,49 @@ class StochasticNMPC:
         )
         self._larger: dict[int, ScenarioTranscription] = {}
         self._gate_prior: FastGate | None = None
+        self.initial_guess: InitialGuess | None = None
+        self.set_initial_guess(initial_guess)
+
+    def set_initial_guess(self, guess: Any) -> None:
+        """Begin every solve without a warm start from ``guess``.
+
+        A solve given an earlier solution's guess still starts from it: this replaces
+        only the mid-range inputs of a cold start.
+
+        Parameters
+        ----------
+        guess : array_like, mapping, Guess, callable or None
+            The forms of the constructor's ``initial_guess``; ``None`` goes back to
+            mid-range inputs and their predicted states.
+
+        Raises
+        ------
+        TypeError
+            If ``guess`` is not one of the forms, or not numeric.
+        ValueError
+            If its inputs or states do not have the horizon's shape, or hold a value
+            that is not finite.
+        """
+        self.initial_guess = None if guess is None else InitialGuess(self.problem, guess)
+
+    def initial_inputs(self, x: Any) -> np.ndarray | None:
+        """The inputs of :attr:`initial_guess` at state ``x``, ``None`` without one.
+
+        What the deterministic solves of the same update (the batch) may start from.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            The measured state.
+
+        Returns
+        -------
+        ndarray, shape (N, nu), or None
+            The guess's inputs at ``x``.
+        """
+        if self.initial_guess is None:
+            return None
+        return self.initial_guess.at(self.problem.check_state(x))[0]
 
     def _transcription_for(self, n: int) -> ScenarioTranscription:
         if n <= self.n_scenarios:
@@ -216,10 +269,28 @@ class StochasticNMPC:
     def forget(self) -> None:
         """Make the next solve independent of the solves before it.
 
-        See :meth:`ScenarioTranscription.forget`; applies to every scenario count built.
+        The solver's memory between calls (the working set of the fast path's QPs) and
+        the calibration of its gate start afresh, for every scenario count built; the
+        controllers call this in ``reset``, so that a run does not depend on the runs
+        solved before it.
         """
         for tr in (self.transcription, *self._larger.values()):
             tr.forget()
+
+    @staticmethod
+    def _cold_start(
+        tr: ScenarioTranscription,
+        x: np.ndarray,
+        W: np.ndarray,
+        signals: Any,
+        given: InitialGuess | None,
+    ) -> Guess:
+        if given is None:
+            return tr.initial_guess(x, W, signals)
+        U, X = given.at(x)
+        if X is None:
+            return tr.guess_from_inputs(x, W, U, signals)
+        return Guess(u=U, x=np.repeat(X[None], tr.n_scenarios, axis=0))
 
     def margins(self, scenarios: ScenarioSet) -> np.ndarray:
         """Return the constraint margins ``k(eps_g) * sqrt(var_g)`` of the margin rule.
@@ -257,15 +328,17 @@ class StochasticNMPC:
             Current state.
         scenarios : ScenarioSet
             Centers, weights and within-cluster variances (the paper's D).
-        guess : Guess, optional
-            Warm start; mid-range inputs when omitted.
+        guess : Guess, array_like, mapping or callable, optional
+            Warm start: an earlier solution's ``guess``, or a guess in any form of
+            ``initial_guess``; without it the constructor's ``initial_guess``, or
+            mid-range inputs.
         u_prev : array_like, shape (nu,), optional
             Input applied last on the plant, seen by a stage cost with a move penalty;
             :meth:`Problem.default_previous_input` when omitted.
         margins : array_like, shape (n, nc), optional
             This solve's constraint margins, >= 0, in place of the margin rule's
-            (:meth:`margins`): how a calibration (:mod:`snmpc._calibration`) tries one
-            tightening after another on the same NLP. The variance terms of the cost
+            (:meth:`margins`): how a calibration (:class:`~snmpc.nmpc.Calibration`)
+            tries one tightening after another on the same NLP. The variance terms of the cost
             still follow the margin rule.
         signals : array_like, shape (N+1, n_signals), optional
             The known signals at the update's time and the horizon's
@@ -282,8 +355,9 @@ class StochasticNMPC:
             If ``scenarios`` is not a :class:`ScenarioSet` or ``x`` is not numeric.
         ValueError
             If ``x`` is not a finite state, or ``scenarios`` has another number of
-            parameters or constraint components than the problem, or ``margins`` is not
-            an ``(n, nc)`` array of finite values >= 0.
+            parameters or constraint components than the problem, ``margins`` is not
+            an ``(n, nc)`` array of finite values >= 0, or a guess is not of the
+            horizon's shape or not finite.
         """
         p = self.problem
         x = p.check_state(x)
@@ -304,8 +378,9 @@ class StochasticNMPC:
             W = np.concatenate([W, np.repeat(W[k : k + 1], pad, axis=0)])
             weights = np.concatenate([weights, np.zeros(pad)])
             M = np.concatenate([M, np.repeat(M[k : k + 1], pad, axis=0)])
-        if guess is None:
-            guess = tr.initial_guess(x, W, signals)
+        if guess is None or not isinstance(guess, Guess):
+            given = self.initial_guess if guess is None else InitialGuess(p, guess)
+            guess = self._cold_start(tr, x, W, signals, given)
         elif guess.x.shape[0] != tr.n_scenarios:
             guess = tr.guess_from_inputs(x, W, guess.u, signals)
         r = tr.solve_predicted(
