@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import casadi as ca
@@ -31,6 +32,18 @@ class Plant:
     measurement_std : array_like, shape (ny,), optional
         Standard deviation of the Gaussian noise on each output of the problem
         (``measure``); no noise when omitted. Only for a problem with outputs.
+    drift : callable, float or array_like, optional
+        True parameters that vary over time: a function ``drift(t)`` returning the
+        ``nw`` parameters of the period starting at ``t`` (``w`` is then its value at
+        0), or the per-period standard deviation ``sigma`` (one, or one per
+        parameter) of a random walk of their logarithms from ``w``,
+        ``w_k = w_{k-1} exp(sigma xi_k)``, ``xi_k ~ N(0, 1)`` from the plant's seed
+        (each parameter keeps its sign). Held over each period; constant when omitted.
+    seed : int or SeedSequence, optional
+        Seed of the plant's own draws: the problem's disturbances and a random-walk
+        drift, each period's drawn from a child of it keyed by the period's index (the
+        same whichever order the periods are asked in). :func:`~snmpc.simulate` given
+        a seed replaces it by a child of that seed; fresh entropy when omitted.
 
     Raises
     ------
@@ -39,8 +52,10 @@ class Plant:
         not numeric.
     ValueError
         If ``w`` does not have ``nw`` finite entries, ``rtol`` or ``atol`` is not
-        positive and finite, or ``measurement_std`` is given without outputs, has
-        another length than the outputs or a negative entry.
+        positive and finite, ``measurement_std`` is given without outputs, has
+        another length than the outputs or a negative entry, or ``drift`` is a
+        negative or non-finite spread or a function whose value at 0 is not ``nw``
+        finite parameters.
     """
 
     def __init__(
@@ -51,6 +66,8 @@ class Plant:
         rtol: float = 1e-10,
         atol: float = 1e-12,
         measurement_std: Any = None,
+        drift: Any = None,
+        seed: int | np.random.SeedSequence | None = None,
     ) -> None:
         if not isinstance(problem, Problem):
             raise TypeError(f"problem must be a snmpc.Problem, got {type(problem).__name__}")
@@ -67,8 +84,128 @@ class Plant:
             raise ValueError(f"measurement_std must be >= 0, got {self.measurement_std.tolist()}")
         self.rtol = check_positive_real("rtol", rtol)
         self.atol = check_positive_real("atol", atol)
+        self._drift_fn, self._drift_sigma = _drift(problem, drift)
+        if self._drift_fn is not None and w is None:
+            self.w = self._drift_fn(0.0)
+        self._seed = _seed_sequence(seed)
+        self._forget_draws()
         self._integrator = self._cvodes("plant", problem.tau, scaled=False)
         self._scaled: ca.Function | None = None
+
+    # -- what varies over time: the disturbances and the drifting parameters --------------
+    @property
+    def drifts(self) -> bool:
+        """Whether the true parameters vary over time (``drift``)."""
+        return self._drift_fn is not None or self._drift_sigma is not None
+
+    @property
+    def draws(self) -> bool:
+        """Whether the plant draws anything from its seed (disturbances, a random walk)."""
+        return bool(self.problem.n_disturbances) or self._drift_sigma is not None
+
+    def reseeded(self, seed: int | np.random.SeedSequence | None) -> Plant:
+        """Return a copy of the plant whose draws come from another seed.
+
+        The copy shares the integrators; this plant is unchanged.
+
+        Parameters
+        ----------
+        seed : int, SeedSequence or None
+            The copy's seed (see ``seed`` of :class:`Plant`).
+
+        Returns
+        -------
+        Plant
+            The copy.
+        """
+        clone = copy.copy(self)
+        clone._seed = _seed_sequence(seed)
+        clone._forget_draws()
+        return clone
+
+    def _forget_draws(self) -> None:
+        self._d_drawn: dict[int, np.ndarray] = {}
+        self._walk = np.zeros((1, self.problem.nw))  # log-steps of the walk, period by period
+
+    def _period(self, t: float) -> int:
+        """Index of the sampling period that holds time ``t`` (from 0)."""
+        return max(0, int(np.floor(float(t) / self.problem.tau + 1e-9)))
+
+    def _child(self, *key: int) -> np.random.Generator:
+        s = self._seed
+        return np.random.default_rng(
+            np.random.SeedSequence(s.entropy, spawn_key=(*s.spawn_key, *key))
+        )
+
+    def disturbance_at(self, t: float) -> np.ndarray:
+        """The disturbances the plant sees over the sampling period that holds time ``t``.
+
+        Parameters
+        ----------
+        t : float
+            A time of the run (units of ``tau``).
+
+        Returns
+        -------
+        ndarray, shape (n_disturbances,)
+            One draw of the problem's ``disturbance_sampler`` per period (per run with
+            ``disturbance_every="run"``); empty without disturbances.
+        """
+        p = self.problem
+        if not p.n_disturbances:
+            return np.zeros(0)
+        k = 0 if p.disturbance_every == "run" else self._period(t)
+        if k not in self._d_drawn:
+            self._d_drawn[k] = p.disturbance_sampler.sample(self._child(0, k), 1)[0]
+        return self._d_drawn[k]
+
+    def parameters_at(self, t: float) -> np.ndarray:
+        """The true parameters over the sampling period that holds time ``t``.
+
+        Parameters
+        ----------
+        t : float
+            A time of the run (units of ``tau``).
+
+        Returns
+        -------
+        ndarray, shape (nw,)
+            ``w`` without drift; else ``drift`` at the period's start, or the random
+            walk's value there.
+        """
+        if self._drift_fn is not None:
+            tk = self._period(t) * self.problem.tau
+            return self._drift_fn(tk)
+        if self._drift_sigma is None:
+            return self.w
+        k = self._period(t)
+        while self._walk.shape[0] <= k:  # extended period by period: its own order
+            j = self._walk.shape[0]
+            step = self._drift_sigma * self._child(1, j).standard_normal(self.problem.nw)
+            self._walk = np.vstack([self._walk, self._walk[-1] + step])
+        return self.w * np.exp(self._walk[k])
+
+    def history(self, n: int, t0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """What the plant saw over ``n`` periods from ``t0``: its parameters and disturbances.
+
+        Parameters
+        ----------
+        n : int
+            Number of periods.
+        t0 : float, default 0.0
+            Start of the first.
+
+        Returns
+        -------
+        w : ndarray, shape (n, nw)
+            The true parameters of each period.
+        d : ndarray, shape (n, n_disturbances)
+            The disturbances of each period.
+        """
+        tau, p = self.problem.tau, self.problem
+        W = np.array([self.parameters_at(t0 + k * tau) for k in range(n)]).reshape(n, p.nw)
+        D = np.array([self.disturbance_at(t0 + k * tau) for k in range(n)])
+        return W, D.reshape(n, p.n_disturbances)
 
     def _cvodes(self, name: str, t_end: float, *, scaled: bool) -> ca.Function:
         """CVODES over ``[0, t_end]``; ``scaled``: the right-hand side times a last input.
@@ -78,7 +215,8 @@ class Plant:
         more (benchmarks/README.md, "The plant").
         """
         p = self.problem
-        nv = p.nw + p.n_signals  # the parameters, then the signals held over the period
+        # the parameters, the signals and the disturbances held over the period
+        nv = p.nw + p.n_signals + p.n_disturbances
         x, u = ca.SX.sym("x", p.nx), ca.SX.sym("u", p.nu + nv + int(scaled))
         rhs = p.f(x, u[: p.nu], u[p.nu : p.nu + nv])
         return ca.integrator(
@@ -86,20 +224,33 @@ class Plant:
             {"abstol": self.atol, "reltol": self.rtol, "max_num_steps": 100000},
         )  # fmt: skip
 
-    def _held(self, t: float) -> np.ndarray:
-        """The parameters, then the signals at ``t`` (held over the period from it)."""
+    def _held(self, t: float, d: Any = None) -> np.ndarray:
+        """The parameters, the signals at ``t`` and the disturbances, held from ``t``."""
         p = self.problem
-        if not p.n_signals:
+        if not (p.n_signals or p.n_disturbances or self.drifts):
             return self.w
-        return np.concatenate([self.w, p.signal_values(t, 1)[0]])
+        if p.n_disturbances:
+            d = self.disturbance_at(t) if d is None else self._check_d(d)
+        return p.stage_parameters(self.parameters_at(t), p.signal_values(t, 1)[0], d)
+
+    def _check_d(self, d: Any) -> np.ndarray:
+        return as_finite_vector("d", d, self.problem.n_disturbances)
 
     def _stage_w(self, t0: float, n: int) -> np.ndarray:
-        """``(nw + n_signals, n)``: the model's parameter column at ``x(i)``, ``i = 1..n``."""
+        """The model's parameter column at ``x(i)``, ``i = 1..n``: those of the period
+        leading to it, the signals at its time."""
         p = self.problem
-        W = np.tile(self.w[:, None], n)
-        if not p.n_signals:
-            return W
-        return np.vstack([W, p.signal_values(t0 + p.tau, n).T])
+        if not (p.n_disturbances or self.drifts):
+            W = np.tile(self.w[:, None], n)
+            if not p.n_signals:
+                return W
+            return np.vstack([W, p.signal_values(t0 + p.tau, n).T])
+        Wp, D = self.history(n, t0)
+        parts = [Wp.T]
+        if p.n_signals:
+            parts.append(p.signal_values(t0 + p.tau, n).T)
+        parts.append(D.T)
+        return np.vstack(parts).reshape(-1, n)
 
     def measure(self, x: Any, u: Any, t: float, rng: np.random.Generator) -> np.ndarray:
         """What the sensors read at state ``x``: the problem's outputs, plus their noise.
@@ -124,11 +275,11 @@ class Plant:
         x = p.check_state(x)
         if not p.has_outputs:
             return x
-        w = p.stage_parameters(self.w, p.signal_values(t, 1)[0])
+        w = p.stage_parameters(self.parameters_at(t), p.signal_values(t, 1)[0])
         y = np.asarray(p.output(x, np.asarray(u, dtype=float), w), dtype=float).reshape(-1)
         return y + self.measurement_std * rng.standard_normal(p.ny)
 
-    def step(self, x: Any, u: Any, t: float = 0.0) -> np.ndarray:
+    def step(self, x: Any, u: Any, t: float = 0.0, *, d: Any = None) -> np.ndarray:
         """Return the state after one sampling period from ``x`` with ``u`` held.
 
         Parameters
@@ -138,7 +289,10 @@ class Plant:
         u : array_like, shape (nu,)
             Input held over the period; it must lie inside the input bounds.
         t : float, default 0.0
-            Time of the period's start: the known signals are held at their value then.
+            Time of the period's start: the known signals are held at their value then,
+            the disturbances and drifting parameters at the period's.
+        d : array_like, shape (n_disturbances,), optional
+            The disturbances held over the period instead of the plant's own draw.
 
         Returns
         -------
@@ -156,7 +310,7 @@ class Plant:
         p = self.problem
         x = p.check_state(x)
         u = p.check_inputs(np.atleast_2d(u))[0]
-        out = self._integrator(x0=x, u=np.concatenate([u, self._held(t)]))
+        out = self._integrator(x0=x, u=np.concatenate([u, self._held(t, d)]))
         return np.asarray(out["xf"]).reshape(-1)
 
     def advance(self, x: Any, u: Any, dt: float, t: float = 0.0) -> np.ndarray:
@@ -305,5 +459,43 @@ class Plant:
         stage = (
             np.asarray(p.stage.map(n)(X[1:].T, U.T, W, U_prev.T)).reshape(-1) if n else np.zeros(0)
         )
-        terminal = float(p.terminal(X[-1], self._held(t0 + n * p.tau)))
+        last = W[:, -1] if n and (p.n_disturbances or self.drifts) else self._held(t0 + n * p.tau)
+        terminal = float(p.terminal(X[-1], last))
         return stage, terminal
+
+
+def _seed_sequence(seed: Any) -> np.random.SeedSequence:
+    if isinstance(seed, np.random.SeedSequence):
+        return seed
+    try:
+        return np.random.SeedSequence(seed)
+    except (TypeError, ValueError):
+        raise TypeError(
+            f"seed must be None, a non-negative integer or a numpy SeedSequence, got {seed!r}"
+        ) from None
+
+
+def _drift(problem: Problem, drift: Any) -> tuple[Any, Any]:
+    """``drift`` as (a checked function of time, or None; a walk's spread, or None)."""
+    if drift is None:
+        return None, None
+    if callable(drift):
+        def at(t: float) -> np.ndarray:
+            try:
+                value = drift(float(t))
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"drift({t:g}) failed: {exc}") from None
+            return problem.check_parameters(value, f"drift({t:g})")
+
+        at(0.0)
+        return at, None
+    if isinstance(drift, str | bool):
+        raise TypeError(
+            f"drift must be a function of time or a random walk's spread, got {drift!r}"
+        )
+    sigma = as_finite_vector(
+        "drift", [drift] * problem.nw if np.ndim(drift) == 0 else drift, problem.nw
+    )
+    if np.any(sigma < 0):
+        raise ValueError(f"drift must be >= 0 (a standard deviation), got {sigma.tolist()}")
+    return None, sigma

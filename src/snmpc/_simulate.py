@@ -100,7 +100,10 @@ def simulate(
         ``x (time, state)``, ``u (step, input)``, ``c (step, constraint)`` — the plant's
         constraint values —, ``stage_cost (step)`` and ``terminal_cost`` — the cost
         along the plant's trajectory, at its true parameters —, ``u_init (input)``
-        (``u_prev``) and ``w_true (parameter)``; per update: ``t_update``,
+        (``u_prev``) and ``w_true (parameter)`` (the plant's parameters at the start);
+        for a problem with disturbances ``d (step, disturbance)``, those the plant saw
+        over each period (drawn from a child of ``seed``), and for a drifting plant
+        ``w_period (step, parameter)``, its parameters over each; per update: ``t_update``,
         ``success``, ``status``, ``iterations``, ``slack_max``, ``<part>_time`` for
         each timing part, in seconds, and ``info_<key>`` for each scalar entry of the
         plans' ``info``. The attr ``stopped`` is empty for a complete run; when the
@@ -154,6 +157,7 @@ def simulate(
         _check_certificate(certificate, problem)
 
     u_init = problem.check_inputs(problem.check_previous_input(u_prev)[None, :], "u_prev")[0]
+    plant = _seeded_plant(plant, seed)
 
     X = np.empty((n_steps + 1, problem.nx))
     U = np.empty((n_steps, problem.nu))
@@ -203,6 +207,7 @@ def simulate(
     C = plant.constraint_values(X, U)
     stage, terminal = plant.costs(X, U, u_init)
     run = run_dataset(controller, plant, X, U, C, (stage, terminal, u_init), plans, m)
+    _record_plant(run, plant, U.shape[0])
     run.attrs["stopped"] = stopped
     run.attrs["violation_tol"] = tol
     run.attrs["startup_time"] = startup
@@ -308,6 +313,46 @@ def _check_certificate(certificate: Any, problem: Any) -> None:
         )
 
 
+#: Spawn key of the plant's own draws (its disturbances, a random walk) under a run's seed.
+PLANT_KEY = 11
+
+
+def _seeded_plant(plant: Plant, seed: Any) -> Plant:
+    """The plant of the run: its draws from a child of ``seed`` (its own without a seed).
+
+    A plant whose integration is its own (another ``step``, an FMU's) cannot apply the
+    problem's disturbances, so it is refused with a problem that has them.
+    """
+    p = plant.problem
+    if p.n_disturbances and type(plant).step is not Plant.step:
+        raise ValueError(
+            f"{type(plant).__name__} integrates on its own and does not apply the "
+            f"disturbances {list(p.disturbance_names)} of problem {p.name!r}; use a "
+            "snmpc.Plant"
+        )
+    if seed is None or not getattr(plant, "draws", False):
+        return plant
+    seq = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+    return plant.reseeded(
+        np.random.SeedSequence(seq.entropy, spawn_key=(*seq.spawn_key, PLANT_KEY))
+    )
+
+
+def _record_plant(run: xr.Dataset, plant: Plant, n: int) -> None:
+    """The disturbances the plant saw, and its parameters where they drift, per period."""
+    p = plant.problem
+    drifts = getattr(plant, "drifts", False)
+    if not (p.n_disturbances or drifts):
+        return
+    W, D = plant.history(n)
+    if p.n_disturbances:
+        run["d"] = (("step", "disturbance"), D)
+        run.coords["disturbance"] = list(p.disturbance_names)
+        run.attrs["disturbance_every"] = p.disturbance_every
+    if drifts:
+        run["w_period"] = (("step", "parameter"), W)
+
+
 def _plant_step(plant: Plant, X: np.ndarray, U: np.ndarray, k: int) -> str:
     """Integrate period ``k`` into ``X[k + 1]``; the reason, if the integrator failed."""
     tau = plant.problem.tau
@@ -315,7 +360,9 @@ def _plant_step(plant: Plant, X: np.ndarray, U: np.ndarray, k: int) -> str:
         # as a solve is: a signal raised inside CVODES' right-hand side would end the
         # step as failed (and CVODES print why); it is raised once the step is done
         with shielded():
-            if plant.problem.n_signals:  # the signals held from the period's start
+            # the signals, disturbances and drifting parameters of the period's start
+            p = plant.problem
+            if p.n_signals or p.n_disturbances or getattr(plant, "drifts", False):
                 X[k + 1] = plant.step(X[k], U[k], k * tau)
             else:
                 X[k + 1] = plant.step(X[k], U[k])
