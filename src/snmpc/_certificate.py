@@ -123,6 +123,11 @@ class Certificate:
                 f"the certificate does not take known signals yet (the problem has "
                 f"{list(problem.signal_names)}); certify_samples=0 turns it off"
             )
+        if problem.n_disturbances:
+            raise ValueError(
+                f"the certificate does not take disturbances yet (the problem has "
+                f"{list(problem.disturbance_names)}); certify_samples=0 turns it off"
+            )
         self.sampler = parameter_sampler(sampler, problem, "sampler")
         self.n_samples = check_positive_int("n_samples", n_samples)
         self.beta = check_open_unit("beta", beta)

@@ -71,6 +71,11 @@ class WallClockPlant:
                 f"a wall-clock plant does not take known signals yet (the problem has "
                 f"{list(p.signal_names)}); simulate() runs such a problem"
             )
+        if p.n_disturbances or getattr(plant, "drifts", False):
+            what = f"disturbances {list(p.disturbance_names)}" if p.n_disturbances else "drift"
+            raise ValueError(
+                f"a wall-clock plant does not take {what} yet; simulate() runs such a plant"
+            )
         self.period_s = check_positive_real("period_s", period_s)
         self._X = [p.check_state(x0, "x0")]
         self._published = [0.0]  # wall seconds from the start at which each state was known
