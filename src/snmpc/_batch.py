@@ -505,7 +505,9 @@ class BatchSolver:
         x = p.check_state(x)
         u_prev = p.check_previous_input(u_prev)
         W = np.asarray(W, dtype=float)
-        if W.ndim != 2 or W.shape[1] != p.nw or W.shape[0] < 1:
+        # parameters, each followed by its disturbances over the horizon where it has them
+        width = (p.nw + p.n_disturbances * p.horizon) if W.ndim == 2 and p.n_disturbances else p.nw
+        if W.ndim != 2 or W.shape[1] not in (p.nw, width) or W.shape[0] < 1:
             raise ValueError(f"W must have shape (n >= 1, {p.nw}), got {W.shape}")
         if deadline is not None and not isinstance(deadline, Deadline):
             raise TypeError(f"deadline must be a Deadline, got {deadline!r}")

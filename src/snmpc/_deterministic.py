@@ -314,8 +314,10 @@ class DeterministicNMPC:
         ----------
         x : array_like, shape (nx,)
             Current state.
-        w : array_like, shape (nw,), optional
-            Parameter vector; the problem's nominal values when omitted.
+        w : array_like, shape (nw,) or (nw + N * n_disturbances,), optional
+            Parameter vector (followed by a disturbance sequence over the horizon,
+            ``Problem.disturbance_sequences``, where the problem has disturbances; their
+            nominal values when not); the problem's nominal values when omitted.
         guess : Guess, array_like, mapping or callable, optional
             Warm start: the ``guess`` of an earlier :class:`Solution`, typically
             ``previous.guess.shifted(m)``, or a guess in any form of
@@ -352,7 +354,7 @@ class DeterministicNMPC:
         """
         p = self.problem
         x = p.check_state(x)
-        w = p.w_nominal if w is None else p.check_parameters(w)
+        w = p.w_nominal if w is None else p.check_uncertainty(w)
         tr = self.transcription
         if guess is None:
             guess = self._cold_start(x, w, signals, self.initial_guess)
