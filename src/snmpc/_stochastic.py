@@ -364,7 +364,9 @@ class StochasticNMPC:
         if not isinstance(scenarios, ScenarioSet):
             raise TypeError(f"scenarios must be a ScenarioSet, got {type(scenarios).__name__}")
         n = scenarios.n
-        if scenarios.w.shape[1] != p.nw or scenarios.var_g.shape[1] != p.nc:
+        # the parameters, each followed by its disturbance sequence where it has one
+        widths = {p.nw, p.nw + p.n_disturbances * p.horizon}
+        if scenarios.w.shape[1] not in widths or scenarios.var_g.shape[1] != p.nc:
             raise ValueError(
                 f"scenarios have nw={scenarios.w.shape[1]}, nc={scenarios.var_g.shape[1]}; "
                 f"the problem has nw={p.nw}, nc={p.nc}"
