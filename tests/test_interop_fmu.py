@@ -135,3 +135,26 @@ def test_a_missing_fmpy_says_how_to_install_it(problem, monkeypatch):
     monkeypatch.setitem(sys.modules, "fmpy", None)
     with pytest.raises(ModuleNotFoundError, match=r'pip install "snmpc\[interop\]"'):
         FMUPlant(problem, FMU)
+
+
+def test_an_fmu_plant_refuses_known_signals_and_disturbances_in_one_line(problem):
+    def tiny(**extra):
+        return snmpc.Problem(
+            states=["h1", "h2"], inputs=["q"], parameters={"a": 1.0},
+            dynamics=extra.pop("dynamics"), stage_cost=lambda x, u, w: x[1] ** 2,
+            tau=1.0, horizon=3, u_lb=[0.0], u_ub=[1.0], **extra,
+        )  # fmt: skip
+
+    signals = tiny(dynamics=lambda x, u, w, p: -w[0] * x + u + p[0], signals={"inflow": 0.1})
+    with pytest.raises(ValueError, match=r"does not take the problem's known signals.*'inflow'"):
+        FMUPlant(signals, FMU)
+    loads = tiny(
+        dynamics=lambda x, u, w, d: -w[0] * x + u + d[0],
+        disturbances={"load": 0.0},
+        disturbance_sampler=snmpc.GaussianSampler([0.0], sigma=0.1),
+    )
+    with pytest.raises(ValueError, match=r"does not take the problem's disturbances \(it has 1\)"):
+        FMUPlant(loads, FMU)
+    with FMUPlant(problem, FMU, w=W_TRUE) as plant:  # constant parameters, nothing drawn
+        assert not plant.drifts and not plant.draws
+        np.testing.assert_array_equal(plant.parameters_at(7.5), W_TRUE)

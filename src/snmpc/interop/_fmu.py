@@ -109,6 +109,11 @@ class FMUPlant(Plant):
                 f"an FMU plant does not take the problem's known signals (it has "
                 f"{list(problem.signal_names)}): the FMU computes its own inputs over time"
             )
+        if problem.n_disturbances:
+            raise ValueError(
+                f"an FMU plant does not take the problem's disturbances (it has "
+                f"{problem.n_disturbances}): the FMU computes its own inputs over time"
+            )
         if names is not None and not isinstance(names, Mapping):
             raise TypeError(f"names must be a mapping problem name -> FMU name, got {names!r}")
         if method not in _METHODS:
@@ -153,6 +158,32 @@ class FMUPlant(Plant):
         self._px = self._x.ctypes.data_as(POINTER(c_double))
         self._pdx = self._dx.ctypes.data_as(POINTER(c_double))
         self._start(fmpy, md)
+
+    # -- constant parameters: set once in the FMU, before its initialization ------------
+    @property
+    def drifts(self) -> bool:
+        """``False``: the FMU's parameters are set once, before its initialization."""
+        return False
+
+    @property
+    def draws(self) -> bool:
+        """``False``: an FMU plant draws nothing (no disturbances, no random walk)."""
+        return False
+
+    def parameters_at(self, t: float) -> np.ndarray:
+        """The true parameters, the same over every period.
+
+        Parameters
+        ----------
+        t : float
+            A time of the run (units of ``tau``).
+
+        Returns
+        -------
+        ndarray, shape (nw,)
+            ``w``.
+        """
+        return self.w
 
     # -- FMU life cycle ----------------------------------------------------------------
     def _read(self, fmpy: Any) -> Any:
