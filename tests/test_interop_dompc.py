@@ -54,8 +54,13 @@ def cstr_model(model_type: str = "continuous", tvp: bool = False):
     return model
 
 
-def cstr_mpc(model, *, soft: bool = True, setup: bool = True):
-    """do-mpc's examples/CSTR/template_mpc.py; ``soft=False`` bounds T_R as a hard nl_cons."""
+def cstr_mpc(model, *, soft: bool = True, setup: bool = True, tvp_fun=None):
+    """do-mpc's examples/CSTR/template_mpc.py; ``soft=False`` bounds T_R as a hard nl_cons.
+
+    On a model with the tvp ``C_b_ref``, the cost tracks it instead of 0.6, and
+    ``tvp_fun(t)`` gives its value at ``t`` (set on the MPC over the horizon, as do-mpc's
+    examples do; not set when ``None``).
+    """
     mpc = do_mpc.controller.MPC(model)
     mpc.settings.n_horizon = 20
     mpc.settings.n_robust = 1
@@ -71,8 +76,9 @@ def cstr_mpc(model, *, soft: bool = True, setup: bool = True):
     mpc.scaling["_x", "T_K"] = 100
     mpc.scaling["_u", "Q_dot"] = 2000
     mpc.scaling["_u", "F"] = 100
-    mterm = (model.x["C_b"] - 0.6) ** 2
-    lterm = (model.x["C_b"] - 0.6) ** 2
+    ref = model.tvp["C_b_ref"] if "C_b_ref" in model.tvp.keys() else 0.6
+    mterm = (model.x["C_b"] - ref) ** 2
+    lterm = (model.x["C_b"] - ref) ** 2
     mpc.set_objective(mterm=mterm, lterm=lterm)
     mpc.set_rterm(F=0.1, Q_dot=1e-3)
     mpc.bounds["lower", "_x", "C_a"] = 0.1
@@ -88,6 +94,15 @@ def cstr_mpc(model, *, soft: bool = True, setup: bool = True):
     mpc.bounds["upper", "_u", "Q_dot"] = 0.0
     mpc.set_nl_cons("T_R", model.x["T_R"], ub=140, soft_constraint=soft, penalty_term_cons=1e2)
     mpc.set_uncertainty_values(alpha=np.array([1.0, 1.05, 0.95]), beta=np.array([1.0, 1.1, 0.9]))
+    if tvp_fun is not None:
+        template = mpc.get_tvp_template()
+
+        def horizon_values(t_now):
+            for k in range(mpc.settings.n_horizon + 1):
+                template["_tvp", k, "C_b_ref"] = tvp_fun(t_now + k * mpc.settings.t_step)
+            return template
+
+        mpc.set_tvp_fun(horizon_values)
     if setup:
         mpc.setup()
     return mpc
@@ -225,8 +240,8 @@ def test_bad_inputs_are_refused_with_their_name():
         from_do_mpc(model, cstr_mpc(model, setup=False))
     with pytest.raises(ValueError, match="soft_constraints must be one of"):
         from_do_mpc(model, cstr_mpc(model, setup=False), soft_constraints="soft")
-    with pytest.raises(ValueError, match="time-varying parameter"):
-        from_do_mpc(cstr_model(tvp=True))
+    with pytest.raises(ValueError, match=r"time-varying parameters \['C_b_ref'\] have no values"):
+        from_do_mpc(cstr_model(tvp=True), tau=1.0, horizon=2, stage_cost=lambda x, u, w: 0)
     with pytest.raises(ValueError, match="model_type='discrete' is not supported"):
         from_do_mpc(cstr_model("discrete"))
     with pytest.raises(ValueError, match="another do-mpc model"):
@@ -300,3 +315,124 @@ def test_vector_variables_and_mx_models_are_converted(symvar):
     np.testing.assert_allclose(np.asarray(p.f([1.0, 2.0], [0.5], [2.0])).ravel(), [2.0, -1.5])
     assert float(p.constraints([3.0, 0.0], [0.0], [1.0])) == pytest.approx(1.0)
     assert p.move_penalty.tolist() == [0.1]
+
+
+# -- time-varying parameters (tvp) as known signals ----------------------------------------
+
+
+def _ref(t):
+    """A setpoint schedule for C_b: 0.6 mol/L, then 0.7 from t = 0.01 h (module level: sent
+    to other processes)."""
+    return 0.6 if t < 0.01 - 1e-12 else 0.7
+
+
+def test_a_tvp_in_the_cost_is_a_signal_and_agrees_with_do_mpc():
+    model = cstr_model(tvp=True)
+    mpc = cstr_mpc(model, soft=False, tvp_fun=_ref)
+    p = from_do_mpc(model, mpc, signals={"C_b_ref": _ref}).problem
+    assert p.signal_names == ("C_b_ref",) and p.parameters == ("alpha", "beta")
+    z, noise = ca.DM.zeros(0), ca.DM.zeros(0)
+    for x, u, w, u_prev in _points(p, np.random.default_rng(2), 10):
+        for ref in (0.55, 0.7):
+            wp = np.r_[w, ref]  # the model functions take (parameters, signals)
+            lterm = float(mpc.lterm_fun(x, u, z, ref, w))
+            rterm = float(np.sum([0.1, 1e-3] * ((u - u_prev) / [100.0, 2000.0]) ** 2))
+            assert float(p.stage(x, u, wp, u_prev)) == pytest.approx(lterm + rterm, rel=1e-12)
+            assert float(p.terminal(x, wp)) == pytest.approx(float(mpc.mterm_fun(x, ref, w)))
+            xdot = np.asarray(model._rhs_fun(x, u, z, ref, w, noise)).ravel()
+            np.testing.assert_allclose(np.asarray(p.f(x, u, wp)).ravel(), xdot, rtol=1e-12)
+    np.testing.assert_array_equal(p.signal_values(0.0, 4).ravel(), [0.6, 0.6, 0.7, 0.7])
+    # read from the MPC's tvp_fun when not given: its first stage at each time
+    q = from_do_mpc(model, mpc).problem
+    np.testing.assert_array_equal(q.signal_values(0.0, 4), p.signal_values(0.0, 4))
+    np.testing.assert_array_equal(q.signal_values(0.0125, 3).ravel(), [0.7, 0.7, 0.7])
+
+
+def test_a_tvp_held_at_a_constant_gives_the_run_of_the_constant_model():
+    model = cstr_model(tvp=True)
+    mpc = cstr_mpc(model, soft=False, setup=False)
+    p = from_do_mpc(model, mpc, signals={"C_b_ref": 0.6}).problem.with_horizon(8)
+    other = cstr_model()
+    plain = from_do_mpc(other, cstr_mpc(other, soft=False, setup=False))
+    q = plain.problem.with_horizon(8)
+    x0 = np.array([0.8, 0.5, 134.14, 130.0])
+    runs = [
+        snmpc.simulate(snmpc.NominalMPC(pr), snmpc.Plant(pr), x0, n_steps=3, seed=0)
+        for pr in (p, q)
+    ]
+    np.testing.assert_allclose(runs[0]["u"].values, runs[1]["u"].values, rtol=1e-7, atol=1e-9)
+    # and a setpoint step reaches the predictions: the plan differs once the step is near
+    step = from_do_mpc(model, mpc, signals={"C_b_ref": [[0.0, 0.6], [0.02, 0.8]]})
+    pr = step.problem.with_horizon(8)
+    run = snmpc.simulate(snmpc.NominalMPC(pr), snmpc.Plant(pr), x0, n_steps=3, seed=0)
+    assert run.attrs["stopped"] == "" and bool(run["success"].all())
+    assert not np.allclose(run["u"].values, runs[1]["u"].values, rtol=1e-3)
+
+
+def _forced_oscillator(symvar: str = "SX"):
+    """A mass on a spring pushed by a known external force (a vector tvp) and a bounded
+    input; its position bounded through a constraint that the force's second component
+    shifts."""
+    model = do_mpc.model.Model("continuous", symvar)
+    pos = model.set_variable("_x", "pos", shape=(2, 1))
+    force = model.set_variable("_u", "f")
+    a = model.set_variable("_p", "a")
+    ext = model.set_variable("_tvp", "ext", shape=(2, 1))
+    model.set_rhs("pos", ca.vertcat(pos[1], -a * pos[0] + force + ext[0]))
+    model.setup()
+    mpc = do_mpc.controller.MPC(model)
+    mpc.settings.n_horizon, mpc.settings.t_step = 5, 0.1
+    mpc.set_objective(lterm=ca.sumsqr(model.x["pos"] - ext[1]), mterm=ca.sumsqr(model.x["pos"]))
+    mpc.set_rterm(f=0.1)
+    mpc.bounds["lower", "_u", "f"], mpc.bounds["upper", "_u", "f"] = -1.0, 1.0
+    mpc.set_nl_cons("pos", model.x["pos"][0] - ext[1], ub=2.0)
+    mpc.set_uncertainty_values(a=[1.0, 2.0])
+    return model, mpc
+
+
+@pytest.mark.parametrize("symvar", ["SX", "MX"])
+def test_a_vector_tvp_in_the_dynamics_and_a_constraint(symvar):
+    model, mpc = _forced_oscillator(symvar)
+    signals = {"ext_0": lambda t: np.sin(t), "ext_1": [[0.0, 0.0], [0.3, 0.5]]}
+    p = from_do_mpc(model, mpc, signals=signals).problem
+    assert p.signal_names == ("ext_0", "ext_1") and p.constraint_names == ("pos",)
+    z = ca.DM.zeros(0)
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        x, u, w, e = (
+            rng.normal(size=2),
+            rng.uniform(-1, 1, 1),
+            [rng.uniform(1, 2)],
+            rng.normal(size=2),
+        )
+        wp = np.r_[w, e]
+        xdot = np.asarray(model._rhs_fun(x, u, z, e, w, ca.DM.zeros(0))).ravel()
+        np.testing.assert_allclose(np.asarray(p.f(x, u, wp)).ravel(), xdot, rtol=1e-12)
+        assert float(p.constraints(x, u, wp)) == pytest.approx(x[0] - e[1] - 2.0, rel=1e-12)
+        lterm = float(mpc.lterm_fun(x, u, z, e, w))
+        assert float(p.stage(x, u, wp, u)) == pytest.approx(lterm, rel=1e-12)
+    values = p.signal_values(0.0, 5)
+    np.testing.assert_allclose(values[:, 0], np.sin(0.1 * np.arange(5)))
+    np.testing.assert_array_equal(values[:, 1], [0, 0, 0, 0.5, 0.5])
+    run = snmpc.simulate(snmpc.NominalMPC(p), snmpc.Plant(p), [0.5, 0.0], n_steps=4, seed=0)
+    assert run.attrs["stopped"] == "" and bool(run["success"].all())
+
+
+def test_a_tvp_without_values_or_a_name_not_a_tvp_is_refused_in_one_line():
+    model, mpc = _forced_oscillator()
+    with pytest.raises(ValueError, match=r"time-varying parameters \['ext_1'\] have no values"):
+        from_do_mpc(model, mpc, signals={"ext_0": 0.0})
+    with pytest.raises(
+        ValueError,
+        match=r"signals names 'ext', not a time-varying parameter.*"
+        r"its tvp are \['ext_0', 'ext_1'\]",
+    ):
+        from_do_mpc(model, mpc, signals={"ext": 0.0, "ext_0": 0.0, "ext_1": 0.0})
+    with pytest.raises(ValueError, match=r"signals names 'ref'.*\(it has none\)"):
+        plain = cstr_model()
+        from_do_mpc(plain, cstr_mpc(plain, soft=False, setup=False), signals={"ref": 1.0})
+    with pytest.raises(TypeError, match="signals must map tvp names to values, got list"):
+        from_do_mpc(model, mpc, signals=[0.0, 0.0])
+    with pytest.raises(ValueError, match=r"signal 'ext_0' at t=0.1 is nan"):
+        p = from_do_mpc(model, mpc, signals={"ext_0": lambda t: np.nan if t else 0.0, "ext_1": 0.0})
+        p.problem.signal_values(0.0, 3)

@@ -86,14 +86,16 @@ def from_do_mpc(
     soft_constraints: str = "raise",
     substeps: int = 2,
     name: str = "do_mpc",
+    signals: Mapping[str, Any] | None = None,
 ) -> DoMPCConversion:
     """Turn a continuous-time do-mpc model, and its MPC's settings, into a Problem.
 
     From the model (``do_mpc.model.Model``, set up): the states ``_x``, the inputs
     ``_u``, the parameters ``_p`` (do-mpc's uncertain parameters, snmpc's ``w``) and
-    the right-hand side, with the process noise ``_w`` at zero. A variable of several
-    components gives the names ``<name>_0, <name>_1, ...`` (in the order of do-mpc's
-    vector ``cat``). From the MPC (``do_mpc.controller.MPC``, set up or not):
+    the right-hand side, with the process noise ``_w`` at zero; the time-varying
+    parameters ``_tvp`` as the problem's known signals (``signals``). A variable of
+    several components gives the names ``<name>_0, <name>_1, ...`` (in the order of
+    do-mpc's vector ``cat``). From the MPC (``do_mpc.controller.MPC``, set up or not):
     ``t_step`` and ``n_horizon``; the cost ``lterm`` (stage) and ``mterm`` (terminal);
     ``set_rterm``'s weights, which do-mpc applies to the scaled inputs, as the move
     penalty ``r / scaling^2`` (a custom ``rterm`` expression is added to the stage
@@ -106,8 +108,9 @@ def from_do_mpc(
     constraints with the state at the start of each period, ``l(x(k), u(k))`` for
     ``k = 0..N-1``, snmpc with the state at its end, ``l(x(k+1), u(k))``
     (:class:`~snmpc.Problem`); the functions are the same, the predicted state they
-    see is one period later. do-mpc bounds ``x(N)`` only with terminal bounds, snmpc
-    with the state bounds.
+    see is one period later, and so are the signals they see (each at its state's
+    time). do-mpc bounds ``x(N)`` only with terminal bounds, snmpc with the state
+    bounds.
 
     Parameters
     ----------
@@ -127,7 +130,8 @@ def from_do_mpc(
         Input bounds, replacing the MPC's (snmpc needs them finite).
     stage_cost, terminal_cost : callable, optional
         Without an MPC: the costs in :class:`~snmpc.Problem`'s form,
-        ``stage_cost(x, u, w)`` and ``terminal_cost(x, w)``.
+        ``stage_cost(x, u, w)`` and ``terminal_cost(x, w)`` (with a keyword ``p`` for
+        the signals, where the model has ``_tvp``).
     soft_constraints : {"raise", "hard"}, default "raise"
         What to do with a soft nonlinear constraint of the MPC
         (``set_nl_cons(..., soft_constraint=True)``): refuse it, or make it a path
@@ -137,6 +141,16 @@ def from_do_mpc(
         Runge-Kutta-4 steps per sampling period in the controller's predictor.
     name : str, default "do_mpc"
         Name of the problem.
+    signals : mapping of str to float, callable or table, optional
+        The values of the model's time-varying parameters, by their names above: a
+        constant, a function ``fn(t)`` of time or a table of rows ``(t, value)``, as
+        :class:`~snmpc.Problem` takes its signals. do-mpc asks its user for a
+        ``tvp_fun(t_now)`` on the MPC (``set_tvp_fun``, the values over the horizon)
+        and another on the simulator (the values now): a tvp not named here is read
+        from the MPC's, its value at ``t_now`` being that of its first stage, so that
+        the plant and every prediction see the values do-mpc's MPC would at that
+        time. A function defined at module level (or a table) lets a campaign send
+        the problem to other processes; the MPC's ``tvp_fun`` usually cannot be sent.
 
     Returns
     -------
@@ -152,12 +166,14 @@ def from_do_mpc(
         given together with an MPC, or ``stage_cost`` is missing without one.
     ValueError
         If the model is not set up, or uses a feature that a Problem cannot state
-        (discrete-time dynamics, algebraic states, time-varying parameters, a soft
-        constraint under ``soft_constraints="raise"``, terminal bounds other than the
-        state bounds, a custom ``rterm`` with scaled inputs); if ``mpc`` is built on
-        another model or has no objective; if ``tau``, ``horizon`` or the nominal
-        parameters are neither given nor set in the MPC; if an input bound is not
-        finite; or if :class:`~snmpc.Problem` refuses the result.
+        (discrete-time dynamics, algebraic states, a soft constraint under
+        ``soft_constraints="raise"``, terminal bounds other than the state bounds, a
+        custom ``rterm`` with scaled inputs); if ``mpc`` is built on another model or
+        has no objective; if ``tau``, ``horizon`` or the nominal parameters are
+        neither given nor set in the MPC; if a time-varying parameter has no values
+        (neither in ``signals`` nor from the MPC's ``tvp_fun``) or ``signals`` names
+        one the model does not have; if an input bound is not finite; or if
+        :class:`~snmpc.Problem` refuses the result.
 
     Examples
     --------
@@ -182,6 +198,8 @@ def from_do_mpc(
     states = _names(model._x)
     inputs = _names(model._u)
     p_names = _names(model._p)
+    tvp_names = _names(model._tvp)
+    sources = _signal_sources(tvp_names, signals, mpc)
     scenarios = _scenarios(mpc, len(p_names))
     nominal = _nominal(p_names, parameters, scenarios)
     if scenarios is None:
@@ -193,15 +211,22 @@ def from_do_mpc(
     zero_z, zero_tvp = ca.DM.zeros(model.n_z), ca.DM.zeros(model.n_tvp)
     zero_noise = ca.DM.zeros(model.n_w)
 
-    def dynamics(x: Any, u: Any, w: Any) -> Any:
-        return model._rhs_fun(x, u, zero_z, zero_tvp, w, zero_noise)
+    if tvp_names:
+
+        def dynamics(x: Any, u: Any, w: Any, p: Any) -> Any:
+            return model._rhs_fun(x, u, zero_z, p, w, zero_noise)
+
+    else:
+
+        def dynamics(x: Any, u: Any, w: Any) -> Any:
+            return model._rhs_fun(x, u, zero_z, zero_tvp, w, zero_noise)
 
     kwargs: dict[str, Any] = {}
     if mpc is None:
         lb, ub = _bounds_given(u_lb, u_ub, nu)
         kwargs.update(stage_cost=stage_cost, terminal_cost=terminal_cost, u_lb=lb, u_ub=ub)
     else:
-        kwargs.update(_from_mpc(mpc, model, inputs, (zero_z, zero_tvp)))
+        kwargs.update(_from_mpc(mpc, model, inputs, zero_z, bool(tvp_names)))
         lb = kwargs["u_lb"] if u_lb is None else u_lb
         ub = kwargs["u_ub"] if u_ub is None else u_ub
         kwargs["u_lb"], kwargs["u_ub"] = _bounds_given(lb, ub, nu, inputs)
@@ -216,6 +241,7 @@ def from_do_mpc(
             substeps=substeps,
             positive_parameters=bool(np.all(scenarios > 0)),
             name=name,
+            signals=sources or None,
             **kwargs,
         ),
         scenarios=scenarios,
@@ -234,10 +260,6 @@ def _check_model(model: Any) -> None:
     if model.n_z:
         raise ValueError(
             f"the do-mpc model has {model.n_z} algebraic state(s) (a DAE): not supported"
-        )
-    if model.n_tvp:
-        raise ValueError(
-            f"the do-mpc model has {model.n_tvp} time-varying parameter(s) (tvp): not supported"
         )
 
 
@@ -268,8 +290,11 @@ def _check_mpc(mpc: Any, model: Any, soft: str, costs: tuple[Any, Any]) -> None:
         )
 
 
-def _from_mpc(mpc: Any, model: Any, inputs: tuple[str, ...], zeros: tuple[Any, Any]) -> dict:
-    zero_z, zero_tvp = zeros
+def _from_mpc(
+    mpc: Any, model: Any, inputs: tuple[str, ...], zero_z: Any, tvp: bool
+) -> dict[str, Any]:
+    """The MPC's costs, bounds, scaling and constraints; with ``tvp``, functions of ``p``."""
+    zero_tvp = ca.DM.zeros(model.n_tvp)
     u_scale = _cat(mpc._u_scaling)
     out: dict[str, Any] = {
         "u_lb": _cat(mpc._u_lb),
@@ -278,18 +303,9 @@ def _from_mpc(mpc: Any, model: Any, inputs: tuple[str, ...], zeros: tuple[Any, A
         "x_ub": _cat(mpc._x_ub),
         "x_scale": _cat(mpc._x_scaling),
         "u_scale": u_scale,
-        "terminal_cost": lambda x, w: mpc.mterm_fun(x, zero_tvp, w),
     }
-    if mpc.flags.get("rterm_fun", False):
-
-        def stage(x: Any, u: Any, w: Any, u_prev: Any) -> Any:
-            lterm = mpc.lterm_fun(x, u, zero_z, zero_tvp, w)
-            return lterm + mpc.rterm_fun(x, u, u_prev, zero_z, zero_tvp, w)
-
-        out["stage_cost"] = stage
-    else:
-        out["stage_cost"] = lambda x, u, w: mpc.lterm_fun(x, u, zero_z, zero_tvp, w)
-        out["move_penalty"] = _cat(mpc.rterm_factor) / u_scale**2
+    lterm, mterm = mpc.lterm_fun, mpc.mterm_fun
+    rterm = mpc.rterm_fun if mpc.flags.get("rterm_fun", False) else None
     exprs, names = [], []
     for cons in mpc.nl_cons_list:
         expr = ca.vec(cons["expr"])
@@ -302,12 +318,69 @@ def _from_mpc(mpc: Any, model: Any, inputs: tuple[str, ...], zeros: tuple[Any, A
                 continue  # no bound
             exprs.append(expr[j] - float(ub[j]))
             names.append(cons["expr_name"] if n == 1 else f"{cons['expr_name']}_{j}")
+    con = None
     if exprs:
         args = [model._x, model._u, model._z, model._tvp, model._p]
         con = ca.Function("nl_cons", args, [ca.vertcat(*exprs)])
-        out["path_constraints"] = lambda x, u, w: con(x, u, zero_z, zero_tvp, w)
         out["constraint_names"] = names
+    if tvp:
+        out["terminal_cost"] = lambda x, w, p: mterm(x, p, w)
+        if rterm is not None:
+            out["stage_cost"] = lambda x, u, w, u_prev, p: (
+                lterm(x, u, zero_z, p, w) + rterm(x, u, u_prev, zero_z, p, w)
+            )
+        else:
+            out["stage_cost"] = lambda x, u, w, p: lterm(x, u, zero_z, p, w)
+        if con is not None:
+            out["path_constraints"] = lambda x, u, w, p: con(x, u, zero_z, p, w)
+    else:
+        out["terminal_cost"] = lambda x, w: mterm(x, zero_tvp, w)
+        if rterm is not None:
+            out["stage_cost"] = lambda x, u, w, u_prev: (
+                lterm(x, u, zero_z, zero_tvp, w) + rterm(x, u, u_prev, zero_z, zero_tvp, w)
+            )
+        else:
+            out["stage_cost"] = lambda x, u, w: lterm(x, u, zero_z, zero_tvp, w)
+        if con is not None:
+            out["path_constraints"] = lambda x, u, w: con(x, u, zero_z, zero_tvp, w)
+    if rterm is None:
+        out["move_penalty"] = _cat(mpc.rterm_factor) / u_scale**2
     return out
+
+
+def _signal_sources(
+    names: tuple[str, ...], signals: Mapping[str, Any] | None, mpc: Any
+) -> dict[str, Any]:
+    """A source for every time-varying parameter: the given one, else the MPC's ``tvp_fun``."""
+    if signals is not None and not isinstance(signals, Mapping):
+        raise TypeError(f"signals must map tvp names to values, got {type(signals).__name__}")
+    given = dict(signals or {})
+    unknown = sorted(str(k) for k in given if k not in names)
+    if unknown:
+        have = f"its tvp are {list(names)}" if names else "it has none"
+        raise ValueError(
+            f"signals names {unknown[0]!r}, not a time-varying parameter of the do-mpc "
+            f"model ({have})"
+        )
+    missing = [n for n in names if n not in given]
+    if missing and mpc is not None and mpc.flags.get("set_tvp_fun", False):
+        tvp_fun = mpc.tvp_fun
+        for j, n in enumerate(names):
+            if n in given:
+                continue
+
+            def now(t: float, j: int = j) -> float:
+                return float(_row(tvp_fun(t)["_tvp", 0])[j])
+
+            given[n] = now
+        missing = []
+    if missing:
+        raise ValueError(
+            f"the do-mpc model's time-varying parameters {missing} have no values: give "
+            "signals={name: constant, fn(t) or table of (t, value)}, or an mpc with "
+            "set_tvp_fun"
+        )
+    return {n: given[n] for n in names}
 
 
 def _size(shape: Any) -> int:
