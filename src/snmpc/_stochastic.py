@@ -225,7 +225,7 @@ class StochasticNMPC:
         self.initial_guess = None if guess is None else InitialGuess(self.problem, guess)
 
     def initial_inputs(self, x: Any) -> np.ndarray | None:
-        """The inputs of :attr:`initial_guess` at state ``x``, ``None`` without one.
+        """The inputs of the initial guess at state ``x``, ``None`` without one.
 
         What the deterministic solves of the same update (the batch) may start from.
 
