@@ -1,9 +1,9 @@
 """Models brought in from where users have them: do-mpc models and FMUs.
 
 * :func:`from_do_mpc` -- a do-mpc model and its MPC's settings (cost, bounds,
-  nonlinear constraints, sampling period, horizon, uncertainty values) as an
-  :class:`snmpc.Problem`, returned in a :class:`DoMPCConversion` with a sampler of
-  do-mpc's parameter scenarios;
+  nonlinear constraints, sampling period, horizon, uncertainty values, time-varying
+  parameters as known signals) as an :class:`snmpc.Problem`, returned in a
+  :class:`DoMPCConversion` with a sampler of do-mpc's parameter scenarios;
 * :class:`FMUPlant` -- an FMU (FMI 2 or 3, model exchange, read with fmpy) as the
   true plant of a closed loop, wherever a :class:`snmpc.Plant` goes.
 
