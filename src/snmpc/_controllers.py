@@ -31,7 +31,7 @@ from ._clustering import ScenarioSet
 from ._controller import Plan, UpdateReport
 from ._deterministic import DeterministicNMPC, Solution
 from ._problem import Problem
-from ._sampling import Sampler, parameter_sampler
+from ._sampling import Sampler, as_sampler, parameter_sampler
 from ._selection import (
     AllSamplesSelector,
     RandomSelector,
@@ -114,6 +114,11 @@ def _calibration(problem: Problem, sampler: Any, s: Settings) -> Calibration:
             f"margin='calibrated' does not take known signals yet (the problem has "
             f"{list(problem.signal_names)}); use margin='paper', 'cantelli' or 'gaussian'"
         )
+    if problem.n_disturbances:
+        raise ValueError(
+            f"margin='calibrated' does not take disturbances yet (the problem has "
+            f"{list(problem.disturbance_names)}); use margin='paper', 'cantelli' or 'gaussian'"
+        )
     return Calibration(
         problem,
         sampler,
@@ -124,6 +129,20 @@ def _calibration(problem: Problem, sampler: Any, s: Settings) -> Calibration:
         time_budget=None if s.calibration_time_ms is None else s.calibration_time_ms / 1e3,
         violation_tol=s.violation_tol,
     )
+
+
+def _disturbance_sampler(problem: Problem, sampler: Any) -> Any:
+    """``sampler`` checked as a distribution of the problem's disturbances (or ``None``)."""
+    if sampler is None:
+        return None
+    if not problem.n_disturbances:
+        raise ValueError(
+            f"disturbance_sampler given, but problem {problem.name!r} has no disturbances"
+        )
+    return as_sampler(
+        sampler, problem.n_disturbances, "disturbance_sampler", what="disturbances",
+        names=problem.disturbance_names,
+    )  # fmt: skip
 
 
 def _calibration_figures(record: CalibrationRecord) -> dict[str, float]:
@@ -307,6 +326,30 @@ class _Loop:
     def _signals(self, t: float) -> dict[str, np.ndarray]:
         """``signals=`` for the solves of an update at ``t``; nothing without signals."""
         return {"signals": self.signals_at(t)} if self.problem.n_signals else {}
+
+    def follow_signals(self, problem: Problem) -> None:
+        """Predict with the signals of ``problem`` from the next update on.
+
+        A study that draws each run's signals (a meal time, a load profile) gives the
+        controller the run's problem; everything else of the controller stays built.
+
+        Parameters
+        ----------
+        problem : Problem
+            The controller's problem with other signal sources
+            (``Problem.with_signals``).
+
+        Raises
+        ------
+        ValueError
+            If ``problem`` is not this controller's problem with other signals.
+        """
+        if not isinstance(problem, Problem) or problem.f is not self.problem.f:
+            raise ValueError(
+                f"follow_signals takes the controller's problem {self.problem.name!r} with "
+                "other signals (problem.with_signals(...)), got another problem"
+            )
+        self.problem = problem
 
     def start(self) -> float:
         """Get ready for the first update: start the workers and build their solvers.
@@ -795,7 +838,9 @@ _SCENARIO_RAISES = """\
         If a count is below one, the number of representatives exceeds the buffer
         size ``n_b``, the sampler draws another number of parameters than the problem
         has, ``eps_j`` or ``eps_g`` is outside (0, 1), ``apply_steps`` exceeds the
-        horizon, or ``deadline_ms`` on the simulated clock lacks ``iteration_ms``."""
+        horizon, ``deadline_ms`` on the simulated clock lacks ``iteration_ms``, or
+        ``disturbance_sampler`` is given for a problem without disturbances or draws
+        another number of them."""
 
 _SCENARIO_OWN = """\
     sampler : Sampler or callable
@@ -806,7 +851,14 @@ _SCENARIO_OWN = """\
         distribution suits every model.
     n_jobs : int, default 1
         Processes solving the batch (the results do not depend on it); with
-        ``solver="fast"`` the plan's ``report`` counts the solves IPOPT made."""
+        ``solver="fast"`` the plan's ``report`` counts the solves IPOPT made.
+    disturbance_sampler : Sampler or callable, optional
+        Tells the controller the distribution of the problem's disturbances (its
+        ``disturbance_sampler``, or a belief of one's own): each sample of the batch,
+        and so each scenario, then carries a disturbance sequence over the horizon
+        (``Problem.disturbance_sequences``) after its parameters, and the clustering's
+        centers include it. Without it the controller predicts with their nominal
+        values."""
 
 
 class ScenarioMPC(_Loop):
@@ -822,6 +874,7 @@ class ScenarioMPC(_Loop):
         settings: Settings | None = None,
         n_jobs: int = 1,
         name: str | None = None,
+        disturbance_sampler: Any = None,
         **shortcuts: Any,
     ) -> None:
         self.problem = _check_problem(problem)
@@ -843,6 +896,7 @@ class ScenarioMPC(_Loop):
         n_scenarios = selector.max_scenarios(n_b)
         check_positive_int(f"{type(selector).__name__}.max_scenarios({n_b})", n_scenarios)
         self.sampler = parameter_sampler(sampler, problem, "sampler")
+        self.disturbance_sampler = _disturbance_sampler(problem, disturbance_sampler)
         self._init_loop(s.apply_steps)
         self.mode, self.deadline_ms = s.mode, s.deadline_ms
         self.iteration_ms, self.clock = s.iteration_ms, s.clock
@@ -966,7 +1020,7 @@ class ScenarioMPC(_Loop):
         if ready is not None:
             self.buffer = ready.buffer
         else:
-            W = self.sampler.sample(self._rng, self.n_samples)
+            W = self._draw(self.n_samples)
             u_guess = self.stochastic.initial_inputs(x) if prev is None else prev.u
             ready = self._gather(
                 self.batch.submit(
@@ -1069,6 +1123,15 @@ class ScenarioMPC(_Loop):
             clustering_time=time.perf_counter() - t1,
         )
 
+    def _draw(self, n: int) -> np.ndarray:
+        """The ``n`` uncertainties of an update: parameters, each followed by a disturbance
+        sequence over the horizon where the controller is told their distribution."""
+        W = self.sampler.sample(self._rng, n)
+        if self.disturbance_sampler is None:
+            return W
+        D = self.problem.disturbance_sequences(self._rng, n, self.disturbance_sampler)
+        return np.hstack([W, D])
+
     def _deadline(self) -> Deadline | None:
         if self.deadline_ms is None:
             return None
@@ -1091,7 +1154,7 @@ class ScenarioMPC(_Loop):
             return None
         t_next = t + m * p.tau
         prev = self._memory.shifted_guess(t_next)
-        W = self.sampler.sample(self._rng, self.n_samples)
+        W = self._draw(self.n_samples)
         return self.batch.submit(
             x_next, W, t=t_next, u_prev=U[m - 1],
             u_guess=self.stochastic.initial_inputs(x_next) if prev is None else prev.u,
@@ -1145,6 +1208,7 @@ class ClusteredMPC(ScenarioMPC):
         settings: Settings | None = None,
         clusterer: Any = None,
         n_jobs: int = 1,
+        disturbance_sampler: Any = None,
         **shortcuts: Any,
     ) -> None:
         s = resolve(type(self).__name__, self._uses, settings, shortcuts)
@@ -1157,7 +1221,10 @@ class ClusteredMPC(ScenarioMPC):
             standardize=s.standardize,
             n_init=s.n_init,
         )
-        super().__init__(problem, selector, sampler=sampler, settings=s, n_jobs=n_jobs)
+        super().__init__(
+            problem, selector, sampler=sampler, settings=s, n_jobs=n_jobs,
+            disturbance_sampler=disturbance_sampler,
+        )  # fmt: skip
 
 
 class UnsupervisedMPC(ClusteredMPC):
@@ -1176,14 +1243,16 @@ class RandomScenarioMPC(ScenarioMPC):
         sampler: Sampler | Any,
         settings: Settings | None = None,
         n_jobs: int = 1,
+        disturbance_sampler: Any = None,
         **shortcuts: Any,
     ) -> None:
         s = resolve(type(self).__name__, self._uses, settings, shortcuts)
         s.check_buffer()
         self.n_clusters = s.n_clusters
         super().__init__(
-            problem, RandomSelector(s.n_clusters), sampler=sampler, settings=s, n_jobs=n_jobs
-        )
+            problem, RandomSelector(s.n_clusters), sampler=sampler, settings=s, n_jobs=n_jobs,
+            disturbance_sampler=disturbance_sampler,
+        )  # fmt: skip
 
 
 class FullScenarioMPC(ScenarioMPC):
@@ -1196,12 +1265,14 @@ class FullScenarioMPC(ScenarioMPC):
         sampler: Sampler | Any,
         settings: Settings | None = None,
         n_jobs: int = 1,
+        disturbance_sampler: Any = None,
         **shortcuts: Any,
     ) -> None:
         settings = resolve(type(self).__name__, self._uses, settings, shortcuts)
         super().__init__(
-            problem, AllSamplesSelector(), sampler=sampler, settings=settings, n_jobs=n_jobs
-        )
+            problem, AllSamplesSelector(), sampler=sampler, settings=settings, n_jobs=n_jobs,
+            disturbance_sampler=disturbance_sampler,
+        )  # fmt: skip
 
 
 # -- generated docstrings and signatures ---------------------------------------------------
@@ -1307,7 +1378,8 @@ _document(
     [
         _P("selector", _P.POSITIONAL_OR_KEYWORD),
         _SAMPLER,
-        *_keywords(("n_jobs", 1), ("name", None), ("settings", None)),
+        *_keywords(("n_jobs", 1), ("name", None), ("disturbance_sampler", None)),
+        *_keywords(("settings", None)),
     ],
 )
 for _cls, _summary in (
@@ -1333,7 +1405,11 @@ for _cls, _summary in (
         _SCENARIO_OWN + "\n" + _CLUSTERER_DOC,
         _cls._uses,
         _SCENARIO_RAISES,
-        [_SAMPLER, *_keywords(("n_jobs", 1), ("clusterer", None), ("settings", None))],
+        [
+            _SAMPLER,
+            *_keywords(("n_jobs", 1), ("clusterer", None), ("disturbance_sampler", None)),
+            *_keywords(("settings", None)),
+        ],
     )
 _document(
     RandomScenarioMPC,
@@ -1345,7 +1421,7 @@ _document(
     _SCENARIO_OWN,
     RandomScenarioMPC._uses,
     _SCENARIO_RAISES,
-    [_SAMPLER, *_keywords(("n_jobs", 1), ("settings", None))],
+    [_SAMPLER, *_keywords(("n_jobs", 1), ("disturbance_sampler", None), ("settings", None))],
 )
 _document(
     FullScenarioMPC,
@@ -1357,5 +1433,5 @@ _document(
     _SCENARIO_OWN,
     SCENARIO_SETTINGS,
     _SCENARIO_RAISES,
-    [_SAMPLER, *_keywords(("n_jobs", 1), ("settings", None))],
+    [_SAMPLER, *_keywords(("n_jobs", 1), ("disturbance_sampler", None), ("settings", None))],
 )
