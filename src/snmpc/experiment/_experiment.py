@@ -14,7 +14,12 @@ run index, never on which worker runs it or in which order:
 * the controller's own samples in run ``i``:
   ``SeedSequence(s, spawn_key=(CONTROLLER_STREAM, i))``;
 * run ``i``'s initial state, when it is drawn:
-  ``SeedSequence(s, spawn_key=(INITIAL_STATE_STREAM, i))``.
+  ``SeedSequence(s, spawn_key=(INITIAL_STATE_STREAM, i))``;
+* run ``i``'s signals, where the study draws them:
+  ``SeedSequence(s, spawn_key=(SIGNAL_STREAM, i))``.
+
+The plant's own draws (the problem's disturbances) come from a child of the controller's
+seed (see :func:`snmpc.simulate`), the same under every controller.
 
 The streams are independent, as in the paper (the plants and the controllers' samples are
 "fired independently"); run ``i`` meets the same plant under every controller (paired runs).
@@ -89,6 +94,7 @@ PLANT_STREAM = 0
 CONTROLLER_STREAM = 1
 INITIAL_STATE_STREAM = 2
 CALIBRATION_STREAM = 3  # the back-off's offline samples: one draw for the whole study
+SIGNAL_STREAM = 4
 #: Samples the back-off is calibrated on (see :meth:`snmpc.BackoffMPC.calibrate`).
 BACKOFF_SAMPLES = 200
 
@@ -455,6 +461,13 @@ class Experiment:
     name, description, labels, units, time_unit, run_label, typical_by : optional
         The presentation's fields one by one (``Presentation``): each changes the
         one of ``presentation``.
+    signals : mapping of str to callable, optional
+        Signals of the problem drawn per run (a meal time, a load profile), by name:
+        ``fn(rng)`` returns the run's source of that signal (a number, a function of
+        time or a table, as ``Problem(signals=...)`` takes), drawn from the
+        :class:`numpy.random.Generator` of the run's own stream (``SIGNAL_STREAM``).
+        Each run's controller predicts with them and its plant moves with them; the
+        run records their values per period as ``p (step, signal)``.
     parameters : mapping, optional
         The parameters the experiment was built with (recorded, not used).
     source : mapping, optional
@@ -499,6 +512,7 @@ class Experiment:
     presentation: Presentation
     parameters: Mapping[str, Any]
     source: Mapping[str, Any] | None
+    signals: Mapping[str, Callable[[np.random.Generator], Any]]
     #: Identifies this experiment in the per-worker cache of built controllers: a
     #: :meth:`replace` makes a new experiment, hence a new token; pickling keeps it.
     token: str = field(repr=False)
@@ -521,6 +535,7 @@ class Experiment:
         presentation: Presentation | None = None,
         parameters: Mapping[str, Any] | None = None,
         source: Mapping[str, Any] | None = None,
+        signals: Mapping[str, Callable[[np.random.Generator], Any]] | None = None,
         **shortcuts: Any,
     ) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 - frozen dataclass
@@ -539,6 +554,7 @@ class Experiment:
             "sampler": sampler, "u_prev": u_prev, "metrics": metrics,
             "controllers": {} if controllers is None else controllers,
             "parameters": {} if parameters is None else parameters, "source": source,
+            "signals": {} if signals is None else signals,
         }  # fmt: skip
         for k, v in given.items():
             set_(k, v)
@@ -632,6 +648,13 @@ class Experiment:
         set_("parameters", dict(self.parameters))
         if self.source is not None and not isinstance(self.source, Mapping):
             raise TypeError(f"source must be a mapping, got {type(self.source).__name__}")
+        set_("signals", _drawn_signals(self, p))
+        if p.n_disturbances and self.settings.certify_samples and p.nc:
+            raise ValueError(
+                f"certify_samples={self.settings.certify_samples}: the certificate does not "
+                f"take disturbances yet (problem {p.name!r} has "
+                f"{list(p.disturbance_names)}); certify_samples=0 turns it off"
+            )
         set_("token", uuid.uuid4().hex)
         set_("identity", {
             "plants_draws": _draws_digest(self.plants),
@@ -642,6 +665,8 @@ class Experiment:
             ],
             "controllers_code": {k: _code_digest(f) for k, f in self.controllers.items()},
         })  # fmt: skip
+        if self.signals:  # only then: the records of studies without them are unchanged
+            self.identity["signals_code"] = {k: _code_digest(f) for k, f in self.signals.items()}
 
     # -- derived ---------------------------------------------------------------------------
     @property
@@ -851,6 +876,7 @@ class Experiment:
         idx, seed = _check_index(index), _check_seed(seed)
         w = self.plant_parameters(idx, seed)
         x0 = self.initial_state(idx, seed)
+        problem = self.run_problem(idx, seed)
         ctrl = (
             self.controller(controller, n_jobs=n_jobs)
             if isinstance(controller, str)
@@ -858,10 +884,18 @@ class Experiment:
         )
         if isinstance(ctrl, Clairvoyant):  # a reference told the plant it controls
             ctrl.reveal(w)
+        if problem is not self.problem:
+            follow = getattr(ctrl, "follow_signals", None)
+            if not callable(follow):
+                raise TypeError(
+                    f"the study draws the signals {list(self.signals)} per run, but its "
+                    f"controller {type(ctrl).__name__} has no follow_signals(problem)"
+                )
+            follow(problem)
         try:
             run = simulate(
                 ctrl,
-                Plant(self.problem, w),
+                Plant(problem, w),
                 x0,
                 n_steps=self.n_steps,
                 apply_steps=self.apply_steps,
@@ -871,12 +905,45 @@ class Experiment:
                 certificate=self.certificate(ctrl.problem.horizon),
             )
         finally:
+            if problem is not self.problem:
+                ctrl.follow_signals(self.problem)  # type: ignore[attr-defined]
             if isinstance(controller, str):  # built here: stopped here
                 close_controller(ctrl)
+        if problem is not self.problem:
+            n = run.sizes["step"]
+            run["p"] = (("step", "signal"), problem.signal_values(0.0, n))
+            run.coords["signal"] = list(problem.signal_names)
         run.attrs["run"] = -1 if idx is None else idx
         run.attrs["study_seed"] = seed
         run.attrs["experiment"] = self.name
         return run
+
+    def run_problem(self, index: int | None, seed: int = 0) -> Problem:
+        """The problem of run ``index`` of study ``seed``: its drawn signals in place.
+
+        Parameters
+        ----------
+        index : int or None
+            Run index; ``None`` for the nominal run, which draws as run 0.
+        seed : int, default 0
+            Study seed.
+
+        Returns
+        -------
+        Problem
+            ``problem`` itself where the study draws no signals, else
+            ``problem.with_signals`` of one draw of each from the run's stream.
+
+        Raises
+        ------
+        ValueError
+            If ``index`` or ``seed`` is not a non-negative integer.
+        """
+        index, seed = _check_index(index), _check_seed(seed)
+        if not self.signals:
+            return self.problem
+        seq = np.random.SeedSequence(seed, spawn_key=(SIGNAL_STREAM, index or 0))
+        return _draw_signals(self, np.random.default_rng(seq))
 
     def certificate(self, horizon: int | None = None) -> Certificate | None:
         """The certificate of every plan of this experiment's runs (``None`` when off).
@@ -1169,6 +1236,38 @@ def _source(obj: Any) -> str:
         if code is None:
             return _describe(obj)
         return f"{code.co_code.hex()} {_describe(code.co_consts)} {code.co_names}"
+
+
+def _drawn_signals(e: Experiment, p: Problem) -> dict[str, Any]:
+    """The study's ``signals`` checked: the problem's, callables, a trial draw finite."""
+    if not isinstance(e.signals, Mapping):
+        raise TypeError(
+            f"signals must map signal names to fn(rng), got {type(e.signals).__name__}"
+        )
+    for name, fn in e.signals.items():
+        if name not in p.signal_names:
+            raise ValueError(
+                f"signals names {name!r}, which is no signal of problem {p.name!r}; its "
+                f"signals are {list(p.signal_names)}"
+            )
+        if not callable(fn):
+            raise TypeError(f"signal {name!r}: fn(rng) must be callable, got {fn!r}")
+    drawn = dict(e.signals)
+    if drawn:  # a trial draw over a run and a horizon beyond it
+        object.__setattr__(e, "signals", drawn)
+        n = int(math.ceil(e.duration / p.tau - 1e-9)) + p.horizon + 1
+        _draw_signals(e, np.random.default_rng(1)).signal_values(0.0, n)
+    return drawn
+
+
+def _draw_signals(e: Experiment, rng: np.random.Generator) -> Problem:
+    sources = {}
+    for name, fn in e.signals.items():
+        try:
+            sources[name] = fn(rng)
+        except Exception as exc:
+            raise type(exc)(f"signal {name!r}: fn(rng) failed: {exc}") from None
+    return e.problem.with_signals(sources)
 
 
 def _check_positive(problem: Problem, W: np.ndarray, what: str) -> None:
