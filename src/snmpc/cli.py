@@ -468,6 +468,10 @@ def _simulate_into(
         raise
     if run.attrs.get("stopped"):
         click.echo(f"the run ended early: {run.attrs['stopped']}", err=True)
+    shown = [m["name"] for m in study.shown()["metrics"]]
+    bad = [k for k in shown if k in metrics and metrics[k] is None]
+    if bad:
+        click.echo(f"not a finite number (null in summary.json): {', '.join(bad)}", err=True)
     click.echo(json.dumps({k: v for k, v in summary.items() if k not in ("experiment", "source")}))
     click.echo(f"wrote {out}/trajectory.csv, summary.json, run.nc, trajectory.png", err=True)
 
@@ -559,8 +563,18 @@ def echo_summary(summary: dict[str, Any], out: Path) -> None:
         click.echo(f"{name}: {json.dumps(shown)}")
     click.echo(f"wrote {out}/summary.json and {out}/runs.csv", err=True)
     finished = 0
+    metrics = [m["name"] for m in load_campaign(out).presentation.get("metrics", [])]
     for name, figures in summary["controllers"].items():
         finished += figures["n_runs"]
+        bad = {m: figures.get(f"{m}_not_finite") for m in metrics}
+        bad = {m: n for m, n in bad.items() if n}
+        if bad:
+            counts = ", ".join(f"{n} {m}" for m, n in bad.items())
+            click.echo(
+                f"{name}: of its {figures['n_runs']} run(s), not a finite number: {counts} "
+                "(null in runs.csv, left out of the medians)",
+                err=True,
+            )
         if figures.get("failed_runs"):
             click.echo(
                 f"{name}: {figures['failed_runs']} run(s) failed (see runs.csv); the first, "

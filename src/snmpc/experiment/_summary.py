@@ -213,6 +213,8 @@ class _Accumulator:
         for spec in self.metrics:
             values = self.column(spec["name"])
             out.update(_distribution(spec["name"], values, spec.get("thresholds", ())))
+            # its distribution leaves them out: a cost that overflowed must not vanish
+            out[f"{spec['name']}_not_finite"] = int(np.sum(~np.isfinite(values)))
             out[f"{spec['name']}_median_ci95"] = median_interval(values)
             for t in spec.get("thresholds", ()):
                 v = values[np.isfinite(values)]
@@ -290,8 +292,10 @@ def summarize_records(
         ``slack_updates`` (updates that relaxed a constraint) and ``n_updates``;
         ``startup_s_total``, the seconds the controllers spent starting their workers
         before the first updates (apart from every update time); and per metric ``m``: ``m_mean``,
-        ``m_median``, ``m_p10``, ``m_p90`` and ``m_frac_below_<t>`` per threshold.
-        Figures of an empty list are ``None``.
+        ``m_median``, ``m_p10``, ``m_p90`` and ``m_frac_below_<t>`` per threshold, over
+        the runs where ``m`` is a finite number, and ``m_not_finite``, the number of the
+        other runs (a ``closed_loop_cost`` that overflowed float64 on the plant's
+        trajectory, a metric that returned NaN). Figures of an empty list are ``None``.
 
     Raises
     ------
