@@ -853,29 +853,45 @@ class _Source:
         return self
 
 
-class _Unsent:
-    """Stands for a sampler that pickle could not carry to this process."""
+class _Carried:
+    """A sampler that pickle cannot carry (a lambda, a closure), carried as cloudpickle
+    bytes: unpickled where it is first drawn from, so that a process that never draws
+    (a batch worker) does not need it."""
 
-    def __init__(self, text: str, nw: int) -> None:
-        self.text, self.nw = text, nw
+    def __init__(self, sampler: Any) -> None:
+        self.text, self.nw = repr(sampler), sampler.nw
+        self.blob = _cloudpickle().dumps(sampler)
+        self._inner: Any = None
 
     def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
-        raise RuntimeError(
-            f"disturbance_sampler {self.text} could not be sent to this process; give a "
-            "sampler of snmpc or a function defined at module level"
-        )
+        if self._inner is None:
+            self._inner = _cloudpickle().loads(self.blob)
+        return self._inner.sample(rng, n)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"text": self.text, "nw": self.nw, "blob": self.blob, "_inner": None}
 
     def __repr__(self) -> str:
         return self.text
 
 
+def _cloudpickle() -> Any:
+    try:
+        import cloudpickle
+    except ImportError:  # joblib ships one
+        from joblib.externals import cloudpickle
+    return cloudpickle
+
+
 def _portable_sampler(sampler: Any) -> Any:
     import pickle
 
+    if isinstance(sampler, _Carried):
+        return sampler
     try:
         pickle.dumps(sampler)
-    except Exception:  # a lambda or a closure: the process that built it keeps it
-        return _Unsent(repr(sampler), sampler.nw)
+    except Exception:  # a lambda or a closure
+        return _Carried(sampler)
     return sampler
 
 
