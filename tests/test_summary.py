@@ -86,3 +86,39 @@ def test_a_campaign_with_finite_costs_says_nothing_of_them(tmp_path):
     assert "not a finite number" not in result.output
     s = json.loads((out / "summary.json").read_text())["controllers"]["nominal"]
     assert s["closed_loop_cost_not_finite"] == 0 and math.isfinite(s["closed_loop_cost_median"])
+
+
+@pytest.mark.parametrize("model", ["tanks", "bioreactor"])
+def test_every_row_has_its_plant_and_derived_settings_from_the_records(
+    tmp_path, monkeypatch, model
+):
+    """A study built in Python: runs.csv takes the plants and the back-off's delta from
+    the records alone (no study is loaded again)."""
+    import importlib
+
+    import snmpc.experiment._summary as summary_module
+    from snmpc._controller import derived_settings
+    from snmpc.experiment._storage import read_run, run_path
+
+    study = importlib.import_module(f"snmpc.examples.{model}").experiment(duration=4.0)
+    study = study.replace(n_samples=4)
+    run_campaign(study, ["nominal", "backoff"], 2, tmp_path, progress=False)
+
+    def never(campaign):
+        raise AssertionError("the records hold the plants: no study to load")
+
+    monkeypatch.setattr(summary_module, "stored_plants", never)
+    summary = summarize(tmp_path)
+    table = pd.read_csv(tmp_path / "runs.csv")
+    for c in ("nominal", "backoff"):
+        rows = table[table.controller == c].sort_values("run")
+        for p, k in zip(study.problem.parameters, range(study.problem.nw), strict=True):
+            w = [read_run(run_path(tmp_path, c, i))["w_true"].values[k] for i in range(2)]
+            np.testing.assert_array_equal(rows[f"w_true_{p}"].to_numpy(float), w)
+    delta = derived_settings(study.controller("backoff"))["delta"]
+    cons = list(study.problem.constraint_names)
+    columns = ["derived_delta"] if len(cons) == 1 else [f"derived_delta_{c}" for c in cons]
+    back = table[table.controller == "backoff"][columns].to_numpy(float)
+    np.testing.assert_allclose(back, np.tile(delta, (2, 1)), rtol=1e-12)
+    assert table[table.controller == "nominal"][columns].isna().all().all()
+    assert summary["controllers"]["backoff"]["derived"]["delta"]["min"] == pytest.approx(delta)

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from .._controller import Controller, close_controller
+from .._controller import Controller, close_controller, derived_settings
 from .._interrupt import check as check_interrupt
 from .._interrupt import interruptible, shielded, watch_owner
 from .._simulate import VIOLATION_TOL
@@ -242,8 +242,15 @@ def store_run(
     run: xr.Dataset,
     *,
     lease: str = "",
+    derived: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Write a run's file, then its record (figures and checksum); return the figures.
+
+    The record also keeps the plant's true parameters (the run's ``w_true``) and
+    ``derived``, what the run's controller derived from its problem (its ``derived()``
+    as lists of floats, e.g. the back-off's ``delta``): the
+    summaries put both in every row of ``runs.csv`` from the records alone, whether the
+    study can be loaded again or was built in Python.
 
     With a ``lease`` (the campaign's lock, as it read when the campaign took the
     folder), nothing is written unless the folder's lock still reads so: a task that was
@@ -268,6 +275,10 @@ def store_run(
             "metrics": {k: finite_or_none(v) for k, v in metrics.items()},
             "timing_sums": timing_sums(run),
             "violating_steps": violating_steps(run),
+            "w_true": (
+                np.asarray(run["w_true"].values, dtype=float).tolist() if "w_true" in run else None
+            ),
+            "derived": dict(derived or {}),
         }
     )
     if lease and folder_lease(out_dir) != lease:  # again: the run file took a while to write
@@ -347,7 +358,13 @@ def run_task(task: Task) -> dict[str, Any]:
             check_interrupt()
             with shielded():  # the run file and its record: both, or the signal first
                 metrics = store_run(
-                    task.out_dir, e, task.controller, task.index, run, lease=task.lease
+                    task.out_dir,
+                    e,
+                    task.controller,
+                    task.index,
+                    run,
+                    lease=task.lease,
+                    derived=derived_settings(ctrl),
                 )
             return task_result(task, None, metrics["failed_solves"])
         except CampaignGone as exc:
