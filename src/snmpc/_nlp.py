@@ -383,9 +383,7 @@ class MultipleShootingForm(_Bounded):
                 )
             P = np.asarray(signals, float)
             if P.shape != (N + 1, p.n_signals):
-                raise ValueError(
-                    f"signals must have shape ({N + 1}, {p.n_signals}), got {P.shape}"
-                )
+                raise ValueError(f"signals must have shape ({N + 1}, {p.n_signals}), got {P.shape}")
             parts.append(np.tile(P.reshape(1, -1), (W.shape[0], 1)))
         if nd:
             parts.append(

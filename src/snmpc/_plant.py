@@ -480,6 +480,7 @@ def _drift(problem: Problem, drift: Any) -> tuple[Any, Any]:
     if drift is None:
         return None, None
     if callable(drift):
+
         def at(t: float) -> np.ndarray:
             try:
                 value = drift(float(t))

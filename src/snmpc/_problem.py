@@ -14,8 +14,8 @@ import numpy as np
 from ._validation import (
     MAX_HORIZON,
     as_finite_vector,
-    check_limit,
     check_choice,
+    check_limit,
     check_names,
     check_positive_int,
     check_positive_real,

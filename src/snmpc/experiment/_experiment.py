@@ -1241,9 +1241,7 @@ def _source(obj: Any) -> str:
 def _drawn_signals(e: Experiment, p: Problem) -> dict[str, Any]:
     """The study's ``signals`` checked: the problem's, callables, a trial draw finite."""
     if not isinstance(e.signals, Mapping):
-        raise TypeError(
-            f"signals must map signal names to fn(rng), got {type(e.signals).__name__}"
-        )
+        raise TypeError(f"signals must map signal names to fn(rng), got {type(e.signals).__name__}")
     for name, fn in e.signals.items():
         if name not in p.signal_names:
             raise ValueError(
