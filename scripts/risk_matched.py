@@ -1,22 +1,31 @@
-"""The risk-matched table of one or more campaign folders of the same model and seed.
+"""The risk-matched table of campaign folders of one model and seed, through a per-run file.
 
-    python scripts/risk_matched.py FOLDER [FOLDER ...] [--csv OUT.csv]
+    python scripts/risk_matched.py extract FOLDER [FOLDER ...] --out PER_RUN.csv
+    python scripts/risk_matched.py table PER_RUN.csv [--csv TABLE.csv] [--against ROW]
 
-Each (folder, controller) is a row, labelled ``controller`` and, for the scenario
-controllers, the folder's margin rule. Per row, from the stored run files:
+``extract`` reads the stored run files of the folders and writes one line per (row, run)
+with everything the table needs, so that a study of thousands of runs can be kept as one
+small file; ``table`` computes the table from that file alone. A row is a (folder,
+controller), labelled ``controller`` and, for the scenario controllers, the folder's
+margin rule and any cluster count other than the experiment's default. Per row:
 
 * ``worst_period_share``: the largest, over the sampling periods, share of runs whose
   plant violates a constraint in that period, with its exact 95 % interval;
 * ``violating_runs``: the share of runs that violate at some period;
 * ``certified``: the share of updates whose plan the run's independent certificate
   certified at ``eps_g`` (its own draws, not the calibration's);
+* ``self_certified``: for the calibrated rows, the share of updates whose calibration
+  ended with a certified plan (the controller's own test, on the draws it chose from);
 * ``unforeseen``: of the runs that violate, the share whose last certificate before the
   first violation had certified the plan (risk the certificate could not see: beyond
   the horizon, or outside the belief);
 * ``gap_median``: the median over paired runs of the closed-loop cost minus the
-  oracle's on the same plant (the folder holding an ``oracle`` row), with its bootstrap
-  95 % interval;
-* ``update_ms``: the median update time.
+  oracle's on the same plant (the row ``oracle``), with its bootstrap 95 % interval;
+* ``update_ms``: the median over runs of each run's median update time.
+
+``--against ROW`` adds, for every other row, the paired comparison with ROW on the runs
+both hold: the violating runs only one of them has (McNemar's exact p) and the median of
+the paired cost differences (row minus ROW) with its bootstrap interval.
 """
 
 from __future__ import annotations
@@ -30,101 +39,195 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from snmpc.experiment._stats import median_interval, rate_interval
+from snmpc.experiment._stats import mcnemar, median_interval, rate_interval
 
 SCENARIO = {"clustered", "unsupervised", "random", "full"}
-
-
-def _runs(folder: Path, controller: str) -> dict[int, xr.Dataset]:
-    out = {}
-    for path in sorted((folder / "runs" / controller).glob("run_*.nc")):
-        with xr.open_dataset(path) as ds:
-            out[int(path.stem.split("_")[1])] = ds.load()
-    return out
+FIELDS = [
+    "row", "controller", "folder", "run", "cost", "n_periods", "violating_periods",
+    "cert_checks", "cert_ok", "unforeseen", "cal_checks", "cal_certified",
+    "cal_fallbacks", "update_ms",
+]  # fmt: skip
 
 
 def _cost(run: xr.Dataset) -> float:
     return float(run["stage_cost"].sum() + run["terminal_cost"].sum())
 
 
-def _row(label: str, runs: dict[int, xr.Dataset], oracle: dict[int, float]) -> dict:
-    tol = float(next(iter(runs.values())).attrs.get("violation_tol", 1e-4))
-    viol = [np.any(r["c"].values > tol, axis=1) for r in runs.values()]
-    n_steps = min(v.size for v in viol)
-    per_period = np.array([v[:n_steps] for v in viol])
-    counts = per_period.sum(axis=0)
-    k = int(counts.max()) if counts.size else 0
-    n = len(runs)
-    certified, checks, unforeseen, violated = 0, 0, 0, 0
-    for r in runs.values():
-        if "cert_eps_upper" not in r:
-            continue
-        eps = float(r.attrs["cert_eps"])
-        ok = r["cert_eps_upper"].values <= eps
-        certified += int(ok.sum())
-        checks += ok.size
-        v = np.any(r["c"].values > tol, axis=1)
+def _label(meta: dict, controller: str) -> str:
+    if controller not in SCENARIO:
+        return controller
+    exp = meta["experiment"]
+    label = f"{controller} ({exp.get('margin', 'paper')}"
+    if controller != "full" and exp.get("n_clusters") == 1:
+        label += ", n_cl = 1"
+    return label + ")"
+
+
+def _per_run(row: str, controller: str, folder: Path, index: int, r: xr.Dataset) -> dict:
+    tol = float(r.attrs.get("violation_tol", 1e-4))
+    v = np.any(r["c"].values > tol, axis=1)
+    out = {
+        "row": row, "controller": controller, "folder": folder.name, "run": index,
+        "cost": _cost(r), "n_periods": int(v.size),
+        "violating_periods": ";".join(str(int(k)) for k in np.flatnonzero(v)),
+        "cert_checks": 0, "cert_ok": 0, "unforeseen": "", "cal_checks": 0,
+        "cal_certified": 0, "cal_fallbacks": 0,
+        "update_ms": 1e3 * float(np.median(r["update_time"].values)),
+    }  # fmt: skip
+    if "cert_eps_upper" in r:
+        ok = r["cert_eps_upper"].values <= float(r.attrs["cert_eps"])
+        out["cert_checks"], out["cert_ok"] = int(ok.size), int(ok.sum())
         if v.any():
-            violated += 1
-            first = int(np.argmax(v))
-            m = int(r.attrs.get("apply_steps", 1))
-            last = min(first // m, ok.size - 1)
-            unforeseen += int(ok[last])
-    gaps = np.array([_cost(r) - oracle[i] for i, r in runs.items() if i in oracle])
-    gap_ci = median_interval(gaps) if gaps.size else None
-    update = np.concatenate([r["update_time"].values for r in runs.values()])
+            last = min(int(np.argmax(v)) // int(r.attrs.get("apply_steps", 1)), ok.size - 1)
+            out["unforeseen"] = int(ok[last])
+    if "info_calibration_certified" in r:
+        cal = r["info_calibration_certified"].values.astype(float)
+        out["cal_checks"], out["cal_certified"] = int(cal.size), int(np.nansum(cal))
+        out["cal_fallbacks"] = int(np.nansum(r["info_calibration_fallback"].values))
+    return out
+
+
+def extract(folders: list[Path], out: Path) -> None:
+    lines = []
+    for folder in folders:
+        meta = json.loads((folder / "campaign.json").read_text())
+        for c in meta["controllers"]:
+            row = _label(meta, c)
+            for path in sorted((folder / "runs" / c).glob("run_*.nc")):
+                with xr.open_dataset(path) as ds:
+                    r = ds.load()
+                lines.append(_per_run(row, c, folder, int(path.stem.split("_")[1]), r))
+    with out.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=FIELDS)
+        writer.writeheader()
+        writer.writerows(lines)
+    print(f"wrote {out}: {len(lines)} runs", file=sys.stderr)
+
+
+def _read(path: Path) -> dict[str, dict[int, dict]]:
+    rows: dict[str, dict[int, dict]] = {}
+    with path.open(newline="") as fh:
+        for line in csv.DictReader(fh):
+            periods = line["violating_periods"]
+            line["violating"] = [int(k) for k in periods.split(";")] if periods else []
+            rows.setdefault(line["row"], {})[int(line["run"])] = line
+    return rows
+
+
+def _row(label: str, runs: dict[int, dict], oracle: dict[int, float]) -> dict:
+    n = len(runs)
+    n_steps = min(int(r["n_periods"]) for r in runs.values())
+    counts = np.zeros(n_steps, dtype=int)
+    for r in runs.values():
+        for k in r["violating"]:
+            if k < n_steps:
+                counts[k] += 1
+    k = int(counts.max()) if counts.size else 0
+    violating = [r for r in runs.values() if r["violating"]]
+    seen = [int(r["unforeseen"]) for r in violating if r["unforeseen"] != ""]
+    checks = sum(int(r["cert_checks"]) for r in runs.values())
+    cal_checks = sum(int(r["cal_checks"]) for r in runs.values())
+    costs = {i: float(r["cost"]) for i, r in runs.items()}
+    gaps = np.array([c - oracle[i] for i, c in costs.items() if i in oracle])
     return {
         "row": label,
         "runs": n,
-        "worst_period_share": k / n if n else float("nan"),
+        "worst_period_share": k / n,
         "worst_period_ci": rate_interval(k, n),
-        "violating_runs": float(np.mean([v.any() for v in viol])),
-        "certified": certified / checks if checks else float("nan"),
-        "unforeseen": unforeseen / violated if violated else float("nan"),
+        "violating_runs": len(violating) / n,
+        "certified": sum(int(r["cert_ok"]) for r in runs.values()) / checks
+        if checks else float("nan"),
+        "self_certified": sum(int(r["cal_certified"]) for r in runs.values()) / cal_checks
+        if cal_checks else float("nan"),
+        "unforeseen": float(np.mean(seen)) if seen else float("nan"),
         "gap_median": float(np.median(gaps)) if gaps.size else float("nan"),
-        "gap_ci": gap_ci,
-        "cost_median": float(np.median([_cost(r) for r in runs.values()])),
-        "update_ms": 1e3 * float(np.median(update)),
+        "gap_ci": median_interval(gaps) if gaps.size else None,
+        "cost_median": float(np.median(list(costs.values()))),
+        "update_ms": float(np.median([float(r["update_ms"]) for r in runs.values()])),
+    }  # fmt: skip
+
+
+def _paired(runs: dict[int, dict], ref: dict[int, dict]) -> dict:
+    both = sorted(set(runs) & set(ref))
+    a = np.array([bool(runs[i]["violating"]) for i in both])
+    b = np.array([bool(ref[i]["violating"]) for i in both])
+    test = mcnemar(a, b)
+    d = np.array([float(runs[i]["cost"]) - float(ref[i]["cost"]) for i in both])
+    return {
+        "paired_runs": len(both),
+        "only_row_violates": test["a_only"],
+        "only_ref_violates": test["b_only"],
+        "mcnemar_p": test["p"],
+        "cost_difference_median": float(np.median(d)) if d.size else float("nan"),
+        "cost_difference_ci": median_interval(d) if d.size else None,
     }
+
+
+def _ci(v: list[float] | None, f: str = ".2f") -> str:
+    return "" if v is None else f"[{v[0]:{f}}, {v[1]:{f}}]"
+
+
+def table(path: Path, out: Path | None, against: str | None) -> None:
+    stored = _read(path)
+    oracle = {i: float(r["cost"]) for i, r in stored.get("oracle", {}).items()}
+    rows = [_row(label, runs, oracle) for label, runs in stored.items()]
+    print(
+        "| row | runs | worst period violating | 95 % interval | runs violating | certified "
+        "| self-certified | unforeseen | cost median | gap to oracle (median) | 95 % interval "
+        "| update ms |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(
+            f"| {r['row']} | {r['runs']} | {r['worst_period_share']:.2f} | "
+            f"{_ci(r['worst_period_ci'])} | {r['violating_runs']:.2f} | {r['certified']:.2f} | "
+            f"{r['self_certified']:.2f} | {r['unforeseen']:.2f} | {r['cost_median']:.3g} | "
+            f"{r['gap_median']:.3g} | {_ci(r['gap_ci'], '.3g')} | {r['update_ms']:.1f} |"
+        )
+    if against is not None:
+        if against not in stored:
+            raise SystemExit(f"--against {against!r}: no such row (rows: {', '.join(stored)})")
+        print(f"\nPaired against {against} (cost difference: row minus {against}):\n")
+        print("| row | paired runs | only row violates | only ref violates | McNemar p "
+              "| cost difference (median) | 95 % interval |")
+        print("|---|---|---|---|---|---|---|")
+        for label, runs in stored.items():
+            if label == against:
+                continue
+            p = _paired(runs, stored[against])
+            p["row"] = label
+            for r in rows:
+                if r["row"] == label:
+                    r.update({f"vs_{k}": v for k, v in p.items() if k != "row"})
+            print(
+                f"| {label} | {p['paired_runs']} | {p['only_row_violates']} | "
+                f"{p['only_ref_violates']} | {p['mcnemar_p']:.3g} | "
+                f"{p['cost_difference_median']:.3g} | {_ci(p['cost_difference_ci'], '.3g')} |"
+            )
+    if out:
+        fields = list(dict.fromkeys(k for r in rows for k in r))
+        with out.open("w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=fields)
+            writer.writeheader()
+            writer.writerows(rows)
+        print(f"wrote {out}", file=sys.stderr)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("folders", nargs="+", type=Path)
-    parser.add_argument("--csv", type=Path)
+    sub = parser.add_subparsers(dest="command", required=True)
+    ex = sub.add_parser("extract", help="the per-run file of campaign folders")
+    ex.add_argument("folders", nargs="+", type=Path)
+    ex.add_argument("--out", type=Path, required=True)
+    tb = sub.add_parser("table", help="the table of a per-run file")
+    tb.add_argument("per_run", type=Path)
+    tb.add_argument("--csv", type=Path)
+    tb.add_argument("--against")
     args = parser.parse_args()
-    stored = []
-    for folder in args.folders:
-        meta = json.loads((folder / "campaign.json").read_text())
-        margin = meta["experiment"].get("margin", "paper")
-        for c in meta["controllers"]:
-            label = f"{c} ({margin})" if c in SCENARIO else c
-            stored.append((label, c, _runs(folder, c)))
-    oracle_runs = next((runs for _, c, runs in stored if c == "oracle"), {})
-    oracle = {i: _cost(r) for i, r in oracle_runs.items()}
-    rows = [_row(label, runs, oracle) for label, _, runs in stored if runs]
-
-    def ci(v: list[float] | None, f: str = ".2f") -> str:
-        return "" if v is None else f"[{v[0]:{f}}, {v[1]:{f}}]"
-
-    print(
-        "| row | runs | worst period violating | 95 % interval | runs violating | certified "
-        "| unforeseen | cost median | gap to oracle (median) | 95 % interval | update ms |"
-    )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        print(
-            f"| {r['row']} | {r['runs']} | {r['worst_period_share']:.2f} | "
-            f"{ci(r['worst_period_ci'])} | {r['violating_runs']:.2f} | {r['certified']:.2f} | "
-            f"{r['unforeseen']:.2f} | {r['cost_median']:.3g} | {r['gap_median']:.3g} | "
-            f"{ci(r['gap_ci'], '.3g')} | {r['update_ms']:.1f} |"
-        )
-    if args.csv:
-        with args.csv.open("w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
-        print(f"wrote {args.csv}", file=sys.stderr)
+    if args.command == "extract":
+        extract(args.folders, args.out)
+    else:
+        table(args.per_run, args.csv, args.against)
 
 
 if __name__ == "__main__":
