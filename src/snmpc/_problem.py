@@ -454,7 +454,7 @@ class Problem:
         ----------
         w : array_like
             ``nw`` parameters, or (a problem with disturbances) ``nw`` parameters then
-            a disturbance sequence over the horizon (:meth:`disturbance_sequences`).
+            a disturbance sequence over the horizon (``disturbance_sequences``).
         name : str, default "w"
             Name of the argument in error messages.
 
