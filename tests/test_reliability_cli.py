@@ -157,3 +157,59 @@ def test_the_seed_type_bounds_every_command():
         seeds = [p for p in command.params if "--seed" in p.opts]
         assert seeds and all(p.type is cli.SEED for p in seeds), name
     assert Path(cli.__file__).read_text().count("type=SEED") >= 4
+
+
+#: The ``snmpc`` script as pip writes it, with a real SIGINT sent to itself the moment a
+#: given module starts to import (a Ctrl-C at that point of the start-up, without timing).
+_SIGINT_AT = """
+import os, signal, sys
+
+class SigintAt:
+    def __init__(self, module):
+        self.module = module
+
+    def find_spec(self, name, path=None, target=None):
+        if name == self.module:
+            sys.meta_path.remove(self)
+            os.kill(os.getpid(), signal.SIGINT)
+        return None
+
+sys.meta_path.insert(0, SigintAt(sys.argv.pop(1)))
+from snmpc_launcher import main
+sys.exit(main())
+"""
+
+
+@pytest.mark.parametrize(
+    ("module", "args", "words"),
+    [
+        # the library's import (scikit-learn, under snmpc's controllers), then the CLI's own
+        ("sklearn", ["simulate", "tanks"], "while starting; nothing was done"),
+        ("click", ["campaign", "cancer"], "while starting; nothing was done"),
+        # a command imported while the arguments are read; an experiment while it is loaded
+        ("snmpc.examples._reproduce", ["reproduce", "--help"], "interrupted (SIGINT)"),
+        ("snmpc.examples.tanks", ["simulate", "tanks"], "interrupted (SIGINT)"),
+    ],
+)
+def test_ctrl_c_at_any_point_of_the_start_up_exits_130_in_one_line(tmp_path, module, args, words):
+    import subprocess
+    import sys
+
+    out = tmp_path / "o"
+    res = subprocess.run(
+        [sys.executable, "-c", _SIGINT_AT, module, *args, "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert res.returncode == 130, res.stderr
+    assert "Traceback" not in res.stderr and "Aborted" not in res.stderr, res.stderr
+    assert words in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert not out.exists()
+
+
+def test_the_snmpc_script_is_the_launcher():
+    from importlib.metadata import entry_points
+
+    (script,) = [e for e in entry_points(group="console_scripts") if e.name == "snmpc"]
+    assert script.value == "snmpc_launcher:main"

@@ -78,10 +78,9 @@ def test_the_command_line_says_how_many_costs_are_not_finite(tmp_path, model):
 
 def test_a_campaign_with_finite_costs_says_nothing_of_them(tmp_path):
     out = tmp_path / "c"
-    result = CliRunner().invoke(
-        main, ["campaign", "tanks", "--duration", "4", "--controllers", "nominal", "--runs",
-               "2", "--no-progress", "--out", str(out)],  # fmt: skip
-    )
+    args = ["campaign", "tanks", "--duration", "4", "--controllers", "nominal", "--runs", "2",
+            "--no-progress", "--out", str(out)]  # fmt: skip
+    result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
     assert "not a finite number" not in result.output
     s = json.loads((out / "summary.json").read_text())["controllers"]["nominal"]

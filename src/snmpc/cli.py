@@ -219,15 +219,23 @@ def errors_as_messages(f: Callable[..., Any]) -> Callable[..., Any]:
                 _quiet_stdout()  # stdout itself is what failed
             raise click.ClickException(_os_message(exc)) from None
         except (KeyboardInterrupt, Terminated) as exc:
-            name = "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"
-            click.echo(
-                f"Error: interrupted ({name}); what was stored before is kept "
-                "(a campaign continues with --resume)",
-                err=True,
-            )
-            raise click.exceptions.Exit(143 if isinstance(exc, Terminated) else 130) from None
+            raise _interrupted(exc) from None
 
     return wrapper
+
+
+def _interrupted(exc: BaseException) -> click.exceptions.Exit:
+    """Say that a signal stopped the command, in one line; the exit that ends it (130 for
+    SIGINT, 143 for SIGTERM)."""
+    from ._interrupt import Terminated
+
+    name = "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"
+    click.echo(
+        f"Error: interrupted ({name}); what was stored before is kept "
+        "(a campaign continues with --resume)",
+        err=True,
+    )
+    return click.exceptions.Exit(143 if isinstance(exc, Terminated) else 130)
 
 
 class _Group(click.Group):
@@ -237,6 +245,20 @@ class _Group(click.Group):
 
     def list_commands(self, ctx: click.Context) -> list[str]:
         return sorted([*super().list_commands(ctx), *self.lazy])
+
+    # Ctrl-C while the arguments are read or a command is imported: click would print
+    # "Aborted!" and exit with 1, as for a closed input
+    def make_context(self, *args: Any, **kwargs: Any) -> click.Context:
+        try:
+            return super().make_context(*args, **kwargs)
+        except KeyboardInterrupt as exc:
+            raise _interrupted(exc) from None
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt as exc:
+            raise _interrupted(exc) from None
 
     def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
         if name in self.lazy:
