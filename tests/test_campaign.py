@@ -576,16 +576,35 @@ def test_a_run_that_kills_its_worker_is_failed_and_the_others_finish(tmp_path):
     ]  # fmt: skip
 
 
-def test_a_worker_killed_once_does_not_make_the_rest_run_one_at_a_time(tmp_path):
+def test_a_worker_killed_once_does_not_make_the_rest_run_one_at_a_time(tmp_path, monkeypatch):
+    """The rounds the campaign hands to joblib, not the workers' timing: after the crash,
+    one round of every run not stored, on both workers."""
+    import joblib
+
+    rounds = []
+
+    class Recorded(joblib.Parallel):
+        def __call__(self, iterable):
+            tasks = list(iterable)
+            rounds.append((self.n_jobs, len(tasks)))
+            return super().__call__(tasks)
+
+    monkeypatch.setattr(joblib, "Parallel", Recorded)
     e, log = _dying_study(tmp_path, killer=0, once=True)
-    summary = run_campaign(e, ["nominal"], 10, tmp_path / "c", jobs=2, progress=False)
-    assert summary["controllers"]["nominal"]["failed_runs"] == 0
-    calls = sorted(json.loads(line) for line in log.read_text().splitlines())
-    assert [c[0] for c in calls] == list(range(10))
-    # after the crash the runs go on two at a time: some of their calls overlap
-    spans = sorted((start, end) for _, start, end in calls)
-    overlaps = sum(b[0] < a[1] for a, b in zip(spans, spans[1:], strict=False))
-    assert overlaps >= 3, spans
+    out = tmp_path / "c"
+    summary = run_campaign(e, ["nominal"], 10, out, jobs=2, progress=False)
+    s = summary["controllers"]["nominal"]
+    assert s["failed_runs"] == 0 and s["n_runs"] == 10
+    # every run stored once, the one that killed its worker included
+    table = pd.read_csv(out / RUNS_CSV, keep_default_na=False)
+    assert sorted(table.run.tolist()) == list(range(10)) and (table.error == "").all()
+    assert all(record_path(out, "nominal", i).is_file() for i in range(10))
+    # a run in flight on the other worker when the pool broke is not stored: it runs again
+    # (its metric may have been called before), the rest once
+    calls = [json.loads(line)[0] for line in log.read_text().splitlines()]
+    assert sorted(set(calls)) == list(range(10)) and len(calls) - 10 <= 1, calls
+    # the crash's round, then one more of the runs not stored, in parallel: none alone
+    assert len(rounds) == 2 and rounds[0] == (2, 10) and rounds[1][0] == 2, rounds
 
 
 def test_a_task_of_a_campaign_that_is_gone_writes_nothing(tmp_path, study):
