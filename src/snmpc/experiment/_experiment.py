@@ -336,6 +336,42 @@ BUILTIN_CONTROLLERS: dict[str, ControllerFactory] = {
     "random": _scenario(RandomScenarioMPC),
     "unsupervised": _scenario(UnsupervisedMPC),
 }
+#: The class of each built-in controller that its factory builds from the experiment's
+#: settings as they are (``nominal_linear`` changes them first: none).
+_BUILTIN_CLASSES: dict[str, type] = {
+    "nominal": NominalMPC,
+    "backoff": BackoffMPC,
+    "backoff_calibrated": CalibratedBackoffMPC,
+    "oracle": OracleMPC,
+    "clustered": ClusteredMPC,
+    "full": FullScenarioMPC,
+    "random": RandomScenarioMPC,
+    "unsupervised": UnsupervisedMPC,
+}
+
+
+def controller_settings(name: str) -> frozenset[str] | None:
+    """The settings a built-in controller takes: its class's keywords.
+
+    A sweep runs a controller once for the grid points that differ only in settings it
+    does not take.
+
+    Parameters
+    ----------
+    name : str
+        A controller name.
+
+    Returns
+    -------
+    frozenset of str or None
+        The keywords of the class that builds controller ``name`` from the experiment's
+        settings as they are; ``None`` for a built-in variant that changes them
+        (``nominal_linear``) and for a name that is not a built-in controller's.
+    """
+    cls = _BUILTIN_CLASSES.get(name)
+    return None if cls is None else frozenset(inspect.signature(cls).parameters)
+
+
 #: What each built-in controller is, in one line (the command line's help).
 CONTROLLER_HELP = {
     "nominal": "MPC with the nominal parameters",

@@ -17,7 +17,6 @@ closed-loop cost, violations and update time.
 
 from __future__ import annotations
 
-import inspect
 import itertools
 import json
 import math
@@ -30,12 +29,11 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from .. import _controllers as controllers_module
 from .._settings import declarations
 from .._settings import names as names_of
 from .._validation import check_positive_int
 from ._campaign import run_campaign
-from ._experiment import BUILTIN_CONTROLLERS, SETTABLE, Experiment
+from ._experiment import SETTABLE, Experiment, controller_settings
 from ._folder import check_out_dir
 from ._storage import atomic_write, folder_lock
 from ._task import check_picklable
@@ -315,24 +313,10 @@ def settings_apart(experiment: Experiment, controller: str) -> frozenset[str]:
     frozenset of str
         Declared settings a grid may vary without changing that controller's runs.
     """
-    cls = _builtin_class(controller) if controller in BUILTIN_CONTROLLERS else None
-    if cls is None:
+    takes = controller_settings(controller)  # None for one of the experiment's own
+    if takes is None:
         return frozenset()
-    takes = set(inspect.signature(cls).parameters)
     return frozenset(s for s in declarations() if s not in takes and s not in _STUDY_WIDE)
-
-
-def _builtin_class(name: str) -> type | None:
-    """The controller class that builds the built-in controller ``name`` from the
-    experiment's settings as they are (none for a variant, e.g. ``nominal_linear``)."""
-    found = {
-        cls
-        for cls in vars(controllers_module).values()
-        if inspect.isclass(cls)
-        and cls.__module__ == controllers_module.__name__
-        and vars(cls).get("name") == name  # its own name, not one it inherits
-    }
-    return found.pop() if len(found) == 1 else None
 
 
 def _plan(
