@@ -415,3 +415,18 @@ def test_a_campaigns_draws_are_the_same_with_one_and_two_workers(tmp_path):
             np.testing.assert_array_equal(one[var].values, two[var].values)
             np.testing.assert_array_equal(one["x"].values, two["x"].values)
         assert not np.array_equal(got[0][0][var].values, got[0][1][var].values)
+
+
+def test_a_told_controllers_plans_are_the_same_with_one_and_two_batch_workers():
+    pr = tanks_problem()
+    dist = _disturbed(pr, 0, horizon=5)
+    box = snmpc.UniformSampler.relative(dist.w_nominal, 0.1)
+    runs = []
+    for n_jobs in (1, 2):
+        with snmpc.ClusteredMPC(
+            dist, sampler=box, n_samples=6, n_clusters=2, n_jobs=n_jobs,
+            disturbance_sampler=dist.disturbance_sampler,
+        ) as ctrl:  # fmt: skip
+            runs.append(snmpc.simulate(ctrl, snmpc.Plant(dist), _x0(pr), n_steps=2, seed=4))
+    np.testing.assert_array_equal(runs[0]["u"].values, runs[1]["u"].values)
+    np.testing.assert_array_equal(runs[0]["d"].values, runs[1]["d"].values)
