@@ -52,7 +52,8 @@ LAYERS = {
     "package": {"__init__"},
     "cli": {"cli", "__main__"},
     "plugins": {"examples", "examples.cancer", "examples.tanks", "examples._reproduce",
-                "examples.cstr", "examples.cartpole", "examples.bioreactor"},
+                "examples.cstr", "examples.cartpole", "examples.bioreactor",
+                "examples.building"},
 }  # fmt: skip
 ORDER = list(LAYERS)
 

@@ -12,7 +12,9 @@ name for the command line: ``snmpc campaign tanks ...``):
   temperature bounded;
 * :mod:`snmpc.examples.cartpole` -- a cart-pole moved fast, its pole's swing bounded;
 * :mod:`snmpc.examples.bioreactor` -- a fed-batch penicillin fermentation, the biomass
-  bounded.
+  bounded;
+* :mod:`snmpc.examples.building` -- three office zones over a slab, a comfort band, the
+  weather and prices known in advance, occupancy gains unknown, two noisy sensors.
 
 ``import snmpc`` does not import them: they are the users of the library, not part of it.
 """
