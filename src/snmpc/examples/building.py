@@ -340,8 +340,8 @@ def experiment(
     controllers assume their mean, and the study's own controller ``clustered_told``
     (the clustered SNMPC told their distribution) draws them in its samples too. The
     sensors measure :data:`MEASURED`; the controllers act on the extended Kalman
-    filter's estimate. The certificate is off (``certify_samples=0``): it does not
-    take disturbances.
+    filter's estimate. The scenario controllers draw ``N_n = 10`` samples per update;
+    the certificate is off (``certify_samples=0``): it does not take disturbances.
 
     Parameters
     ----------
@@ -378,6 +378,7 @@ def experiment(
         plants=box,
         sampler=box,
         certify_samples=0,
+        n_samples=10,
         signals={"T_out": daily_weather} if weather == "drawn" else None,
         controllers={"clustered_told": _told_clustered},
         metrics=[
