@@ -63,18 +63,41 @@ __all__ = [
 ]
 
 
-def _validate(
+def check_campaign(
     experiment: Any,
     controllers: Any,
     n_runs: Any,
     out_dir: Any,
-    seed: Any,
-    jobs: Any,
-    scheduler: Any,
-    dask_local: Any,
-    resume: Any,
-    progress: Any,
+    seed: Any = 0,
+    jobs: Any = 1,
+    scheduler: Any = None,
+    dask_local: Any = None,
+    resume: Any = False,
+    progress: Any = True,
 ) -> tuple[str, ...]:
+    """Refuse the arguments of :func:`run_campaign` that could not run, before any work.
+
+    What a campaign checks of its arguments alone (not of its folder): a sweep makes the
+    same checks once, before its first point. The backend's are included: one of
+    ``scheduler`` and ``dask_local`` at most, Dask installed when one is given, ``jobs``
+    with joblib only, and an experiment that the backend can send to its workers.
+
+    Parameters
+    ----------
+    experiment, controllers, n_runs, out_dir, seed, jobs, scheduler, dask_local, resume,
+    progress
+        As :func:`run_campaign` takes them.
+
+    Returns
+    -------
+    tuple of str
+        The controller names.
+
+    Raises
+    ------
+    ValueError, TypeError
+        Naming the first bad argument.
+    """
     from .._validation import check_choice, check_names, check_positive_int
 
     if not isinstance(experiment, Experiment):
@@ -105,6 +128,10 @@ def _validate(
     for name, flag in (("resume", resume), ("progress", progress)):
         if not isinstance(flag, bool):
             raise TypeError(f"{name} must be True or False, got {flag!r}")
+    if scheduler is not None or dask_local is not None:
+        check_picklable(experiment, "Dask")
+    elif jobs != 1:
+        check_picklable(experiment, f"joblib (jobs={jobs})")
     return names
 
 
@@ -188,7 +215,7 @@ def run_campaign(
     was loaded from a study file, a copy of the file is kept in the folder
     (``experiment_source.py``).
     """
-    names = _validate(
+    names = check_campaign(
         experiment,
         controllers,
         n_runs,
@@ -205,10 +232,6 @@ def run_campaign(
     _check_scale(experiment, len(names) * int(n_runs), out)
     check_out_dir(out, experiment, seed, resume)
     manifest = _manifest(experiment, names, n_runs, seed)
-    if scheduler is not None or dask_local is not None:
-        check_picklable(experiment, "Dask")
-    elif jobs != 1:
-        check_picklable(experiment, f"joblib (jobs={jobs})")
     client = backends.connect(scheduler) if scheduler is not None else None
     try:
         # --- from here on, files are written

@@ -31,12 +31,10 @@ import xarray as xr
 
 from .._settings import declarations
 from .._settings import names as names_of
-from .._validation import check_positive_int
-from ._campaign import run_campaign
+from ._campaign import check_campaign, run_campaign
 from ._experiment import SETTABLE, Experiment, controller_settings
 from ._folder import check_out_dir
 from ._storage import atomic_write, folder_lock
-from ._task import check_picklable
 
 __all__ = [
     "SWEEP_FILE", "Grid", "run_sweep", "load_sweep", "recommend", "plot_sweep", "runs_to_show",
@@ -139,10 +137,11 @@ def run_sweep(
     """Run a campaign at every point of ``grid`` and gather their summaries.
 
     A controller runs once for all the points that differ only in settings it does not
-    use (:func:`settings_apart`): ``full`` over a grid of ``n_clusters`` runs at the
-    first point only, and its figures stand at every point. The dataset's attribute
-    ``sweep`` (and ``sweep.json``) names, under ``shared``, the point each such
-    controller's runs come from.
+    use (a built-in controller uses those its class takes and those of the study as a
+    whole; one of the experiment's own may use any): ``full`` over a grid of
+    ``n_clusters`` runs at the first point only, and its figures stand at every point.
+    The dataset's attribute ``sweep`` (and ``sweep.json``) names, under ``shared``, the
+    point each such controller's runs come from.
 
     Parameters
     ----------
@@ -181,14 +180,13 @@ def run_sweep(
     grid = grid if isinstance(grid, Grid) else Grid(grid)
     if not isinstance(experiment, Experiment):
         raise TypeError(f"experiment must be an Experiment, got {type(experiment).__name__}")
-    n_runs = check_positive_int("n_runs", n_runs)
-    names = list(controllers)
-    for name in names:
-        if name not in experiment.controller_names:
-            raise ValueError(
-                f"unknown controller {name!r}: choose from {', '.join(experiment.controller_names)}"
-            )
-    _check_backend(experiment, jobs, scheduler, dask_local, resume, progress)
+    # what every point's campaign would refuse of its arguments, refused once first
+    names = list(
+        check_campaign(
+            experiment, controllers, n_runs, out_dir, seed, jobs, scheduler, dask_local,
+            resume, progress,
+        )
+    )  # fmt: skip
     # Every point is validated (Experiment checks its settings) before any work starts.
     studies = []
     for point in grid.points():
@@ -236,31 +234,6 @@ def run_sweep(
         ds = _dataset(grid, names, summaries, description)
         atomic_write(out / SWEEP_FILE, ds.to_netcdf())
     return ds
-
-
-def _check_backend(
-    experiment: Experiment,
-    jobs: Any,
-    scheduler: Any,
-    dask_local: Any,
-    resume: Any,
-    progress: Any,
-) -> None:
-    """The refusals :func:`run_campaign` would make of the backend, made before any point."""
-    check_positive_int("jobs", jobs)
-    if scheduler is not None and dask_local is not None:
-        raise ValueError("give at most one of scheduler and dask_local")
-    if dask_local is not None:
-        check_positive_int("dask_local", dask_local)
-    if (scheduler is not None or dask_local is not None) and jobs != 1:
-        raise ValueError("jobs applies to the joblib backend only; with Dask leave jobs=1")
-    for name, flag in (("resume", resume), ("progress", progress)):
-        if not isinstance(flag, bool):
-            raise TypeError(f"{name} must be True or False, got {flag!r}")
-    if scheduler is not None or dask_local is not None:
-        check_picklable(experiment, "Dask")
-    elif jobs != 1:
-        check_picklable(experiment, f"joblib (jobs={jobs})")
 
 
 def _check_points(
@@ -483,7 +456,8 @@ def recommend(
         (the rule in words), ``evidence``: per point (its folder name) the figures,
         which rules it passes and ``text``, the verdict in words (a point without a
         cost to compare with says so instead of showing a NaN), and ``runs_needed``
-        (:func:`runs_to_show`).
+        (the fewest runs without a violation whose 95 % Clopper-Pearson upper bound is
+        at most ``eps``: fewer cannot pass rule 1).
 
     Raises
     ------
