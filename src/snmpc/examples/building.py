@@ -362,11 +362,17 @@ def experiment(
 
     Raises
     ------
+    TypeError
+        If ``spread`` is not a number.
     ValueError
-        If ``weather`` is neither choice.
+        If ``weather`` is neither choice, or ``spread`` is outside ``[0, 1)``.
     """
     if weather not in ("drawn", "fixed"):
         raise ValueError(f"weather must be 'drawn' or 'fixed', got {weather!r}")
+    if isinstance(spread, bool) or not isinstance(spread, int | float | np.number):
+        raise TypeError(f"spread must be a number, got {spread!r}")
+    if not 0 <= spread < 1:
+        raise ValueError(f"spread must be in [0, 1) to keep each parameter's sign, got {spread!r}")
     problem = building_problem(horizon=horizon)
     box = snmpc.UniformSampler.relative(problem.w_nominal, spread)
     zone = {f"T{i}": f"T{i} zone {i} air" for i in (1, 2, 3)}
