@@ -37,10 +37,10 @@ LAYERS = {
     "core": {
         "_validation", "_interrupt", "_problem", "_sampling", "_buffer", "_clustering",
         "_selection", "_plant", "_controller", "_simulate", "_schedule", "_plotting",
-        "_certificate", "_realtime", "_adaptive", "_estimation",
+        "_certificate", "_realtime", "_adaptive", "_estimation", "_jit", "_compiled",
     },
     "nlp": {"_nlp"},
-    "solvers": {"_jit", "_compiled", "_hessian", "_solvers", "_transcription"},
+    "solvers": {"_hessian", "_solvers", "_transcription"},
     "nmpc": {"_deterministic", "_stochastic", "_batch", "_settings", "_calibration"},
     "controllers": {"_controllers"},
     "facades": {"nmpc", "clustering", "realtime", "settings", "estimation"},
