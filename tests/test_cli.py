@@ -58,7 +58,7 @@ def test_examples_lists_the_registered_experiments_one_line_each(runner):
     res = _ok(runner.invoke(main, ["examples"]))
     lines = res.output.strip().splitlines()
     names = [line.split()[0] for line in lines]
-    assert names == ["bioreactor", "cancer", "cartpole", "cstr", "tanks"]
+    assert names == ["bioreactor", "building", "cancer", "cartpole", "cstr", "tanks"]
     assert all(len(line.split(None, 1)[1]) > 20 for line in lines)
 
 
