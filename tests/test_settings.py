@@ -87,7 +87,12 @@ def test_every_setting_is_declared_once_with_its_doc_and_a_valid_default():
         assert d.spec.constraint(name, d.default) == d.default, name
 
 
-@pytest.mark.parametrize("name", list(DECLARED))
+#: Settings refused on a problem without disturbances (tanks and cancer have none): the
+#: same is asserted on problems with disturbances in tests/test_real_plants.py.
+_NEEDS_DISTURBANCES = ("disturbances_known",)
+
+
+@pytest.mark.parametrize("name", [n for n in DECLARED if n not in _NEEDS_DISTURBANCES])
 def test_a_setting_reaches_the_experiment_its_fingerprint_and_docs(study, name):
     current = getattr(study, name)
     changed = study.replace(**_change(name, current))

@@ -131,8 +131,15 @@ def _calibration(problem: Problem, sampler: Any, s: Settings) -> Calibration:
     )
 
 
-def _disturbance_sampler(problem: Problem, sampler: Any) -> Any:
-    """``sampler`` checked as a distribution of the problem's disturbances (or ``None``)."""
+def _disturbance_sampler(problem: Problem, sampler: Any, known: bool = False) -> Any:
+    """``sampler`` checked as a distribution of the problem's disturbances (or ``None``);
+    with ``known`` and no sampler of its own, the problem's ``disturbance_sampler``."""
+    if sampler is None and known:
+        if not problem.n_disturbances:
+            raise ValueError(
+                f"disturbances_known=True, but problem {problem.name!r} has no disturbances"
+            )
+        return problem.disturbance_sampler
     if sampler is None:
         return None
     if not problem.n_disturbances:
@@ -839,8 +846,8 @@ _SCENARIO_RAISES = """\
         size ``n_b``, the sampler draws another number of parameters than the problem
         has, ``eps_j`` or ``eps_g`` is outside (0, 1), ``apply_steps`` exceeds the
         horizon, ``deadline_ms`` on the simulated clock lacks ``iteration_ms``, or
-        ``disturbance_sampler`` is given for a problem without disturbances or draws
-        another number of them."""
+        ``disturbance_sampler`` or ``disturbances_known=True`` is given for a problem
+        without disturbances, or the sampler draws another number of them."""
 
 _SCENARIO_OWN = """\
     sampler : Sampler or callable
@@ -857,8 +864,8 @@ _SCENARIO_OWN = """\
         ``disturbance_sampler``, or a belief of one's own): each sample of the batch,
         and so each scenario, then carries a disturbance sequence over the horizon
         (``Problem.disturbance_sequences``) after its parameters, and the clustering's
-        centers include it. Without it the controller predicts with their nominal
-        values."""
+        centers include it. Without it (and without ``disturbances_known``) the
+        controller predicts with their nominal values."""
 
 
 class ScenarioMPC(_Loop):
@@ -896,7 +903,9 @@ class ScenarioMPC(_Loop):
         n_scenarios = selector.max_scenarios(n_b)
         check_positive_int(f"{type(selector).__name__}.max_scenarios({n_b})", n_scenarios)
         self.sampler = parameter_sampler(sampler, problem, "sampler")
-        self.disturbance_sampler = _disturbance_sampler(problem, disturbance_sampler)
+        self.disturbance_sampler = _disturbance_sampler(
+            problem, disturbance_sampler, s.disturbances_known
+        )
         self._init_loop(s.apply_steps)
         self.mode, self.deadline_ms = s.mode, s.deadline_ms
         self.iteration_ms, self.clock = s.iteration_ms, s.clock

@@ -261,6 +261,16 @@ class Sampling(Group):
         ``q`` batches before it (``"previous"``, the paper's "available k-1 datasets"; the
         first update, with nothing before it, uses its own batch).""",
     )
+    disturbances_known: bool = setting(
+        False,
+        Flag(),
+        """Tell the scenario controllers the distribution of the problem's disturbances
+        (its ``disturbance_sampler``): each sample of the batch, and so each scenario,
+        then carries a disturbance sequence over the horizon; otherwise they predict
+        with the disturbances' nominal values. Only for a problem with disturbances; a
+        controller's own ``disturbance_sampler`` takes precedence.""",
+        since="0.3",
+    )
 
     def sample_size(self, timing: Timing) -> tuple[AdaptiveSampleSize | None, int, int]:
         """Return the policy of ``N_n`` and the smallest and largest batch.

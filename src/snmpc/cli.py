@@ -350,7 +350,7 @@ def cache(clear: bool) -> None:
     default="nominal",
     show_default=True,
     help="'nominal' for the nominal parameters, or a run index K: the true plant of run K "
-    "of study --seed (as in campaigns).",
+    "of study --seed (as in campaigns), with the run's signals and disturbances.",
 )
 @click.option(
     "--seed", type=SEED, default=0, show_default=True, help="Study seed the run index refers to."
@@ -367,10 +367,13 @@ def cache(clear: bool) -> None:
 def replay(
     experiment: str, schedule: Path, index: int | None, seed: int, out: Path, **kwargs: Any
 ) -> None:
-    """Apply a piecewise-constant input schedule to a plant and write the trajectory."""
+    """Apply a piecewise-constant input schedule to a plant and write the trajectory.
+
+    The plant is the run's own (its true parameters, the signals a study draws per run,
+    the disturbances its closed loop met), so a stored run's inputs give its states.
+    """
     import numpy as np
 
-    from ._plant import Plant
     from ._schedule import read_schedule, trajectory_csv
     from .experiment._storage import check_writable
 
@@ -378,8 +381,8 @@ def replay(
     problem = study.problem
     U = read_schedule(schedule, problem)
     check_writable(out.parent)
-    plant = Plant(problem, study.plant_parameters(index, seed))
-    X = plant.run(study.initial_state(index, seed), U)
+    # the run's own plant: its signals, its parameters and its disturbances' draws
+    X = study.run_plant(index, seed).run(study.initial_state(index, seed), U)
     atomic_write(out, trajectory_csv(X, problem.tau, problem.states))
     click.echo(f"wrote {out}: {X.shape[0]} states, final x = {np.array2string(X[-1], precision=6)}")
 

@@ -66,7 +66,7 @@ from .._settings import (
     setting_property,
     signature,
 )
-from .._simulate import SUMMARY_KEYS, run_summary, run_summary_keys, simulate
+from .._simulate import PLANT_KEY, SUMMARY_KEYS, run_summary, run_summary_keys, simulate
 from .._validation import (
     MAX_SAMPLES,
     MAX_STEPS,
@@ -520,7 +520,8 @@ class Experiment:
     ValueError
         If a value is out of its range, a sampler draws vectors of the wrong width,
         ``x0`` lies outside the state bounds, ``apply_steps`` exceeds the horizon,
-        ``n_clusters`` exceeds ``n_b``, a choice is unknown, or names repeat.
+        ``n_clusters`` exceeds ``n_b``, a choice is unknown, names repeat, or
+        ``disturbances_known=True`` is set for a problem without disturbances.
 
     Examples
     --------
@@ -685,6 +686,11 @@ class Experiment:
         if self.source is not None and not isinstance(self.source, Mapping):
             raise TypeError(f"source must be a mapping, got {type(self.source).__name__}")
         set_("signals", _drawn_signals(self, p))
+        if self.settings.disturbances_known and not p.n_disturbances:
+            raise ValueError(
+                f"disturbances_known=True, but problem {p.name!r} has no disturbances for "
+                "the scenario controllers to be told"
+            )
         if p.n_disturbances and self.settings.certify_samples and p.nc:
             raise ValueError(
                 f"certify_samples={self.settings.certify_samples}: the certificate does not "
@@ -910,9 +916,9 @@ class Experiment:
             ``seed`` is not a non-negative integer.
         """
         idx, seed = _check_index(index), _check_seed(seed)
-        w = self.plant_parameters(idx, seed)
+        plant = self.run_plant(idx, seed)
+        w, problem = plant.w, plant.problem
         x0 = self.initial_state(idx, seed)
-        problem = self.run_problem(idx, seed)
         ctrl = (
             self.controller(controller, n_jobs=n_jobs)
             if isinstance(controller, str)
@@ -931,7 +937,7 @@ class Experiment:
         try:
             run = simulate(
                 ctrl,
-                Plant(problem, w),
+                plant,
                 x0,
                 n_steps=self.n_steps,
                 apply_steps=self.apply_steps,
@@ -980,6 +986,41 @@ class Experiment:
             return self.problem
         seq = np.random.SeedSequence(seed, spawn_key=(SIGNAL_STREAM, index or 0))
         return _draw_signals(self, np.random.default_rng(seq))
+
+    def run_plant(self, index: int | None, seed: int = 0) -> Plant:
+        """The true plant of run ``index`` of study ``seed``, as its closed loop meets it.
+
+        Its problem is :meth:`run_problem` (the run's drawn signals), its parameters
+        :meth:`plant_parameters`, and its own draws (the problem's disturbances) come
+        from the child of the run's controller seed that :func:`snmpc.simulate` gives
+        the plant: the run's inputs applied to it (``snmpc replay``) give the run's
+        states, under every controller.
+
+        Parameters
+        ----------
+        index : int or None
+            Run index; ``None`` for the nominal plant, which draws as run 0.
+        seed : int, default 0
+            Study seed.
+
+        Returns
+        -------
+        Plant
+            A new plant.
+
+        Raises
+        ------
+        ValueError
+            If ``index`` or ``seed`` is not a non-negative integer.
+        """
+        index, seed = _check_index(index), _check_seed(seed)
+        run_seed = controller_seed(seed, index or 0)
+        draws = np.random.SeedSequence(
+            run_seed.entropy, spawn_key=(*run_seed.spawn_key, PLANT_KEY)
+        )
+        return Plant(
+            self.run_problem(index, seed), self.plant_parameters(index, seed), seed=draws
+        )
 
     def certificate(self, horizon: int | None = None) -> Certificate | None:
         """The certificate of every plan of this experiment's runs (``None`` when off).
