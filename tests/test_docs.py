@@ -223,6 +223,20 @@ def test_the_ignored_references_are_other_projects_or_pending_fixes():
         assert ref in text, f"{ref} is gone from {path}: remove it from PENDING"
 
 
+def test_the_values_docstrings_spell_out_are_the_codes():
+    """Where a docstring gives a private constant's value instead of a reference to it."""
+    import snmpc
+    from snmpc._controller import TIMING_PARTS
+    from snmpc._simulate import VIOLATION_TOL
+
+    plan = " ".join(snmpc.Plan.__doc__.split())
+    for part in TIMING_PARTS:
+        assert f"``{part}``" in plan, part
+    summary = " ".join(snmpc.run_summary.__doc__.split())
+    given = re.search(r"``violation_tol``, (\S+) by default", summary)
+    assert given and float(given.group(1)) == VIOLATION_TOL
+
+
 def test_the_loop_api_is_on_every_controller_page(site):
     for name in ("ClusteredMPC", "NominalMPC", "ScenarioMPC", "BackoffMPC", "ConstantInputs"):
         html = (site / "generated" / f"snmpc.{name}.html").read_text(encoding="utf-8")

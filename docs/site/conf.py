@@ -61,18 +61,7 @@ nitpick_ignore = [
 #: References to names no page documents, in docstrings of modules that this site does
 #: not edit: each entry goes with the docstring's fix (tests/test_docs.py fails on an
 #: entry whose reference is gone from the source, so the list only shrinks).
-PENDING = [
-    ("py:attr", "n", "src/snmpc/_adaptive.py"),
-    ("py:attr", "stability", "src/snmpc/_adaptive.py"),
-    ("py:meth", "ScenarioTranscription.forget", "src/snmpc/_batch.py"),
-    ("py:data", "TIMING_PARTS", "src/snmpc/_controller.py"),
-    ("py:attr", "vertex_batch", "src/snmpc/_nlp.py"),
-    ("py:data", "VIOLATION_TOL", "src/snmpc/_simulate.py"),
-    ("py:meth", "Experiment.presentation", "src/snmpc/experiment/_summary.py"),
-    ("py:func", "store_run", "src/snmpc/experiment/_summary.py"),
-    ("py:func", "runs_to_show", "src/snmpc/experiment/_sweep.py"),
-    ("py:func", "settings_apart", "src/snmpc/experiment/_sweep.py"),
-]
+PENDING = []
 nitpick_ignore += [(role, target.lstrip("~")) for role, target, _ in PENDING]
 
 # --- the API reference: one page per public name, from the numpydoc docstrings

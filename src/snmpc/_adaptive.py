@@ -121,8 +121,8 @@ class AdaptiveSampleSize:
         Returns
         -------
         int
-            The next ``N_n``, also in :attr:`n`; :attr:`stability` holds the index
-            (NaN when no sample was clustered twice).
+            The next ``N_n``, also in the attribute ``n``; the attribute ``stability``
+            holds the index (NaN when no sample was clustered twice).
         """
         labels = scenarios.labels
         current = None if data is None or labels is None else (data.t, np.asarray(labels))

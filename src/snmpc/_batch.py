@@ -690,7 +690,7 @@ class BatchSolver:
         remembered between solves, so the results never depend on ``n_jobs``; a QP
         solver that hot-starts across calls (qpOASES, chosen through
         ``solver_options``) makes them depend, in the last digits, on which process
-        solved what before (see :meth:`ScenarioTranscription.forget`).
+        solved what before (see :meth:`snmpc.nmpc.DeterministicNMPC.forget`).
         """
         self._local.forget()
         self.gate.reset()

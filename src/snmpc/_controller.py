@@ -157,10 +157,10 @@ class Plan:
     slack : ndarray
         Optimal slack ``mu`` of the final optimization (empty without constraints).
     timings : dict of str to float
-        Seconds spent in each part of :data:`TIMING_PARTS`; ``update`` is the whole call,
-        ``latency`` the part of it before the inputs were known (work the controller
-        does after that for its next update, such as starting the next batch in the
-        background, is not latency).
+        Seconds spent in each part: ``batch``, ``clustering``, ``solve``, ``update``
+        (the whole call) and ``latency``, the part of it before the inputs were known
+        (work the controller does after that for its next update, such as starting the
+        next batch in the background, is not latency).
     report : UpdateReport, optional
         The figures of the update of snmpc's controllers, typed.
     info : dict, optional

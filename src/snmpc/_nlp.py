@@ -953,7 +953,9 @@ class CondensedForm(_Bounded):
     def vertex_objectives(
         self, candidates: np.ndarray, par: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`objective` at :attr:`vertex_batch` scaled input vectors in one call.
+        """:meth:`objective` at ``vertex_batch`` scaled input vectors in one call.
+
+        ``vertex_batch``, an attribute of the form, is ``min(N nu, 4)``.
 
         Parameters
         ----------

@@ -453,7 +453,7 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
     -------
     dict of str to float
         ``violated`` (1.0 when a plant constraint value exceeds the run's
-        ``violation_tol``, :data:`VIOLATION_TOL` by default, else 0.0),
+        ``violation_tol``, 1e-4 by default, else 0.0),
         ``max_violation`` (largest positive constraint value, 0 if none),
         ``solve_ms_mean``, ``solve_ms_std``, ``solve_ms_median`` and ``solve_ms_p95``
         (final solve), ``update_ms_mean``, ``update_ms_median``, ``update_ms_p95``,

@@ -270,10 +270,10 @@ def summarize_records(
     ----------
     records : sequence of dict
         One record per finished run (``metrics`` and ``timing_sums``, as
-        :func:`store_run` writes them); may be empty.
+        a campaign stores them); may be empty.
     metrics : sequence of dict, optional
         The distribution metrics to summarize (``name`` and ``thresholds``), from
-        :meth:`Experiment.presentation`.
+        :meth:`snmpc.Experiment.shown`.
     constraints : sequence of str, optional
         Constraint names: each gets its own violation rate.
     failed_runs : int, default 0
