@@ -3,11 +3,13 @@ r"""Combined chemotherapy/immunotherapy of cancer: the example of the paper's Se
 States (normalized, see below): ``x1`` tumor cells, ``x2`` circulating lymphocytes,
 ``x3`` chemotherapy drug concentration, ``x4`` effector immune cells. Inputs: ``u1``
 rate of introduction of immune cells (in ``[0, 5]``), ``u2`` rate of introduction of
-chemotherapy (in ``[0, 1]``). The 13 uncertain parameters are those of the paper's
-eq. (defw), ``w = (a, b, c1, k3, delta, k2, s2, gamma0, g, r, p0, k1, s1)``, with the
-nominal values of its Table tab2. ``h`` is not uncertain in the paper and stays fixed.
+chemotherapy (in ``[0, 1]``). The 13 uncertain parameters are those the paper declares
+uncertain, ``w = (a, b, c1, k3, delta, k2, s2, gamma0, g, r, p0, k1, s1)``, with the
+nominal values of its table of parameters. ``h`` is not uncertain in the paper and stays
+fixed.
 
-Un-normalized model (paper eqs. model1-model4), ``X`` in cells (``X3`` in drug units)::
+Un-normalized model (the paper's four model equations), ``X`` in cells (``X3`` in drug
+units)::
 
     dX1/dt = a X1 (1 - b X1) - c1 X4 X1 - k3 X3 X1
     dX2/dt = -delta X2 - k2 X3 X2 + s2
@@ -72,7 +74,7 @@ __all__ = [
 PARAMETER_NAMES = (
     "a", "b", "c1", "k3", "delta", "k2", "s2", "gamma0", "g", "r", "p0", "k1", "s1",
 )  # fmt: skip
-#: Table tab2 of the paper (physical units: day^-1, cell^-1, (cell day)^-1, cell day^-1).
+#: The paper's table of parameters (physical units: day^-1, cell^-1, (cell day)^-1, cell day^-1).
 NOMINAL = {
     "a": 0.25,
     "b": 1.02e-14,
@@ -118,7 +120,7 @@ def normalized_rhs(x, u, w):  # noqa: ANN001, ANN201  (CasADi or numpy operands)
 
 
 def unnormalized_rhs(X: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Paper eqs. (model1)-(model4) in physical units, for numpy arrays."""
+    """The paper's four model equations in physical units, for numpy arrays."""
     a, b, c1, k3, delta, k2, s2, gamma0, g, r, p0, k1, s1 = w
     X1, X2, X3, X4 = X
     return np.array(
