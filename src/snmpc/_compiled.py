@@ -1,11 +1,12 @@
-"""The compiled copy of a condensed SQP: asked for once, adopted when it is ready.
+"""The compiled copy of a Function: asked for once, adopted when it is ready.
 
-A condensed SQP solves with its CasADi Function from the start and swaps in a compiled
-copy (``snmpc._jit``: the cache, a compile in the background) when one is at hand. The
-copy computes the same bits, so when it arrives changes how fast a solve is, never its
-result. :class:`CompiledCopy` holds where the copy is in its life -- not asked for, being
-compiled, in use, or given up after a failed compile -- so that the solver only asks for
-it, looks whether it has come, and solves with what it is handed.
+A condensed SQP (or a certificate's rollouts) evaluates its CasADi Function from the
+start and swaps in a compiled copy (``snmpc._jit``: the cache, a compile in the
+background) when one is at hand. The copy computes the same bits, so when it arrives
+changes how fast a call is, never its result. :class:`CompiledCopy` holds where the copy
+is in its life -- not asked for, being compiled, in use, or given up after a failed
+compile -- so that its user only asks for it, looks whether it has come, and calls what
+it is handed.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ __all__ = ["CompiledCopy"]
 
 
 class CompiledCopy:
-    """The life of one solver's compiled copy.
+    """The life of one solver's (or plain Function's) compiled copy.
 
     The methods that can hand over the copy (:meth:`request`, :meth:`poll`,
     :meth:`wait`) return it, once, at the moment it is taken into use; the solver then
@@ -29,22 +30,34 @@ class CompiledCopy:
 
     Parameters
     ----------
-    nlp : dict of str to casadi.SX
-        The NLP the solver solves (what is compiled).
+    source : dict of str to casadi.SX, or casadi.Function
+        What is compiled: the NLP the solver solves, or a plain Function of SX (then the
+        uncompiled Function itself).
     options : dict
-        The solver's ``nlpsol`` options.
+        The solver's ``nlpsol`` options (unused for a plain Function).
     label : str
         What a compile is reported as (the problem's name).
     enabled : bool
         Whether the solver asks for a compiled copy at all.
+    what : str, optional
+        What is compiled, in messages (``snmpc._jit.request``).
     """
 
     def __init__(
-        self, nlp: dict[str, ca.SX], options: dict[str, Any], *, label: str, enabled: bool
+        self,
+        source: dict[str, ca.SX] | ca.Function,
+        options: dict[str, Any],
+        *,
+        label: str,
+        enabled: bool,
+        what: str | None = None,
     ):
-        self._nlp = nlp
+        self._source = source
+        #: The kind of cache entry (``snmpc._jit.KINDS``).
+        self.kind = "fn" if isinstance(source, ca.Function) else "sqp"
         self._options = options
         self._label = label
+        self._what = what
         #: Whether a compiled copy is asked for at all.
         self.enabled = enabled
         self._requested = False
@@ -88,7 +101,7 @@ class CompiledCopy:
         """
         if not self.unasked or not _jit.enabled():
             return False
-        self._entry = _jit.entry(function)
+        self._entry = _jit.entry(function, self.kind)
         return _jit.waits() or self._entry.is_file()
 
     def request(self, function: ca.Function) -> ca.Function | None:
@@ -107,8 +120,8 @@ class CompiledCopy:
         if not self.unasked:
             return None
         self._requested = True
-        path = self._entry if self._entry is not None else _jit.entry(function)
-        job = _jit.request(path, self._nlp, self._options, label=self._label)
+        path = self._entry if self._entry is not None else _jit.entry(function, self.kind)
+        job = _jit.request(path, self._source, self._options, label=self._label, what=self._what)
         if isinstance(job, _jit.Compile):
             self.job = job
             return None
@@ -142,6 +155,45 @@ class CompiledCopy:
         """
         job = self.job
         return None if job is None else self._taken(job, job.wait(timeout))
+
+    def arrived(self, function: ca.Function) -> ca.Function | None:
+        """The copy if it is taken into use at this call: asked for at the first call,
+        looked for at the later ones (when :attr:`due`).
+
+        For a user that asks at its first call and swaps the copy in when it comes.
+
+        Parameters
+        ----------
+        function : casadi.Function
+            The uncompiled Function (which names the cache entry).
+
+        Returns
+        -------
+        casadi.Function or None
+            The copy, at the call that takes it into use; ``None`` at the others.
+        """
+        if self.unasked:
+            return self.request(function)
+        return self.poll() if self.due else None
+
+    def awaited(self, function: ca.Function, timeout: float | None = None) -> ca.Function | None:
+        """The copy, asked for now if it was not, its compile waited for at most ``timeout``
+        seconds; ``None`` when it is not taken into use by this call.
+
+        Parameters
+        ----------
+        function : casadi.Function
+            The uncompiled Function (which names the cache entry).
+        timeout : float, optional
+            Seconds to wait at most.
+
+        Returns
+        -------
+        casadi.Function or None
+            The copy, if this call takes it into use.
+        """
+        copy = self.request(function)
+        return copy if copy is not None or self.job is None else self.wait(timeout)
 
     def reload(self) -> ca.Function | None:
         """A new instance of the copy in use (a rebuild), ``None`` while uncompiled."""

@@ -1,19 +1,22 @@
-"""Compiled condensed SQPs of ``solver="fast"``, built in the background, cached on disk.
+"""Compiled condensed SQPs and rollouts, built in the background, cached on disk.
 
 CasADi can compile the functions an NLP solver evaluates (``jit``), which makes the SQP
-of a deterministic problem faster with the same result to the last bit: ``-O1`` without
-``-march`` and without contracting ``a*b+c`` into fused multiply-adds, so the compiled
-code does the SX virtual machine's operations in their order (``tests/test_jit.py``).
+of a deterministic problem (``solver="fast"``) faster with the same result to the last
+bit: ``-O1`` without ``-march`` and without contracting ``a*b+c`` into fused
+multiply-adds, so the compiled code does the SX virtual machine's operations in their
+order (``tests/test_jit.py``). A plain Function of SX (the rollouts of a certificate) is
+compiled the same way, by the same mechanism: an entry of its own kind (``fn-``) beside
+the solvers' (``sqp-``).
 Compiling can take longer than a whole closed loop, more so on larger problems
 (benchmarks/README.md, "The fast path"), so it never holds up a solve:
 
 * :func:`request` starts the compile in a **separate process** and returns a
-  :class:`Compile`; the caller keeps solving with the uncompiled solver and swaps in the
-  compiled one when :meth:`Compile.poll` returns it. The two give the same bits, so when
+  :class:`Compile`; the caller keeps solving (or rolling out) uncompiled and swaps in
+  the compiled Function when :meth:`Compile.poll` returns it. The two give the same bits, so when
   the swap happens changes no result.
-* The compiled solver is saved with its binary embedded (``jit_serialize="embed"``) in
-  the cache folder, **keyed per problem**: by the hash of the uncompiled solver (its
-  functions, options and CasADi version), the platform and the compiler flags. Any
+* The compiled Function is saved with its binary embedded (``jit_serialize="embed"``)
+  in the cache folder, **keyed per problem**: by the hash of the uncompiled one (a
+  solver's functions and options; the CasADi version), the platform and the compiler flags. Any
   change of the model, horizon, weights or solver options is a new entry; every later
   process on the machine that solves the same problem loads it, far faster than a
   compile (benchmarks/README.md).
@@ -75,6 +78,9 @@ FLAGS = ["-O1", "-ffp-contract=off"]
 _OFF = {"0", "false", "no", "off"}
 _WAIT = "wait"
 _JIT_NAME = "snmpc_jit"
+#: The kinds of cache entry (the prefix of their names): compiled ``nlpsol`` solvers,
+#: and plain Functions compiled as they are.
+KINDS = ("sqp", "fn")
 #: A lock older than this is taken for the leftover of a killed compile.
 STALE_LOCK_S = 3600.0
 #: Shortest interval between two looks at the cache while a compile runs.
@@ -103,7 +109,7 @@ def waits() -> bool:
 
 
 def cache_dir() -> Path:
-    """The folder of the compiled solvers."""
+    """The folder of the compiled solvers and functions."""
     if os.environ.get(CACHE_ENV):
         return Path(os.environ[CACHE_ENV])
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
@@ -111,7 +117,7 @@ def cache_dir() -> Path:
 
 
 def jit_options(directory: Path | None = None) -> dict[str, object]:
-    """The CasADi options that compile an NLP solver's functions with :data:`FLAGS`.
+    """The CasADi options that compile a Function (an NLP solver's functions) with :data:`FLAGS`.
 
     ``directory`` receives the compiler's files (the library's path is stored in the
     entry). Without a temporary suffix of the generated source's name, a loaded solver
@@ -136,28 +142,38 @@ def jit_options(directory: Path | None = None) -> dict[str, object]:
     }
 
 
-def entry(plain: ca.Function) -> Path:
-    """The cache file of the compiled version of solver ``plain``.
+def entry(plain: ca.Function, kind: str = "sqp") -> Path:
+    """The cache file of the compiled version of ``plain``.
 
     Parameters
     ----------
     plain : casadi.Function
-        The uncompiled solver; its serialization names the entry.
+        The uncompiled solver or function; its serialization names the entry.
+    kind : {"sqp", "fn"}, default "sqp"
+        What the entry holds (a name in :data:`KINDS`): an ``nlpsol`` solver, or a
+        plain Function compiled as it is.
 
     Returns
     -------
     pathlib.Path
-        ``<cache>/sqp-<hash>.casadi``.
+        ``<cache>/<kind>-<hash>.casadi``.
+
+    Raises
+    ------
+    ValueError
+        If ``kind`` is not one of :data:`KINDS`.
     """
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {sorted(KINDS)}, got {kind!r}")
     # A shared home folder may serve machines of another kind: they get their own entry.
     # "lib": entries whose library lives in the cache folder (see the module docstring)
     where = [ca.__version__, sys.platform, platform.machine(), " ".join(FLAGS), "lib"]
     key = hashlib.sha256("\n".join([*where, plain.serialize()]).encode()).hexdigest()[:32]
-    return cache_dir() / f"sqp-{key}.casadi"
+    return cache_dir() / f"{kind}-{key}.casadi"
 
 
 class Compile:
-    """The compile of one solver: running in a background process, or waited for.
+    """The compile of one solver or function: running in a background process, or waited for.
 
     Parameters
     ----------
@@ -166,13 +182,22 @@ class Compile:
     process : subprocess.Popen, optional
         The compiling process, when this one started it (else another process does).
     label : str
+        What it is compiled for (the problem's name), for messages.
+    what : str, default "the fast solver"
         What is compiled, for messages.
     """
 
-    def __init__(self, path: Path, process: subprocess.Popen[bytes] | None, label: str):
+    def __init__(
+        self,
+        path: Path,
+        process: subprocess.Popen[bytes] | None,
+        label: str,
+        what: str = "the fast solver",
+    ):
         self.path = path
         self.process = process
         self.label = label
+        self.what = what
         #: Whether the job waits for a free compile slot of this process.
         self.queued = False
         self.payload: dict[str, Any] = {}
@@ -192,11 +217,11 @@ class Compile:
         return True
 
     def poll(self) -> ca.Function | None:
-        """The compiled solver if it is ready now, else ``None`` (also after a failure)."""
+        """The compiled Function if it is ready now, else ``None`` (also after a failure)."""
         return None if self.done else self._look()
 
     def wait(self, timeout: float | None = None) -> ca.Function | None:
-        """Block until the compile is over; the compiled solver, or ``None``.
+        """Block until the compile is over; the compiled Function, or ``None``.
 
         Parameters
         ----------
@@ -228,18 +253,18 @@ class Compile:
                 return _load(self.path)
             except Exception as exc:  # damaged: the next process compiles it again
                 _discard(self.path)
-                _warn_once(f"the compiled solver in {self.path} was unusable ({_brief(exc)})")
+                _warn_once(f"{self.what} compiled in {self.path} was unusable ({_brief(exc)})")
                 return None
         failed = _failed(self.path)
         if failed.is_file():
             self.done = True
             self._reap()
-            _warn_once(f"compiling the fast solver failed ({_read(failed)}; {failed})")
+            _warn_once(f"compiling {self.what} failed ({_read(failed)}; {failed})")
         elif not running:  # ended without an entry or a reason: killed
             self.done = True
             if self.process is not None:
                 _lock(self.path).unlink(missing_ok=True)
-            _warn_once(f"compiling the fast solver of {self.label} stopped without a result")
+            _warn_once(f"compiling {self.what} of {self.label} stopped without a result")
         return None
 
     def _reap(self) -> None:
@@ -282,11 +307,11 @@ class Compile:
         how = (
             f"waiting for it ({JIT_ENV}=wait)"
             if waits()
-            else "the uncompiled solver runs meanwhile, same results"
+            else "the uncompiled one runs meanwhile, same results"
         )
         print(
-            f"snmpc: compiling the fast solver of {self.label} in the background "
-            f"({_estimate(self.path.parent, self.payload['size'])}; {how}; cached per "
+            f"snmpc: compiling {self.what} of {self.label} in the background "
+            f"({_estimate(self.path, self.payload['size'])}; {how}; cached per "
             f"problem in {self.path.parent}; {JIT_ENV}=0 skips it)",
             file=sys.stderr,
             flush=True,
@@ -304,72 +329,108 @@ class Compile:
 
 
 def request(
-    path: Path, nlp: dict[str, ca.SX], options: dict[str, Any], label: str = ""
+    path: Path,
+    source: dict[str, ca.SX] | ca.Function,
+    options: dict[str, Any] | None = None,
+    label: str = "",
+    *,
+    what: str | None = None,
 ) -> ca.Function | Compile | None:
-    """The compiled solver of cache entry ``path``, or its compile under way.
+    """The compiled Function of cache entry ``path``, or its compile under way.
 
-    Only for solvers that survive a save and load unchanged: CasADi restores a loaded
+    Only for Functions that survive a save and load unchanged: CasADi restores a loaded
     qpOASES without its print level, and it would print every QP.
 
     Parameters
     ----------
     path : pathlib.Path
-        The entry, :func:`entry` of the uncompiled ``nlpsol`` solver.
-    nlp : dict of str to casadi.SX
-        Its problem (``x``, ``p``, ``f``, ``g``), as given to ``nlpsol``.
-    options : dict
-        Its ``nlpsol`` options, without the compiler's (:func:`jit_options` adds them).
+        The entry, :func:`entry` of the uncompiled Function (kind ``"sqp"`` for an
+        NLP, ``"fn"`` for a plain Function).
+    source : dict of str to casadi.SX, or casadi.Function
+        What is compiled: an NLP (``x``, ``p``, ``f``, ``g``, as given to ``nlpsol``),
+        built as an ``sqpmethod`` solver; or a Function of SX, compiled as it is.
+    options : dict, optional
+        The solver's ``nlpsol`` options, without the compiler's (:func:`jit_options`
+        adds them); unused for a plain Function.
     label : str, optional
-        What the solver is for (the problem's name), in messages.
+        What it is compiled for (the problem's name), in messages.
+    what : str, optional
+        What is compiled, in messages: by default ``"the fast solver"`` for an NLP,
+        the Function's name for a plain Function.
 
     Returns
     -------
     casadi.Function, Compile or None
-        The compiled solver from the cache (or, with ``SNMPC_JIT=wait``, just
+        The compiled Function from the cache (or, with ``SNMPC_JIT=wait``, just
         compiled); a :class:`Compile` to poll while it is built in the background; or
         ``None`` when compiling is off or failed for this problem before.
+
+    Raises
+    ------
+    TypeError
+        If ``source`` is a Function that is not of SX (its expressions are needed).
     """
+    if isinstance(source, ca.Function) and not source.is_a("SXFunction"):
+        raise TypeError(f"only Functions of SX are compiled, got a {source.class_name()}")
     if not enabled():
         return None
     label = label or path.name
+    if what is None:
+        plain = isinstance(source, ca.Function)
+        what = f"function {source.name()!r}" if plain else "the fast solver"
     if path.is_file():
         try:
             return _load(path)
         except Exception:  # a damaged entry: compile again
             _discard(path)
     if _failed(path).is_file():
-        _warn_once(f"compiling the fast solver of {label} failed before ({_failed(path)})")
+        _warn_once(f"compiling {what} of {label} failed before ({_failed(path)})")
         return None
-    job = _start(path, nlp, options, label)
+    job = Compile(path, None, label, what)
+    job.payload = _payload(path, source, options or {})
+    job.queued = True
+    job._launch()
     if waits():
         return job.wait()
     return job
 
 
-def _start(path: Path, nlp: dict[str, ca.SX], options: dict[str, Any], label: str) -> Compile:
-    """The compile of ``path``: started, queued behind this process's, or another's."""
-    names = [k for k in ("x", "p") if k in nlp]
-    problem = ca.Function("nlp", [nlp[k] for k in names], [nlp["f"], nlp["g"]], names, ["f", "g"])
-    job = Compile(path, None, label)
-    job.payload = {
-        "problem": problem.serialize(),
-        "options": {**options, **jit_options(_library(path))},
-        "path": str(path),
-        "size": problem.n_instructions(),
-    }
-    job.queued = True
-    job._launch()
-    return job
+def _payload(
+    path: Path, source: dict[str, ca.SX] | ca.Function, options: dict[str, Any]
+) -> dict[str, Any]:
+    """What the compiling process gets: the source serialized, and its options."""
+    compiler = jit_options(_library(path))
+    if isinstance(source, ca.Function):
+        function, build = source, {"function": source.serialize(), "options": compiler}
+    else:
+        names = [k for k in ("x", "p") if k in source]
+        function = ca.Function(
+            "nlp", [source[k] for k in names], [source["f"], source["g"]], names, ["f", "g"]
+        )
+        build = {"problem": function.serialize(), "options": {**options, **compiler}}
+    return {**build, "path": str(path), "size": function.n_instructions()}
 
 
-def _estimate(folder: Path, size: int) -> str:
-    """About how long a compile of a problem of ``size`` instructions takes here.
+def _build(payload: dict[str, Any]) -> ca.Function:
+    """The compiled Function of a job's payload (:func:`_payload`)."""
+    if "function" in payload:
+        plain = ca.Function.deserialize(payload["function"])
+        ins, options = plain.sx_in(), payload["options"]
+        outs = plain.call(ins)
+        return ca.Function(plain.name(), ins, outs, plain.name_in(), plain.name_out(), options)
+    problem = ca.Function.deserialize(payload["problem"])
+    return ca.nlpsol("snmpc_fast", "sqpmethod", problem, payload["options"])
 
-    From the compiles of this cache folder (seconds per instruction, their median);
-    without any, the range the model set spans (benchmarks/README.md).
+
+def _estimate(path: Path, size: int) -> str:
+    """About how long the compile of entry ``path``, of ``size`` instructions, takes here.
+
+    From the compiles of entries of its kind in its folder (seconds per instruction,
+    their median); without any, the range the model set spans (benchmarks/README.md).
     """
+    folder, kind = path.parent, path.name.split("-", 1)[0]
     rates = []
-    for f in folder.glob("sqp-*.seconds"):
+    for f in folder.glob(f"{kind}-*.seconds"):
         try:
             seconds, n = f.read_text().split()
             rates.append(float(seconds) / max(int(n), 1))
@@ -391,7 +452,7 @@ def _library(path: Path) -> Path:
 
 
 def _load(path: Path) -> ca.Function:
-    """The compiled solver of entry ``path``, its library written if it is missing.
+    """The compiled Function of entry ``path``, its library written if it is missing.
 
     CasADi writes the library embedded in the entry where the compile put it, unless a
     file is there already, which it loads: a process that loaded while another was
@@ -476,7 +537,7 @@ def _read(path: Path) -> str:
 
 
 def _compile_job(lock: Path) -> int:
-    """Build the compiled solver of the job in ``lock`` and store it; 0 on success."""
+    """Build the compiled Function of the job in ``lock`` and store it; 0 on success."""
     payload = pickle.loads(lock.read_bytes())
     path = Path(payload["path"])
     work = _library(path)
@@ -486,15 +547,14 @@ def _compile_job(lock: Path) -> int:
         shutil.rmtree(work, ignore_errors=True)
         work.mkdir(parents=True)
         os.chdir(work)  # and whatever CasADi writes to the working folder goes there too
-        problem = ca.Function.deserialize(payload["problem"])
         t0 = time.perf_counter()
-        solver = ca.nlpsol("snmpc_fast", "sqpmethod", problem, payload["options"])
+        compiled = _build(payload)
         _seconds(path).write_text(f"{time.perf_counter() - t0:.2f} {payload['size']}\n")
         for f in work.iterdir():  # the library is all that loading needs
             if f.suffix != ".so":
                 f.unlink(missing_ok=True)
         _mark_whole(work)
-        _store(path, solver.save)
+        _store(path, compiled.save)
         return 0
     except Exception as exc:
         shutil.rmtree(work, ignore_errors=True)
@@ -519,30 +579,45 @@ def _store(path: Path, save: Callable[[str], None]) -> None:
             os.unlink(tmp)
 
 
+def _files(folder: Path, suffix: str) -> list[Path]:
+    """The files of ``folder`` of every kind of entry (:data:`KINDS`) ending in ``suffix``."""
+    return [f for kind in KINDS for f in sorted(folder.glob(f"{kind}-*{suffix}"))]
+
+
 def contents() -> dict[str, Any]:
-    """What the cache folder holds: compiled solvers, compiles under way, failures.
+    """What the cache folder holds: compiled solvers and functions, compiles, failures.
 
     Returns
     -------
     dict
-        ``folder``, ``solvers`` (count), ``bytes`` (their size), ``compiling`` (count)
-        and ``failed`` (entry name to the reason).
+        ``folder``, ``solvers`` and ``functions`` (counts of each kind of entry),
+        ``bytes`` (the size of all entries), ``compiling`` (count) and ``failed``
+        (entry name to the reason).
     """
     folder = cache_dir()
     if not folder.is_dir():
-        return {"folder": folder, "solvers": 0, "bytes": 0, "compiling": 0, "failed": {}}
-    solvers = list(folder.glob("sqp-*.casadi"))
+        return {
+            "folder": folder,
+            "solvers": 0,
+            "functions": 0,
+            "bytes": 0,
+            "compiling": 0,
+            "failed": {},
+        }
+    entries = _files(folder, ".casadi")
     return {
         "folder": folder,
-        "solvers": len(solvers),
-        "bytes": sum(f.stat().st_size for f in solvers),
-        "compiling": len(list(folder.glob("sqp-*.lock"))),
-        "failed": {f.name.removesuffix(".failed"): _read(f) for f in folder.glob("sqp-*.failed")},
+        "solvers": sum(f.name.startswith("sqp-") for f in entries),
+        "functions": sum(f.name.startswith("fn-") for f in entries),
+        "bytes": sum(f.stat().st_size for f in entries),
+        "compiling": len(_files(folder, ".lock")),
+        "failed": {f.name.removesuffix(".failed"): _read(f) for f in _files(folder, ".failed")},
     }
 
 
 def clear() -> int:
-    """Remove the compiled solvers and the records of compiles; the number of files.
+    """Remove the compiled solvers and functions, and the records of compiles; the number
+    of files.
 
     A compile under way (its lock younger than :data:`STALE_LOCK_S`) is left to finish.
     """
@@ -551,7 +626,7 @@ def clear() -> int:
         return 0
     removed = 0
     compiling = set()
-    for f in folder.glob("sqp-*"):
+    for f in _files(folder, ""):
         young = f.suffix == ".lock" and time.time() - f.stat().st_mtime < STALE_LOCK_S
         if young:
             compiling.add(f.name.split(".", 1)[0])
@@ -575,7 +650,7 @@ def _warn_once(message: str) -> None:
     if not _warned:
         _warned = True
         warnings.warn(
-            f"snmpc: {message}; the solver runs uncompiled (same results, slower). "
+            f"snmpc: {message}; it runs uncompiled (same results, slower). "
             f"Set {JIT_ENV}=0 to skip compiling.",
             RuntimeWarning,
             stacklevel=3,
