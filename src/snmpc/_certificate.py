@@ -21,6 +21,12 @@ the ``1 - beta`` quantile above.
 
 The certificate is of the *prediction*: it says how the plan fares on the model with the
 controller's uncertainty, not on the true plant (which a campaign measures).
+
+The rollouts run on CasADi's SX virtual machine until a compiled copy of them is at
+hand (``snmpc._jit``: compiled in a background process at the first use, cached on disk
+per problem), then on that copy, which computes the same bits: when it arrives changes
+how fast a certificate (or a calibrated update, which rolls out many) is, never its
+figures.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ._compiled import CompiledCopy
 from ._problem import Problem
 from ._sampling import parameter_sampler
 from ._validation import check_open_unit, check_positive_int, check_positive_real
@@ -100,6 +107,10 @@ class Certificate:
         A constraint value above it counts as a violation.
     eps : float, default 0.1
         The level a plan is *certified* at when ``eps_upper <= eps`` (``eps_g``).
+    compile : bool, default True
+        Whether to roll out with a compiled copy once there is one (see the module
+        docstring; without a C compiler or with ``SNMPC_JIT=0`` nothing is compiled).
+        The figures are the same either way.
 
     Raises
     ------
@@ -116,7 +127,10 @@ class Certificate:
         beta: float = 0.05,
         tol: float = 1e-4,
         eps: float = 0.1,
+        compile: bool = True,
     ) -> None:
+        if not isinstance(compile, bool):
+            raise TypeError(f"compile must be True or False, got {compile!r}")
         self.problem = problem
         if problem.n_signals:
             raise ValueError(
@@ -144,8 +158,60 @@ class Certificate:
         # every step's values, reduced in numpy: a running fmax would drop a NaN (a model
         # that blows up on a sample), which must count against the plan
         C = ca.horzcat(*steps) if p.nc else ca.SX(0, p.horizon)
-        one = ca.Function("g_all", [x0, U, w], [C])
-        self._all = one.map(self.n_samples, [True, True, False], [False])
+        self._one = ca.Function("g_all", [x0, U, w], [C])
+        self._all = self._mapped(self._one)
+        self._compile = compile and p.nc > 0
+        self._copy = self._new_copy()
+        if self._copy.prepare(self._one):  # cached, or SNMPC_JIT=wait: before the first use
+            self._adopt(self._copy.request(self._one))
+
+    def _mapped(self, one: ca.Function) -> ca.Function:
+        """``one`` (a rollout on one draw) on ``n_samples`` draws, in one call."""
+        return one.map(self.n_samples, [True, True, False], [False])
+
+    def _new_copy(self) -> CompiledCopy:
+        """The compiled copy of the rollouts, not asked for yet."""
+        label = f"problem {self.problem.name!r}"
+        return CompiledCopy(self._one, {}, label=label, enabled=self._compile, what="the rollouts")
+
+    def _adopt(self, compiled: ca.Function | None) -> None:
+        """Roll out with the compiled copy from now on (it gives the same bits)."""
+        if compiled is not None:
+            self._all = self._mapped(compiled)
+
+    def _refresh(self) -> None:
+        """Ask for the compiled copy at the first use; swap it in when it is ready."""
+        self._adopt(self._copy.arrived(self._one))
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the rollouts run on the compiled copy."""
+        return self._copy.compiled
+
+    def wait_compiled(self, timeout: float | None = None) -> bool:
+        """Wait for the compiled rollouts (asked for now if they were not) and use them.
+
+        Parameters
+        ----------
+        timeout : float, optional
+            The longest wait, in seconds; ``None`` waits for the compile to end.
+
+        Returns
+        -------
+        bool
+            Whether the rollouts now run compiled (:attr:`compiled`).
+        """
+        self._adopt(self._copy.awaited(self._one, timeout))
+        return self.compiled
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Another process rolls out uncompiled until it has its own copy (from the
+        # cache): a compile under way does not travel, and a library written out of a
+        # pickle would bypass the cache's turns.
+        state = dict(self.__dict__)
+        state["_all"] = self._mapped(self._one)
+        state["_copy"] = self._new_copy()
+        return state
 
     def check(self, x: np.ndarray, u: np.ndarray, rng: np.random.Generator) -> dict[str, float]:
         """Certify the plan ``u`` at state ``x`` on fresh samples drawn from ``rng``.
@@ -229,6 +295,7 @@ class Certificate:
         p = self.problem
         if not p.nc:
             return np.zeros((self.n_samples, 0))
+        self._refresh()
         G = np.asarray(self._all(x, u.T, W.T)).reshape(p.nc, self.n_samples, p.horizon)
         # np.max keeps a NaN (a running fmax would drop it)
         return np.max(G, axis=2).T
