@@ -253,6 +253,8 @@ def test_the_trials_share_beta():
         ({"kappa_init": 100.0}, "kappa_init=100"),
         ({"shape": "wide"}, "shape"),
         ({"violation_tol": 0.0}, "tol"),
+        ({"steps": 0}, "steps"),
+        ({"steps": 1000}, "steps=1000 exceeds the horizon"),
     ],
 )
 def test_bad_settings_are_refused_in_one_line_naming_the_value(setting, match):
@@ -261,6 +263,28 @@ def test_bad_settings_are_refused_in_one_line_naming_the_value(setting, match):
     with pytest.raises((TypeError, ValueError), match=match) as info:
         Calibration(p, sampler, **settings)
     assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("name", ["tanks", "cstr"])
+def test_steps_certify_the_leading_prediction_steps_only(name):
+    """``steps=1`` counts the first predicted state only: the same draws as the whole
+    horizon's (one generator, one stream), a count of those draws' first step, never more
+    than the whole horizon's, and a tightening no larger than the whole horizon's."""
+    p, sampler, x0, data = _model(name)
+    scenarios = SELECTORS["n_cl=1"].select(data, np.random.default_rng(0))
+    nmpc = StochasticNMPC(p, n_scenarios=scenarios.n, eps_g=EPS)
+    whole, first = Calibration(p, sampler, eps=EPS), Calibration(p, sampler, eps=EPS, steps=1)
+    u = nmpc.solve(x0, scenarios, margins=np.zeros((scenarios.n, p.nc))).u
+    k_whole, n = whole.violations(x0, u, calibration_rng(5))
+    k_first, n_first = first.violations(x0, u, calibration_rng(5))
+    W = sampler.sample(calibration_rng(5), n)  # the draws both counted on
+    G = Certificate(p.with_horizon(1), sampler, n_samples=n).peaks(x0, u[:1], W)
+    assert n_first == n and k_first == int(np.sum(~np.all(G <= 1e-4, axis=1)))
+    assert k_first < k_whole  # the state binds later in the horizon
+    _, rec_whole = whole.solve_scenarios(nmpc, x0, scenarios, calibration_rng(3))
+    _, rec_first = first.solve_scenarios(nmpc, x0, scenarios, calibration_rng(3))
+    assert rec_first.certified and rec_first.kappa <= rec_whole.kappa
+    assert "steps=1" in repr(first)
 
 
 def test_the_calibrations_draws_are_its_own():

@@ -465,6 +465,11 @@ class Calibration:
         Where the first update's search starts.
     kappa_max : float, default 64
         The largest ``kappa`` tried.
+    steps : int, optional
+        The leading prediction steps whose violation a trial counts, at most the
+        horizon; ``None`` counts the whole horizon. The tightening still applies to the
+        whole horizon (its scale is the spread of the whole horizon's peaks): only what
+        is certified changes, the violation of the first ``steps`` predicted states.
     time_budget : float, optional
         Seconds per update for the search.
     shape : {"spread", "variance"}, default "spread"
@@ -492,6 +497,7 @@ class Calibration:
         step: float = 0.5,
         kappa_init: float = 1.0,
         kappa_max: float = 64.0,
+        steps: int | None = None,
         time_budget: float | None = None,
         shape: str = "spread",
         violation_tol: float = 1e-4,
@@ -521,6 +527,23 @@ class Calibration:
             problem, sampler, n_samples=n_rollouts, beta=beta, tol=violation_tol, eps=eps
         )
         self.n_rollouts = n_rollouts
+        if steps is not None:
+            steps = check_positive_int("steps", steps)
+            if steps > problem.horizon:
+                raise ValueError(
+                    f"steps={steps} exceeds the horizon of problem {problem.name!r} "
+                    f"({problem.horizon})"
+                )
+        #: The leading prediction steps a trial certifies (``None``: the whole horizon).
+        self.steps = steps
+        self._counted = (
+            self.rollouts
+            if steps is None or steps == problem.horizon
+            else Certificate(
+                problem.with_horizon(steps), sampler, n_samples=n_rollouts, beta=beta,
+                tol=violation_tol, eps=eps,
+            )
+        )  # fmt: skip
         #: The previous update's choice (``None`` before the first, or after :meth:`reset`).
         self.kappa: float | None = None
         #: ``s``, the spread of the run's first untightened plan (``None`` before it).
@@ -591,8 +614,10 @@ class Calibration:
         tuple of int
             ``(k, n_rollouts)``: the violating draws, and the draws.
         """
-        peaks = self.rollouts.draw_peaks(x, np.asarray(u, dtype=float), rng)
-        return self.rollouts.count(peaks), self.n_rollouts
+        u = np.asarray(u, dtype=float)
+        counted = self._counted
+        peaks = counted.draw_peaks(x, u[: counted.problem.horizon], rng)
+        return counted.count(peaks), self.n_rollouts
 
     def _run(
         self,
@@ -732,7 +757,7 @@ class Calibration:
         s = self.search
         return (
             f"Calibration(eps={s.eps}, beta={s.beta}, n_rollouts={self.n_rollouts}, "
-            f"max_trials={s.max_trials}, shape={self.shape!r})"
+            f"max_trials={s.max_trials}, steps={self.steps}, shape={self.shape!r})"
         )
 
 

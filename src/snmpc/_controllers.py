@@ -126,6 +126,7 @@ def _calibration(problem: Problem, sampler: Any, s: Settings) -> Calibration:
         beta=s.calibration_beta,
         n_rollouts=s.calibration_rollouts,
         max_trials=s.calibration_trials,
+        steps=s.calibration_steps,
         time_budget=None if s.calibration_time_ms is None else s.calibration_time_ms / 1e3,
         violation_tol=s.violation_tol,
     )

@@ -367,6 +367,15 @@ class Margins(Group):
         update.""",
         since="0.3",
     )
+    calibration_steps: int | None = setting(
+        None,
+        Optional(Integer()),
+        """With ``margin="calibrated"``: the leading prediction steps whose violation a
+        trial counts; ``None``, the whole horizon (a plan certified not to violate anywhere
+        along it, which in closed loop is more cautious than ``eps_g`` per period), ``1``
+        the next period only (the risk of the state the plan leads to first).""",
+        since="0.3",
+    )
     calibration_time_ms: float | None = setting(
         None,
         Optional(Real("positive")),
