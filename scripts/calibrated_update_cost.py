@@ -35,8 +35,10 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--models", default=",".join(MODELS))
     args = parser.parse_args()
-    print("| model | plain | calibrated | plain ms (median, p95) | calibrated ms (median, p95) "
-          "| ratio of medians |")
+    print(
+        "| model | plain | calibrated | plain ms (median, p95) | calibrated ms (median, p95) "
+        "| ratio of medians |"
+    )
     print("|---|---|---|---|---|---|")
     for model in args.models.split(","):
         params = MODELS[model]

@@ -1,13 +1,14 @@
 """The risk-matched table of campaign folders of one model and seed, through a per-run file.
 
-    python scripts/risk_matched.py extract FOLDER [FOLDER ...] --out PER_RUN.csv
+    python scripts/risk_matched.py extract FOLDER[:CONTROLLER,...] [...] --out PER_RUN.csv
     python scripts/risk_matched.py table PER_RUN.csv [--csv TABLE.csv] [--against ROW]
 
 ``extract`` reads the stored run files of the folders and writes one line per (row, run)
 with everything the table needs, so that a study of thousands of runs can be kept as one
 small file; ``table`` computes the table from that file alone. A row is a (folder,
-controller), labelled ``controller`` and, for the scenario controllers, the folder's
-margin rule and any cluster count other than the experiment's default. Per row:
+controller) -- all the folder's controllers, or those named after a colon -- labelled
+``controller`` and, for the scenario controllers, the folder's margin rule, a single
+cluster, and the steps a calibration counts when not the whole horizon. Per row:
 
 * ``worst_period_share``: the largest, over the sampling periods, share of runs whose
   plant violates a constraint in that period, with its exact 95 % interval;
@@ -60,6 +61,8 @@ def _label(meta: dict, controller: str) -> str:
     label = f"{controller} ({exp.get('margin', 'paper')}"
     if controller != "full" and exp.get("n_clusters") == 1:
         label += ", n_cl = 1"
+    if exp.get("margin") == "calibrated" and exp.get("calibration_steps") is not None:
+        label += f", steps = {exp['calibration_steps']}"
     return label + ")"
 
 
@@ -87,11 +90,15 @@ def _per_run(row: str, controller: str, folder: Path, index: int, r: xr.Dataset)
     return out
 
 
-def extract(folders: list[Path], out: Path) -> None:
+def extract(specs: list[str], out: Path) -> None:
     lines = []
-    for folder in folders:
+    for spec in specs:
+        name, _, only = spec.partition(":")
+        folder = Path(name)
         meta = json.loads((folder / "campaign.json").read_text())
         for c in meta["controllers"]:
+            if only and c not in only.split(","):
+                continue
             row = _label(meta, c)
             for path in sorted((folder / "runs" / c).glob("run_*.nc")):
                 with xr.open_dataset(path) as ds:
@@ -188,8 +195,10 @@ def table(path: Path, out: Path | None, against: str | None) -> None:
         if against not in stored:
             raise SystemExit(f"--against {against!r}: no such row (rows: {', '.join(stored)})")
         print(f"\nPaired against {against} (cost difference: row minus {against}):\n")
-        print("| row | paired runs | only row violates | only ref violates | McNemar p "
-              "| cost difference (median) | 95 % interval |")
+        print(
+            "| row | paired runs | only row violates | only ref violates | McNemar p "
+            "| cost difference (median) | 95 % interval |"
+        )
         print("|---|---|---|---|---|---|---|")
         for label, runs in stored.items():
             if label == against:
@@ -217,7 +226,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     ex = sub.add_parser("extract", help="the per-run file of campaign folders")
-    ex.add_argument("folders", nargs="+", type=Path)
+    ex.add_argument("folders", nargs="+")
     ex.add_argument("--out", type=Path, required=True)
     tb = sub.add_parser("table", help="the table of a per-run file")
     tb.add_argument("per_run", type=Path)
