@@ -2,6 +2,7 @@
 
     python scripts/risk_matched.py extract FOLDER[:CONTROLLER,...] [...] --out PER_RUN.csv
     python scripts/risk_matched.py table PER_RUN.csv [--csv TABLE.csv] [--against ROW]
+    python scripts/risk_matched.py compare A.csv B.csv
 
 ``extract`` reads the stored run files of the folders and writes one line per (row, run)
 with everything the table needs, so that a study of thousands of runs can be kept as one
@@ -222,6 +223,23 @@ def table(path: Path, out: Path | None, against: str | None) -> None:
         print(f"wrote {out}", file=sys.stderr)
 
 
+def compare(a_path: Path, b_path: Path) -> None:
+    """Print how many (row, run) pairs two per-run files share, and how many are equal."""
+    a, b = _read(a_path), _read(b_path)
+    shared = equal = 0
+    for row, runs in a.items():
+        for i, r in runs.items():
+            other = b.get(row, {}).get(i)
+            if other is None:
+                continue
+            shared += 1
+            same_cost = abs(float(r["cost"]) - float(other["cost"])) <= 1e-9 * max(
+                1.0, abs(float(other["cost"]))
+            )
+            equal += int(same_cost and r["violating"] == other["violating"])
+    print(f"{shared} (row, run) pairs in both; {equal} with the same cost and violating periods")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -232,9 +250,14 @@ def main() -> None:
     tb.add_argument("per_run", type=Path)
     tb.add_argument("--csv", type=Path)
     tb.add_argument("--against")
+    cp = sub.add_parser("compare", help="the runs two per-run files share, and their equality")
+    cp.add_argument("a", type=Path)
+    cp.add_argument("b", type=Path)
     args = parser.parse_args()
     if args.command == "extract":
         extract(args.folders, args.out)
+    elif args.command == "compare":
+        compare(args.a, args.b)
     else:
         table(args.per_run, args.csv, args.against)
 
