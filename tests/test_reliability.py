@@ -48,7 +48,9 @@ from snmpc.experiment._storage import (
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = f"{ROOT / 'tests' / 'studies' / 'bioreactor.py'}:experiment"
-CLI = [sys.executable, "-c", "import sys; from snmpc.cli import main; sys.exit(main())"]
+#: The command line as the ``snmpc`` script runs it (a signal during its imports, as under
+#: load, ends it as one during the command does).
+CLI = [sys.executable, "-c", "import sys; from snmpc_launcher import main; sys.exit(main())"]
 
 
 def _cli(*args: str, **kw) -> subprocess.CompletedProcess[str]:
@@ -244,11 +246,14 @@ def test_simulate_stops_promptly_on_ctrl_c(tmp_path):
         stderr=subprocess.PIPE,
         text=True,
     )
-    time.sleep(4.0)  # into the closed loop (40 days with IPOPT take about 15 s)
+    # into the closed loop (40 days with IPOPT take about 15 s), or, on a loaded machine,
+    # still in the imports: the same exit and one line either way
+    time.sleep(4.0)
     t0 = time.monotonic()
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert time.monotonic() - t0 < 5.0 and proc.returncode == 130, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "s" / "summary.json").exists()
 
 

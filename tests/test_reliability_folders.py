@@ -30,7 +30,9 @@ from snmpc.examples import tanks
 from snmpc.experiment import run_campaign, run_sweep
 from snmpc.experiment._storage import LOCK_FILE, folder_lock, run_path
 
-CLI = [sys.executable, "-c", "import sys; from snmpc.cli import main; sys.exit(main())"]
+#: The command line as the ``snmpc`` script runs it (a signal during its imports, as under
+#: load, ends it as one during the command does).
+CLI = [sys.executable, "-c", "import sys; from snmpc_launcher import main; sys.exit(main())"]
 DASK = shutil.which("dask", path=str(Path(sys.executable).parent)) or shutil.which("dask")
 #: The small tanks study of the Dask tests, on the command line and as an experiment.
 TANKS = ["tanks", "--duration", "6", "--buffer-batches", "1", "--set", "n_samples=3",
