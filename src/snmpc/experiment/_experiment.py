@@ -1015,12 +1015,8 @@ class Experiment:
         """
         index, seed = _check_index(index), _check_seed(seed)
         run_seed = controller_seed(seed, index or 0)
-        draws = np.random.SeedSequence(
-            run_seed.entropy, spawn_key=(*run_seed.spawn_key, PLANT_KEY)
-        )
-        return Plant(
-            self.run_problem(index, seed), self.plant_parameters(index, seed), seed=draws
-        )
+        draws = np.random.SeedSequence(run_seed.entropy, spawn_key=(*run_seed.spawn_key, PLANT_KEY))
+        return Plant(self.run_problem(index, seed), self.plant_parameters(index, seed), seed=draws)
 
     def certificate(self, horizon: int | None = None) -> Certificate | None:
         """The certificate of every plan of this experiment's runs (``None`` when off).
