@@ -56,14 +56,18 @@ def _cost(run: xr.Dataset) -> float:
 
 
 def _label(meta: dict, controller: str) -> str:
-    if controller not in SCENARIO:
-        return controller
     exp = meta["experiment"]
+    steps = exp.get("calibration_steps")
+    calibrated = controller == "backoff_calibrated" or (
+        controller in SCENARIO and exp.get("margin") == "calibrated"
+    )
+    if controller not in SCENARIO:
+        return f"{controller} (steps = {steps})" if calibrated and steps is not None else controller
     label = f"{controller} ({exp.get('margin', 'paper')}"
     if controller != "full" and exp.get("n_clusters") == 1:
         label += ", n_cl = 1"
-    if exp.get("margin") == "calibrated" and exp.get("calibration_steps") is not None:
-        label += f", steps = {exp['calibration_steps']}"
+    if calibrated and steps is not None:
+        label += f", steps = {steps}"
     return label + ")"
 
 
