@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from ._clustering import ScenarioSet
-from ._deterministic import InitialGuess
+from ._deterministic import DeterministicNMPC, InitialGuess
 from ._problem import Problem
 from ._solvers import FastGate
 from ._transcription import Guess, ScenarioTranscription, SolverStats
@@ -202,27 +202,8 @@ class StochasticNMPC:
         self.initial_guess: InitialGuess | None = None
         self.set_initial_guess(initial_guess)
 
-    def set_initial_guess(self, guess: Any) -> None:
-        """Begin every solve without a warm start from ``guess``.
-
-        A solve given an earlier solution's guess still starts from it: this replaces
-        only the mid-range inputs of a cold start.
-
-        Parameters
-        ----------
-        guess : array_like, mapping, Guess, callable or None
-            The forms of the constructor's ``initial_guess``; ``None`` goes back to
-            mid-range inputs and their predicted states.
-
-        Raises
-        ------
-        TypeError
-            If ``guess`` is not one of the forms, or not numeric.
-        ValueError
-            If its inputs or states do not have the horizon's shape, or hold a value
-            that is not finite.
-        """
-        self.initial_guess = None if guess is None else InitialGuess(self.problem, guess)
+    # the same guess, checked the same way, as the deterministic problem's
+    set_initial_guess = DeterministicNMPC.set_initial_guess
 
     def initial_inputs(self, x: Any) -> np.ndarray | None:
         """The inputs of the initial guess at state ``x``, ``None`` without one.
