@@ -192,7 +192,12 @@ def simulate(
             check()  # a Ctrl-C that a solve swallowed stops the run here
             plans.append((t, plan))
             if certificate is not None:
-                verdict = certificate.check(x_seen, plan.u, cert_rng)
+                # the signals the controller predicted with (its problem's: a study's
+                # run may give it signals of its own)
+                signals = (
+                    problem.signal_values(t, problem.horizon + 1) if problem.n_signals else None
+                )
+                verdict = certificate.check(x_seen, plan.u, cert_rng, signals=signals)
                 certified.append((verdict["eps_hat"], verdict["eps_upper"], verdict["time"]))
             for j in range(min(m, n_steps - k)):
                 U[k] = np.clip(plan.u[j], problem.u_lb, problem.u_ub)
@@ -300,16 +305,12 @@ def _check_certificate(certificate: Any, problem: Any) -> None:
             f"certificate must be a snmpc.Certificate, got {type(certificate).__name__}"
         )
     c = certificate.problem
-    if (c.nx, c.nu, c.nw, c.nc, c.horizon) != (
-        problem.nx,
-        problem.nu,
-        problem.nw,
-        problem.nc,
-        problem.horizon,
-    ):
+    sizes = ("nx", "nu", "nw", "nc", "horizon", "n_signals", "n_disturbances")
+    if any(getattr(c, k) != getattr(problem, k) for k in sizes):
         raise ValueError(
             f"certificate is built on problem {c.name!r} of another size than the "
-            f"controller's {problem.name!r} (states, inputs, parameters, constraints, horizon)"
+            f"controller's {problem.name!r} (states, inputs, parameters, constraints, "
+            "horizon, signals, disturbances)"
         )
 
 
