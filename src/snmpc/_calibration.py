@@ -48,14 +48,18 @@ What is guaranteed, and what is not. Guaranteed, at each update with confidence
 ``1 - beta`` over the calibration's draws: the returned plan, when ``certified``, has a
 probability below ``eps`` of violating a constraint within the horizon, the parameters
 drawn from the controller's belief and the plan applied open loop from the measured
-state. Not guaranteed: the closed loop (the plan is re-planned at each update), a plant
-outside the belief (model mismatch), the risk beyond the horizon, and the updates whose
-search ran out of budget without a certified plan (counted in the record). Those are
-measured, by a campaign and by an independent certificate, not promised. Nor is it
-promised that the least certified ``kappa`` is found: the search takes fewer violations
-for more tightening, which a margin the first prediction steps cannot meet can undo
-(the slack of a component is shared by the whole horizon, so it absorbs the margin
-everywhere); a narrow certified range can then be missed, and the fallback is counted.
+state, with the known signals the controller predicted with, and the disturbances drawn
+from the controller's belief about them when it has one (their nominal values
+otherwise: a controller not told the disturbances calibrates blind to them). Not
+guaranteed: the closed loop (the plan is re-planned at each update), a plant outside
+the belief (model mismatch, disturbances the controller was not told of), the risk
+beyond the horizon, and the updates whose search ran out of budget without a certified
+plan (counted in the record). Those are measured, by a campaign and by an independent
+certificate, not promised. Nor is it promised that the least certified ``kappa`` is
+found: the search takes fewer violations for more tightening, which a margin the first
+prediction steps cannot meet can undo (the slack of a component is shared by the whole
+horizon, so it absorbs the margin everywhere); a narrow certified range can then be
+missed, and the fallback is counted.
 
 The search. It starts from the previous update's ``kappa`` (tightenings change slowly;
 the first step from there is ``tol`` or a tenth of that ``kappa``), steps away from it,
@@ -476,12 +480,26 @@ class Calibration:
         How the scale is spread over the scenarios (see the module docstring).
     violation_tol : float, default 1e-4
         A constraint value above it counts as a violation (as in :class:`Certificate`).
+    disturbance_sampler : Sampler or callable, optional
+        For a problem with disturbances, what the controller believes about them: each
+        rollout then carries a disturbance sequence over the horizon drawn from it
+        (``Problem.disturbance_sequences``). Without it the rollouts hold their nominal
+        values, which is all a controller not told the disturbances knows: it
+        calibrates blind to them, and its certified plans say nothing of the plant's
+        disturbances (an independent :class:`Certificate`, on the plant's law by
+        default, does).
 
     Raises
     ------
     TypeError, ValueError
         If a setting is refused (the message names it), including ``n_rollouts`` too
         few to certify ``eps`` at ``beta / max_trials`` even with no violation.
+
+    Notes
+    -----
+    On a problem with known signals each update passes the signals it predicted with
+    (``signals=`` of :meth:`solve_scenarios` and :meth:`solve_nominal`): the trials'
+    solves and their rollouts read the same values.
     """
 
     def __init__(
@@ -501,6 +519,7 @@ class Calibration:
         time_budget: float | None = None,
         shape: str = "spread",
         violation_tol: float = 1e-4,
+        disturbance_sampler: Any = None,
     ) -> None:
         self.search = TighteningSearch(
             eps=eps,
@@ -523,9 +542,14 @@ class Calibration:
             raise ValueError(f"kappa_init={kappa_init} exceeds kappa_max={kappa_max}")
         self.shape = check_choice("shape", shape, SHAPES)
         self.problem = problem
+        # the controller's belief about the disturbances, else their nominal values
+        law = disturbance_sampler
+        if law is None and problem.n_disturbances:
+            law = "nominal"
         self.rollouts = Certificate(
-            problem, sampler, n_samples=n_rollouts, beta=beta, tol=violation_tol, eps=eps
-        )
+            problem, sampler, n_samples=n_rollouts, beta=beta, tol=violation_tol, eps=eps,
+            disturbance_sampler=law,
+        )  # fmt: skip
         self.n_rollouts = n_rollouts
         if steps is not None:
             steps = check_positive_int("steps", steps)
@@ -541,7 +565,7 @@ class Calibration:
             if steps is None or steps == problem.horizon
             else Certificate(
                 problem.with_horizon(steps), sampler, n_samples=n_rollouts, beta=beta,
-                tol=violation_tol, eps=eps,
+                tol=violation_tol, eps=eps, disturbance_sampler=law,
             )
         )  # fmt: skip
         #: The previous update's choice (``None`` before the first, or after :meth:`reset`).
@@ -555,7 +579,9 @@ class Calibration:
         self.spread_ = None
 
     # -- the pieces ---------------------------------------------------------------------
-    def spread(self, x: np.ndarray, u: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def spread(
+        self, x: np.ndarray, u: np.ndarray, rng: np.random.Generator, *, signals: Any = None
+    ) -> np.ndarray:
         """Return ``s``, the spread of plan ``u``'s constraints on ``n_rollouts`` fresh draws.
 
         Parameters
@@ -566,6 +592,8 @@ class Calibration:
             The plan.
         rng : numpy.random.Generator
             The calibration's generator.
+        signals : array_like, shape (N+1, n_signals), optional
+            The known signals over the horizon (needed where the problem has them).
 
         Returns
         -------
@@ -573,7 +601,8 @@ class Calibration:
             Per constraint component, the standard deviation of its largest value along
             the horizon.
         """
-        return plan_spread(self.rollouts.draw_peaks(x, np.asarray(u, dtype=float), rng))
+        P = self.rollouts.check_signals(signals)
+        return plan_spread(self.rollouts.draw_peaks(x, np.asarray(u, dtype=float), rng, signals=P))
 
     def scale(self, spread: np.ndarray, scenarios: ScenarioSet | None = None) -> np.ndarray:
         """Return ``S``, the scale of the tightenings, from the spread.
@@ -597,7 +626,9 @@ class Calibration:
             return np.repeat(spread, scenarios.n, axis=0)
         return spread * _variance_shape(scenarios)
 
-    def violations(self, x: np.ndarray, u: np.ndarray, rng: np.random.Generator) -> tuple[int, int]:
+    def violations(
+        self, x: np.ndarray, u: np.ndarray, rng: np.random.Generator, *, signals: Any = None
+    ) -> tuple[int, int]:
         """Count the fresh draws on which plan ``u`` violates a constraint.
 
         Parameters
@@ -608,6 +639,8 @@ class Calibration:
             The plan.
         rng : numpy.random.Generator
             The calibration's generator.
+        signals : array_like, shape (N+1, n_signals), optional
+            The known signals over the horizon (needed where the problem has them).
 
         Returns
         -------
@@ -615,8 +648,9 @@ class Calibration:
             ``(k, n_rollouts)``: the violating draws, and the draws.
         """
         u = np.asarray(u, dtype=float)
-        counted = self._counted
-        peaks = counted.draw_peaks(x, u[: counted.problem.horizon], rng)
+        counted, n = self._counted, self._counted.problem.horizon
+        P = self.rollouts.check_signals(signals)
+        peaks = counted.draw_peaks(x, u[:n], rng, signals=None if P is None else P[: n + 1])
         return counted.count(peaks), self.n_rollouts
 
     def _run(
@@ -626,6 +660,7 @@ class Calibration:
         template: ScenarioSet | None,
         rng: np.random.Generator,
         guess: Guess | None,
+        signals: np.ndarray | None,
     ) -> tuple[Any, CalibrationRecord]:
         t0 = time.perf_counter()
         pilot_solves = 0
@@ -634,7 +669,7 @@ class Calibration:
             n = 1 if template is None else template.n
             pilot = solve(np.zeros((n, nc)), guess)
             guess, pilot_solves = pilot.guess, 1
-            self.spread_ = self.spread(x, pilot.u, rng)
+            self.spread_ = self.spread(x, pilot.u, rng, signals=signals)
         S = self.scale(self.spread_, template)
 
         def solve_at(kappa: float, warm: Any) -> Any:
@@ -646,7 +681,10 @@ class Calibration:
             # tightenings change slowly, in proportion to their size
             start, first_step = self.kappa, max(self.search.tol, 0.1 * self.kappa)
         best, record = self.search.search(
-            solve_at, lambda c: self.violations(x, c.u, rng), start, first_step=first_step
+            solve_at,
+            lambda c: self.violations(x, c.u, rng, signals=signals),
+            start,
+            first_step=first_step,
         )
         self.kappa = record.kappa
         record = CalibrationRecord(
@@ -673,6 +711,7 @@ class Calibration:
         *,
         guess: Guess | None = None,
         u_prev: Any = None,
+        signals: Any = None,
     ) -> tuple[ScenarioSolution, CalibrationRecord]:
         """The scenario problem at its least certified tightening ``kappa * S``.
 
@@ -691,6 +730,9 @@ class Calibration:
             The warm start (the previous plan, shifted) of the first trial.
         u_prev : array_like, shape (nu,), optional
             Input applied last on the plant.
+        signals : array_like, shape (N+1, n_signals), optional
+            The known signals over the horizon, for the solves and the rollouts alike
+            (needed where the problem has them).
 
         Returns
         -------
@@ -702,11 +744,12 @@ class Calibration:
         if not isinstance(nmpc, StochasticNMPC):
             raise TypeError(f"nmpc must be a StochasticNMPC, got {type(nmpc).__name__}")
         x = self.problem.check_state(x)
+        P = self.rollouts.check_signals(signals)
 
         def solve(M: np.ndarray, warm: Guess | None) -> ScenarioSolution:
-            return nmpc.solve(x, scenarios, guess=warm, u_prev=u_prev, margins=M)
+            return nmpc.solve(x, scenarios, guess=warm, u_prev=u_prev, margins=M, signals=P)
 
-        return self._run(solve, x, scenarios, rng, guess)
+        return self._run(solve, x, scenarios, rng, guess, P)
 
     def solve_nominal(
         self,
@@ -717,6 +760,7 @@ class Calibration:
         w: Any = None,
         guess: Guess | None = None,
         u_prev: Any = None,
+        signals: Any = None,
     ) -> tuple[Solution, CalibrationRecord]:
         """The nominal problem with its least certified back-off ``kappa * s``.
 
@@ -736,6 +780,9 @@ class Calibration:
             The warm start of the first trial.
         u_prev : array_like, shape (nu,), optional
             Input applied last on the plant.
+        signals : array_like, shape (N+1, n_signals), optional
+            The known signals over the horizon, for the solves and the rollouts alike
+            (needed where the problem has them).
 
         Returns
         -------
@@ -747,11 +794,12 @@ class Calibration:
         if not isinstance(nmpc, DeterministicNMPC):
             raise TypeError(f"nmpc must be a DeterministicNMPC, got {type(nmpc).__name__}")
         x = self.problem.check_state(x)
+        P = self.rollouts.check_signals(signals)
 
         def solve(M: np.ndarray, warm: Guess | None) -> Solution:
-            return nmpc.solve(x, w, guess=warm, u_prev=u_prev, tightening=M[0])
+            return nmpc.solve(x, w, guess=warm, u_prev=u_prev, tightening=M[0], signals=P)
 
-        return self._run(solve, x, None, rng, guess)
+        return self._run(solve, x, None, rng, guess, P)
 
     def __repr__(self) -> str:
         s = self.search

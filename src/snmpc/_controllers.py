@@ -107,18 +107,15 @@ def _path_figures(stats: SolverStats) -> dict[str, float]:
     }
 
 
-def _calibration(problem: Problem, sampler: Any, s: Settings) -> Calibration:
-    """The per-update calibration of the margins, with the calibration's settings."""
-    if problem.n_signals:
-        raise ValueError(
-            f"margin='calibrated' does not take known signals yet (the problem has "
-            f"{list(problem.signal_names)}); use margin='paper', 'cantelli' or 'gaussian'"
-        )
-    if problem.n_disturbances:
-        raise ValueError(
-            f"margin='calibrated' does not take disturbances yet (the problem has "
-            f"{list(problem.disturbance_names)}); use margin='paper', 'cantelli' or 'gaussian'"
-        )
+def _calibration(
+    problem: Problem, sampler: Any, s: Settings, disturbance_sampler: Any = None
+) -> Calibration:
+    """The per-update calibration of the margins, with the calibration's settings.
+
+    Its rollouts draw the disturbances from ``disturbance_sampler``, the controller's
+    belief about them; without one they hold the nominal values the controller predicts
+    with (it calibrates blind to them). Each update passes its signals.
+    """
     return Calibration(
         problem,
         sampler,
@@ -129,6 +126,7 @@ def _calibration(problem: Problem, sampler: Any, s: Settings) -> Calibration:
         steps=s.calibration_steps,
         time_budget=None if s.calibration_time_ms is None else s.calibration_time_ms / 1e3,
         violation_tol=s.violation_tol,
+        disturbance_sampler=disturbance_sampler,
     )
 
 
@@ -739,6 +737,7 @@ class CalibratedBackoffMPC(NominalMPC):
             w=self.w,
             guess=self._memory.shifted_guess(t),
             u_prev=u_prev,
+            **self._signals(t),
         )
         return sol, _calibration_figures(record)
 
@@ -914,7 +913,9 @@ class ScenarioMPC(_Loop):
         self.solver = s.solver
         common = {"slack": s.slack, "solver": s.solver, "solver_options": s.solver_options}
         self.calibration = (
-            _calibration(problem, self.sampler, s) if s.margin == "calibrated" else None
+            _calibration(problem, self.sampler, s, self.disturbance_sampler)
+            if s.margin == "calibrated"
+            else None
         )
         self.stochastic = StochasticNMPC(
             problem,
@@ -1047,7 +1048,7 @@ class ScenarioMPC(_Loop):
         else:
             sol, calibrated = self.calibration.solve_scenarios(
                 self.stochastic, x, ready.scenarios, self._calibration_rng,
-                guess=prev, u_prev=u_prev,
+                guess=prev, u_prev=u_prev, **signals,
             )  # fmt: skip
         u = self._memory.settle(t, sol.success, sol.u, sol.guess)
         t2 = time.perf_counter()
