@@ -283,10 +283,10 @@ def test_what_does_not_take_disturbances_refuses_them_in_one_line(model):
         snmpc.ClusteredMPC(
             dist, sampler=box, disturbance_sampler=snmpc.UniformSampler([0, 0], [1, 1])
         )
-    with pytest.raises(ValueError, match="margin='calibrated' does not take disturbances"):
-        snmpc.ClusteredMPC(dist, sampler=box, margin="calibrated")
-    with pytest.raises(ValueError, match="certificate does not take disturbances"):
-        snmpc.Certificate(dist, box)
+    with pytest.raises(ValueError, match="disturbance_sampler given, but problem"):
+        snmpc.Certificate(pr, box, disturbance_sampler=_box(pr))
+    with pytest.raises(ValueError, match="draws 2 disturbances"):
+        snmpc.Certificate(dist, box, disturbance_sampler=snmpc.UniformSampler([0, 0], [1, 1]))
     with pytest.raises(ValueError, match="certify_samples=100: the certificate does not"):
         snmpc.Experiment(problem=dist, x0=_x0(pr), duration=pr.tau, plants=box, sampler=box)
     from snmpc.realtime import WallClockPlant

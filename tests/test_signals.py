@@ -145,8 +145,8 @@ def test_bad_signals_are_refused_in_one_line(model):
     with pytest.raises(ValueError, match="give their values over the horizon"):
         snmpc.nmpc.DeterministicNMPC(sig).solve(_x0(pr))
     belief = snmpc.UniformSampler.relative(sig.w_nominal, 0.1)
-    with pytest.raises(ValueError, match="does not take known signals yet"):
-        snmpc.ClusteredMPC(sig, sampler=belief, margin="calibrated")
+    with pytest.raises(ValueError, match="has signals .*: give the update's time"):
+        snmpc.Certificate(sig, belief).check(_x0(pr), np.zeros((pr.horizon, pr.nu)), None)
 
 
 def test_a_lambda_signal_stays_with_its_process_and_says_so(model):
