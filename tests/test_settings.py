@@ -21,6 +21,7 @@ from snmpc import cli
 from snmpc._settings import (
     RENAMED,
     CountPair,
+    Deviations,
     Flag,
     Integer,
     Optional,
@@ -58,6 +59,8 @@ def _other(name: str, default=None):
         return 0.2 if default == 0.1 else (2.5 if default is None else default * 2)
     if isinstance(c, CountPair):
         return (5, 20)
+    if isinstance(c, Deviations):
+        return 0.5 if default is None else default * 2
     if isinstance(c, SolverName):
         return "ipopt" if default == "fast" else "fast"
     if isinstance(c, SolverOptions):
@@ -90,9 +93,13 @@ def test_every_setting_is_declared_once_with_its_doc_and_a_valid_default():
 #: Settings refused on a problem without disturbances (tanks and cancer have none): the
 #: same is asserted on problems with disturbances in tests/test_real_plants.py.
 _NEEDS_DISTURBANCES = ("disturbances_known",)
+#: Settings refused on a problem without outputs: asserted in tests/test_sensing.py.
+_NEEDS_OUTPUTS = ("measurement_std",)
 
 
-@pytest.mark.parametrize("name", [n for n in DECLARED if n not in _NEEDS_DISTURBANCES])
+@pytest.mark.parametrize(
+    "name", [n for n in DECLARED if n not in (*_NEEDS_DISTURBANCES, *_NEEDS_OUTPUTS)]
+)
 def test_a_setting_reaches_the_experiment_its_fingerprint_and_docs(study, name):
     current = getattr(study, name)
     changed = study.replace(**_change(name, current))

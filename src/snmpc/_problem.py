@@ -537,6 +537,38 @@ class Problem:
         clone._signals = {**self._signals, **new}
         return clone
 
+    def with_outputs(self, outputs: Sequence[str] | None) -> Problem:
+        """Return a copy that measures some of its states, or (``None``) the exact state.
+
+        The copy shares every other CasADi function of this problem: the same model,
+        costs and constraints, seen through sensors on the named states (a closed loop
+        then needs an estimator; see :func:`snmpc.simulate`).
+
+        Parameters
+        ----------
+        outputs : sequence of str or None
+            The measured states, by name; ``None`` measures the exact state.
+
+        Returns
+        -------
+        Problem
+            The copy; this problem is unchanged.
+
+        Raises
+        ------
+        ValueError
+            If a name is no state of the problem, or names repeat.
+        """
+        if isinstance(outputs, str):
+            outputs = [outputs]
+        x, u = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu)
+        wv = ca.SX.sym("w", self.f.size1_in(2))
+        names, output = _outputs(self.states, outputs, None, x, u, wv, wv, {})
+        clone = object.__new__(Problem)
+        clone.__dict__.update(self.__dict__)
+        clone.output_names, clone.output = names, output
+        return clone
+
     def __getstate__(self) -> dict[str, Any]:
         # A signal given as a function that pickle cannot carry (a lambda) stays with
         # the process that built the problem: workers are given the values, not it.

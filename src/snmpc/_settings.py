@@ -147,6 +147,21 @@ class CountPair(Constraint):
         return low, high
 
 
+class Deviations(Constraint):
+    """Non-negative finite standard deviations: one number for every component, or one
+    per component (their count is checked where the components are known)."""
+
+    kind = "float or tuple of float"
+    cli = None
+
+    def __call__(self, name: str, value: Any) -> float | tuple[float, ...]:
+        if isinstance(value, Sequence) and not isinstance(value, str):
+            if not len(value):
+                raise ValueError(f"{name} must give at least one value, got {value!r}")
+            return tuple(check_nonnegative_real(f"{name}[{i}]", v) for i, v in enumerate(value))
+        return check_nonnegative_real(name, value)
+
+
 class SolverName(Constraint):
     kind, cli = "str", "str"
 
@@ -491,7 +506,18 @@ class Timing(Group):
 
 @dataclass(frozen=True)
 class Evaluation(Group):
-    """How a study judges a run: the violation tolerance and the certificate."""
+    """How a study meets and judges a run: the plants' sensors, the violation tolerance
+    and the certificate."""
+
+    measurement_std: float | tuple[float, ...] | None = setting(
+        None,
+        Optional(Deviations()),
+        """The standard deviation of the noise of each plant's sensors, in the units of
+        the problem's outputs: one number for every output or one per output (a problem
+        with ``outputs`` only). The controllers then act on the estimator's estimate
+        (the extended Kalman filter by default); ``None`` measures the outputs exactly.""",
+        since="0.3",
+    )
 
     violation_tol: float = setting(
         1e-4,

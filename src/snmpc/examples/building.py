@@ -339,11 +339,10 @@ def experiment(
     occupancy shares are drawn by the plant (:data:`OCCUPANCY`); the built-in
     controllers assume their mean, and the study's own controller ``clustered_told``
     (the clustered SNMPC told their distribution) draws them in its samples too. The
-    sensors measure :data:`MEASURED`, without noise in the study's plants (give
-    :class:`snmpc.Plant` ``measurement_std=[SENSOR_STD] * 2`` in a closed loop of one's
-    own); the controllers act on the extended Kalman filter's estimate. The scenario
-    controllers draw ``N_n = 10`` samples per update; the certificate is off
-    (``certify_samples=0``): it does not take disturbances.
+    sensors measure :data:`MEASURED` with the noise :data:`SENSOR_STD` (the setting
+    ``measurement_std``); the controllers act on the extended Kalman filter's
+    estimate. The scenario controllers draw ``N_n = 10`` samples per update; the
+    certificate is off (``certify_samples=0``): it does not take disturbances.
 
     Parameters
     ----------
@@ -386,6 +385,7 @@ def experiment(
         plants=box,
         sampler=box,
         certify_samples=0,
+        measurement_std=SENSOR_STD,
         n_samples=10,
         signals={"T_out": daily_weather} if weather == "drawn" else None,
         controllers={"clustered_told": _told_clustered},

@@ -23,13 +23,18 @@ From the low initial state :data:`X0` the fastest way to raise ``h2`` is to over
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Any
+
 import casadi as ca
 import numpy as np
 import xarray as xr
 
 import snmpc
 
-__all__ = ["NOMINAL", "X0", "GRAVITY", "AREA", "tanks_problem", "smooth_sqrt", "experiment"]
+__all__ = [
+    "NOMINAL", "X0", "GRAVITY", "AREA", "SENSOR_STD", "tanks_problem", "smooth_sqrt", "experiment",
+]  # fmt: skip
 
 NOMINAL = {"a1": 0.02, "a2": 0.02, "k": 1.0}  # outlet coefficients (m^2), pump gain
 X0 = np.array([0.1, 0.1])  # initial levels (m): both tanks nearly empty
@@ -43,6 +48,8 @@ def smooth_sqrt(h, eps: float = EPS):  # noqa: ANN001, ANN201  (CasADi or numpy 
 
 #: The largest weight of a cost term relative to the tracking error's (1): beyond 1/eps the
 #: tracking error falls below float64's rounding of that term, which is then the whole cost.
+#: A level sensor's noise (standard deviation), m.
+SENSOR_STD = 0.01
 WEIGHT_MAX = 1.0 / np.finfo(float).eps
 
 
@@ -150,6 +157,8 @@ def experiment(
     h1_max: float = 1.3,
     duration: float = 240.0,
     horizon: int = 15,
+    measured: str | Sequence[str] | None = None,
+    sensor_std: float = SENSOR_STD,
 ) -> snmpc.Experiment:
     """Two cascaded water tanks: fill the lower one to its reference without overflowing.
 
@@ -157,6 +166,9 @@ def experiment(
     ``± spread`` of their nominal values (:meth:`snmpc.UniformSampler.relative`), and the
     controllers believe the same box; every run starts from nearly empty tanks
     (:data:`X0`) and applies one input per update (``m = 1``), as process control does.
+    With ``measured``, level sensors with the noise ``sensor_std`` read those tanks only
+    and the controllers act on the extended Kalman filter's estimate (``--set
+    measured=h2`` on the command line: the overflow bound is then on an estimated level).
 
     Parameters
     ----------
@@ -170,6 +182,11 @@ def experiment(
         Simulated time of a run, s.
     horizon : int, default 15
         Prediction horizon ``N`` (``tau = 2`` s).
+    measured : str or sequence of str, optional
+        The levels with a sensor (``"h2"``, or ``["h1", "h2"]``); the exact state is
+        measured when omitted.
+    sensor_std : float, default 0.01
+        The standard deviation of each sensor's noise, m (with ``measured`` only).
 
     Returns
     -------
@@ -178,11 +195,16 @@ def experiment(
     """
     problem = tanks_problem(h2_ref=h2_ref, h1_max=h1_max, horizon=horizon)
     box = snmpc.UniformSampler.relative(problem.w_nominal, spread)
+    recorded: dict[str, Any] = {}
+    if measured is not None:
+        problem = problem.with_outputs(measured)
+        recorded = {"measured": list(problem.output_names), "sensor_std": sensor_std}
     return snmpc.Experiment(
         problem=problem,
         x0=X0,
         duration=duration,
         apply_steps=1,
+        measurement_std=sensor_std if measured is not None else None,
         plants=box,
         sampler=box,
         metrics=[
@@ -212,5 +234,6 @@ def experiment(
             "h1_max": h1_max,
             "duration": duration,
             "horizon": horizon,
+            **recorded,
         },
     )

@@ -27,6 +27,7 @@ The streams are independent, as in the paper (the plants and the controllers' sa
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import hashlib
@@ -55,6 +56,7 @@ from .._controllers import (
     RandomScenarioMPC,
     UnsupervisedMPC,
 )
+from .._estimation import check_estimator
 from .._plant import Plant
 from .._problem import Problem
 from .._sampling import Sampler, as_sampler, parameter_sampler
@@ -78,6 +80,7 @@ from .._validation import (
     check_positive_int,
     check_positive_real,
     check_real,
+    short_repr,
 )
 
 __all__ = [
@@ -504,6 +507,12 @@ class Experiment:
         :class:`numpy.random.Generator` of the run's own stream (``SIGNAL_STREAM``).
         Each run's controller predicts with them and its plant moves with them; the
         run records their values per period as ``p (step, signal)``.
+    estimator : Estimator, optional
+        What turns the plant's measurements into the state the controllers act on, for a
+        problem with ``outputs`` (an object with ``reset(x0, seed)`` and ``estimate(y,
+        u, t)``, see ``snmpc.estimation``); each run works on a copy of it. The
+        extended Kalman filter on the problem's model, tuned to ``measurement_std``, when
+        omitted.
     parameters : mapping, optional
         The parameters the experiment was built with (recorded, not used).
     source : mapping, optional
@@ -550,6 +559,7 @@ class Experiment:
     parameters: Mapping[str, Any]
     source: Mapping[str, Any] | None
     signals: Mapping[str, Callable[[np.random.Generator], Any]]
+    estimator: Any
     #: Identifies this experiment in the per-worker cache of built controllers: a
     #: :meth:`replace` makes a new experiment, hence a new token; pickling keeps it.
     token: str = field(repr=False)
@@ -573,6 +583,7 @@ class Experiment:
         parameters: Mapping[str, Any] | None = None,
         source: Mapping[str, Any] | None = None,
         signals: Mapping[str, Callable[[np.random.Generator], Any]] | None = None,
+        estimator: Any = None,
         **shortcuts: Any,
     ) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 - frozen dataclass
@@ -591,7 +602,7 @@ class Experiment:
             "sampler": sampler, "u_prev": u_prev, "metrics": metrics,
             "controllers": {} if controllers is None else controllers,
             "parameters": {} if parameters is None else parameters, "source": source,
-            "signals": {} if signals is None else signals,
+            "signals": {} if signals is None else signals, "estimator": estimator,
         }  # fmt: skip
         for k, v in given.items():
             set_(k, v)
@@ -686,6 +697,7 @@ class Experiment:
         if self.source is not None and not isinstance(self.source, Mapping):
             raise TypeError(f"source must be a mapping, got {type(self.source).__name__}")
         set_("signals", _drawn_signals(self, p))
+        _check_sensing(self)
         if self.settings.disturbances_known and not p.n_disturbances:
             raise ValueError(
                 f"disturbances_known=True, but problem {p.name!r} has no disturbances for "
@@ -709,6 +721,8 @@ class Experiment:
         })  # fmt: skip
         if self.signals:  # only then: the records of studies without them are unchanged
             self.identity["signals_code"] = {k: _code_digest(f) for k, f in self.signals.items()}
+        if self.estimator is not None:
+            self.identity["estimator"] = repr(self.estimator)
 
     # -- derived ---------------------------------------------------------------------------
     @property
@@ -741,15 +755,22 @@ class Experiment:
         -------
         tuple of str
             ``closed_loop_cost``, per constraint ``min_margin_<c>``,
-            ``violation_steps_<c>``, ``violation_time_<c>``, ``violation_max_<c>``,
-            then the experiment's own metrics.
+            ``violation_steps_<c>``, ``violation_time_<c>``, ``violation_max_<c>``; for
+            a problem with outputs, per state ``estimate_rmse_<x>`` (the root mean square
+            of the estimate's error over the run, in the state's unit); then the
+            experiment's own metrics.
         """
         per_constraint = [
             f"{kind}_{c}"
             for c in self.problem.constraint_names
             for kind in ("min_margin", "violation_steps", "violation_time", "violation_max")
         ]
-        return ("closed_loop_cost", *per_constraint, *(m.name for m in self.metrics))
+        return (
+            "closed_loop_cost",
+            *per_constraint,
+            *_estimate_names(self.problem),
+            *(m.name for m in self.metrics),
+        )
 
     def replace(self, **changes: Any) -> Experiment:
         """Return a copy with some fields changed, validated again.
@@ -945,6 +966,7 @@ class Experiment:
                 u_prev=self.u_prev,
                 violation_tol=self.violation_tol,
                 certificate=self.certificate(ctrl.problem.horizon),
+                estimator=None if self.estimator is None else copy.deepcopy(self.estimator),
             )
         finally:
             if problem is not self.problem:
@@ -1016,7 +1038,13 @@ class Experiment:
         index, seed = _check_index(index), _check_seed(seed)
         run_seed = controller_seed(seed, index or 0)
         draws = np.random.SeedSequence(run_seed.entropy, spawn_key=(*run_seed.spawn_key, PLANT_KEY))
-        return Plant(self.run_problem(index, seed), self.plant_parameters(index, seed), seed=draws)
+        std = self.settings.measurement_std
+        return Plant(
+            self.run_problem(index, seed),
+            self.plant_parameters(index, seed),
+            seed=draws,
+            measurement_std=None if std is None else np.broadcast_to(std, self.problem.ny),
+        )
 
     def certificate(self, horizon: int | None = None) -> Certificate | None:
         """The certificate of every plan of this experiment's runs (``None`` when off).
@@ -1071,6 +1099,8 @@ class Experiment:
             The built-in figures, then one entry per metric of ``metrics``.
         """
         out: dict[str, float] = run_summary(run)
+        if self.problem.has_outputs:
+            out.update(_estimate_errors(run, self.problem))
         for m in self.metrics:
             out[m.name] = m(run)
         return out
@@ -1104,6 +1134,13 @@ class Experiment:
                     f"violation_max_{c}", _nan, label=f"Largest violation of {label}", unit=unit
                 ),
             ]
+        builtin += [
+            Metric(
+                name, _nan, label=f"RMS error of the estimate of {self.labels.get(x, x)}",
+                unit=self.units.get(x, ""),
+            )
+            for x, name in zip(p.states, _estimate_names(p), strict=False)
+        ]  # fmt: skip
         return {
             "name": self.name,
             "description": self.description,
@@ -1119,7 +1156,11 @@ class Experiment:
                 {**m.describe(), "unit": m.unit or self.units.get(m.name, "")}
                 for m in (*builtin, *self.metrics)
             ],
-            "figures": [*run_summary_keys(p.constraint_names), *(m.name for m in self.metrics)],
+            "figures": [
+                *run_summary_keys(p.constraint_names),
+                *_estimate_names(p),
+                *(m.name for m in self.metrics),
+            ],
             "problem": (
                 f"{p.name}: states {', '.join(p.states)}; inputs {', '.join(p.inputs)}; "
                 f"uncertain {', '.join(p.parameters) or 'nothing'}; constraints "
@@ -1309,6 +1350,45 @@ def _source(obj: Any) -> str:
         if code is None:
             return _describe(obj)
         return f"{code.co_code.hex()} {_describe(code.co_consts)} {code.co_names}"
+
+
+def _estimate_names(p: Problem) -> tuple[str, ...]:
+    """The figures of the estimate's error: one per state, for a problem with outputs."""
+    return tuple(f"estimate_rmse_{x}" for x in p.states) if p.has_outputs else ()
+
+
+def _estimate_errors(run: xr.Dataset, p: Problem) -> dict[str, float]:
+    """Per state, the root mean square of ``x_estimate - x`` over the run's periods (NaN
+    for a run that acted on the exact state)."""
+    names = _estimate_names(p)
+    if "x_estimate" not in run:
+        return dict.fromkeys(names, math.nan)
+    err = run["x_estimate"].values - run["x"].values
+    seen = np.all(np.isfinite(err), axis=1)  # the periods the controller acted on
+    rms = np.sqrt(np.mean(err[seen] ** 2, axis=0)) if seen.any() else np.full(p.nx, np.nan)
+    return {name: float(v) for name, v in zip(names, rms, strict=True)}
+
+
+def _check_sensing(e: Experiment) -> None:
+    """The sensors' noise and the estimator: only for a problem with outputs, one noise
+    level for every output or one per output."""
+    p, std = e.problem, e.settings.measurement_std
+    if not p.has_outputs:
+        for name, value in (("measurement_std", std), ("estimator", e.estimator)):
+            if value is not None:
+                raise ValueError(
+                    f"{name}={short_repr(value)} given, but problem {p.name!r} has no "
+                    "outputs: its controllers measure the exact state (give the problem "
+                    "outputs=[...])"
+                )
+        return
+    if isinstance(std, tuple) and len(std) not in (1, p.ny):
+        raise ValueError(
+            f"measurement_std={list(std)} gives {len(std)} values for the {p.ny} outputs "
+            f"{list(p.output_names)} of problem {p.name!r}: give one, or one per output"
+        )
+    if e.estimator is not None:
+        check_estimator(e.estimator)
 
 
 def _drawn_signals(e: Experiment, p: Problem) -> dict[str, Any]:
