@@ -112,7 +112,8 @@ def test_the_experiment_is_registered_and_documented():
     assert registered_experiments()["building"] == "snmpc.examples.building:experiment"
     study = load_experiment("building")
     assert study.name == "building" and "clustered_told" in study.controller_names
-    assert study.settings.certify_samples == 0 and study.settings.n_samples == 10
+    assert study.settings.certify_samples > 0 and study.settings.n_samples == 10
+    assert study.settings.measurement_std == building.SENSOR_STD  # its sensors are noisy
     assert study.problem.fingerprint() == building.building_problem().fingerprint()
     assert building.__doc__ and "References" in building.__doc__
     for fn in ("experiment", "building_problem", "outdoor_table", "daily_weather"):
@@ -215,11 +216,6 @@ def test_the_told_controller_plans_over_scenarios_carrying_the_occupancy():
         (lambda: building.building_problem(measured=()), ValueError, "measured must name"),
         (lambda: building.experiment(weather="rainy"), ValueError, "weather must be"),
         (lambda: building.experiment(spread=1.5), ValueError, r"spread must be in \[0, 1\)"),
-        (
-            lambda: building.experiment().replace(certify_samples=50),
-            ValueError,
-            "certificate does not take disturbances",
-        ),
         (
             lambda: snmpc.Plant(building.building_problem(), measurement_std=[0.2] * 3),
             ValueError,

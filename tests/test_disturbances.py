@@ -287,8 +287,6 @@ def test_what_does_not_take_disturbances_refuses_them_in_one_line(model):
         snmpc.Certificate(pr, box, disturbance_sampler=_box(pr))
     with pytest.raises(ValueError, match="draws 2 disturbances"):
         snmpc.Certificate(dist, box, disturbance_sampler=snmpc.UniformSampler([0, 0], [1, 1]))
-    with pytest.raises(ValueError, match="certify_samples=100: the certificate does not"):
-        snmpc.Experiment(problem=dist, x0=_x0(pr), duration=pr.tau, plants=box, sampler=box)
     from snmpc.realtime import WallClockPlant
 
     for plant in (snmpc.Plant(dist), snmpc.Plant(pr, drift=0.1)):
@@ -301,6 +299,18 @@ def test_what_does_not_take_disturbances_refuses_them_in_one_line(model):
 
     with pytest.raises(ValueError, match="integrates on its own and does not apply"):
         snmpc.simulate(snmpc.NominalMPC(dist), OwnIntegration(dist), _x0(pr), n_steps=1)
+
+
+def test_a_study_with_disturbances_certifies_its_plans_against_the_plants_law(model):
+    pr, dist = model
+    box = snmpc.UniformSampler.relative(dist.w_nominal, 0.1)
+    e = snmpc.Experiment(
+        problem=dist, x0=_x0(pr), duration=2 * pr.tau, plants=box, sampler=box,
+        certify_samples=30,
+    )  # fmt: skip
+    assert e.certificate().disturbance_sampler is dist.disturbance_sampler
+    run = e.run("nominal", 0)
+    assert run["cert_eps_hat"].shape == (2,) and run.attrs["cert_samples"] == 30
 
 
 @pytest.mark.parametrize(

@@ -51,9 +51,7 @@ class Echo:
 @pytest.mark.parametrize("model", MODELS)
 def test_the_sensors_noise_is_the_settings_and_the_controller_acts_on_the_estimate(model):
     exact = study(model).run("nominal", 0)
-    noisy = study(model, measurement_std=0.05 * float(MODELS[model]().x_scale[0])).run(
-        "nominal", 0
-    )
+    noisy = study(model, measurement_std=0.05 * float(MODELS[model]().x_scale[0])).run("nominal", 0)
     pr = study(model).problem
     j = pr.states.index(MEASURED[model][0])
     # the plant is the same (its draws are the run's): the same first state, then the
@@ -64,9 +62,7 @@ def test_the_sensors_noise_is_the_settings_and_the_controller_acts_on_the_estima
     noise = noisy["y"].values[:, 0] - noisy["x"].values[:, j]
     assert np.all(noise != 0.0)
     assert not np.array_equal(exact["x_estimate"].values, noisy["x_estimate"].values)
-    again = study(model, measurement_std=0.05 * float(MODELS[model]().x_scale[0])).run(
-        "nominal", 0
-    )
+    again = study(model, measurement_std=0.05 * float(MODELS[model]().x_scale[0])).run("nominal", 0)
     np.testing.assert_array_equal(noisy["y"].values, again["y"].values)
 
 
@@ -141,8 +137,10 @@ def test_with_outputs_keeps_the_model_and_changes_the_fingerprint():
 
 def test_the_command_line_carries_a_noisy_sensor(tmp_path):
     out = tmp_path / "c"
-    args = ["campaign", "tanks", "--set", "measured=h2", "--set", "measurement_std=0.02",
-            "--controllers", "nominal", "--runs", "1", "--duration", "8", "--out", str(out)]  # fmt: skip
+    args = [
+        "campaign", "tanks", "--set", "measured=h2", "--set", "measurement_std=0.02",
+        "--controllers", "nominal", "--runs", "1", "--duration", "8", "--out", str(out),
+    ]  # fmt: skip
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
     runs = (out / "runs.csv").read_text()

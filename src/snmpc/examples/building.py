@@ -342,7 +342,7 @@ def experiment(
     sensors measure :data:`MEASURED` with the noise :data:`SENSOR_STD` (the setting
     ``measurement_std``); the controllers act on the extended Kalman filter's
     estimate. The scenario controllers draw ``N_n = 10`` samples per update; the
-    certificate is off (``certify_samples=0``): it does not take disturbances.
+    certificate judges every plan against the occupancy the plants draw.
 
     Parameters
     ----------
@@ -384,7 +384,6 @@ def experiment(
         apply_steps=1,
         plants=box,
         sampler=box,
-        certify_samples=0,
         measurement_std=SENSOR_STD,
         n_samples=10,
         signals={"T_out": daily_weather} if weather == "drawn" else None,

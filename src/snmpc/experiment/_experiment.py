@@ -703,12 +703,6 @@ class Experiment:
                 f"disturbances_known=True, but problem {p.name!r} has no disturbances for "
                 "the scenario controllers to be told"
             )
-        if p.n_disturbances and self.settings.certify_samples and p.nc:
-            raise ValueError(
-                f"certify_samples={self.settings.certify_samples}: the certificate does not "
-                f"take disturbances yet (problem {p.name!r} has "
-                f"{list(p.disturbance_names)}); certify_samples=0 turns it off"
-            )
         set_("token", uuid.uuid4().hex)
         set_("identity", {
             "plants_draws": _draws_digest(self.plants),
@@ -1062,7 +1056,11 @@ class Experiment:
         -------
         Certificate or None
             On ``certify_samples`` samples of ``sampler``, at the level ``eps_g``, with
-            the confidence ``1 - certify_beta`` and the tolerance ``violation_tol``.
+            the confidence ``1 - certify_beta`` and the tolerance ``violation_tol``; for
+            a problem with disturbances each sample carries a sequence of them drawn
+            from the problem's ``disturbance_sampler``, the law the plants draw from,
+            whatever the controllers are told. A run's update is certified with the
+            signals its controller predicted with (:func:`snmpc.simulate`).
         """
         if not self.certify_samples or not self.problem.nc:
             return None
