@@ -75,11 +75,12 @@ def test_cache_lists_and_clears_the_compiled_solvers_but_not_a_compile_under_way
     (folder / "sqp-a.casadi.seconds").write_text("3.1 4000\n")
     (folder / "sqp-b.casadi.failed").write_text("RuntimeError: no compiler\n")
     (folder / "sqp-c.casadi.lock").write_bytes(b"")  # a compile under way
+    (folder / "fn-d.casadi").write_bytes(b"y" * 2**20)  # a certificate's rollouts
     out = _ok(runner.invoke(main, ["cache"])).output
-    assert f"{folder}: 1 compiled solvers, 1.0 MiB; 1 compiling now" in out
+    assert f"{folder}: 1 compiled solvers, 1 compiled rollouts, 2.0 MiB; 1 compiling now" in out
     assert "failed: sqp-b.casadi: RuntimeError: no compiler" in out
     out = _ok(runner.invoke(main, ["cache", "--clear"])).output
-    assert out.strip() == f"removed 3 files from {folder}"
+    assert out.strip() == f"removed 4 files from {folder}"
     assert [f.name for f in folder.iterdir()] == ["sqp-c.casadi.lock"]
 
 

@@ -313,10 +313,15 @@ def examples() -> None:
 
 # -- cache ------------------------------------------------------------------------------
 @main.command()
-@click.option("--clear", is_flag=True, help="Remove the compiled solvers (compiled again if used).")
+@click.option(
+    "--clear",
+    is_flag=True,
+    help="Remove the compiled solvers and rollouts (compiled again if used).",
+)
 @errors_as_messages
 def cache(clear: bool) -> None:
-    """Show (or clear) the cache of compiled fast solvers, one entry per problem."""
+    """Show (or clear) the cache of compiled code: the fast solvers and the certificate's
+    rollouts, one entry per problem."""
     from . import _jit
 
     if clear:
@@ -324,7 +329,8 @@ def cache(clear: bool) -> None:
         return
     c = _jit.contents()
     click.echo(
-        f"{c['folder']}: {c['solvers']} compiled solvers, {c['bytes'] / 2**20:.1f} MiB; "
+        f"{c['folder']}: {c['solvers']} compiled solvers, {c['functions']} compiled "
+        f"rollouts, {c['bytes'] / 2**20:.1f} MiB; "
         f"{c['compiling']} compiling now; compiling "
         + ("on" if _jit.enabled() else f"off ({_jit.JIT_ENV}=0 or no gcc)")
     )
