@@ -6,12 +6,14 @@ engineering).
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 import pytest
 from click.testing import CliRunner
 
 import snmpc
 from snmpc.cli import main
+from snmpc.estimation import ExtendedKalmanFilter
 from snmpc.examples import bioreactor, tanks
 from snmpc.examples.bioreactor import bioreactor_problem
 from snmpc.examples.tanks import tanks_problem
@@ -91,7 +93,7 @@ def test_an_estimator_of_ones_own_runs_on_a_copy_per_run(model):
     j = pr.states.index(MEASURED[model][0])
     np.testing.assert_array_equal(run["x_estimate"].values[:, j], run["y"].values[:, 0])
     assert mine.calls == 0  # the study's object is left as given
-    assert "Echo" in e.identity["estimator"]
+    assert "Echo" in e.identity["estimator"]["repr"]
 
 
 @pytest.mark.parametrize(
@@ -158,3 +160,93 @@ def test_the_sensors_noise_is_in_the_fingerprint_only_when_set(model):
     assert noisy.to_dict()["measurement_std"] == [0.02]  # JSON: a list
     assert noisy.run_plant(0).measurement_std.tolist() == [0.02]
     assert exact.run_plant(0).measurement_std.tolist() == [0.0]
+
+
+def signal_study(model: str, estimator: str | None) -> snmpc.Experiment:
+    """The shipped problem with its last parameter a known signal given as a lambda, drawn
+    per run (a step of its own time), one state measured with noise; ``estimator``:
+    ``None`` for the default filter, ``"given"`` for the same filter given to the study."""
+    pr = MODELS[model](horizon=4)
+    last = pr.nw - 1
+    nominal = float(pr.w_nominal[last])
+
+    def full(w, p):
+        return ca.vertcat(w, p[0])
+
+    sig = snmpc.Problem(
+        states=pr.states, inputs=pr.inputs,
+        parameters={pr.parameters[i]: float(pr.w_nominal[i]) for i in range(last)},
+        dynamics=lambda x, u, w, p: pr.f(x, u, full(w, p)),
+        stage_cost=lambda x, u, w, u_prev, p: pr.stage(x, u, full(w, p), u_prev),
+        terminal_cost=lambda x, w, p: pr.terminal(x, full(w, p)),
+        path_constraints=lambda x, u, w, p: pr.constraints(x, u, full(w, p)),
+        constraint_names=pr.constraint_names, tau=pr.tau, horizon=pr.horizon, u_lb=pr.u_lb,
+        u_ub=pr.u_ub, x_lb=pr.x_lb.tolist(), x_ub=pr.x_ub.tolist(),
+        x_scale=pr.x_scale.tolist(), u_scale=pr.u_scale.tolist(), substeps=pr.substeps,
+        name=pr.name, signals={pr.parameters[last]: lambda t: nominal},
+        outputs=MEASURED[model],
+    )  # fmt: skip
+
+    def stepping(rng):
+        at = float(rng.uniform(1.0, 3.0)) * pr.tau
+        return lambda t: nominal * (1.0 if t < at else 1.3)
+
+    box = snmpc.UniformSampler.relative(sig.w_nominal, 0.1)
+    filt = ExtendedKalmanFilter(
+        sig, measurement_std=[0.01], process_std=1e-3 * sig.x_scale,
+        initial_std=1e-1 * sig.x_scale,
+    )  # fmt: skip
+    return snmpc.Experiment(
+        problem=sig, x0=X0[model], duration=6 * pr.tau, apply_steps=1, plants=box,
+        sampler=box, certify_samples=0, measurement_std=0.01,
+        signals={pr.parameters[last]: stepping},
+        estimator=filt if estimator == "given" else None,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_a_given_estimator_predicts_with_the_runs_own_signals(model):
+    """The default filter and the same filter given to the study estimate alike: the given
+    one is copied for the run (signals given as lambdas included) and follows the run's
+    drawn signals."""
+    default = signal_study(model, None).run("nominal", 0)
+    given = signal_study(model, "given").run("nominal", 0)
+    np.testing.assert_allclose(given["x_estimate"].values, default["x_estimate"].values)
+    assert not np.all(default["p"].values == default["p"].values[0])  # the signal steps
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_a_study_tells_two_tunings_of_its_filter_apart(model):
+    pr = study(model).problem
+    make = ExtendedKalmanFilter
+    a = make(pr, measurement_std=[0.01], process_std=1e-3 * pr.x_scale, initial_std=pr.x_scale)
+    b = make(pr, measurement_std=[10.0], process_std=1e-3 * pr.x_scale, initial_std=pr.x_scale)
+    ia, ib = (study(model, estimator=f).to_dict()["estimator"] for f in (a, b))
+    assert ia != ib and ia["code"] == ib["code"]
+
+
+class Locked(Echo):
+    def __init__(self, problem):
+        super().__init__(problem)
+        import threading
+
+        self.lock = threading.Lock()
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_an_estimator_that_cannot_serve_the_study_is_refused_when_built(model):
+    pr = study(model).problem
+    other = ExtendedKalmanFilter(
+        pr.with_outputs(list(pr.states)), measurement_std=0.1, process_std=0.0,
+        initial_std=pr.x_scale,
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="measuring .* but problem .* measures"):
+        study(model, estimator=other)
+    with pytest.raises(TypeError, match="cannot be copied for each run"):
+        study(model, estimator=Locked(pr))
+    with pytest.raises(TypeError, match="has no follow_signals"):
+        signal_study(model, None).replace(estimator=Echo(signal_study(model, None).problem))
+    with pytest.raises(ValueError, match="estimate_rmse_"):
+        study(model, metrics={f"estimate_rmse_{pr.states[0]}": lambda run: 0.0})
+    arr = study(model, measurement_std=np.array([0.02]))
+    assert arr.settings.measurement_std == (0.02,)

@@ -20,7 +20,8 @@ A few violations need more: the bound is then
 the ``1 - beta`` quantile above.
 
 The certificate is of the *prediction*: it says how the plan fares on the model with the
-controller's uncertainty, not on the true plant (which a campaign measures).
+controller's uncertainty about the parameters (and the disturbances' law, below), not on
+the true plant (which a campaign measures).
 
 Known signals and disturbances. On a problem with known signals the rollouts of an
 update at time ``t`` read them as the controller's prediction does: the period from

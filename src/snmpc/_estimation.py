@@ -304,8 +304,29 @@ class ExtendedKalmanFilter:
         self.innovation, self.innovation_covariance = innovation, S
         return x_new.copy()
 
+    def follow_signals(self, problem: Problem) -> None:
+        """Predict from now on with the signals of ``problem`` (a run's drawn signals).
+
+        Parameters
+        ----------
+        problem : Problem
+            This filter's problem with other signal sources (``Problem.with_signals``).
+
+        Raises
+        ------
+        ValueError
+            If ``problem`` is another model than the filter's.
+        """
+        _check_same_model(self.problem, problem)
+        self.problem = problem
+
     def __repr__(self) -> str:
-        return f"ExtendedKalmanFilter(problem={self.problem.name!r}, ny={self.problem.ny})"
+        return (
+            f"ExtendedKalmanFilter(problem={self.problem.name!r}, "
+            f"measurement_std={self.measurement_std.tolist()}, "
+            f"process_std={self.process_std.tolist()}, initial_std={self.initial_std.tolist()}, "
+            f"w={self.w.tolist()})"
+        )
 
 
 class StateFeedback:
@@ -395,8 +416,37 @@ class StateFeedback:
         self._t = t
         return x
 
+    def follow_signals(self, problem: Problem) -> None:
+        """Take ``problem`` (a run's drawn signals) as its own; the state needs none.
+
+        Parameters
+        ----------
+        problem : Problem
+            This estimator's problem with other signal sources.
+
+        Raises
+        ------
+        ValueError
+            If ``problem`` is another model than the estimator's.
+        """
+        _check_same_model(self.problem, problem)
+        self.problem = problem
+
     def __repr__(self) -> str:
         return f"StateFeedback(problem={self.problem.name!r})"
+
+
+def _check_same_model(own: Problem, other: Any) -> None:
+    """Refuse a problem other than ``own`` up to its signals' sources."""
+    if (
+        not isinstance(other, Problem)
+        or other.f is not own.f
+        or (other.output_names != own.output_names)
+    ):
+        raise ValueError(
+            f"follow_signals takes the estimator's problem {own.name!r} with other signals, "
+            f"got {short_repr(other)}"
+        )
 
 
 def _linearizations(problem: Problem) -> tuple[ca.Function, ca.Function]:

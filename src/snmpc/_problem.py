@@ -561,6 +561,12 @@ class Problem:
         """
         if isinstance(outputs, str):
             outputs = [outputs]
+        unknown = [n for n in outputs or () if n not in self.states]
+        if unknown:
+            raise ValueError(
+                f"output {unknown[0]!r} is no state of problem {self.name!r}; its states are "
+                f"{list(self.states)}"
+            )
         x, u = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu)
         wv = ca.SX.sym("w", self.f.size1_in(2))
         names, output = _outputs(self.states, outputs, None, x, u, wv, wv, {})
@@ -568,6 +574,11 @@ class Problem:
         clone.__dict__.update(self.__dict__)
         clone.output_names, clone.output = names, output
         return clone
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> Problem:
+        # A problem is never changed in place (its with_* methods return copies), so a
+        # copy of what holds one (a run's estimator) shares it, signal functions included.
+        return self
 
     def __getstate__(self) -> dict[str, Any]:
         # A signal given as a function that pickle cannot carry (a lambda) stays with

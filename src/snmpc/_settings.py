@@ -155,6 +155,8 @@ class Deviations(Constraint):
     cli = None
 
     def __call__(self, name: str, value: Any) -> float | tuple[float, ...]:
+        if isinstance(value, np.ndarray):
+            value = value.tolist() if value.ndim else value.item()
         if isinstance(value, Sequence) and not isinstance(value, str):
             if not len(value):
                 raise ValueError(f"{name} must give at least one value, got {value!r}")

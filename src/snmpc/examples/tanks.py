@@ -46,10 +46,10 @@ def smooth_sqrt(h, eps: float = EPS):  # noqa: ANN001, ANN201  (CasADi or numpy 
     return h / (h * h + eps) ** 0.25
 
 
-#: The largest weight of a cost term relative to the tracking error's (1): beyond 1/eps the
-#: tracking error falls below float64's rounding of that term, which is then the whole cost.
 #: A level sensor's noise (standard deviation), m.
 SENSOR_STD = 0.01
+#: The largest weight of a cost term relative to the tracking error's (1): beyond 1/eps the
+#: tracking error falls below float64's rounding of that term, which is then the whole cost.
 WEIGHT_MAX = 1.0 / np.finfo(float).eps
 
 
@@ -198,7 +198,9 @@ def experiment(
     recorded: dict[str, Any] = {}
     if measured is not None:
         problem = problem.with_outputs(measured)
-        recorded = {"measured": list(problem.output_names), "sensor_std": sensor_std}
+        recorded = {"measured": list(problem.output_names)}  # the noise: a setting, recorded
+    elif sensor_std != SENSOR_STD:
+        raise ValueError(f"sensor_std={sensor_std!r} needs measured=[...], the levels sensed")
     return snmpc.Experiment(
         problem=problem,
         x0=X0,

@@ -716,7 +716,10 @@ class Experiment:
         if self.signals:  # only then: the records of studies without them are unchanged
             self.identity["signals_code"] = {k: _code_digest(f) for k, f in self.signals.items()}
         if self.estimator is not None:
-            self.identity["estimator"] = repr(self.estimator)
+            self.identity["estimator"] = {
+                "repr": repr(self.estimator),
+                "code": _code_digest(type(self.estimator)),
+            }
 
     # -- derived ---------------------------------------------------------------------------
     @property
@@ -960,7 +963,7 @@ class Experiment:
                 u_prev=self.u_prev,
                 violation_tol=self.violation_tol,
                 certificate=self.certificate(ctrl.problem.horizon),
-                estimator=None if self.estimator is None else copy.deepcopy(self.estimator),
+                estimator=self._run_estimator(problem),
             )
         finally:
             if problem is not self.problem:
@@ -975,6 +978,15 @@ class Experiment:
         run.attrs["study_seed"] = seed
         run.attrs["experiment"] = self.name
         return run
+
+    def _run_estimator(self, problem: Problem) -> Any:
+        """A copy of the study's estimator for one run, predicting with its signals."""
+        if self.estimator is None:
+            return None
+        est = copy.deepcopy(self.estimator)
+        if problem is not self.problem:
+            est.follow_signals(problem)
+        return est
 
     def run_problem(self, index: int | None, seed: int = 0) -> Problem:
         """The problem of run ``index`` of study ``seed``: its drawn signals in place.
@@ -1385,8 +1397,26 @@ def _check_sensing(e: Experiment) -> None:
             f"measurement_std={list(std)} gives {len(std)} values for the {p.ny} outputs "
             f"{list(p.output_names)} of problem {p.name!r}: give one, or one per output"
         )
-    if e.estimator is not None:
-        check_estimator(e.estimator)
+    if e.estimator is None:
+        return
+    check_estimator(e.estimator)
+    own = getattr(e.estimator, "problem", None)
+    if isinstance(own, Problem) and (own.states, own.output_names) != (p.states, p.output_names):
+        raise ValueError(
+            f"estimator={short_repr(e.estimator)} is built on problem {own.name!r} measuring "
+            f"{list(own.output_names)}, but problem {p.name!r} measures {list(p.output_names)}"
+        )
+    if e.signals and not callable(getattr(e.estimator, "follow_signals", None)):
+        raise TypeError(
+            f"the study draws the signals {list(e.signals)} per run, but its estimator "
+            f"{type(e.estimator).__name__} has no follow_signals(problem)"
+        )
+    try:
+        copy.deepcopy(e.estimator)
+    except Exception as exc:
+        raise TypeError(
+            f"estimator={short_repr(e.estimator)} cannot be copied for each run: {exc}"
+        ) from None
 
 
 def _drawn_signals(e: Experiment, p: Problem) -> dict[str, Any]:
@@ -1458,7 +1488,7 @@ def _metrics(value: Any) -> tuple[Metric, ...]:
                 raise TypeError(f"a metric must be a Metric or a callable, got {v!r}")
     names = [m.name for m in items]
     for n in names:
-        if n in _RESERVED or n.startswith(("min_margin_", "violation_")):
+        if n in _RESERVED or n.startswith(("min_margin_", "violation_", "estimate_rmse_")):
             raise ValueError(f"metric name {n!r} is taken by a built-in figure")
         if names.count(n) > 1:
             raise ValueError(f"metric name {n!r} repeats")
