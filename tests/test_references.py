@@ -8,6 +8,7 @@ import pytest
 import snmpc
 from snmpc.examples.cancer import experiment as cancer_experiment
 from snmpc.examples.tanks import experiment as tanks_experiment
+from snmpc.experiment import load_experiment
 
 
 @pytest.fixture(scope="module", params=["tanks", "cancer"])
@@ -28,12 +29,30 @@ def test_the_oracle_plans_with_the_true_plant_of_each_run(study):
         nmpc = snmpc.nmpc.DeterministicNMPC(
             study.problem,
             rho=study.rho,
-            penalty=study.deterministic_penalty,
+            penalty=study.stochastic_penalty,  # the oracle's: exact, see below
             solver=study.solver,
         )
         first = nmpc.solve(study.initial_state(index, seed=3), w)
         np.testing.assert_allclose(run["u"].values[0], first.u[0], rtol=1e-6, atol=1e-8)
     assert not np.allclose(oracle.w, study.problem.w_nominal)
+
+
+@pytest.mark.parametrize(("model", "duration"), [("tanks", 60.0), ("cartpole", 1.0)])
+def test_the_studys_oracle_does_not_ride_over_the_bound(model, duration):
+    """With the quadratic slack penalty of the deterministic problems the clairvoyant MPC
+    keeps a little slack on its active constraint and violates it by a hair; the study's
+    oracle solves with the exact (linear) penalty: no violation, at nearly the same cost."""
+    e = load_experiment(model).replace(duration=duration, certify_samples=0, solver="fast")
+    assert e.deterministic_penalty == "quadratic" and e.stochastic_penalty == "linear"
+    quadratic = snmpc.OracleMPC(e.problem, settings=e.settings)
+    try:
+        hair = e.metrics_of(e.run(quadratic, 0))
+    finally:
+        quadratic.close()
+    exact = e.metrics_of(e.run("oracle", 0))
+    assert hair["violated"] == 1.0 and hair["max_violation"] < 1000 * e.violation_tol
+    assert exact["violated"] == 0.0
+    assert exact["closed_loop_cost"] == pytest.approx(hair["closed_loop_cost"], rel=1e-3)
 
 
 def test_a_controller_that_is_not_clairvoyant_is_told_nothing(study):

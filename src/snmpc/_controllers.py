@@ -1355,7 +1355,10 @@ _document(
     with the plant's parameters, and the controller plans with them, so that a
     controller's closed-loop cost gap to it is what the uncertainty costs that
     controller. It is not an optimum: a receding-horizon plan can still lose to a policy
-    that looks further ahead.""",
+    that looks further ahead. A study builds it with the exact (linear) slack penalty of
+    its stochastic problem, whatever ``deterministic_penalty``: with a quadratic one the
+    oracle would keep a little slack on every active constraint and violate it by a
+    hair.""",
     """\
     w : array_like, optional
         The parameters until :meth:`reveal` is called; nominal when omitted.

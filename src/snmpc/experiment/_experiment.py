@@ -305,6 +305,14 @@ def _nominal_linear(e: Experiment, n_jobs: int) -> Controller:
     return NominalMPC(e.problem, name="nominal_linear", settings=settings)
 
 
+def _oracle(e: Experiment, n_jobs: int) -> Controller:
+    """The clairvoyant reference, with the stochastic problem's exact (linear) slack
+    penalty: a quadratic one keeps a little slack on every active constraint, so that an
+    oracle with it rides just over the bound and the bound would not be one."""
+    settings = e.settings.replace(deterministic_penalty=e.settings.stochastic_penalty)
+    return OracleMPC(e.problem, settings=settings)
+
+
 def _backoff(e: Experiment, n_jobs: int) -> Controller:
     """The nominal MPC with a back-off calibrated offline for ``eps_g`` at the initial state."""
     delta = BackoffMPC.calibrate(
@@ -333,19 +341,18 @@ BUILTIN_CONTROLLERS: dict[str, ControllerFactory] = {
     "backoff_calibrated": lambda e, n: CalibratedBackoffMPC(
         e.problem, sampler=e.sampler, settings=e.settings
     ),
-    "oracle": lambda e, n: OracleMPC(e.problem, settings=e.settings),
+    "oracle": _oracle,
     "clustered": _scenario(ClusteredMPC),
     "full": _scenario(FullScenarioMPC),
     "random": _scenario(RandomScenarioMPC),
     "unsupervised": _scenario(UnsupervisedMPC),
 }
 #: The class of each built-in controller that its factory builds from the experiment's
-#: settings as they are (``nominal_linear`` changes them first: none).
+#: settings as they are (``nominal_linear`` and ``oracle`` change them first: none).
 _BUILTIN_CLASSES: dict[str, type] = {
     "nominal": NominalMPC,
     "backoff": BackoffMPC,
     "backoff_calibrated": CalibratedBackoffMPC,
-    "oracle": OracleMPC,
     "clustered": ClusteredMPC,
     "full": FullScenarioMPC,
     "random": RandomScenarioMPC,
@@ -369,7 +376,8 @@ def controller_settings(name: str) -> frozenset[str] | None:
     frozenset of str or None
         The keywords of the class that builds controller ``name`` from the experiment's
         settings as they are; ``None`` for a built-in variant that changes them
-        (``nominal_linear``) and for a name that is not a built-in controller's.
+        (``nominal_linear``, ``oracle``) and for a name that is not a built-in
+        controller's.
     """
     cls = _BUILTIN_CLASSES.get(name)
     return None if cls is None else frozenset(inspect.signature(cls).parameters)
@@ -381,7 +389,8 @@ CONTROLLER_HELP = {
     "nominal_linear": "the nominal MPC with the stochastic problem's linear slack penalty",
     "backoff": "the nominal MPC with a constant back-off calibrated for eps_g",
     "backoff_calibrated": "the nominal MPC with a back-off recalibrated at every update for eps_g",
-    "oracle": "the nominal MPC told each plant's true parameters (no uncertainty)",
+    "oracle": "the nominal MPC told each plant's true parameters (no uncertainty), with "
+    "the stochastic problem's linear slack penalty",
     "clustered": "the paper's SNMPC: supervised clustering on (u*, J*, g*)",
     "full": "every buffer sample as a scenario",
     "random": "n_cl random buffer samples",
