@@ -3,10 +3,13 @@
     python scripts/risk_matched.py extract FOLDER[:CONTROLLER,...] [...] --out PER_RUN.csv
     python scripts/risk_matched.py table PER_RUN.csv [--csv TABLE.csv] [--against ROW]
     python scripts/risk_matched.py compare A.csv B.csv
+    python scripts/risk_matched.py merge PER_RUN.csv NEW.csv --out MERGED.csv [--old-suffix S]
 
 ``extract`` reads the stored run files of the folders and writes one line per (row, run)
 with everything the table needs, so that a study of thousands of runs can be kept as one
-small file; ``table`` computes the table from that file alone. A row is a (folder,
+small file; ``table`` computes the table from that file alone; ``merge`` adds the rows of
+another per-run file (a row run again keeps its old runs under its label plus the
+suffix). A row is a (folder,
 controller) -- all the folder's controllers, or those named after a colon -- labelled
 ``controller`` and, for the scenario controllers, the folder's margin rule, a single
 cluster, and the steps a calibration counts when not the whole horizon. Per row:
@@ -244,6 +247,24 @@ def compare(a_path: Path, b_path: Path) -> None:
     print(f"{shared} (row, run) pairs in both; {equal} with the same cost and violating periods")
 
 
+def merge(base: Path, new: Path, out: Path, old_suffix: str) -> None:
+    """The runs of ``base`` with those of ``new`` added; a row of ``base`` that ``new``
+    also has is kept under its label plus ``old_suffix`` (a study's row run again)."""
+    with new.open(newline="") as fh:
+        added = list(csv.DictReader(fh))
+    labels = {line["row"] for line in added}
+    with base.open(newline="") as fh:
+        kept = list(csv.DictReader(fh))
+    for line in kept:
+        if line["row"] in labels:
+            line["row"] += old_suffix
+    with out.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=FIELDS)
+        writer.writeheader()
+        writer.writerows([*added, *kept])  # the new rows first: a new oracle leads the table
+    print(f"wrote {out}: {len(kept)} runs kept, {len(added)} added", file=sys.stderr)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -254,12 +275,19 @@ def main() -> None:
     tb.add_argument("per_run", type=Path)
     tb.add_argument("--csv", type=Path)
     tb.add_argument("--against")
+    mg = sub.add_parser("merge", help="a per-run file with the rows of another added")
+    mg.add_argument("base", type=Path)
+    mg.add_argument("new", type=Path)
+    mg.add_argument("--out", type=Path, required=True)
+    mg.add_argument("--old-suffix", default=" (before)")
     cp = sub.add_parser("compare", help="the runs two per-run files share, and their equality")
     cp.add_argument("a", type=Path)
     cp.add_argument("b", type=Path)
     args = parser.parse_args()
     if args.command == "extract":
         extract(args.folders, args.out)
+    elif args.command == "merge":
+        merge(args.base, args.new, args.out, args.old_suffix)
     elif args.command == "compare":
         compare(args.a, args.b)
     else:
