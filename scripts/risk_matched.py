@@ -1,7 +1,7 @@
 """The risk-matched table of campaign folders of one model and seed, through a per-run file.
 
     python scripts/risk_matched.py extract FOLDER[:CONTROLLER,...] [...] --out PER_RUN.csv
-    python scripts/risk_matched.py table PER_RUN.csv [--csv TABLE.csv] [--against ROW]
+    python scripts/risk_matched.py table PER_RUN.csv [--csv T.csv] [--against ROW] [--oracle ROW]
     python scripts/risk_matched.py compare A.csv B.csv
     python scripts/risk_matched.py merge PER_RUN.csv NEW.csv --out MERGED.csv [--old-suffix S]
 
@@ -182,9 +182,11 @@ def _ci(v: list[float] | None, f: str = ".2f") -> str:
     return "" if v is None else f"[{v[0]:{f}}, {v[1]:{f}}]"
 
 
-def table(path: Path, out: Path | None, against: str | None) -> None:
+def table(path: Path, out: Path | None, against: str | None, reference: str = "oracle") -> None:
     stored = _read(path)
-    oracle = {i: float(r["cost"]) for i, r in stored.get("oracle", {}).items()}
+    if reference != "oracle" and reference not in stored:
+        raise SystemExit(f"--oracle {reference!r}: no such row (rows: {', '.join(stored)})")
+    oracle = {i: float(r["cost"]) for i, r in stored.get(reference, {}).items()}
     rows = [_row(label, runs, oracle) for label, runs in stored.items()]
     print(
         "| row | runs | worst period violating | 95 % interval | runs violating | certified "
@@ -275,6 +277,7 @@ def main() -> None:
     tb.add_argument("per_run", type=Path)
     tb.add_argument("--csv", type=Path)
     tb.add_argument("--against")
+    tb.add_argument("--oracle", default="oracle", help="the row the gaps are measured to")
     mg = sub.add_parser("merge", help="a per-run file with the rows of another added")
     mg.add_argument("base", type=Path)
     mg.add_argument("new", type=Path)
@@ -291,7 +294,7 @@ def main() -> None:
     elif args.command == "compare":
         compare(args.a, args.b)
     else:
-        table(args.per_run, args.csv, args.against)
+        table(args.per_run, args.csv, args.against, args.oracle)
 
 
 if __name__ == "__main__":
