@@ -17,6 +17,8 @@ from snmpc.estimation import ExtendedKalmanFilter
 from snmpc.examples import bioreactor, tanks
 from snmpc.examples.bioreactor import bioreactor_problem
 from snmpc.examples.tanks import tanks_problem
+from snmpc.experiment import run_campaign
+from snmpc.experiment._storage import read_run, run_path
 
 MODELS = {"tanks": tanks_problem, "bioreactor": bioreactor_problem}
 MEASURED = {"tanks": ["h2"], "bioreactor": ["X"]}
@@ -250,3 +252,22 @@ def test_an_estimator_that_cannot_serve_the_study_is_refused_when_built(model):
         study(model, metrics={f"estimate_rmse_{pr.states[0]}": lambda run: 0.0})
     arr = study(model, measurement_std=np.array([0.02]))
     assert arr.settings.measurement_std == (0.02,)
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_a_noisy_campaign_is_the_same_with_one_worker_or_two(model, tmp_path):
+    """The sensors' noise and the given estimator travel to the workers: the runs, their
+    measurements included, do not depend on the number of processes."""
+    pr = study(model).problem
+    filt = ExtendedKalmanFilter(
+        pr, measurement_std=[0.01], process_std=1e-3 * pr.x_scale, initial_std=pr.x_scale
+    )
+    e = study(model, measurement_std=0.01, estimator=filt)
+    runs = {}
+    for jobs in (1, 2):
+        run_campaign(e, ["nominal"], 2, tmp_path / f"j{jobs}", jobs=jobs, progress=False)
+        runs[jobs] = [read_run(run_path(tmp_path / f"j{jobs}", "nominal", i)) for i in (0, 1)]
+    for one, two in zip(runs[1], runs[2], strict=True):
+        np.testing.assert_array_equal(one["y"].values, two["y"].values)
+        np.testing.assert_array_equal(one["x_estimate"].values, two["x_estimate"].values)
+    assert not np.array_equal(runs[1][0]["y"].values, runs[1][1]["y"].values)
