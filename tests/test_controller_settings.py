@@ -17,8 +17,11 @@ def test_every_built_in_controller_but_a_variant_says_the_settings_it_takes(mode
     study = model.experiment().replace(n_samples=2, certify_samples=0)
     for name in BUILTIN_CONTROLLERS:
         takes = controller_settings(name)
-        if name == "nominal_linear":  # built with settings changed first
+        if name in ("nominal_linear", "oracle"):  # built with settings changed first
             assert takes is None
+            ctrl = study.controller(name)
+            assert ctrl.settings.deterministic_penalty == study.stochastic_penalty, name
+            ctrl.close()
             continue
         ctrl = study.controller(name)  # the class that builds it takes exactly these
         assert takes == frozenset(inspect.signature(type(ctrl)).parameters), name
