@@ -532,10 +532,7 @@ class Problem:
                 f"{unknown[0]!r} is not a signal of the problem; its signals are "
                 f"{list(self.signal_names)}"
             )
-        clone = object.__new__(Problem)
-        clone.__dict__.update(self.__dict__)
-        clone._signals = {**self._signals, **new}
-        return clone
+        return self._replaced(_signals={**self._signals, **new})
 
     def with_outputs(self, outputs: Sequence[str] | None) -> Problem:
         """Return a copy that measures some of its states, or (``None``) the exact state.
@@ -570,10 +567,7 @@ class Problem:
         x, u = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu)
         wv = ca.SX.sym("w", self.f.size1_in(2))
         names, output = _outputs(self.states, outputs, None, x, u, wv, wv, {})
-        clone = object.__new__(Problem)
-        clone.__dict__.update(self.__dict__)
-        clone.output_names, clone.output = names, output
-        return clone
+        return self._replaced(output_names=names, output=output)
 
     def __deepcopy__(self, memo: dict[int, Any]) -> Problem:
         # A problem is never changed in place (its with_* methods return copies), so a
@@ -688,11 +682,17 @@ class Problem:
         ValueError
             If ``horizon < 1``.
         """
+        return self._replaced(
+            horizon=check_limit(
+                "horizon", check_positive_int("horizon", horizon), MAX_HORIZON, "stages of the NLP"
+            )
+        )
+
+    def _replaced(self, **attributes: Any) -> Problem:
+        """A copy sharing every attribute (the CasADi functions included) but these."""
         clone = object.__new__(Problem)
         clone.__dict__.update(self.__dict__)
-        clone.horizon = check_limit(
-            "horizon", check_positive_int("horizon", horizon), MAX_HORIZON, "stages of the NLP"
-        )
+        clone.__dict__.update(attributes)
         return clone
 
     # -- checks used by every consumer -------------------------------------------------
