@@ -105,7 +105,37 @@ def check_estimator(estimator: Any) -> Estimator:
     return estimator
 
 
-class ExtendedKalmanFilter:
+class _FollowsSignals:
+    """``follow_signals`` of an estimator that holds its problem as ``problem``."""
+
+    problem: Problem
+
+    def follow_signals(self, problem: Problem) -> None:
+        """Predict from now on with the signals of ``problem`` (a run's drawn signals).
+
+        Parameters
+        ----------
+        problem : Problem
+            This estimator's problem with other signal sources (``Problem.with_signals``).
+
+        Raises
+        ------
+        ValueError
+            If ``problem`` is another model than the estimator's.
+        """
+        if (
+            not isinstance(problem, Problem)
+            or problem.f is not self.problem.f
+            or problem.output_names != self.problem.output_names
+        ):
+            raise ValueError(
+                f"follow_signals takes the estimator's problem {self.problem.name!r} with other "
+                f"signals, got {short_repr(problem)}"
+            )
+        self.problem = problem
+
+
+class ExtendedKalmanFilter(_FollowsSignals):
     """The extended Kalman filter on the problem's own discrete model.
 
     Over each sampling period the state follows the problem's one-period step (its RK4
@@ -304,22 +334,6 @@ class ExtendedKalmanFilter:
         self.innovation, self.innovation_covariance = innovation, S
         return x_new.copy()
 
-    def follow_signals(self, problem: Problem) -> None:
-        """Predict from now on with the signals of ``problem`` (a run's drawn signals).
-
-        Parameters
-        ----------
-        problem : Problem
-            This filter's problem with other signal sources (``Problem.with_signals``).
-
-        Raises
-        ------
-        ValueError
-            If ``problem`` is another model than the filter's.
-        """
-        _check_same_model(self.problem, problem)
-        self.problem = problem
-
     def __repr__(self) -> str:
         return (
             f"ExtendedKalmanFilter(problem={self.problem.name!r}, "
@@ -329,7 +343,7 @@ class ExtendedKalmanFilter:
         )
 
 
-class StateFeedback:
+class StateFeedback(_FollowsSignals):
     """The measurement is the state: the loop of a problem that measures its state exactly.
 
     For a problem without outputs the closed loop passes the plant's state as ``y``;
@@ -416,37 +430,8 @@ class StateFeedback:
         self._t = t
         return x
 
-    def follow_signals(self, problem: Problem) -> None:
-        """Take ``problem`` (a run's drawn signals) as its own; the state needs none.
-
-        Parameters
-        ----------
-        problem : Problem
-            This estimator's problem with other signal sources.
-
-        Raises
-        ------
-        ValueError
-            If ``problem`` is another model than the estimator's.
-        """
-        _check_same_model(self.problem, problem)
-        self.problem = problem
-
     def __repr__(self) -> str:
         return f"StateFeedback(problem={self.problem.name!r})"
-
-
-def _check_same_model(own: Problem, other: Any) -> None:
-    """Refuse a problem other than ``own`` up to its signals' sources."""
-    if (
-        not isinstance(other, Problem)
-        or other.f is not own.f
-        or (other.output_names != own.output_names)
-    ):
-        raise ValueError(
-            f"follow_signals takes the estimator's problem {own.name!r} with other signals, "
-            f"got {short_repr(other)}"
-        )
 
 
 def _linearizations(problem: Problem) -> tuple[ca.Function, ca.Function]:
