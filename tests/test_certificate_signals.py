@@ -5,9 +5,9 @@ control, its pump gain a known signal that steps up, an additive inflow disturba
 
 from __future__ import annotations
 
-import casadi as ca
 import numpy as np
 import pytest
+from signal_models import last_parameter_as_signal
 
 import snmpc
 from snmpc._calibration import calibration_rng
@@ -27,28 +27,10 @@ def tanks_with_signal(every: str = "period", horizon: int = 6) -> snmpc.Problem:
     """The tanks with the pump gain ``k`` a known signal that steps up by half at 10 s, and
     an additive disturbance ``x_scale[0] * d`` on the upper tank's rate."""
     pr = tanks_problem(horizon=horizon)
-    B = ca.DM.zeros(pr.nx, 1)
-    B[0] = pr.x_scale[0]
     k = float(pr.w_nominal[2])
-
-    def full(w, p):
-        return ca.vertcat(w, p[0])
-
-    return snmpc.Problem(
-        states=pr.states, inputs=pr.inputs,
-        parameters={n: float(v) for n, v in zip(pr.parameters[:2], pr.w_nominal[:2], strict=True)},
-        dynamics=lambda x, u, w, p, d: pr.f(x, u, full(w, p)) + B * d[0],
-        stage_cost=lambda x, u, w, u_prev, p: pr.stage(x, u, full(w, p), u_prev),
-        terminal_cost=lambda x, w, p: pr.terminal(x, full(w, p)),
-        path_constraints=lambda x, u, w, p: pr.constraints(x, u, full(w, p)),
-        constraint_names=pr.constraint_names, tau=pr.tau, horizon=horizon, u_lb=pr.u_lb,
-        u_ub=pr.u_ub, x_lb=pr.x_lb.tolist(), x_ub=pr.x_ub.tolist(),
-        x_scale=pr.x_scale.tolist(), u_scale=pr.u_scale.tolist(), substeps=pr.substeps,
-        name=pr.name, signals={"k": [[0.0, k], [5 * pr.tau, 1.5 * k]]},
-        disturbances={"load": 0.0},
-        disturbance_sampler=snmpc.UniformSampler([-0.05 / pr.tau], [0.05 / pr.tau]),
-        disturbance_every=every,
-    )  # fmt: skip
+    return last_parameter_as_signal(
+        pr, [[0.0, k], [5 * pr.tau, 1.5 * k]], horizon=horizon, disturbed=0, every=every
+    )
 
 
 def _building(horizon: int = 6) -> snmpc.Problem:

@@ -12,10 +12,10 @@ import inspect
 import json
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from signal_models import last_parameter_as_signal
 
 import snmpc
 from snmpc.cli import main
@@ -38,27 +38,9 @@ def real_problem(model: str, *, sensor: bool = False, horizon: int = 5) -> snmpc
     ``x_scale[j] * d`` on the rate of one state, drawn per period, and (``sensor``) one
     measured state."""
     pr = MODELS[model]()
-    j = DISTURBED[model]
-    B = ca.DM.zeros(pr.nx, 1)
-    B[j] = pr.x_scale[j]
     last = pr.nw - 1
-
-    def full(w, p):
-        return ca.vertcat(w, p[0])
-
-    return snmpc.Problem(
-        states=pr.states, inputs=pr.inputs,
-        parameters={pr.parameters[i]: float(pr.w_nominal[i]) for i in range(last)},
-        dynamics=lambda x, u, w, p, d: pr.f(x, u, full(w, p)) + B * d[0],
-        stage_cost=lambda x, u, w, u_prev, p: pr.stage(x, u, full(w, p), u_prev),
-        terminal_cost=lambda x, w, p: pr.terminal(x, full(w, p)),
-        path_constraints=lambda x, u, w, p: pr.constraints(x, u, full(w, p)),
-        constraint_names=pr.constraint_names, tau=pr.tau, horizon=horizon, u_lb=pr.u_lb,
-        u_ub=pr.u_ub, x_lb=pr.x_lb.tolist(), x_ub=pr.x_ub.tolist(),
-        x_scale=pr.x_scale.tolist(), u_scale=pr.u_scale.tolist(), substeps=pr.substeps,
-        name=pr.name, signals={pr.parameters[last]: float(pr.w_nominal[last])},
-        disturbances={"load": 0.0},
-        disturbance_sampler=snmpc.UniformSampler([-0.05 / pr.tau], [0.05 / pr.tau]),
+    return last_parameter_as_signal(
+        pr, float(pr.w_nominal[last]), horizon=horizon, disturbed=DISTURBED[model],
         outputs=[MEASURED[model]] if sensor else None,
     )  # fmt: skip
 

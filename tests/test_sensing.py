@@ -6,10 +6,10 @@ engineering).
 
 from __future__ import annotations
 
-import casadi as ca
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from signal_models import last_parameter_as_signal
 
 import snmpc
 from snmpc.cli import main
@@ -169,25 +169,10 @@ def signal_study(model: str, estimator: str | None) -> snmpc.Experiment:
     per run (a step of its own time), one state measured with noise; ``estimator``:
     ``None`` for the default filter, ``"given"`` for the same filter given to the study."""
     pr = MODELS[model](horizon=4)
-    last = pr.nw - 1
-    nominal = float(pr.w_nominal[last])
-
-    def full(w, p):
-        return ca.vertcat(w, p[0])
-
-    sig = snmpc.Problem(
-        states=pr.states, inputs=pr.inputs,
-        parameters={pr.parameters[i]: float(pr.w_nominal[i]) for i in range(last)},
-        dynamics=lambda x, u, w, p: pr.f(x, u, full(w, p)),
-        stage_cost=lambda x, u, w, u_prev, p: pr.stage(x, u, full(w, p), u_prev),
-        terminal_cost=lambda x, w, p: pr.terminal(x, full(w, p)),
-        path_constraints=lambda x, u, w, p: pr.constraints(x, u, full(w, p)),
-        constraint_names=pr.constraint_names, tau=pr.tau, horizon=pr.horizon, u_lb=pr.u_lb,
-        u_ub=pr.u_ub, x_lb=pr.x_lb.tolist(), x_ub=pr.x_ub.tolist(),
-        x_scale=pr.x_scale.tolist(), u_scale=pr.u_scale.tolist(), substeps=pr.substeps,
-        name=pr.name, signals={pr.parameters[last]: lambda t: nominal},
-        outputs=MEASURED[model],
-    )  # fmt: skip
+    nominal = float(pr.w_nominal[pr.nw - 1])
+    sig = last_parameter_as_signal(
+        pr, lambda t: nominal, horizon=pr.horizon, outputs=MEASURED[model]
+    )
 
     def stepping(rng):
         at = float(rng.uniform(1.0, 3.0)) * pr.tau
@@ -201,7 +186,7 @@ def signal_study(model: str, estimator: str | None) -> snmpc.Experiment:
     return snmpc.Experiment(
         problem=sig, x0=X0[model], duration=6 * pr.tau, apply_steps=1, plants=box,
         sampler=box, certify_samples=0, measurement_std=0.01,
-        signals={pr.parameters[last]: stepping},
+        signals={pr.parameters[-1]: stepping},
         estimator=filt if estimator == "given" else None,
     )  # fmt: skip
 
