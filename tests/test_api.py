@@ -37,7 +37,7 @@ LAYERS = {
     "core": {
         "_validation", "_interrupt", "_problem", "_sampling", "_buffer", "_clustering",
         "_selection", "_plant", "_controller", "_simulate", "_schedule", "_plotting",
-        "_certificate", "_realtime", "_adaptive", "_estimation", "_jit", "_compiled",
+        "_certificate", "_realtime", "_adaptive", "_estimation", "_jit", "_compiled", "_kmeans",
     },
     "nlp": {"_nlp"},
     "solvers": {"_hessian", "_solvers", "_transcription"},

@@ -10,6 +10,7 @@ from sklearn.cluster import DBSCAN, AgglomerativeClustering, KMeans
 from sklearn.metrics import adjusted_rand_score
 
 from snmpc._buffer import Batch, BufferData, FIFOBuffer
+from snmpc.clustering import BatchedKMeans
 from snmpc._clustering import (
     ScenarioSet,
     SupervisedClustering,
@@ -133,7 +134,7 @@ def test_representatives_from_members(cls, k):
 def test_centers_are_in_w_space_not_the_kmeans_centers():
     data, _ = crossed_buffer(0)
     sup = SupervisedClustering(n_clusters=2).fit(data)
-    assert isinstance(sup.clusterer_, KMeans)
+    assert isinstance(sup.clusterer_, BatchedKMeans)
     assert sup.clusterer_.cluster_centers_.shape[1] == N * NU + 1 + 1  # label space
     assert sup.scenarios_.w.shape == (2, 2)  # w space
 

@@ -378,30 +378,24 @@ def test_standardization_can_be_switched_off(model, problem, gauss):
 
 @pytest.mark.parametrize("model", ["cancer", "tanks"])
 def test_n_init_sets_the_kmeans_initializations_of_every_update(model, problem, gauss, monkeypatch):
-    import sklearn.cluster._kmeans as kmeans
+    import snmpc._kmeans as kmeans
 
     p, x0, sampler, m = _model(model, problem, gauss)
-    seeded, fits = [], []
-    plusplus, fit = kmeans._kmeans_plusplus, kmeans.KMeans.fit
+    seeded = []
+    plusplus = kmeans._plusplus
 
-    def counted_plusplus(*args, **kwargs):
-        seeded.append(1)
-        return plusplus(*args, **kwargs)
+    def counted_plusplus(X, k, n_init, rng):
+        seeded.append(n_init)
+        return plusplus(X, k, n_init, rng)
 
-    def counted_fit(self, *args, **kwargs):
-        fits.append(1)
-        return fit(self, *args, **kwargs)
-
-    monkeypatch.setattr(kmeans, "_kmeans_plusplus", counted_plusplus)
-    monkeypatch.setattr(kmeans.KMeans, "fit", counted_fit)
+    monkeypatch.setattr(kmeans, "_plusplus", counted_plusplus)
     for n_init in (1, 3):
         seeded.clear()
-        fits.clear()
         ctrl = ClusteredMPC(p, sampler=sampler, n_clusters=2, n_samples=6, buffer_batches=1,
                             n_init=n_init)  # fmt: skip
         run = simulate(ctrl, Plant(p, p.w_nominal), x0, n_steps=2 * m, apply_steps=m, seed=1)
-        assert bool(run["success"].all()) and fits
-        assert len(seeded) == n_init * len(fits)
+        assert bool(run["success"].all()) and seeded
+        assert set(seeded) == {n_init}
     with pytest.raises(ValueError, match="n_init must be >= 1, got 0"):
         ClusteredMPC(p, sampler=sampler, n_init=0)
 

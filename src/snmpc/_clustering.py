@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 from sklearn.base import clone
-from sklearn.cluster import KMeans
 
 from ._buffer import BufferData
+from ._kmeans import BatchedKMeans
 from ._sampling import check_rng
 from ._validation import check_positive_int
 
@@ -209,8 +209,9 @@ class SupervisedClustering:
     triplet read literally. Pass ``standardize=False`` and pre-scaled data to weigh
     the parts differently.
 
-    Clustering map. By default ``KMeans(n_clusters=k, random_state=random_state,
-    n_init=n_init)``, where ``k`` is ``n_clusters`` capped at the number of distinct
+    Clustering map. By default ``BatchedKMeans(n_clusters=k, random_state=random_state,
+    n_init=n_init)`` (scikit-learn's KMeans algorithm and seeding, its initializations
+    computed together), where ``k`` is ``n_clusters`` capped at the number of distinct
     feature rows (so that KMeans is never asked for more clusters than points).
     Any object with ``fit_predict`` may be passed instead; it is cloned
     (:func:`sklearn.base.clone`) before each fit, so the object passed is never
@@ -335,7 +336,7 @@ class SupervisedClustering:
             fitted = None
         else:
             if self.clusterer is None:
-                fitted = KMeans(
+                fitted = BatchedKMeans(
                     n_clusters=min(n_clusters, n_distinct),
                     random_state=self.random_state,
                     n_init=n_init,

@@ -5,6 +5,8 @@
 * :class:`SupervisedClustering` (the paper's, on ``(u*, J*, g*)``) and
   :class:`UnsupervisedClustering` (on ``w``), scikit-learn-style estimators giving a
   :class:`ScenarioSet`; :func:`all_scenarios`, :func:`random_scenarios`;
+* :class:`BatchedKMeans` -- their default clustering map: scikit-learn's KMeans with all
+  its initializations computed together;
 * the selection strategies of the scenario controllers: the :class:`Selector` protocol,
   :class:`SupervisedSelector`, :class:`UnsupervisedSelector`, :class:`RandomSelector`,
   :class:`AllSamplesSelector`, and :func:`check_selector`, the checks a selector of your
@@ -19,6 +21,7 @@ from ._buffer import BatchStats as BatchStats
 from ._buffer import BufferData as BufferData
 from ._buffer import FIFOBuffer as FIFOBuffer
 from ._clustering import ScenarioSet as ScenarioSet
+from ._kmeans import BatchedKMeans as BatchedKMeans
 from ._clustering import SupervisedClustering as SupervisedClustering
 from ._clustering import UnsupervisedClustering as UnsupervisedClustering
 from ._clustering import all_scenarios as all_scenarios
@@ -34,6 +37,7 @@ __all__ = [
     "AdaptiveSampleSize",
     "AllSamplesSelector",
     "Batch",
+    "BatchedKMeans",
     "BatchStats",
     "BufferData",
     "FIFOBuffer",
