@@ -168,11 +168,10 @@ def _relabel(raw: np.ndarray) -> np.ndarray:
     """Renumber clusters ``0..k-1`` by their first member's position; -1 stays -1."""
     out = np.full(raw.shape, -1, dtype=np.intp)
     kept = raw != -1
-    _, first = np.unique(raw[kept], return_index=True)
-    order = np.sort(first)  # position, among kept samples, of each cluster's first member
-    old_ids = raw[kept][order]
-    mapping = {int(old): new for new, old in enumerate(old_ids)}
-    out[kept] = [mapping[int(v)] for v in raw[kept]]
+    ids, first, inverse = np.unique(raw[kept], return_index=True, return_inverse=True)
+    rank = np.empty(ids.size, dtype=np.intp)
+    rank[np.argsort(first)] = np.arange(ids.size)  # clusters by their first member
+    out[kept] = rank[inverse]
     return out
 
 
