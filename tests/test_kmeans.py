@@ -7,11 +7,11 @@ import pytest
 from sklearn.base import clone
 from sklearn.cluster import KMeans, kmeans_plusplus
 
+from snmpc import ClusteredMPC
 from snmpc._kmeans import _means, _plusplus
 from snmpc.clustering import BatchedKMeans
 from snmpc.examples import cancer as cancer_example
 from snmpc.examples import tanks as tanks_example
-from snmpc import ClusteredMPC
 
 
 def _data(seed: int) -> np.ndarray:
