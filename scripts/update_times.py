@@ -4,6 +4,7 @@ Usage::
 
     python scripts/update_times.py EXPERIMENT [--set NAME=VALUE ...] [--plants P]
         [--updates U] [--skip S] [--rounds R] [--jobs 1,2] [--out FILE.csv]
+    python scripts/update_times.py --report FILE.csv   # the table of a stored file
 
 For each number of batch processes, closed loops of the study's first ``P`` plants
 (``U`` updates each, the first ``S`` left out) are run with the default clustering map
@@ -46,7 +47,8 @@ def loop(e, clusterer, jobs: int, plant: int, updates: int, skip: int, seed: int
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("experiment")
+    ap.add_argument("experiment", nargs="?")
+    ap.add_argument("--report", type=Path, help="print the table of a stored file")
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     ap.add_argument("--plants", type=int, default=2)
     ap.add_argument("--updates", type=int, default=22)
@@ -55,6 +57,11 @@ def main() -> None:
     ap.add_argument("--jobs", default="1,2")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
+    if args.report:
+        report(pd.read_csv(args.report))
+        return
+    if args.experiment is None:
+        ap.error("EXPERIMENT is needed to run the loops")
     e = load_experiment(args.experiment, dict(parse_assignment(s) for s in args.set))
     s = e.settings
     maps = {
