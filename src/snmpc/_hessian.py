@@ -6,6 +6,13 @@ iterations, each dearer. Which one pays shows only by solving, so ``hessian="aut
 solves its first few problems with both and keeps the cheaper. Work is counted as
 iterations times the instructions an iteration evaluates, never timed: the choice, and
 so every result, depends on the problems alone, not on the machine's load.
+
+Building the exact-Hessian SQP of a problem of many scenarios can take longer than the
+rest of a controller's construction, so a choice may count it late: its trials are kept
+until the last one, and only then is the exact SQP built (its instruction count is then
+known) and solved on each of them in turn. Its own memory sees the same problems in the
+same order as when each trial solves it at once, so the choice, and every result, is the
+same.
 """
 
 from __future__ import annotations
@@ -66,11 +73,17 @@ class HessianChoice:
         self.own = own
         self.work = work
         self.max_iter = max_iter
+        #: Counts the exact Hessian's instructions per iteration (building its SQP),
+        #: for a choice that counts late (:meth:`counted` with a builder).
+        self._exact_count: Callable[[], int] | None = None
         self.reset()
 
     @classmethod
     def counted(
-        cls, limited_memory: ca.Function, exact: ca.Function, max_iter: int
+        cls,
+        limited_memory: ca.Function,
+        exact: ca.Function | Callable[[], ca.Function],
+        max_iter: int,
     ) -> HessianChoice:
         """A choice between two ``sqpmethod`` Functions of the same NLP, by their work.
 
@@ -78,8 +91,9 @@ class HessianChoice:
         ----------
         limited_memory : casadi.Function
             The limited-memory SQP.
-        exact : casadi.Function
-            The exact-Hessian SQP.
+        exact : casadi.Function or callable
+            The exact-Hessian SQP; or what builds it (called once, when the last trial
+            is counted): then every trial is counted at the last one.
         max_iter : int
             The limited-memory SQP's iteration limit.
 
@@ -93,21 +107,36 @@ class HessianChoice:
             limited_memory.get_function(k).n_instructions()
             for k in ("nlp_fg", "nlp_grad", "nlp_jac_fg")
         )
-        hess = exact.get_function("nlp_hess_l").n_instructions()
-        return cls("limited-memory", (lbfgs, lbfgs + hess), max_iter)
+        if isinstance(exact, ca.Function):
+            hess = exact.get_function("nlp_hess_l").n_instructions()
+            return cls("limited-memory", (lbfgs, lbfgs + hess), max_iter)
+        late = cls("limited-memory", (lbfgs, -1), max_iter)
+        build = exact
+        late._exact_count = lambda: build().get_function("nlp_hess_l").n_instructions()
+        return late
+
+    @property
+    def late(self) -> bool:
+        """Whether the exact Hessian's work is not counted yet: its SQP is not built, and
+        the trials wait for the last one."""
+        return self._exact_count is not None and self.work is not None and self.work[1] < 0
 
     def reset(self) -> None:
         """Forget the trials: a counting choice is undecided again."""
         #: ``"limited-memory"``, ``"exact"``, or ``None`` while undecided.
         self.hessian: str | None = self.own if self.work is None else None
         self._trials: list[tuple[float, float]] = []
+        self._waiting: list[tuple[int | None, Callable[[], int | None]]] = []
 
     def trial(self, iterations: int | None, exact: Callable[[], int | None]) -> bool | None:
         """Count one undecided attempt; after the last, choose.
 
         The exact Hessian is solved only when it can win: when the limited-memory SQP's
         work on this problem buys at least one of its iterations. A trial it cannot win
-        (or where it is refused) decides for the limited-memory SQP at once.
+        (or where it is refused) decides for the limited-memory SQP at once. A choice
+        that counts late (:attr:`late`) keeps the trials, ``exact`` with them, until the
+        last: then it builds the exact SQP and counts them in their order, as they would
+        have been counted one by one (``exact`` must still solve its problem then).
 
         Parameters
         ----------
@@ -126,6 +155,24 @@ class HessianChoice:
         """
         if self.work is None:
             raise RuntimeError("a choice that does not count takes no trials")
+        self._waiting.append((iterations, exact))
+        if self.late and len(self._waiting) < HESSIAN_CALIBRATION:
+            return None
+        if self.late:
+            assert self._exact_count is not None
+            lbfgs = self.work[0]
+            self.work = (lbfgs, lbfgs + self._exact_count())
+        verdict = None
+        waiting, self._waiting = self._waiting, []
+        for one in waiting:
+            verdict = self._count(*one)
+            if self.hessian is not None:
+                break
+        return verdict
+
+    def _count(self, iterations: int | None, exact: Callable[[], int | None]) -> bool | None:
+        """One trial counted: :meth:`trial` once the exact Hessian's work is known."""
+        assert self.work is not None
         lbfgs_work = self.work[0] * float(self.max_iter if iterations is None else iterations)
         exact_work = np.inf
         if lbfgs_work >= HESSIAN_MARGIN * self.work[1]:

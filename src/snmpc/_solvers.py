@@ -437,6 +437,20 @@ class Solver:
         """
         raise NotImplementedError
 
+    def defer(self, form: MultipleShootingForm) -> None:
+        """Get ready to solve ``form``, building what it needs only if that is cheap.
+
+        A solver that may never be called (the fallback of :class:`Fallback`) builds at
+        its first :meth:`solve` instead, where that is dear; a refused option is still
+        reported here. By default the same as :meth:`setup`.
+
+        Parameters
+        ----------
+        form : MultipleShootingForm
+            The problem.
+        """
+        self.setup(form)
+
     def solve(self, form: MultipleShootingForm, instance: Instance, guess: Guess) -> Outcome:
         """Solve ``instance`` of ``form`` from ``guess``.
 
@@ -537,6 +551,34 @@ class IpoptSolver(Solver):
         self._form = form
         self._bounds = form.bounds
         self._nz, self._ng = form.n_z, form.lbg.size
+
+    def defer(self, form: MultipleShootingForm) -> None:
+        """Check the options now, build ``form``'s ``nlpsol`` at the first solve.
+
+        The build of a large multiple-shooting NLP (with IPOPT, its exact Hessian) can
+        take longer than the rest of a controller's construction; as the fallback of the
+        fast path it is often never needed. The options are tried on a one-variable
+        problem, which CasADi checks as it would ``form``'s.
+
+        Parameters
+        ----------
+        form : MultipleShootingForm
+            The problem.
+
+        Raises
+        ------
+        ValueError
+            If the plugin refuses an option.
+        """
+        if form is self._form:
+            return
+        x = ca.SX.sym("x")
+        try:
+            ca.nlpsol("snmpc_probe", self.plugin, {"x": x, "f": x**2, "g": x}, self.options)
+        except RuntimeError as exc:
+            raise ValueError(
+                f"solver {self.plugin!r} refused its options: {last_line(exc)}"
+            ) from None
 
     def solve(self, form: MultipleShootingForm, instance: Instance, guess: Guess) -> Outcome:
         """Solve the multiple-shooting NLP from ``guess``.
@@ -773,6 +815,14 @@ class _Calls:
         """The same functions with new memories."""
         return _Calls.of(self.function, self.exact_function, bounds)
 
+    def with_exact(self, exact_function: ca.Function, bounds: _Bounds) -> _Calls:
+        """These calls, the limited-memory SQP's memory kept, and the exact-Hessian SQP
+        (built late) with a new memory."""
+        with silenced_stdout():
+            exact = Buffered(exact_function)
+        exact.set(None, None, *bounds)
+        return replace(self, exact_function=exact_function, exact=exact)
+
 
 @dataclass(eq=False)
 class _FormState:
@@ -828,7 +878,10 @@ class CondensedSQP(Solver):
         iterations times the instructions of the functions an iteration evaluates, was
         at most 1 / ``HESSIAN_MARGIN`` of the limited-memory SQP's (a refusal
         counting ``max_iter`` iterations). Counts, not times: the choice depends on the
-        problems alone. :meth:`forget` makes it again.
+        problems alone. :meth:`forget` makes it again. The exact-Hessian SQP is built
+        only when the last of these attempts is counted, and solved then on each of them
+        in turn (``snmpc._hessian``): a problem on which the SQP is never tried never
+        builds it, and the solves before are not held up by it.
     """
 
     name = "sqp"
@@ -978,17 +1031,17 @@ class CondensedSQP(Solver):
             and "hessian_approximation" not in self.user_options
         )
 
-    @staticmethod
     def _build(
+        self,
         cf: CondensedForm,
         options: dict[str, Any],
         auto: bool,
         copy: CompiledCopy,
         bounds: _Bounds,
     ) -> tuple[_Calls, HessianChoice]:
-        """The SQP (a new instance of the compiled copy once there is one), its
-        exact-Hessian twin where ``auto`` chooses (built with it, so that no solve waits
-        for it), fresh memories, and an undecided choice of Hessian."""
+        """The SQP (a new instance of the compiled copy once there is one), fresh
+        memories, and an undecided choice of Hessian; where ``auto`` chooses, the choice
+        builds the exact-Hessian twin when it counts its trials (:meth:`_exact_sqp`)."""
         with silenced_stdout():  # qpOASES prints a banner for every new memory
             function = copy.reload()
             if function is None:
@@ -999,17 +1052,28 @@ class CondensedSQP(Solver):
                         f"the fast solver refused its options (solver_options['sqp']): "
                         f"{last_line(exc)}"
                     ) from None
-            exact = None
-            if auto:
-                exact = ca.nlpsol(
-                    "snmpc_fast_exact", "sqpmethod", cf.nlp, {**options, **EXACT_HESSIAN}
-                )
-        if exact is not None:
-            choice = HessianChoice.counted(function, exact, options["max_iter"])
+        if auto:
+            choice = HessianChoice.counted(function, self._exact_sqp, options["max_iter"])
         else:
             own = "exact" if options["hessian_approximation"] == "exact" else "limited-memory"
             choice = HessianChoice(own)
-        return _Calls.of(function, exact, bounds), choice
+        return _Calls.of(function, None, bounds), choice
+
+    def _exact_sqp(self) -> ca.Function:
+        """The exact-Hessian twin of the SQP in use, built at the first call (it can take
+        longer than the rest of the solver's set-up), with a memory of its own."""
+        state = self._current
+        if state.calls.exact_function is None:
+            with silenced_stdout():
+                exact = ca.nlpsol(
+                    "snmpc_fast_exact",
+                    "sqpmethod",
+                    state.condensed.nlp,
+                    {**state.options, **EXACT_HESSIAN},
+                )
+            state.calls = state.calls.with_exact(exact, state.bounds)
+        assert state.calls.exact_function is not None
+        return state.calls.exact_function
 
     def _request(self) -> None:
         """Ask for the compiled solver (once): from the cache, or compiled meanwhile."""
@@ -1100,9 +1164,11 @@ class CondensedSQP(Solver):
             return self.attempt(zf0, par, exact)
         result = self.attempt(zf0, par)
         if choice.hessian is None:  # calibrating: the exact Hessian's work is counted
+            # kept until the choice counts it (snmpc._hessian): its own copies
+            z_trial, p_trial = np.array(zf0, copy=True), np.array(par, copy=True)
 
             def exact_iterations() -> int | None:
-                r = self.attempt(zf0, par, state.calls.exact)
+                r = self.attempt(z_trial, p_trial, state.calls.exact)
                 return None if isinstance(r, Refusal) else r[2]
 
             iterations = None if isinstance(result, Refusal) else result[2]
@@ -1304,14 +1370,15 @@ class Fallback(Solver):
         self.name = f"{primary.name}|{secondary.name}"
 
     def setup(self, form: MultipleShootingForm) -> None:
-        """Set both solvers up for ``form`` (the secondary first).
+        """Set the primary up for ``form``; the secondary only checks its options and
+        builds at its first solve (:meth:`Solver.defer`), where that is dear.
 
         Parameters
         ----------
         form : MultipleShootingForm
             The problem.
         """
-        self.secondary.setup(form)
+        self.secondary.defer(form)
         self.primary.setup(form)
 
     def solve(

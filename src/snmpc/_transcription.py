@@ -10,11 +10,12 @@ problem instance is a re-solve, never a rebuild) and the solver named by ``solve
   :class:`~snmpc._nlp.StagewiseForm` (the multiple-shooting NLP stage by stage);
 * ``"fast"``: ``Fallback(CondensedSQP(), IpoptSolver())`` -- the condensed SQP, whose
   result is accepted only when the solver reports success *and* every constraint holds
-  within ``1e-8``, else IPOPT on the multiple-shooting NLP from the same guess;
-  :attr:`SolverStats.method` tells which path solved and :attr:`SolverStats.refusal`
-  why the SQP's result was refused. On a problem where the SQP is refused in most
-  solves, a :class:`FastGate` stops trying it (one solve in 20 probes it), so that
-  ``"fast"`` costs little more than IPOPT alone.
+  within ``1e-8``, else IPOPT on the multiple-shooting NLP from the same guess (built at
+  the first such solve: many problems never need it); :attr:`SolverStats.method` tells
+  which path solved and :attr:`SolverStats.refusal` why the SQP's result was refused.
+  On a problem where the SQP is refused in most solves, a :class:`FastGate` stops
+  trying it (one solve in 20 probes it), so that ``"fast"`` costs little more than
+  IPOPT alone.
 
 On top of the solver's result it computes ``J(u*, w_i)`` and ``g(u*, w_i)`` on the
 predictor's rollout, which is how the paper defines them.
@@ -284,7 +285,9 @@ class ScenarioTranscription:
 
     @property
     def solver(self) -> ca.Function:
-        """The ``nlpsol`` Function of the multiple-shooting NLP (IPOPT with ``"fast"``)."""
+        """The ``nlpsol`` Function of the multiple-shooting NLP (IPOPT with ``"fast"``,
+        built here if no solve has needed it yet)."""
+        self._base.setup(self.form)
         function = getattr(self._base, "function", None)
         assert isinstance(function, ca.Function)
         return function
