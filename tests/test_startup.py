@@ -1,8 +1,8 @@
 """What a fast-path solver builds when: the dear builds wait until they are needed.
 
-``solver="fast"`` builds its IPOPT fallback at the first fallback, and the scenario
-problems' exact-Hessian SQP (``hessian="auto"``) when the choice of Hessian counts its
-trials, not when the solver is made. Each test checks that the build is not done at
+``solver="fast"`` builds its IPOPT fallback (and the multiple-shooting NLP it solves) at
+the first fallback, and the scenario problems' exact-Hessian SQP (``hessian="auto"``)
+when the choice of Hessian counts its trials, not when the solver is made. Each test checks that the build is not done at
 construction, is done once when first needed, and that the solves give the same bits as
 with every build made at construction.
 """
@@ -55,6 +55,7 @@ def test_the_ipopt_fallback_is_built_at_the_first_fallback_and_solves_the_same(m
     lazy = DeterministicNMPC(p, **opts)
     assert "snmpc_nlp" not in builds  # IPOPT's NLP: not at construction
     assert lazy.transcription.backend.secondary.function is None
+    assert lazy.transcription.form._shot is None  # nor its expressions
     eager = DeterministicNMPC(p, **opts)
     assert eager.transcription.solver is not None  # asked for: built now
     builds.clear()
@@ -66,8 +67,26 @@ def test_the_ipopt_fallback_is_built_at_the_first_fallback_and_solves_the_same(m
         a, b = lazy.solve(x, w, try_sqp=False), eager.solve(x, w, try_sqp=False)
         assert a.stats.method == b.stats.method == "ipopt-fallback"
         assert builds == ["snmpc_nlp"]  # built once, at the first fallback
+        assert lazy.transcription.form._shot is not None
         np.testing.assert_array_equal(a.u, b.u)
         np.testing.assert_array_equal(a.slack, b.slack)
+
+
+@pytest.mark.parametrize("model", ["cancer", "building"])
+def test_the_condensed_nlp_is_the_same_whether_or_not_the_shooting_nlp_came_first(model):
+    from snmpc._nlp import MultipleShootingForm
+
+    p = load_experiment(model).problem
+
+    def condensed_function(shooting_first):
+        form = MultipleShootingForm(p, n_scenarios=2, rho=10.0, penalty="linear")
+        if shooting_first:
+            assert form.nlp["g"].numel() == form.lbg.size > 0
+        nlp = form.condensed.nlp
+        return ca.Function("f", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]]).serialize()
+
+    # the same expressions in the same order: the same bits, and the same cache entry
+    assert condensed_function(True) == condensed_function(False)
 
 
 @pytest.mark.parametrize("model", ["tanks", "bioreactor"])

@@ -412,16 +412,15 @@ class MultipleShootingForm(_Bounded):
         # that every other problem keeps exactly its NLP (and its compiled solver).
         u_prev = ca.SX.sym("u_prev", nu) if p.uses_previous_input else ca.SX.zeros(nu)
 
-        cost, g_parts, lbg, ubg = self._objective_and_constraints(
-            U, mu, x0, W, prob, margin, u_prev, X
-        )
         z = ca.vertcat(ca.vec(U), *[ca.vec(Xs) for Xs in X], mu)
         par = ca.vertcat(x0, ca.vec(W), prob, ca.vec(margin))
         if p.uses_previous_input:
             par = ca.vertcat(par, u_prev)
-        self._nlp = {"x": z, "p": par, "f": cost, "g": ca.vertcat(*g_parts)}
-        self._lbg = np.concatenate(lbg) if lbg else np.zeros(0)
-        self._ubg = np.concatenate(ubg) if ubg else np.zeros(0)
+        # The cost and constraints of this form are built at their first use
+        # (:meth:`_shooting`): only a solver of this form needs them, and the fast path
+        # solves the condensed form unless it falls back.
+        self._X, self._z = X, z
+        self._shot: tuple[dict[str, ca.SX], np.ndarray, np.ndarray] | None = None
 
         x_lb = np.where(np.isfinite(p.x_lb), p.x_lb / xs, -np.inf)
         x_ub = np.where(np.isfinite(p.x_ub), p.x_ub / xs, np.inf)
@@ -477,11 +476,36 @@ class MultipleShootingForm(_Bounded):
         )
         self._rollout_buf = Buffered(self.rollout_all)
 
+    def _shooting(self) -> tuple[dict[str, ca.SX], np.ndarray, np.ndarray]:
+        """The NLP of this form with its constraint bounds, built at the first call."""
+        if self._shot is None:
+            U, mu, x0, W, prob, margin, u_prev, par = self._sym
+            cost, g_parts, lbg, ubg = self._objective_and_constraints(
+                U, mu, x0, W, prob, margin, u_prev, self._X
+            )
+            nlp = {"x": self._z, "p": par, "f": cost, "g": ca.vertcat(*g_parts)}
+            self._shot = (
+                nlp,
+                np.concatenate(lbg) if lbg else np.zeros(0),
+                np.concatenate(ubg) if ubg else np.zeros(0),
+            )
+        return self._shot
+
     # -- read-only accessors -----------------------------------------------------------
     @property
     def nlp(self) -> dict[str, ca.SX]:
         """The NLP as ``nlpsol`` takes it: ``x`` (z), ``p``, ``f`` and ``g``."""
-        return dict(self._nlp)
+        return dict(self._shooting()[0])
+
+    @property
+    def lbg(self) -> np.ndarray:
+        """Lower bounds of the constraints ``g`` (a copy)."""
+        return self._shooting()[1].copy()
+
+    @property
+    def ubg(self) -> np.ndarray:
+        """Upper bounds of the constraints ``g`` (a copy)."""
+        return self._shooting()[2].copy()
 
     @property
     def n_z(self) -> int:
