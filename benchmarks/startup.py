@@ -14,7 +14,11 @@ every controller the experiment offers (``Experiment.controller_names``; ``--qui
 * ``start_s`` -- the controller's ``start()`` (its batch workers), where it has one;
 * ``first_update_s`` -- the first ``plan`` of a closed loop (run 0 of study seed 0);
 * ``to_first_update_s`` -- the three together: how long a user waits for the first input;
-* ``update_median_s`` -- the median of the later updates of the same loop.
+* ``update_median_s``, ``update_max_s`` -- the median and the largest of the later
+  updates of the same loop (``update_times_s``: every update). A build put off until it
+  is needed shows in the update that needs it: the scenario SQP's exact-Hessian twin
+  (``hessian="auto"``) is built at the last trial of its calibration, the third update
+  where the SQP is tried at every update.
 
 Each pair runs twice, both times in a fresh process (so that no CasADi object built by
 an earlier measurement is reused): **cold**, with an empty compile cache
@@ -98,6 +102,8 @@ def measure(spec: str, params: dict[str, Any], controller: str, updates: int, jo
         "first_update_s": round(times[0], 3),
         "to_first_update_s": round(t_construct + t_start + times[0], 3),
         "update_median_s": round(float(np.median(times[1:])), 4) if len(times) > 1 else None,
+        "update_max_s": round(max(times[1:]), 3) if len(times) > 1 else None,
+        "update_times_s": [round(t, 4) for t in times],
         "updates": len(times),
         # the plans' bits: equal across versions and cache states when they solve alike
         "plans_sha256": digest.hexdigest()[:16],
@@ -174,7 +180,7 @@ def print_table(res: dict[str, Any]) -> None:
     """The figures as one plain-text table, seconds (median update in ms)."""
     print(
         "\nmodel            controller                 cache  construct  start  first  "
-        "to-first  update(ms)"
+        "to-first  update(ms)  max(ms)  plans"
     )
     for label, ctrls in res["models"].items():
         for name, pairs in ctrls.items():
@@ -198,6 +204,8 @@ def _line(label: str, name: str, kind: str, d: dict[str, Any]) -> None:
         f" {_fmt(d['start_s'], 6)} {_fmt(d['first_update_s'], 6)}"
         f" {_fmt(d['to_first_update_s'], 9)}"
         f" {_fmt(None if med is None else 1e3 * med, 11)}"
+        f" {_fmt(None if d.get('update_max_s') is None else 1e3 * d['update_max_s'], 8)}"
+        f"  {d.get('plans_sha256', '-')[:8]}"
     )
 
 
