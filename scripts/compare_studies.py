@@ -12,7 +12,8 @@ For every controller found in both it prints, as Markdown:
   studies differ by more than the patients that flip either way would by chance;
 * the terminal tumor and the minimum x2: medians in A and B, the median and the 10-90 %
   range of the paired differences B - A, the two-sided Wilcoxon signed-rank p-value, and
-  how many patients agree within 1e-6 and 1e-3 relative.
+  how many patients agree within 1e-6 and 1e-3 relative;
+* how many patients are equal in every figure of ``FIGURES``, to the bit.
 
 Closed loops of the clustered controller amplify differences in the last digits of a
 solve (a KMeans label flips, a bang-bang switch moves by one period), so two solvers that
@@ -62,6 +63,19 @@ def _continuous_row(name: str, a: np.ndarray, b: np.ndarray) -> str:
     )
 
 
+#: The per-run figures of a study (its timings apart) that the bit-for-bit count compares.
+FIGURES = ("violated", "max_violation", "failed_solves", "n_updates", "terminal_tumor",
+           "min_lymphocytes")  # fmt: skip
+
+
+def _identical(m: pd.DataFrame) -> int:
+    same = np.ones(len(m), dtype=bool)
+    for name in FIGURES:
+        a, b = m[f"{name}_a"].to_numpy(float), m[f"{name}_b"].to_numpy(float)
+        same &= (a == b) | (np.isnan(a) & np.isnan(b))
+    return int(same.sum())
+
+
 def compare(spec_a: str, spec_b: str) -> str:
     """The Markdown comparison of two studies (see the module docstring)."""
     la, ta = _load(spec_a)
@@ -96,6 +110,9 @@ def compare(spec_a: str, spec_b: str) -> str:
             _continuous_row(
                 "min x2", m.min_lymphocytes_a.to_numpy(), m.min_lymphocytes_b.to_numpy()
             ),
+            "",
+            f"Patients equal in every figure ({', '.join(FIGURES)}), to the bit: "
+            f"{_identical(m)} of {len(m)}.",
             "",
         ]
     return "\n".join(lines)

@@ -3,7 +3,7 @@
 Usage::
 
     python scripts/kmeans_buffers.py EXPERIMENT [--set NAME=VALUE ...] [--controller C]
-        [--runs N] [--seed S] --out FILE.csv
+        [--runs N] [--first I] [--seed S] --out FILE.csv
     python scripts/kmeans_buffers.py --report FILE.csv   # the figures of a stored file
 
 Runs the study's closed loops of controller ``C`` (``clustered`` or ``unsupervised``),
@@ -81,6 +81,7 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     ap.add_argument("--controller", default="clustered", choices=["clustered", "unsupervised"])
     ap.add_argument("--runs", type=int, default=100)
+    ap.add_argument("--first", type=int, default=0, help="first run index")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
@@ -93,7 +94,7 @@ def main() -> None:
     s = e.settings
     cls = ClusteredMPC if args.controller == "clustered" else UnsupervisedMPC
     rows = []
-    for index in range(args.runs):
+    for index in range(args.first, args.first + args.runs):
         ROWS.clear()
         clusterer = Recorder(n_clusters=s.n_clusters, n_init=s.n_init, random_state=s.random_state)
         ctrl = cls(e.problem, sampler=e.sampler, settings=s, clusterer=clusterer)
