@@ -290,15 +290,21 @@ def main(argv: list[str] | None = None) -> int:
             }
             same = len(set(hashes.values())) == 1 and None not in hashes.values()
             print(f"  plans {'the same bits' if same else 'DIFFER'} in {', '.join(hashes)}")
+            _write(args.out, res)  # after each controller: a long run stopped keeps its part
     res["load_end"] = [round(v, 2) for v in os.getloadavg()]
     res["wall_s"] = round(time.perf_counter() - t_all, 1)
     print_table(res)
     print(f"\nload average at start {res['load_start']}, end {res['load_end']}; {res['wall_s']} s")
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(res, indent=2) + "\n")
+        _write(args.out, res)
         print(f"wrote {args.out}")
     return 0
+
+
+def _write(out: Path | None, res: dict[str, Any]) -> None:
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(res, indent=2) + "\n")
 
 
 if __name__ == "__main__":
