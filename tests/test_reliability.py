@@ -190,6 +190,20 @@ def test_sigterm_wins_over_an_earlier_sigint():
 BACKENDS = {"jobs 1": ["--jobs", "1"], "jobs 2": ["--jobs", "2"], "dask": ["--dask-local", "2"]}
 
 
+#: The campaign the signal tests interrupt: long enough to be stopped in the middle.
+_INTERRUPTED = ["campaign", "cancer", "--set", "preset=paper", "--duration", "4",
+                "--controllers", "nominal,clustered", "--runs", "8", "--no-progress"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory) -> pd.DataFrame:
+    """The runs of :data:`_INTERRUPTED` in one process, never stopped: what every
+    interrupted and resumed campaign must end with, whatever its backend or signal."""
+    ref = tmp_path_factory.mktemp("uninterrupted") / "ref"
+    assert _cli(*_INTERRUPTED, "--jobs", "1", "--out", str(ref)).returncode == 0
+    return _no_timing(ref)
+
+
 @pytest.mark.parametrize(
     ("backend", "sig", "code"),
     [
@@ -201,11 +215,9 @@ BACKENDS = {"jobs 1": ["--jobs", "1"], "jobs 2": ["--jobs", "2"], "dask": ["--da
     ],
 )
 def test_a_signal_stops_a_campaign_promptly_and_nothing_half_done_is_finished(
-    tmp_path, backend, sig, code
+    tmp_path, uninterrupted, backend, sig, code
 ):
-    out, ref = tmp_path / "c", tmp_path / "ref"
-    args = ["campaign", "cancer", "--set", "preset=paper", "--duration", "4",
-            "--controllers", "nominal,clustered", "--runs", "8", "--no-progress"]  # fmt: skip
+    out, args = tmp_path / "c", _INTERRUPTED
     jobs = BACKENDS[backend]
     proc = subprocess.Popen(
         [*CLI, *args, *jobs, "--out", str(out)],
@@ -225,8 +237,7 @@ def test_a_signal_stops_a_campaign_promptly_and_nothing_half_done_is_finished(
     assert not (out / "summary.json").exists() and not (out / LOCK_FILE).exists()
     # every run stored as finished is a whole run: resuming ends with the uninterrupted study
     assert _cli(*args, *jobs, "--out", str(out), "--resume").returncode == 0
-    assert _cli(*args, "--jobs", "1", "--out", str(ref)).returncode == 0
-    pd.testing.assert_frame_equal(_no_timing(out), _no_timing(ref))
+    pd.testing.assert_frame_equal(_no_timing(out), uninterrupted)
 
 
 def test_simulate_stops_promptly_on_ctrl_c(tmp_path):
