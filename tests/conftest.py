@@ -30,6 +30,26 @@ def data_dir() -> Path:
     return DATA
 
 
+_BUILT: dict = {}
+
+
+@pytest.fixture(scope="session")
+def once():
+    """``once(key, build)``: ``build()``'s result, built once per test process.
+
+    For a parametrized module fixture whose objects are expensive (a campaign folder): pytest
+    tears such a fixture down whenever the next test takes another parameter, and the tests
+    reach a worker process in no fixed order, so one campaign would be run again and again.
+    """
+
+    def get(key, build):
+        if key not in _BUILT:
+            _BUILT[key] = build()
+        return _BUILT[key]
+
+    return get
+
+
 @pytest.fixture(scope="session")
 def tanks() -> Problem:
     """The two-tank problem with its default settings."""

@@ -24,6 +24,8 @@ from snmpc.experiment._report import typical_run
 from snmpc.experiment._storage import read_run, run_path
 
 ROOT = Path(__file__).resolve().parents[1]
+# One process runs the module: each campaign below is then run once, not once per process.
+pytestmark = pytest.mark.xdist_group("report")
 CONTROLLERS = ["nominal", "clustered"]
 N = 3
 
@@ -35,9 +37,13 @@ def _decodes(path: Path) -> None:
 
 
 @pytest.fixture(scope="module", params=["cancer", "bioreactor"])
-def campaign_dir(request, tmp_path_factory):
-    root = tmp_path_factory.mktemp(f"report_{request.param}")
-    if request.param == "cancer":
+def campaign_dir(request, tmp_path_factory, once):
+    return once(("campaign_dir", request.param), lambda: _campaign(request.param, tmp_path_factory))
+
+
+def _campaign(name, tmp_path_factory):
+    root = tmp_path_factory.mktemp(f"report_{name}")
+    if name == "cancer":
         study = cancer.experiment().replace(
             duration=2.0, n_samples=4, buffer_batches=2, n_clusters=2
         )
@@ -48,7 +54,7 @@ def campaign_dir(request, tmp_path_factory):
         study = load_experiment(f"{src}:experiment")
     out = root / "campaign"
     run_campaign(study, CONTROLLERS, N, out, progress=False)
-    if request.param == "bioreactor":
+    if name == "bioreactor":
         (root / "my_bioreactor.py").unlink()
         (out / "experiment_source.py").unlink()
     return study, out
@@ -182,12 +188,15 @@ def _violating_study(name: str):
 
 
 @pytest.fixture(scope="module", params=["tanks", "cartpole"])
-def violating(request, tmp_path_factory):
-    study = _violating_study(request.param)
-    out = tmp_path_factory.mktemp(f"violating_{request.param}") / "campaign"
-    run_campaign(study, ["nominal", "backoff"], 4, out, progress=False)
-    write_report(out)
-    return study, out
+def violating(request, tmp_path_factory, once):
+    def build():
+        study = _violating_study(request.param)
+        out = tmp_path_factory.mktemp(f"violating_{request.param}") / "campaign"
+        run_campaign(study, ["nominal", "backoff"], 4, out, progress=False)
+        write_report(out)
+        return study, out
+
+    return once(("violating", request.param), build)
 
 
 def _table(md: str, heading: str) -> list[dict[str, str]]:
@@ -345,13 +354,17 @@ def _flat(run) -> float:
 
 
 @pytest.fixture(scope="module", params=["cancer", "tanks"])
-def unusual(request, tmp_path_factory):
+def unusual(request, tmp_path_factory, once):
     """Studies with a metric that is 0 but in one run, one that is constant, and two
     controllers whose runs may coincide."""
+    return once(("unusual", request.param), lambda: _unusual(request.param, tmp_path_factory))
+
+
+def _unusual(name, tmp_path_factory):
     from snmpc import Metric
     from snmpc.examples import tanks
 
-    if request.param == "cancer":
+    if name == "cancer":
         study = cancer.experiment().replace(duration=2.0, n_samples=4, buffer_batches=2)
     else:
         study = tanks.experiment().replace(duration=8.0)
@@ -359,7 +372,7 @@ def unusual(request, tmp_path_factory):
         metrics=(*study.metrics, Metric("rare", _rare, label="Rare event"),
                  Metric("flat", _flat, label="Flat figure", unit="kg"))
     )  # fmt: skip
-    out = tmp_path_factory.mktemp(f"unusual_{request.param}") / "campaign"
+    out = tmp_path_factory.mktemp(f"unusual_{name}") / "campaign"
     run_campaign(study, ["nominal", "backoff"], 3, out, progress=False)
     return study, out, write_report(out).read_text()
 
