@@ -32,6 +32,10 @@ from snmpc.examples.cstr import X0 as CSTR_X0
 from snmpc.examples.cstr import cstr_problem
 from snmpc.examples.tanks import AREA, tanks_problem
 
+# One process runs the module: each case's filtered run (a module fixture) is computed
+# once, not once per process.
+pytestmark = pytest.mark.xdist_group("estimation")
+
 N_STEPS = 400
 
 

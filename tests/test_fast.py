@@ -19,6 +19,10 @@ from snmpc.examples.cancer import X0, cancer_problem
 from snmpc.experiment import load_experiment
 from snmpc.nmpc import BatchSolver, DeterministicNMPC, FastGate, Refusal, StochasticNMPC
 
+# One process runs the module: its module fixtures (a preset's problem and solvers) are
+# built once, not once per process.
+pytestmark = pytest.mark.xdist_group("fast")
+
 REL = 1e-6
 #: States met in a cancer closed loop: start, chemo on, lymphocytes near their bound.
 STATES = [X0, np.array([0.8, 0.12, 0.6, 1.1]), np.array([0.3, 0.06, 0.2, 1.4])]

@@ -19,6 +19,10 @@ from snmpc.examples import bioreactor, cartpole, cstr
 from snmpc.experiment import load_experiment, registered_experiments
 from snmpc.nmpc import DeterministicNMPC
 
+# One process runs the module: each model's experiment (a module fixture) is built once,
+# not once per process.
+pytestmark = pytest.mark.xdist_group("models")
+
 MODULES = {"cstr": cstr, "cartpole": cartpole, "bioreactor": bioreactor}
 
 #: The problem's names: states, inputs, parameters, constraints.
