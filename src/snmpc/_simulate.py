@@ -463,7 +463,9 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         stochastic solve -- and any wait for the batch -- of an asynchronous one),
         ``batch_ms_mean`` and ``clustering_ms_mean`` (per update, in milliseconds),
         ``startup_s`` (seconds spent starting the controller's workers before the
-        first update, apart from the updates; NaN for a run stored without it), the
+        first update, apart from the updates; NaN for a run stored without it),
+        ``first_update_ms`` (the first update alone: what a build put off until it is
+        needed, or a compile, costs shows there), the
         counts ``failed_solves`` and ``n_updates``;
         ``failed_samples`` (batch solves that failed), ``batch_missed`` (samples not
         solved by a controller's ``deadline_ms``, 0 without one), ``fallbacks`` (solves the
@@ -508,6 +510,9 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         "latency_ms_median": _quantile(latency_ms, 0.5),
         "latency_ms_p99": _quantile(latency_ms, 0.99),
         "startup_s": float(run.attrs.get("startup_time", np.nan)),
+        "first_update_ms": (
+            float(run["update_time"].values[0] * 1e3) if run.sizes["update"] else math.nan
+        ),
         "batch_ms_mean": float(np.mean(run["batch_time"].values * 1e3)),
         "clustering_ms_mean": float(np.mean(run["clustering_time"].values * 1e3)),
         "failed_solves": int(np.sum(~run["success"].values.astype(bool))),
@@ -573,6 +578,7 @@ SUMMARY_KEYS = (
     "latency_ms_median",
     "latency_ms_p99",
     "startup_s",
+    "first_update_ms",
     "batch_ms_mean",
     "clustering_ms_mean",
     "failed_solves",
