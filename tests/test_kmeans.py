@@ -8,7 +8,7 @@ from sklearn.base import clone
 from sklearn.cluster import KMeans, kmeans_plusplus
 
 from snmpc import ClusteredMPC
-from snmpc._kmeans import _means, _plusplus
+from snmpc._kmeans import _means, _plusplus, _same_clustering
 from snmpc.clustering import BatchedKMeans
 from snmpc.examples import cancer as cancer_example
 from snmpc.examples import tanks as tanks_example
@@ -64,6 +64,13 @@ def test_an_empty_cluster_takes_the_farthest_sample():
     old = np.array([[[1.0], [50.0]]])
     means = _means(X, labels, old)
     np.testing.assert_allclose(means[0], [[1.0], [10.0]])  # 10 moved, mean of 0, 1, 2
+
+
+def test_a_renamed_clustering_is_the_same_and_a_moved_sample_is_not():
+    a = np.array([0, 0, 1, 2, 2])
+    assert _same_clustering(a, np.array([2, 2, 0, 1, 1]), 3)
+    assert not _same_clustering(a, np.array([2, 0, 0, 1, 1]), 3)
+    assert not _same_clustering(np.array([0, 0, 0, 1]), np.array([0, 1, 1, 1]), 2)
 
 
 def test_clone_keeps_the_settings():

@@ -286,4 +286,5 @@ def _means(X: np.ndarray, labels: np.ndarray, old: np.ndarray) -> np.ndarray:
 def _same_clustering(a: np.ndarray, b: np.ndarray, k: int) -> bool:
     """Whether labeling ``a`` maps onto ``b`` by renaming its clusters (scikit-learn's
     test): each cluster of ``a`` lies within one cluster of ``b``."""
-    return bool(np.unique(a * k + b).size == np.unique(a).size)
+    pairs = np.count_nonzero(np.bincount(a * k + b, minlength=k * k))
+    return bool(pairs == np.count_nonzero(np.bincount(a, minlength=k)))
