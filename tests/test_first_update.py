@@ -41,4 +41,5 @@ def test_the_first_update_is_summarized_apart(model, request):
     s = run_summary(run)
     assert s["first_update_ms"] == pytest.approx(250.0)
     assert s["update_ms_median"] == pytest.approx(1.0)
+    assert s["update_ms_max"] == pytest.approx(250.0)
     assert s["n_updates"] == 4
