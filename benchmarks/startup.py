@@ -209,6 +209,33 @@ def _line(label: str, name: str, kind: str, d: dict[str, Any]) -> None:
     )
 
 
+def report(files: list[Path]) -> None:
+    """The Markdown before/after table of stored runs made with ``--baseline-src``."""
+    print(
+        "| model | controller | to first update, before: cold / warm (s) "
+        "| after: cold / warm (s) | after, warm: construction, first update (s) "
+        "| updates 2, 3 (s, warm): before; after | plans |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for f in files:
+        for label, ctrls in json.loads(f.read_text())["models"].items():
+            for name, pairs in ctrls.items():
+                b, t = pairs["baseline"], pairs["this"]
+                w = t["warm"]
+                hashes = {d.get("plans_sha256") for pr in pairs.values() for d in pr.values()}
+                later = "; ".join(
+                    ", ".join(f"{x:.2f}" for x in d.get("update_times_s", [])[1:3])
+                    for d in (b["warm"], w)
+                )
+                print(
+                    f"| {label} | {name} | {b['cold']['to_first_update_s']:.2f} / "
+                    f"{b['warm']['to_first_update_s']:.2f} | {t['cold']['to_first_update_s']:.2f}"
+                    f" / {w['to_first_update_s']:.2f} | {w['construct_s']:.2f}, "
+                    f"{w['first_update_s']:.2f} | {later} | "
+                    f"{'the same bits' if len(hashes) == 1 and None not in hashes else 'differ'} |"
+                )
+
+
 def main(argv: list[str] | None = None) -> int:
     """Measure, print the table and write the JSON file."""
     ap = argparse.ArgumentParser(
@@ -235,7 +262,17 @@ def main(argv: list[str] | None = None) -> int:
         "it, just before this version's (a before/after comparison in one run)",
     )
     ap.add_argument("--out", type=Path, default=None, help="JSON output file")
+    ap.add_argument(
+        "--report",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="print the before/after table of stored JSON files (made with --baseline-src)",
+    )
     args = ap.parse_args(argv)
+    if args.report:
+        report(args.report)
+        return 0
     if args.child is not None:
         spec, params, controller, updates, jobs = json.loads(args.child)
         print(json.dumps(measure(spec, params, controller, updates, jobs)), flush=True)
