@@ -9,7 +9,9 @@ Usage::
 For each number of batch processes, closed loops of the study's first ``P`` plants
 (``U`` updates each, the first ``S`` left out) are run with the default clustering map
 (BatchedKMeans) and with ``clusterer=KMeans(n_clusters, random_state, n_init)``, the two in
-alternating order over ``R`` rounds, so that both see the same machine. Prints, per
+alternating order over ``R`` rounds, so that both see the same machine. The first three
+updates are left out by default: the scenario SQP's Hessian choice makes its trials in
+them and builds its exact-Hessian twin at the third. Prints, per
 configuration, the median and 95th percentile of the whole update and of its parts
 (batch, clustering, final solve) over all kept updates, and the ratio of the medians.
 """
@@ -52,7 +54,7 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     ap.add_argument("--plants", type=int, default=2)
     ap.add_argument("--updates", type=int, default=22)
-    ap.add_argument("--skip", type=int, default=2)
+    ap.add_argument("--skip", type=int, default=3)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--jobs", default="1,2")
     ap.add_argument("--out", type=Path)
