@@ -67,7 +67,7 @@ def _one_line(res, message: str, code: int = 1) -> None:
 
 def _no_timing(folder: Path) -> pd.DataFrame:
     table = pd.read_csv(folder / "runs.csv")
-    return table.drop(columns=[c for c in table.columns if "_ms_" in c])
+    return table.drop(columns=[c for c in table.columns if "_ms_" in c or c.endswith("_ms")])
 
 
 def _wait_for(condition, timeout: float = 120.0, period: float = 0.05) -> None:

@@ -60,7 +60,8 @@ def _snapshot(folder: Path) -> dict[str, bytes]:
 
 def _no_timing(folder: Path) -> pd.DataFrame:
     table = pd.read_csv(folder / "runs.csv")
-    return table.drop(columns=[c for c in table.columns if "_ms_" in c or "startup" in c])
+    timing = [c for c in table.columns if "_ms_" in c or c.endswith("_ms") or "startup" in c]
+    return table.drop(columns=timing)
 
 
 @pytest.fixture(scope="module")
