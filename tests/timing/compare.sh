@@ -19,7 +19,7 @@ run() {  # label folder
     ( cd "$dir" && /usr/bin/time -o "$tmp/$label.time" -f "%U %S" \
         python -m pytest "${opts[@]}" "${files[@]}" > "$tmp/$label.log" 2>&1 ) || true
     t1=$(date +%s.%N)
-    read -r user sys < "$tmp/$label.time"
+    read -r user sys < <(tail -1 "$tmp/$label.time")  # after "Command exited with ..."
     printf '%s: %s; wall %.1f s, cpu %.1f s\n' "$label" "$(tail -1 "$tmp/$label.log")" \
         "$(echo "$t1 - $t0" | bc)" "$(echo "$user + $sys" | bc)"
     echo "$t1 - $t0" | bc > "$tmp/$label.wall"
