@@ -10,7 +10,6 @@ from sklearn.cluster import DBSCAN, AgglomerativeClustering, KMeans
 from sklearn.metrics import adjusted_rand_score
 
 from snmpc._buffer import Batch, BufferData, FIFOBuffer
-from snmpc.clustering import BatchedKMeans
 from snmpc._clustering import (
     ScenarioSet,
     SupervisedClustering,
@@ -18,6 +17,7 @@ from snmpc._clustering import (
     all_scenarios,
     random_scenarios,
 )
+from snmpc.clustering import BatchedKMeans
 
 N, NU = 4, 1
 

@@ -2,9 +2,9 @@
 
 ``solver="fast"`` builds its IPOPT fallback (and the multiple-shooting NLP it solves) at
 the first fallback, and the scenario problems' exact-Hessian SQP (``hessian="auto"``)
-when the choice of Hessian counts its trials, not when the solver is made. Each test checks that the build is not done at
-construction, is done once when first needed, and that the solves give the same bits as
-with every build made at construction.
+when the choice of Hessian counts its trials, not when the solver is made. Each test
+checks that the build is not done at construction, is done once when first needed, and
+that the solves give the same bits as with every build made at construction.
 """
 
 from __future__ import annotations

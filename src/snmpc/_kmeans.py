@@ -1,7 +1,7 @@
 """k-means with all its initializations in one array pass.
 
 The clustering of every control update fits KMeans with ten initializations on about a
-hundred points. scikit-learn's :class:`~sklearn.cluster.KMeans` runs the ten one after
+hundred points. scikit-learn's ``sklearn.cluster.KMeans`` runs the ten one after
 the other, each a k-means++ seeding and a Lloyd loop with its own Python and thread-pool
 set-up, which on so few points costs far more than the arithmetic. :class:`BatchedKMeans`
 runs the same algorithm -- greedy k-means++ seeding from the same random draws in the same
@@ -33,8 +33,8 @@ class BatchedKMeans(ClusterMixin, BaseEstimator):
     """KMeans (Lloyd, k-means++ seeding) with the ``n_init`` runs computed together.
 
     With the same ``n_clusters``, ``n_init``, ``max_iter``, ``tol`` and an integer or
-    :class:`~numpy.random.RandomState` ``random_state``, every initialization starts from
-    the centers scikit-learn's :class:`~sklearn.cluster.KMeans` would seed, from the same
+    ``numpy.random.RandomState`` ``random_state``, every initialization starts from
+    the centers scikit-learn's ``sklearn.cluster.KMeans`` would seed, from the same
     draws of the generator; the Lloyd loop stops as scikit-learn's does (labels unchanged,
     or the centers' total squared shift at most ``tol`` times the mean feature variance),
     and the kept run is the first of lowest inertia, a later one replacing it only when
@@ -163,7 +163,7 @@ class BatchedKMeans(ClusterMixin, BaseEstimator):
         Returns
         -------
         ndarray of int, shape (n_samples,)
-            :attr:`labels_`.
+            The fitted ``labels_``.
         """
         return self.fit(X).labels_
 

@@ -21,11 +21,11 @@ from ._buffer import BatchStats as BatchStats
 from ._buffer import BufferData as BufferData
 from ._buffer import FIFOBuffer as FIFOBuffer
 from ._clustering import ScenarioSet as ScenarioSet
-from ._kmeans import BatchedKMeans as BatchedKMeans
 from ._clustering import SupervisedClustering as SupervisedClustering
 from ._clustering import UnsupervisedClustering as UnsupervisedClustering
 from ._clustering import all_scenarios as all_scenarios
 from ._clustering import random_scenarios as random_scenarios
+from ._kmeans import BatchedKMeans as BatchedKMeans
 from ._selection import AllSamplesSelector as AllSamplesSelector
 from ._selection import RandomSelector as RandomSelector
 from ._selection import Selector as Selector
