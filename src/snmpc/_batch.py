@@ -683,6 +683,13 @@ class BatchSolver:
             self._pool = None
             self._finalizer.cancel()
 
+    def prepare(self) -> None:
+        """Build now what the caller's own solver put off until first needed.
+
+        The workers' solvers build theirs at their first need.
+        """
+        self._local.prepare()
+
     def forget(self) -> None:
         """Make the next batch independent of the batches before it, in this process.
 

@@ -251,6 +251,12 @@ def start_controller(ctrl: object) -> float:
     return float(start()) if callable(start) else 0.0
 
 
+def prepare_controller(ctrl: object) -> float:
+    """Build what a controller put off until first needed, if it can; the seconds it took."""
+    prepare = getattr(ctrl, "prepare", None)
+    return float(prepare()) if callable(prepare) else 0.0
+
+
 def close_controller(ctrl: object) -> None:
     """Stop what a controller runs besides itself (its batch workers), if it has any."""
     close = getattr(ctrl, "close", None)

@@ -313,6 +313,28 @@ class _Loop:
     def _start(self) -> float:
         return 0.0
 
+    def _prepare(self) -> None:
+        """Build what the solvers put off until first needed (nothing here)."""
+
+    def prepare(self) -> float:
+        """Build now what the solvers put off until first needed.
+
+        ``solver="fast"`` builds its IPOPT fallback at the first fallback and the
+        exact-Hessian SQP of its Hessian choice at the third update, which can take
+        seconds on a large problem (benchmarks/README.md, "Start-up"). A loop on a
+        plant's clock calls this once before its first update, so that no later update
+        is late for a build; :func:`snmpc.realtime.run_realtime` does. The plans are the
+        same either way.
+
+        Returns
+        -------
+        float
+            Wall seconds it took.
+        """
+        t0 = time.perf_counter()
+        self._prepare()
+        return time.perf_counter() - t0
+
     def signals_at(self, t: float) -> np.ndarray | None:
         """The known signals over the horizon of an update at ``t`` (``None`` without).
 
@@ -510,6 +532,9 @@ class NominalMPC(_Loop):
             self.name = _check_name(name)
         self.solver = s.solver
         self._memory = _LastGoodPlan(problem)
+
+    def _prepare(self) -> None:
+        self.nmpc.prepare()
 
     def reset(self, seed: int | np.random.SeedSequence | None = None) -> None:
         """Forget the warm start and the fallback plan.
@@ -947,6 +972,10 @@ class ScenarioMPC(_Loop):
         self._rng = np.random.default_rng(0)
         self._calibration_rng = calibration_rng(0)
         self._ahead: _Ahead | None = None
+
+    def _prepare(self) -> None:
+        self.stochastic.prepare()
+        self.batch.prepare()
 
     # -- controller interface ------------------------------------------------------------
     def reset(self, seed: int | np.random.SeedSequence | None = None) -> None:

@@ -286,6 +286,13 @@ class DeterministicNMPC:
         """
         self.transcription.forget()
 
+    def prepare(self) -> None:
+        """Build now what the solver put off until first needed.
+
+        See :meth:`snmpc.nmpc.StochasticNMPC.prepare`.
+        """
+        self.transcription.prepare()
+
     def _cold_start(
         self, x: np.ndarray, w: np.ndarray, signals: Any, given: InitialGuess | None
     ) -> Guess:

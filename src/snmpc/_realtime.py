@@ -20,7 +20,13 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from ._controller import Controller, Plan, close_controller, start_controller
+from ._controller import (
+    Controller,
+    Plan,
+    close_controller,
+    prepare_controller,
+    start_controller,
+)
 from ._interrupt import check, interruptible
 from ._plant import Plant
 from ._simulate import late_inputs, loop_length, run_dataset
@@ -334,7 +340,8 @@ def run_realtime(
     delays: list[tuple[float, float]] = []
     with interruptible():
         controller.reset(seed)
-        startup = start_controller(controller)
+        # on the plant's clock no update may pay for a build put off until needed
+        startup = start_controller(controller) + prepare_controller(controller)
         try:
             with WallClockPlant(plant, x, period_s=period_s, u0=u_init) as live:
                 last = u_init

@@ -451,6 +451,19 @@ class Solver:
         """
         self.setup(form)
 
+    def prepare(self, form: MultipleShootingForm) -> None:
+        """Build now everything solving ``form`` may need, put off or not.
+
+        A loop on a plant's clock calls it before its first update, so that no update
+        pays for a build put off until it was needed. By default :meth:`setup`.
+
+        Parameters
+        ----------
+        form : MultipleShootingForm
+            The problem.
+        """
+        self.setup(form)
+
     def solve(self, form: MultipleShootingForm, instance: Instance, guess: Guess) -> Outcome:
         """Solve ``instance`` of ``form`` from ``guess``.
 
@@ -1059,6 +1072,19 @@ class CondensedSQP(Solver):
             choice = HessianChoice(own)
         return _Calls.of(function, None, bounds), choice
 
+    def prepare(self, form: MultipleShootingForm) -> None:
+        """Set ``form`` up and build the exact-Hessian twin now if the choice of Hessian
+        will need it; the choice counts and solves as it would have (the same bits).
+
+        Parameters
+        ----------
+        form : MultipleShootingForm
+            The problem.
+        """
+        self.setup(form)
+        if self._current.choice.late:
+            self._exact_sqp()
+
     def _exact_sqp(self) -> ca.Function:
         """The exact-Hessian twin of the SQP in use, built at the first call (it can take
         longer than the rest of the solver's set-up), with a memory of its own."""
@@ -1380,6 +1406,17 @@ class Fallback(Solver):
         """
         self.secondary.defer(form)
         self.primary.setup(form)
+
+    def prepare(self, form: MultipleShootingForm) -> None:
+        """Build both solvers for ``form`` now, the secondary's put-off build included.
+
+        Parameters
+        ----------
+        form : MultipleShootingForm
+            The problem.
+        """
+        self.primary.prepare(form)
+        self.secondary.setup(form)
 
     def solve(
         self,

@@ -258,6 +258,17 @@ class StochasticNMPC:
         for tr in (self.transcription, *self._larger.values()):
             tr.forget()
 
+    def prepare(self) -> None:
+        """Build now what the solvers put off until first needed.
+
+        ``solver="fast"`` builds its IPOPT fallback at the first fallback and the
+        exact-Hessian SQP of its Hessian choice at the choice's last trial, which can
+        take seconds on a large problem: a loop on a plant's clock calls this before its
+        first update, so that no update pays for them. The solves are the same.
+        """
+        for tr in (self.transcription, *self._larger.values()):
+            tr.prepare()
+
     @staticmethod
     def _cold_start(
         tr: ScenarioTranscription,

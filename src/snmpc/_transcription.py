@@ -283,6 +283,14 @@ class ScenarioTranscription:
         self.sqp_options = None if self.sqp is None else self.sqp.options
         self._compile = self.sqp is not None and self.sqp.compile
 
+    def prepare(self) -> None:
+        """Build now what the solver put off until first needed.
+
+        The fallback and the exact-Hessian twin: for a loop on a plant's clock, before
+        its first update.
+        """
+        self.backend.prepare(self.form)
+
     @property
     def solver(self) -> ca.Function:
         """The ``nlpsol`` Function of the multiple-shooting NLP (IPOPT with ``"fast"``,
