@@ -39,7 +39,7 @@ def test_the_first_update_is_summarized_apart(model, request):
     x0 = np.clip(np.where(np.isfinite(x0), x0, 1.0), problem.x_lb, problem.x_ub)
     run = simulate(FirstSlow(problem, 0.25), Plant(problem, problem.w_nominal), x0, n_steps=4)
     s = run_summary(run)
-    assert s["first_update_ms"] == pytest.approx(250.0)
+    assert s["update_ms_first"] == pytest.approx(250.0)
     assert s["update_ms_median"] == pytest.approx(1.0)
     assert s["update_ms_max"] == pytest.approx(250.0)
     assert s["n_updates"] == 4

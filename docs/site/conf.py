@@ -57,6 +57,8 @@ nitpick_ignore = [
     ("py:class", "enum.Enum"),  # the base of snmpc.nmpc.Refusal
     ("py:class", "numpy.random.Generator"),
     ("py:func", "sklearn.base.clone"),
+    ("py:class", "sklearn.base.BaseEstimator"),  # the bases of snmpc.clustering.BatchedKMeans
+    ("py:class", "sklearn.base.ClusterMixin"),
 ]
 #: References to names no page documents, in docstrings of modules that this site does
 #: not edit: each entry goes with the docstring's fix (tests/test_docs.py fails on an

@@ -464,7 +464,7 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         ``batch_ms_mean`` and ``clustering_ms_mean`` (per update, in milliseconds),
         ``startup_s`` (seconds spent starting the controller's workers before the
         first update, apart from the updates; NaN for a run stored without it),
-        ``first_update_ms`` (the first update alone: what a build put off until it is
+        ``update_ms_first`` (the first update alone: what a build put off until it is
         needed, or a compile, costs shows there), ``update_ms_max`` (the longest
         update: a build put off to a later update shows there), the
         counts ``failed_solves`` and ``n_updates``;
@@ -512,7 +512,7 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         "latency_ms_p99": _quantile(latency_ms, 0.99),
         "startup_s": float(run.attrs.get("startup_time", np.nan)),
         "update_ms_max": float(np.max(run["update_time"].values * 1e3)),
-        "first_update_ms": (
+        "update_ms_first": (
             float(run["update_time"].values[0] * 1e3) if run.sizes["update"] else math.nan
         ),
         "batch_ms_mean": float(np.mean(run["batch_time"].values * 1e3)),
@@ -581,7 +581,7 @@ SUMMARY_KEYS = (
     "latency_ms_p99",
     "startup_s",
     "update_ms_max",
-    "first_update_ms",
+    "update_ms_first",
     "batch_ms_mean",
     "clustering_ms_mean",
     "failed_solves",
