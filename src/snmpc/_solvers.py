@@ -555,12 +555,7 @@ class IpoptSolver(Solver):
         """
         if form is self._form:
             return
-        try:
-            self.function = ca.nlpsol("snmpc_nlp", self.plugin, form.nlp, self.options)
-        except RuntimeError as exc:  # an unknown option, a bad value: name it
-            raise ValueError(
-                f"solver {self.plugin!r} refused its options: {last_line(exc)}"
-            ) from None
+        self.function = self._nlpsol("snmpc_nlp", form.nlp)
         self._form = form
         self._bounds = form.bounds
         self._nz, self._ng = form.n_z, form.lbg.size
@@ -586,8 +581,13 @@ class IpoptSolver(Solver):
         if form is self._form:
             return
         x = ca.SX.sym("x")
+        self._nlpsol("snmpc_probe", {"x": x, "f": x**2, "g": x})
+
+    def _nlpsol(self, name: str, nlp: dict[str, ca.SX]) -> ca.Function:
+        """``nlpsol`` of ``nlp`` with this solver's plugin and options; a refused option
+        (an unknown one, a bad value) raises a one-line error naming it."""
         try:
-            ca.nlpsol("snmpc_probe", self.plugin, {"x": x, "f": x**2, "g": x}, self.options)
+            return ca.nlpsol(name, self.plugin, nlp, self.options)
         except RuntimeError as exc:
             raise ValueError(
                 f"solver {self.plugin!r} refused its options: {last_line(exc)}"
