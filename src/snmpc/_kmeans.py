@@ -38,7 +38,8 @@ class BatchedKMeans(ClusterMixin, BaseEstimator):
     draws of the generator; the Lloyd loop stops as scikit-learn's does (labels unchanged,
     or the centers' total squared shift at most ``tol`` times the mean feature variance),
     and the kept run is the first of lowest inertia, a later one replacing it only when
-    its inertia is lower and its clustering is not the same.
+    its inertia is lower and its clustering is not the same. ``fit_predict`` is
+    scikit-learn's (``ClusterMixin``): :meth:`fit`, then ``labels_``.
 
     Parameters
     ----------
@@ -149,23 +150,6 @@ class BatchedKMeans(ClusterMixin, BaseEstimator):
         self.n_iter_ = int(n_iter[best])
         self.n_features_in_ = X.shape[1]
         return self
-
-    def fit_predict(self, X: Any, y: Any = None) -> np.ndarray:
-        """Cluster ``X`` and return its labels.
-
-        Parameters
-        ----------
-        X : array_like, shape (n_samples, n_features)
-            Finite samples.
-        y : None
-            Ignored.
-
-        Returns
-        -------
-        ndarray of int, shape (n_samples,)
-            The fitted ``labels_``.
-        """
-        return self.fit(X).labels_
 
 
 def _plusplus(X: np.ndarray, k: int, n_init: int, rng: np.random.RandomState) -> np.ndarray:
