@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from solve_chains import warm_chain
 
 from snmpc import ClusteredMPC, GaussianSampler, NominalMPC, Plant, simulate
 from snmpc.cli import main
@@ -499,15 +500,6 @@ def _closed_loop_scenarios(model, n):
     return s, out
 
 
-def _scenario_solves(nmpc, problems):
-    guess, out = None, []
-    for x, sc in problems:
-        sol = nmpc.solve(x, sc, guess=guess)
-        guess = sol.guess.shifted(1) if sol.success else None
-        out.append(sol)
-    return out
-
-
 @pytest.mark.parametrize(
     ("model", "chosen"),
     [("cartpole", "exact"), ("bioreactor", "exact"), ("cancer", "limited-memory"),
@@ -527,7 +519,7 @@ def test_the_scenario_sqp_chooses_its_hessian_by_counted_work(model, chosen):
     ipopt = StochasticNMPC(p, **opts)
     sqp = auto.transcription.sqp
     assert sqp.hessian is None and lbfgs.transcription.sqp.hessian == "limited-memory"
-    a, b = _scenario_solves(auto, problems), _scenario_solves(lbfgs, problems)
+    a, b = warm_chain(auto, problems), warm_chain(lbfgs, problems)
     assert sqp.hessian == chosen
     k = HESSIAN_CALIBRATION
     for x, y in zip(a[:k], b[:k], strict=True):  # while choosing: the limited-memory results
@@ -547,7 +539,7 @@ def test_the_scenario_sqp_chooses_its_hessian_by_counted_work(model, chosen):
     auto.forget()
     assert sqp.hessian is None
     fresh = StochasticNMPC(p, solver="fast", **opts)
-    for x, y in zip(_scenario_solves(auto, problems), _scenario_solves(fresh, problems),
+    for x, y in zip(warm_chain(auto, problems), warm_chain(fresh, problems),
                     strict=True):  # fmt: skip
         np.testing.assert_array_equal(x.u, y.u)
 

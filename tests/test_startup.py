@@ -12,6 +12,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
+from solve_chains import warm_chain
 
 from snmpc import Plant
 from snmpc._hessian import HESSIAN_CALIBRATION, HessianChoice
@@ -119,15 +120,6 @@ def _eager(nmpc):
     return nmpc
 
 
-def _solves(nmpc, problems):
-    guess, out = None, []
-    for x, sc in problems:
-        sol = nmpc.solve(x, sc, guess=guess)
-        guess = sol.guess.shifted(1) if sol.success else None
-        out.append(sol)
-    return out
-
-
 @pytest.mark.parametrize(("model", "chosen"), [("cartpole", "exact"), ("tanks", "limited-memory")])
 def test_the_exact_hessian_sqp_is_built_when_the_choice_counts_and_chooses_the_same(
     model, chosen, builds
@@ -150,7 +142,7 @@ def test_the_exact_hessian_sqp_is_built_when_the_choice_counts_and_chooses_the_s
         built = builds.count("snmpc_fast_exact")
         assert built == (0 if k < HESSIAN_CALIBRATION - 1 else 1), (k, builds)
     assert sqp.hessian == chosen
-    b = _solves(eager, problems)
+    b = warm_chain(eager, problems)
     assert sqp.hessian == eager.transcription.sqp.hessian == chosen
     for x, y in zip(a, b, strict=True):
         assert x.stats.method == y.stats.method
@@ -159,7 +151,7 @@ def test_the_exact_hessian_sqp_is_built_when_the_choice_counts_and_chooses_the_s
     # forget() chooses again from the trials of the next run, with the twin built once
     lazy.forget()
     eager.forget()
-    c, d = _solves(lazy, problems), _solves(eager, problems)
+    c, d = warm_chain(lazy, problems), warm_chain(eager, problems)
     assert builds.count("snmpc_fast_exact") == 1
     for x, y in zip(c, d, strict=True):
         np.testing.assert_array_equal(x.u, y.u)
