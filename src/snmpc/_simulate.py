@@ -511,7 +511,7 @@ def run_summary(run: xr.Dataset) -> dict[str, float]:
         "latency_ms_median": _quantile(latency_ms, 0.5),
         "latency_ms_p99": _quantile(latency_ms, 0.99),
         "startup_s": float(run.attrs.get("startup_time", np.nan)),
-        "update_ms_max": float(np.max(run["update_time"].values * 1e3)),
+        "update_ms_max": _quantile(run["update_time"].values * 1e3, 1.0),
         "update_ms_first": (
             float(run["update_time"].values[0] * 1e3) if run.sizes["update"] else math.nan
         ),
